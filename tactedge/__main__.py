@@ -1,0 +1,3 @@
+from tactedge.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,134 @@
+"""Every error tactedge raises, under one base class.
+
+Errors from third-party libraries (hidapi, pyusb, onnxruntime, h5py) are
+translated at the boundary into these classes, with the original kept as
+``__cause__``. The tree::
+
+    TactedgeError
+    ├── ConfigError (ValueError)           nonsense arguments, bad geometry or window spec
+    ├── MissingDependencyError (ImportError)  an optional extra is not installed; names it
+    ├── PreprocessError                    the C core refused its input
+    ├── ProtocolError                      bytes that cannot be a valid report (strict decode only)
+    ├── SourceError                        a frame source failed
+    │   ├── DeviceNotFoundError            no skin matches the URL
+    │   ├── DevicePermissionError          the OS refused access (udev rule hint)
+    │   ├── DeviceBusyError                another process holds the device
+    │   ├── DeviceDisconnectedError        the skin went away mid-stream
+    │   └── SourceTimeoutError (TimeoutError)  no data within the timeout
+    ├── DatasetError                       a dataset file is unreadable or inconsistent
+    │   └── GeometryMismatchError          dataset geometry disagrees with the model
+    └── BundleError                        a model bundle cannot be honoured
+        ├── BundleCorruptError             not a readable ONNX file / metadata broken
+        ├── BundleVersionError             unknown bundle format version
+        └── BundleGeometryError            the source cannot supply the bundle's geometry
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "BundleCorruptError",
+    "BundleError",
+    "BundleGeometryError",
+    "BundleVersionError",
+    "ConfigError",
+    "DatasetError",
+    "DeviceBusyError",
+    "DeviceDisconnectedError",
+    "DeviceNotFoundError",
+    "DevicePermissionError",
+    "GeometryMismatchError",
+    "MissingDependencyError",
+    "PreprocessError",
+    "ProtocolError",
+    "SourceError",
+    "SourceTimeoutError",
+    "TactedgeError",
+    "require",
+]
+
+
+class TactedgeError(Exception):
+    """Base class of every error raised by tactedge."""
+
+
+class ConfigError(TactedgeError, ValueError):
+    """An argument, geometry or window specification makes no sense."""
+
+
+class MissingDependencyError(TactedgeError, ImportError):
+    """An optional dependency is missing; the message names the extra to install."""
+
+    def __init__(self, module: str, extra: str, purpose: str = "") -> None:
+        self.module = module
+        self.extra = extra
+        what = f" for {purpose}" if purpose else ""
+        super().__init__(
+            f"the optional module {module!r} is needed{what}; "
+            f"install it with: pip install 'tactedge[{extra}]'"
+        )
+
+
+class PreprocessError(TactedgeError):
+    """The preprocessing core refused its input (wrong shape, dtype, size)."""
+
+
+class ProtocolError(TactedgeError):
+    """Bytes that cannot be decoded as a valid report (raised only by strict APIs)."""
+
+
+class SourceError(TactedgeError):
+    """A frame source failed."""
+
+
+class DeviceNotFoundError(SourceError):
+    """No skin matches the requested URL."""
+
+
+class DevicePermissionError(SourceError, PermissionError):
+    """The operating system refused access to the device."""
+
+
+class DeviceBusyError(SourceError):
+    """Another process holds the device."""
+
+
+class DeviceDisconnectedError(SourceError):
+    """The skin disappeared while streaming."""
+
+
+class SourceTimeoutError(SourceError, TimeoutError):
+    """No data arrived within the timeout."""
+
+
+class DatasetError(TactedgeError):
+    """A dataset is unreadable, inconsistent or refused."""
+
+
+class GeometryMismatchError(DatasetError):
+    """A dataset's geometry disagrees with the model's."""
+
+
+class BundleError(TactedgeError):
+    """A model bundle cannot be honoured."""
+
+
+class BundleCorruptError(BundleError):
+    """The bundle is not a readable ONNX file, or its metadata is broken."""
+
+
+class BundleVersionError(BundleError):
+    """The bundle declares a format version this runtime does not know."""
+
+
+class BundleGeometryError(BundleError):
+    """The bundle needs a geometry the source cannot supply."""
+
+
+def require(module: str, extra: str, purpose: str = "") -> object:
+    """Import an optional module or raise :class:`MissingDependencyError` naming the extra."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise MissingDependencyError(module, extra, purpose) from exc

@@ -1,0 +1,81 @@
+"""The package skeleton: version, CLI entry points, public surface, no torch on the robot side."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+import tactedge
+
+# Modules the robot imports. train/ and export are the only places torch may appear.
+ROBOT_MODULES = [
+    "tactedge",
+    "tactedge.errors",
+    "tactedge.geometry",
+    "tactedge.frame",
+    "tactedge.cli",
+    "tactedge.preprocess",
+    "tactedge.protocol",
+    "tactedge.sources",
+    "tactedge.data",
+    "tactedge.runtime.bundle",
+    "tactedge.runtime.classifier",
+]
+
+
+def test_version_flag() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "tactedge", "--version"], capture_output=True, text=True, check=True
+    )
+    assert out.stdout.strip() == f"tactedge {tactedge.__version__}"
+
+
+def test_public_names_are_exactly_the_intended_ones() -> None:
+    assert sorted(tactedge.__all__) == sorted(
+        [
+            "Bundle", "Classifier", "Dataset", "Frame", "FrameBatch", "FrameSource",
+            "Normalizer", "Prediction", "RunningStats", "SensorGeometry", "WindowSpec",
+            "Windower", "__version__", "default_model_path", "errors", "load_dataset",
+            "open_sensor", "save_dataset",
+        ]
+    )
+    for name in tactedge.__all__:
+        assert getattr(tactedge, name) is not None
+
+
+def test_robot_side_never_imports_torch() -> None:
+    code = (
+        "import importlib, sys\n"
+        f"for m in {ROBOT_MODULES!r}:\n"
+        "    importlib.import_module(m)\n"
+        "import tactedge\n"
+        "for name in tactedge.__all__: getattr(tactedge, name)\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'onnx'))\n"
+        "print(','.join(bad))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "", f"robot-side import pulled in: {out.stdout.strip()}"
+
+
+def test_unknown_attribute_raises() -> None:
+    with pytest.raises(AttributeError):
+        _ = tactedge.no_such_thing  # type: ignore[attr-defined]
+
+
+def test_geometry_validates() -> None:
+    g = tactedge.SensorGeometry()
+    assert (g.taxels, g.adc_max) == (16, 255)
+    assert tactedge.SensorGeometry.from_dict(g.to_dict()) == g
+    with pytest.raises(tactedge.errors.ConfigError):
+        tactedge.SensorGeometry(rows=0)
+    with pytest.raises(tactedge.errors.ConfigError):
+        tactedge.WindowSpec(length=10, stride=0)
+
+
+def test_missing_extra_names_it() -> None:
+    from tactedge.errors import MissingDependencyError, require
+
+    with pytest.raises(MissingDependencyError, match=r"tactedge\[hid\]"):
+        require("no_such_module_xyz", "hid", "HID skins")
