@@ -1,0 +1,268 @@
+"""The bundle's metadata: one JSON document in the ONNX file's ``metadata_props``.
+
+The export side writes it under :data:`METADATA_KEY`; the robot reads it back
+through onnxruntime (``InferenceSession.get_modelmeta().custom_metadata_map``),
+so the robot never needs the ``onnx`` package. Parsing is strict: a bundle
+whose metadata is incomplete or inconsistent is refused rather than guessed at,
+because a wrong normalization or class order gives confident, wrong answers.
+
+The document (``FORMAT_VERSION`` 1)::
+
+    {"format": "tactedge-bundle", "format_version": 1,
+     "class_names": [...K names...],
+     "geometry": {"rows", "cols", "rate_hz", "adc_bits"},
+     "window": {"length", "stride"},
+     "normalization": {"mode", "offset", "scale", "clip", "adc_max"},   # Normalizer.to_dict()
+     "precision": "fp32" | "int8",
+     "inputs": {"window": ["N", 1, L, T]},
+     "outputs": {"logits": ["N", K], "embedding": ["N", D]},
+     "provenance": {"dataset", "method", "split", "seed", "code_version", ...},
+     "report": {...measured accuracy / latency...}}
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal, cast
+
+from tactedge.errors import BundleCorruptError, BundleVersionError, ConfigError
+from tactedge.geometry import SensorGeometry, WindowSpec
+
+__all__ = [
+    "BATCH_DIM",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "INPUT_NAME",
+    "METADATA_KEY",
+    "OUTPUT_NAMES",
+    "PROVENANCE_KEYS",
+    "BundleMetadata",
+]
+
+METADATA_KEY = "tactedge"
+FORMAT = "tactedge-bundle"
+FORMAT_VERSION = 1
+INPUT_NAME = "window"
+OUTPUT_NAMES = ("logits", "embedding")
+# The symbolic batch dimension, as the ONNX graph names it.
+BATCH_DIM = "N"
+PROVENANCE_KEYS = ("dataset", "method", "split", "seed", "code_version")
+PRECISIONS = ("fp32", "int8")
+NORMALIZATION_KEYS = ("mode", "offset", "scale", "clip", "adc_max")
+_TOP_KEYS = frozenset(
+    {
+        "format", "format_version", "class_names", "geometry", "window", "normalization",
+        "precision", "inputs", "outputs", "provenance", "report",
+    }
+)
+
+Precision = Literal["fp32", "int8"]
+
+
+def _bad(msg: str) -> BundleCorruptError:
+    return BundleCorruptError(f"bundle metadata: {msg}")
+
+
+@dataclass(frozen=True)
+class BundleMetadata:
+    """What the runtime must know to honour a bundle.
+
+    ``class_names[k]`` names logit ``k``. ``normalization`` is
+    ``Normalizer.to_dict()`` of the normalizer the model was trained with; the
+    runtime applies exactly it. ``embedding_dim`` is ``D`` of the ``embedding``
+    output (recalibration fits a new head on it).
+    """
+
+    class_names: tuple[str, ...]
+    geometry: SensorGeometry
+    window: WindowSpec
+    normalization: dict[str, Any]
+    precision: Precision
+    embedding_dim: int
+    provenance: dict[str, Any]
+    report: dict[str, Any] = field(default_factory=dict)
+    format_version: int = FORMAT_VERSION
+
+    def __post_init__(self) -> None:
+        # Validate on construction so that the writer cannot produce what the reader refuses.
+        names = self.class_names
+        if not isinstance(names, tuple) or not names:
+            raise _bad("class_names must be a non-empty list of strings")
+        if not all(isinstance(n, str) and n for n in names):
+            raise _bad(f"class_names must be non-empty strings, got {list(names)!r}")
+        if len(set(names)) != len(names):
+            raise _bad(f"class_names must be unique, got {list(names)!r}")
+        if not isinstance(self.geometry, SensorGeometry):
+            raise _bad("geometry must be a SensorGeometry")
+        if not isinstance(self.window, WindowSpec):
+            raise _bad("window must be a WindowSpec")
+        if self.precision not in PRECISIONS:
+            raise _bad(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if not _is_int(self.embedding_dim) or self.embedding_dim < 1:
+            raise _bad(f"embedding_dim must be a positive integer, got {self.embedding_dim!r}")
+        if self.format_version != FORMAT_VERSION:
+            raise BundleVersionError(
+                f"bundle format version {self.format_version!r} is not supported "
+                f"(this runtime reads version {FORMAT_VERSION})"
+            )
+        _check_normalization(self.normalization, self.geometry.taxels)
+        if not isinstance(self.provenance, dict):
+            raise _bad("provenance must be an object")
+        missing = [k for k in PROVENANCE_KEYS if k not in self.provenance]
+        if missing:
+            raise _bad(f"provenance lacks {missing}")
+        if not isinstance(self.report, dict):
+            raise _bad("report must be an object")
+        for what, value in (("provenance", self.provenance), ("report", self.report)):
+            try:
+                json.dumps(value, allow_nan=False)
+            except (TypeError, ValueError) as exc:
+                raise _bad(f"{what} is not plain JSON: {exc}") from exc
+
+    # -- derived ---------------------------------------------------------------------------
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.class_names)
+
+    @property
+    def input_shape(self) -> tuple[str | int, ...]:
+        """``[N, 1, L, T]``: a batch of single-channel windows, taxels row-major."""
+        return (BATCH_DIM, 1, self.window.length, self.geometry.taxels)
+
+    @property
+    def output_shapes(self) -> dict[str, tuple[str | int, ...]]:
+        return {
+            "logits": (BATCH_DIM, self.num_classes),
+            "embedding": (BATCH_DIM, self.embedding_dim),
+        }
+
+    # -- JSON ------------------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "format_version": self.format_version,
+            "class_names": list(self.class_names),
+            "geometry": self.geometry.to_dict(),
+            "window": self.window.to_dict(),
+            "normalization": self.normalization,
+            "precision": self.precision,
+            "inputs": {INPUT_NAME: list(self.input_shape)},
+            "outputs": {k: list(v) for k, v in self.output_shapes.items()},
+            "provenance": self.provenance,
+            "report": self.report,
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, allow_nan=False)
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> BundleMetadata:
+        """Parse and validate; :class:`BundleCorruptError` or :class:`BundleVersionError`."""
+        try:
+            doc = json.loads(text, parse_constant=_reject_constant)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise _bad(f"not valid JSON ({exc})") from exc
+        return cls.from_dict(doc)
+
+    @classmethod
+    def from_dict(cls, doc: Any) -> BundleMetadata:
+        if not isinstance(doc, dict):
+            raise _bad("the document must be a JSON object")
+        if doc.get("format") != FORMAT:
+            raise _bad(f"format must be {FORMAT!r}, got {doc.get('format')!r}")
+        version = doc.get("format_version")
+        if not _is_int(version):
+            raise _bad(f"format_version must be an integer, got {version!r}")
+        if version != FORMAT_VERSION:
+            # Checked before the other fields: a newer format may legitimately differ.
+            raise BundleVersionError(
+                f"bundle format version {version} is not supported "
+                f"(this runtime reads version {FORMAT_VERSION}); upgrade tactedge"
+            )
+        missing = sorted(_TOP_KEYS - doc.keys())
+        if missing:
+            raise _bad(f"missing fields {missing}")
+        unknown = sorted(doc.keys() - _TOP_KEYS)
+        if unknown:
+            raise _bad(f"unknown fields {unknown}")
+        names = doc["class_names"]
+        if not isinstance(names, list):
+            raise _bad("class_names must be a list")
+        geometry = _sub(doc, "geometry", SensorGeometry.from_dict)
+        window = _sub(doc, "window", WindowSpec.from_dict)
+        outputs = doc["outputs"]
+        if not isinstance(outputs, dict) or sorted(outputs) != sorted(OUTPUT_NAMES):
+            raise _bad(f"outputs must be exactly {list(OUTPUT_NAMES)}, got {outputs!r}")
+        emb = outputs["embedding"]
+        if not (isinstance(emb, list) and len(emb) == 2 and _is_int(emb[1])):
+            raise _bad(f"embedding shape must be [N, D], got {emb!r}")
+        meta = cls(
+            class_names=tuple(names),
+            geometry=geometry,
+            window=window,
+            normalization=doc["normalization"],
+            precision=doc["precision"],
+            embedding_dim=int(emb[1]),
+            provenance=doc["provenance"],
+            report=doc["report"],
+        )
+        # The declared shapes must agree with what geometry, window and classes imply.
+        if doc["inputs"] != {INPUT_NAME: list(meta.input_shape)}:
+            raise _bad(
+                f"inputs must be {{{INPUT_NAME!r}: {list(meta.input_shape)}}}, "
+                f"got {doc['inputs']!r}"
+            )
+        expected = {k: list(v) for k, v in meta.output_shapes.items()}
+        if outputs != expected:
+            raise _bad(f"outputs must be {expected}, got {outputs!r}")
+        return meta
+
+
+def _is_int(x: object) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"{name} is not allowed")
+
+
+def _sub(doc: dict[str, Any], key: str, parse: Any) -> Any:
+    value = doc[key]
+    if not isinstance(value, dict):
+        raise _bad(f"{key} must be an object, got {value!r}")
+    try:
+        return parse(value)
+    except ConfigError as exc:
+        raise _bad(f"{key}: {exc}") from exc
+
+
+def _check_normalization(norm: object, taxels: int) -> None:
+    if not isinstance(norm, dict):
+        raise _bad("normalization must be an object (Normalizer.to_dict())")
+    d = cast(dict[str, Any], norm)
+    missing = [k for k in NORMALIZATION_KEYS if k not in d]
+    if missing:
+        raise _bad(f"normalization lacks {missing}")
+    if d["mode"] not in ("fixed", "zscore"):
+        raise _bad(f"normalization mode must be 'fixed' or 'zscore', got {d['mode']!r}")
+    for key in ("offset", "scale"):
+        v = d[key]
+        if not (isinstance(v, list) and len(v) == taxels):
+            raise _bad(f"normalization {key} must be a list of {taxels} numbers (one per taxel)")
+        if not all(_is_finite_number(x) for x in v):
+            raise _bad(f"normalization {key} must hold finite numbers")
+    if not all(float(x) > 0 for x in d["scale"]):
+        raise _bad("normalization scale must be positive")
+    if not (_is_finite_number(d["clip"]) and float(d["clip"]) > 0):
+        raise _bad(f"normalization clip must be a positive number, got {d['clip']!r}")
+    adc = d["adc_max"]
+    if adc is not None and not (_is_int(adc) and adc > 0):
+        raise _bad(f"normalization adc_max must be a positive integer or null, got {adc!r}")
+
+
+def _is_finite_number(x: object) -> bool:
+    return (_is_int(x) or isinstance(x, float)) and math.isfinite(cast(float, x))
