@@ -1,0 +1,209 @@
+"""Loading a model bundle: one ``.onnx`` file whose metadata says how to honour it.
+
+Everything onnxruntime raises is translated here into :mod:`tactedge.errors`
+(the original kept as ``__cause__``), and a bundle is refused — with the reason —
+unless the file parses, its metadata validates, and the graph's inputs and
+outputs are exactly the ones the metadata declares.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from tactedge.errors import (
+    BundleCorruptError,
+    BundleError,
+    BundleGeometryError,
+    ConfigError,
+)
+from tactedge.geometry import SensorGeometry
+from tactedge.runtime.metadata import (
+    INPUT_NAME,
+    METADATA_KEY,
+    OUTPUT_NAMES,
+    BundleMetadata,
+)
+
+if TYPE_CHECKING:
+    import onnxruntime
+
+__all__ = ["Bundle", "check_geometry", "default_model_path", "session_options"]
+
+_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+DEFAULT_MODEL_NAME = "default.onnx"
+# Two clocks count as the same rate within this relative tolerance (float noise in JSON).
+_RATE_RTOL = 1e-3
+
+
+def default_model_path() -> Path:
+    """The bundle shipped with tactedge (trained on the synthetic skin; see ``tactedge info``)."""
+    path = _MODELS_DIR / DEFAULT_MODEL_NAME
+    if not path.is_file():
+        raise BundleError(
+            f"the default model is missing at {path}; "
+            "rebuild it with: python scripts/build_default_model.py"
+        )
+    return path
+
+
+def _ort() -> Any:
+    # A core dependency, imported on first use so that `import tactedge` stays light.
+    import onnxruntime
+
+    return onnxruntime
+
+
+def session_options(threads: int = 1) -> onnxruntime.SessionOptions:
+    """Options for a robot-side session.
+
+    One intra-op thread by default and no spinning: the robot's CPU is shared with
+    control loops, and an idle spinning pool would steal their cycles between windows.
+    """
+    if threads < 1:
+        raise ConfigError(f"threads must be >= 1, got {threads}")
+    ort = _ort()
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    so.log_severity_level = 3
+    return so
+
+
+def check_geometry(meta: BundleMetadata, geometry: SensorGeometry) -> None:
+    """Raise :class:`BundleGeometryError` unless ``geometry`` supplies what the bundle needs.
+
+    Grid, sample rate and ADC resolution must all match: a different rate changes
+    what a window of L steps means in time, and a different ADC range changes what
+    the bundle's normalization does to the values.
+    """
+    need = meta.geometry
+    diffs = []
+    if (geometry.rows, geometry.cols) != (need.rows, need.cols):
+        diffs.append(f"{geometry.rows}×{geometry.cols} taxels (needs {need.rows}×{need.cols})")
+    if abs(geometry.rate_hz - need.rate_hz) > _RATE_RTOL * need.rate_hz:
+        diffs.append(f"{geometry.rate_hz:g} Hz (needs {need.rate_hz:g} Hz)")
+    if geometry.adc_bits != need.adc_bits:
+        diffs.append(f"{geometry.adc_bits}-bit values (needs {need.adc_bits}-bit)")
+    if diffs:
+        raise BundleGeometryError("the source delivers " + ", ".join(diffs))
+
+
+@dataclass(frozen=True, eq=False)
+class Bundle:
+    """A loaded, validated bundle: its metadata and a ready onnxruntime session."""
+
+    path: Path | None
+    metadata: BundleMetadata
+    session: onnxruntime.InferenceSession
+    threads: int
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], threads: int = 1) -> Bundle:
+        """Read, parse and validate ``path``; :class:`BundleError` subclasses on refusal."""
+        p = Path(path)
+        try:
+            # One read: the session is built from exactly the bytes validated here, even
+            # if someone replaces the file meanwhile.
+            data = p.read_bytes()
+        except FileNotFoundError as exc:
+            raise BundleError(f"no bundle at {p}") from exc
+        except OSError as exc:
+            raise BundleError(f"cannot read bundle {p}: {exc}") from exc
+        return cls.from_bytes(data, threads=threads, path=p)
+
+    @classmethod
+    def from_bytes(cls, data: bytes, threads: int = 1, path: Path | None = None) -> Bundle:
+        where = str(path) if path is not None else "<bytes>"
+        if not data:
+            raise BundleCorruptError(f"{where}: empty file")
+        ort = _ort()
+        try:
+            session = ort.InferenceSession(
+                data, sess_options=session_options(threads), providers=["CPUExecutionProvider"]
+            )
+        except ConfigError:
+            raise
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            raise BundleCorruptError(
+                f"{where}: not a readable ONNX model ({_first_line(exc)})"
+            ) from exc
+        try:
+            props = session.get_modelmeta().custom_metadata_map
+        except Exception as exc:
+            raise BundleCorruptError(f"{where}: cannot read model metadata") from exc
+        text = props.get(METADATA_KEY)
+        if text is None:
+            raise BundleCorruptError(
+                f"{where}: no {METADATA_KEY!r} metadata; not a tactedge bundle "
+                "(export one with 'tactedge export')"
+            )
+        try:
+            meta = BundleMetadata.from_json(text)
+        except BundleError as exc:
+            raise type(exc)(f"{where}: {exc}") from exc
+        _check_graph(session, meta, where)
+        return cls(path=path, metadata=meta, session=session, threads=threads)
+
+    def check_geometry(self, geometry: SensorGeometry) -> None:
+        check_geometry(self.metadata, geometry)
+
+    def run(
+        self, x: npt.NDArray[np.float32]
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """Raw session call. ``x: [N, 1, L, T]`` float32, already normalized."""
+        try:
+            logits, embedding = self.session.run(OUTPUT_NAMES, {INPUT_NAME: x})
+        except Exception as exc:
+            raise BundleError(f"inference failed: {_first_line(exc)}") from exc
+        return logits, embedding
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _dims_match(actual: list[Any], declared: tuple[str | int, ...]) -> bool:
+    if len(actual) != len(declared):
+        return False
+    # The batch dimension may be symbolic (any name) or fixed; the rest must be exact.
+    for i, (a, d) in enumerate(zip(actual, declared, strict=True)):
+        if i == 0:
+            continue
+        if a != d:
+            return False
+    return True
+
+
+def _check_graph(session: Any, meta: BundleMetadata, where: str) -> None:
+    inputs = session.get_inputs()
+    if [i.name for i in inputs] != [INPUT_NAME]:
+        raise BundleCorruptError(
+            f"{where}: graph inputs {[i.name for i in inputs]} (needs [{INPUT_NAME!r}])"
+        )
+    if inputs[0].type != "tensor(float)":
+        raise BundleCorruptError(f"{where}: input {INPUT_NAME!r} is {inputs[0].type}, not float32")
+    if not _dims_match(list(inputs[0].shape), meta.input_shape):
+        raise BundleCorruptError(
+            f"{where}: input shape {inputs[0].shape} disagrees with metadata "
+            f"{list(meta.input_shape)}"
+        )
+    outputs = {o.name: o for o in session.get_outputs()}
+    for name, shape in meta.output_shapes.items():
+        o = outputs.get(name)
+        if o is None:
+            raise BundleCorruptError(f"{where}: graph lacks output {name!r}")
+        if not _dims_match(list(o.shape), shape):
+            raise BundleCorruptError(
+                f"{where}: output {name!r} shape {o.shape} disagrees with metadata {list(shape)}"
+            )

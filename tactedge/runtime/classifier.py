@@ -1,0 +1,323 @@
+"""The robot-side classifier: windows in, :class:`Prediction` out.
+
+``Classifier.stream(source)`` is the whole robot road in one loop: frames from a
+:class:`~tactedge.sources.FrameSource` go into the C :class:`~tactedge.Windower`,
+which is split at every gap the source reports (``FrameBatch.lost_before``);
+windows that span a gap are dropped and counted, never classified, because a
+window stitched across lost frames is not a sweep the model was trained on. The
+rest are normalized exactly as in training (the bundle's ``Normalizer``) in the
+Windower's own float32 buffer and handed to onnxruntime as ``[m, 1, L, T]``
+without another copy.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Generator, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from tactedge.errors import ConfigError
+from tactedge.frame import FrameBatch
+from tactedge.geometry import SensorGeometry
+from tactedge.runtime.bundle import Bundle
+from tactedge.runtime.metadata import BundleMetadata
+
+if TYPE_CHECKING:
+    from tactedge.preprocess import Normalizer
+
+__all__ = ["Classifier", "Prediction", "PredictionStream", "StreamStats", "softmax"]
+
+# Largest batch handed to onnxruntime at once by predict(): bounds memory on the robot.
+_CHUNK = 256
+
+F32 = npt.NDArray[np.float32]
+
+
+def softmax(logits: npt.ArrayLike) -> F32:
+    """Row-wise softmax, stable for any finite logits (the max is subtracted first)."""
+    z = np.asarray(logits, dtype=np.float32)
+    z = z - z.max(axis=-1, keepdims=True)
+    np.exp(z, out=z)
+    z /= z.sum(axis=-1, keepdims=True)
+    out: F32 = z
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class Prediction:
+    """One classified window.
+
+    ``t_end``: device time (µs) of the window's last frame. ``latency_ms``: host time
+    from that frame's arrival (``FrameBatch.t_host``) to this prediction being ready;
+    ``inference_ms``: the part of it spent in the onnxruntime call. ``seq_end``: the
+    device sequence number of the last frame.
+    """
+
+    label: str
+    index: int
+    confidence: float
+    probabilities: F32
+    t_end: int
+    latency_ms: float
+    inference_ms: float = 0.0
+    seq_end: int = -1
+
+
+@dataclass
+class StreamStats:
+    """Counters of one :meth:`Classifier.stream` (mutable: it grows as the stream runs)."""
+
+    frames: int = 0
+    batches: int = 0
+    gaps: int = 0
+    lost_frames: int = 0
+    windows: int = 0
+    dropped_gap: int = 0
+    predictions: int = 0
+    reloads_seen: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class _Serving:
+    """What one model version needs; swapped whole on reload, so a reader never mixes two."""
+
+    bundle: Bundle
+    normalizer: Normalizer
+    fixed_batch: int | None
+
+
+def _serving(bundle: Bundle) -> _Serving:
+    from tactedge.preprocess import Normalizer
+
+    meta = bundle.metadata
+    normalizer = Normalizer.from_dict(meta.normalization)
+    dim0 = bundle.session.get_inputs()[0].shape[0]
+    fixed = dim0 if isinstance(dim0, int) and dim0 > 0 else None
+    serving = _Serving(bundle, normalizer, fixed)
+    # Run once on a neutral window: a bundle that loads but cannot run is refused here,
+    # before it replaces anything (and the first live window does not pay the warm-up).
+    zeros = np.zeros((1, meta.window.length, meta.geometry.taxels), np.float32)
+    _infer(serving, zeros)
+    return serving
+
+
+def _infer(serving: _Serving, x: F32) -> tuple[F32, F32]:
+    """``x: [m, L, T]`` normalized float32 → ``(logits [m, K], embedding [m, D])``."""
+    m, length, taxels = x.shape
+    x4 = x.reshape(m, 1, length, taxels)  # a view: no copy
+    step = serving.fixed_batch or _CHUNK
+    if m <= step and (serving.fixed_batch is None or m == step):
+        return serving.bundle.run(x4)
+    outs = [serving.bundle.run(x4[i : i + step]) for i in range(0, m, step)]
+    return (
+        np.concatenate([o[0] for o in outs]),
+        np.concatenate([o[1] for o in outs]),
+    )
+
+
+class Classifier:
+    """A bundle ready to classify raw windows or a live stream; hot-reloadable."""
+
+    def __init__(self, bundle: Bundle) -> None:
+        self._serving = _serving(bundle)
+        self._lock = threading.Lock()
+        self._version = 0
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], threads: int = 1) -> Classifier:
+        return cls(Bundle.load(path, threads=threads))
+
+    # -- the model being served ------------------------------------------------------------
+
+    @property
+    def bundle(self) -> Bundle:
+        return self._serving.bundle
+
+    @property
+    def metadata(self) -> BundleMetadata:
+        return self._serving.bundle.metadata
+
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        return self.metadata.class_names
+
+    @property
+    def normalizer(self) -> Normalizer:
+        return self._serving.normalizer
+
+    def reload(self, path: str | os.PathLike[str]) -> BundleMetadata:
+        """Serve the bundle at ``path`` instead, or raise and keep serving the old one.
+
+        The new session is built, validated and run once before the swap; any
+        :class:`~tactedge.errors.BundleError` leaves the current model untouched.
+        Streams pick the new model up at their next batch.
+        """
+        new = _serving(Bundle.load(path, threads=self.bundle.threads))
+        with self._lock:
+            self._serving = new
+            self._version += 1
+        return new.bundle.metadata
+
+    def check_geometry(self, geometry: SensorGeometry) -> None:
+        """:class:`BundleGeometryError` unless a source of ``geometry`` can feed this model."""
+        self.bundle.check_geometry(geometry)
+
+    # -- classification -------------------------------------------------------------------
+
+    def predict(self, raw: npt.ArrayLike) -> tuple[F32, F32]:
+        """``raw: [N, L, T]`` (or ``[L, T]``) raw sensor units → ``(logits, embedding)``.
+
+        Applies the bundle's normalization first; ``logits: [N, K]``, ``embedding: [N, D]``.
+        """
+        serving = self._serving
+        x = self._prepare(serving, raw)
+        return _infer(serving, x)
+
+    def classify(self, raw: npt.ArrayLike) -> list[Prediction]:
+        """Like :meth:`predict`, as :class:`Prediction` objects (no device times: ``t_end`` -1)."""
+        t0 = time.perf_counter()
+        logits, _ = self.predict(raw)
+        ms = (time.perf_counter() - t0) * 1e3
+        names = self.class_names
+        return [_prediction(names, p, -1, -1, ms, ms) for p in softmax(logits)]
+
+    def stream(self, source: Any, stride: int | None = None) -> PredictionStream:
+        """Classify a :class:`~tactedge.sources.FrameSource` (any iterable of FrameBatch)
+        with a sliding window of the bundle's length every ``stride`` frames (default:
+        the bundle's stride). The caller keeps ownership of ``source``."""
+        return PredictionStream(self, source, stride)
+
+    def _prepare(self, serving: _Serving, raw: npt.ArrayLike) -> F32:
+        meta = serving.bundle.metadata
+        a = np.asarray(raw)
+        if a.ndim == 2:
+            a = a[None]
+        want = (meta.window.length, meta.geometry.taxels)
+        if a.ndim != 3 or a.shape[1:] != want:
+            raise ConfigError(
+                f"expected raw windows [N, {want[0]}, {want[1]}], got shape {list(a.shape)}"
+            )
+        x = np.array(a, dtype=np.float32, order="C")  # our own buffer: normalized in place
+        out: F32 = serving.normalizer(x, out=x)
+        return out
+
+
+def _prediction(
+    names: tuple[str, ...], probs: F32, t_end: int, seq_end: int, latency: float, infer: float
+) -> Prediction:
+    k = int(np.argmax(probs))
+    return Prediction(
+        label=names[k],
+        index=k,
+        confidence=float(probs[k]),
+        probabilities=probs,
+        t_end=t_end,
+        latency_ms=latency,
+        inference_ms=infer,
+        seq_end=seq_end,
+    )
+
+
+class PredictionStream(Iterator[Prediction]):
+    """The iterator :meth:`Classifier.stream` returns; ``.stats`` counts as it goes."""
+
+    def __init__(self, clf: Classifier, source: Any, stride: int | None) -> None:
+        if stride is not None and stride < 1:
+            raise ConfigError(f"stride must be >= 1, got {stride}")
+        geometry = getattr(source, "geometry", None)
+        if geometry is not None:
+            clf.check_geometry(geometry)
+        self._clf = clf
+        self._source: Iterable[FrameBatch] = source
+        self._geometry: SensorGeometry | None = geometry
+        self._stride = stride
+        self.stats = StreamStats()
+        self._gen = self._run()
+
+    def __iter__(self) -> PredictionStream:
+        return self
+
+    def __next__(self) -> Prediction:
+        return next(self._gen)
+
+    def close(self) -> None:
+        self._gen.close()
+
+    def _windower(self, meta: BundleMetadata) -> Any:
+        from tactedge.preprocess import Windower
+
+        stride = self._stride or meta.window.stride
+        return Windower(meta.window.length, stride, meta.geometry.taxels)
+
+    def _run(self) -> Generator[Prediction, None, None]:
+        clf, stats = self._clf, self.stats
+        serving = clf._serving
+        windower = self._windower(serving.bundle.metadata)
+        for batch in self._source:
+            n = len(batch)
+            if n == 0:
+                continue  # a read timeout; nothing to do
+            if clf._serving is not serving:
+                # Reloaded: a new window shape needs a new Windower; same shape keeps history.
+                old, serving = serving.bundle.metadata, clf._serving
+                new = serving.bundle.metadata
+                stats.reloads_seen += 1
+                if self._geometry is not None:
+                    # A reloaded model the source cannot feed ends the stream, loudly.
+                    serving.bundle.check_geometry(self._geometry)
+                if (new.window, new.geometry) != (old.window, old.geometry):
+                    windower = self._windower(new)
+            stats.batches += 1
+            stats.frames += n
+            lost = batch.lost_before
+            cuts = np.flatnonzero(lost > 0)
+            stats.lost_frames += int(lost[cuts].sum()) if cuts.size else 0
+            starts = [0, *[int(c) for c in cuts if c > 0], n]
+            for a, b in zip(starts[:-1], starts[1:], strict=True):
+                if lost[a] > 0 and windower.frames_pushed > 0:
+                    windower.mark_gap()
+                    stats.gaps += 1
+                base = windower.frames_pushed
+                win = windower.push(batch.taxels[a:b])
+                m = int(win.end.shape[0])
+                if m == 0:
+                    continue
+                stats.windows += m
+                keep = ~np.asarray(win.spans_gap, dtype=bool)
+                dropped = m - int(keep.sum())
+                stats.dropped_gap += dropped
+                if dropped == m:
+                    continue
+                data = win.data if dropped == 0 else np.ascontiguousarray(win.data[keep])
+                last = a + (np.asarray(win.end)[keep] - 1 - base)  # index into this batch
+                yield from self._classify(serving, data, batch, last)
+
+    def _classify(
+        self, serving: _Serving, data: F32, batch: FrameBatch, last: npt.NDArray[np.int64]
+    ) -> Iterator[Prediction]:
+        # Normalized in the Windower's own buffer (numpy-owned, ours alone): no copy.
+        x = serving.normalizer(data, out=data)
+        t0 = time.perf_counter()
+        logits, _ = _infer(serving, x)
+        probs = softmax(logits)
+        infer_ms = (time.perf_counter() - t0) * 1e3
+        now = time.monotonic()
+        names = serving.bundle.metadata.class_names
+        for i, p in enumerate(probs):
+            j = int(last[i])
+            self.stats.predictions += 1
+            yield _prediction(
+                names,
+                p,
+                int(batch.t_device[j]),
+                int(batch.seq[j]),
+                (now - float(batch.t_host[j])) * 1e3,
+                infer_ms,
+            )

@@ -1,0 +1,113 @@
+"""Tiny test bundles built with onnx.helper (the dev extra), independent of the export room.
+
+The graph is linear: ``window [N, 1, L, T] → flatten → embedding = x·W1 → logits = e·W2 + b``,
+with the same metadata document the export writes.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tactedge.geometry import SensorGeometry, WindowSpec
+from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
+
+
+def norm_dict(taxels: int, offset: float = 0.0, scale: float = 1.0) -> dict[str, Any]:
+    return {
+        "mode": "fixed",
+        "offset": [offset] * taxels,
+        "scale": [scale] * taxels,
+        "clip": 8.0,
+        "adc_max": 255,
+    }
+
+
+def make_metadata(
+    length: int = 20,
+    stride: int = 5,
+    classes: int = 3,
+    dim: int = 4,
+    geometry: SensorGeometry | None = None,
+) -> BundleMetadata:
+    g = geometry or SensorGeometry()
+    return BundleMetadata(
+        class_names=tuple(f"material_{k}" for k in range(classes)),
+        geometry=g,
+        window=WindowSpec(length, stride),
+        normalization=norm_dict(g.taxels, offset=100.0, scale=50.0),
+        precision="fp32",
+        embedding_dim=dim,
+        provenance={
+            "dataset": "test",
+            "method": "linear",
+            "split": "none",
+            "seed": 0,
+            "code_version": "test",
+        },
+        report={"accuracy": None},
+    )
+
+
+def model_bytes(
+    meta: BundleMetadata | None = None,
+    *,
+    metadata_text: str | None = None,
+    with_metadata: bool = True,
+    seed: int = 0,
+    logits_classes: int | None = None,
+) -> bytes:
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    meta = meta or make_metadata()
+    length, taxels = meta.window.length, meta.geometry.taxels
+    k = logits_classes or meta.num_classes
+    d = meta.embedding_dim
+    rng = np.random.default_rng(seed)
+    w1 = rng.normal(0, 0.1, (length * taxels, d)).astype(np.float32)
+    w2 = rng.normal(0, 1.0, (d, k)).astype(np.float32)
+    b = np.zeros(k, np.float32)
+    inits = [
+        numpy_helper.from_array(np.array([-1, length * taxels], np.int64), "shape"),
+        numpy_helper.from_array(w1, "w1"),
+        numpy_helper.from_array(w2, "w2"),
+        numpy_helper.from_array(b, "b"),
+    ]
+    nodes = [
+        helper.make_node("Reshape", ["window", "shape"], ["flat"]),
+        helper.make_node("MatMul", ["flat", "w1"], ["embedding"]),
+        helper.make_node("MatMul", ["embedding", "w2"], ["z"]),
+        helper.make_node("Add", ["z", "b"], ["logits"]),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "tiny",
+        [helper.make_tensor_value_info("window", TensorProto.FLOAT, ["N", 1, length, taxels])],
+        [
+            helper.make_tensor_value_info("logits", TensorProto.FLOAT, ["N", k]),
+            helper.make_tensor_value_info("embedding", TensorProto.FLOAT, ["N", d]),
+        ],
+        inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 9
+    if with_metadata:
+        text = metadata_text if metadata_text is not None else meta.to_json()
+        helper.set_model_props(model, {METADATA_KEY: text})
+    onnx.checker.check_model(model)
+    return bytes(model.SerializeToString())
+
+
+def write_bundle(path: Path, meta: BundleMetadata | None = None, **kw: Any) -> Path:
+    path.write_bytes(model_bytes(meta, **kw))
+    return path
+
+
+def doc_with(meta: BundleMetadata, **changes: Any) -> str:
+    doc = meta.to_dict()
+    doc.update(changes)
+    return json.dumps(doc)
