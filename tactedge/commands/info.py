@@ -1,0 +1,69 @@
+"""``tactedge info BUNDLE``: what a bundle is, where it came from, how well it did."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "bundle", nargs="?", default=None, help="bundle (.onnx); default: the shipped model"
+    )
+    parser.add_argument("--json", action="store_true", help="print the metadata as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tactedge.runtime.bundle import Bundle, default_model_path
+
+    path = args.bundle if args.bundle is not None else default_model_path()
+    bundle = Bundle.load(path)
+    meta = bundle.metadata
+    if args.json:
+        doc = meta.to_dict()
+        doc["path"] = str(bundle.path)
+        doc["size_bytes"] = bundle.path.stat().st_size if bundle.path else None
+        print(json.dumps(doc, indent=2, sort_keys=True))
+        return 0
+    print(format_metadata(meta.to_dict(), str(bundle.path)))
+    return 0
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, dict | list):
+        return json.dumps(value)
+    return str(value)
+
+
+def _section(title: str, d: dict[str, Any]) -> list[str]:
+    lines = [f"{title}:"]
+    if not d:
+        lines.append("  (none)")
+    for key in sorted(d):
+        lines.append(f"  {key:<18} {_fmt(d[key])}")
+    return lines
+
+
+def format_metadata(doc: dict[str, Any], path: str) -> str:
+    g, w, n = doc["geometry"], doc["window"], doc["normalization"]
+    names = doc["class_names"]
+    length, taxels = doc["inputs"]["window"][2:]
+    seconds = w["length"] / g["rate_hz"]
+    lines = [
+        f"bundle      {path}",
+        f"format      {doc['format']} v{doc['format_version']}, precision {doc['precision']}",
+        f"geometry    {g['rows']}×{g['cols']} taxels, {g['rate_hz']:g} Hz, {g['adc_bits']}-bit",
+        f"window      {w['length']} steps ({seconds:.3g} s), stride {w['stride']}",
+        f"input       window [N, 1, {length}, {taxels}] float32",
+        f"outputs     logits [N, {len(names)}], embedding [N, {doc['outputs']['embedding'][1]}]",
+        f"normalize   mode {n['mode']}, clip {n['clip']}, adc_max {n['adc_max']}",
+        f"  offset    {' '.join(f'{x:.3g}' for x in n['offset'])}",
+        f"  scale     {' '.join(f'{x:.3g}' for x in n['scale'])}",
+        f"classes     {len(names)}: {', '.join(names)}",
+    ]
+    lines += _section("provenance", doc["provenance"])
+    lines += _section("report", doc["report"])
+    return "\n".join(lines)
