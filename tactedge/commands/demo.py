@@ -1,0 +1,228 @@
+"""``tactedge demo``: simulated skin → C preprocessing → int8 model, live, with latency.
+
+Works offline on a fresh install: the simulated skin (``sim://``) and the shipped
+model are part of the package. By default it sweeps four materials for 3 s each
+in real time (``--speed 1``): about 12 s, six predictions per material, and the
+latency printed is what a robot would see (frame arrival → prediction), not a
+throughput figure. ``--speed max`` runs as fast as the CPU allows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from tactedge.errors import ConfigError
+from tactedge.frame import FrameBatch
+from tactedge.geometry import SensorGeometry
+
+if TYPE_CHECKING:
+    from tactedge.runtime.classifier import Classifier, Prediction
+
+DEFAULT_MATERIALS = 4
+DEFAULT_SECONDS = 3.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--material",
+        type=int,
+        action="append",
+        default=None,
+        metavar="M",
+        help="simulated material index (repeatable); default: four spread over the classes",
+    )
+    parser.add_argument(
+        "--seconds",
+        type=float,
+        default=DEFAULT_SECONDS,
+        help=f"simulated seconds per material (default {DEFAULT_SECONDS:g})",
+    )
+    parser.add_argument(
+        "--speed",
+        default="1.0",
+        help="'1.0' = real time (default), another factor, or 'max' = as fast as possible",
+    )
+    parser.add_argument("--model", default=None, help="bundle (.onnx); default: the shipped model")
+    parser.add_argument("--seed", type=int, default=1, help="simulation seed (default 1)")
+    parser.add_argument("--threads", type=int, default=1, help="inference threads (default 1)")
+    parser.add_argument("--json", action="store_true", help="print one JSON document at the end")
+
+
+@dataclass(frozen=True)
+class _Limited:
+    """The first ``frames`` frames of a source, as an iterable of FrameBatch."""
+
+    source: Any
+    frames: int
+
+    @property
+    def geometry(self) -> SensorGeometry:
+        g: SensorGeometry = self.source.geometry
+        return g
+
+    def __iter__(self) -> Iterator[FrameBatch]:
+        left = self.frames
+        while left > 0:
+            batch: FrameBatch = self.source.read(timeout=1.0)
+            n = len(batch)
+            if n == 0:
+                continue
+            if n > left:
+                batch = FrameBatch(
+                    batch.seq[:left],
+                    batch.t_device[:left],
+                    batch.t_host[:left],
+                    batch.taxels[:left],
+                    batch.lost_before[:left],
+                )
+            left -= len(batch)
+            yield batch
+
+
+def _speed(text: str) -> str:
+    if text == "max":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not value > 0:
+        raise ConfigError(f"--speed must be a positive factor or 'max', got {text!r}")
+    return f"{value:g}"
+
+
+def _materials(requested: list[int] | None, classes: int) -> list[int]:
+    if requested:
+        bad = [m for m in requested if not 0 <= m < classes]
+        if bad:
+            raise ConfigError(f"--material must be within 0..{classes - 1}, got {bad}")
+        return requested
+    n = min(DEFAULT_MATERIALS, classes)
+    # Spread over the class list rather than the first few, which tend to be similar.
+    return [int(round(i * classes / n)) % classes for i in range(n)]
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def run(args: argparse.Namespace) -> int:
+    from tactedge.runtime.bundle import default_model_path
+    from tactedge.runtime.classifier import Classifier
+    from tactedge.sources import open_sensor
+
+    if not args.seconds > 0:
+        raise ConfigError(f"--seconds must be positive, got {args.seconds}")
+    speed = _speed(args.speed)
+    model = args.model if args.model is not None else default_model_path()
+    clf = Classifier.load(model, threads=args.threads)
+    meta = clf.metadata
+    materials = _materials(args.material, meta.num_classes)
+    frames_each = max(1, int(round(args.seconds * meta.geometry.rate_hz)))
+    out = sys.stderr if args.json else sys.stdout
+    print(
+        f"tactedge demo: sim skin {meta.geometry.rows}×{meta.geometry.cols} @ "
+        f"{meta.geometry.rate_hz:g} Hz, speed {speed} → C windowing/normalization → "
+        f"{meta.precision} model ({meta.num_classes} classes, window {meta.window.length}, "
+        f"stride {meta.window.stride})",
+        file=out,
+    )
+    records: list[dict[str, Any]] = []
+    totals = {"frames": 0, "lost_frames": 0, "windows": 0, "dropped_gap": 0}
+    t0 = time.perf_counter()
+    try:
+        for m in materials:
+            url = f"sim://?material={m}&seed={args.seed}&speed={speed}"
+            with open_sensor(url) as skin:
+                stream = clf.stream(_Limited(skin, frames_each))
+                for pred in stream:
+                    records.append(_record(clf, m, pred))
+                    if not args.json:
+                        print(_line(records[-1]), flush=True)
+                for key in totals:
+                    totals[key] += int(getattr(stream.stats, key))
+    except KeyboardInterrupt:
+        print("interrupted", file=out)
+    summary = _summary(records, totals, time.perf_counter() - t0, materials, args, str(model))
+    if args.json:
+        print(json.dumps({"summary": summary, "predictions": records}, indent=2))
+    else:
+        print(_format_summary(summary))
+    return 0
+
+
+def _record(clf: Classifier, material: int, pred: Prediction) -> dict[str, Any]:
+    return {
+        "material": material,
+        "true": clf.class_names[material],
+        "label": pred.label,
+        "index": pred.index,
+        "confidence": round(pred.confidence, 4),
+        "correct": pred.index == material,
+        "t_end_s": pred.t_end / 1e6,
+        "seq_end": pred.seq_end,
+        "latency_ms": round(pred.latency_ms, 3),
+        "inference_ms": round(pred.inference_ms, 3),
+    }
+
+
+def _line(r: dict[str, Any]) -> str:
+    mark = "ok " if r["correct"] else "MISS"
+    return (
+        f"  t={r['t_end_s']:8.3f}s  true {r['true']:<16.16} pred {r['label']:<16.16} "
+        f"{r['confidence']:5.2f} {mark}  latency {r['latency_ms']:7.2f} ms "
+        f"(inference {r['inference_ms']:.2f} ms)"
+    )
+
+
+def _summary(
+    records: list[dict[str, Any]],
+    totals: dict[str, int],
+    wall_s: float,
+    materials: list[int],
+    args: argparse.Namespace,
+    model: str,
+) -> dict[str, Any]:
+    lat = [r["latency_ms"] for r in records]
+    inf = [r["inference_ms"] for r in records]
+    correct = sum(bool(r["correct"]) for r in records)
+    return {
+        "model": model,
+        "materials": materials,
+        "speed": args.speed,
+        "seconds_per_material": args.seconds,
+        "predictions": len(records),
+        "correct": correct,
+        "accuracy": correct / len(records) if records else None,
+        "latency_ms_p50": _percentile(lat, 50),
+        "latency_ms_p99": _percentile(lat, 99),
+        "inference_ms_p50": _percentile(inf, 50),
+        "inference_ms_p99": _percentile(inf, 99),
+        **totals,
+        "wall_s": round(wall_s, 3),
+    }
+
+
+def _format_summary(s: dict[str, Any]) -> str:
+    def ms(v: float | None) -> str:
+        return "n/a" if v is None else f"{v:.2f} ms"
+
+    acc = "n/a" if s["accuracy"] is None else f"{100 * s['accuracy']:.1f} %"
+    return "\n".join(
+        [
+            f"summary: {s['predictions']} predictions, accuracy {acc} "
+            f"({s['correct']}/{s['predictions']}) against the simulated materials",
+            f"  latency p50 {ms(s['latency_ms_p50'])}, p99 {ms(s['latency_ms_p99'])}"
+            f"  (inference p50 {ms(s['inference_ms_p50'])}, p99 {ms(s['inference_ms_p99'])})",
+            f"  frames {s['frames']}, lost {s['lost_frames']}, windows {s['windows']}, "
+            f"dropped across gaps {s['dropped_gap']}, wall {s['wall_s']:.2f} s",
+        ]
+    )
