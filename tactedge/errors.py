@@ -17,10 +17,12 @@ translated at the boundary into these classes, with the original kept as
     │   └── SourceTimeoutError (TimeoutError)  no data within the timeout
     ├── DatasetError                       a dataset file is unreadable or inconsistent
     │   └── GeometryMismatchError          dataset geometry disagrees with the model
-    └── BundleError                        a model bundle cannot be honoured
-        ├── BundleCorruptError             not a readable ONNX file / metadata broken
-        ├── BundleVersionError             unknown bundle format version
-        └── BundleGeometryError            the source cannot supply the bundle's geometry
+    ├── BundleError                        a model bundle cannot be honoured
+    │   ├── BundleCorruptError             not a readable ONNX file / metadata broken
+    │   ├── BundleVersionError             unknown bundle format version
+    │   └── BundleGeometryError            the source cannot supply the bundle's geometry
+    └── ExportError                        a run cannot be exported to a bundle
+        └── VerificationError              the exported graph failed a check; nothing written
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ __all__ = [
     "DeviceDisconnectedError",
     "DeviceNotFoundError",
     "DevicePermissionError",
+    "ExportError",
     "GeometryMismatchError",
     "MissingDependencyError",
     "PreprocessError",
@@ -43,6 +46,7 @@ __all__ = [
     "SourceError",
     "SourceTimeoutError",
     "TactedgeError",
+    "VerificationError",
     "require",
 ]
 
@@ -122,6 +126,14 @@ class BundleVersionError(BundleError):
 
 class BundleGeometryError(BundleError):
     """The bundle needs a geometry the source cannot supply."""
+
+
+class ExportError(TactedgeError):
+    """A training run cannot be exported to a model bundle."""
+
+
+class VerificationError(ExportError):
+    """The exported graph failed a verification check; no bundle was written."""
 
 
 def require(module: str, extra: str, purpose: str = "") -> object:
