@@ -18,13 +18,13 @@ from __future__ import annotations
 import io
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 
 from tactedge.errors import ConfigError, DatasetError
+from tactedge.train.files import atomic_write_bytes, write_json
 from tactedge.train.model import TactileModel, build_model
 
 if TYPE_CHECKING:
@@ -34,6 +34,7 @@ __all__ = [
     "RUN_FORMAT",
     "atomic_write_bytes",
     "load_run",
+    "load_state",
     "read_config",
     "save_checkpoint",
     "save_run",
@@ -45,37 +46,6 @@ CONFIG_FILE = "config.json"
 MODEL_FILE = "model.pt"
 SPLIT_FILE = "split.json"
 REQUIRED_KEYS = ("format", "model", "geometry", "window", "normalization", "class_names")
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so readers see the old file or the new one, never half."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    # Persist the rename itself (POSIX); harmless where directories cannot be opened.
-    try:
-        dfd = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(dfd)
-    except OSError:
-        pass
-    finally:
-        os.close(dfd)
-
-
-def write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
 
 
 def save_checkpoint(path: Path, model: torch.nn.Module) -> None:
