@@ -1,0 +1,339 @@
+"""Wire protocol version 1: the streaming decoder, and the layouts re-exported from ``_wire``.
+
+``firmware_protocol/PROTOCOL.md`` is the normative text. :class:`Decoder` turns
+HID reports (one per read) or a bulk byte stream into :class:`FrameBatch` es. It
+never raises on bad bytes: it verifies every CRC, resynchronises on garbage,
+sorts every anomaly into a counter, and marks discontinuities in
+``FrameBatch.lost_before`` so the runtime can split its windows there.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from tactedge._wire import (
+    BULK_PREFIX,
+    CRC,
+    HEADER,
+    HID_REPORT_BYTES,
+    MAX_REPORT_BYTES,
+    OVERHEAD,
+    PROTOCOL_VERSION,
+    REPORT_FRAMES,
+    SYNC,
+    TEST_PID,
+    TEST_VID,
+    Command,
+    DeviceInfo,
+    Flag,
+    SampleFormat,
+    Status,
+    decode_status,
+    encode_command,
+    encode_report,
+    encode_status,
+    frame_bulk,
+    frames_per_report,
+    pack_samples,
+    payload_size,
+    report_size,
+    unpack_samples,
+)
+from tactedge.errors import ConfigError
+from tactedge.frame import FrameBatch
+
+__all__ = [
+    "HID_REPORT_BYTES", "MAX_REPORT_BYTES", "PROTOCOL_VERSION", "SYNC", "TEST_PID", "TEST_VID",
+    "Command", "Decoder", "DecoderCounters", "DeviceInfo", "Flag", "SampleFormat", "Status",
+    "decode_status", "encode_command", "encode_report", "encode_status", "frame_bulk",
+    "frames_per_report", "pack_samples", "payload_size", "report_size", "unpack_samples",
+]
+
+_U32 = 1 << 32
+_HALF = 1 << 31
+_PREFIX = BULK_PREFIX.size
+_FORMATS = tuple(SampleFormat)
+
+
+@dataclass
+class DecoderCounters:
+    """What the decoder saw. Corrupt reports are ``crc_errors + malformed``."""
+
+    reports: int = 0  # valid reports accepted
+    frames: int = 0  # frames delivered
+    crc_errors: int = 0  # well-formed reports whose CRC failed
+    malformed: int = 0  # impossible header: wrong id/version/format/length
+    wrong_layout: int = 0  # valid reports whose taxel count or format differs from the stream's
+    lost: int = 0  # frames missing by sequence number (known count)
+    gaps: int = 0  # discontinuities marked in lost_before (losses, resets, reconnects)
+    duplicates: int = 0  # frames received again, dropped
+    late: int = 0  # frames that arrived after their gap was reported, dropped
+    resets: int = 0  # device resets: boot id changed or sequence restarted
+    overruns: int = 0  # reports the device flagged OVERRUN
+    saturated: int = 0  # reports the device flagged SATURATED
+    garbage_bytes: int = 0  # bulk bytes skipped while resynchronising
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+class Decoder:
+    """Streaming decoder of one device's frames.
+
+    ``taxels`` and ``fmt`` pin the stream's layout (from DEVICE_INFO); left
+    ``None`` they are taken from the first valid report. ``reorder_window``: a
+    sequence number this far behind the expected one is a late or duplicate
+    frame; further behind, a restart (device reset).
+    """
+
+    def __init__(
+        self,
+        taxels: int | None = None,
+        fmt: SampleFormat | None = None,
+        *,
+        reorder_window: int = 1024,
+    ) -> None:
+        if taxels is not None and not 1 <= taxels <= 65535:
+            raise ConfigError(f"taxels must be within 1..65535, got {taxels}")
+        self.counters = DecoderCounters()
+        self._taxels = taxels
+        self._fmt = fmt
+        self._window = reorder_window
+        self._buf = bytearray()
+        self._boot: int | None = None
+        self._next = 0  # expected next sequence number, unwrapped
+        self._t_base = 0
+        self._t_last = 0
+        self._pending_gap = False
+        self._holes: deque[tuple[int, int]] = deque()  # recent [start, end) seq ranges lost
+
+    @property
+    def taxels(self) -> int | None:
+        return self._taxels
+
+    @property
+    def sample_format(self) -> SampleFormat | None:
+        return self._fmt
+
+    def mark_gap(self) -> None:
+        """The next delivered frame does not follow the last one (reconnect, host overflow)."""
+        self._pending_gap = True
+
+    # -- input --------------------------------------------------------------------------
+
+    def feed_reports(
+        self, reports: Sequence[bytes | bytearray | memoryview], t_host: float
+    ) -> FrameBatch:
+        """Decode HID input reports (report ID first, zero padding after the CRC allowed)."""
+        acc = _Accumulator()
+        for r in reports:
+            self._report(memoryview(r), t_host, acc, padded=True)
+        return self._emit(acc)
+
+    def feed_stream(self, data: bytes | bytearray | memoryview, t_host: float) -> FrameBatch:
+        """Decode bulk-endpoint bytes: any chunking, garbage between frames, partial frames."""
+        buf = self._buf
+        buf += data
+        acc = _Accumulator()
+        pos = 0
+        end = len(buf)
+        while True:
+            i = buf.find(SYNC, pos)
+            if i < 0:
+                keep = end - 1 if end > pos and buf[end - 1] == SYNC[0] else end
+                self.counters.garbage_bytes += keep - pos
+                pos = keep
+                break
+            self.counters.garbage_bytes += i - pos
+            pos = i
+            if end - i < _PREFIX + HEADER.size:
+                break  # wait for the header
+            _, n, check = BULK_PREFIX.unpack_from(buf, i)
+            size = self._expected_size(buf, i + _PREFIX)
+            if n ^ 0xFFFF != check or size is None or size != n:
+                if n ^ 0xFFFF == check:  # a real frame start with a broken header
+                    self.counters.malformed += 1
+                self.counters.garbage_bytes += 1
+                pos = i + 1
+                continue
+            if end - i < _PREFIX + n:
+                break  # wait for the rest of this frame
+            ok = self._report(memoryview(buf)[i + _PREFIX : i + _PREFIX + n], t_host, acc, False)
+            if ok:
+                pos = i + _PREFIX + n
+            else:
+                self.counters.garbage_bytes += 1
+                pos = i + 1
+        del buf[:pos]
+        return self._emit(acc)
+
+    # -- one report ---------------------------------------------------------------------
+
+    @staticmethod
+    def _expected_size(buf: bytes | bytearray | memoryview, at: int) -> int | None:
+        rid, ver, _fl, fmt, n, _rs, t = HEADER.unpack_from(buf, at)[:7]
+        if rid != REPORT_FRAMES or ver != PROTOCOL_VERSION or fmt > 2 or n == 0 or t == 0:
+            return None
+        size = OVERHEAD + payload_size(_FORMATS[fmt], n * t)
+        return size if size <= MAX_REPORT_BYTES else None
+
+    def _report(self, r: memoryview, t_host: float, acc: _Accumulator, padded: bool) -> bool:
+        c = self.counters
+        if len(r) < OVERHEAD:
+            c.malformed += 1
+            return False
+        size = self._expected_size(r, 0)
+        if size is None or size > len(r) or (not padded and size != len(r)):
+            c.malformed += 1
+            return False
+        (crc,) = CRC.unpack_from(r, size - CRC.size)
+        if zlib.crc32(r[: size - CRC.size]) != crc:
+            c.crc_errors += 1
+            return False
+        _, _, flags, fmt_i, n, _, t, boot, period, seq32, t32 = HEADER.unpack_from(r)
+        fmt = _FORMATS[fmt_i]
+        if self._taxels is None:
+            self._taxels = t
+        if self._fmt is None:
+            self._fmt = fmt
+        if t != self._taxels or fmt is not self._fmt:
+            c.wrong_layout += 1
+            return False
+        c.reports += 1
+        if flags & Flag.OVERRUN:
+            c.overruns += 1
+        if flags & Flag.SATURATED:
+            c.saturated += 1
+        first, lost_before = self._sequence(seq32, n, boot, flags)
+        if first >= n:
+            return True  # nothing new in this report
+        self._time(t32)
+        t0 = self._t_base + t32
+        acc.add(r[HEADER.size : size - CRC.size], fmt, n, t, first, self._next - n + first,
+                t0, period, lost_before, t_host)
+        return True
+
+    def _sequence(self, seq32: int, n: int, boot: int, flags: int) -> tuple[int, int]:
+        """Advance the sequence state; returns (index of first new frame, lost_before it)."""
+        c = self.counters
+        if self._boot is None:
+            restart = True
+        else:
+            delta = ((seq32 - self._next + _HALF) % _U32) - _HALF
+            restart = (
+                boot != self._boot
+                or delta < -self._window
+                or (bool(flags & Flag.BOOT) and delta < 0)
+            )
+        if restart:
+            if self._boot is not None:
+                c.resets += 1
+                c.lost += seq32  # frames of the new boot we never saw
+                lost = max(1, seq32)
+            else:
+                lost = 1 if self._pending_gap else 0
+            self._boot = boot
+            self._next = seq32 + n
+            self._t_base = 0
+            self._t_last = -1
+            self._holes.clear()
+            self._pending_gap = False
+            if lost:
+                c.gaps += 1
+            return 0, lost
+        s = self._next + delta
+        first = 0
+        if delta < 0:  # some or all frames are old: duplicates or late arrivals
+            first = min(n, -delta)
+            for k in range(first):
+                if self._in_hole(s + k):
+                    c.late += 1
+                else:
+                    c.duplicates += 1
+            s += first
+            if first == n:
+                return n, 0
+            delta = 0
+        lost = delta
+        if delta > 0:
+            c.lost += delta
+            self._holes.append((self._next, s))
+            while self._holes and self._holes[0][1] < s - self._window:
+                self._holes.popleft()
+        if self._pending_gap:
+            lost = max(lost, 1)
+            self._pending_gap = False
+        if lost:
+            c.gaps += 1
+        self._next = s + (n - first)
+        return first, lost
+
+    def _in_hole(self, s: int) -> bool:
+        return any(a <= s < b for a, b in self._holes)
+
+    def _time(self, t32: int) -> None:
+        # device time is 32-bit µs (wraps every 71.6 min); unwrap it per boot
+        if self._t_last >= 0 and t32 < self._t_last and self._t_last - t32 > _HALF:
+            self._t_base += _U32
+        self._t_last = t32
+
+    def _emit(self, acc: _Accumulator) -> FrameBatch:
+        taxels = self._taxels or 1
+        fmt = self._fmt or SampleFormat.U8
+        if not acc.rows:
+            return FrameBatch.empty(taxels, fmt.dtype)
+        batch = acc.build(fmt, taxels)
+        self.counters.frames += len(batch)
+        return batch
+
+
+class _Accumulator:
+    """Collects accepted reports of one call and builds the batch with a few numpy ops."""
+
+    __slots__ = ("payloads", "rows", "aligned")
+
+    def __init__(self) -> None:
+        self.payloads: list[bytes] = []
+        # per report: n, first, seq of first delivered, t0, period, lost_before, t_host
+        self.rows: list[tuple[int, int, int, int, int, int, float]] = []
+        self.aligned = True
+
+    def add(
+        self, payload: memoryview, fmt: SampleFormat, n: int, t: int, first: int, seq: int,
+        t0: int, period: int, lost: int, t_host: float,
+    ) -> None:
+        self.payloads.append(bytes(payload))
+        self.rows.append((n, first, seq, t0, period, lost, t_host))
+        if fmt is SampleFormat.U12 and (n * t) % 2:
+            self.aligned = False  # a half byte of padding ends each payload
+
+    def build(self, fmt: SampleFormat, taxels: int) -> FrameBatch:
+        info = np.array([r[:6] for r in self.rows], np.int64)
+        host = np.array([r[6] for r in self.rows], np.float64)
+        n, first, seq0, t0, period, lost = info.T
+        total = int(n.sum())
+        if self.aligned:
+            samples = unpack_samples(fmt, b"".join(self.payloads), total * taxels)
+        else:
+            parts = zip(self.payloads, n, strict=True)
+            samples = np.concatenate([unpack_samples(fmt, p, int(k) * taxels) for p, k in parts])
+        frames = samples.reshape(total, taxels)
+        # index of each frame within its report, and which report it came from
+        rep = np.repeat(np.arange(len(self.rows)), n)
+        starts = np.cumsum(n) - n
+        idx = np.arange(total) - starts[rep]
+        keep = idx >= first[rep]
+        rep, idx = rep[keep], idx[keep]
+        lost_before = np.where(idx == first[rep], lost[rep], 0)
+        seq: npt.NDArray[np.int64] = seq0[rep] + (idx - first[rep])
+        t_dev: npt.NDArray[np.int64] = t0[rep] + idx * period[rep]
+        return FrameBatch(
+            seq=seq, t_device=t_dev, t_host=host[rep], taxels=frames[keep],
+            lost_before=lost_before.astype(np.int64),
+        )

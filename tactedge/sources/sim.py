@@ -1,0 +1,244 @@
+"""``sim://`` — a virtual skin: the firmware emulator behind a fault-injecting wire.
+
+``sim://?material=3&seed=1&rate=750&rows=4&cols=4&bits=8&speed=1.0|max
+&framing=hid|bulk&faults=drop:0.01,corrupt:0.01,unplug@2000&downtime=0.5``
+
+The whole decode path runs on its bytes. Faults, each ``kind:probability``
+(per report) or ``kind@N`` (at the N-th report, 0-based; may repeat):
+
+- ``drop`` the report never arrives; ``corrupt`` 1–3 bytes are flipped;
+- ``dup`` the report arrives twice; ``reorder`` it arrives after the next one;
+- ``garbage`` random bytes on the wire before it (bulk framing);
+- ``saturate`` a hard press: 50 frames at the ADC maximum on some taxels;
+- ``reset`` the device reboots (new boot id, sequence from 0);
+- ``unplug`` the device vanishes for ``downtime`` seconds, then comes back rebooted.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from tactedge.errors import ConfigError, DeviceDisconnectedError
+from tactedge.geometry import SensorGeometry
+from tactedge.protocol import DeviceInfo
+from tactedge.sources import SourceURL
+from tactedge.sources._firmware import FrameGenerator, SimFirmware
+from tactedge.sources.base import FrameSource, RawChunk
+
+__all__ = ["FAULT_KINDS", "FaultPlan", "SimSource"]
+
+FAULT_KINDS = ("drop", "corrupt", "dup", "reorder", "garbage", "saturate", "reset", "unplug")
+SATURATION_FRAMES = 50
+MAX_BACKLOG_REPORTS = 256  # the emulated device buffer; beyond it, OVERRUN
+
+
+@dataclass(frozen=True)
+class FaultPlan:
+    """Which faults hit which reports: per-report probabilities and fixed report indices."""
+
+    rates: dict[str, float] = field(default_factory=dict)
+    at: dict[str, frozenset[int]] = field(default_factory=dict)
+
+    @classmethod
+    def parse(cls, spec: str) -> FaultPlan:
+        rates: dict[str, float] = {}
+        at: dict[str, set[int]] = {}
+        for item in filter(None, (s.strip() for s in spec.split(","))):
+            kind, sep, value = item.partition("@") if "@" in item else item.partition(":")
+            if kind not in FAULT_KINDS or not sep:
+                raise ConfigError(
+                    f"fault {item!r}: expected KIND:PROBABILITY or KIND@REPORT with KIND one of "
+                    f"{', '.join(FAULT_KINDS)}"
+                )
+            try:
+                if sep == "@":
+                    index = int(value)
+                    if index < 0:
+                        raise ValueError
+                    at.setdefault(kind, set()).add(index)
+                else:
+                    p = float(value)
+                    if not 0.0 <= p <= 1.0:
+                        raise ValueError
+                    rates[kind] = p
+            except ValueError as exc:
+                raise ConfigError(f"fault {item!r}: bad number {value!r}") from exc
+        return cls(rates, {k: frozenset(v) for k, v in at.items()})
+
+    def __bool__(self) -> bool:
+        return bool(self.rates or self.at)
+
+
+class SimSource(FrameSource):
+    """A virtual skin. ``speed=None`` runs as fast as the reader reads (``reports_per_read``
+    reports per read); otherwise frames become available at ``rate × speed`` on ``clock``."""
+
+    scheme = "sim"
+
+    def __init__(
+        self,
+        material: int = 0,
+        seed: int = 0,
+        *,
+        geometry: SensorGeometry | None = None,
+        speed: float | None = 1.0,
+        faults: str | FaultPlan = "",
+        framing: Literal["hid", "bulk"] = "hid",
+        downtime: float = 0.5,
+        generator: FrameGenerator | None = None,
+        reports_per_read: int = 16,
+        serial: str | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+        **common: Any,
+    ) -> None:
+        geometry = geometry or SensorGeometry()
+        if framing not in ("hid", "bulk"):
+            raise ConfigError(f"sim:// framing must be 'hid' or 'bulk', got {framing!r}")
+        if speed is not None and not speed > 0:
+            raise ConfigError(f"sim:// speed must be positive or None (max), got {speed}")
+        if downtime < 0 or reports_per_read < 1:
+            raise ConfigError("sim:// needs downtime >= 0 and reports_per_read >= 1")
+        if generator is None:
+            from tactedge.data.synth import SweepStream
+
+            generator = SweepStream(material, seed, geometry).read
+        self.plan = faults if isinstance(faults, FaultPlan) else FaultPlan.parse(faults)
+        self.firmware = SimFirmware(
+            geometry, generator, seed=seed, serial=serial or f"SIM{material:02d}{seed % 1000:03d}",
+            framing=framing,
+        )
+        self.framing = "stream" if framing == "bulk" else "reports"  # type: ignore[misc]
+        self.speed = speed
+        self.downtime = downtime
+        self.reports_per_read = reports_per_read
+        self._rng = np.random.default_rng([seed, 0xFA17])
+        self._index = 0  # reports produced so far (fault schedule index)
+        self._held: bytes | None = None  # a report being reordered
+        self._unplugged = False
+        self._up_at = 0.0
+        super().__init__(geometry, clock=clock, sleep=sleep, **common)
+        self._restart_clock()
+
+    @classmethod
+    def from_url(cls, url: SourceURL, **options: Any) -> SimSource:
+        url.check_keys({"material", "seed", "rate", "rows", "cols", "bits", "speed", "faults",
+                        "framing", "downtime", "reconnect"})
+        geometry = SensorGeometry(
+            rows=url.get_int("rows", 4), cols=url.get_int("cols", 4),
+            rate_hz=url.get_float("rate", 750.0), adc_bits=url.get_int("bits", 8),
+        )
+        kwargs: dict[str, Any] = {
+            "material": url.get_int("material", 0), "seed": url.get_int("seed", 0),
+            "geometry": geometry, "speed": url.get_speed(1.0), "faults": url.get("faults", ""),
+            "framing": url.get("framing", "hid"), "downtime": url.get_float("downtime", 0.5),
+            "reconnect": url.get_bool("reconnect", False),
+        }
+        kwargs.update(options)
+        return cls(**kwargs)
+
+    @property
+    def info(self) -> DeviceInfo:
+        return self.firmware.info()
+
+    def _restart_clock(self) -> None:
+        self._t0 = self._clock()
+        self._produced = 0  # frames made available since _t0
+
+    def _hit(self, kind: str, index: int) -> bool:
+        if index in self.plan.at.get(kind, ()):
+            return True
+        p = self.plan.rates.get(kind, 0.0)
+        return p > 0.0 and bool(self._rng.random() < p)
+
+    def _due_reports(self, timeout: float | None) -> int:
+        if self.speed is None:
+            return self.reports_per_read
+        fpr = self.firmware.fpr
+        pace = self.geometry.rate_hz * self.speed
+        while True:
+            now = self._clock()
+            due = int((now - self._t0) * pace) - self._produced
+            if due >= fpr:
+                k = due // fpr
+                if k > MAX_BACKLOG_REPORTS:  # the reader fell behind: the device buffer overflowed
+                    skipped = (k - MAX_BACKLOG_REPORTS) * fpr
+                    self.firmware.skip(skipped)
+                    self._produced += skipped
+                    k = MAX_BACKLOG_REPORTS
+                return k
+            wait = self._t0 + (self._produced + fpr) / pace - now
+            if timeout is not None and wait > timeout:
+                self._sleep(max(0.0, timeout))
+                return 0
+            self._sleep(max(0.0, wait))
+
+    def _read_raw(self, timeout: float | None) -> RawChunk:
+        if self._unplugged:
+            raise DeviceDisconnectedError("sim:// skin unplugged")
+        k = self._due_reports(timeout)
+        out: list[bytes] = []
+        fw = self.firmware
+        for _ in range(k):
+            i = self._index
+            self._index += 1
+            self._produced += fw.fpr
+            if self._hit("unplug", i):
+                self._unplugged = True
+                self._up_at = self._clock() + self.downtime
+                break
+            if self._hit("reset", i):
+                fw.boot()
+            if self._hit("saturate", i):
+                fw.saturate(SATURATION_FRAMES)
+            report = fw.next_report()
+            if self._hit("drop", i):
+                continue
+            if self._hit("corrupt", i):
+                report = self._corrupt(report)
+            if self._hit("garbage", i):
+                out.append(self._rng.integers(0, 256, int(self._rng.integers(1, 40)), np.uint8)
+                           .tobytes())
+            if self._held is not None:
+                out.extend([report, self._held])
+                self._held = None
+                continue
+            if self._hit("reorder", i):
+                self._held = report
+                continue
+            out.append(report)
+            if self._hit("dup", i):
+                out.append(report)
+        if not out and self._unplugged:
+            raise DeviceDisconnectedError("sim:// skin unplugged")
+        if self.framing == "stream":
+            return b"".join(out)
+        return out
+
+    def _corrupt(self, report: bytes) -> bytes:
+        buf = bytearray(report)
+        # only the meaningful bytes: HID padding after the CRC is ignored by any reader
+        size = len(buf) if self.firmware.framing == "bulk" else min(len(buf), self._used_bytes())
+        for _ in range(int(self._rng.integers(1, 4))):
+            buf[int(self._rng.integers(size))] ^= int(self._rng.integers(1, 256))
+        return bytes(buf)
+
+    def _used_bytes(self) -> int:
+        from tactedge.protocol import report_size
+
+        fw = self.firmware
+        return report_size(fw.fmt, fw.fpr, self.geometry.taxels)
+
+    def _reconnect(self) -> bool:
+        if self._clock() < self._up_at:
+            return False
+        self._unplugged = False
+        self._held = None
+        self.firmware.boot()  # it lost bus power: a fresh boot
+        self._restart_clock()
+        return True
