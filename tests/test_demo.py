@@ -1,0 +1,71 @@
+"""``tactedge demo`` and ``tactedge info`` in short modes, with the shipped model and a tiny one."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from runtime_bundles import make_metadata, write_bundle
+
+from tactedge.cli import main
+from tactedge.runtime.bundle import Bundle, default_model_path
+from tactedge.runtime.classifier import Classifier
+
+
+def test_default_model_ships_and_loads() -> None:
+    path = default_model_path()
+    assert path.is_file() and path.stat().st_size <= 2 * 1024 * 1024
+    bundle = Bundle.load(path)
+    meta = bundle.metadata
+    assert meta.precision == "int8"
+    assert meta.provenance["dataset"] and meta.provenance["method"]
+    assert "accuracy" in meta.report
+    assert Classifier.load(path).class_names == meta.class_names
+
+
+def test_demo_short_with_the_shipped_model(capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["demo", "--speed", "max", "--seconds", "2", "--material", "0", "--json"])
+    assert rc == 0
+    doc = json.loads(capsys.readouterr().out)
+    s = doc["summary"]
+    meta = Bundle.load(default_model_path()).metadata
+    per = (1500 - meta.window.length) // meta.window.stride + 1
+    assert s["frames"] == 1500 and s["predictions"] == per == len(doc["predictions"])
+    assert 0.0 <= s["accuracy"] <= 1.0 and s["latency_ms_p99"] >= s["latency_ms_p50"] > 0
+    assert s["dropped_gap"] == 0 and s["lost_frames"] == 0
+
+
+def test_demo_human_output_with_a_tiny_model(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    model = write_bundle(tmp_path / "tiny.onnx", make_metadata(length=50, stride=25))
+    rc = main(["demo", "--model", str(model), "--speed", "max", "--seconds", "0.2"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    lines = [ln for ln in out.splitlines() if "latency" in ln and "pred" in ln]
+    # Three materials of a 3-class model, 150 frames each: (150 - 50) / 25 + 1 = 5 per material.
+    assert len(lines) == 15
+    assert "summary: 15 predictions" in out and "p99" in out
+
+
+def test_demo_refuses_nonsense(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    model = write_bundle(tmp_path / "tiny.onnx")
+    assert main(["demo", "--model", str(model), "--material", "9", "--speed", "max"]) == 1
+    assert main(["demo", "--model", str(model), "--speed", "fast"]) == 1
+    assert main(["demo", "--model", str(tmp_path / "missing.onnx")]) == 1
+    err = capsys.readouterr().err
+    assert "0..2" in err and "--speed" in err and "no bundle" in err
+
+
+def test_info_human_and_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    model = write_bundle(tmp_path / "tiny.onnx")
+    assert main(["info", str(model)]) == 0
+    out = capsys.readouterr().out
+    assert "material_0, material_1, material_2" in out and "4×4 taxels, 750 Hz" in out
+    assert main(["info", str(model), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["class_names"] == ["material_0", "material_1", "material_2"]
+    assert doc["provenance"]["method"] == "linear"
+    assert main(["info"]) == 0  # the shipped model
+    assert "provenance:" in capsys.readouterr().out
