@@ -1,0 +1,138 @@
+"""The study's splits: a fixed test set, then pretrain / downstream, then train / validation.
+
+Per class, seeded and stratified:
+
+1. ``test``: a fixed ``test_per_class`` (10) samples of every class. It depends on
+   the seed only, not on the split name, so every split of one seed is scored on
+   the same test set.
+2. The rest splits into pretraining / downstream at 50/50, 80/20 or 95/5
+   (``"full"``: no pretraining part, everything is downstream).
+3. Downstream splits 85 % ``train`` / 15 % ``val``.
+
+Counts are rounded per class (half away from zero) with at least one training
+sample per class; on TactMat (90 left per class) 95/5 gives 5 downstream
+samples per class, 4 of them for training. Unlabelled samples (label -1)
+cannot be tested or fine-tuned on: they all go to ``pretrain``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from tactedge.errors import ConfigError, DatasetError
+
+__all__ = ["SPLITS", "Splits", "make_splits"]
+
+# split name -> fraction of the non-test samples that is downstream (labelled)
+SPLITS: dict[str, float] = {"50/50": 0.5, "80/20": 0.2, "95/5": 0.05, "full": 1.0}
+VAL_FRACTION = 0.15
+TEST_PER_CLASS = 10
+FORMAT = "tactedge-split/1"
+
+
+def _round(x: float) -> int:
+    return int(math.floor(x + 0.5))
+
+
+@dataclass(frozen=True, eq=False)
+class Splits:
+    """Index arrays into one dataset (int64, sorted); ``name`` and ``seed`` say how they came."""
+
+    test: npt.NDArray[np.int64]
+    pretrain: npt.NDArray[np.int64]
+    train: npt.NDArray[np.int64]
+    val: npt.NDArray[np.int64]
+    name: str
+    seed: int
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Splits):
+            return NotImplemented
+        return self.to_dict() == other.to_dict()
+
+    def parts(self) -> dict[str, npt.NDArray[np.int64]]:
+        return {"test": self.test, "pretrain": self.pretrain, "train": self.train,
+                "val": self.val}
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serializable document (``split.json`` in a run directory)."""
+        d: dict[str, Any] = {"format": FORMAT, "name": self.name, "seed": self.seed}
+        for k, v in self.parts().items():
+            d[k] = [int(i) for i in v]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Splits:
+        if d.get("format") != FORMAT:
+            raise DatasetError(f"not a tactedge split (format {d.get('format')!r})")
+        try:
+            parts = {k: np.asarray(d[k], dtype=np.int64).reshape(-1)
+                     for k in ("test", "pretrain", "train", "val")}
+            out = cls(name=str(d["name"]), seed=int(d["seed"]), **parts)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DatasetError(f"broken split document: {exc}") from exc
+        allidx = np.concatenate(list(parts.values()))
+        if allidx.size and (allidx.min() < 0 or np.unique(allidx).size != allidx.size):
+            raise DatasetError("split parts overlap or hold negative indices")
+        return out
+
+    def check_fits(self, n: int) -> None:
+        """Raise :class:`DatasetError` if an index is outside a dataset of ``n`` samples."""
+        for k, v in self.parts().items():
+            if v.size and v.max() >= n:
+                raise DatasetError(f"split part {k!r} indexes sample {v.max()} of only {n}")
+
+
+def make_splits(labels: npt.ArrayLike, split: str = "full", seed: int = 0, *,
+                test_per_class: int = TEST_PER_CLASS, n_classes: int | None = None) -> Splits:
+    """Stratified, seeded splits of ``labels: [N]`` (see the module docstring).
+
+    ``n_classes`` (default: ``max(label) + 1``) lets an empty class be detected:
+    every class must hold more than ``test_per_class`` samples.
+    """
+    if split not in SPLITS:
+        raise ConfigError(f"unknown split {split!r}; choose one of {sorted(SPLITS)}")
+    if test_per_class < 0:
+        raise ConfigError(f"test_per_class must be >= 0, got {test_per_class}")
+    lab = np.asarray(labels)
+    if lab.ndim != 1 or lab.dtype.kind not in "iu":
+        raise DatasetError(f"labels must be a 1-D integer array, got {lab.dtype} {lab.shape}")
+    lab = lab.astype(np.int64)
+    if lab.size and lab.min() < -1:
+        raise DatasetError(f"label {int(lab.min())} is out of range (-1 means unlabelled)")
+    k = int(lab.max()) + 1 if n_classes is None and lab.size else int(n_classes or 0)
+    if lab.size and lab.max() >= k:
+        raise DatasetError(f"label {int(lab.max())} is out of range for {k} classes")
+    if k == 0:
+        raise DatasetError("no labelled samples: nothing to split (pretraining corpus?)")
+    down_frac = SPLITS[split]
+    # One generator for the test draw (independent of the split name), one for the rest.
+    rng_test = np.random.default_rng([seed, 0])
+    rng_rest = np.random.default_rng([seed, 1, int(down_frac * 1000)])
+    parts: dict[str, list[npt.NDArray[np.int64]]] = {p: [] for p in ("test", "pretrain",
+                                                                       "train", "val")}
+    for c in range(k):
+        idx = np.flatnonzero(lab == c)
+        if idx.size <= test_per_class:
+            raise DatasetError(
+                f"class {c} has {idx.size} samples; the fixed test set takes {test_per_class} "
+                "per class and at least one more is needed for training"
+                + (" (empty class)" if idx.size == 0 else "")
+            )
+        idx = rng_test.permutation(idx)
+        parts["test"].append(idx[:test_per_class])
+        rest = rng_rest.permutation(idx[test_per_class:])
+        n_down = max(1, min(rest.size, _round(rest.size * down_frac)))
+        down, pre = rest[:n_down], rest[n_down:]
+        n_val = min(n_down - 1, _round(n_down * VAL_FRACTION))
+        parts["val"].append(down[:n_val])
+        parts["train"].append(down[n_val:])
+        parts["pretrain"].append(pre)
+    parts["pretrain"].append(np.flatnonzero(lab == -1))
+    out = {p: np.sort(np.concatenate(v)).astype(np.int64) for p, v in parts.items()}
+    return Splits(name=split, seed=int(seed), **out)

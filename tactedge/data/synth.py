@@ -1,0 +1,363 @@
+"""The synthetic skin: physics-inspired sweeps over the materials of ``materials.py``.
+
+One sweep (``docs/synthetic-skin.md`` has the full model and its calibration):
+
+* kinematics — contact onset (rise time set by hardness), a sliding phase at
+  3 cm/s ±20 % with a slow speed wobble, 1 N ±20 % normal force, release;
+  the sample is the middle two thirds (1000 of 1500 steps at 750 Hz);
+* texture — a 2-D random surface with the material's spectrum, read by each
+  taxel at its own position as the finger slides, so the same texture reaches
+  the next taxel along the sweep ``pitch / speed`` later (4 mm / 3 cm/s ≈ 100
+  steps); speed turns the spatial spectrum into a vibration spectrum;
+* hardness — static pressure level, contact area and rise time; friction —
+  stick-slip events and a leading-edge pressure tilt; creep;
+* the sensor — per-taxel gain and offset spread of one fixed skin, day-to-day
+  offset and gain changes, slow drift, white noise, mains hum, a soft
+  compression, 8-bit quantization and saturation at the ADC's maximum.
+
+Everything is vectorized over sweeps and deterministic per seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from tactedge.data.format import Dataset
+from tactedge.data.materials import WORLD_SEED, Material, labelled_bank, unlabelled_bank
+from tactedge.errors import ConfigError
+from tactedge.geometry import SensorGeometry
+
+__all__ = ["SYNTH_VERSION", "SweepStream", "synthesize"]
+
+# Bump whenever the generated data change; recorded in every dataset's meta.
+SYNTH_VERSION = 1
+
+PITCH_MM = 4.0
+SPEED_MM_S = 30.0
+FORCE_N = 1.0
+SWEEP_S = 2.0
+_DX_MM = 0.025  # texture grid resolution: finer than one step of travel at 3 cm/s
+_CHUNK = 48  # sweeps rendered at once (bounds memory; results do not depend on it)
+_N_DAYS = 4
+_SESSION = 10  # TactMat: the material was changed every 10 sweeps
+
+
+@dataclass(frozen=True)
+class _Skin:
+    """One physical skin: per-taxel gain and offset (fixed by WORLD_SEED)."""
+
+    gain: npt.NDArray[np.float64]  # [T]
+    offset: npt.NDArray[np.float64]  # [T] digits at 8 bits
+
+    @classmethod
+    def make(cls, taxels: int) -> _Skin:
+        rng = np.random.default_rng([WORLD_SEED, 7, taxels])
+        return cls(gain=np.exp(rng.normal(0, 0.15, taxels)), offset=rng.normal(18, 5, taxels))
+
+
+def _days(rng: np.random.Generator, n: int, taxels: int) -> dict[str, npt.NDArray[np.float64]]:
+    """Day-to-day changes: offsets, gains, material temperature (hardness scale)."""
+    return {
+        "offset": rng.normal(0, 2.5, (n, taxels)),
+        "gain": np.exp(rng.normal(0, 0.04, (n, taxels))),
+        "hardness": np.exp(rng.normal(0, 0.03, n)),
+        "force": np.exp(rng.normal(0, 0.04, n)),
+    }
+
+
+def _smooth(rng: np.random.Generator, b: int, s: int, rate: float,
+            cutoff_hz: float) -> npt.NDArray[np.float64]:
+    """``[b, s]`` zero-mean unit-variance noise band-limited to ``cutoff_hz``."""
+    f = np.fft.rfftfreq(s, 1.0 / rate)
+    w = rng.normal(size=(b, f.size)) + 1j * rng.normal(size=(b, f.size))
+    w *= np.exp(-0.5 * (f / cutoff_hz) ** 2)
+    w[:, 0] = 0
+    x = np.fft.irfft(w, s, axis=1)
+    return np.asarray(x / (x.std(axis=1, keepdims=True) + 1e-12), np.float64)
+
+
+def _ramp(t: npt.NDArray[np.float64], t0: npt.NDArray[np.float64],
+          dur: float | npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Smooth 0 -> 1 step starting at ``t0`` (per sweep) lasting ``dur``."""
+    u = np.clip((t[None, :] - t0[:, None]) / dur, 0.0, 1.0)
+    return u * u * (3 - 2 * u)
+
+
+def _sweep_params(rng: np.random.Generator, mats: list[Material], mat_idx: npt.NDArray[np.int64],
+                  motion: npt.NDArray[np.int64], duration: float) -> dict[str, Any]:
+    """Per-sweep random numbers; motion 0 = sweep, 1 = press, 2 = rotate, 3 = other speed."""
+    b = mat_idx.size
+    speed = SPEED_MM_S * rng.uniform(0.8, 1.2, b)
+    speed = np.where(motion == 3, rng.uniform(8.0, 90.0, b), speed)
+    force = FORCE_N * rng.uniform(0.8, 1.2, b)
+    force = np.where(motion == 1, rng.uniform(0.4, 2.5, b), force)
+    return {
+        "mat": mat_idx,
+        "speed": speed,
+        "force": force,
+        "slide": (motion != 1).astype(np.float64),
+        "theta": rng.normal(0, np.deg2rad(4), b),
+        "omega": np.where(motion == 2, rng.uniform(-1.2, 1.2, b), 0.0),  # rad/s
+        "cy": rng.normal(0, 0.35 * PITCH_MM, b),
+        "cx": rng.normal(0, 0.35 * PITCH_MM, b),
+        "t_on": duration * rng.uniform(0.02, 0.10, b),
+        "t_off": duration * rng.uniform(0.90, 0.98, b),
+        "drift": rng.normal(0, 0.6, b),  # digits over one sweep
+        "seed": rng.integers(0, 2**63 - 1, b),
+    }
+
+
+def _texture(rng: np.random.Generator, m: Material, n: int, tracks: int) -> npt.NDArray[np.float64]:
+    """``[tracks, n]`` 1-D texture profiles on a ``_DX_MM`` grid, std = total amplitude."""
+    k = np.fft.rfftfreq(n, _DX_MM)  # cycles per mm
+    kk = np.maximum(k, 0.05)
+    rough = kk ** (-m.slope)
+    kp = 1.0 / m.period_mm
+    peak = np.exp(-0.5 * (np.log(kk / kp) / max(m.bandwidth, 0.03)) ** 2)
+    skin = 1.0 / (1.0 + (k / 4.0) ** 2)  # the elastomer cover blurs the finest detail
+    rough *= m.rough**2 / rough.sum()
+    peak *= m.periodic**2 / peak.sum()
+    amp = np.sqrt((rough + peak) * skin)
+    amp[0] = 0
+    w = rng.normal(size=(tracks, k.size)) + 1j * rng.normal(size=(tracks, k.size))
+    g = np.fft.irfft(w * amp, n, axis=1)
+    total = np.sqrt(m.rough**2 + m.periodic**2)
+    return np.asarray(g * (total / (g.std(axis=1, keepdims=True) + 1e-12)), np.float64)
+
+
+def _render(p: dict[str, Any], mats: list[Material], geometry: SensorGeometry, n_steps: int,
+            skin: _Skin, day: dict[str, npt.NDArray[np.float64]], day_idx: npt.NDArray[np.int64],
+            drift0: npt.NDArray[np.float64] | None = None) -> npt.NDArray[np.float64]:
+    """Digits (float, before quantization) ``[B, n_steps, T]`` for the sweeps in ``p``."""
+    rate = geometry.rate_hz
+    b, taxels = p["mat"].size, geometry.taxels
+    t = np.arange(n_steps) / rate
+    rr, cc = np.divmod(np.arange(taxels), geometry.cols)
+    pos_r = (rr - (geometry.rows - 1) / 2) * PITCH_MM
+    pos_c = (cc - (geometry.cols - 1) / 2) * PITCH_MM
+    rngs = [np.random.default_rng(int(s)) for s in p["seed"]]
+    mat = [mats[int(i)] for i in p["mat"]]
+    hard = np.array([m.hardness for m in mat]) * day["hardness"][day_idx]
+    hard = np.clip(hard, 0.02, 1.0)
+    mu = np.array([m.friction for m in mat])
+    creep = np.array([m.creep for m in mat])
+    dur = n_steps / rate
+
+    # kinematics: contact envelope, force, sliding speed and travelled distance
+    tau_rise = np.minimum(0.02 + 0.12 * (1 - hard), 0.1 * dur)
+    tau_fall = np.minimum(0.015 + 0.05 * (1 - hard), 0.05 * dur)
+    since_on = np.maximum(t[None, :] - p["t_on"][:, None], 0.0)
+    env = (1 - np.exp(-since_on / tau_rise[:, None])) * (t[None, :] >= p["t_on"][:, None])
+    after = np.maximum(t[None, :] - p["t_off"][:, None], 0.0)
+    env *= np.exp(-after / tau_fall[:, None])
+    wob = np.stack([r.standard_normal(2) for r in rngs])  # two slow phases per sweep
+    slow = np.sin(2 * np.pi * 0.7 * t[None, :] + wob[:, :1] * 3) * 0.5 + np.sin(
+        2 * np.pi * 1.3 * t[None, :] + wob[:, 1:] * 3) * 0.5
+    force = (p["force"] * day["force"][day_idx])[:, None] * (1 + 0.04 * slow) * env
+    ramp_len = min(0.15, 0.1 * dur)
+    moving = _ramp(t, p["t_on"] + 1.5 * tau_rise, ramp_len) * (
+        1 - _ramp(t, p["t_off"] - ramp_len, ramp_len)) * p["slide"][:, None]
+    speed = p["speed"][:, None] * (1 + 0.05 * slow[:, ::-1]) * moving
+    travel = np.cumsum(speed, axis=1) / rate  # mm
+    theta = p["theta"][:, None] + p["omega"][:, None] * t[None, :]
+    cos, sin = np.cos(theta)[..., None], np.sin(theta)[..., None]
+    along = pos_c * cos + pos_r * sin  # [B, S, T] taxel position along the sweep
+    lat = -pos_c * sin + pos_r * cos
+
+    # texture: three 1-D tracks mixed across the sweep by the material's coherence
+    span = float(travel[:, -1].max()) + 2 * PITCH_MM * max(geometry.rows, geometry.cols)
+    n_tex = 1 << int(np.ceil(np.log2(span / _DX_MM + 8)))
+    x = (travel[..., None] + along + span / 2 - float(travel[:, -1].max()) / 2) / _DX_MM
+    x = np.clip(x, 0, n_tex - 1.001)
+    lam = 8.0  # mm, lateral correlation length of non-coherent textures
+    vib = np.empty((b, n_steps, taxels))
+    for i, m in enumerate(mat):
+        g = _texture(rngs[i], m, n_tex, 3)
+        i0 = x[i].astype(np.int64)
+        fr = x[i] - i0
+        h = [gi[i0] * (1 - fr) + gi[i0 + 1] * fr for gi in g]
+        ph = 2 * np.pi * lat[i] / lam
+        vib[i] = np.sqrt(m.coherence) * h[0] + np.sqrt(1 - m.coherence) * (
+            np.cos(ph) * h[1] + np.sin(ph) * h[2])
+    # the material damps high frequencies; vibration grows with force and speed
+    f = np.fft.rfftfreq(n_steps, 1 / rate)
+    damp = np.array([m.damping_hz for m in mat])
+    spec = np.fft.rfft(vib, axis=1) / np.sqrt(1 + (f[None, :, None] / damp[:, None, None]) ** 2)
+    vib = np.fft.irfft(spec, n_steps, axis=1)
+    vib *= (np.sqrt(np.maximum(force, 0) / FORCE_N) * np.sqrt(p["speed"][:, None] / SPEED_MM_S)
+            * np.sqrt(moving))[..., None]
+
+    # contact patch: softer materials spread the force over more taxels
+    sig = (3.0 + 4.0 * (1 - hard))[:, None] * np.sqrt(np.maximum(force, 1e-3) / FORCE_N)
+    dr = pos_r[None, None, :] - p["cy"][:, None, None]
+    dc = pos_c[None, None, :] - p["cx"][:, None, None]
+    sa, sl = (1.3 * sig)[..., None], sig[..., None]
+    shape = np.exp(-0.5 * ((dc / sa) ** 2 + (dr / sl) ** 2))
+    level = 60.0 * 25.0 / (sa * sl)
+    tilt = 1 + 0.08 * mu[:, None, None] * (along / PITCH_MM) * moving[..., None]
+    creep_t = 1 + creep[:, None] * (1 - np.exp(-since_on / 0.4))
+    static = level * force[..., None] * creep_t[..., None] * shape * tilt
+
+    # stick-slip: a slip each time the stored shear passes a threshold
+    d_ss = 0.8 + 3.0 * np.clip(1.2 - mu, 0.05, None)
+    a_ss = 30.0 * np.clip(mu - 0.35, 0, None) ** 2 * (1 - 0.5 * hard)
+    phase = travel / d_ss[:, None]
+    jitter = np.stack([r.normal(0, 0.25, n_steps) for r in rngs]).cumsum(axis=1) * 0.02
+    events = np.diff(np.floor(phase + jitter), axis=1, prepend=0) > 0
+    amp = np.stack([r.lognormal(0, 0.4, n_steps) for r in rngs]) * events * a_ss[:, None]
+    kt = np.arange(min(n_steps, int(0.08 * rate))) / rate
+    kernel = -np.exp(-kt / 0.02) + 0.5 * np.sin(2 * np.pi * 140 * kt) * np.exp(-kt / 0.008)
+    nfft = n_steps + kernel.size
+    slip = np.fft.irfft(np.fft.rfft(amp, nfft, axis=1) * np.fft.rfft(kernel, nfft), nfft,
+                        axis=1)[:, :n_steps]
+    slip = slip * force / FORCE_N
+
+    pressure = static + (vib + slip[..., None]) * np.sqrt(shape) * env[..., None]
+    pressure = np.maximum(pressure, 0.0)
+    pressure = 400.0 * (1 - np.exp(-pressure / 400.0))  # soft compression of the transducer
+
+    # the sensor
+    gain = skin.gain[None, :] * day["gain"][day_idx]
+    offset = skin.offset[None, :] + day["offset"][day_idx]
+    d0 = np.zeros((b, taxels)) if drift0 is None else drift0
+    drift = d0[:, None, :] + (p["drift"][:, None] * t[None, :] / max(dur, 1e-9))[..., None]
+    noise = np.stack([r.normal(0, 0.7, (n_steps, taxels)) for r in rngs])
+    hum = 0.3 * np.sin(2 * np.pi * 50 * t[None, :] + wob[:, :1] * 7)
+    digits = offset[:, None, :] + drift + gain[:, None, :] * pressure + noise + hum[..., None]
+    return np.asarray(digits * (geometry.adc_max / 255.0))
+
+
+def _quantize(digits: npt.NDArray[np.float64], geometry: SensorGeometry) -> npt.NDArray[Any]:
+    dtype = np.uint8 if geometry.adc_bits <= 8 else np.uint16
+    return np.clip(np.rint(digits), 0, geometry.adc_max).astype(dtype)
+
+
+def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
+               geometry: SensorGeometry | None = None, length: int = 1000,
+               corpus: Literal["labelled", "unlabelled"] = "labelled") -> Dataset:
+    """A synthetic dataset: ``materials × per_class`` sweeps ``[N, length, rows, cols]``.
+
+    ``corpus="unlabelled"``: the pretraining corpus of another set-up — other
+    materials (62 of them, ``per_class`` each; 100 gives ~6200 samples) and other
+    motions (pressing, rotating, other speeds), all labels -1.
+    """
+    geometry = geometry or SensorGeometry()
+    if per_class < 1 or length < 8:
+        raise ConfigError(f"need per_class >= 1 and length >= 8, got {per_class}, {length}")
+    if corpus == "labelled":
+        if materials < 1:
+            raise ConfigError(f"need at least one material, got {materials}")
+        bank = labelled_bank(materials)
+    elif corpus == "unlabelled":
+        bank = unlabelled_bank(62)
+    else:
+        raise ConfigError(f"corpus must be 'labelled' or 'unlabelled', got {corpus!r}")
+    rng = np.random.default_rng([seed, SYNTH_VERSION, 0 if corpus == "labelled" else 1])
+    n_mat = len(bank)
+    mat_idx = np.repeat(np.arange(n_mat, dtype=np.int64), per_class)
+    within = np.tile(np.arange(per_class), n_mat)
+    session = within // _SESSION
+    n_sessions = max(1, -(-per_class // _SESSION))
+    day_idx = (session * _N_DAYS // n_sessions).astype(np.int64)
+    if corpus == "labelled":
+        motion = np.zeros(mat_idx.size, np.int64)
+    else:
+        motion = rng.choice(4, size=mat_idx.size, p=[0.4, 0.2, 0.2, 0.2]).astype(np.int64)
+    n_steps = int(round(length * 1.5))
+    duration = n_steps / geometry.rate_hz
+    p = _sweep_params(rng, bank, mat_idx, motion, duration * SWEEP_S / SWEEP_S)
+    days = _days(rng, _N_DAYS, geometry.taxels)
+    skin = _Skin.make(geometry.taxels)
+    start = (n_steps - length) // 2
+    out = np.empty((mat_idx.size, length, geometry.taxels),
+                   np.uint8 if geometry.adc_bits <= 8 else np.uint16)
+    for lo in range(0, mat_idx.size, _CHUNK):
+        hi = min(mat_idx.size, lo + _CHUNK)
+        part = {k: v[lo:hi] for k, v in p.items()}
+        digits = _render(part, bank, geometry, n_steps, skin, days, day_idx[lo:hi])
+        out[lo:hi] = _quantize(digits[:, start:start + length], geometry)
+    labelled = corpus == "labelled"
+    motions = np.array(["sweep", "press", "rotate", "speed"])
+    prov: dict[str, npt.NDArray[Any]] = {
+        "day": day_idx,
+        "session": (mat_idx * n_sessions + session).astype(np.int64),
+        "source": np.full(mat_idx.size, "synth"),
+    }
+    if not labelled:
+        prov["motion"] = motions[motion]
+        prov["material"] = mat_idx.copy()
+    return Dataset(
+        samples=out.reshape(-1, length, geometry.rows, geometry.cols),
+        labels=mat_idx if labelled else np.full(mat_idx.size, -1, np.int64),
+        class_names=tuple(m.name for m in bank) if labelled else (),
+        geometry=geometry,
+        provenance=prov,
+        meta={"generator": "tactedge.data.synth", "synth_version": SYNTH_VERSION,
+              "seed": int(seed), "corpus": corpus, "materials": n_mat,
+              "per_class": int(per_class), "length": int(length),
+              "families": [m.family for m in bank]},
+    )
+
+
+class SweepStream:
+    """Endless frames of one material being swept, sweep after sweep, for ``sim://``.
+
+    Each sweep is rendered by the same model as :func:`synthesize` (contact,
+    sliding, release), followed by an idle gap of 0.2–0.8 s without contact, so
+    windows cut from the sliding phase are distributed like dataset samples.
+    The stream is a new day of the same skin; ``read(n)`` returns ``[n, T]``.
+    """
+
+    def __init__(self, material: int, seed: int = 0, geometry: SensorGeometry | None = None,
+                 length: int = 1000) -> None:
+        self.geometry = geometry or SensorGeometry()
+        n_mat = max(36, material + 1)
+        if material < 0:
+            raise ConfigError(f"material must be >= 0, got {material}")
+        self.material = material
+        self._bank = labelled_bank(n_mat)
+        self._rng = np.random.default_rng([seed, SYNTH_VERSION, 2, material])
+        self._day = _days(self._rng, 1, self.geometry.taxels)
+        self._skin = _Skin.make(self.geometry.taxels)
+        self._sweep_steps = int(round(length * 1.5))
+        self._buf = np.empty((0, self.geometry.taxels), self._dtype)
+        self._drift = np.zeros((1, self.geometry.taxels))
+        self.sweeps = 0
+
+    @property
+    def _dtype(self) -> type[np.unsignedinteger[Any]]:
+        return np.uint8 if self.geometry.adc_bits <= 8 else np.uint16
+
+    def _next_sweep(self) -> npt.NDArray[Any]:
+        rate = self.geometry.rate_hz
+        gap = int(self._rng.uniform(0.2, 0.8) * rate)
+        n_steps = gap + self._sweep_steps
+        duration = self._sweep_steps / rate
+        p = _sweep_params(self._rng, self._bank, np.array([self.material], np.int64),
+                          np.zeros(1, np.int64), duration)
+        p["t_on"] = p["t_on"] + gap / rate
+        p["t_off"] = p["t_off"] + gap / rate
+        digits = _render(p, self._bank, self.geometry, n_steps, self._skin, self._day,
+                         np.zeros(1, np.int64), self._drift)
+        self._drift = self._drift + p["drift"][:, None] * (n_steps / rate) / duration
+        self._drift *= 0.9  # drift wanders but stays bounded over hours
+        self.sweeps += 1
+        return _quantize(digits[0], self.geometry)
+
+    def read(self, n: int) -> npt.NDArray[Any]:
+        """The next ``n`` frames, ``[n, T]`` raw units."""
+        if n < 0:
+            raise ConfigError(f"cannot read {n} frames")
+        parts = [self._buf]
+        have = self._buf.shape[0]
+        while have < n:
+            s = self._next_sweep()
+            parts.append(s)
+            have += s.shape[0]
+        allf = np.concatenate(parts) if len(parts) > 1 else self._buf
+        out, self._buf = allf[:n], allf[n:]
+        return np.ascontiguousarray(out)
