@@ -178,3 +178,23 @@ def test_stream_picks_up_a_reload_between_batches(tmp_path: Path, bundle_path: P
     preds = list(stream)
     assert stream.stats.reloads_seen == 1
     assert [p.seq_end for p in preds] == list(range(L - 1, 80, STRIDE))  # window history kept
+
+
+def test_stream_over_a_lossy_sim_skin_drops_gap_spanning_windows(tmp_path: Path) -> None:
+    import itertools
+
+    from tactedge.sources import open_sensor
+
+    clf = Classifier.load(write_bundle(tmp_path / "m.onnx", make_metadata(length=50, stride=10)))
+    url = "sim://?material=1&seed=1&speed=max&faults=drop@40,drop@100"
+    with open_sensor(url) as skin:
+        stream = clf.stream(skin)
+        preds = list(itertools.islice(stream, 30))
+        lost = skin.counters.lost
+    s = stream.stats
+    assert len(preds) == 30 and s.predictions == 30
+    assert s.gaps == 2 and s.lost_frames == lost > 0
+    # Windows of the last batch may be computed but not yet consumed when islice stops.
+    assert s.dropped_gap > 0 and s.windows >= s.predictions + s.dropped_gap
+    seqs = [p.seq_end for p in preds]
+    assert seqs == sorted(seqs)
