@@ -1,16 +1,57 @@
-"""cffi build script for the C preprocessing core (placeholder until the core lands)."""
+"""cffi build script for the C preprocessing core, ``tactedge._core``.
 
+The cdef is the marked block of ``csrc/tactedge_core.h`` (one header holds
+every declaration). Flags are portable (no ``-march``) so a wheel built here
+runs on any x86-64/arm64 machine; ``-O3`` lets gcc/clang auto-vectorize the
+per-taxel loops. ``-ffp-contract=off`` keeps the arithmetic operation for
+operation equal to the numpy reference (no fused multiply-add).
+
+A compiler error stops the build with the compiler's own message: there is no
+silent fallback at build time. (At import time, a missing core makes
+``tactedge.preprocess`` fall back to numpy *with a warning*.)
+"""
+
+from __future__ import annotations
+
+import sys
 from pathlib import Path
 
 from cffi import FFI
 
 HERE = Path(__file__).resolve().parent
+HEADER = HERE / "tactedge_core.h"
+SOURCE = HERE / "tactedge_core.c"
+
+
+def _cdef() -> str:
+    text = HEADER.read_text(encoding="utf-8")
+    try:
+        start = text.index("/* cffi:begin */") + len("/* cffi:begin */")
+        end = text.index("/* cffi:end */")
+    except ValueError as exc:  # a broken header must not produce an empty module
+        raise SystemExit(f"{HEADER}: cffi markers missing") from exc
+    return text[start:end]
+
+
+def _compile_args() -> list[str]:
+    if sys.platform == "win32":
+        return ["/O2", "/fp:precise"]
+    return ["-std=c99", "-O3", "-ffp-contract=off", "-Wall", "-Wextra",
+            "-Werror=implicit-function-declaration", "-Werror=incompatible-pointer-types"]
+
 
 ffibuilder = FFI()
-ffibuilder.cdef("int te_version(void);")
+ffibuilder.cdef(_cdef())
 ffibuilder.set_source(
     "tactedge._core",
-    "static int te_version(void) { return 1; }",
+    '#include "tactedge_core.h"',
+    # Relative paths: setuptools refuses absolute source paths in editable builds.
+    sources=[str(SOURCE.relative_to(Path.cwd()))] if SOURCE.is_relative_to(Path.cwd())
+    else [str(SOURCE)],
+    include_dirs=[str(HERE)],
+    extra_compile_args=_compile_args(),
+    libraries=[] if sys.platform == "win32" else ["m"],
+    py_limited_api=True,
 )
 
 if __name__ == "__main__":

@@ -1,0 +1,91 @@
+/*
+ * tactedge C preprocessing core: windowing, normalization, running statistics.
+ *
+ * C99, libc/libm only. The core never allocates: every buffer (ring, output,
+ * scratch, accumulators) is owned by the Python wrapper (tactedge/preprocess.py)
+ * and handed in by pointer, so lifetimes are numpy's and a failed call leaves
+ * nothing behind. Functions return TE_OK (0) or a negative te_status; counting
+ * functions return a count (>= 0) or a negative te_status.
+ *
+ * The block between the cffi markers is read verbatim by csrc/build_core.py as
+ * the cffi cdef, so it must stay within what cffi parses (no expressions in
+ * #define, no other preprocessor lines).
+ */
+#ifndef TACTEDGE_CORE_H
+#define TACTEDGE_CORE_H
+
+#include <stdint.h>
+
+/* cffi:begin */
+/* Bumped whenever the C semantics or these declarations change; the wrapper
+ * refuses a compiled core whose version it does not expect (a stale build). */
+#define TE_VERSION 10000
+
+enum te_status {
+    TE_OK = 0,
+    TE_EINVAL = -1,   /* a size or parameter out of range */
+    TE_EDTYPE = -2,   /* unknown input dtype code */
+    TE_ESIZE = -3,    /* the output buffer is smaller than the call needs */
+    TE_ESTATE = -4    /* a state struct that was never initialised */
+};
+
+enum te_dtype { TE_U8 = 1, TE_U16 = 2, TE_F32 = 3, TE_F64 = 4 };
+
+enum te_mode { TE_FIXED = 1, TE_ZSCORE = 2 };
+
+/* Normalization parameters. inv_scale is 1/scale rounded to float32, computed
+ * once by the wrapper so the C path and the numpy reference multiply by the very
+ * same number. scratch: 5 * taxels doubles (z-score per-window statistics). */
+typedef struct {
+    int32_t mode;
+    int32_t check_saturation;  /* 0: adc_max disabled */
+    int64_t taxels;
+    const float *offset;
+    const float *inv_scale;
+    float clip;
+    float adc_max;
+    double *scratch;
+} te_norm;
+
+typedef struct {
+    int64_t nonfinite;   /* NaN/Inf input values met (and replaced) */
+    int64_t saturated;   /* finite input values >= adc_max */
+} te_counts;
+
+/* Ring of the last `length` frames, stored twice (2 * length * taxels floats)
+ * so that every window is one contiguous [length, taxels] block. */
+typedef struct {
+    int64_t length;
+    int64_t stride;
+    int64_t taxels;
+    int64_t count;      /* frames pushed since init/reset */
+    int64_t head;       /* ring slot of the oldest of the last `length` frames */
+    int64_t last_gap;   /* index of the first frame after the latest gap; 0: none */
+    float *ring;
+    int32_t magic;
+} te_windower;
+
+int te_version(void);
+const char *te_version_string(void);
+
+int te_windower_init(te_windower *w, int64_t length, int64_t stride, int64_t taxels, float *ring);
+void te_windower_reset(te_windower *w);
+void te_windower_mark_gap(te_windower *w);
+int64_t te_windower_count(const te_windower *w, int64_t n);
+int64_t te_windower_push(te_windower *w, const void *frames, int32_t dtype, int64_t n,
+                         float *out, int64_t capacity, int64_t *ends, uint8_t *spans_gap,
+                         const te_norm *norm, te_counts *counts);
+
+int te_normalize(const te_norm *norm, const void *x, int32_t dtype, int64_t windows,
+                 int64_t length, float *out, te_counts *counts);
+
+/* Running statistics per taxel: n finite values, shift (the first finite value,
+ * so large offsets cost no digits), mean of (x - shift), m2 = sum of squared
+ * deviations. Block means passed to te_stats_merge are absolute. */
+int te_stats_update(int64_t taxels, int64_t *n, double *shift, double *mean, double *m2,
+                    const void *frames, int32_t dtype, int64_t nframes, int64_t *nonfinite);
+int te_stats_merge(int64_t taxels, int64_t *n, double *shift, double *mean, double *m2,
+                   const int64_t *nb, const double *meanb, const double *m2b, int64_t blocks);
+/* cffi:end */
+
+#endif /* TACTEDGE_CORE_H */

@@ -1,0 +1,227 @@
+"""Windowing and normalization of tactile frames: the C core, wrapped.
+
+This is the one module that talks to ``tactedge._core`` (cffi). It checks every
+return code, turns failures into :mod:`tactedge.errors` exceptions, and owns
+every buffer it hands to C (ring, outputs, accumulators are numpy arrays).
+Semantics are those of the numpy twin, :mod:`tactedge._preprocess_ref`, which
+the tests hold the C path to.
+
+``BACKEND`` says which path is live: ``"c"`` (the default) or ``"numpy"``, the
+fallback taken with a :class:`RuntimeWarning` when the core is not built or is
+stale, or when ``TACTEDGE_BACKEND=numpy`` asks for it. Instances are not
+thread-safe: give each thread its own Windower/Normalizer.
+
+    >>> import numpy as np
+    >>> from tactedge.preprocess import Normalizer, Windower
+    >>> norm = Normalizer(offset=[128.0] * 16, scale=[32.0] * 16)
+    >>> w = Windower(1000, 250, 16, normalizer=norm)
+    >>> out = w.push(np.zeros((1000, 16), np.uint8))
+    >>> out.data.shape, out.end.tolist()
+    ((1, 1000, 16), [1000])
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from typing import Any, cast
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tactedge import _preprocess_ref as _ref
+from tactedge._preprocess_ref import Windows
+from tactedge.errors import PreprocessError
+
+__all__ = ["BACKEND", "CORE_VERSION", "Normalizer", "RunningStats", "Windower", "Windows"]
+
+#: The C core version this wrapper was written against (TE_VERSION in the header).
+CORE_VERSION = 10000
+
+
+def _load_core() -> tuple[Any, str]:
+    if os.environ.get("TACTEDGE_BACKEND", "").strip().lower() == "numpy":
+        return None, ""
+    try:
+        from tactedge import _core
+    except ImportError as exc:
+        return None, f"the C core tactedge._core is not built ({exc})"
+    found = int(_core.lib.te_version())
+    if found != CORE_VERSION:
+        return None, f"the C core is stale (version {found}, expected {CORE_VERSION})"
+    return _core, ""
+
+
+_CORE, _WHY = _load_core()
+BACKEND: str = "c" if _CORE is not None else "numpy"
+if _CORE is None and _WHY:
+    warnings.warn(
+        f"{_WHY}; using the numpy reference (slower). Rebuild with "
+        "`pip install -e . --no-build-isolation`, or set TACTEDGE_BACKEND=numpy to silence.",
+        RuntimeWarning,
+        stacklevel=2,
+    )
+
+if _CORE is None:
+    Normalizer = _ref.Normalizer
+    Windower = _ref.Windower
+    RunningStats = _ref.RunningStats
+else:
+    ffi, lib = _CORE.ffi, _CORE.lib
+    _DTYPE = {
+        np.dtype(np.uint8): lib.TE_U8,
+        np.dtype(np.uint16): lib.TE_U16,
+        np.dtype(np.float32): lib.TE_F32,
+        np.dtype(np.float64): lib.TE_F64,
+    }
+    _ERRORS = {
+        lib.TE_EINVAL: "a size or parameter out of range",
+        lib.TE_EDTYPE: "an unsupported input dtype",
+        lib.TE_ESIZE: "an output buffer too small",
+        lib.TE_ESTATE: "an uninitialised state",
+    }
+
+    def _check(rc: int, what: str) -> int:
+        if rc < 0:
+            raise PreprocessError(f"C core refused {what}: {_ERRORS.get(rc, f'error {rc}')}")
+        return rc
+
+    def _ptr(kind: str, arr: NDArray[Any]) -> Any:
+        return ffi.from_buffer(kind, arr)
+
+    class Normalizer(_ref.Normalizer):  # type: ignore[no-redef]
+        __doc__ = _ref.Normalizer.__doc__
+
+        def __init__(
+            self,
+            offset: object,
+            scale: object,
+            clip: float = 8.0,
+            mode: str = "fixed",
+            adc_max: int | None = 255,
+        ) -> None:
+            super().__init__(offset, scale, clip=clip, mode=mode, adc_max=adc_max)
+            self._scratch = np.zeros(5 * self.taxels, dtype=np.float64)
+            # The cdata objects keep the numpy buffers they point into alive.
+            self._keep = (
+                _ptr("float[]", self.offset),
+                _ptr("float[]", self.inv_scale),
+                _ptr("double[]", self._scratch),
+            )
+            p = ffi.new("te_norm *")
+            p.mode = lib.TE_ZSCORE if self.mode == "zscore" else lib.TE_FIXED
+            p.check_saturation = 0 if self.adc_max is None else 1
+            p.taxels = self.taxels
+            p.offset, p.inv_scale, p.scratch = self._keep
+            p.clip = self.clip
+            p.adc_max = float(self.adc_max or 0)
+            self._c = p
+            self._counts_c = ffi.new("te_counts *")
+
+        @staticmethod
+        def _stats_type() -> type[_ref.RunningStats]:
+            return RunningStats
+
+        def _apply(self, x3: NDArray[Any], o3: NDArray[np.float32]) -> tuple[int, int]:
+            c = self._counts_c
+            c.nonfinite = c.saturated = 0
+            _check(
+                lib.te_normalize(
+                    self._c, _ptr("char[]", x3), _DTYPE[x3.dtype], x3.shape[0], x3.shape[1],
+                    _ptr("float[]", o3), c,
+                ),
+                "to normalize",
+            )
+            return int(c.nonfinite), int(c.saturated)
+
+    class Windower(_ref.Windower):  # type: ignore[no-redef]
+        __doc__ = _ref.Windower.__doc__
+
+        def __init__(
+            self,
+            length: int,
+            stride: int,
+            taxels: int,
+            normalizer: _ref.Normalizer | None = None,
+        ) -> None:
+            super().__init__(length, stride, taxels, normalizer)
+            L, T = self.length, self.taxels
+            try:
+                self._ring = np.zeros(2 * L * T, dtype=np.float32)
+            except (MemoryError, ValueError) as exc:
+                raise PreprocessError(f"no memory for a ring of {L}×{T} frames") from exc
+            self._ring_c = _ptr("float[]", self._ring)
+            self._c = ffi.new("te_windower *")
+            _check(lib.te_windower_init(self._c, L, self.stride, T, self._ring_c), "the window")
+            # Fused emit + normalize when the normalizer is C-backed too.
+            fused = isinstance(normalizer, Normalizer)
+            self._norm_c = cast(Any, normalizer)._c if fused else ffi.NULL
+            self._counts_c = ffi.new("te_counts *")
+
+        @property
+        def frames_pushed(self) -> int:
+            return int(self._c.count)
+
+        def mark_gap(self) -> None:
+            lib.te_windower_mark_gap(self._c)
+
+        def reset(self) -> None:
+            lib.te_windower_reset(self._c)
+
+        def push(self, frames: object) -> Windows:
+            x = self._frames(frames)
+            n = x.shape[0]
+            m = _check(lib.te_windower_count(self._c, n), "the push")
+            res = self._empty(m)
+            c = self._counts_c
+            c.nonfinite = c.saturated = 0
+            _check(
+                lib.te_windower_push(
+                    self._c, _ptr("char[]", x), _DTYPE[x.dtype], n,
+                    _ptr("float[]", res.data), m, _ptr("int64_t[]", res.end),
+                    _ptr("uint8_t[]", res.spans_gap.view(np.uint8)), self._norm_c, c,
+                ),
+                "the push",
+            )
+            norm = self.normalizer
+            if norm is not None:
+                if self._norm_c == ffi.NULL:
+                    norm(res.data, out=res.data)
+                else:
+                    norm.nonfinite += int(c.nonfinite)
+                    norm.saturated += int(c.saturated)
+            return res
+
+    class RunningStats(_ref.RunningStats):  # type: ignore[no-redef]
+        __doc__ = _ref.RunningStats.__doc__
+
+        def _state(self) -> tuple[Any, Any, Any, Any]:
+            return (
+                _ptr("int64_t[]", self._n),
+                _ptr("double[]", self._shift),
+                _ptr("double[]", self._mean),
+                _ptr("double[]", self._m2),
+            )
+
+        def update(self, frames: object) -> None:
+            x = self._frames64(frames)
+            bad = ffi.new("int64_t *")
+            _check(
+                lib.te_stats_update(
+                    self.taxels, *self._state(), _ptr("char[]", x), _DTYPE[x.dtype],
+                    x.shape[0], bad,
+                ),
+                "the statistics update",
+            )
+            self.frames += int(x.shape[0])
+            self.nonfinite += int(bad[0])
+
+        def merge_blocks(self, counts: object, means: object, m2s: object) -> None:
+            n, mean, m2 = self._blocks(counts, means, m2s)
+            _check(
+                lib.te_stats_merge(
+                    self.taxels, *self._state(), _ptr("int64_t[]", n), _ptr("double[]", mean),
+                    _ptr("double[]", m2), n.shape[0],
+                ),
+                "the statistics merge",
+            )
