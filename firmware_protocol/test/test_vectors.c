@@ -1,0 +1,145 @@
+/* Host test of tactile_frame.h against the golden vectors.
+ *   cc -std=c99 -Wall -Wextra -Werror -pedantic -I firmware_protocol \
+ *      firmware_protocol/test/test_vectors.c -o test_vectors && ./test_vectors firmware_protocol/vectors
+ * Prints one line per vector and exits non-zero on any disagreement. */
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "tactile_frame.h"
+
+#define MAX_FILE 65536
+#define MAX_SAMPLES 16384
+
+static uint8_t data[MAX_FILE];
+static uint8_t repacked[MAX_FILE];
+static uint16_t samples[MAX_SAMPLES];
+
+static long read_file(const char *dir, const char *name)
+{
+    char path[1024];
+    FILE *f;
+    long n;
+    snprintf(path, sizeof path, "%s/%s", dir, name);
+    f = fopen(path, "rb");
+    if (!f) return -1;
+    n = (long)fread(data, 1, sizeof data, f);
+    fclose(f);
+    return n;
+}
+
+static const char *verdict_name(tf_verdict v)
+{
+    switch (v) {
+    case TF_OK: return "ok";
+    case TF_BAD_CRC: return "crc_error";
+    case TF_MALFORMED: return "malformed";
+    default: return "too_small";
+    }
+}
+
+static int check_hid(long len, const char *verdict, unsigned frames, unsigned taxels,
+                     unsigned format, unsigned long seq, unsigned long t_us,
+                     unsigned long long sum)
+{
+    tf_header h;
+    tf_verdict v = tf_unpack_report(data, (size_t)len, &h, samples, MAX_SAMPLES);
+    size_t i, count, size;
+    unsigned long long s = 0;
+    if (strcmp(verdict_name(v), verdict) != 0) {
+        printf("  verdict %s, expected %s\n", verdict_name(v), verdict);
+        return 1;
+    }
+    if (v != TF_OK) return 0;
+    count = (size_t)h.frame_count * h.taxels;
+    for (i = 0; i < count; i++) s += samples[i];
+    if (h.frame_count != frames || h.taxels != taxels || h.format != format || h.seq != seq
+        || h.t_us != t_us || s != sum) {
+        printf("  decoded n=%u T=%u fmt=%u seq=%lu t=%lu sum=%llu\n", h.frame_count, h.taxels,
+               h.format, (unsigned long)h.seq, (unsigned long)h.t_us, s);
+        return 1;
+    }
+    size = tf_pack_report(repacked, sizeof repacked, &h, samples);
+    if (size == 0 || size > (size_t)len || memcmp(repacked, data, size) != 0) {
+        printf("  re-packing gave different bytes\n");
+        return 1;
+    }
+    return 0;
+}
+
+static int check_bulk(long len, unsigned frames, unsigned long seq, unsigned long long sum)
+{
+    size_t pos = 0, n;
+    const uint8_t *r;
+    unsigned got = 0;
+    unsigned long first = 0;
+    unsigned long long s = 0;
+    tf_header h;
+    /* feed it in ragged chunks, as a USB stack would, to prove chunk independence */
+    size_t avail = 0;
+    while (avail < (size_t)len || pos < avail) {
+        tf_verdict v;
+        avail = avail + 7 > (size_t)len ? (size_t)len : avail + 7;
+        while ((v = tf_bulk_next(data, avail, &pos, &r, &n)) == TF_OK) {
+            size_t i, count;
+            tf_unpack_report(r, n, &h, samples, MAX_SAMPLES);
+            if (got == 0) first = h.seq;
+            count = (size_t)h.frame_count * h.taxels;
+            for (i = 0; i < count; i++) s += samples[i];
+            got += h.frame_count;
+            pos += TF_BULK_PREFIX + n;
+        }
+        if (avail == (size_t)len) break;
+    }
+    if (got != frames || first != seq || s != sum) {
+        printf("  bulk found %u frames (first seq %lu, sum %llu)\n", got, first, s);
+        return 1;
+    }
+    return 0;
+}
+
+int main(int argc, char **argv)
+{
+    const char *dir = argc > 1 ? argv[1] : "firmware_protocol/vectors";
+    char path[1024], line[512];
+    FILE *index;
+    int failures = 0, total = 0;
+    static const uint8_t check[] = "123456789";
+
+    if (tf_crc32_update(0, check, 9) != 0xCBF43926u) {
+        printf("CRC check value wrong\n");
+        return 1;
+    }
+    snprintf(path, sizeof path, "%s/index.txt", dir);
+    index = fopen(path, "r");
+    if (!index) {
+        printf("cannot open %s\n", path);
+        return 2;
+    }
+    while (fgets(line, sizeof line, index)) {
+        char file[256], framing[16], verdict[32];
+        unsigned frames, taxels, format;
+        unsigned long seq, t_us;
+        unsigned long long sum;
+        long len;
+        int bad;
+        if (line[0] == '#') continue;
+        if (sscanf(line, "%255s %15s %31s %u %u %u %lu %lu %llu", file, framing, verdict, &frames,
+                   &taxels, &format, &seq, &t_us, &sum) != 9) continue;
+        len = read_file(dir, file);
+        if (len < 0) {
+            printf("FAIL %s: cannot read\n", file);
+            failures++;
+            continue;
+        }
+        bad = strcmp(framing, "bulk") == 0
+                  ? check_bulk(len, frames, seq, sum)
+                  : check_hid(len, verdict, frames, taxels, format, seq, t_us, sum);
+        printf("%s %s\n", bad ? "FAIL" : "ok  ", file);
+        failures += bad;
+        total++;
+    }
+    fclose(index);
+    printf("%d vectors, %d failures\n", total, failures);
+    return failures != 0 || total == 0;
+}

@@ -1,0 +1,70 @@
+"""The golden vectors: the Python decoder and tactile_frame.h agree on the same bytes."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tactedge.protocol import Decoder
+
+ROOT = Path(__file__).resolve().parents[1]
+VECTORS = ROOT / "firmware_protocol" / "vectors"
+INDEX = json.loads((VECTORS / "index.json").read_text())["vectors"]
+
+
+@pytest.mark.parametrize("vec", INDEX, ids=[v["name"] for v in INDEX])
+def test_python_decoder_gives_the_expected_verdict(vec: dict) -> None:
+    data = (VECTORS / vec["file"]).read_bytes()
+    dec = Decoder()
+    if vec["framing"] == "bulk":
+        # byte by byte: the verdict may not depend on how the stream is chunked
+        batches = [dec.feed_stream(data[i : i + 1], 0.0) for i in range(len(data))]
+        got = [b for b in batches if len(b)]
+        seq = np.concatenate([b.seq for b in got])
+        taxels = np.concatenate([b.taxels for b in got])
+        assert seq.tolist() == [f["seq"] for f in vec["frames"]]
+        assert taxels.tolist() == [f["taxels"] for f in vec["frames"]]
+        assert dec.counters.crc_errors == 1 and dec.counters.garbage_bytes > 0
+        return
+    batch = dec.feed_reports([data], 5.0)
+    c = dec.counters
+    if vec["verdict"] == "ok":
+        assert c.crc_errors == c.malformed == 0
+        assert batch.seq.tolist() == [f["seq"] for f in vec["frames"]]
+        assert batch.t_device.tolist() == [f["t_us"] for f in vec["frames"]]
+        assert batch.taxels.tolist() == [f["taxels"] for f in vec["frames"]]
+        assert (batch.t_host == 5.0).all() and not batch.lost_before.any()
+    else:
+        assert len(batch) == 0
+        assert (c.crc_errors, c.malformed) == ((1, 0) if vec["verdict"] == "crc_error" else (0, 1))
+
+
+def test_committed_vectors_match_the_encoder(tmp_path: Path) -> None:
+    out = subprocess.run(
+        [sys.executable, str(VECTORS / "make_vectors.py"), str(tmp_path)],
+        capture_output=True, text=True, cwd=ROOT,
+    )
+    assert out.returncode == 0, out.stderr
+    for f in sorted(tmp_path.iterdir()):
+        assert f.read_bytes() == (VECTORS / f.name).read_bytes(), f"{f.name} is stale"
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
+def test_c_header_passes_the_same_vectors(tmp_path: Path) -> None:
+    exe = tmp_path / "test_vectors"
+    build = subprocess.run(
+        ["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-Wconversion", "-O1",
+         "-I", str(ROOT / "firmware_protocol"), str(ROOT / "firmware_protocol/test/test_vectors.c"),
+         "-o", str(exe)],
+        capture_output=True, text=True,
+    )
+    assert build.returncode == 0, build.stderr
+    run = subprocess.run([str(exe), str(VECTORS)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout
+    assert f"{len(INDEX)} vectors, 0 failures" in run.stdout
