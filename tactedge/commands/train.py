@@ -1,0 +1,98 @@
+"""``tactedge train --data PATH --out RUN_DIR``: supervised TacNet-II (or linear) training."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, metavar="PATH", help="dataset file")
+    parser.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory to write")
+    parser.add_argument(
+        "--split", default="full", choices=["50/50", "80/20", "95/5", "full"],
+        help="pretrain/downstream split of the non-test samples (default: full)",
+    )
+    parser.add_argument(
+        "--profile", default="cpu", choices=["smoke", "cpu", "paper"],
+        help="training protocol (default: cpu; paper = the study's 400 epochs)",
+    )
+    parser.add_argument("--model", default="tacnet", choices=["tacnet", "linear"],
+                        help="TacNet-II CNN or the linear baseline on normalized windows")
+    parser.add_argument("--head", choices=["tacnet", "mlp3"], help="classifier head (TacNet only)")
+    parser.add_argument("--dropout", type=float, help="override the model's dropout")
+    parser.add_argument("--seed", type=int, default=0, help="seeds split, init and order")
+    parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--epochs", type=int, help="override the profile's epoch count")
+    parser.add_argument("--batch-size", type=int, help="override the profile's batch size")
+    parser.add_argument("--lr", type=float, help="override the profile's peak learning rate")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing run")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    parser.add_argument("--json", action="store_true", help="print the run summary as JSON")
+
+
+def _summary(config: dict[str, Any], out: str) -> dict[str, Any]:
+    m, t = config["metrics"], config["timing"]
+    return {
+        "run_dir": out,
+        "method": config["method"],
+        "split": config["split"]["name"],
+        "split_sizes": config["split"]["sizes"],
+        "seed": config["seed"],
+        "profile": config["profile"]["name"],
+        "test_accuracy": m["test_accuracy"],
+        "val_accuracy": m["val_accuracy"],
+        "best_epoch": m["best_epoch"],
+        "epochs_run": m["epochs_run"],
+        "fit_seconds": t["fit_seconds"],
+        "seconds_per_epoch": t["seconds_per_epoch"],
+        "total_seconds": t["total_seconds"],
+        "device": t["device"],
+        "threads": t["threads"],
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    from tactedge.train.profiles import get_profile
+    from tactedge.train.supervised import TrainRequest, train_supervised
+
+    profile = get_profile(args.profile)
+    changes = {
+        k: v
+        for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr))
+        if v is not None
+    }
+    if changes:
+        profile = profile.with_(**changes)
+    model: dict[str, Any] = {}
+    if args.head is not None:
+        model["head"] = args.head
+    if args.dropout is not None:
+        model["dropout"] = args.dropout
+    req = TrainRequest(
+        data=Path(args.data), out=Path(args.out), profile=profile, split=args.split,
+        seed=args.seed, device=args.device, arch=args.model, threads=args.threads,
+        model=model, force=args.force, progress=not args.quiet,
+    )
+    config = train_supervised(req)
+    summary = _summary(config, args.out)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        sizes = summary["split_sizes"]
+        print(
+            f"{summary['method']} ({summary['profile']} profile, split {summary['split']}, "
+            f"seed {summary['seed']}): test accuracy {summary['test_accuracy']:.1%} "
+            f"on {sizes['test']} samples (train {sizes['train']}, val {sizes['val']})"
+        )
+        print(
+            f"best epoch {summary['best_epoch']}/{summary['epochs_run']}, "
+            f"{summary['fit_seconds']:.1f} s on {summary['device']} "
+            f"({summary['seconds_per_epoch']:.2f} s/epoch) -> {args.out}"
+        )
+    sys.stdout.flush()
+    return 0

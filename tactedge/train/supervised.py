@@ -1,0 +1,266 @@
+"""Supervised training of TacNet-II (or the linear baseline) into a RUN_DIR.
+
+One call, :func:`train_supervised`, does the whole protocol: load the dataset,
+refuse bad input (see :mod:`tactedge.train.prepare`), draw the study's split,
+fit the robot's :class:`Normalizer` on the training part, train with Adam under
+a :class:`~tactedge.train.profiles.Profile`, keep the checkpoint with the best
+validation accuracy (ties: lower validation loss), score it on the fixed test
+set, and write the run atomically (``model.pt``, ``split.json``, then
+``config.json``).
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+import torch.nn.functional as F
+
+from tactedge.errors import ConfigError
+from tactedge.train.evaluate import classification_report, predict_logits
+from tactedge.train.model import ModelConfig, TactileModel, build_model
+from tactedge.train.prepare import fit_normalizer, normalize, supervised_labels
+from tactedge.train.profiles import Profile, lr_at
+from tactedge.train.progress import Progress
+from tactedge.train.run import RUN_FORMAT, save_run
+
+if TYPE_CHECKING:
+    from tactedge.data import Dataset
+
+__all__ = ["TrainRequest", "fit", "resolve_device", "seed_everything", "train_supervised"]
+
+
+@dataclass(frozen=True)
+class TrainRequest:
+    data: Path
+    out: Path
+    profile: Profile
+    split: str = "full"
+    seed: int = 0
+    device: str = "auto"
+    arch: str = "tacnet"
+    threads: int | None = None
+    model: dict[str, Any] = field(default_factory=dict)  # ModelConfig overrides
+    force: bool = False
+    progress: bool = True
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    # Reproducible convolutions on CUDA; on CPU these are already deterministic.
+    torch.backends.cudnn.deterministic = True
+    torch.backends.cudnn.benchmark = False
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device {name!r} requested but CUDA is not available")
+    try:
+        return torch.device(name)
+    except RuntimeError as exc:
+        raise ConfigError(f"unknown device {name!r}") from exc
+
+
+def _batches(order: npt.NDArray[np.int64], size: int) -> list[npt.NDArray[np.int64]]:
+    out = [order[i : i + size] for i in range(0, order.size, size)]
+    # BatchNorm cannot train on a batch of one; that sample waits for the next epoch.
+    if len(out) > 1 and out[-1].size == 1:
+        out.pop()
+    return out
+
+
+def _evaluate(
+    model: TactileModel, x: torch.Tensor, y: torch.Tensor, batch: int
+) -> tuple[float, float]:
+    model.eval()
+    loss, correct = 0.0, 0
+    with torch.inference_mode():
+        for i in range(0, x.shape[0], batch):
+            logits, _ = model(x[i : i + batch, None])
+            loss += float(F.cross_entropy(logits, y[i : i + batch], reduction="sum"))
+            correct += int((logits.argmax(1) == y[i : i + batch]).sum())
+    n = max(1, x.shape[0])
+    return loss / n, correct / n
+
+
+def fit(
+    model: TactileModel,
+    x_train: npt.NDArray[np.float32],
+    y_train: npt.NDArray[np.int64],
+    x_val: npt.NDArray[np.float32],
+    y_val: npt.NDArray[np.int64],
+    profile: Profile,
+    device: torch.device,
+    seed: int,
+    progress: bool = True,
+) -> tuple[dict[str, torch.Tensor], list[dict[str, float]], int]:
+    """Train in place; return ``(best state_dict, per-epoch history, best epoch)``.
+
+    ``x_*: [N, L, T]`` normalized windows; the best epoch is chosen on validation
+    accuracy (ties: lower loss); with no validation samples, the last epoch wins.
+    """
+    if x_train.shape[0] < 2:
+        raise ConfigError(f"need at least 2 training samples, got {x_train.shape[0]}")
+    model.to(device)
+    xt = torch.from_numpy(x_train).to(device)
+    yt = torch.from_numpy(y_train).to(device)
+    xv = torch.from_numpy(x_val).to(device)
+    yv = torch.from_numpy(y_val).to(device)
+    # Adam with coupled L2 (weight_decay), as the original TF training's L2 loss.
+    opt = torch.optim.Adam(model.parameters(), lr=profile.lr, weight_decay=profile.weight_decay)
+    rng = np.random.default_rng([seed, 7])
+    bar = Progress(profile.epochs, enabled=progress)
+    history: list[dict[str, float]] = []
+    best: tuple[float, float] = (-1.0, float("inf"))
+    best_state: dict[str, torch.Tensor] = {}
+    best_epoch, since_best = 0, 0
+    eval_batch = max(64, profile.batch_size)
+    for epoch in range(profile.epochs):
+        t0 = time.perf_counter()
+        lr = lr_at(profile, epoch)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        model.train()
+        batches = _batches(rng.permutation(xt.shape[0]), profile.batch_size)
+        run_loss, run_correct, seen = 0.0, 0, 0
+        for b, idx in enumerate(batches, 1):
+            it = torch.from_numpy(idx).to(device)
+            xb, yb = xt[it, None], yt[it]
+            logits, _ = model(xb)
+            loss = F.cross_entropy(logits, yb)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()  # type: ignore[no-untyped-call]
+            opt.step()
+            run_loss += float(loss.detach()) * idx.size
+            run_correct += int((logits.detach().argmax(1) == yb).sum())
+            seen += idx.size
+            bar.step(epoch + 1, b, len(batches), f"loss {run_loss / seen:.3f}")
+        val_loss, val_acc = _evaluate(model, xv, yv, eval_batch) if xv.shape[0] else (0.0, 0.0)
+        rec = {
+            "epoch": epoch + 1,
+            "lr": lr,
+            "train_loss": run_loss / max(1, seen),
+            "train_accuracy": run_correct / max(1, seen),
+            "val_loss": val_loss,
+            "val_accuracy": val_acc,
+            "seconds": time.perf_counter() - t0,
+        }
+        history.append(rec)
+        score = (val_acc, -val_loss) if xv.shape[0] else (float(epoch), 0.0)
+        improved = score > (best[0], -best[1])
+        if improved:
+            best = (score[0], -score[1])
+            best_state = {k: v.detach().to("cpu").clone() for k, v in model.state_dict().items()}
+            best_epoch, since_best = epoch + 1, 0
+        else:
+            since_best += 1
+        bar.end_epoch(
+            epoch + 1,
+            f"loss {rec['train_loss']:.3f} acc {rec['train_accuracy']:.3f} "
+            f"val_loss {val_loss:.3f} val_acc {val_acc:.3f}{' *' if improved else ''}",
+        )
+        if profile.patience is not None and since_best >= profile.patience:
+            break
+    return best_state, history, best_epoch
+
+
+def _model_config(req: TrainRequest, length: int, taxels: int, classes: int) -> ModelConfig:
+    base = {"length": length, "taxels": taxels, "classes": classes, "arch": req.arch}
+    overrides = {k: v for k, v in req.model.items() if k not in base}
+    return ModelConfig.from_dict({**ModelConfig().to_dict(), "pools": [], **overrides, **base})
+
+
+def _load(path: Path) -> Dataset:
+    from tactedge.data import load_dataset
+
+    return load_dataset(path)
+
+
+def train_supervised(req: TrainRequest) -> dict[str, Any]:
+    """Run the whole protocol of the module docstring; return the run's config."""
+    from tactedge import __version__
+    from tactedge.data.splits import make_splits
+
+    out = Path(req.out)
+    if (out / "config.json").exists() and not req.force:
+        raise ConfigError(f"{out} already holds a run; choose another --out (or --force)")
+    t_start = time.perf_counter()
+    if req.threads:
+        torch.set_num_threads(req.threads)
+    device = resolve_device(req.device)
+    ds = _load(Path(req.data))
+    labels, n_nonfinite = supervised_labels(ds)
+    k = len(ds.class_names)
+    splits = make_splits(labels, req.split, req.seed, n_classes=k)
+    norm = fit_normalizer(ds, splits.train)
+    x_tr, x_va, x_te = (normalize(norm, ds, idx) for idx in (splits.train, splits.val, splits.test))
+    y_tr, y_va, y_te = (labels[idx] for idx in (splits.train, splits.val, splits.test))
+
+    length, taxels = ds.samples.shape[1], ds.geometry.taxels
+    seed_everything(req.seed)
+    cfg = _model_config(req, length, taxels, k)
+    model = build_model(cfg)
+    t_fit = time.perf_counter()
+    best_state, history, best_epoch = fit(
+        model, x_tr, y_tr, x_va, y_va, req.profile, device, req.seed, req.progress
+    )
+    fit_seconds = time.perf_counter() - t_fit
+    model.load_state_dict(best_state)
+    logits = predict_logits(model, x_te, str(device))
+    test = classification_report(y_te, logits.argmax(1), ds.class_names)
+    model.to("cpu")
+
+    best = history[best_epoch - 1]
+    config: dict[str, Any] = {
+        "format": RUN_FORMAT,
+        "model": cfg.to_dict(),
+        "geometry": ds.geometry.to_dict(),
+        "window": {"length": length, "stride": max(1, length // 4)},
+        "normalization": norm.to_dict(),
+        "class_names": list(ds.class_names),
+        "data": {
+            "path": str(Path(req.data).resolve()),
+            "samples": int(ds.samples.shape[0]),
+            "labelled": int((labels >= 0).sum()),
+            "nonfinite_samples": n_nonfinite,
+            "meta": ds.meta,
+        },
+        "split": {
+            "name": splits.name,
+            "seed": splits.seed,
+            "sizes": {p: int(v.size) for p, v in splits.parts().items()},
+        },
+        "method": "linear" if cfg.arch == "linear" else "supervised",
+        "profile": req.profile.to_dict(),
+        "seed": req.seed,
+        "code_version": __version__,
+        "metrics": {
+            "test_accuracy": test["accuracy"],
+            "val_accuracy": best["val_accuracy"],
+            "best_epoch": best_epoch,
+            "epochs_run": len(history),
+            "test": test,
+        },
+        "timing": {
+            "device": str(device),
+            "threads": torch.get_num_threads(),
+            "fit_seconds": round(fit_seconds, 3),
+            "seconds_per_epoch": round(fit_seconds / max(1, len(history)), 3),
+            "total_seconds": round(time.perf_counter() - t_start, 3),
+            "cpu_count": os.cpu_count(),
+        },
+        "history": history,
+    }
+    save_run(out, model, config, splits)
+    return config
