@@ -1,0 +1,320 @@
+"""RUN_DIR → verified bundle: export, quantize, verify, measure, write atomically.
+
+The order matters for "nothing lost, nothing half-written": every check runs on
+the in-memory bytes, the final bytes are loaded back through the runtime's own
+:meth:`Bundle.from_bytes` (the exact check the robot will make), and only then
+is the file written (temp file, fsync, ``os.replace``). Any failure raises and
+leaves whatever was at ``out`` untouched.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import platform
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from tactedge.errors import ConfigError, DatasetError, ExportError, VerificationError
+
+from .onnx_export import Form, build_export_module, to_onnx_bytes
+from .quantize import QuantConfig, calibration_subset, quantize_int8
+from .report import count_macs, latency_ms, make_session
+from .verify import (
+    PARITY_TOL,
+    agreement,
+    check_finite,
+    check_graph,
+    extreme_inputs,
+    reference_parity,
+    run_session,
+    torch_parity,
+)
+
+__all__ = ["ExportOptions", "ExportResult", "PreparedRun", "export_run", "prepare_run",
+           "with_metadata"]
+
+log = logging.getLogger(__name__)
+Precision = Literal["fp32", "int8"]
+F32 = npt.NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """How to export; defaults are the measured choices of ``docs/export.md``."""
+
+    precision: Precision = "int8"
+    quant: QuantConfig = field(default_factory=QuantConfig)
+    fp32_form: Form = "conv2d"  # fastest fp32 graph
+    int8_form: Form = "taxel-major"  # fastest int8 graph
+    parity_tol: float = PARITY_TOL
+    reference_windows: int = 2
+    min_agreement: float = 0.97  # int8 vs fp32 top-1 on the test set
+    max_accuracy_drop_pp: float = 2.0
+    timing_repeats: int = 50
+
+    def __post_init__(self) -> None:
+        if self.precision not in ("fp32", "int8"):
+            raise ConfigError(f"precision must be fp32 or int8, got {self.precision!r}")
+        if not 0.0 <= self.min_agreement <= 1.0:
+            raise ConfigError(f"min_agreement must be within [0, 1], got {self.min_agreement}")
+
+
+@dataclass(frozen=True)
+class PreparedRun:
+    """A run with its test and calibration windows, normalized as the robot does."""
+
+    model: Any  # TacNet in eval mode
+    config: dict[str, Any]
+    normalizer: Any
+    test_x: F32  # [n, 1, L, T]
+    test_y: npt.NDArray[np.int64]
+    calib_x: F32  # [m, 1, L, T], training split only
+    data_path: str
+    calib_source: str
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    path: Path
+    metadata: Any  # BundleMetadata
+    size_bytes: int
+
+    @property
+    def report(self) -> dict[str, Any]:
+        out: dict[str, Any] = self.metadata.report
+        return out
+
+
+def _dataset_path(config: dict[str, Any], override: str | os.PathLike[str] | None) -> Path:
+    if override is not None:
+        return Path(override)
+    data = config.get("data") or {}
+    path = data.get("path") if isinstance(data, dict) else None
+    if not path:
+        raise ExportError("the run does not name its dataset; pass --data PATH")
+    return Path(path)
+
+
+def prepare_run(
+    run_dir: str | os.PathLike[str],
+    data: str | os.PathLike[str] | None = None,
+    calib: str | os.PathLike[str] | None = None,
+    max_calib: int = 512,
+) -> PreparedRun:
+    """Load a run, its test split and calibration windows from its training split.
+
+    ``data`` overrides the dataset path recorded in the run. ``calib`` names a
+    different dataset to calibrate on (all of its labelled samples are used; it must
+    not be the run's test data); by default calibration uses the run's training split.
+    """
+    from tactedge.data import load_dataset
+    from tactedge.preprocess import Normalizer
+    from tactedge.train.prepare import check_matches, normalize, supervised_labels
+    from tactedge.train.run import load_run
+
+    model, config, splits = load_run(run_dir)
+    path = _dataset_path(config, data)
+    if not path.exists():
+        raise DatasetError(f"the run's dataset {path} is not there; pass --data PATH")
+    ds = load_dataset(path)
+    check_matches(ds, config)
+    labels, _ = supervised_labels(ds)
+    splits.check_fits(len(ds))
+    normalizer = Normalizer.from_dict(config["normalization"])
+    test = np.asarray(splits.test, dtype=np.int64)
+    test = test[labels[test] >= 0]
+    if test.size == 0:
+        raise DatasetError("the run's test split is empty")
+    test_x = normalize(normalizer, ds, test)[:, None]
+    calib_source = f"{path}:train"
+    if calib is not None and Path(calib).resolve() != path.resolve():
+        cds = load_dataset(calib)
+        check_matches(cds, config)
+        clabels, _ = supervised_labels(cds)
+        cidx = np.flatnonzero(clabels >= 0).astype(np.int64)
+        calib_source = f"{calib}:labelled"
+    else:
+        cds, cidx = ds, np.asarray(splits.train, dtype=np.int64)
+        cidx = cidx[labels[cidx] >= 0]
+    if cidx.size == 0:
+        raise DatasetError("no calibration windows: the training split is empty")
+    if cidx.size > max_calib:  # evenly spaced so every class is seen
+        cidx = cidx[np.linspace(0, cidx.size - 1, max_calib).round().astype(np.int64)]
+    calib_x = normalize(normalizer, cds, cidx)[:, None]
+    return PreparedRun(
+        model=model, config=config, normalizer=normalizer, test_x=test_x,
+        test_y=labels[test], calib_x=calib_x, data_path=str(path), calib_source=calib_source,
+    )
+
+
+def _fp32(run: PreparedRun, form: Form) -> tuple[bytes, Any]:
+    cfg = run.model.cfg
+    module = build_export_module(run.model, form)
+    return to_onnx_bytes(module, int(cfg.length), int(cfg.taxels)), module
+
+
+def _accuracy(logits: F32, labels: npt.NDArray[np.int64]) -> float:
+    return float((logits.argmax(1) == labels).mean())
+
+
+def with_metadata(model: bytes, key: str, value: str) -> bytes:
+    """``model`` with ``metadata_props[key] = value`` (replacing any earlier value)."""
+    import onnx
+
+    proto = onnx.load_from_string(model)
+    keep = [p for p in proto.metadata_props if p.key != key]
+    del proto.metadata_props[:]
+    proto.metadata_props.extend(keep)
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = key, value
+    proto.producer_name = "tactedge"
+    data: bytes = proto.SerializeToString()
+    return data
+
+
+def _provenance(run: PreparedRun, run_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    import onnxruntime
+    import torch
+
+    from tactedge._version import __version__
+
+    cfg = run.config
+    split = cfg.get("split") or {}
+    return {
+        "dataset": run.data_path,
+        "method": cfg.get("method", "supervised"),
+        "split": split.get("name") if isinstance(split, dict) else split,
+        "split_seed": split.get("seed") if isinstance(split, dict) else None,
+        "seed": cfg.get("seed"),
+        "code_version": cfg.get("code_version"),
+        "run_dir": str(Path(run_dir)),
+        "calibration": run.calib_source,
+        "exporter": {"tactedge": __version__, "torch": torch.__version__,
+                     "onnxruntime": onnxruntime.__version__, "python": platform.python_version()},
+    }
+
+
+def export_run(
+    run_dir: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    options: ExportOptions = ExportOptions(),
+    data: str | os.PathLike[str] | None = None,
+    calib: str | os.PathLike[str] | None = None,
+) -> ExportResult:
+    """Export ``run_dir`` to the bundle ``out``; raises (and writes nothing) on any failure."""
+    run = prepare_run(run_dir, data=data, calib=calib, max_calib=options.quant.max_windows)
+    return export_prepared(run, run_dir, out, options)
+
+
+def export_prepared(
+    run: PreparedRun, run_dir: str | os.PathLike[str], out: str | os.PathLike[str],
+    options: ExportOptions,
+) -> ExportResult:
+    from tactedge.geometry import SensorGeometry, WindowSpec
+    from tactedge.runtime.bundle import Bundle
+    from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
+    from tactedge.train.files import atomic_write_bytes
+
+    cfg = run.model.cfg
+    geometry = SensorGeometry.from_dict(run.config["geometry"])
+    norm = run.normalizer.to_dict()
+    extremes = extreme_inputs(run.normalizer, int(cfg.length), int(cfg.taxels),
+                              geometry.adc_max, float(norm["clip"]))
+    verification: dict[str, Any] = {}
+
+    # fp32: the reference every int8 number is compared against.
+    fp32, _ = _fp32(run, options.fp32_form)
+    verification["fp32_graph"] = check_graph(fp32)
+    sess32 = make_session(fp32)
+    verification["fp32_vs_torch"] = torch_parity(sess32, run.model, run.test_x, options.parity_tol)
+    verification["reference_vs_ort"] = reference_parity(
+        fp32, sess32, run.test_x[: options.reference_windows], options.parity_tol)
+    verification["fp32_extremes"] = check_finite(sess32, extremes, "fp32")
+    logits32, _ = run_session(sess32, run.test_x)
+    one = np.ascontiguousarray(run.test_x[:1])
+    report: dict[str, Any] = {
+        "test_windows": len(run.test_y),
+        "accuracy": {"fp32": _accuracy(logits32, run.test_y)},
+        "latency_ms": {"batch": 1, "threads": 1,
+                       "fp32": latency_ms(lambda: sess32.run(None, {"window": one}),
+                                          options.timing_repeats)},
+        "size_bytes": {"fp32": len(fp32)},
+        "macs": count_macs(fp32)["total"],
+        "graph_form": {"fp32": options.fp32_form},
+    }
+    final = fp32
+    if options.precision == "int8":
+        src, _ = _fp32(run, options.int8_form)
+        verification["int8_source_vs_torch"] = torch_parity(
+            make_session(src), run.model, run.test_x[:32], options.parity_tol)
+        int8 = quantize_int8(src, run.calib_x, options.quant)
+        verification["int8_graph"] = check_graph(int8)
+        sess8 = make_session(int8)
+        verification["int8_extremes"] = check_finite(sess8, extremes, "int8")
+        logits8, _ = run_session(sess8, run.test_x)
+        agree = agreement(logits32, logits8, run.test_y)
+        verification["int8_vs_fp32"] = agree
+        if agree["top1_agreement"] < options.min_agreement:
+            raise VerificationError(
+                f"int8 agrees with fp32 on only {agree['top1_agreement']:.1%} of "
+                f"{agree['windows']} test windows (need >= {options.min_agreement:.1%}); "
+                "try another --calibration method or --precision fp32")
+        if -agree.get("accuracy_diff_pp", 0.0) > options.max_accuracy_drop_pp:
+            raise VerificationError(
+                f"int8 loses {-agree['accuracy_diff_pp']:.2f} pp of test accuracy "
+                f"(allowed {options.max_accuracy_drop_pp} pp)")
+        report["accuracy"]["int8"] = agree.get("accuracy_int8")
+        report["top1_agreement"] = agree["top1_agreement"]
+        report["accuracy_diff_pp"] = agree.get("accuracy_diff_pp")
+        report["latency_ms"]["int8"] = latency_ms(
+            lambda: sess8.run(None, {"window": one}), options.timing_repeats)
+        report["size_bytes"]["int8"] = len(int8)
+        report["graph_form"]["int8"] = options.int8_form
+        used = len(calibration_subset(run.calib_x, options.quant))
+        report["quantization"] = {**options.quant.to_dict(), "calibration_windows": used,
+                                  "calibration_source": run.calib_source}
+        final = int8
+    report["verification"] = verification
+
+    meta = BundleMetadata(
+        class_names=tuple(run.config["class_names"]),
+        geometry=geometry,
+        window=WindowSpec.from_dict(run.config["window"]),
+        normalization=norm,
+        precision=options.precision,
+        embedding_dim=int(cfg.embedding_dim),
+        provenance=_provenance(run, run_dir),
+        report=_plain(report),
+    )
+    data = with_metadata(final, METADATA_KEY, meta.to_json())
+    # The robot's own loader must accept exactly these bytes before they reach disk.
+    try:
+        loaded = Bundle.from_bytes(data)
+    except Exception as exc:
+        raise VerificationError(f"the runtime refuses the exported bundle: {exc}") from exc
+    logits_back, _ = loaded.run(one)
+    if not np.isfinite(logits_back).all():
+        raise VerificationError("the written bundle gives non-finite logits")
+    out_path = Path(out)
+    atomic_write_bytes(out_path, data)
+    log.info("wrote %s (%d bytes)", out_path, len(data))
+    return ExportResult(path=out_path, metadata=meta, size_bytes=len(data))
+
+
+def _plain(obj: Any) -> Any:
+    """numpy scalars → Python, floats rounded, so the report is compact plain JSON."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        return float(f"{v:.6g}") if np.isfinite(v) else None
+    return obj

@@ -1,0 +1,83 @@
+"""``tactedge export RUN_DIR --out model.onnx``: a verified fp32 or int8 bundle.
+
+The export checks the graph (onnx checker, shape inference, torch and reference
+parity, extreme inputs, int8 agreement) before writing; if any check fails it
+says which and writes nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run_dir", metavar="RUN_DIR", help="training run to export")
+    parser.add_argument("--out", required=True, metavar="PATH", help="bundle to write (.onnx)")
+    parser.add_argument("--precision", choices=["fp32", "int8"], default="int8",
+                        help="int8: static QDQ, calibrated on the training split (default)")
+    parser.add_argument("--calib", metavar="DATA",
+                        help="calibrate on this dataset instead of the run's training split")
+    parser.add_argument("--data", metavar="PATH",
+                        help="the run's dataset, if it moved since training")
+    parser.add_argument("--calibration", choices=["minmax", "entropy", "percentile"],
+                        default=None, help="int8 calibration method (default: the measured best)")
+    parser.add_argument("--calib-windows", type=int, default=None, metavar="N",
+                        help="at most N calibration windows (default 512)")
+    parser.add_argument("--form", choices=["conv2d", "taxel-major"], default=None,
+                        help="graph form of the exported model (default: fastest for precision)")
+    parser.add_argument("--reduce-range", action="store_true",
+                        help="7-bit weights, for CPUs without AVX-512 VNNI / AVX-VNNI")
+    parser.add_argument("--per-tensor", action="store_true", help="per-tensor int8 weights")
+    parser.add_argument("--min-agreement", type=float, default=None, metavar="F",
+                        help="fail unless int8 and fp32 agree on this fraction (default 0.97)")
+    parser.add_argument("--json", action="store_true", help="print the bundle report as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from tactedge.export.pipeline import ExportOptions, export_run
+    from tactedge.export.quantize import QuantConfig
+
+    quant = QuantConfig()
+    changes: dict[str, Any] = {}
+    if args.calibration is not None:
+        changes["method"] = args.calibration
+    if args.calib_windows is not None:
+        changes["max_windows"] = args.calib_windows
+    if args.reduce_range:
+        changes["reduce_range"] = True
+    if args.per_tensor:
+        changes["per_channel"] = False
+    quant = replace(quant, **changes)
+    opts: dict[str, Any] = {"precision": args.precision, "quant": quant}
+    if args.form is not None:
+        opts["fp32_form" if args.precision == "fp32" else "int8_form"] = args.form
+    if args.min_agreement is not None:
+        opts["min_agreement"] = args.min_agreement
+    result = export_run(args.run_dir, args.out, ExportOptions(**opts), data=args.data,
+                        calib=args.calib)
+    report = result.report
+    if args.json:
+        doc = {"path": str(result.path), "bytes": result.size_bytes,
+               "precision": args.precision, "report": report}
+        json.dump(doc, sys.stdout, indent=2)
+        print()
+        return 0
+    acc, lat = report["accuracy"], report["latency_ms"]
+    print(f"wrote {result.path} ({result.size_bytes / 1e6:.2f} MB, {args.precision})")
+    print(f"  test windows      {report['test_windows']}")
+    print(f"  accuracy fp32     {acc['fp32']:.4f}")
+    print(f"  ORT fp32 latency  p50 {lat['fp32']['p50']:.3f} ms  p99 {lat['fp32']['p99']:.3f} ms"
+          "  (batch 1, 1 thread)")
+    if args.precision == "int8":
+        print(f"  accuracy int8     {acc['int8']:.4f}  ({report['accuracy_diff_pp']:+.2f} pp)")
+        print(f"  top-1 agreement   {report['top1_agreement']:.4f}")
+        print(f"  ORT int8 latency  p50 {lat['int8']['p50']:.3f} ms  "
+              f"p99 {lat['int8']['p99']:.3f} ms")
+    ver = report["verification"]
+    print(f"  verified          {', '.join(ver)}")
+    return 0
