@@ -38,6 +38,7 @@ from tactedge.errors import ConfigError, PreprocessError
 __all__ = ["Normalizer", "RunningStats", "Windower", "Windows", "windows_in_push"]
 
 MODES = ("fixed", "zscore")
+MAX_WINDOW_VALUES = 2**31
 INPUT_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.float32))
 
 F32 = NDArray[np.float32]
@@ -115,8 +116,9 @@ class Normalizer:
         if mode not in MODES:
             raise ConfigError(f"normalization mode must be one of {MODES}, got {mode!r}")
         try:
-            off = np.array(offset, dtype=np.float64).astype(np.float32)
-            sc = np.array(scale, dtype=np.float64).astype(np.float32)
+            with np.errstate(over="ignore", under="ignore"):
+                off = np.array(offset, dtype=np.float64).astype(np.float32)
+                sc = np.array(scale, dtype=np.float64).astype(np.float32)
         except (TypeError, ValueError, OverflowError) as exc:
             raise ConfigError(f"offset and scale must be numeric arrays: {exc}") from exc
         if off.ndim != 1 or off.shape[0] < 1 or off.shape != sc.shape:
@@ -305,6 +307,11 @@ class Windower:
         self.length = _positive_int("window length", length)
         self.stride = _positive_int("window stride", stride)
         self.taxels = _positive_int("taxels", taxels)
+        if self.length * self.taxels > MAX_WINDOW_VALUES:
+            raise ConfigError(
+                f"a {self.length}×{self.taxels} window exceeds {MAX_WINDOW_VALUES} values "
+                "(8 GiB of float32); no skin needs that"
+            )
         if normalizer is not None:
             if not isinstance(normalizer, Normalizer):
                 raise ConfigError(f"normalizer must be a Normalizer, got {type(normalizer)}")
