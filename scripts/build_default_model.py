@@ -1,0 +1,171 @@
+#!/usr/bin/env python3
+"""Rebuild the shipped default model, tactedge/models/default.onnx, from scratch.
+
+    python scripts/build_default_model.py                 # cpu profile (~20-30 min on 2 cores)
+    python scripts/build_default_model.py --profile smoke # minutes; accuracy means nothing
+
+Only the project's own commands are used, in order:
+
+1. ``tactedge data synth``  — the labelled synthetic-skin corpus (36 materials);
+2. ``tactedge train``       — supervised TacNet-II on the study's fixed test split;
+3. ``tactedge export``      — fp32 → calibrated static int8, parity-verified;
+4. verification             — the runtime loads it, it is int8 and <= 2 MB, and
+   ``tactedge demo`` on the simulated skin classifies clearly above chance;
+5. the bundle's provenance is completed (profile, corpus, commands) and the file
+   replaces ``tactedge/models/default.onnx`` atomically (temp file, fsync, rename).
+
+Any failing step stops the build and leaves the shipped model untouched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+TARGET = ROOT / "tactedge" / "models" / "default.onnx"
+MAX_BYTES = 2 * 1024 * 1024
+# The demo's check: the int8 model on the live simulated skin must beat chance by this factor.
+MIN_SIM_ACCURACY_VS_CHANCE = 4.0
+
+
+def _tactedge(*args: str) -> dict[str, Any]:
+    cmd = [sys.executable, "-m", "tactedge", *args]
+    print("+ tactedge " + shlex.join(args), file=sys.stderr, flush=True)
+    t0 = time.monotonic()
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
+    if proc.returncode != 0:
+        sys.exit(f"build_default_model: step failed ({proc.returncode}): "
+                 f"tactedge {shlex.join(args)}")
+    print(f"  done in {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
+    out: dict[str, Any] = json.loads(proc.stdout) if proc.stdout.strip() else {}
+    return out
+
+
+def _atomic_copy(data: bytes, target: Path) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+    dfd = os.open(target.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+
+
+def _complete_provenance(bundle: Path, extra: dict[str, Any]) -> bytes:
+    """The bundle's bytes with ``extra`` merged into its provenance, re-validated."""
+    import onnx
+
+    from tactedge.runtime.bundle import Bundle
+    from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
+
+    model = onnx.load_from_string(bundle.read_bytes())
+    props = {p.key: p.value for p in model.metadata_props}
+    doc = json.loads(props[METADATA_KEY])
+    doc["provenance"].update(extra)
+    text = BundleMetadata.from_dict(doc).to_json()
+    for p in model.metadata_props:
+        if p.key == METADATA_KEY:
+            p.value = text
+    data = model.SerializeToString()
+    Bundle.from_bytes(data)  # exactly what the robot will check
+    return bytes(data)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--profile", default="cpu", help="training profile (default: cpu)")
+    parser.add_argument("--per-class", type=int, default=100, help="synthetic sweeps per material")
+    parser.add_argument("--seed", type=int, default=0, help="corpus and training seed")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads for training")
+    parser.add_argument("--epochs", type=int, default=None, help="override the profile's epochs")
+    parser.add_argument("--work", type=Path, default=None, help="keep intermediate files here")
+    parser.add_argument("--out", type=Path, default=TARGET, help=f"default: {TARGET}")
+    args = parser.parse_args()
+
+    work_ctx = tempfile.TemporaryDirectory(prefix="tactedge-build-") if args.work is None else None
+    work = Path(work_ctx.name) if work_ctx else args.work
+    work.mkdir(parents=True, exist_ok=True)
+    data, run_dir, bundle = work / "synth.tedata", work / "run", work / "default.onnx"
+    seed = str(args.seed)
+    synth_args = ["data", "synth", "--out", str(data), "--per-class", str(args.per_class),
+                  "--seed", seed, "--json"]
+    train_args = ["train", "--data", str(data), "--out", str(run_dir), "--profile", args.profile,
+                  "--split", "full", "--seed", seed, "--force", "--quiet", "--json"]
+    if args.threads:
+        train_args += ["--threads", str(args.threads)]
+    if args.epochs:
+        train_args += ["--epochs", str(args.epochs)]
+    export_args = ["export", str(run_dir), "--out", str(bundle), "--precision", "int8", "--json"]
+
+    t0 = time.monotonic()
+    corpus = _tactedge(*synth_args)
+    trained = _tactedge(*train_args)
+    exported = _tactedge(*export_args)
+
+    from tactedge.data.synth import SYNTH_VERSION
+    from tactedge.runtime.bundle import Bundle
+
+    meta = Bundle.load(bundle).metadata
+    if meta.precision != "int8":
+        sys.exit(f"build_default_model: exported {meta.precision}, expected int8")
+    demo = _tactedge("demo", "--model", str(bundle), "--speed", "max", "--seconds", "2",
+                     *[a for m in range(meta.num_classes) for a in ("--material", str(m))],
+                     "--json")["summary"]
+    chance = 1.0 / meta.num_classes
+    if demo["accuracy"] is None or demo["accuracy"] < MIN_SIM_ACCURACY_VS_CHANCE * chance:
+        sys.exit(f"build_default_model: sim accuracy {demo['accuracy']} is too close to chance")
+    extra = {
+        "dataset": (f"synthetic skin v{SYNTH_VERSION}: tactedge data synth --per-class "
+                    f"{args.per_class} --seed {seed} ({corpus.get('n', '?')} sweeps, "
+                    f"{meta.num_classes} materials)"),
+        "run_dir": "(temporary)",
+        "training": {
+            "profile": trained.get("profile"),
+            "epochs_run": trained.get("epochs_run"),
+            "best_epoch": trained.get("best_epoch"),
+            "split_sizes": trained.get("split_sizes"),
+            "test_accuracy_torch": trained.get("test_accuracy"),
+            "val_accuracy": trained.get("val_accuracy"),
+            "fit_seconds": trained.get("fit_seconds"),
+            "threads": trained.get("threads"),
+        },
+        "sim_check": {k: demo[k] for k in ("predictions", "accuracy", "materials")},
+        "built_by": "python scripts/build_default_model.py " + shlex.join(sys.argv[1:]),
+        "commands": ["tactedge " + shlex.join(a).replace(str(work), "$WORK")
+                     for a in (synth_args, train_args, export_args)],
+    }
+    final = _complete_provenance(bundle, extra)
+    if len(final) > MAX_BYTES:
+        sys.exit(f"build_default_model: bundle is {len(final)} bytes (> {MAX_BYTES})")
+    _atomic_copy(final, args.out)
+    acc = meta.report.get("accuracy", {})
+    print(json.dumps({
+        "out": str(args.out), "size_bytes": len(final), "profile": args.profile,
+        "test_accuracy": acc, "sim_accuracy": demo["accuracy"],
+        "export": {k: exported.get(k) for k in ("size_bytes", "latency_ms") if k in exported},
+        "minutes": round((time.monotonic() - t0) / 60, 1),
+    }, indent=2))
+    if work_ctx:
+        work_ctx.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
