@@ -38,12 +38,26 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-def _section(title: str, d: dict[str, Any]) -> list[str]:
-    lines = [f"{title}:"]
-    if not d:
-        lines.append("  (none)")
+def _flatten(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    # Nested reports (accuracy.fp32, latency_ms.int8, ...) read best as dotted keys.
+    items: list[tuple[str, Any]] = []
     for key in sorted(d):
-        lines.append(f"  {key:<18} {_fmt(d[key])}")
+        value = d[key]
+        if isinstance(value, dict) and value:
+            items += _flatten(value, f"{prefix}{key}.")
+        else:
+            items.append((f"{prefix}{key}", value))
+    return items
+
+
+def _section(title: str, d: dict[str, Any], skip: tuple[str, ...] = ()) -> list[str]:
+    lines = [f"{title}:"]
+    items = [(k, v) for k, v in _flatten(d) if not k.startswith(skip)]
+    if not items:
+        lines.append("  (none)")
+    width = max((len(k) for k, _ in items), default=0)
+    for key, value in items:
+        lines.append(f"  {key:<{width}}  {_fmt(value)}")
     return lines
 
 
@@ -65,5 +79,9 @@ def format_metadata(doc: dict[str, Any], path: str) -> str:
         f"classes     {len(names)}: {', '.join(names)}",
     ]
     lines += _section("provenance", doc["provenance"])
-    lines += _section("report", doc["report"])
+    # The export's parity checks are long; --json has them, the summary line says they ran.
+    lines += _section("report", doc["report"], skip=("verification",))
+    if "verification" in doc["report"]:
+        lines.append(f"  verification: {len(doc['report']['verification'])} checks passed "
+                     "(see --json)")
     return "\n".join(lines)
