@@ -5,9 +5,9 @@
 which is split at every gap the source reports (``FrameBatch.lost_before``);
 windows that span a gap are dropped and counted, never classified, because a
 window stitched across lost frames is not a sweep the model was trained on. The
-rest are normalized exactly as in training (the bundle's ``Normalizer``) in the
-Windower's own float32 buffer and handed to onnxruntime as ``[m, 1, L, T]``
-without another copy.
+rest come out of the C windower already normalized exactly as in training (the
+bundle's ``Normalizer``, fused into the same pass) in a numpy-owned float32
+buffer that goes to onnxruntime as a ``[m, 1, L, T]`` view, without another copy.
 """
 
 from __future__ import annotations
@@ -75,6 +75,8 @@ class StreamStats:
 
     frames: int = 0
     batches: int = 0
+    nonfinite: int = 0  # values the normalizer replaced (NaN / ±Inf from the source)
+    saturated: int = 0  # values at the ADC maximum (a hard press), counted per window
     gaps: int = 0
     lost_frames: int = 0
     windows: int = 0
@@ -89,8 +91,9 @@ class _Serving:
     """What one model version needs; swapped whole on reload, so a reader never mixes two."""
 
     bundle: Bundle
-    normalizer: Normalizer
+    normalizer: Normalizer  # predict()'s; guarded by ``lock`` (instances are not thread-safe)
     fixed_batch: int | None
+    lock: threading.Lock = field(default_factory=threading.Lock)
 
 
 def _serving(bundle: Bundle) -> _Serving:
@@ -204,8 +207,9 @@ class Classifier:
             raise ConfigError(
                 f"expected raw windows [N, {want[0]}, {want[1]}], got shape {list(a.shape)}"
             )
-        x = np.array(a, dtype=np.float32, order="C")  # our own buffer: normalized in place
-        out: F32 = serving.normalizer(x, out=x)
+        # The normalizer reads uint8/uint16/float32 directly: one pass, one new buffer.
+        with serving.lock:
+            out: F32 = serving.normalizer(a)
         return out
 
 
@@ -251,10 +255,13 @@ class PredictionStream(Iterator[Prediction]):
         self._gen.close()
 
     def _windower(self, meta: BundleMetadata) -> Any:
-        from tactedge.preprocess import Windower
+        from tactedge.preprocess import Normalizer, Windower
 
+        # This stream's own normalizer, fused into the C windower: windows come out
+        # normalized in their own numpy buffer, with no extra pass or copy.
+        self._norm = Normalizer.from_dict(meta.normalization)
         stride = self._stride or meta.window.stride
-        return Windower(meta.window.length, stride, meta.geometry.taxels)
+        return Windower(meta.window.length, stride, meta.geometry.taxels, normalizer=self._norm)
 
     def _run(self) -> Generator[Prediction, None, None]:
         clf, stats = self._clf, self.stats
@@ -272,7 +279,11 @@ class PredictionStream(Iterator[Prediction]):
                 if self._geometry is not None:
                     # A reloaded model the source cannot feed ends the stream, loudly.
                     serving.bundle.check_geometry(self._geometry)
-                if (new.window, new.geometry) != (old.window, old.geometry):
+                if (new.window, new.geometry, new.normalization) != (
+                    old.window,
+                    old.geometry,
+                    old.normalization,
+                ):
                     windower = self._windower(new)
             stats.batches += 1
             stats.frames += n
@@ -286,6 +297,7 @@ class PredictionStream(Iterator[Prediction]):
                     stats.gaps += 1
                 base = windower.frames_pushed
                 win = windower.push(batch.taxels[a:b])
+                stats.nonfinite, stats.saturated = self._norm.nonfinite, self._norm.saturated
                 m = int(win.end.shape[0])
                 if m == 0:
                     continue
@@ -302,10 +314,8 @@ class PredictionStream(Iterator[Prediction]):
     def _classify(
         self, serving: _Serving, data: F32, batch: FrameBatch, last: npt.NDArray[np.int64]
     ) -> Iterator[Prediction]:
-        # Normalized in the Windower's own buffer (numpy-owned, ours alone): no copy.
-        x = serving.normalizer(data, out=data)
         t0 = time.perf_counter()
-        logits, _ = _infer(serving, x)
+        logits, _ = _infer(serving, data)  # already normalized by the fused Windower
         probs = softmax(logits)
         infer_ms = (time.perf_counter() - t0) * 1e3
         now = time.monotonic()
