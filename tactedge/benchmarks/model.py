@@ -1,0 +1,356 @@
+"""``tactedge bench BUNDLE [--baseline RUN_DIR] [--data PATH] [--json] [--plot out.png]``.
+
+Error against run time, side by side in one run on the same test windows: every
+variant's test accuracy, top-1 agreement with ORT fp32, latency p50/p99 at batch 1
+with 1 and 2 intra-op threads, throughput at batch 32, and size.
+
+Without ``--baseline`` only the bundle itself is measured (numpy + onnxruntime;
+no torch). With ``--baseline RUN_DIR`` the run is re-exported in memory and the
+variants are: torch eager fp32, ORT fp32 in both graph forms, int8 in the
+``conv2d`` form (QDQ and QOperator), int8 in the ``taxel-major`` form with each
+calibration method, and the bundle. Timings are interleaved round-robin across
+variants so that load from other processes falls on all of them alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from tactedge.errors import ConfigError, DatasetError
+
+__all__ = ["Variant", "measure", "run"]
+
+F32 = npt.NDArray[np.float32]
+THREADS = (1, 2)
+THROUGHPUT_BATCH = 32
+_CHUNK = 10  # calls per variant per round-robin turn
+
+
+@dataclass
+class Variant:
+    """One way to run the model: ``make(threads)`` returns a ``run(x) -> logits`` callable."""
+
+    name: str
+    precision: str
+    make: Callable[[int], Callable[[F32], F32]]
+    size_bytes: int
+    note: str = ""
+    model: bytes | None = None  # the ONNX bytes, for ORT variants
+    results: dict[str, Any] = field(default_factory=dict)
+
+
+def _ort_variant(name: str, precision: str, model: bytes, note: str = "") -> Variant:
+    from tactedge.export.report import make_session
+
+    def make(threads: int) -> Callable[[F32], F32]:
+        sess = make_session(model, threads)
+
+        def call(x: F32) -> F32:
+            out: F32 = sess.run(["logits"], {"window": x})[0]
+            return out
+
+        return call
+
+    return Variant(name, precision, make, len(model), note, model)
+
+
+def _torch_variant(model: Any) -> Variant:
+    import torch
+
+    size = sum(t.numel() * t.element_size() for t in model.state_dict().values())
+
+    def make(threads: int) -> Callable[[F32], F32]:
+        # Set here, not per call: variants are interleaved at one thread count at a time.
+        torch.set_num_threads(threads)
+
+        def call(x: F32) -> F32:
+            with torch.inference_mode():
+                out: F32 = model(torch.from_numpy(x))[0].numpy()
+            return out
+
+        return call
+
+    return Variant("torch eager fp32", "fp32", make, size, "the training graph, BN unfolded")
+
+
+def _predict(fn: Callable[[F32], F32], x: F32, batch: int = THROUGHPUT_BATCH) -> F32:
+    return np.concatenate([fn(np.ascontiguousarray(x[i : i + batch]))
+                           for i in range(0, len(x), batch)])
+
+
+def _interleaved(calls: list[Callable[[], object]], repeats: int) -> list[npt.NDArray[np.float64]]:
+    """Per-call wall times (ms), ``repeats`` each, taken in round-robin chunks."""
+    for c in calls:
+        for _ in range(3):
+            c()
+    times: list[list[float]] = [[] for _ in calls]
+    done = 0
+    while done < repeats:
+        n = min(_CHUNK, repeats - done)
+        for i, c in enumerate(calls):
+            for _ in range(n):
+                t0 = time.perf_counter()
+                c()
+                times[i].append((time.perf_counter() - t0) * 1e3)
+        done += n
+    return [np.asarray(t) for t in times]
+
+
+def _bind(fn: Callable[[F32], F32], x: F32) -> Callable[[], object]:
+    return lambda: fn(x)
+
+
+def measure(variants: list[Variant], test_x: F32, test_y: npt.NDArray[np.int64] | None,
+            repeats: int = 200, batch_repeats: int = 20) -> None:
+    """Fill each variant's ``results``: accuracy, agreement, latency, throughput."""
+    if len(test_x) == 0:
+        raise DatasetError("no test windows to measure on")
+    one = np.ascontiguousarray(test_x[:1])
+    big = np.ascontiguousarray(np.resize(test_x, (THROUGHPUT_BATCH, *test_x.shape[1:])))
+    ref: F32 | None = None
+    for v in variants:
+        fn = v.make(1)
+        logits = _predict(fn, test_x)
+        top1 = logits.argmax(1)
+        if test_y is not None:
+            v.results["accuracy"] = float((top1 == test_y).mean())
+        if ref is None and v.precision == "fp32" and not v.name.startswith("torch"):
+            ref = top1
+        v.results["_top1"] = top1
+        v.results["finite"] = bool(np.isfinite(logits).all())
+    for v in variants:
+        top1 = v.results.pop("_top1")
+        if ref is not None:
+            v.results["agreement_vs_ort_fp32"] = float((top1 == ref).mean())
+    for threads in THREADS:
+        fns = [v.make(threads) for v in variants]
+        lat = _interleaved([_bind(f, one) for f in fns], repeats)
+        for v, t in zip(variants, lat, strict=True):
+            v.results.setdefault("latency_ms", {})[f"{threads}t"] = {
+                "p50": round(float(np.percentile(t, 50)), 4),
+                "p99": round(float(np.percentile(t, 99)), 4),
+            }
+    fns = [v.make(max(THREADS)) for v in variants]
+    thr = _interleaved([_bind(f, big) for f in fns], batch_repeats)
+    for v, t in zip(variants, thr, strict=True):
+        v.results["throughput_wps"] = round(THROUGHPUT_BATCH / (float(np.median(t)) / 1e3), 1)
+        v.results["throughput_threads"] = max(THREADS)
+    for v in variants:
+        v.results["size_bytes"] = v.size_bytes
+
+
+def _test_windows_from_bundle(bundle: Any, data: str | None) -> tuple[F32, npt.NDArray[np.int64]]:
+    """The bundle's test split, rebuilt from its provenance (dataset, split, seed)."""
+    from tactedge.data import load_dataset
+    from tactedge.data.splits import make_splits
+    from tactedge.preprocess import Normalizer
+    from tactedge.train.prepare import normalize, supervised_labels
+
+    meta = bundle.metadata
+    prov = meta.provenance
+    path = Path(data) if data else Path(str(prov.get("dataset")))
+    if not path.exists():
+        raise DatasetError(f"no test data: {path} is not there; pass --data PATH")
+    ds = load_dataset(path)
+    if tuple(ds.class_names) != tuple(meta.class_names):
+        raise DatasetError(f"{path}: its classes differ from the bundle's")
+    if ds.samples.shape[1] != meta.window.length or ds.geometry.taxels != meta.geometry.taxels:
+        raise DatasetError(f"{path}: its windows do not fit the bundle's input")
+    labels, _ = supervised_labels(ds)
+    split = str(prov.get("split") or "full")
+    seed = int(prov.get("seed") or 0)
+    test = make_splits(labels, split, seed, n_classes=len(meta.class_names)).test
+    test = test[labels[test] >= 0]
+    norm = Normalizer.from_dict(meta.normalization)
+    return normalize(norm, ds, test)[:, None], labels[test]
+
+
+def _baseline_variants(run_dir: str, data: str | None, bundle_bytes: bytes,
+                       bundle_name: str) -> tuple[list[Variant], F32, npt.NDArray[np.int64]]:
+    from tactedge.export.onnx_export import build_export_module, to_onnx_bytes
+    from tactedge.export.pipeline import prepare_run
+    from tactedge.export.quantize import CALIBRATION_METHODS, QuantConfig, quantize_int8
+
+    prep = prepare_run(run_dir, data=data)
+    cfg = prep.model.cfg
+    length, taxels = int(cfg.length), int(cfg.taxels)
+    fp32 = {form: to_onnx_bytes(build_export_module(prep.model, form), length, taxels)
+            for form in ("conv2d", "taxel-major")}
+    variants = [
+        _ort_variant("ORT fp32 conv2d", "fp32", fp32["conv2d"], "the fp32 export"),
+        _torch_variant(prep.model),
+        _ort_variant("ORT fp32 taxel-major", "fp32", fp32["taxel-major"]),
+    ]
+    base = QuantConfig()
+    alternatives = [
+        ("ORT int8 conv2d QDQ", "conv2d", base, "TacNet-II form, QDQ per-channel"),
+        ("ORT int8 conv2d QOperator", "conv2d", QuantConfig(quant_format="qoperator"), ""),
+        ("ORT int8 taxel-major QOperator", "taxel-major",
+         QuantConfig(quant_format="qoperator"), ""),
+        ("ORT int8 taxel-major reduce_range", "taxel-major", QuantConfig(reduce_range=True), ""),
+        ("ORT int8 taxel-major per-tensor", "taxel-major", QuantConfig(per_channel=False), ""),
+    ]
+    alternatives += [(f"ORT int8 taxel-major {m}", "taxel-major", QuantConfig(method=m), "")
+                     for m in CALIBRATION_METHODS]
+    for name, form, qc, note in alternatives:
+        variants.append(_ort_variant(name, "int8", quantize_int8(fp32[form], prep.calib_x, qc),
+                                     note or f"calibration {qc.method}"))
+    variants.append(_ort_variant(f"bundle ({bundle_name})", "bundle", bundle_bytes))
+    return variants, prep.test_x, prep.test_y
+
+
+def _limits(model: bytes) -> dict[str, Any]:
+    from tactedge.export.report import count_macs, cpu_peak, peak_limits
+
+    try:
+        macs = count_macs(model)
+    except ImportError:
+        return {"note": "MAC count needs the onnx package: pip install 'tactedge[train]'"}
+    peak = cpu_peak()
+    return {"macs": macs, "cpu": peak.to_dict(), "floor_ms": peak_limits(macs["total"], peak)}
+
+
+def _plot(variants: list[Variant], path: Path) -> None:
+    from tactedge.errors import require
+
+    require("matplotlib", "plot", "the accuracy-latency plot")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for v in variants:
+        acc = v.results.get("accuracy")
+        if acc is None:
+            continue
+        lat = v.results["latency_ms"]["1t"]["p50"]
+        marker = {"fp32": "o", "int8": "s"}.get(v.precision, "*")
+        ax.scatter(lat, 100 * acc, marker=marker, s=60 if marker != "*" else 160)
+        ax.annotate(v.name, (lat, 100 * acc), fontsize=7, xytext=(4, 3),
+                    textcoords="offset points")
+    ax.set_xscale("log")
+    ax.set_xlabel("latency p50, batch 1, 1 thread (ms, log)")
+    ax.set_ylabel("test accuracy (%)")
+    ax.set_title("tactedge: error against run time")
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=120)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    finally:
+        plt.close(fig)
+
+
+def _ratio(variants: list[Variant], a: str, b: str) -> float | None:
+    va = next((v for v in variants if v.name.startswith(a)), None)
+    vb = next((v for v in variants if v.name.startswith(b)), None)
+    if va is None or vb is None:
+        return None
+    slow = float(vb.results["latency_ms"]["1t"]["p50"])
+    fast = float(va.results["latency_ms"]["1t"]["p50"])
+    return round(slow / fast, 2)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tactedge.runtime.bundle import Bundle
+
+    path = Path(args.target)
+    bundle = Bundle.load(path)
+    data = path.read_bytes()
+    repeats = args.repeats if args.repeats is not None else 200
+    if repeats < 1:
+        raise ConfigError(f"--repeats must be >= 1, got {repeats}")
+    if args.baseline:
+        variants, test_x, test_y = _baseline_variants(args.baseline, args.data, data, path.name)
+    else:
+        test_x, test_y = _test_windows_from_bundle(bundle, args.data)
+        variants = [_ort_variant(f"bundle ({path.name})", bundle.metadata.precision, data)]
+    measure(variants, test_x, test_y, repeats=repeats, batch_repeats=max(5, repeats // 10))
+    fp32 = next((v for v in variants if v.name == "ORT fp32 conv2d"), None)
+    limits = _limits(data)
+    doc: dict[str, Any] = {
+        "bundle": str(path),
+        "precision": bundle.metadata.precision,
+        "test_windows": len(test_x),
+        "repeats": repeats,
+        "variants": [{"name": v.name, "precision": v.precision, "note": v.note, **v.results}
+                     for v in variants],
+        "speedup_bundle_vs_ort_fp32": _ratio(variants, "bundle", "ORT fp32 conv2d"),
+        "speedup_bundle_vs_torch": _ratio(variants, "bundle", "torch eager"),
+        "limits": limits,
+    }
+    if fp32 is not None and fp32.model is not None and "macs" in limits:
+        # The network's own count (the conv2d graph), next to the bundle graph's.
+        limits["macs_conv2d_graph"] = _limits(fp32.model)["macs"]
+    bundle_v = variants[-1]
+    floor = limits.get("floor_ms", {})
+    if floor:
+        key = "int8_1core_ms" if bundle.metadata.precision == "int8" else "fp32_1core_ms"
+        doc["bundle_vs_floor_1t"] = round(bundle_v.results["latency_ms"]["1t"]["p50"]
+                                          / floor[key], 2)
+    if args.plot:
+        _plot(variants, Path(args.plot))
+        doc["plot"] = args.plot
+    if args.json:
+        json.dump(doc, sys.stdout, indent=2)
+        print()
+    else:
+        _print_table(doc)
+    return 0
+
+
+def _print_table(doc: dict[str, Any]) -> None:
+    print(f"bundle {doc['bundle']} ({doc['precision']}), {doc['test_windows']} test windows, "
+          f"{doc['repeats']} timed calls per cell")
+    head = (f"{'variant':<36} {'acc%':>6} {'agree%':>7} {'p50 1t':>8} {'p99 1t':>8} "
+            f"{'p50 2t':>8} {'p99 2t':>8} {'win/s b32':>10} {'MB':>6}")
+    print(head)
+    print("-" * len(head))
+    for v in doc["variants"]:
+        acc = v.get("accuracy")
+        agr = v.get("agreement_vs_ort_fp32")
+        lat = v["latency_ms"]
+        print(f"{v['name']:<36} {100 * acc if acc is not None else float('nan'):>6.2f} "
+              f"{100 * agr if agr is not None else float('nan'):>7.2f} "
+              f"{lat['1t']['p50']:>8.3f} {lat['1t']['p99']:>8.3f} "
+              f"{lat['2t']['p50']:>8.3f} {lat['2t']['p99']:>8.3f} "
+              f"{v['throughput_wps']:>10.1f} {v['size_bytes'] / 1e6:>6.2f}")
+    print("latency in ms at batch 1; throughput at batch 32 with 2 threads")
+    for key in ("speedup_bundle_vs_ort_fp32", "speedup_bundle_vs_torch", "bundle_vs_floor_1t"):
+        if doc.get(key) is not None:
+            print(f"{key:<28} {doc[key]:.2f}x")
+    lim = doc["limits"]
+    if "macs" in lim:
+        cpu, floor = lim["cpu"], lim["floor_ms"]
+        print(f"MACs per window (bundle graph): {lim['macs']['total'] / 1e6:.1f} M; "
+              f"CPU {cpu['model_name']}, {cpu['cores']} cores at {cpu['clock_ghz']} GHz "
+              f"(cpuinfo), fp32 {cpu['fp32_macs_per_cycle']} / int8 "
+              f"{cpu['int8_macs_per_cycle']} MAC/cycle/core")
+        if "macs_conv2d_graph" in lim:
+            print(f"MACs per window (TacNet-II conv2d graph): "
+                  f"{lim['macs_conv2d_graph']['total'] / 1e6:.1f} M")
+        print("latency floor at peak (bundle graph, ms): "
+              + ", ".join(f"{k} {v:.3f}" for k, v in floor.items()))
+    elif "note" in lim:
+        print(lim["note"])
