@@ -192,13 +192,14 @@ def write_tactedge(ds: Dataset, path: str | os.PathLike[str]) -> None:
     path = Path(path)
     cols = _columns(ds)
     table: dict[str, dict[str, Any]] = {}
-    offset = 0
+    offset = end = 0
     for name, arr in cols.items():
         dt = arr.dtype.newbyteorder("<") if arr.dtype.byteorder == ">" else arr.dtype
         # A fixed-width placeholder keeps the header the same length once the CRC is known.
         table[name] = {"dtype": dt.str, "shape": list(arr.shape), "offset": offset,
                        "nbytes": int(arr.nbytes), "crc32": "00000000"}
-        offset = _align(offset + int(arr.nbytes))
+        end = offset + int(arr.nbytes)
+        offset = _align(end)
     header: dict[str, Any] = {
         "format": "tactedge-dataset",
         "version": FORMAT_VERSION,
@@ -219,16 +220,17 @@ def write_tactedge(ds: Dataset, path: str | os.PathLike[str]) -> None:
 
     blob = encode()
     data_offset = _align(_PREFIX.size + len(blob))
-    header["file_size"] = data_offset + offset
+    header["file_size"] = data_offset + end
     header["data_offset"] = data_offset
     blob = encode()
     data_offset2 = _align(_PREFIX.size + len(blob))
     if data_offset2 != data_offset:  # the two new fields crossed an alignment boundary
         header["data_offset"] = data_offset = data_offset2
-        header["file_size"] = data_offset + offset
+        header["file_size"] = data_offset + end
         blob = encode()
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    _share(fd)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(_PREFIX.pack(MAGIC, FORMAT_VERSION, 0, len(blob)))
@@ -263,6 +265,16 @@ def _write_array(f: Any, arr: npt.NDArray[Any]) -> int:
         crc = zlib.crc32(buf, crc)
         f.write(buf)
     return crc
+
+
+def _share(fd: int) -> None:
+    # mkstemp creates 0600; a dataset is data, readable like any file the user writes.
+    umask = os.umask(0)
+    os.umask(umask)
+    try:
+        os.fchmod(fd, 0o666 & ~umask)
+    except (AttributeError, OSError):
+        pass  # platforms without fchmod keep mkstemp's mode
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -380,6 +392,7 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    _share(fd)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
