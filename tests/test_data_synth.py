@@ -125,7 +125,7 @@ def _sliding_windows(frames: np.ndarray, length: int = 1000) -> list[np.ndarray]
     contact = np.convolve(level > level.min() + 8, np.ones(25) / 25, "same") > 0.5
     edges = np.flatnonzero(np.diff(contact.astype(int)))
     out = []
-    for on, off in zip(edges[::2], edges[1::2]):
+    for on, off in zip(edges[::2], edges[1::2], strict=False):
         if off - on > length:
             mid = (on + off) // 2
             out.append(frames[mid - length // 2: mid + length // 2])

@@ -30,7 +30,8 @@ def _samples(k: int = 3, s: int = 12, length: int = 30, dtype: str = "float64") 
 
 def test_reads_published_layout(tmp_path: Path) -> None:
     raw = _samples()
-    p = _write(tmp_path / "tactmat.h5", raw, ["alu".encode(), "wood".encode(), "Bäumwolle".encode()])
+    names = [b"alu", b"wood", "Bäumwolle".encode()]
+    p = _write(tmp_path / "tactmat.h5", raw, names)
     ds = load_dataset(p)
     assert ds.samples.shape == (36, 30, 4, 4)
     assert ds.samples.dtype == np.uint8  # whole-number floats 0..255 are 8-bit digits
