@@ -24,7 +24,7 @@ from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
 
 if TYPE_CHECKING:
-    from tactedge.runtime.classifier import Classifier, Prediction
+    from tactedge.runtime.classifier import Prediction
 
 DEFAULT_MATERIALS = 4
 DEFAULT_SECONDS = 3.0
@@ -115,6 +115,7 @@ def _percentile(values: list[float], q: float) -> float | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tactedge.data.materials import labelled_bank
     from tactedge.runtime.bundle import default_model_path
     from tactedge.runtime.classifier import Classifier
     from tactedge.sources import open_sensor
@@ -126,6 +127,9 @@ def run(args: argparse.Namespace) -> int:
     clf = Classifier.load(model, threads=args.threads)
     meta = clf.metadata
     materials = _materials(args.material, meta.num_classes)
+    # Score by name: the simulated skin's material m is the labelled world's m-th material;
+    # a model trained on other classes still runs, it just cannot be scored.
+    sim_names = [mat.name for mat in labelled_bank(max(materials) + 1)]
     frames_each = max(1, int(round(args.seconds * meta.geometry.rate_hz)))
     out = sys.stderr if args.json else sys.stdout
     print(
@@ -144,14 +148,16 @@ def run(args: argparse.Namespace) -> int:
             with open_sensor(url) as skin:
                 stream = clf.stream(_Limited(skin, frames_each))
                 for pred in stream:
-                    records.append(_record(clf, m, pred))
+                    records.append(_record(sim_names[m], m, pred))
                     if not args.json:
                         print(_line(records[-1]), flush=True)
                 for key in totals:
                     totals[key] += int(getattr(stream.stats, key))
     except KeyboardInterrupt:
         print("interrupted", file=out)
-    summary = _summary(records, totals, time.perf_counter() - t0, materials, args, str(model))
+    summary = _summary(
+        records, totals, time.perf_counter() - t0, materials, args, str(model), clf.class_names
+    )
     if args.json:
         print(json.dumps({"summary": summary, "predictions": records}, indent=2))
     else:
@@ -159,14 +165,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _record(clf: Classifier, material: int, pred: Prediction) -> dict[str, Any]:
+def _record(true: str, material: int, pred: Prediction) -> dict[str, Any]:
     return {
         "material": material,
-        "true": clf.class_names[material],
+        "true": true,
         "label": pred.label,
         "index": pred.index,
         "confidence": round(pred.confidence, 4),
-        "correct": pred.index == material,
+        "correct": pred.label == true,
         "t_end_s": pred.t_end / 1e6,
         "seq_end": pred.seq_end,
         "latency_ms": round(pred.latency_ms, 3),
@@ -190,10 +196,12 @@ def _summary(
     materials: list[int],
     args: argparse.Namespace,
     model: str,
+    class_names: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     lat = [r["latency_ms"] for r in records]
     inf = [r["inference_ms"] for r in records]
     correct = sum(bool(r["correct"]) for r in records)
+    scored = [r for r in records if r["true"] in class_names]
     return {
         "model": model,
         "materials": materials,
@@ -201,7 +209,8 @@ def _summary(
         "seconds_per_material": args.seconds,
         "predictions": len(records),
         "correct": correct,
-        "accuracy": correct / len(records) if records else None,
+        "scored": len(scored),
+        "accuracy": correct / len(scored) if scored else None,
         "latency_ms_p50": _percentile(lat, 50),
         "latency_ms_p99": _percentile(lat, 99),
         "inference_ms_p50": _percentile(inf, 50),
@@ -215,11 +224,16 @@ def _format_summary(s: dict[str, Any]) -> str:
     def ms(v: float | None) -> str:
         return "n/a" if v is None else f"{v:.2f} ms"
 
-    acc = "n/a" if s["accuracy"] is None else f"{100 * s['accuracy']:.1f} %"
+    if s["accuracy"] is None:
+        acc = "n/a (the model's classes are not the simulated materials)"
+    else:
+        acc = (
+            f"{100 * s['accuracy']:.1f} % ({s['correct']}/{s['scored']}) "
+            "against the simulated materials"
+        )
     return "\n".join(
         [
-            f"summary: {s['predictions']} predictions, accuracy {acc} "
-            f"({s['correct']}/{s['predictions']}) against the simulated materials",
+            f"summary: {s['predictions']} predictions, accuracy {acc}",
             f"  latency p50 {ms(s['latency_ms_p50'])}, p99 {ms(s['latency_ms_p99'])}"
             f"  (inference p50 {ms(s['inference_ms_p50'])}, p99 {ms(s['inference_ms_p99'])})",
             f"  frames {s['frames']}, lost {s['lost_frames']}, windows {s['windows']}, "

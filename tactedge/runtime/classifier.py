@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from tactedge.errors import ConfigError
+from tactedge.errors import BundleCorruptError, ConfigError, PreprocessError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
 from tactedge.runtime.bundle import Bundle
@@ -100,7 +100,10 @@ def _serving(bundle: Bundle) -> _Serving:
     from tactedge.preprocess import Normalizer
 
     meta = bundle.metadata
-    normalizer = Normalizer.from_dict(meta.normalization)
+    try:
+        normalizer = Normalizer.from_dict(meta.normalization)
+    except (ConfigError, PreprocessError) as exc:
+        raise BundleCorruptError(f"the bundle's normalization is refused: {exc}") from exc
     dim0 = bundle.session.get_inputs()[0].shape[0]
     fixed = dim0 if isinstance(dim0, int) and dim0 > 0 else None
     serving = _Serving(bundle, normalizer, fixed)
