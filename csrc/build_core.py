@@ -36,7 +36,10 @@ def _cdef() -> str:
 def _compile_args() -> list[str]:
     if sys.platform == "win32":
         return ["/O2", "/fp:precise"]
-    return ["-std=c99", "-O3", "-ffp-contract=off", "-Wall", "-Wextra",
+    # -fno-trapping-math / -fno-math-errno change no result (no FP traps or errno
+    # are used); they let gcc if-convert and vectorize the NaN-policy selects.
+    return ["-std=c99", "-O3", "-ffp-contract=off", "-fno-trapping-math", "-fno-math-errno",
+            "-Wall", "-Wextra",
             "-Werror=implicit-function-declaration", "-Werror=incompatible-pointer-types"]
 
 

@@ -15,6 +15,15 @@
 
 #define TE_MAGIC 0x54454357 /* "TECW": set by init, checked by every call */
 
+/* The build stays portable (no -march): where gcc and glibc's ifunc allow it, the
+ * hot loops are compiled twice, and the loader picks the AVX2 clone on CPUs that
+ * have it. Same IEEE operations in the same order, so results are identical. */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define TE_HOT __attribute__((target_clones("avx2", "default")))
+#else
+#define TE_HOT
+#endif
+
 int te_version(void) { return TE_VERSION; }
 
 const char *te_version_string(void) { return "tactedge-core 1.0.0"; }
@@ -23,51 +32,162 @@ const char *te_version_string(void) { return "tactedge-core 1.0.0"; }
  * vectorizes under plain -O3 without -ffast-math. */
 #define TE_FINITE(v) ((v) - (v) == 0)
 
+/* Per-window counters are uint32 so that their vector lanes are as wide as the
+ * float32 lanes they are computed from (int64 lanes halve the throughput); a
+ * window holds at most TE_MAX_WINDOW values, so they cannot wrap. */
+#define TE_MAX_WINDOW ((int64_t)1 << 31)
+
 /* ---- one window, fixed mode: y = clip((x - offset) * inv_scale), float32 ---- */
-static void norm_fixed(const te_norm *p, const float *x, int64_t length, float *out,
+TE_HOT static void norm_fixed(const te_norm *p, const float *x, int64_t length, float *out,
                        te_counts *c) {
-    const int64_t T = p->taxels;
-    const float *off = p->offset, *inv = p->inv_scale;
+    const int64_t P = p->period, n = length * p->taxels;
+    const float *restrict off = p->offset, *restrict inv = p->inv_scale;
     const float hi = p->clip, lo = -p->clip;
     /* NaN never compares >=, so a disabled check needs no branch in the loop. */
     const float amax = p->check_saturation ? p->adc_max : NAN;
-    int64_t nonfinite = 0, saturated = 0;
-    for (int64_t i = 0; i < length; i++) {
-        const float *xr = x + i * T;
-        float *o = out + i * T;
-        for (int64_t t = 0; t < T; t++) {
-            const float v = xr[t];
-            const int fin = TE_FINITE(v);
-            nonfinite += !fin;
-            saturated += fin & (v >= amax);
-            float y = (v - off[t]) * inv[t];
+    uint32_t nonfinite = 0, saturated = 0;
+    for (int64_t base = 0; base < n; base += P) {
+        const int64_t len = n - base < P ? n - base : P; /* a multiple of taxels */
+        const float *xr = x + base;
+        float *o = out + base;
+        for (int64_t j = 0; j < len; j++) {
+            const float v = xr[j];
+            const uint32_t fin = TE_FINITE(v);
+            nonfinite += 1u - fin;
+            saturated += fin & (uint32_t)(v >= amax);
+            float y = (v - off[j]) * inv[j];
             y = y > hi ? hi : y;
             y = y < lo ? lo : y;
-            o[t] = y == y ? y : 0.0f; /* NaN in -> NaN here -> 0 */
+            o[j] = y == y ? y : 0.0f; /* NaN in -> NaN here -> 0 */
         }
     }
     c->nonfinite += nonfinite;
     c->saturated += saturated;
 }
 
-/* ---- one window, z-score per taxel over the window, float64 statistics ----
- * Shifted two-pass: the first finite value K of each taxel is subtracted before
- * summing, so a constant taxel gives exactly mean = K, variance 0 and output 0,
- * and a large offset with a tiny signal (1e7 + noise) loses no digits. */
-static void norm_zscore(const te_norm *p, const float *x, int64_t length, float *out,
-                        te_counts *c) {
-    const int64_t T = p->taxels;
-    double *K = p->scratch, *sum = K + T, *cnt = sum + T, *mean = cnt + T, *inv = mean + T;
-    const double hi = p->clip, lo = -(double)p->clip;
-    const float amax = p->check_saturation ? p->adc_max : NAN;
-    int64_t nonfinite = 0, saturated = 0;
+/* Fold the tiled partial sums acc[P] into per-taxel totals. */
+static void fold(const double *acc, int64_t P, int64_t T, double *tot) {
+    for (int64_t t = 0; t < T; t++) tot[t] = 0.0;
+    for (int64_t j = 0; j < P; j++) tot[j % T] += acc[j];
+}
 
+static void tile(const double *v, int64_t P, int64_t T, double *tiled) {
+    for (int64_t j = 0; j < P; j++) tiled[j] = v[j % T];
+}
+
+/* Pass 1 of a z-score window: counts, and the sums of d = x - K and d² over tiled
+ * runs (K: each taxel's first value). Returns the number of non-finite values;
+ * when it is not 0 the sums are meaningless and the general path takes over. */
+TE_HOT static uint32_t zscore_sums(const te_norm *p, const float *x, int64_t n, int64_t P,
+                                   const double *restrict Kt, double *restrict a1,
+                                   double *restrict a2, uint32_t *saturated) {
+    const float amax = p->check_saturation ? p->adc_max : NAN;
+    uint32_t nonfinite = 0, sat = 0;
+    for (int64_t j = 0; j < P; j++) a1[j] = a2[j] = 0.0;
+    for (int64_t base = 0; base < n; base += P) {
+        const int64_t len = n - base < P ? n - base : P;
+        const float *xr = x + base;
+        for (int64_t j = 0; j < len; j++) {
+            const float v = xr[j];
+            const uint32_t fin = TE_FINITE(v);
+            nonfinite += 1u - fin;
+            sat += fin & (uint32_t)(v >= amax);
+            const double d = (double)v - Kt[j];
+            a1[j] += d;
+            a2[j] += d * d;
+        }
+    }
+    *saturated = sat;
+    return nonfinite;
+}
+
+TE_HOT static void zscore_sq_dev(const float *x, int64_t n, int64_t P,
+                                 const double *restrict mt, double *restrict a2) {
+    for (int64_t j = 0; j < P; j++) a2[j] = 0.0;
+    for (int64_t base = 0; base < n; base += P) {
+        const int64_t len = n - base < P ? n - base : P;
+        const float *xr = x + base;
+        for (int64_t j = 0; j < len; j++) {
+            const double d = (double)xr[j] - mt[j];
+            a2[j] += d * d;
+        }
+    }
+}
+
+TE_HOT static void zscore_emit(const te_norm *p, const float *x, int64_t n, int64_t P,
+                               const double *restrict mt, const double *restrict it,
+                               float *out) {
+    const double hi = p->clip, lo = -(double)p->clip;
+    for (int64_t base = 0; base < n; base += P) {
+        const int64_t len = n - base < P ? n - base : P;
+        const float *xr = x + base;
+        float *o = out + base;
+        for (int64_t j = 0; j < len; j++) {
+            double y = ((double)xr[j] - mt[j]) * it[j];
+            y = y > hi ? hi : y;
+            y = y < lo ? lo : y;
+            o[j] = (float)y;
+        }
+    }
+}
+
+/* A window without NaN/Inf (nearly all), in two passes over the data. The shifted
+ * one-pass variance S2/n - (S1/n)² loses about log2(1 + (S1/n)²/var) bits; when
+ * that could exceed 20 of the 52 (K is an outlier far from the mean) a true second
+ * pass over (x - mean)² replaces it, so float32 output never sees the difference.
+ * Returns 0, or the number of non-finite values found (the caller then takes the
+ * general path; the counts are already in *c). */
+static uint32_t zscore_finite(const te_norm *p, const float *x, int64_t length, float *out,
+                              te_counts *c) {
+    const int64_t T = p->taxels, n = length * T, P = p->period < n ? p->period : n;
+    double *restrict Kt = p->scratch, *restrict a1 = Kt + P, *restrict a2 = a1 + P;
+    double *restrict mt = a2 + P, *restrict s1 = mt + P, *restrict s2 = s1 + T;
+    double *restrict mean = s2 + T, *restrict inv = mean + T, *restrict it = a1;
+    /* A non-finite K only poisons sums that are discarded anyway (nonfinite > 0). */
+    for (int64_t j = 0; j < P; j++) Kt[j] = x[j % T];
+    uint32_t saturated = 0;
+    const uint32_t nonfinite = zscore_sums(p, x, n, P, Kt, a1, a2, &saturated);
+    c->nonfinite += nonfinite;
+    c->saturated += saturated;
+    if (nonfinite) return nonfinite;
+    fold(a1, P, T, s1);
+    fold(a2, P, T, s2);
+    int second_pass = 0;
+    for (int64_t t = 0; t < T; t++) {
+        const double m1 = s1[t] / (double)length;
+        double var = s2[t] / (double)length - m1 * m1;
+        var = var > 0.0 ? var : 0.0;
+        mean[t] = Kt[t] + m1;
+        second_pass |= m1 * m1 > var * 1048576.0;
+        s2[t] = var;
+    }
+    tile(mean, P, T, mt);
+    if (second_pass) {
+        zscore_sq_dev(x, n, P, mt, a2);
+        fold(a2, P, T, s2);
+        for (int64_t t = 0; t < T; t++) s2[t] /= (double)length;
+    }
+    for (int64_t t = 0; t < T; t++) {
+        const double sd = sqrt(s2[t]);
+        inv[t] = sd > 0.0 ? 1.0 / sd : 0.0; /* zero variance -> output 0, defined */
+    }
+    tile(inv, P, T, it);
+    zscore_emit(p, x, n, P, mt, it, out);
+    return 0;
+}
+
+/* Windows holding NaN/Inf: statistics over the finite values of each taxel only;
+ * a taxel with none gets mean 0 and variance 0. Row by row: this path is rare. */
+static void zscore_general(const te_norm *p, const float *x, int64_t length, float *out) {
+    const int64_t T = p->taxels;
+    double *restrict K = p->scratch, *restrict sum = K + T, *restrict cnt = sum + T;
+    double *restrict mean = cnt + T, *restrict inv = mean + T;
+    const double hi = p->clip, lo = -(double)p->clip;
     int64_t missing = T;
     for (int64_t t = 0; t < T; t++) {
         K[t] = NAN;
         sum[t] = 0.0;
         cnt[t] = 0.0;
-        mean[t] = 0.0;
     }
     for (int64_t i = 0; i < length && missing > 0; i++) {
         for (int64_t t = 0; t < T; t++) {
@@ -80,14 +200,11 @@ static void norm_zscore(const te_norm *p, const float *x, int64_t length, float 
     }
     for (int64_t t = 0; t < T; t++)
         if (K[t] != K[t]) K[t] = 0.0;
-
     for (int64_t i = 0; i < length; i++) {
         const float *xr = x + i * T;
         for (int64_t t = 0; t < T; t++) {
             const float v = xr[t];
             const int fin = TE_FINITE(v);
-            nonfinite += !fin;
-            saturated += fin & (v >= amax);
             sum[t] += fin ? (double)v - K[t] : 0.0;
             cnt[t] += fin ? 1.0 : 0.0;
         }
@@ -106,7 +223,7 @@ static void norm_zscore(const te_norm *p, const float *x, int64_t length, float 
     }
     for (int64_t t = 0; t < T; t++) {
         const double sd = sqrt(sum[t] / (cnt[t] > 0.0 ? cnt[t] : 1.0));
-        inv[t] = sd > 0.0 ? 1.0 / sd : 0.0; /* zero variance -> output 0, defined */
+        inv[t] = sd > 0.0 ? 1.0 / sd : 0.0;
     }
     for (int64_t i = 0; i < length; i++) {
         const float *xr = x + i * T;
@@ -121,8 +238,15 @@ static void norm_zscore(const te_norm *p, const float *x, int64_t length, float 
             o[t] = (float)(TE_FINITE(v) ? y : nf);
         }
     }
-    c->nonfinite += nonfinite;
-    c->saturated += saturated;
+}
+
+/* ---- one window, z-score per taxel over the window, float64 statistics ----
+ * Shifted by the first finite value K of each taxel, so a constant taxel gives
+ * exactly mean = K, variance 0 and output 0, and a large offset with a tiny
+ * signal (1e7 + noise) loses no digits. */
+static void norm_zscore(const te_norm *p, const float *x, int64_t length, float *out,
+                        te_counts *c) {
+    if (zscore_finite(p, x, length, out, c) != 0) zscore_general(p, x, length, out);
 }
 
 static void norm_window(const te_norm *p, const float *x, int64_t length, float *out,
@@ -135,13 +259,14 @@ static void norm_window(const te_norm *p, const float *x, int64_t length, float 
 
 static int check_norm(const te_norm *p, int64_t taxels) {
     if (!p || p->taxels != taxels || !p->offset || !p->inv_scale) return TE_EINVAL;
+    if (p->taxels < 1 || p->period < p->taxels || p->period % p->taxels) return TE_EINVAL;
     if (p->mode != TE_FIXED && p->mode != TE_ZSCORE) return TE_EINVAL;
     if (p->mode == TE_ZSCORE && !p->scratch) return TE_EINVAL;
     if (!(p->clip > 0.0f) || !TE_FINITE(p->clip)) return TE_EINVAL;
     return TE_OK;
 }
 
-/* Convert `n` frames of `T` taxels from raw units into float32 (exact for u8/u16). */
+/* Convert `count` raw values into float32 (exact for u8/u16). */
 static int to_float(const void *src, int32_t dtype, int64_t count, float *dst) {
     switch (dtype) {
     case TE_U8: {
@@ -157,22 +282,17 @@ static int to_float(const void *src, int32_t dtype, int64_t count, float *dst) {
     case TE_F32:
         memcpy(dst, src, (size_t)count * sizeof(float));
         return TE_OK;
-    case TE_F64: {
-        const double *s = (const double *)src;
-        for (int64_t i = 0; i < count; i++) dst[i] = (float)s[i];
-        return TE_OK;
-    }
-    default:
+    default: /* float64 is narrowed by the wrapper: out-of-range casts are UB in C */
         return TE_EDTYPE;
     }
 }
 
+/* Frames and windows come as u8, u16 or f32; only the statistics take f64. */
 static size_t dtype_size(int32_t dtype) {
     switch (dtype) {
     case TE_U8: return 1;
     case TE_U16: return 2;
     case TE_F32: return 4;
-    case TE_F64: return 8;
     default: return 0;
     }
 }
@@ -182,7 +302,7 @@ static size_t dtype_size(int32_t dtype) {
 int te_windower_init(te_windower *w, int64_t length, int64_t stride, int64_t taxels,
                      float *ring) {
     if (!w || !ring || length < 1 || stride < 1 || taxels < 1) return TE_EINVAL;
-    if (length > INT64_MAX / 2 / taxels) return TE_EINVAL;
+    if (length > TE_MAX_WINDOW / taxels) return TE_EINVAL;
     w->length = length;
     w->stride = stride;
     w->taxels = taxels;
@@ -257,6 +377,7 @@ int te_normalize(const te_norm *norm, const void *x, int32_t dtype, int64_t wind
                  int64_t length, float *out, te_counts *counts) {
     if (check_norm(norm, norm ? norm->taxels : 0) != TE_OK || !counts) return TE_EINVAL;
     if (windows < 0 || length < 1 || (windows > 0 && (!x || !out))) return TE_EINVAL;
+    if (length > TE_MAX_WINDOW / norm->taxels) return TE_EINVAL;
     const size_t isz = dtype_size(dtype);
     if (!isz) return TE_EDTYPE;
     const int64_t per = length * norm->taxels;

@@ -33,13 +33,17 @@ enum te_dtype { TE_U8 = 1, TE_U16 = 2, TE_F32 = 3, TE_F64 = 4 };
 
 enum te_mode { TE_FIXED = 1, TE_ZSCORE = 2 };
 
-/* Normalization parameters. inv_scale is 1/scale rounded to float32, computed
- * once by the wrapper so the C path and the numpy reference multiply by the very
- * same number. scratch: 5 * taxels doubles (z-score per-window statistics). */
+/* Normalization parameters. offset and inv_scale are tiled: `period` values (a
+ * multiple of taxels, e.g. 256), entry j for taxel j % taxels, so the hot loops run
+ * over long contiguous runs instead of one short row at a time. inv_scale is
+ * 1/scale rounded to float32, computed once by the wrapper so the C path and the
+ * numpy reference multiply by the very same number.
+ * scratch: 4 * period + 5 * taxels doubles (z-score per-window statistics). */
 typedef struct {
     int32_t mode;
     int32_t check_saturation;  /* 0: adc_max disabled */
     int64_t taxels;
+    int64_t period;
     const float *offset;
     const float *inv_scale;
     float clip;

@@ -266,12 +266,27 @@ class Normalizer:
                 np.multiply(o3, self.inv_scale, out=o3)
             np.clip(o3, -c, c, out=o3)
             np.copyto(o3, np.float32(0.0), where=np.isnan(o3))
+        elif counts[0] == 0:
+            _zscore_finite(x3, o3, float(c))
         else:
             _zscore(x3, o3, float(c))
         return counts
 
 
+def _zscore_finite(x3: NDArray[Any], o3: F32, c: float) -> None:
+    """Z-score of windows without NaN/Inf: shifted two-pass, in place on one temporary."""
+    d = x3.astype(np.float64)
+    d -= d[:, :1, :].copy()  # shift by each taxel's first value
+    d -= (d.sum(axis=1) / d.shape[1])[:, None, :]
+    sd = np.sqrt(np.einsum("mlt,mlt->mt", d, d) / d.shape[1])
+    inv = np.divide(1.0, sd, out=np.zeros_like(sd), where=sd > 0)
+    d *= inv[:, None, :]
+    np.clip(d, -c, c, out=d)
+    np.copyto(o3, d, casting="same_kind")
+
+
 def _zscore(x3: NDArray[Any], o3: F32, c: float) -> None:
+    """The general z-score: statistics over each taxel's finite values only."""
     x = x3.astype(np.float64)
     fin = np.isfinite(x)
     has = fin.any(axis=1)

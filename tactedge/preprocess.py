@@ -74,12 +74,17 @@ else:
         np.dtype(np.float32): lib.TE_F32,
         np.dtype(np.float64): lib.TE_F64,
     }
+    _FRAME_DTYPE = {k: v for k, v in _DTYPE.items() if k != np.dtype(np.float64)}
     _ERRORS = {
         lib.TE_EINVAL: "a size or parameter out of range",
         lib.TE_EDTYPE: "an unsupported input dtype",
         lib.TE_ESIZE: "an output buffer too small",
         lib.TE_ESTATE: "an uninitialised state",
     }
+
+    # Values per tiled run in the C loops: long enough to amortise loop overhead,
+    # short enough for the z-score accumulators (4 × 8 bytes each) to stay in L1.
+    _RUN = 256
 
     def _check(rc: int, what: str) -> int:
         if rc < 0:
@@ -101,33 +106,36 @@ else:
             adc_max: int | None = 255,
         ) -> None:
             super().__init__(offset, scale, clip=clip, mode=mode, adc_max=adc_max)
-            self._scratch = np.zeros(5 * self.taxels, dtype=np.float64)
+            T = self.taxels
+            period = T * max(1, _RUN // T)
+            reps = period // T
+            self._tiled = (np.tile(self.offset, reps), np.tile(self.inv_scale, reps))
+            self._scratch = np.zeros(4 * period + 5 * T, dtype=np.float64)
             # The cdata objects keep the numpy buffers they point into alive.
             self._keep = (
-                _ptr("float[]", self.offset),
-                _ptr("float[]", self.inv_scale),
+                _ptr("float[]", self._tiled[0]),
+                _ptr("float[]", self._tiled[1]),
                 _ptr("double[]", self._scratch),
             )
             p = ffi.new("te_norm *")
             p.mode = lib.TE_ZSCORE if self.mode == "zscore" else lib.TE_FIXED
             p.check_saturation = 0 if self.adc_max is None else 1
-            p.taxels = self.taxels
+            p.taxels = T
+            p.period = period
             p.offset, p.inv_scale, p.scratch = self._keep
             p.clip = self.clip
             p.adc_max = float(self.adc_max or 0)
             self._c = p
-            self._counts_c = ffi.new("te_counts *")
 
         @staticmethod
         def _stats_type() -> type[_ref.RunningStats]:
             return RunningStats
 
         def _apply(self, x3: NDArray[Any], o3: NDArray[np.float32]) -> tuple[int, int]:
-            c = self._counts_c
-            c.nonfinite = c.saturated = 0
+            c = ffi.new("te_counts *")
             _check(
                 lib.te_normalize(
-                    self._c, _ptr("char[]", x3), _DTYPE[x3.dtype], x3.shape[0], x3.shape[1],
+                    self._c, _ptr("char[]", x3), _FRAME_DTYPE[x3.dtype], x3.shape[0], x3.shape[1],
                     _ptr("float[]", o3), c,
                 ),
                 "to normalize",
@@ -156,7 +164,10 @@ else:
             # Fused emit + normalize when the normalizer is C-backed too.
             fused = isinstance(normalizer, Normalizer)
             self._norm_c = cast(Any, normalizer)._c if fused else ffi.NULL
-            self._counts_c = ffi.new("te_counts *")
+            none = self._empty(0)
+            for a in (none.data, none.end, none.spans_gap):
+                a.setflags(write=False)
+            self._none = none  # one shared, read-only answer for pushes that complete nothing
 
         @property
         def frames_pushed(self) -> int:
@@ -169,15 +180,33 @@ else:
             lib.te_windower_reset(self._c)
 
         def push(self, frames: object) -> Windows:
-            x = self._frames(frames)
+            x = frames
+            # The daemon pushes small chunks many times a second: skip the general
+            # checks when the chunk is already exactly what the core takes.
+            if not (
+                type(x) is np.ndarray
+                and x.ndim == 2
+                and x.shape[1] == self.taxels
+                and x.dtype in _FRAME_DTYPE
+                and x.flags.c_contiguous
+            ):
+                x = self._frames(frames)
             n = x.shape[0]
             m = _check(lib.te_windower_count(self._c, n), "the push")
+            if m == 0:
+                _check(
+                    lib.te_windower_push(
+                        self._c, _ptr("char[]", x), _FRAME_DTYPE[x.dtype], n,
+                        ffi.NULL, 0, ffi.NULL, ffi.NULL, ffi.NULL, ffi.NULL,
+                    ),
+                    "the push",
+                )
+                return self._none
             res = self._empty(m)
-            c = self._counts_c
-            c.nonfinite = c.saturated = 0
+            c = ffi.new("te_counts *")
             _check(
                 lib.te_windower_push(
-                    self._c, _ptr("char[]", x), _DTYPE[x.dtype], n,
+                    self._c, _ptr("char[]", x), _FRAME_DTYPE[x.dtype], n,
                     _ptr("float[]", res.data), m, _ptr("int64_t[]", res.end),
                     _ptr("uint8_t[]", res.spans_gap.view(np.uint8)), self._norm_c, c,
                 ),
