@@ -6,13 +6,17 @@ runs on any x86-64/arm64 machine; ``-O3`` lets gcc/clang auto-vectorize the
 per-taxel loops. ``-ffp-contract=off`` keeps the arithmetic operation for
 operation equal to the numpy reference (no fused multiply-add).
 
-A compiler error stops the build with the compiler's own message: there is no
-silent fallback at build time. (At import time, a missing core makes
-``tactedge.preprocess`` fall back to numpy *with a warning*.)
+A missing compiler or a compiler error stops the build with a message that
+says so: there is no silent fallback at build time. Where no compiler can
+exist, ``TACTEDGE_BUILD_C=0`` (read by setup.py) installs without the core; at
+import time ``tactedge.preprocess`` then falls back to numpy *with a warning*.
 """
 
 from __future__ import annotations
 
+import os
+import shlex
+import shutil
 import sys
 from pathlib import Path
 
@@ -43,6 +47,19 @@ def _compile_args() -> list[str]:
             "-Werror=implicit-function-declaration", "-Werror=incompatible-pointer-types"]
 
 
+def _require_compiler() -> None:
+    if sys.platform == "win32":
+        return  # MSVC is located by setuptools itself
+    cc = shlex.split(os.environ.get("CC", "") or "cc")[0]
+    if shutil.which(cc) is None and shutil.which("gcc") is None and shutil.which("clang") is None:
+        raise SystemExit(
+            f"tactedge: no C compiler found (tried {cc!r}, gcc, clang) to build the C core "
+            "tactedge._core. Install one (e.g. `apt install gcc`), or set TACTEDGE_BUILD_C=0 "
+            "to install without it and run on the slower numpy reference."
+        )
+
+
+_require_compiler()
 ffibuilder = FFI()
 ffibuilder.cdef(_cdef())
 ffibuilder.set_source(

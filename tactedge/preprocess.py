@@ -23,6 +23,7 @@ thread-safe: give each thread its own Windower/Normalizer.
 from __future__ import annotations
 
 import os
+import threading
 import warnings
 from typing import Any, cast
 
@@ -107,25 +108,30 @@ else:
         ) -> None:
             super().__init__(offset, scale, clip=clip, mode=mode, adc_max=adc_max)
             T = self.taxels
-            period = T * max(1, _RUN // T)
-            reps = period // T
+            self._period = T * max(1, _RUN // T)
+            reps = self._period // T
             self._tiled = (np.tile(self.offset, reps), np.tile(self.inv_scale, reps))
-            self._scratch = np.zeros(4 * period + 5 * T, dtype=np.float64)
-            # The cdata objects keep the numpy buffers they point into alive.
-            self._keep = (
-                _ptr("float[]", self._tiled[0]),
-                _ptr("float[]", self._tiled[1]),
-                _ptr("double[]", self._scratch),
-            )
+            self._c, self._scratch = self._cparams()
+            # cffi drops the GIL during the call, and z-score scratch is per struct.
+            self._lock = threading.Lock()
+
+        def _cparams(self) -> tuple[Any, NDArray[np.float64]]:
+            """A fresh C parameter struct with its own scratch (one per user: a Windower
+            fusing this normalizer gets its own, so windowers never share scratch)."""
+            scratch = np.zeros(4 * self._period + 5 * self.taxels, dtype=np.float64)
             p = ffi.new("te_norm *")
             p.mode = lib.TE_ZSCORE if self.mode == "zscore" else lib.TE_FIXED
             p.check_saturation = 0 if self.adc_max is None else 1
-            p.taxels = T
-            p.period = period
-            p.offset, p.inv_scale, p.scratch = self._keep
+            p.taxels = self.taxels
+            p.period = self._period
+            # The struct points into numpy buffers; the owner keeps `scratch` and
+            # `self._tiled` alive for as long as it keeps the struct.
+            p.offset = _ptr("float[]", self._tiled[0])
+            p.inv_scale = _ptr("float[]", self._tiled[1])
+            p.scratch = _ptr("double[]", scratch)
             p.clip = self.clip
             p.adc_max = float(self.adc_max or 0)
-            self._c = p
+            return p, scratch
 
         @staticmethod
         def _stats_type() -> type[_ref.RunningStats]:
@@ -133,13 +139,12 @@ else:
 
         def _apply(self, x3: NDArray[Any], o3: NDArray[np.float32]) -> tuple[int, int]:
             c = ffi.new("te_counts *")
-            _check(
-                lib.te_normalize(
-                    self._c, _ptr("char[]", x3), _FRAME_DTYPE[x3.dtype], x3.shape[0], x3.shape[1],
-                    _ptr("float[]", o3), c,
-                ),
-                "to normalize",
-            )
+            xp, op = _ptr("char[]", x3), _ptr("float[]", o3)
+            with self._lock:
+                rc = lib.te_normalize(
+                    self._c, xp, _FRAME_DTYPE[x3.dtype], x3.shape[0], x3.shape[1], op, c
+                )
+            _check(rc, "to normalize")
             return int(c.nonfinite), int(c.saturated)
 
     class Windower(_ref.Windower):  # type: ignore[no-redef]
@@ -162,8 +167,9 @@ else:
             self._c = ffi.new("te_windower *")
             _check(lib.te_windower_init(self._c, L, self.stride, T, self._ring_c), "the window")
             # Fused emit + normalize when the normalizer is C-backed too.
-            fused = isinstance(normalizer, Normalizer)
-            self._norm_c = cast(Any, normalizer)._c if fused else ffi.NULL
+            self._norm_c = ffi.NULL
+            if isinstance(normalizer, Normalizer):
+                self._norm_c, self._norm_scratch = cast(Any, normalizer)._cparams()
             none = self._empty(0)
             for a in (none.data, none.end, none.spans_gap):
                 a.setflags(write=False)

@@ -231,3 +231,46 @@ def test_windows_is_a_frozen_value(be):
     assert len(out) == 2 and out.end.dtype == np.int64 and out.spans_gap.dtype == np.bool_
     with pytest.raises(AttributeError):
         out.data = None  # type: ignore[misc]
+
+
+def test_build_without_a_compiler_fails_with_a_clear_message(tmp_path):
+    import os
+
+    code = "import runpy; runpy.run_path('csrc/build_core.py')"
+    env = {**os.environ, "PATH": str(tmp_path), "CC": "no-such-cc"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=ROOT, env=env)
+    assert out.returncode != 0
+    assert "no C compiler found" in out.stderr and "TACTEDGE_BUILD_C=0" in out.stderr
+
+
+def test_c_windower_with_a_numpy_normalizer_normalizes_after_emit():
+    if pp.BACKEND != "c":
+        pytest.skip("the C core is not built")
+    x = np.random.default_rng(3).integers(0, 256, (50, 4)).astype(np.uint8)
+    slow = ref.Normalizer(np.full(4, 100.0), np.full(4, 30.0), mode="zscore")
+    fused = pp.Normalizer(np.full(4, 100.0), np.full(4, 30.0), mode="zscore")
+    a = pp.Windower(10, 5, 4, normalizer=slow).push(x)
+    b = pp.Windower(10, 5, 4, normalizer=fused).push(x)
+    np.testing.assert_allclose(a.data, b.data, rtol=1e-5, atol=1e-6)
+    assert slow.saturated == fused.saturated
+
+
+def test_one_normalizer_shared_by_threads_and_windowers(be):
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(4)
+    xs = [rng.normal(0, 1 + i, (2, 300, 16)).astype(np.float32) for i in range(8)]
+    norm = be.Normalizer(np.zeros(16), np.ones(16), mode="zscore")
+    want = [norm(x) for x in xs]
+    with ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(lambda x: norm(x), xs * 4))
+    for g, w in zip(got, want * 4, strict=True):
+        np.testing.assert_array_equal(g, w)
+    # Two windowers fusing one normalizer keep separate state.
+    frames = rng.integers(0, 256, (400, 16)).astype(np.uint8)
+    w1, w2 = be.Windower(300, 100, 16, normalizer=norm), be.Windower(300, 50, 16, normalizer=norm)
+    with ThreadPoolExecutor(2) as pool:
+        r1, r2 = pool.map(lambda w: w.push(frames), (w1, w2))
+    np.testing.assert_array_equal(r1.data[0], norm(frames[:300]))
+    np.testing.assert_array_equal(r2.data[2], norm(frames[100:400]))

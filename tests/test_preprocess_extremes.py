@@ -221,3 +221,14 @@ def test_reset_starts_a_fresh_stream(be):
     out = w.push(np.full((3, 2), 7, np.uint8))
     assert out.end.tolist() == [3] and not out.spans_gap.any()
     assert (out.data == 7).all()
+
+
+def test_zscore_window_beyond_2_20_frames_with_an_outlier_first(be):
+    # Past 2**20 frames the one-pass shifted variance can no longer bound its own
+    # cancellation and the C core takes a true second pass; either way: exact.
+    n = (1 << 20) + 150_000
+    rng = np.random.default_rng(9)
+    x = rng.normal(0, 1e-3, (1, n, 1)).astype(np.float32)
+    x[0, 0, 0] = 1e3
+    y = be.Normalizer([0.0], [1.0], mode="zscore", clip=1e4, adc_max=None)(x)
+    np.testing.assert_allclose(y[0], _zscore_exact(x[0]), rtol=1e-5, atol=1e-5)
