@@ -21,6 +21,8 @@ import numpy.typing as npt
 
 from tactedge.errors import ConfigError, DatasetError, ExportError, VerificationError
 
+from .integrity import check as check_integrity
+from .integrity import seal
 from .onnx_export import Form, build_export_module, to_onnx_bytes
 from .quantize import QuantConfig, calibration_subset, quantize_int8
 from .report import count_macs, latency_ms, make_session
@@ -281,22 +283,28 @@ def export_prepared(
         final = int8
     report["verification"] = verification
 
-    meta = BundleMetadata(
-        class_names=tuple(run.config["class_names"]),
-        geometry=geometry,
-        window=WindowSpec.from_dict(run.config["window"]),
-        normalization=norm,
-        precision=options.precision,
-        embedding_dim=int(cfg.embedding_dim),
-        provenance=_provenance(run, run_dir),
-        report=_plain(report),
-    )
-    data = with_metadata(final, METADATA_KEY, meta.to_json())
+    def build(integrity: dict[str, Any]) -> bytes:
+        meta = BundleMetadata(
+            class_names=tuple(run.config["class_names"]),
+            geometry=geometry,
+            window=WindowSpec.from_dict(run.config["window"]),
+            normalization=norm,
+            precision=options.precision,
+            embedding_dim=int(cfg.embedding_dim),
+            provenance=_provenance(run, run_dir),
+            report=_plain({**report, "integrity": integrity}),
+        )
+        return with_metadata(final, METADATA_KEY, meta.to_json())
+
+    data, _ = seal(build)
     # The robot's own loader must accept exactly these bytes before they reach disk.
     try:
         loaded = Bundle.from_bytes(data)
     except Exception as exc:
         raise VerificationError(f"the runtime refuses the exported bundle: {exc}") from exc
+    meta = loaded.metadata
+    if not check_integrity(data, meta.report.get("integrity")):
+        raise VerificationError("the sealed bundle fails its own integrity check")
     logits_back, _ = loaded.run(one)
     if not np.isfinite(logits_back).all():
         raise VerificationError("the written bundle gives non-finite logits")

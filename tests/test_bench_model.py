@@ -1,0 +1,44 @@
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+
+from tactedge.cli import main
+from export_runs import built
+
+
+def _bench(*args: str) -> dict:  # type: ignore[type-arg]
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = main(["bench", *args, "--json"])
+    assert rc == 0
+    return json.loads(out.getvalue())  # type: ignore[no-any-return]
+
+
+def test_bench_bundle_alone_rebuilds_the_test_split() -> None:
+    b = built()
+    doc = _bench(str(b.int8), "--repeats", "3")
+    assert doc["test_windows"] == b.int8_report["test_windows"]
+    (v,) = doc["variants"]
+    assert abs(v["accuracy"] - b.int8_report["accuracy"]["int8"]) < 1e-9
+    assert set(v["latency_ms"]) == {"1t", "2t"}
+    assert v["latency_ms"]["1t"]["p99"] >= v["latency_ms"]["1t"]["p50"] > 0
+    assert v["throughput_wps"] > 0 and v["size_bytes"] == b.int8.stat().st_size
+    assert doc["limits"]["macs"]["total"] > 0
+
+
+def test_bench_with_baseline_side_by_side_and_plot(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    b = built()
+    png = tmp_path / "acc_vs_latency.png"
+    doc = _bench(str(b.int8), "--baseline", str(b.run), "--repeats", "2", "--plot", str(png))
+    names = [v["name"] for v in doc["variants"]]
+    assert names[0] == "ORT fp32 conv2d" and "torch eager fp32" in names
+    assert any("QOperator" in n for n in names) and names[-1].startswith("bundle")
+    for v in doc["variants"]:
+        assert v["finite"] and 0.0 <= v["accuracy"] <= 1.0
+        assert 0.0 <= v["agreement_vs_ort_fp32"] <= 1.0
+    assert doc["variants"][0]["agreement_vs_ort_fp32"] == 1.0
+    assert doc["speedup_bundle_vs_ort_fp32"] > 0 and doc["speedup_bundle_vs_torch"] > 0
+    assert doc["limits"]["macs_conv2d_graph"]["total"] > 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

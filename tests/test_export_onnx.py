@@ -1,0 +1,87 @@
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from tactedge.errors import ConfigError
+from tactedge.export.onnx_export import build_export_module, fold_batchnorm, to_onnx_bytes
+from tactedge.export.report import count_macs, make_session
+from tactedge.train.model import build_model
+
+
+def _model(length: int = 60, taxels: int = 3, classes: int = 4, **kw: object) -> torch.nn.Module:
+    torch.manual_seed(0)
+    m = build_model({"length": length, "taxels": taxels, "classes": classes,
+                     "channels": [4, 8, 8], "hidden": 16, **kw})
+    # Non-trivial BN statistics, so folding has something to get wrong.
+    for mod in m.modules():
+        if isinstance(mod, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+            mod.running_mean.uniform_(-0.5, 0.5)
+            mod.running_var.uniform_(0.5, 2.0)
+            mod.weight.data.uniform_(0.5, 1.5)
+            mod.bias.data.uniform_(-0.2, 0.2)
+    return m.eval()
+
+
+def test_fold_batchnorm_removes_bn_and_keeps_outputs() -> None:
+    m = _model()
+    folded = fold_batchnorm(m)
+    assert not any(isinstance(x, torch.nn.modules.batchnorm._BatchNorm) for x in folded.modules())
+    assert any(isinstance(x, torch.nn.modules.batchnorm._BatchNorm) for x in m.modules())
+    x = torch.randn(3, 1, 60, 3)
+    with torch.no_grad():
+        for a, b in zip(m(x), folded(x), strict=True):
+            assert torch.allclose(a, b, atol=1e-5)
+
+
+@pytest.mark.parametrize("taxels", [1, 3, 9, 16])
+def test_taxel_major_form_equals_model(taxels: int) -> None:
+    m = _model(taxels=taxels, length=45)
+    tm = build_export_module(m, "taxel-major")
+    x = torch.randn(2, 1, 45, taxels) * 3
+    with torch.no_grad():
+        (la, ea), (lb, eb) = m(x), tm(x)
+    assert torch.allclose(la, lb, atol=1e-4)
+    assert torch.allclose(ea, eb, atol=1e-4)
+
+
+def test_unknown_form_is_refused() -> None:
+    with pytest.raises(ConfigError, match="graph form"):
+        build_export_module(_model(), "winograd")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("form", ["conv2d", "taxel-major"])
+def test_onnx_graph_contract(form: str) -> None:
+    m = _model()
+    data = to_onnx_bytes(build_export_module(m, form), 60, 3)  # type: ignore[arg-type]
+    proto = onnx.load_from_string(data)
+    onnx.checker.check_model(proto, full_check=True)
+    assert max(o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")) >= 17
+    assert [i.name for i in proto.graph.input] == ["window"]
+    assert [o.name for o in proto.graph.output] == ["logits", "embedding"]
+    assert "BatchNormalization" not in {n.op_type for n in proto.graph.node}
+    # One file: every weight inline.
+    assert all(t.data_location != onnx.TensorProto.EXTERNAL for t in proto.graph.initializer)
+    dim0 = proto.graph.input[0].type.tensor_type.shape.dim[0]
+    assert dim0.dim_param == "N"
+    sess = make_session(data)
+    for n in (1, 5):  # dynamic batch
+        x = np.random.default_rng(n).standard_normal((n, 1, 60, 3)).astype(np.float32)
+        logits, emb = sess.run(None, {"window": x})
+        with torch.no_grad():
+            ref_l, ref_e = m(torch.from_numpy(x))
+        assert logits.shape == (n, 4) and emb.shape == (n, 8 * 3)
+        assert np.abs(logits - ref_l.numpy()).max() <= 1e-4
+        assert np.abs(emb - ref_e.numpy()).max() <= 1e-4
+    # MACs read off the graph against the formula: L_out · T · C_out · C_in · kt · kx
+    # per conv (taxel kernel capped at 3 for 3 taxels; pools 4/4/4: 60 → 15 → 4 → 1).
+    macs = count_macs(data)
+    conv1 = 60 * 3 * 4 * 1 * 15 * 3
+    if form == "taxel-major":  # the banded Conv1d: T inputs, C·T outputs, kernel 15
+        conv1 = 60 * (4 * 3) * 3 * 15
+    conv = conv1 + (15 * 3 * 8 * 4 + 4 * 3 * 8 * 8) * 15 * 3
+    gemm = 8 * 3 * 16 + 16 * 4
+    assert macs == {"Conv": conv, "Gemm": gemm, "total": conv + gemm}
+    assert count_macs(data, batch=4)["total"] == 4 * (conv + gemm)

@@ -1,0 +1,128 @@
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tactedge.errors import BundleCorruptError, DatasetError, VerificationError
+from tactedge.export.pipeline import ExportOptions, export_run, prepare_run
+from tactedge.runtime.bundle import Bundle
+from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
+from export_runs import LENGTH, built
+
+
+def test_cli_export_fp32_json_report() -> None:
+    b = built()
+    doc = b.fp32_doc
+    assert doc["path"] == str(b.fp32) and doc["precision"] == "fp32"
+    rep = doc["report"]
+    ver = rep["verification"]
+    assert ver["fp32_graph"]["checker"] and ver["fp32_graph"]["opset"] >= 17
+    assert ver["fp32_vs_torch"]["max_abs_logit_diff"] <= 1e-4
+    assert ver["reference_vs_ort"]["windows"] == 2
+    assert set(ver["fp32_extremes"]) == {"all_zero", "all_saturated", "full_scale_noise",
+                                         "clipped_extremes"}
+    assert rep["macs"] > 0 and rep["size_bytes"]["fp32"] > 0
+
+
+def test_int8_report_and_metadata_round_trip() -> None:
+    b = built()
+    rep = b.int8_report
+    assert rep["quantization"]["per_channel"] is True
+    assert rep["quantization"]["format"] == "qdq"
+    assert rep["quantization"]["calibration_source"].endswith(":train")
+    assert 0.0 <= rep["top1_agreement"] <= 1.0
+    assert {"fp32", "int8"} <= set(rep["accuracy"])
+    for prec, path in (("fp32", b.fp32), ("int8", b.int8)):
+        bundle = Bundle.load(path)
+        meta = bundle.metadata
+        assert meta.precision == prec
+        assert BundleMetadata.from_json(meta.to_json()) == meta
+        text = bundle.session.get_modelmeta().custom_metadata_map[METADATA_KEY]
+        assert json.loads(text)["report"]["test_windows"] == rep["test_windows"]
+        assert meta.window.length == LENGTH and meta.geometry.taxels == 9
+        for p in ("dataset", "method", "split", "seed", "code_version"):
+            assert p in meta.provenance
+
+
+@pytest.mark.parametrize("which", ["fp32", "int8"])
+def test_bundle_dynamic_batch_and_parity(which: str) -> None:
+    from tactedge.train.run import load_run
+
+    b = built()
+    bundle = Bundle.load(getattr(b, which))
+    model, _, _ = load_run(b.run)
+    prep = prepare_run(b.run)
+    for n in (1, 5):
+        x = np.ascontiguousarray(prep.test_x[:n])
+        logits, emb = bundle.run(x)
+        assert logits.shape == (n, 5) and emb.shape[0] == n
+        assert np.isfinite(logits).all() and np.isfinite(emb).all()
+        with torch.no_grad():
+            ref = model(torch.from_numpy(x))[0].numpy()
+        tol = 1e-4 if which == "fp32" else 0.5 * max(1.0, float(np.abs(ref).max()))
+        assert np.abs(logits - ref).max() <= tol
+
+
+def test_calibration_never_sees_the_test_split() -> None:
+    b = built()
+    prep = prepare_run(b.run)
+    calib = prep.calib_x.reshape(len(prep.calib_x), -1)
+    test = prep.test_x.reshape(len(prep.test_x), -1)
+    same = (calib[:, None, :] == test[None, :, :]).all(-1)
+    assert not same.any()
+
+
+def test_truncated_or_corrupt_bundle_is_refused(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    data = built().int8.read_bytes()
+    cut = tmp_path / "cut.onnx"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(BundleCorruptError):
+        Bundle.load(cut)
+    with pytest.raises(BundleCorruptError):
+        Bundle.from_bytes(b"")
+
+
+def test_integrity_digest_catches_a_flipped_weight_byte() -> None:
+    from tactedge.export.integrity import check
+
+    data = built().int8.read_bytes()
+    integrity = Bundle.load(built().int8).metadata.report["integrity"]
+    assert check(data, integrity)
+    flipped = bytearray(data)
+    flipped[len(flipped) // 3] ^= 0x01  # inside the weights: ONNX still parses this
+    assert not check(bytes(flipped), integrity)
+    assert not check(data, {"algorithm": "sha256-self-zeroed", "sha256": "ab" * 32})
+
+
+def test_failed_verification_writes_nothing(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    b = built()
+    out = tmp_path / "model.onnx"
+    out.write_bytes(b"previous bundle")
+    # No float graph matches torch to 1e-12: the parity check must fail.
+    with pytest.raises(VerificationError, match="disagrees with torch"):
+        export_run(b.run, out, ExportOptions(precision="fp32", parity_tol=1e-12))
+    assert out.read_bytes() == b"previous bundle"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.onnx"]
+
+
+def test_int8_agreement_gate_fails_cleanly(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import tactedge.export.pipeline as pipeline
+
+    b = built()
+
+    def wrong(fp32_logits, int8_logits, labels):  # type: ignore[no-untyped-def]
+        return {"windows": len(labels), "top1_agreement": 0.5, "accuracy_diff_pp": -30.0}
+
+    monkeypatch.setattr(pipeline, "agreement", wrong)
+    out = tmp_path / "int8.onnx"
+    with pytest.raises(VerificationError, match="agrees with fp32 on only"):
+        export_run(b.run, out, ExportOptions(precision="int8", timing_repeats=2))
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_missing_dataset_is_a_clear_error(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(DatasetError, match="pass --data"):
+        prepare_run(built().run, data=tmp_path / "gone.tedata")
