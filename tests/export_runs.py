@@ -55,8 +55,9 @@ def smoke_run() -> tuple[Path, Path, Path]:
 
 @functools.lru_cache(maxsize=1)
 def built() -> Built:
-    from tactedge.cli import main
     from tactedge.export.pipeline import ExportOptions, export_run
+
+    from tactedge.cli import main
 
     root, data, run = smoke_run()
     fp32, int8 = root / "fp32.onnx", root / "int8.onnx"

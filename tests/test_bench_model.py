@@ -4,8 +4,9 @@ import contextlib
 import io
 import json
 
-from tactedge.cli import main
 from export_runs import built
+
+from tactedge.cli import main
 
 
 def _bench(*args: str) -> dict:  # type: ignore[type-arg]

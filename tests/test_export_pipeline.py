@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pytest
 import torch
+from export_runs import LENGTH, built
+from tactedge.export.pipeline import ExportOptions, export_run, prepare_run
 
 from tactedge.errors import BundleCorruptError, DatasetError, VerificationError
-from tactedge.export.pipeline import ExportOptions, export_run, prepare_run
 from tactedge.runtime.bundle import Bundle
 from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
-from export_runs import LENGTH, built
 
 
 def test_cli_export_fp32_json_report() -> None:
