@@ -37,6 +37,8 @@ OVERHEAD = HEADER.size + CRC.size
 INFO = struct.Struct("<BBBBIBBBBHBBBB16s")
 COMMAND = struct.Struct("<BBBBI")
 STATUS = struct.Struct("<BBBBI")
+REPORT_INFO_BYTES = INFO.size + CRC.size
+REPORT_STATUS_BYTES = STATUS.size + CRC.size
 
 
 class Flag(IntFlag):

@@ -25,7 +25,12 @@ from tactedge._wire import (
     MAX_REPORT_BYTES,
     OVERHEAD,
     PROTOCOL_VERSION,
+    REPORT_COMMAND,
     REPORT_FRAMES,
+    REPORT_INFO,
+    REPORT_INFO_BYTES,
+    REPORT_STATUS,
+    REPORT_STATUS_BYTES,
     SYNC,
     TEST_PID,
     TEST_VID,
@@ -49,7 +54,9 @@ from tactedge.errors import ConfigError
 from tactedge.frame import FrameBatch
 
 __all__ = [
-    "HID_REPORT_BYTES", "MAX_REPORT_BYTES", "PROTOCOL_VERSION", "SYNC", "TEST_PID", "TEST_VID",
+    "HID_REPORT_BYTES", "MAX_REPORT_BYTES", "PROTOCOL_VERSION", "REPORT_COMMAND", "REPORT_FRAMES",
+    "REPORT_INFO", "REPORT_INFO_BYTES", "REPORT_STATUS",
+    "REPORT_STATUS_BYTES", "SYNC", "TEST_PID", "TEST_VID",
     "Command", "Decoder", "DecoderCounters", "DeviceInfo", "Flag", "SampleFormat", "Status",
     "decode_status", "encode_command", "encode_report", "encode_status", "frame_bulk",
     "frames_per_report", "pack_samples", "payload_size", "report_size", "unpack_samples",
@@ -122,8 +129,12 @@ class Decoder:
         return self._fmt
 
     def mark_gap(self) -> None:
-        """The next delivered frame does not follow the last one (reconnect, host overflow)."""
+        """The next delivered frame does not follow the last one (reconnect, host overflow).
+
+        Buffered bulk bytes are discarded: a frame cannot straddle a reconnect."""
         self._pending_gap = True
+        self.counters.garbage_bytes += len(self._buf)
+        self._buf.clear()
 
     # -- input --------------------------------------------------------------------------
 

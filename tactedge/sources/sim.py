@@ -163,7 +163,8 @@ class SimSource(FrameSource):
         pace = self.geometry.rate_hz * self.speed
         while True:
             now = self._clock()
-            due = int((now - self._t0) * pace) - self._produced
+            # the epsilon keeps float rounding from leaving a frame "almost due" forever
+            due = int((now - self._t0) * pace + 1e-6) - self._produced
             if due >= fpr:
                 k = due // fpr
                 if k > MAX_BACKLOG_REPORTS:  # the reader fell behind: the device buffer overflowed
