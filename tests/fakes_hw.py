@@ -29,13 +29,21 @@ class FakeClock:
     def __init__(self, start: float = 1000.0) -> None:
         self.now = start
         self.slept = 0.0
+        self.events: list[tuple[float, Any]] = []
 
     def __call__(self) -> float:
         return self.now
 
+    def at(self, t: float, action: Any) -> None:
+        """Run ``action()`` once the clock passes ``t`` (a replug, say)."""
+        self.events.append((t, action))
+        self.events.sort(key=lambda e: e[0])
+
     def sleep(self, dt: float) -> None:
         self.now += max(0.0, dt)
         self.slept += max(0.0, dt)
+        while self.events and self.events[0][0] <= self.now:
+            self.events.pop(0)[1]()
 
 
 class FakeSkin:
@@ -156,9 +164,9 @@ class NoBackendError(ValueError):
 class FakeUsbDevice:
     def __init__(self, skin: FakeSkin, bus: FakeUsbBus) -> None:
         self.skin = skin
-        self.bus = bus
+        self._bus = bus
         self.idVendor, self.idProduct = skin.vid, skin.pid
-        self.bus_number, self.address = 1, 7
+        self.bus, self.address = 1, 7  # pyusb: bus number and device address
         self.serial_number = skin.info.serial
         self.stream = bytearray()  # what the bulk IN endpoint will deliver
 
@@ -197,8 +205,8 @@ class FakeUsbDevice:
             self.stream += b"".join(self.skin.reports)
             self.skin.reports.clear()
         if not self.stream:
-            if self.bus.clock is not None and timeout:
-                self.bus.clock.sleep(timeout / 1000.0)
+            if self._bus.clock is not None and timeout:
+                self._bus.clock.sleep(timeout / 1000.0)
             raise USBTimeoutError("Operation timed out", -7, errno.ETIMEDOUT)
         chunk = bytes(self.stream[:size_or_buffer])
         del self.stream[:size_or_buffer]
