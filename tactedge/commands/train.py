@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dropout", type=float, help="override the model's dropout")
     parser.add_argument("--seed", type=int, default=0, help="seeds split, init and order")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
+                        help="bf16 mixed precision where the hardware has it (auto)")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     parser.add_argument("--epochs", type=int, help="override the profile's epoch count")
     parser.add_argument("--batch-size", type=int, help="override the profile's batch size")
@@ -52,6 +54,7 @@ def _summary(config: dict[str, Any], out: str) -> dict[str, Any]:
         "seconds_per_epoch": t["seconds_per_epoch"],
         "total_seconds": t["total_seconds"],
         "device": t["device"],
+        "precision": t["precision"],
         "threads": t["threads"],
     }
 
@@ -76,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     req = TrainRequest(
         data=Path(args.data), out=Path(args.out), profile=profile, split=args.split,
         seed=args.seed, device=args.device, arch=args.model, threads=args.threads,
-        model=model, force=args.force, progress=not args.quiet,
+        model=model, force=args.force, progress=not args.quiet, precision=args.precision,
     )
     config = train_supervised(req)
     summary = _summary(config, args.out)

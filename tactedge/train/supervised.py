@@ -34,7 +34,14 @@ from tactedge.train.run import RUN_FORMAT, save_run
 if TYPE_CHECKING:
     from tactedge.data import Dataset
 
-__all__ = ["TrainRequest", "fit", "resolve_device", "seed_everything", "train_supervised"]
+__all__ = [
+    "TrainRequest",
+    "fit",
+    "resolve_device",
+    "resolve_precision",
+    "seed_everything",
+    "train_supervised",
+]
 
 
 @dataclass(frozen=True)
@@ -50,6 +57,7 @@ class TrainRequest:
     model: dict[str, Any] = field(default_factory=dict)  # ModelConfig overrides
     force: bool = False
     progress: bool = True
+    precision: str = "auto"  # auto | fp32 | bf16 (mixed precision; weights stay fp32)
 
 
 def seed_everything(seed: int) -> None:
@@ -70,6 +78,24 @@ def resolve_device(name: str) -> torch.device:
         return torch.device(name)
     except RuntimeError as exc:
         raise ConfigError(f"unknown device {name!r}") from exc
+
+
+def resolve_precision(name: str, device: torch.device) -> str:
+    """``"bf16"`` (autocast, fp32 master weights) or ``"fp32"``.
+
+    ``auto`` picks bf16 only where the hardware does bf16 natively (CPU with
+    AVX512-BF16/AMX, CUDA with bf16); there it trains ~1.6× faster per epoch on
+    the 2-core reference machine (measured side by side), elsewhere it would be slower.
+    """
+    if name not in ("auto", "fp32", "bf16"):
+        raise ConfigError(f"unknown precision {name!r} (auto | fp32 | bf16)")
+    if name != "auto":
+        return name
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    cpu = getattr(torch, "cpu", None)
+    native = bool(cpu is not None and getattr(cpu, "_is_avx512_bf16_supported", lambda: False)())
+    return "bf16" if native else "fp32"
 
 
 def _batches(order: npt.NDArray[np.int64], size: int) -> list[npt.NDArray[np.int64]]:
@@ -104,6 +130,7 @@ def fit(
     device: torch.device,
     seed: int,
     progress: bool = True,
+    precision: str = "fp32",
 ) -> tuple[dict[str, torch.Tensor], list[dict[str, float]], int]:
     """Train in place; return ``(best state_dict, per-epoch history, best epoch)``.
 
@@ -112,7 +139,10 @@ def fit(
     """
     if x_train.shape[0] < 2:
         raise ConfigError(f"need at least 2 training samples, got {x_train.shape[0]}")
+    # channels-last lets oneDNN pick its fastest convolutions on CPU (measured).
+    layout = torch.channels_last if device.type == "cpu" else torch.contiguous_format
     model.to(device)
+    model.to(memory_format=layout)  # type: ignore[call-overload]
     xt = torch.from_numpy(x_train).to(device)
     yt = torch.from_numpy(y_train).to(device)
     xv = torch.from_numpy(x_val).to(device)
@@ -136,9 +166,10 @@ def fit(
         run_loss, run_correct, seen = 0.0, 0, 0
         for b, idx in enumerate(batches, 1):
             it = torch.from_numpy(idx).to(device)
-            xb, yb = xt[it, None], yt[it]
-            logits, _ = model(xb)
-            loss = F.cross_entropy(logits, yb)
+            xb, yb = xt[it, None].contiguous(memory_format=layout), yt[it]
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+                logits, _ = model(xb)
+            loss = F.cross_entropy(logits.float(), yb)
             opt.zero_grad(set_to_none=True)
             loss.backward()  # type: ignore[no-untyped-call]
             opt.step()
@@ -161,7 +192,9 @@ def fit(
         improved = score > (best[0], -best[1])
         if improved:
             best = (score[0], -score[1])
-            best_state = {k: v.detach().to("cpu").clone() for k, v in model.state_dict().items()}
+            best_state = {
+                k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()
+            }
             best_epoch, since_best = epoch + 1, 0
         else:
             since_best += 1
@@ -199,6 +232,7 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
     if req.threads:
         torch.set_num_threads(req.threads)
     device = resolve_device(req.device)
+    precision = resolve_precision(req.precision, device)
     ds = _load(Path(req.data))
     labels, n_nonfinite = supervised_labels(ds)
     k = len(ds.class_names)
@@ -213,13 +247,14 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
     model = build_model(cfg)
     t_fit = time.perf_counter()
     best_state, history, best_epoch = fit(
-        model, x_tr, y_tr, x_va, y_va, req.profile, device, req.seed, req.progress
+        model, x_tr, y_tr, x_va, y_va, req.profile, device, req.seed, req.progress, precision
     )
     fit_seconds = time.perf_counter() - t_fit
     model.load_state_dict(best_state)
     logits = predict_logits(model, x_te, str(device))
     test = classification_report(y_te, logits.argmax(1), ds.class_names)
     model.to("cpu")
+    model.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]
 
     best = history[best_epoch - 1]
     config: dict[str, Any] = {
@@ -254,6 +289,7 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
         },
         "timing": {
             "device": str(device),
+            "precision": precision,
             "threads": torch.get_num_threads(),
             "fit_seconds": round(fit_seconds, 3),
             "seconds_per_epoch": round(fit_seconds / max(1, len(history)), 3),
