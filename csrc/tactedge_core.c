@@ -68,37 +68,50 @@ TE_HOT static void norm_fixed(const te_norm *p, const float *x, int64_t length, 
 /* Fold the tiled partial sums acc[P] into per-taxel totals. */
 static void fold(const double *acc, int64_t P, int64_t T, double *tot) {
     for (int64_t t = 0; t < T; t++) tot[t] = 0.0;
-    for (int64_t j = 0; j < P; j++) tot[j % T] += acc[j];
+    /* P is a multiple of T: walk it row by row (a 64-bit % per entry costs more
+     * than the whole accumulation of a short window) */
+    for (int64_t r = 0; r < P; r += T)
+        for (int64_t t = 0; t < T; t++) tot[t] += acc[r + t];
 }
 
 static void tile(const double *v, int64_t P, int64_t T, double *tiled) {
-    for (int64_t j = 0; j < P; j++) tiled[j] = v[j % T];
+    for (int64_t r = 0; r < P; r += T)
+        for (int64_t t = 0; t < T; t++) tiled[r + t] = v[t];
 }
 
-/* Pass 1 of a z-score window: counts, and the sums of d = x - K and d² over tiled
- * runs (K: each taxel's first value). Returns the number of non-finite values;
- * when it is not 0 the sums are meaningless and the general path takes over. */
-TE_HOT static uint32_t zscore_sums(const te_norm *p, const float *x, int64_t n, int64_t P,
-                                   const double *restrict Kt, double *restrict a1,
-                                   double *restrict a2, uint32_t *saturated) {
+static void count_window(const te_norm *p, const float *x, int64_t n, te_counts *c) {
     const float amax = p->check_saturation ? p->adc_max : NAN;
-    uint32_t nonfinite = 0, sat = 0;
-    for (int64_t j = 0; j < P; j++) a1[j] = a2[j] = 0.0;
+    uint32_t nonfinite = 0, saturated = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const float v = x[i];
+        const uint32_t fin = TE_FINITE(v);
+        nonfinite += 1u - fin;
+        saturated += fin & (uint32_t)(v >= amax);
+    }
+    c->nonfinite += nonfinite;
+    c->saturated += saturated;
+}
+
+/* Pass 1 of a z-score window, over tiled runs: the sums of d = x - K and d²
+ * (K: each taxel's first value) and the count of values >= adc_max. Everything
+ * is accumulated in double lanes so the loop vectorizes at one width; a NaN/Inf
+ * input shows up as a non-finite sum (finite float32 cannot overflow these). */
+TE_HOT static void zscore_sums(const te_norm *p, const float *x, int64_t n, int64_t P,
+                               const double *restrict Kt, double *restrict a1,
+                               double *restrict a2, double *restrict a3) {
+    const float amax = p->check_saturation ? p->adc_max : NAN;
+    for (int64_t j = 0; j < P; j++) a1[j] = a2[j] = a3[j] = 0.0;
     for (int64_t base = 0; base < n; base += P) {
         const int64_t len = n - base < P ? n - base : P;
         const float *xr = x + base;
         for (int64_t j = 0; j < len; j++) {
             const float v = xr[j];
-            const uint32_t fin = TE_FINITE(v);
-            nonfinite += 1u - fin;
-            sat += fin & (uint32_t)(v >= amax);
             const double d = (double)v - Kt[j];
             a1[j] += d;
             a2[j] += d * d;
+            a3[j] += v >= amax ? 1.0 : 0.0;
         }
     }
-    *saturated = sat;
-    return nonfinite;
 }
 
 TE_HOT static void zscore_sq_dev(const float *x, int64_t n, int64_t P,
@@ -132,26 +145,30 @@ TE_HOT static void zscore_emit(const te_norm *p, const float *x, int64_t n, int6
 }
 
 /* A window without NaN/Inf (nearly all), in two passes over the data. The shifted
- * one-pass variance S2/n - (S1/n)² loses about log2(1 + (S1/n)²/var) bits; when
- * that could exceed 20 of the 52 (K is an outlier far from the mean) a true second
- * pass over (x - mean)² replaces it, so float32 output never sees the difference.
- * Returns 0, or the number of non-finite values found (the caller then takes the
- * general path; the counts are already in *c). */
-static uint32_t zscore_finite(const te_norm *p, const float *x, int64_t length, float *out,
-                              te_counts *c) {
+ * one-pass variance S2/n - (S1/n)² loses about log2(1 + (S1/n)²/var) bits, and
+ * since K is one of the values, var >= (S1/n)²/n: at most log2(1 + n) bits, 10 for
+ * a 1000-step window. Past 2^20 steps that bound is too weak, so a true second
+ * pass over (x - mean)² replaces it whenever the ratio could exceed 2^20.
+ * Returns 0, or -1 for a window with NaN/Inf, left untouched for the general path.
+ */
+static int zscore_finite(const te_norm *p, const float *x, int64_t length, float *out,
+                         te_counts *c) {
     const int64_t T = p->taxels, n = length * T, P = p->period < n ? p->period : n;
     double *restrict Kt = p->scratch, *restrict a1 = Kt + P, *restrict a2 = a1 + P;
-    double *restrict mt = a2 + P, *restrict s1 = mt + P, *restrict s2 = s1 + T;
-    double *restrict mean = s2 + T, *restrict inv = mean + T, *restrict it = a1;
-    /* A non-finite K only poisons sums that are discarded anyway (nonfinite > 0). */
-    for (int64_t j = 0; j < P; j++) Kt[j] = x[j % T];
-    uint32_t saturated = 0;
-    const uint32_t nonfinite = zscore_sums(p, x, n, P, Kt, a1, a2, &saturated);
-    c->nonfinite += nonfinite;
-    c->saturated += saturated;
-    if (nonfinite) return nonfinite;
+    double *restrict a3 = a2 + P, *restrict s1 = a3 + P, *restrict s2 = s1 + T;
+    double *restrict mean = s2 + T, *restrict inv = mean + T;
+    double *restrict mt = a3, *restrict it = a1; /* reused once folded */
+    for (int64_t r = 0; r < P; r += T)
+        for (int64_t t = 0; t < T; t++) Kt[r + t] = x[t];
+    zscore_sums(p, x, n, P, Kt, a1, a2, a3);
     fold(a1, P, T, s1);
     fold(a2, P, T, s2);
+    int finite = 1;
+    for (int64_t t = 0; t < T; t++) finite &= TE_FINITE(s1[t]) & TE_FINITE(s2[t]);
+    if (!finite) return -1;
+    double saturated = 0.0;
+    for (int64_t j = 0; j < P; j++) saturated += a3[j];
+    c->saturated += (int64_t)saturated;
     int second_pass = 0;
     for (int64_t t = 0; t < T; t++) {
         const double m1 = s1[t] / (double)length;
@@ -246,7 +263,10 @@ static void zscore_general(const te_norm *p, const float *x, int64_t length, flo
  * signal (1e7 + noise) loses no digits. */
 static void norm_zscore(const te_norm *p, const float *x, int64_t length, float *out,
                         te_counts *c) {
-    if (zscore_finite(p, x, length, out, c) != 0) zscore_general(p, x, length, out);
+    if (zscore_finite(p, x, length, out, c) != 0) {
+        count_window(p, x, length * p->taxels, c);
+        zscore_general(p, x, length, out);
+    }
 }
 
 static void norm_window(const te_norm *p, const float *x, int64_t length, float *out,

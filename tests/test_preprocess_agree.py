@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import given
@@ -175,7 +177,8 @@ def test_running_stats_c_matches_numpy(seed, taxels, chunks, dtype, loc):
     assert sc.count == sr.count == allx.shape[0]
     assert sc.nonfinite == sr.nonfinite == int(np.isnan(allx).sum())
     np.testing.assert_array_equal(sc.counts, sr.counts)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN taxels: NaN expected
         want_mean = np.nanmean(allx, axis=0) if allx.size else np.full(taxels, np.nan)
         want_var = np.nanvar(allx, axis=0) if allx.size else np.full(taxels, np.nan)
     for s in (sc, sr):

@@ -21,7 +21,7 @@ import json
 import platform
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from functools import partial
 from typing import Any
 
@@ -31,15 +31,23 @@ L, T, RATE = 1000, 16, 750
 BATCH = 64  # windows per timed push in the per-window measurement
 
 
-def _time(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
-    """(median, best) seconds of ``fn()`` over ``repeats`` runs after one warm-up."""
-    fn()  # warm: first-touch page faults and caches are not the steady state
-    runs = []
+def _time_all(
+    fns: Mapping[str, Callable[[], object]], repeats: int
+) -> dict[str, tuple[float, float]]:
+    """(median, best) seconds of each ``fn()`` over ``repeats`` rounds after a warm-up.
+
+    The candidates take turns within every round, so a noisy neighbour slows them
+    alike instead of spoiling one backend's figures.
+    """
+    for fn in fns.values():
+        fn()  # warm: first-touch page faults and caches are not the steady state
+    runs: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        runs.append(time.perf_counter() - t0)
-    return statistics.median(runs), min(runs)
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            runs[k].append(time.perf_counter() - t0)
+    return {k: (statistics.median(v), min(v)) for k, v in runs.items()}
 
 
 def _backends() -> dict[str, Any]:
@@ -64,18 +72,20 @@ def bench_window(repeats: int) -> dict[str, Any]:
     chunk = rng.integers(0, 256, (BATCH, T)).astype(np.uint8)
     res: dict[str, Any] = {}
     for mode in (None, "fixed", "zscore"):
-        key = mode or "emit"
-        res[key] = {}
+        fns: dict[str, Callable[[], object]] = {}
         for name, mod in _backends().items():
             w = mod.Windower(L, 1, T, normalizer=_normalizer(mod, mode))
             w.push(prime)
-            med, best = _time(partial(w.push, chunk), repeats)
-            res[key][name] = {"us_per_window": best / BATCH * 1e6, "median_us": med / BATCH * 1e6}
+            fns[name] = partial(w.push, chunk)
+        res[mode or "emit"] = {
+            name: {"us_per_window": best / BATCH * 1e6, "median_us": med / BATCH * 1e6}
+            for name, (med, best) in _time_all(fns, repeats).items()
+        }
     # The floor: the same output bytes written by one np.copyto from one cache-hot
     # window, as the emitter copies from its cache-hot ring.
     src = np.broadcast_to(rng.normal(0, 1, (L, T)).astype(np.float32), (BATCH, L, T))
     dst = np.empty((BATCH, L, T), np.float32)
-    med, best = _time(lambda: np.copyto(dst, src), repeats)
+    med, best = _time_all({"memcpy": partial(np.copyto, dst, src)}, repeats)["memcpy"]
     res["memcpy"] = {"us_per_window": best / BATCH * 1e6, "median_us": med / BATCH * 1e6}
     return res
 
@@ -89,6 +99,7 @@ def bench_stream(repeats: int) -> list[dict[str, Any]]:
         for chunk in (1, 8, 64):
             pieces = [second[i : i + chunk] for i in range(0, RATE, chunk)]
             row: dict[str, Any] = {"stride": stride, "chunk": chunk}
+            fns: dict[str, Callable[[], object]] = {}
             for name, mod in _backends().items():
                 w = mod.Windower(L, stride, T, normalizer=_normalizer(mod, "fixed"))
                 w.push(prime)
@@ -97,7 +108,8 @@ def bench_stream(repeats: int) -> list[dict[str, Any]]:
                     for p in pieces:
                         w.push(p)
 
-                med, best = _time(one_second, repeats)
+                fns[name] = one_second
+            for name, (med, best) in _time_all(fns, repeats).items():
                 row[name] = {"ms_per_s": best * 1e3, "median_ms": med * 1e3}
             rows.append(row)
     return rows
@@ -112,7 +124,7 @@ def _ratio(res: dict[str, Any], key: str) -> float | None:
 def run(args: argparse.Namespace) -> int:
     from tactedge import preprocess as pp
 
-    repeats = int(args.repeats) if getattr(args, "repeats", None) else 30
+    repeats = int(args.repeats) if getattr(args, "repeats", None) else 50
     window = bench_window(repeats)
     stream = bench_stream(max(1, repeats // 6))
     floor = window["memcpy"]["us_per_window"]
