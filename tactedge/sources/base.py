@@ -99,6 +99,8 @@ class FrameSource:
         self._retry_at = 0.0
         self._delay = backoff
         self._extra = {"disconnects": 0, "reconnects": 0, "timeouts": 0}
+        # called with (t_host, raw chunk) for every read: `tactedge record --capture` uses it
+        self.tap: Callable[[float, RawChunk], None] | None = None
 
     # -- backend hooks ------------------------------------------------------------------
 
@@ -157,6 +159,8 @@ class FrameSource:
                 self._exhausted = True
                 break
             t_host = self._clock()
+            if self.tap is not None and raw:
+                self.tap(t_host, raw)
             if isinstance(raw, list):
                 batch = self._decoder.feed_reports(raw, t_host)
             else:
