@@ -16,10 +16,10 @@
 #define TE_MAGIC 0x54454357 /* "TECW": set by init, checked by every call */
 
 /* The build stays portable (no -march): where gcc and glibc's ifunc allow it, the
- * hot loops are compiled twice, and the loader picks the AVX2 clone on CPUs that
- * have it. Same IEEE operations in the same order, so results are identical. */
+ * hot loops are also compiled for AVX2 and AVX-512, and the loader picks the best
+ * clone the CPU has. Same IEEE operations in the same order: identical results. */
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
-#define TE_HOT __attribute__((target_clones("avx2", "default")))
+#define TE_HOT __attribute__((target_clones("avx512f", "avx2", "default")))
 #else
 #define TE_HOT
 #endif

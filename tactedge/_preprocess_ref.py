@@ -211,8 +211,10 @@ class Normalizer:
         stats.update(x.reshape(-1, x.shape[-1]))
         mean = np.nan_to_num(stats.mean, nan=0.0)
         std = stats.std.astype(np.float32)
-        std = np.where(np.isfinite(std) & (std > 0) & np.isfinite(1.0 / np.maximum(std, 1e-38)),
-                       std, np.float32(1.0))
+        # Below float32's smallest normal the reciprocal overflows and the
+        # constructor would refuse it: such a taxel is dead for all purposes.
+        usable = np.isfinite(std) & (std >= np.finfo(np.float32).tiny)
+        std = np.where(usable, std, np.float32(1.0))
         return cls(mean, std, clip=clip, mode="fixed", adc_max=adc_max)
 
     @staticmethod

@@ -274,3 +274,10 @@ def test_one_normalizer_shared_by_threads_and_windowers(be):
         r1, r2 = pool.map(lambda w: w.push(frames), (w1, w2))
     np.testing.assert_array_equal(r1.data[0], norm(frames[:300]))
     np.testing.assert_array_equal(r2.data[2], norm(frames[100:400]))
+
+
+def test_fit_on_a_subnormal_spread_stays_usable(be):
+    x = np.zeros((1, 4, 2), np.float32)
+    x[0, ::2, 0] = 1e-40  # std 5e-41: subnormal in float32
+    norm = be.Normalizer.fit(x)
+    assert norm.scale[0] == 1.0 and np.isfinite(norm(x)).all()
