@@ -3,9 +3,10 @@
  * the numpy twin in tactedge/_preprocess_ref.py; keep the two in step.
  *
  * Non-finite policy (both modes): NaN -> 0, +Inf -> +clip, -Inf -> -clip, and
- * every such input value is counted. Arithmetic order is chosen to match the
- * numpy reference operation for operation (float32 for fixed mode, float64 for
- * z-score), which is why -ffp-contract=off is part of the build.
+ * every such input value is counted. Fixed mode repeats the numpy reference's
+ * float32 operations one for one (bit-identical results; hence -ffp-contract=off
+ * in the build). Z-score computes the same float64 statistics by a faster route
+ * (see zscore_finite) and agrees with the reference within float32 rounding.
  */
 #include "tactedge_core.h"
 

@@ -14,9 +14,11 @@ Semantics, in brief:
 * ``mark_gap()`` says the next frame does not follow the last one; every window
   holding frames from both sides is flagged in ``Windows.spans_gap``.
 * Fixed normalization: ``y = clip((x - offset[t]) * float32(1/scale[t]), ±clip)``
-  in float32. Z-score: per window and taxel, ``(x - mean) / std`` (population
-  std) in float64 over the finite values, by a shifted two-pass; a taxel with
-  zero variance gives 0.
+  in float32 (the C core is bit-identical). Z-score: per window and taxel,
+  ``(x - mean) / std`` (population std) in float64 over the finite values,
+  shifted by the taxel's first value (here in two passes; the C core in one
+  pass with a proven error bound, plus a second where the bound is too weak);
+  a taxel with zero variance gives 0. C and numpy agree within float32 rounding.
 * Non-finite inputs, both modes: NaN → 0, +Inf → +clip, −Inf → −clip; each is
   counted in ``nonfinite``. Finite inputs ``>= adc_max`` are counted in
   ``saturated``. Counters count values of the windows normalized (a frame shared
