@@ -34,7 +34,11 @@ def _test_indices_from_provenance(prov: dict[str, Any], labels: npt.NDArray[np.i
     from tactedge.errors import DatasetError
 
     split = prov.get("split")
-    seed = prov.get("seed", 0)
+    # The split's own seed when the bundle records it, else the training seed (the same
+    # number for runs written by ``tactedge train``).
+    seed = prov.get("split_seed")
+    if seed is None:
+        seed = prov.get("seed", 0)
     if isinstance(split, dict):
         if "test" in split:
             return np.asarray(split["test"], dtype=np.int64), str(split.get("name", "?")), int(
