@@ -107,7 +107,7 @@ def main() -> int:
     synth_args = ["data", "synth", "--out", str(data), "--per-class", str(args.per_class),
                   "--seed", seed, "--json"]
     train_args = ["train", "--data", str(data), "--out", str(run_dir), "--profile", args.profile,
-                  "--split", "full", "--seed", seed, "--force", "--quiet", "--json"]
+                  "--split", "full", "--seed", seed, "--force", "--json"]
     if args.threads:
         train_args += ["--threads", str(args.threads)]
     if args.epochs:
