@@ -26,7 +26,7 @@ extern "C" {
 
 #define TF_PROTOCOL_VERSION 1u
 #define TF_TEST_VID 0x1209u /* pid.codes open VID; ship with your own VID:PID */
-#define TF_TEST_PID 0x7AC1u
+#define TF_TEST_PID 0x0001u /* pid.codes test PID */
 #define TF_REPORT_FRAMES 0x01u
 #define TF_REPORT_INFO 0x02u
 #define TF_REPORT_COMMAND 0x03u

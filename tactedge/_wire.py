@@ -20,7 +20,7 @@ from tactedge.geometry import SensorGeometry
 
 PROTOCOL_VERSION = 1
 TEST_VID = 0x1209  # pid.codes open VID
-TEST_PID = 0x7AC1  # pid.codes test range; a product ships with its own pair
+TEST_PID = 0x0001  # pid.codes "Test PID"; a product ships with its own VID:PID
 REPORT_FRAMES = 0x01
 REPORT_INFO = 0x02
 REPORT_COMMAND = 0x03

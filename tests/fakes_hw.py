@@ -49,7 +49,7 @@ class FakeClock:
 class FakeSkin:
     """A plugged-in skin on a fake bus: a queue of input reports plus its DEVICE_INFO."""
 
-    def __init__(self, info: DeviceInfo, vid: int = 0x1209, pid: int = 0x7AC1,
+    def __init__(self, info: DeviceInfo, vid: int = 0x1209, pid: int = 0x0001,
                  path: bytes = b"/dev/hidraw7") -> None:
         self.info = info
         self.vid, self.pid, self.path = vid, pid, path
@@ -169,6 +169,7 @@ class FakeUsbDevice:
         self.bus, self.address = 1, 7  # pyusb: bus number and device address
         self.serial_number = skin.info.serial
         self.stream = bytearray()  # what the bulk IN endpoint will deliver
+        self.configured = False
 
     def _check(self) -> None:
         if not self.skin.plugged:
@@ -183,10 +184,15 @@ class FakeUsbDevice:
     def detach_kernel_driver(self, interface: int) -> None:
         self._check()
 
+    def get_active_configuration(self) -> object:
+        self._check()
+        if not self.configured:
+            raise USBError("Configuration not set", -5, errno.ENOENT)
+        return object()
+
     def set_configuration(self, configuration: int | None = None) -> None:
         self._check()
-        if self.skin.busy:
-            raise USBError("Resource busy", -6, errno.EBUSY)
+        self.configured = True
 
     def ctrl_transfer(self, bmRequestType: int, bRequest: int, wValue: int = 0,  # noqa: N803
                       wIndex: int = 0, data_or_wLength: Any = None,  # noqa: N803
@@ -253,6 +259,11 @@ class FakeUsbBus:
         skin.plugged = True
 
     # usb.util
+    def claim_interface(self, dev: Any, interface: int) -> None:
+        dev._check()
+        if dev.skin.busy:
+            raise USBError("Resource busy", -6, errno.EBUSY)
+
     def dispose_resources(self, dev: Any) -> None:
         self.released.append(id(dev))
 

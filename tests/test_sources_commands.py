@@ -21,7 +21,7 @@ def test_devices_lists_nothing_here_without_failing(capsys) -> None:
     doc = json.loads(capsys.readouterr().out)
     assert doc["devices"] == [] and isinstance(doc["problems"], list)
     assert main(["devices"]) == 0
-    assert "no skins with VID:PID 1209:7AC1" in capsys.readouterr().out
+    assert "no skins with VID:PID 1209:0001" in capsys.readouterr().out
 
 
 def test_view_once_draws_the_grid_and_counters(capsys) -> None:

@@ -82,7 +82,7 @@ def test_hid_url_and_serial_selection() -> None:
     bus = FakeHidBus(clock)
     bus.skins += [plugged(firmware(serial="A"), 2, b"/dev/hidraw1"),
                   plugged(firmware(serial="B"), 3, b"/dev/hidraw2")]
-    with open_sensor("hid://1209:7AC1?serial=B", hidapi=bus, clock=clock,
+    with open_sensor("hid://1209:0001?serial=B", hidapi=bus, clock=clock,
                      sleep=clock.sleep) as src:
         assert src.serial == "B" and len(src.read(0.1)) == 6
     assert [d["serial"] for d in enumerate_hid(hidapi=bus)] == ["A", "B"]

@@ -188,9 +188,9 @@ def test_bad_urls_are_refused_clearly(url: str, match: str) -> None:
 
 
 def test_url_parsing() -> None:
-    u = SourceURL.parse("hid://1209:7ac1?serial=AB%2012")
-    assert (u.scheme, u.target, u.get("serial")) == ("hid", "1209:7ac1", "AB 12")
-    assert u.vid_pid(0, 0) == (0x1209, 0x7AC1)
+    u = SourceURL.parse("hid://1209:0001?serial=AB%2012")
+    assert (u.scheme, u.target, u.get("serial")) == ("hid", "1209:0001", "AB 12")
+    assert u.vid_pid(0, 0) == (0x1209, 0x0001)
     assert SourceURL.parse("replay:///tmp/a b.tecap?speed=max").target == "/tmp/a b.tecap"
     assert SourceURL.parse("replay://x?speed=max").get_speed() is None
     with pytest.raises(ConfigError):

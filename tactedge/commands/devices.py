@@ -18,7 +18,7 @@ def _hex(text: str) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vid", type=_hex, default=None, help="USB vendor id, hex (default 1209)")
-    parser.add_argument("--pid", type=_hex, default=None, help="USB product id, hex (default 7AC1)")
+    parser.add_argument("--pid", type=_hex, default=None, help="USB product id, hex (default 0001)")
     parser.add_argument("--any", action="store_true", help="list every HID and USB device")
     parser.add_argument("--bus", choices=("hid", "usb", "all"), default="all")
     parser.add_argument("--json", action="store_true", help="print JSON")

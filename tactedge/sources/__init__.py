@@ -47,7 +47,7 @@ class SourceURL:
         if "://" not in url:
             raise ConfigError(
                 f"not a source URL: {url!r}; expected e.g. sim://?material=3, "
-                "hid://1209:7AC1, usb://1209:7AC1, replay://session.tecap"
+                "hid://1209:0001, usb://1209:0001, replay://session.tecap"
             )
         parts = urlsplit(url)
         target = unquote(parts.netloc + parts.path)
@@ -106,7 +106,7 @@ class SourceURL:
         raise ConfigError(f"{self.scheme}://: {key}={raw!r} is not a boolean")
 
     def vid_pid(self, default_vid: int, default_pid: int) -> tuple[int, int]:
-        """``VID:PID`` in hex (``1209:7AC1``); empty means the defaults."""
+        """``VID:PID`` in hex (``1209:0001``); empty means the defaults."""
         if not self.target:
             return default_vid, default_pid
         try:
@@ -114,7 +114,7 @@ class SourceURL:
             vid, pid = int(vid_s, 16), int(pid_s, 16)
         except ValueError as exc:
             raise ConfigError(
-                f"{self.scheme}://{self.target}: expected VID:PID in hex, e.g. 1209:7AC1"
+                f"{self.scheme}://{self.target}: expected VID:PID in hex, e.g. 1209:0001"
             ) from exc
         if not (0 <= vid <= 0xFFFF and 0 <= pid <= 0xFFFF):
             raise ConfigError(f"{self.scheme}://{self.target}: VID and PID are 16-bit")

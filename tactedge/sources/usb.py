@@ -112,13 +112,15 @@ def enumerate_usb(vid: int | None = TEST_VID, pid: int | None = TEST_PID, *, usb
 
 
 class UsbSource(FrameSource):
-    """A skin's bulk IN endpoint (``endpoint``, default 0x81) on ``interface``."""
+    """A skin's bulk IN ``endpoint`` on its vendor ``interface`` (PROTOCOL.md §3: interface 1,
+    endpoint 0x82 on a composite HID + bulk skin; ``?interface=0&endpoint=0x81`` for a
+    bulk-only one)."""
 
     scheme = "usb"
     framing = "stream"
 
     def __init__(self, vid: int = TEST_VID, pid: int = TEST_PID, serial: str | None = None, *,
-                 interface: int = 0, endpoint: int = 0x81, chunk: int = 16384,
+                 interface: int = 1, endpoint: int = 0x82, chunk: int = 16384,
                  usb_core: Any = None, usb_util: Any = None, backend: Any = None,
                  **common: Any) -> None:
         self._core, self._util = _modules(usb_core, usb_util)
@@ -134,8 +136,8 @@ class UsbSource(FrameSource):
         url.check_keys({"serial", "interface", "endpoint", "reconnect"})
         vid, pid = url.vid_pid(TEST_VID, TEST_PID)
         kwargs: dict[str, Any] = {
-            "serial": url.get("serial"), "interface": url.get_int("interface", 0),
-            "endpoint": url.get_int("endpoint", 0x81),
+            "serial": url.get("serial"), "interface": url.get_int("interface", 1),
+            "endpoint": url.get_int("endpoint", 0x82),
             "reconnect": url.get_bool("reconnect", False),
         }
         kwargs.update(options)
@@ -167,7 +169,12 @@ class UsbSource(FrameSource):
         try:
             if dev.is_kernel_driver_active(self.interface):
                 dev.detach_kernel_driver(self.interface)
-            dev.set_configuration()
+            try:
+                dev.get_active_configuration()
+            except self._core.USBError:
+                # unconfigured; setting it when configured would reset the HID interface
+                dev.set_configuration()
+            self._util.claim_interface(dev, self.interface)  # EBUSY: another process has it
             raw = dev.ctrl_transfer(_VENDOR_IN, REPORT_INFO, 0, self.interface, REPORT_INFO_BYTES)
             info = DeviceInfo.decode(bytes(raw))
             dev.ctrl_transfer(_VENDOR_OUT, 0x03, 0, self.interface, encode_command(Command.START))
