@@ -77,9 +77,16 @@ def windows_in_push(count: int, n: int, length: int, stride: int) -> int:
     return 0 if e0 > count + n else (count + n - e0) // stride + 1
 
 
+def _native(arr: NDArray[Any]) -> NDArray[Any]:
+    """Foreign byte order (e.g. big-endian HDF5 data) converted, losslessly."""
+    if arr.dtype.byteorder == (">" if np.little_endian else "<"):
+        return arr.astype(arr.dtype.newbyteorder("="))
+    return arr
+
+
 def as_input(x: object, what: str, min_ndim: int) -> NDArray[Any]:
     """Raw input as a C-contiguous uint8/uint16/float32 array (float64 is narrowed)."""
-    arr = np.asarray(x)
+    arr = _native(np.asarray(x))
     if arr.dtype == np.float64:
         # Narrowing is the documented policy: beyond float32 range becomes ±Inf,
         # which the Normalizer then clips and counts.
@@ -472,7 +479,7 @@ class RunningStats:
         return self._n.copy(), self._shift + self._mean, self._m2.copy()
 
     def _frames64(self, frames: object) -> NDArray[Any]:
-        arr = np.asarray(frames)
+        arr = _native(np.asarray(frames))
         if arr.dtype not in (*INPUT_DTYPES, np.dtype(np.float64)):
             raise PreprocessError(
                 f"frames must be uint8, uint16, float32 or float64, got {arr.dtype}"

@@ -281,3 +281,19 @@ def test_fit_on_a_subnormal_spread_stays_usable(be):
     x[0, ::2, 0] = 1e-40  # std 5e-41: subnormal in float32
     norm = be.Normalizer.fit(x)
     assert norm.scale[0] == 1.0 and np.isfinite(norm(x)).all()
+
+
+def test_read_only_and_foreign_byte_order_inputs_are_taken_as_they_are(be):
+    x = np.random.default_rng(5).integers(0, 4096, (30, 4)).astype(np.uint16)
+    ro = x.copy()
+    ro.setflags(write=False)  # e.g. a read-only memmap of a dataset
+    swapped = x.astype(">u2")
+    norm = be.Normalizer(np.full(4, 2048.0), np.full(4, 500.0), adc_max=4095)
+    want = be.Windower(10, 10, 4, normalizer=norm).push(x).data
+    for arr in (ro, swapped):
+        got = be.Windower(10, 10, 4, normalizer=norm).push(arr).data
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(norm(arr.reshape(3, 10, 4)), want)
+    s = be.RunningStats(4)
+    s.update(swapped)
+    np.testing.assert_allclose(s.mean, x.mean(axis=0))
