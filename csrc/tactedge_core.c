@@ -465,11 +465,12 @@ int te_stats_merge(int64_t taxels, int64_t *n, double *shift, double *mean, doub
                    const int64_t *nb, const double *meanb, const double *m2b, int64_t blocks) {
     if (taxels < 1 || blocks < 0 || !n || !shift || !mean || !m2) return TE_EINVAL;
     if (blocks > 0 && (!nb || !meanb || !m2b)) return TE_EINVAL;
+    for (int64_t j = 0; j < blocks * taxels; j++) /* refuse before touching the state */
+        if (nb[j] < 0) return TE_EINVAL;
     for (int64_t k = 0; k < blocks; k++) {
         for (int64_t t = 0; t < taxels; t++) {
             const int64_t j = k * taxels + t;
             const int64_t na = n[t], b = nb[j];
-            if (b < 0) return TE_EINVAL;
             if (b == 0) continue;
             if (na == 0) {
                 n[t] = b;

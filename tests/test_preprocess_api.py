@@ -297,3 +297,38 @@ def test_read_only_and_foreign_byte_order_inputs_are_taken_as_they_are(be):
     s = be.RunningStats(4)
     s.update(swapped)
     np.testing.assert_allclose(s.mean, x.mean(axis=0))
+
+
+def test_c_core_refuses_bad_calls_with_status_codes():
+    core = pytest.importorskip("tactedge._core")
+    ffi, lib = core.ffi, core.lib
+    ring = np.zeros(2 * 4 * 2, np.float32)
+    w = ffi.new("te_windower *")
+    assert lib.te_windower_count(w, 1) == lib.TE_ESTATE  # never initialised
+    assert lib.te_windower_init(w, 0, 1, 2, ffi.from_buffer("float[]", ring)) == lib.TE_EINVAL
+    assert lib.te_windower_init(w, 4, 1, 2, ffi.from_buffer("float[]", ring)) == lib.TE_OK
+    frames = np.zeros((4, 2), np.uint8)
+    out = np.zeros((1, 4, 2), np.float32)
+    ends, gaps = np.zeros(1, np.int64), np.zeros(1, np.uint8)
+    args = (ffi.from_buffer("float[]", out), 1, ffi.from_buffer("int64_t[]", ends),
+            ffi.from_buffer("uint8_t[]", gaps), ffi.NULL, ffi.NULL)
+    src = ffi.from_buffer("char[]", frames)
+    assert lib.te_windower_push(w, src, 99, 4, *args) == lib.TE_EDTYPE
+    assert lib.te_windower_push(w, src, lib.TE_F64, 4, *args) == lib.TE_EDTYPE
+    too_small = (args[0], 0, *args[2:])
+    assert lib.te_windower_push(w, src, lib.TE_U8, 4, *too_small) == lib.TE_ESIZE
+    assert w.count == 0  # refused calls consume nothing
+    assert lib.te_windower_push(w, src, lib.TE_U8, 4, *args) == 1 and ends[0] == 4
+    norm = ffi.new("te_norm *")  # zeroed: no parameters at all
+    counts = ffi.new("te_counts *")
+    x = np.zeros((1, 4, 2), np.float32)
+    assert lib.te_normalize(norm, ffi.from_buffer("char[]", x), lib.TE_F32, 1, 4,
+                            ffi.from_buffer("float[]", out), counts) == lib.TE_EINVAL
+    n, sh, mean, m2 = (np.zeros(2, np.int64), np.zeros(2), np.zeros(2), np.zeros(2))
+    state = (ffi.from_buffer("int64_t[]", n), ffi.from_buffer("double[]", sh),
+             ffi.from_buffer("double[]", mean), ffi.from_buffer("double[]", m2))
+    bad = np.array([[1, 1], [2, -1]], np.int64)
+    assert lib.te_stats_merge(2, *state, ffi.from_buffer("int64_t[]", bad),
+                              ffi.from_buffer("double[]", np.ones((2, 2))),
+                              ffi.from_buffer("double[]", np.zeros((2, 2))), 2) == lib.TE_EINVAL
+    assert (n == 0).all() and (mean == 0).all()  # nothing merged before the refusal
