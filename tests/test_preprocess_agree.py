@@ -37,8 +37,11 @@ def _pair(mode: str | None, taxels: int, rng: np.random.Generator, adc_max: int 
         return None, None
     off = rng.normal(50, 30, taxels)
     sc = rng.uniform(0.5, 40, taxels)
-    kw = dict(clip=float(rng.uniform(0.5, 10)), mode=mode, adc_max=adc_max)
-    return pp.Normalizer(off, sc, **kw), ref.Normalizer(off, sc, **kw)
+    clip = float(rng.uniform(0.5, 10))
+    return (
+        pp.Normalizer(off, sc, clip=clip, mode=mode, adc_max=adc_max),
+        ref.Normalizer(off, sc, clip=clip, mode=mode, adc_max=adc_max),
+    )
 
 
 def _same(a: np.ndarray, b: np.ndarray, mode: str | None) -> None:

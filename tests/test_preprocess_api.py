@@ -230,7 +230,7 @@ def test_windows_is_a_frozen_value(be):
     out = be.Windower(2, 1, 1).push(np.zeros((3, 1), np.uint8))
     assert len(out) == 2 and out.end.dtype == np.int64 and out.spans_gap.dtype == np.bool_
     with pytest.raises(AttributeError):
-        out.data = None  # type: ignore[misc]
+        out.data = None
 
 
 def test_build_without_a_compiler_fails_with_a_clear_message(tmp_path):

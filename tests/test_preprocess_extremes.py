@@ -28,7 +28,8 @@ def _zscore_exact(x: np.ndarray) -> np.ndarray:
     x = x.astype(np.float64)
     mean = x.mean(axis=0)
     sd = x.std(axis=0)
-    return np.divide(x - mean, sd, out=np.zeros_like(x), where=sd > 0)
+    out: np.ndarray = np.divide(x - mean, sd, out=np.zeros_like(x), where=sd > 0)
+    return out
 
 
 def test_constant_taxel_gives_zero(be):
