@@ -66,6 +66,9 @@ _U32 = 1 << 32
 _HALF = 1 << 31
 _PREFIX = BULK_PREFIX.size
 _FORMATS = tuple(SampleFormat)
+# plain ints: IntFlag arithmetic costs microseconds per report in the hot path
+_OVERRUN, _SATURATED, _BOOT = int(Flag.OVERRUN), int(Flag.SATURATED), int(Flag.BOOT)
+_FAST_MIN = 4  # reports per call from which the vectorized path pays
 
 
 @dataclass
@@ -142,15 +145,90 @@ class Decoder:
         self, reports: Sequence[bytes | bytearray | memoryview], t_host: float
     ) -> FrameBatch:
         """Decode HID input reports (report ID first, zero padding after the CRC allowed)."""
+        if len(reports) >= _FAST_MIN:
+            fast = self._fast_reports(reports, t_host)
+            if fast is not None:
+                return fast
         acc = _Accumulator()
         for r in reports:
             self._report(memoryview(r), t_host, acc, padded=True)
         return self._emit(acc)
 
+    def _fast_reports(
+        self, reports: Sequence[bytes | bytearray | memoryview], t_host: float,
+        exact: bool = False,
+    ) -> FrameBatch | None:
+        """The common case, vectorized: equal-length, valid, contiguous reports of the current
+        boot. Returns ``None`` (and changes nothing) when any report needs the careful path."""
+        if self._boot is None or self._taxels is None or self._fmt is None or self._pending_gap:
+            return None
+        length = len(reports[0])
+        if length < OVERHEAD or any(len(r) != length for r in reports):
+            return None
+        k = len(reports)
+        joined = b"".join(reports)
+        arr = np.frombuffer(joined, np.uint8).reshape(k, length)
+        head = arr[0]
+        n, t, fmt_i = int(head[4]), int(head[6]) | int(head[7]) << 8, int(head[3])
+        if (head[0] != REPORT_FRAMES or head[1] != PROTOCOL_VERSION or fmt_i > 2 or n == 0
+                or t != self._taxels or _FORMATS[fmt_i] is not self._fmt):
+            return None
+        size = OVERHEAD + payload_size(self._fmt, n * t)
+        if size > length or (exact and size != length):
+            return None
+        # id, version, format, count, reserved, taxels, boot id: the same in every report
+        fixed = arr[:, [0, 1, 3, 4, 5, 6, 7, 8, 9]]
+        if (fixed != fixed[0]).any() or (int(head[8]) | int(head[9]) << 8) != self._boot:
+            return None
+        flags = arr[:, 2]
+        if (flags & _BOOT).any():
+            return None
+        view = memoryview(joined)
+        crc = np.fromiter(
+            (zlib.crc32(view[i : i + size - 4]) for i in range(0, k * length, length)),
+            np.uint32, k,
+        )
+        if (crc != np.ascontiguousarray(arr[:, size - 4 : size]).view("<u4").ravel()).any():
+            return None
+        seq32 = np.ascontiguousarray(arr[:, 12:16]).view("<u4").ravel().astype(np.int64)
+        expect = (self._next + n * np.arange(k, dtype=np.int64)) & (_U32 - 1)
+        if (seq32 != expect).any():
+            return None
+        # all good: commit the state
+        c = self.counters
+        c.reports += k
+        c.overruns += int(np.count_nonzero(flags & _OVERRUN))
+        c.saturated += int(np.count_nonzero(flags & _SATURATED))
+        t32 = np.ascontiguousarray(arr[:, 16:20]).view("<u4").ravel().astype(np.int64)
+        steps = np.diff(t32, prepend=max(self._t_last, 0))
+        wraps = np.cumsum(steps < -_HALF) * _U32
+        t64 = self._t_base + t32 + wraps
+        self._t_base += int(wraps[-1])
+        self._t_last = int(t32[-1])
+        period = (arr[:, 10].astype(np.int64) | arr[:, 11].astype(np.int64) << 8)
+        total = k * n
+        payload = np.ascontiguousarray(arr[:, HEADER.size : size - 4])
+        if self._fmt is SampleFormat.U12 and (n * t) % 2:
+            samples = np.concatenate([unpack_samples(self._fmt, row, n * t) for row in payload])
+        else:
+            samples = unpack_samples(self._fmt, payload.tobytes(), total * t)
+        within = np.tile(np.arange(n, dtype=np.int64), k)
+        seq = self._next + np.arange(total, dtype=np.int64)
+        self._next += total
+        c.frames += total
+        return FrameBatch(
+            seq=seq,
+            t_device=np.repeat(t64, n) + within * np.repeat(period, n),
+            t_host=np.full(total, t_host, np.float64),
+            taxels=samples.reshape(total, t),
+            lost_before=np.zeros(total, np.int64),
+        )
+
     def feed_stream(self, data: bytes | bytearray | memoryview, t_host: float) -> FrameBatch:
         """Decode bulk-endpoint bytes: any chunking, garbage between frames, partial frames."""
         buf = self._buf
         buf += data
+        fast = self._fast_stream(buf, t_host)
         acc = _Accumulator()
         pos = 0
         end = len(buf)
@@ -182,7 +260,28 @@ class Decoder:
                 self.counters.garbage_bytes += 1
                 pos = i + 1
         del buf[:pos]
-        return self._emit(acc)
+        rest = self._emit(acc)
+        if fast is None or not len(rest):
+            return rest if fast is None else fast
+        return FrameBatch.concat([fast, rest])
+
+    def _fast_stream(self, buf: bytearray, t_host: float) -> FrameBatch | None:
+        """Clean bulk streams: take the run of back-to-back frames at the start of ``buf``
+        through the vectorized path and remove it; anything irregular is left for the careful
+        loop (which also handles a rejected run from scratch)."""
+        pos, end, slices = 0, len(buf), []
+        while end - pos >= _PREFIX + HEADER.size and buf[pos : pos + 2] == SYNC:
+            _, n, check = BULK_PREFIX.unpack_from(buf, pos)
+            if n ^ 0xFFFF != check or end - pos < _PREFIX + n:
+                break
+            slices.append(bytes(buf[pos + _PREFIX : pos + _PREFIX + n]))
+            pos += _PREFIX + n
+        if len(slices) < _FAST_MIN:
+            return None
+        batch = self._fast_reports(slices, t_host, exact=True)
+        if batch is not None:
+            del buf[:pos]
+        return batch
 
     # -- one report ---------------------------------------------------------------------
 
@@ -217,9 +316,9 @@ class Decoder:
             c.wrong_layout += 1
             return False
         c.reports += 1
-        if flags & Flag.OVERRUN:
+        if flags & _OVERRUN:
             c.overruns += 1
-        if flags & Flag.SATURATED:
+        if flags & _SATURATED:
             c.saturated += 1
         first, lost_before = self._sequence(seq32, n, boot, flags)
         if first >= n:
@@ -240,7 +339,7 @@ class Decoder:
             restart = (
                 boot != self._boot
                 or delta < -self._window
-                or (bool(flags & Flag.BOOT) and delta < 0)
+                or (bool(flags & _BOOT) and delta < 0)
             )
         if restart:
             if self._boot is not None:

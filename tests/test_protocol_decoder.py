@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from tactedge._crc import CRC32_CHECK, crc32, crc32_batch, crc32_bitwise
 from tactedge.errors import ProtocolError
+from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
 from tactedge.protocol import (
     Command,
@@ -184,3 +185,32 @@ def test_device_info_command_and_status_round_trip() -> None:
         DeviceInfo.decode(b"\x02")
     assert len(encode_command(Command.SET_RATE, 750_000)) == 12
     assert decode_status(encode_status(Command.TARE, Status.OK, 5)) == (4, 0, 5)
+
+
+@pytest.mark.parametrize("fmt, taxels", [(SampleFormat.U8, 16), (SampleFormat.U12, 9),
+                                         (SampleFormat.U16, 4)])
+@given(start=st.integers(0, 2**32 - 1), t0=st.integers(0, 2**32 - 1), k=st.integers(4, 20),
+       n=st.integers(1, 3), flags=st.sampled_from([0, Flag.SATURATED, Flag.TARED]),
+       bulk=st.booleans())
+def test_vectorized_path_equals_the_careful_path(fmt: SampleFormat, taxels: int, start: int,
+                                                 t0: int, k: int, n: int, flags: int,
+                                                 bulk: bool) -> None:
+    rng = np.random.default_rng(start)
+    top = (256, 4096, 65536)[fmt]
+    reps = [
+        encode_report(start + i * n, t0 + i * n * 1000, rng.integers(0, top, (n, taxels)),
+                      boot_id=5, period_us=1000, flags=flags, fmt=fmt)
+        for i in range(k + 1)
+    ]
+    one, many = Decoder(taxels, fmt), Decoder(taxels, fmt)
+    if bulk:
+        wire = [frame_bulk(r) for r in reps]
+        a = [one.feed_stream(w, 0.0) for w in wire]
+        b = [many.feed_stream(wire[0], 0.0), many.feed_stream(b"".join(wire[1:]), 0.0)]
+    else:
+        a = [one.feed_reports([r], 0.0) for r in reps]
+        b = [many.feed_reports(reps[:1], 0.0), many.feed_reports(reps[1:], 0.0)]  # fast path
+    fa, fb = FrameBatch.concat(a), FrameBatch.concat(b)
+    for field in ("seq", "t_device", "taxels", "lost_before"):
+        assert np.array_equal(getattr(fa, field), getattr(fb, field)), field
+    assert one.counters == many.counters

@@ -1,0 +1,64 @@
+"""scripts/fuzz_decoder.py in a short form, driven by hypothesis."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tactedge.protocol import Decoder
+
+_PATH = Path(__file__).resolve().parents[1] / "scripts" / "fuzz_decoder.py"
+_spec = importlib.util.spec_from_file_location("fuzz_decoder", _PATH)
+assert _spec is not None and _spec.loader is not None
+fuzz = importlib.util.module_from_spec(_spec)
+sys.modules["fuzz_decoder"] = fuzz  # dataclasses look their module up while the class is made
+_spec.loader.exec_module(fuzz)
+
+
+@settings(max_examples=15)
+@given(st.integers(0, 2**32 - 1), st.floats(0.0, 0.6), st.floats(0.0, 0.3))
+def test_hid_fuzz_counts_every_corrupt_report(seed: int, p_corrupt: float, p_random: float) -> None:
+    res = fuzz.fuzz_hid(400, seed, chunk=int(seed % 70) + 1, p_corrupt=p_corrupt,
+                        p_random=p_random)
+    assert fuzz.check_hid(res) == []
+
+
+@settings(max_examples=10)
+@given(st.integers(0, 2**32 - 1))
+def test_bulk_fuzz_recovers_at_once(seed: int) -> None:
+    res = fuzz.fuzz_bulk(300, seed)
+    assert res.late_recoveries == 0 and res.frames == 2 * res.valid
+
+
+@given(st.lists(st.tuples(st.sampled_from(fuzz.MUTATIONS + ("valid", "random")),
+                          st.integers(0, 2**31)), min_size=1, max_size=40))
+def test_any_sequence_of_mutations(ops: list[tuple[str, int]]) -> None:
+    stream = fuzz._Stream(0)
+    dec = Decoder(16)
+    want, bad = [], 0
+    for kind, seed in ops:
+        rng = np.random.default_rng(seed)
+        if kind == "random":
+            report = rng.integers(0, 256, int(rng.integers(0, 80)), np.uint8).tobytes()
+            bad += 1
+        else:
+            seq, report = stream.next()
+            if kind == "valid":
+                want += [seq, seq + 1]
+            else:
+                report = fuzz.mutate(report, kind, rng)
+                bad += 1
+        got = dec.feed_reports([report], 0.0)  # one at a time: recovery must be immediate
+        assert got.seq.tolist() == (want[-2:] if kind == "valid" else [])
+    c = dec.counters
+    assert c.crc_errors + c.malformed == bad and c.frames == len(want)
+
+
+def test_benchmark_runs_and_reports_ratios() -> None:
+    out = fuzz.bench(200)
+    assert out["frames"] == 400 and out["hid_x_sensor_rate"] > 0 and out["bulk_x_sensor_rate"] > 0
