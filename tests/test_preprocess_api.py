@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -34,6 +35,10 @@ def test_public_names_come_from_the_live_backend():
     assert pp.BACKEND in ("c", "numpy")
 
 
+FORCED_NUMPY = os.environ.get("TACTEDGE_BACKEND", "").strip().lower() == "numpy"
+
+
+@pytest.mark.skipif(FORCED_NUMPY, reason="TACTEDGE_BACKEND=numpy")
 def test_c_core_is_the_default_and_reports_its_compiled_version():
     core = pytest.importorskip("tactedge._core")
     assert pp.BACKEND == "c"
@@ -45,11 +50,10 @@ def test_c_core_is_the_default_and_reports_its_compiled_version():
 
 
 def _run(code: str, **env: str) -> subprocess.CompletedProcess[str]:
-    import os
-
+    base = {k: v for k, v in os.environ.items() if k != "TACTEDGE_BACKEND"}
     return subprocess.run(
         [sys.executable, "-W", "always", "-c", code],
-        capture_output=True, text=True, check=True, env={**os.environ, **env},
+        capture_output=True, text=True, check=True, env={**base, **env},
     )
 
 
@@ -234,8 +238,6 @@ def test_windows_is_a_frozen_value(be):
 
 
 def test_build_without_a_compiler_fails_with_a_clear_message(tmp_path):
-    import os
-
     code = "import runpy; runpy.run_path('csrc/build_core.py')"
     env = {**os.environ, "PATH": str(tmp_path), "CC": "no-such-cc"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
