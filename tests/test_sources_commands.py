@@ -96,3 +96,13 @@ def test_replay_refuses_what_is_not_a_recording(tmp_path: Path, content: bytes) 
         open_sensor(f"replay://{bad}")
     with pytest.raises(TactedgeError, match="no such file"):
         open_sensor(f"replay://{tmp_path / 'missing'}")
+
+
+def test_record_keeps_what_it_had_when_the_skin_goes_away(tmp_path: Path, capsys) -> None:
+    out, cap = tmp_path / "cut.tds", tmp_path / "cut.tecap"
+    rc = main(["record", SIM + "&faults=unplug@1200", "--seconds", "10", "--label", "x",
+               "--out", str(out), "--length", "500", "--capture", str(cap)])
+    assert rc == 1 and "stopped early" in capsys.readouterr().err
+    ds = load_dataset(out)
+    assert len(ds) == 4 and ds.meta["interrupted"]  # 2400 frames before the unplug
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.tds", "cut.tecap"]

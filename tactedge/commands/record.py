@@ -33,6 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--capture", default=None, help="also write the raw bytes (.tecap)")
     parser.add_argument("--session", default=None, help="session id (default: start time)")
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    parser.add_argument("--reconnect", action="store_true",
+                        help="wait for an unplugged skin and go on (no window spans the gap)")
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 
 
@@ -77,7 +79,7 @@ def _progress(done: float, total: float, windows: int, counters: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from tactedge.data import Dataset, save_dataset
-    from tactedge.errors import ConfigError
+    from tactedge.errors import ConfigError, SourceError
     from tactedge.sources import open_sensor
     from tactedge.sources.capture import CaptureWriter
 
@@ -92,14 +94,20 @@ def run(args: argparse.Namespace) -> int:
     started = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     session = args.session or started
     interrupted = False
-    with open_sensor(args.url) as src:
+    failure: SourceError | None = None
+    with open_sensor(args.url, reconnect=args.reconnect) as src:
         g = src.geometry
         capture = None
         if args.capture:
             capture = CaptureWriter(args.capture, g, src.framing,
                                     {"url": args.url, "started": started, "label": args.label})
             src.tap = capture
-        first = src.read(1.0)
+        try:
+            first = src.read(1.0)
+        except BaseException:
+            if capture is not None:
+                capture.abort()
+            raise
         cutter = _Cutter(args.length, stride, g.taxels, first.taxels.dtype)
         batch = first
         t0 = time.monotonic()
@@ -123,6 +131,12 @@ def run(args: argparse.Namespace) -> int:
                 batch = src.read(0.5)
         except KeyboardInterrupt:
             interrupted = True
+        except SourceError as exc:  # keep what was recorded; say why it stopped
+            interrupted, failure = True, exc
+        except BaseException:
+            if capture is not None:
+                capture.abort()
+            raise
         counters = src.counters.as_dict()
         if capture is not None:
             capture.commit()
@@ -148,4 +162,7 @@ def run(args: argparse.Namespace) -> int:
     print(json.dumps(summary) if args.json else
           f"wrote {n} windows of {args.length} frames ({args.label}) to {out}"
           + (" (interrupted)" if interrupted else ""))
+    if failure is not None:
+        print(f"tactedge record: stopped early: {failure}", file=sys.stderr)
+        return 1
     return 130 if interrupted else 0
