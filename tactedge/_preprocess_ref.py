@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 from numpy.typing import NDArray
@@ -84,9 +84,12 @@ def _native(arr: NDArray[Any]) -> NDArray[Any]:
     return arr
 
 
-def as_input(x: object, what: str, min_ndim: int) -> NDArray[Any]:
-    """Raw input as a C-contiguous uint8/uint16/float32 array (float64 is narrowed)."""
+def as_input(x: object, what: str, min_ndim: int, narrow: bool = True) -> NDArray[Any]:
+    """Raw input as a C-contiguous uint8/uint16/float32 array (float64 is narrowed,
+    unless ``narrow=False``, which lets float64 through as it is)."""
     arr = _native(np.asarray(x))
+    if arr.dtype == np.float64 and not narrow:
+        return np.ascontiguousarray(arr) if arr.ndim >= min_ndim else _too_few(arr, what, min_ndim)
     if arr.dtype == np.float64:
         # Narrowing is the documented policy: beyond float32 range becomes ±Inf,
         # which the Normalizer then clips and counts.
@@ -97,8 +100,12 @@ def as_input(x: object, what: str, min_ndim: int) -> NDArray[Any]:
             f"{what} must be uint8, uint16 or float32 (or float64, narrowed), got {arr.dtype}"
         )
     if arr.ndim < min_ndim:
-        raise PreprocessError(f"{what} needs at least {min_ndim} dimensions, got {arr.shape}")
+        _too_few(arr, what, min_ndim)
     return np.ascontiguousarray(arr)
+
+
+def _too_few(arr: NDArray[Any], what: str, min_ndim: int) -> NoReturn:
+    raise PreprocessError(f"{what} needs at least {min_ndim} dimensions, got {arr.shape}")
 
 
 # ------------------------------------------------------------------ normalizer
@@ -231,8 +238,14 @@ class Normalizer:
         return RunningStats
 
     def __call__(self, x: object, out: F32 | None = None) -> F32:
-        """Normalize ``x [..., L, T]`` (uint8/uint16/float32) into float32 of the same shape."""
-        arr = as_input(x, "windows", 2)
+        """Normalize ``x [..., L, T]`` (uint8/uint16/float32) into float32 of the same shape.
+
+        float64 input is narrowed to float32 first, except in z-score mode: there each
+        window's taxels are shifted by their first finite value in float64 before
+        narrowing (z-scores do not change under a shift), so 1e7 + 1e-2 noise keeps
+        its noise.
+        """
+        arr = as_input(x, "windows", 2, narrow=self.mode != "zscore")
         if arr.shape[-1] != self.taxels:
             raise PreprocessError(
                 f"windows have {arr.shape[-1]} taxels, the normalizer {self.taxels}"
@@ -253,7 +266,11 @@ class Normalizer:
         x3 = arr.reshape(-1, length, self.taxels)
         o3 = out.reshape(-1, length, self.taxels)
         if x3.shape[0] and length:
-            nonfinite, saturated = self._apply(x3, o3)
+            if x3.dtype == np.float64:
+                nonfinite, saturated = self._counts(x3)
+                self._apply(_shift_narrow(x3), o3)
+            else:
+                nonfinite, saturated = self._apply(x3, o3)
             self.nonfinite += nonfinite
             self.saturated += saturated
         return out
@@ -282,6 +299,16 @@ class Normalizer:
         else:
             _zscore(x3, o3, float(c))
         return counts
+
+
+def _shift_narrow(x3: F64) -> F32:
+    """float64 windows [m, L, T] minus each taxel's first finite value, as float32."""
+    fin = np.asarray(np.isfinite(x3))
+    first = np.take_along_axis(x3, fin.argmax(axis=1)[:, None, :], axis=1)
+    has: NDArray[np.bool_] = fin.any(axis=1)
+    k = np.where(has[:, None, :], first, 0.0)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return (x3 - k).astype(np.float32)
 
 
 def _zscore_finite(x3: NDArray[Any], o3: F32, c: float) -> None:

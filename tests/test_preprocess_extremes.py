@@ -233,3 +233,18 @@ def test_zscore_window_beyond_2_20_frames_with_an_outlier_first(be):
     x[0, 0, 0] = 1e3
     y = be.Normalizer([0.0], [1.0], mode="zscore", clip=1e4, adc_max=None)(x)
     np.testing.assert_allclose(y[0], _zscore_exact(x[0]), rtol=1e-5, atol=1e-5)
+
+
+def test_float64_windows_keep_a_tiny_signal_on_a_large_offset(be):
+    rng = np.random.default_rng(10)
+    noise = rng.normal(0, 1e-2, (2, 500, 3))
+    x = 1e7 + noise
+    x[1, 0, 2] = np.nan  # the shift is the first *finite* value
+    norm = be.Normalizer(np.zeros(3), np.ones(3), mode="zscore", clip=50.0, adc_max=255)
+    y = norm(x)
+    assert y.dtype == np.float32 and np.isfinite(y).all()
+    np.testing.assert_allclose(y[0], _zscore_exact(x[0] - 1e7), rtol=1e-5, atol=1e-5)
+    col = x[1, 1:, 2] - 1e7
+    np.testing.assert_allclose(y[1, 1:, 2], (col - col.mean()) / col.std(), rtol=1e-5, atol=1e-5)
+    assert y[1, 0, 2] == 0.0
+    assert (norm.nonfinite, norm.saturated) == (1, 2 * 500 * 3 - 1)  # counted on raw values
