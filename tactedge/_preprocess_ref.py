@@ -305,7 +305,7 @@ def _shift_narrow(x3: F64) -> F32:
     """float64 windows [m, L, T] minus each taxel's first finite value, as float32."""
     fin = np.asarray(np.isfinite(x3))
     first = np.take_along_axis(x3, fin.argmax(axis=1)[:, None, :], axis=1)
-    has: NDArray[np.bool_] = fin.any(axis=1)
+    has = np.asarray(fin.any(axis=1))
     k = np.where(has[:, None, :], first, 0.0)
     with np.errstate(invalid="ignore", over="ignore"):
         return (x3 - k).astype(np.float32)
