@@ -52,6 +52,7 @@ class FuzzResult:
     counted_corrupt: int = 0
     lost: int = 0
     late_recoveries: int = 0
+    unaccounted: int = 0  # frames of corrupted reports neither lost nor trailing the stream
     seconds: float = 0.0
 
 
@@ -98,6 +99,9 @@ def fuzz_hid(n: int, seed: int = 0, chunk: int = 64, p_corrupt: float = 0.4,
     stream = _Stream(seed)
     dec = Decoder(T)
     res = FuzzResult()
+    # corrupted reports before the first or after the last valid one: no valid frame around
+    # them reveals the gap (a decoder cannot know what a device sent before it listened)
+    leading, trailing = 0, 0
     t0 = time.perf_counter()
     while res.fed < n:
         batch: list[bytes] = []
@@ -111,11 +115,14 @@ def fuzz_hid(n: int, seed: int = 0, chunk: int = 64, p_corrupt: float = 0.4,
                 _, rep = stream.next()  # its frames are lost on the wire
                 batch.append(mutate(rep, MUTATIONS[int(rng.integers(len(MUTATIONS)))], rng))
                 res.corrupt += 1
+                trailing += 1
+                leading += res.valid == 0
             else:
                 seq, rep = stream.next()
                 batch.append(rep)
                 expect += [seq, seq + 1]
                 res.valid += 1
+                trailing = 0
             res.fed += 1
         got = dec.feed_reports(batch, 0.0)
         if got.seq.tolist() != expect:
@@ -125,6 +132,7 @@ def fuzz_hid(n: int, seed: int = 0, chunk: int = 64, p_corrupt: float = 0.4,
     c = dec.counters
     res.counted_corrupt = c.crc_errors + c.malformed
     res.lost = c.lost
+    res.unaccounted = FPR * (res.corrupt - trailing - leading) - c.lost
     return res
 
 
@@ -134,6 +142,8 @@ def check_hid(res: FuzzResult) -> list[str]:
         problems.append(f"{res.corrupt + res.random} corrupt fed, {res.counted_corrupt} counted")
     if res.frames != res.valid * FPR:
         problems.append(f"{res.valid * FPR} valid frames fed, {res.frames} delivered")
+    if res.unaccounted:
+        problems.append(f"{res.unaccounted} frames of corrupted reports not accounted as lost")
     return problems
 
 
@@ -147,6 +157,7 @@ def fuzz_bulk(n: int, seed: int = 0) -> FuzzResult:
     complete_upto: list[tuple[int, int]] = []  # (end offset in pending, seq) of valid frames
     delivered: list[int] = []
     expected: list[int] = []
+    leading, trailing = 0, 0
     t0 = time.perf_counter()
     while res.fed < n or pending:
         if res.fed < n:
@@ -161,8 +172,11 @@ def fuzz_bulk(n: int, seed: int = 0) -> FuzzResult:
                 i = int(rng.integers(len(wire)))
                 wire[i] ^= int(rng.integers(1, 256))
                 res.corrupt += 1
+                trailing += 1
+                leading += res.valid == 0
             else:
                 res.valid += 1
+                trailing = 0
                 expected += [seq, seq + 1]
                 complete_upto.append((len(pending) + len(wire), seq))
             pending += wire
@@ -183,6 +197,8 @@ def fuzz_bulk(n: int, seed: int = 0) -> FuzzResult:
     res.frames = c.frames
     res.counted_corrupt = c.crc_errors + c.malformed
     res.lost = c.lost
+    # a corrupted frame is counted corrupt, or (prefix hit) skipped as garbage; either way lost
+    res.unaccounted = FPR * (res.corrupt - trailing - leading) - c.lost
     return res
 
 
@@ -235,6 +251,8 @@ def main(argv: list[str] | None = None) -> int:
     bulk = fuzz_bulk(args.bulk, args.seed)
     if bulk.late_recoveries:
         problems.append(f"bulk: {bulk.late_recoveries} valid frames not recovered at once")
+    if bulk.unaccounted:
+        problems.append(f"bulk: {bulk.unaccounted} frames of corrupted frames not accounted")
     speed = bench(args.bench)
     doc = {"hid": asdict(hid), "bulk": asdict(bulk), "bench": speed, "problems": problems}
     if args.json:
@@ -243,10 +261,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hid fuzz: {hid.fed} reports ({hid.valid} valid, {hid.corrupt} corrupted, "
               f"{hid.random} random) in {hid.seconds:.1f} s; corrupt counted "
               f"{hid.counted_corrupt}/{hid.corrupt + hid.random}; frames {hid.frames}; "
-              f"lost {hid.lost}")
+              f"lost {hid.lost}; unaccounted {hid.unaccounted}")
         print(f"bulk fuzz: {bulk.fed} frames ({bulk.valid} valid, {bulk.corrupt} corrupted, "
               f"{bulk.random} garbage runs) in {bulk.seconds:.1f} s; corrupt counted "
-              f"{bulk.counted_corrupt}; lost {bulk.lost}; late recoveries {bulk.late_recoveries}")
+              f"{bulk.counted_corrupt}; lost {bulk.lost}; unaccounted {bulk.unaccounted}; "
+              f"late recoveries {bulk.late_recoveries}")
         print(f"throughput (one core): hid {speed['hid_frames_per_s']:,} frames/s = "
               f"{speed['hid_x_sensor_rate']}x 750 Hz; bulk {speed['bulk_frames_per_s']:,} "
               f"frames/s = {speed['bulk_x_sensor_rate']}x")
