@@ -222,6 +222,11 @@ class DeviceInfo:
             geometry = SensorGeometry(rows, cols, rate_mhz / 1000.0, bits)
         except ConfigError as exc:
             raise ProtocolError(f"DEVICE_INFO describes an impossible skin: {exc}") from exc
+        if _fmt != SampleFormat.for_bits(bits):
+            raise ProtocolError(
+                f"DEVICE_INFO says format {_fmt} for {bits}-bit samples; protocol v1 requires "
+                f"{int(SampleFormat.for_bits(bits))} (the smallest that holds them)"
+            )
         return cls(
             serial=serial.rstrip(b"\0").decode("ascii", "replace"), geometry=geometry,
             frames_per_report=fpr, firmware=(major, minor, patch), boot_id=boot,

@@ -183,6 +183,10 @@ def test_device_info_command_and_status_round_trip() -> None:
         DeviceInfo.decode(bytes(broken))
     with pytest.raises(ProtocolError):
         DeviceInfo.decode(b"\x02")
+    wrong = bytearray(info.encode()[:-4])
+    wrong[9] = int(SampleFormat.U16)  # 12-bit samples must travel as u12
+    with pytest.raises(ProtocolError, match="smallest"):
+        DeviceInfo.decode(bytes(wrong) + crc32(bytes(wrong)).to_bytes(4, "little"))
     assert len(encode_command(Command.SET_RATE, 750_000)) == 12
     assert decode_status(encode_status(Command.TARE, Status.OK, 5)) == (4, 0, 5)
 

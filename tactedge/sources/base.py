@@ -73,7 +73,7 @@ class FrameSource:
     """
 
     scheme: ClassVar[str] = ""
-    framing: ClassVar[Literal["reports", "stream"]] = "reports"
+    framing: Literal["reports", "stream"] = "reports"  # what _read_raw returns
 
     def __init__(
         self,

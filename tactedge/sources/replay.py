@@ -57,7 +57,7 @@ class ReplaySource(FrameSource):
             self._records = iter(())
             self._windows = iter(ds.windows())
         self._seq = 0
-        self.framing = "reports"  # type: ignore[misc]
+        self.framing = "stream" if self.header.get("framing") == "stream" else "reports"
         super().__init__(geometry, clock=clock, sleep=sleep, **common)
         self._t0 = self._clock()
 

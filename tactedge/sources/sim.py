@@ -25,7 +25,7 @@ import numpy as np
 
 from tactedge.errors import ConfigError, DeviceDisconnectedError
 from tactedge.geometry import SensorGeometry
-from tactedge.protocol import DeviceInfo
+from tactedge.protocol import DeviceInfo, report_size
 from tactedge.sources import SourceURL
 from tactedge.sources._firmware import FrameGenerator, SimFirmware
 from tactedge.sources.base import FrameSource, RawChunk
@@ -113,7 +113,7 @@ class SimSource(FrameSource):
             geometry, generator, seed=seed, serial=serial or f"SIM{material:02d}{seed % 1000:03d}",
             framing=framing,
         )
-        self.framing = "stream" if framing == "bulk" else "reports"  # type: ignore[misc]
+        self.framing = "stream" if framing == "bulk" else "reports"
         self.speed = speed
         self.downtime = downtime
         self.reports_per_read = reports_per_read
@@ -230,8 +230,6 @@ class SimSource(FrameSource):
         return bytes(buf)
 
     def _used_bytes(self) -> int:
-        from tactedge.protocol import report_size
-
         fw = self.firmware
         return report_size(fw.fmt, fw.fpr, self.geometry.taxels)
 
