@@ -16,12 +16,14 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__all__ = ["ExportOptions", "ExportResult", "QuantConfig", "count_macs", "export_run"]
+__all__ = ["ExportOptions", "ExportResult", "QuantConfig", "count_macs", "export_run",
+           "update_metadata"]
 
 _LAZY = {
     "ExportOptions": "tactedge.export.pipeline",
     "ExportResult": "tactedge.export.pipeline",
     "export_run": "tactedge.export.pipeline",
+    "update_metadata": "tactedge.export.pipeline",
     "QuantConfig": "tactedge.export.quantize",
     "count_macs": "tactedge.export.report",
 }

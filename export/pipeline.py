@@ -38,7 +38,7 @@ from .verify import (
 )
 
 __all__ = ["ExportOptions", "ExportResult", "PreparedRun", "export_run", "prepare_run",
-           "with_metadata"]
+           "update_metadata", "with_metadata"]
 
 log = logging.getLogger(__name__)
 Precision = Literal["fp32", "int8"]
@@ -312,6 +312,44 @@ def export_prepared(
     atomic_write_bytes(out_path, data)
     log.info("wrote %s (%d bytes)", out_path, len(data))
     return ExportResult(path=out_path, metadata=meta, size_bytes=len(data))
+
+
+def update_metadata(
+    bundle: bytes,
+    provenance: dict[str, Any] | None = None,
+    report: dict[str, Any] | None = None,
+) -> bytes:
+    """``bundle`` with ``provenance`` / ``report`` entries merged into its metadata,
+    validated, re-sealed (a fresh integrity digest) and checked by the runtime loader.
+
+    The one way to amend a bundle after export: editing ``metadata_props`` by hand
+    would leave a digest that no longer matches the file.
+    """
+    import json
+
+    import onnx
+
+    from tactedge.runtime.bundle import Bundle
+    from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
+
+    proto = onnx.load_from_string(bundle)
+    props = {p.key: p.value for p in proto.metadata_props}
+    if METADATA_KEY not in props:
+        raise ExportError("not a tactedge bundle: no metadata to update")
+    doc = json.loads(props[METADATA_KEY])
+    doc["provenance"].update(provenance or {})
+    doc["report"].update(report or {})
+
+    def build(integrity: dict[str, Any]) -> bytes:
+        doc["report"]["integrity"] = integrity
+        text = BundleMetadata.from_dict(doc).to_json()
+        return with_metadata(bundle, METADATA_KEY, text)
+
+    data, _ = seal(build)
+    loaded = Bundle.from_bytes(data)
+    if not check_integrity(data, loaded.metadata.report.get("integrity")):
+        raise VerificationError("the updated bundle fails its own integrity check")
+    return data
 
 
 def _plain(obj: Any) -> Any:

@@ -126,3 +126,16 @@ def test_int8_agreement_gate_fails_cleanly(tmp_path, monkeypatch) -> None:  # ty
 def test_missing_dataset_is_a_clear_error(tmp_path) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(DatasetError, match="pass --data"):
         prepare_run(built().run, data=tmp_path / "gone.tedata")
+
+
+def test_update_metadata_reseals_the_bundle() -> None:
+    from tactedge.export.integrity import check
+    from tactedge.export.pipeline import update_metadata
+
+    b = built()
+    data = update_metadata(b.int8.read_bytes(), provenance={"built_by": "test"},
+                           report={"note": "amended"})
+    meta = Bundle.from_bytes(data).metadata
+    assert meta.provenance["built_by"] == "test" and meta.report["note"] == "amended"
+    assert check(data, meta.report["integrity"])
+    assert meta.report["accuracy"] == b.int8_report["accuracy"]

@@ -231,16 +231,17 @@ def _plot(variants: list[Variant], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 5))
+    fig, ax = plt.subplots(figsize=(10, 5))
     for v in variants:
         acc = v.results.get("accuracy")
         if acc is None:
             continue
         lat = v.results["latency_ms"]["1t"]["p50"]
         marker = {"fp32": "o", "int8": "s"}.get(v.precision, "*")
-        ax.scatter(lat, 100 * acc, marker=marker, s=60 if marker != "*" else 160)
-        ax.annotate(v.name, (lat, 100 * acc), fontsize=7, xytext=(4, 3),
-                    textcoords="offset points")
+        ax.scatter(lat, 100 * acc, marker=marker, s=160 if marker == "*" else 60, label=v.name,
+                   alpha=0.85)
+    # Points crowd at similar latencies: a legend reads better than labels on the points.
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     ax.set_xscale("log")
     ax.set_xlabel("latency p50, batch 1, 1 thread (ms, log)")
     ax.set_ylabel("test accuracy (%)")
