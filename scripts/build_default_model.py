@@ -69,23 +69,13 @@ def _atomic_copy(data: bytes, target: Path) -> None:
 
 
 def _complete_provenance(bundle: Path, extra: dict[str, Any]) -> bytes:
-    """The bundle's bytes with ``extra`` merged into its provenance, re-validated."""
-    import onnx
+    """The bundle's bytes with ``extra`` merged into its provenance, re-validated.
 
-    from tactedge.runtime.bundle import Bundle
-    from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
+    Through the export's own helper, so the bundle's integrity digest is re-sealed
+    (and the runtime loader has accepted the result)."""
+    from tactedge.export.pipeline import update_metadata
 
-    model = onnx.load_from_string(bundle.read_bytes())
-    props = {p.key: p.value for p in model.metadata_props}
-    doc = json.loads(props[METADATA_KEY])
-    doc["provenance"].update(extra)
-    text = BundleMetadata.from_dict(doc).to_json()
-    for p in model.metadata_props:
-        if p.key == METADATA_KEY:
-            p.value = text
-    data = model.SerializeToString()
-    Bundle.from_bytes(data)  # exactly what the robot will check
-    return bytes(data)
+    return update_metadata(bundle.read_bytes(), provenance=extra)
 
 
 def main() -> int:
