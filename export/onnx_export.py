@@ -30,12 +30,15 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 from tactedge.errors import ConfigError
 from tactedge.runtime.metadata import BATCH_DIM, INPUT_NAME, OUTPUT_NAMES
 
-__all__ = ["FORMS", "OPSET", "Form", "TaxelMajorTacNet", "build_export_module", "fold_batchnorm",
-           "to_onnx_bytes"]
+__all__ = ["FORMS", "MAX_BAND_BLOWUP", "OPSET", "Form", "TaxelMajorTacNet", "auto_int8_form",
+           "build_export_module", "fold_batchnorm", "to_onnx_bytes"]
 
 Form = Literal["conv2d", "taxel-major"]
 FORMS: tuple[Form, ...] = ("conv2d", "taxel-major")
 OPSET = 18
+# The banded first layer does T / kx times the MACs of the 15×kx conv; measured worth it at
+# 16 / 5 = 3.2 (int8 2× faster overall). Past this factor the zeros cost more than the shape gains.
+MAX_BAND_BLOWUP = 4.0
 # torch.export specializes a dimension seen as 1 to a constant; a batch of 2 keeps "N" symbolic.
 _TRACE_BATCH = 2
 
@@ -130,6 +133,16 @@ class TaxelMajorTacNet(nn.Module):
 def _is_tacnet(model: nn.Module) -> bool:
     enc = getattr(model, "encoder", None)
     return enc is not None and hasattr(enc, "blocks") and hasattr(model, "head")
+
+
+def auto_int8_form(model: nn.Module) -> Form:
+    """The int8 graph form for ``model``: ``taxel-major`` for TacNet on skins with few
+    taxels (blow-up of the banded first layer ≤ :data:`MAX_BAND_BLOWUP`), else ``conv2d``."""
+    if not _is_tacnet(model):
+        return "conv2d"
+    cfg: Any = getattr(model, "cfg", None)
+    taxels, kx = int(cfg.taxels), int(cfg.taxel_kernel)
+    return "taxel-major" if taxels / kx <= MAX_BAND_BLOWUP else "conv2d"
 
 
 def build_export_module(model: nn.Module, form: Form = "conv2d") -> nn.Module:

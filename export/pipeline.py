@@ -23,7 +23,7 @@ from tactedge.errors import ConfigError, DatasetError, ExportError, Verification
 
 from .integrity import check as check_integrity
 from .integrity import seal
-from .onnx_export import Form, build_export_module, to_onnx_bytes
+from .onnx_export import Form, auto_int8_form, build_export_module, to_onnx_bytes
 from .quantize import QuantConfig, calibration_subset, quantize_int8
 from .report import count_macs, latency_ms, make_session
 from .verify import (
@@ -52,7 +52,7 @@ class ExportOptions:
     precision: Precision = "int8"
     quant: QuantConfig = field(default_factory=QuantConfig)
     fp32_form: Form = "conv2d"  # fastest fp32 graph
-    int8_form: Form = "taxel-major"  # fastest int8 graph
+    int8_form: Form | Literal["auto"] = "auto"  # auto_int8_form: taxel-major on small skins
     parity_tol: float = PARITY_TOL
     reference_windows: int = 2
     min_agreement: float = 0.97  # int8 vs fp32 top-1 on the test set
@@ -251,7 +251,8 @@ def export_prepared(
     }
     final = fp32
     if options.precision == "int8":
-        src, _ = _fp32(run, options.int8_form)
+        form = auto_int8_form(run.model) if options.int8_form == "auto" else options.int8_form
+        src, _ = _fp32(run, form)
         verification["int8_source_vs_torch"] = torch_parity(
             make_session(src), run.model, run.test_x[:32], options.parity_tol)
         int8 = quantize_int8(src, run.calib_x, options.quant)
@@ -276,7 +277,7 @@ def export_prepared(
         report["latency_ms"]["int8"] = latency_ms(
             lambda: sess8.run(None, {"window": one}), options.timing_repeats)
         report["size_bytes"]["int8"] = len(int8)
-        report["graph_form"]["int8"] = options.int8_form
+        report["graph_form"]["int8"] = form
         used = len(calibration_subset(run.calib_x, options.quant))
         report["quantization"] = {**options.quant.to_dict(), "calibration_windows": used,
                                   "calibration_source": run.calib_source}

@@ -47,6 +47,14 @@ def test_taxel_major_form_equals_model(taxels: int) -> None:
     assert torch.allclose(ea, eb, atol=1e-4)
 
 
+def test_auto_int8_form_depends_on_the_taxel_count() -> None:
+    from tactedge.export.onnx_export import auto_int8_form
+
+    assert auto_int8_form(_model(taxels=16)) == "taxel-major"  # 16 / 5 = 3.2
+    assert auto_int8_form(_model(taxels=9)) == "taxel-major"
+    assert auto_int8_form(_model(taxels=64)) == "conv2d"  # 64 / 5 = 12.8: too many zeros
+
+
 def test_unknown_form_is_refused() -> None:
     with pytest.raises(ConfigError, match="graph form"):
         build_export_module(_model(), "winograd")  # type: ignore[arg-type]
