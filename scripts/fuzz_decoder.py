@@ -210,6 +210,8 @@ def bench(reports: int = 100_000, rate_hz: float = 750.0) -> dict[str, Any]:
     out: dict[str, Any] = {"sensor_rate_hz": rate_hz, "reports": reports, "frames": reports * FPR}
     for name, run in (
         ("hid", lambda d: [d.feed_reports(reps[i : i + 64], 0.0) for i in range(0, reports, 64)]),
+        # a real-time reader gets one report per read: the per-report path, batch of one
+        ("hid_one_by_one", lambda d: [d.feed_reports([r], 0.0) for r in reps]),
         ("bulk", lambda d: [d.feed_stream(bulk[i : i + 4096], 0.0)
                             for i in range(0, len(bulk), 4096)]),
     ):
@@ -267,8 +269,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{bulk.counted_corrupt}; lost {bulk.lost}; unaccounted {bulk.unaccounted}; "
               f"late recoveries {bulk.late_recoveries}")
         print(f"throughput (one core): hid {speed['hid_frames_per_s']:,} frames/s = "
-              f"{speed['hid_x_sensor_rate']}x 750 Hz; bulk {speed['bulk_frames_per_s']:,} "
-              f"frames/s = {speed['bulk_x_sensor_rate']}x")
+              f"{speed['hid_x_sensor_rate']}x 750 Hz (64 reports per call), "
+              f"{speed['hid_one_by_one_frames_per_s']:,} = "
+              f"{speed['hid_one_by_one_x_sensor_rate']}x (one per call); bulk "
+              f"{speed['bulk_frames_per_s']:,} frames/s = {speed['bulk_x_sensor_rate']}x")
         print(f"crc per report: zlib {speed['crc_zlib_us_per_report']} us, numpy table batch "
               f"{speed['crc_numpy_table_us_per_report']} us")
         print("problems: " + ("; ".join(problems) if problems else "none"))

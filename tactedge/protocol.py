@@ -424,6 +424,20 @@ class _Accumulator:
             self.aligned = False  # a half byte of padding ends each payload
 
     def build(self, fmt: SampleFormat, taxels: int) -> FrameBatch:
+        if len(self.rows) == 1:  # a real-time HID reader's usual call: keep it to a few ops
+            n, first, seq0, t0, period, lost, t_host = self.rows[0]
+            m = n - first
+            frames = unpack_samples(fmt, self.payloads[0], n * taxels).reshape(n, taxels)
+            lost_before = np.zeros(m, np.int64)
+            lost_before[0] = lost
+            return FrameBatch(
+                seq=np.arange(seq0, seq0 + m, dtype=np.int64),
+                t_device=np.arange(t0 + first * period, t0 + n * period, period, dtype=np.int64)
+                if period else np.full(m, t0, np.int64),
+                t_host=np.full(m, t_host, np.float64),
+                taxels=frames[first:] if first else frames,
+                lost_before=lost_before,
+            )
         info = np.array([r[:6] for r in self.rows], np.int64)
         host = np.array([r[6] for r in self.rows], np.float64)
         n, first, seq0, t0, period, lost = info.T
