@@ -176,6 +176,7 @@ def test_hid_device_that_does_not_speak_the_protocol(monkeypatch) -> None:
 
 def test_missing_hidapi_names_the_extra(monkeypatch) -> None:
     monkeypatch.setitem(sys.modules, "hidraw", None)
+    monkeypatch.setitem(sys.modules, "hid", None)
     with pytest.raises(MissingDependencyError, match=r"tactedge\[hid\]"):
         HidSource()
 

@@ -44,7 +44,15 @@ _DRAIN = 64  # reports taken per read once one has arrived, to decode in batches
 
 
 def _hidraw(module: Any = None) -> Any:
-    return module if module is not None else require("hidraw", "hid", "hid:// skins")
+    if module is not None:
+        return module
+    try:
+        import hidraw  # Linux: the kernel hidraw backend
+
+        return hidraw
+    except ImportError:
+        # macOS/Windows wheels ship only `hid` (the platform's native HID API there)
+        return require("hid", "hid", "hid:// skins")
 
 
 def enumerate_hid(vid: int | None = TEST_VID, pid: int | None = TEST_PID,
