@@ -2,7 +2,8 @@
 
 The hidapi wheel ships two modules: ``hid`` (libusb backend, detaches the
 kernel driver) and ``hidraw`` (the kernel's /dev/hidraw*, what a daemon next to
-other HID users wants). This source uses ``hidraw``. hidapi reports failure in
+other HID users wants). This source uses ``hidraw``, and ``hid`` only where
+there is no hidraw (macOS, Windows). hidapi reports failure in
 three ways (an ``OSError`` for open and read, ``-1`` from write, ``[]`` on a read
 timeout); each is translated here into :mod:`tactedge.errors`.
 """
