@@ -103,7 +103,7 @@ def _member(centre: Material, name: str, rng: np.random.Generator, scale: float)
     return replace(centre, name=name, **changes)
 
 
-def labelled_bank(n: int, spread: float = 1.0) -> list[Material]:
+def labelled_bank(n: int, spread: float = 0.8) -> list[Material]:
     """The first ``n`` materials of the labelled world (36 named ones, then numbered)."""
     rng = np.random.default_rng([WORLD_SEED, 1])
     out: list[Material] = []

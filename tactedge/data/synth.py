@@ -34,7 +34,7 @@ from tactedge.geometry import SensorGeometry
 __all__ = ["SYNTH_VERSION", "SweepStream", "synthesize"]
 
 # Bump whenever the generated data change; recorded in every dataset's meta.
-SYNTH_VERSION = 1
+SYNTH_VERSION = 2
 
 PITCH_MM = 4.0
 SPEED_MM_S = 30.0
@@ -131,14 +131,15 @@ def _texture(rng: np.random.Generator, m: Material, n: int, tracks: int) -> npt.
 
 def _render(p: dict[str, Any], mats: list[Material], geometry: SensorGeometry, n_steps: int,
             skin: _Skin, day: dict[str, npt.NDArray[np.float64]], day_idx: npt.NDArray[np.int64],
-            drift0: npt.NDArray[np.float64] | None = None) -> npt.NDArray[np.float64]:
+            drift0: npt.NDArray[np.float64] | None = None) -> npt.NDArray[np.float32]:
     """Digits (float, before quantization) ``[B, n_steps, T]`` for the sweeps in ``p``."""
     rate = geometry.rate_hz
     b, taxels = p["mat"].size, geometry.taxels
     t = np.arange(n_steps) / rate
     rr, cc = np.divmod(np.arange(taxels), geometry.cols)
-    pos_r = (rr - (geometry.rows - 1) / 2) * PITCH_MM
-    pos_c = (cc - (geometry.cols - 1) / 2) * PITCH_MM
+    # [B, S, T] arrays are float32: half the memory traffic, precision to spare
+    pos_r = ((rr - (geometry.rows - 1) / 2) * PITCH_MM).astype(np.float32)
+    pos_c = ((cc - (geometry.cols - 1) / 2) * PITCH_MM).astype(np.float32)
     rngs = [np.random.default_rng(int(s)) for s in p["seed"]]
     mat = [mats[int(i)] for i in p["mat"]]
     hard = np.array([m.hardness for m in mat]) * day["hardness"][day_idx]
@@ -164,19 +165,21 @@ def _render(p: dict[str, Any], mats: list[Material], geometry: SensorGeometry, n
     speed = p["speed"][:, None] * (1 + 0.05 * slow[:, ::-1]) * moving
     travel = np.cumsum(speed, axis=1) / rate  # mm
     theta = p["theta"][:, None] + p["omega"][:, None] * t[None, :]
-    cos, sin = np.cos(theta)[..., None], np.sin(theta)[..., None]
+    cos = np.cos(theta).astype(np.float32)[..., None]
+    sin = np.sin(theta).astype(np.float32)[..., None]
     along = pos_c * cos + pos_r * sin  # [B, S, T] taxel position along the sweep
     lat = -pos_c * sin + pos_r * cos
 
     # texture: three 1-D tracks mixed across the sweep by the material's coherence
     span = float(travel[:, -1].max()) + 2 * PITCH_MM * max(geometry.rows, geometry.cols)
     n_tex = 1 << int(np.ceil(np.log2(span / _DX_MM + 8)))
-    x = (travel[..., None] + along + span / 2 - float(travel[:, -1].max()) / 2) / _DX_MM
-    x = np.clip(x, 0, n_tex - 1.001)
+    x = (travel.astype(np.float32)[..., None] + along
+         + np.float32(span / 2 - float(travel[:, -1].max()) / 2)) * np.float32(1 / _DX_MM)
+    np.clip(x, 0, n_tex - 1.001, out=x)
     lam = 8.0  # mm, lateral correlation length of non-coherent textures
-    vib = np.empty((b, n_steps, taxels))
+    vib = np.empty((b, n_steps, taxels), np.float32)
     for i, m in enumerate(mat):
-        g = _texture(rngs[i], m, n_tex, 3)
+        g = _texture(rngs[i], m, n_tex, 3).astype(np.float32)
         i0 = x[i].astype(np.int64)
         fr = x[i] - i0
         h = [gi[i0] * (1 - fr) + gi[i0 + 1] * fr for gi in g]
@@ -186,21 +189,22 @@ def _render(p: dict[str, Any], mats: list[Material], geometry: SensorGeometry, n
     # the material damps high frequencies; vibration grows with force and speed
     f = np.fft.rfftfreq(n_steps, 1 / rate)
     damp = np.array([m.damping_hz for m in mat])
-    spec = np.fft.rfft(vib, axis=1) / np.sqrt(1 + (f[None, :, None] / damp[:, None, None]) ** 2)
-    vib = np.fft.irfft(spec, n_steps, axis=1)
+    lowpass = 1 / np.sqrt(1 + (f[None, :, None] / damp[:, None, None]) ** 2)
+    vib = np.fft.irfft(np.fft.rfft(vib, axis=1) * lowpass.astype(np.float32), n_steps, axis=1)
     vib *= (np.sqrt(np.maximum(force, 0) / FORCE_N) * np.sqrt(p["speed"][:, None] / SPEED_MM_S)
-            * np.sqrt(moving))[..., None]
+            * np.sqrt(moving)).astype(np.float32)[..., None]
 
     # contact patch: softer materials spread the force over more taxels
-    sig = (3.0 + 4.0 * (1 - hard))[:, None] * np.sqrt(np.maximum(force, 1e-3) / FORCE_N)
-    dr = pos_r[None, None, :] - p["cy"][:, None, None]
-    dc = pos_c[None, None, :] - p["cx"][:, None, None]
-    sa, sl = (1.3 * sig)[..., None], sig[..., None]
+    sig = ((3.0 + 4.0 * (1 - hard))[:, None] * np.sqrt(np.maximum(force, 1e-3) / FORCE_N))
+    dr = (pos_r[None, :] - p["cy"][:, None]).astype(np.float32)[:, None, :]  # [B, 1, T]
+    dc = (pos_c[None, :] - p["cx"][:, None]).astype(np.float32)[:, None, :]
+    sa, sl = (1.3 * sig).astype(np.float32)[..., None], sig.astype(np.float32)[..., None]
     shape = np.exp(-0.5 * ((dc / sa) ** 2 + (dr / sl) ** 2))
-    level = 60.0 * 25.0 / (sa * sl)
-    tilt = 1 + 0.08 * mu[:, None, None] * (along / PITCH_MM) * moving[..., None]
     creep_t = 1 + creep[:, None] * (1 - np.exp(-since_on / 0.4))
-    static = level * force[..., None] * creep_t[..., None] * shape * tilt
+    # level: peak pressure of a force spread over the patch (60 digits/N over 25 mm²)
+    amp_s = (60.0 * 25.0 / (1.3 * sig * sig) * force * creep_t).astype(np.float32)
+    tilt = 1 + (0.08 / PITCH_MM) * (mu[:, None] * moving).astype(np.float32)[..., None] * along
+    static = amp_s[..., None] * shape * tilt
 
     # stick-slip: a slip each time the stored shear passes a threshold
     d_ss = 0.8 + 3.0 * np.clip(1.2 - mu, 0.05, None)
@@ -214,24 +218,26 @@ def _render(p: dict[str, Any], mats: list[Material], geometry: SensorGeometry, n
     nfft = n_steps + kernel.size
     slip = np.fft.irfft(np.fft.rfft(amp, nfft, axis=1) * np.fft.rfft(kernel, nfft), nfft,
                         axis=1)[:, :n_steps]
-    slip = slip * force / FORCE_N
+    slip = (slip * force / FORCE_N).astype(np.float32)
 
-    pressure = static + (vib + slip[..., None]) * np.sqrt(shape) * env[..., None]
-    pressure = np.maximum(pressure, 0.0)
-    pressure = 400.0 * (1 - np.exp(-pressure / 400.0))  # soft compression of the transducer
+    pressure = static + (vib + slip[..., None]) * np.sqrt(shape) * env.astype(np.float32)[..., None]
+    np.maximum(pressure, 0.0, out=pressure)
+    # soft compression of the transducer
+    pressure = np.float32(400.0) * (1 - np.exp(pressure * np.float32(-1 / 400.0)))
 
     # the sensor
-    gain = skin.gain[None, :] * day["gain"][day_idx]
+    gain = (skin.gain[None, :] * day["gain"][day_idx]).astype(np.float32)
     offset = skin.offset[None, :] + day["offset"][day_idx]
     d0 = np.zeros((b, taxels)) if drift0 is None else drift0
     drift = d0[:, None, :] + (p["drift"][:, None] * t[None, :] / max(dur, 1e-9))[..., None]
-    noise = np.stack([r.normal(0, 0.7, (n_steps, taxels)) for r in rngs])
     hum = 0.3 * np.sin(2 * np.pi * 50 * t[None, :] + wob[:, :1] * 7)
-    digits = offset[:, None, :] + drift + gain[:, None, :] * pressure + noise + hum[..., None]
-    return np.asarray(digits * (geometry.adc_max / 255.0))
+    base = (offset[:, None, :] + drift + hum[..., None]).astype(np.float32)
+    noise = np.stack([r.standard_normal((n_steps, taxels), dtype=np.float32) for r in rngs])
+    digits = base + gain[:, None, :] * pressure + np.float32(0.7) * noise
+    return np.asarray(digits * np.float32(geometry.adc_max / 255.0), np.float32)
 
 
-def _quantize(digits: npt.NDArray[np.float64], geometry: SensorGeometry) -> npt.NDArray[Any]:
+def _quantize(digits: npt.NDArray[np.float32], geometry: SensorGeometry) -> npt.NDArray[Any]:
     dtype = np.uint8 if geometry.adc_bits <= 8 else np.uint16
     return np.clip(np.rint(digits), 0, geometry.adc_max).astype(dtype)
 
