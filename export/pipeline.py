@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import platform
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -207,15 +208,21 @@ def export_run(
     options: ExportOptions = ExportOptions(),
     data: str | os.PathLike[str] | None = None,
     calib: str | os.PathLike[str] | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> ExportResult:
-    """Export ``run_dir`` to the bundle ``out``; raises (and writes nothing) on any failure."""
+    """Export ``run_dir`` to the bundle ``out``; raises (and writes nothing) on any failure.
+
+    ``progress(stage)`` is called as each stage starts (the CLI prints it to stderr).
+    """
+    say = progress or (lambda _: None)
+    say("loading the run and its test / calibration windows")
     run = prepare_run(run_dir, data=data, calib=calib, max_calib=options.quant.max_windows)
-    return export_prepared(run, run_dir, out, options)
+    return export_prepared(run, run_dir, out, options, say)
 
 
 def export_prepared(
     run: PreparedRun, run_dir: str | os.PathLike[str], out: str | os.PathLike[str],
-    options: ExportOptions,
+    options: ExportOptions, say: Callable[[str], None] = lambda _: None,
 ) -> ExportResult:
     from tactedge.geometry import SensorGeometry, WindowSpec
     from tactedge.runtime.bundle import Bundle
@@ -230,6 +237,7 @@ def export_prepared(
     verification: dict[str, Any] = {}
 
     # fp32: the reference every int8 number is compared against.
+    say(f"fp32 graph ({options.fp32_form}) and its checks")
     fp32, _ = _fp32(run, options.fp32_form)
     verification["fp32_graph"] = check_graph(fp32)
     sess32 = make_session(fp32)
@@ -252,6 +260,7 @@ def export_prepared(
     final = fp32
     if options.precision == "int8":
         form = auto_int8_form(run.model) if options.int8_form == "auto" else options.int8_form
+        say(f"int8: {form} graph, {options.quant.method} calibration, checks")
         src, _ = _fp32(run, form)
         verification["int8_source_vs_torch"] = torch_parity(
             make_session(src), run.model, run.test_x[:32], options.parity_tol)
@@ -297,6 +306,7 @@ def export_prepared(
         )
         return with_metadata(final, METADATA_KEY, meta.to_json())
 
+    say("sealing, loading back through the runtime, writing")
     data, _ = seal(build)
     # The robot's own loader must accept exactly these bytes before they reach disk.
     try:

@@ -33,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--per-tensor", action="store_true", help="per-tensor int8 weights")
     parser.add_argument("--min-agreement", type=float, default=None, metavar="F",
                         help="fail unless int8 and fp32 agree on this fraction (default 0.97)")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     parser.add_argument("--json", action="store_true", help="print the bundle report as JSON")
 
 
@@ -58,8 +59,12 @@ def run(args: argparse.Namespace) -> int:
         opts["fp32_form" if args.precision == "fp32" else "int8_form"] = args.form
     if args.min_agreement is not None:
         opts["min_agreement"] = args.min_agreement
+    def progress(stage: str) -> None:
+        if not args.quiet:
+            print(f"tactedge export: {stage} ...", file=sys.stderr, flush=True)
+
     result = export_run(args.run_dir, args.out, ExportOptions(**opts), data=args.data,
-                        calib=args.calib)
+                        calib=args.calib, progress=progress)
     report = result.report
     if args.json:
         doc = {"path": str(result.path), "bytes": result.size_bytes,
