@@ -203,7 +203,10 @@ def fuzz_bulk(n: int, seed: int = 0) -> FuzzResult:
 
 
 def bench(reports: int = 100_000, rate_hz: float = 750.0) -> dict[str, Any]:
-    """Decoder throughput on clean streams, one core, best of 3; CRC variants side by side."""
+    """Decoder throughput on clean streams, best of 3, CRC variants side by side.
+
+    Timed in process CPU time (the decoder is single-threaded), so the figure is "on one
+    core" even when other work shares the machine; wall time is reported beside it."""
     stream = _Stream(7)
     reps = [stream.next()[1] for _ in range(reports)]
     bulk = b"".join(frame_bulk(r[:SIZE]) for r in reps)
@@ -215,16 +218,18 @@ def bench(reports: int = 100_000, rate_hz: float = 750.0) -> dict[str, Any]:
         ("bulk", lambda d: [d.feed_stream(bulk[i : i + 4096], 0.0)
                             for i in range(0, len(bulk), 4096)]),
     ):
-        best = float("inf")
+        best, best_wall = float("inf"), float("inf")
         for _ in range(3):
             dec = Decoder(T)
-            t0 = time.perf_counter()
+            t0, w0 = time.process_time(), time.perf_counter()
             run(dec)
-            best = min(best, time.perf_counter() - t0)
+            best = min(best, time.process_time() - t0)
+            best_wall = min(best_wall, time.perf_counter() - w0)
             assert dec.counters.frames == reports * FPR and dec.counters.lost == 0
-        fps = reports * FPR / best
+        fps = reports * FPR / max(best, 1e-9)
         out[f"{name}_frames_per_s"] = round(fps)
         out[f"{name}_x_sensor_rate"] = round(fps / rate_hz, 1)
+        out[f"{name}_x_sensor_rate_wall"] = round(reports * FPR / best_wall / rate_hz, 1)
     rows = np.frombuffer(b"".join(r[: SIZE - 4] for r in reps), np.uint8).reshape(reports, -1)
     import zlib
 
