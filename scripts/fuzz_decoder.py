@@ -273,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{bulk.random} garbage runs) in {bulk.seconds:.1f} s; corrupt counted "
               f"{bulk.counted_corrupt}; lost {bulk.lost}; unaccounted {bulk.unaccounted}; "
               f"late recoveries {bulk.late_recoveries}")
-        print(f"throughput (one core): hid {speed['hid_frames_per_s']:,} frames/s = "
+        print(f"throughput (one core, CPU time): hid {speed['hid_frames_per_s']:,} frames/s = "
               f"{speed['hid_x_sensor_rate']}x 750 Hz (64 reports per call), "
               f"{speed['hid_one_by_one_frames_per_s']:,} = "
               f"{speed['hid_one_by_one_x_sensor_rate']}x (one per call); bulk "
