@@ -223,6 +223,63 @@ static inline tf_verdict tf_unpack_report(const uint8_t *in, size_t len, tf_head
     return TF_OK;
 }
 
+#define TF_INFO_BYTES 38u
+#define TF_COMMAND_BYTES 12u
+#define TF_STATUS_BYTES 12u
+
+typedef struct {
+    uint8_t rows, cols;
+    uint32_t rate_mhz;      /* sample rate in mHz: 750 Hz -> 750000 */
+    uint8_t adc_bits;
+    uint8_t frames_per_report;
+    uint8_t state;          /* bit 0 streaming, bit 1 tared, bit 2 bulk interface present */
+    uint16_t boot_id;
+    uint8_t fw_major, fw_minor, fw_patch;
+    char serial[16];        /* ASCII, NUL-padded (need not be NUL-terminated) */
+} tf_info;
+
+/* The smallest sample format that holds adc_bits (PROTOCOL.md §5: it MUST be used). */
+static inline uint8_t tf_format_for_bits(uint8_t adc_bits)
+{
+    return (uint8_t)(adc_bits <= 8u ? TF_U8 : adc_bits <= 12u ? TF_U12 : TF_U16);
+}
+
+/* DEVICE_INFO feature report (id 2) into out[TF_INFO_BYTES]. */
+static inline void tf_pack_info(uint8_t out[TF_INFO_BYTES], const tf_info *info)
+{
+    size_t i;
+    out[0] = TF_REPORT_INFO; out[1] = TF_PROTOCOL_VERSION; out[2] = info->rows; out[3] = info->cols;
+    tf_put32(out + 4, info->rate_mhz);
+    out[8] = info->adc_bits; out[9] = tf_format_for_bits(info->adc_bits);
+    out[10] = info->frames_per_report; out[11] = info->state;
+    tf_put16(out + 12, info->boot_id);
+    out[14] = info->fw_major; out[15] = info->fw_minor; out[16] = info->fw_patch; out[17] = 0;
+    for (i = 0; i < 16u; i++) out[18 + i] = (uint8_t)info->serial[i];
+    tf_put32(out + 34, tf_crc32_update(0, out, 34));
+}
+
+/* A COMMAND feature report (id 3) from the host. TF_OK fills *command and *argument. */
+static inline tf_verdict tf_unpack_command(const uint8_t *in, size_t len, uint8_t *command,
+                                           uint32_t *argument)
+{
+    if (len < TF_COMMAND_BYTES || in[0] != TF_REPORT_COMMAND || in[1] != TF_PROTOCOL_VERSION)
+        return TF_MALFORMED;
+    if (tf_crc32_update(0, in, 8) != tf_get32(in + 8)) return TF_BAD_CRC;
+    *command = in[2];
+    *argument = tf_get32(in + 4);
+    return TF_OK;
+}
+
+/* STATUS feature report (id 4): result 0 ok, 1 bad CRC, 2 unknown command, 3 out of range. */
+static inline void tf_pack_status(uint8_t out[TF_STATUS_BYTES], uint8_t last_command,
+                                  uint8_t result, uint32_t overruns)
+{
+    out[0] = TF_REPORT_STATUS; out[1] = TF_PROTOCOL_VERSION; out[2] = last_command;
+    out[3] = result;
+    tf_put32(out + 4, overruns);
+    tf_put32(out + 8, tf_crc32_update(0, out, 8));
+}
+
 /* Wrap a report (unpadded) for the bulk endpoint. Returns bytes written, 0 if cap is short. */
 static inline size_t tf_bulk_wrap(uint8_t *out, size_t cap, const uint8_t *report, size_t n)
 {

@@ -68,3 +68,12 @@ def test_c_header_passes_the_same_vectors(tmp_path: Path) -> None:
     run = subprocess.run([str(exe), str(VECTORS)], capture_output=True, text=True)
     assert run.returncode == 0, run.stdout
     assert f"{len(INDEX)} vectors, 0 failures" in run.stdout
+
+
+def test_feature_report_vectors_decode() -> None:
+    from tactedge.protocol import DeviceInfo, decode_status
+
+    info = DeviceInfo.decode((VECTORS / "device_info.bin").read_bytes())
+    assert (info.serial, info.geometry.taxels, info.geometry.rate_hz) == ("SKIN-0042", 16, 750.0)
+    assert (info.frames_per_report, info.firmware, info.boot_id) == (2, (1, 2, 3), 0xBEEF)
+    assert decode_status((VECTORS / "status_ok.bin").read_bytes()) == (4, 0, 7)

@@ -98,6 +98,48 @@ static int check_bulk(long len, unsigned frames, unsigned long seq, unsigned lon
     return 0;
 }
 
+/* DEVICE_INFO / COMMAND / STATUS: the header must produce and read the Python bytes. */
+static int check_features(const char *dir)
+{
+    static const char serial[16] = "SKIN-0042";
+    uint8_t out[TF_INFO_BYTES], status[TF_STATUS_BYTES];
+    tf_info info;
+    uint8_t command = 0;
+    uint32_t argument = 0;
+    long len;
+    int bad = 0;
+    memset(&info, 0, sizeof info);
+    info.rows = 4; info.cols = 4; info.rate_mhz = 750000u; info.adc_bits = 8;
+    info.frames_per_report = 2; info.state = 1; info.boot_id = 0xBEEF;
+    info.fw_major = 1; info.fw_minor = 2; info.fw_patch = 3;
+    memcpy(info.serial, serial, sizeof serial);
+    tf_pack_info(out, &info);
+    len = read_file(dir, "device_info.bin");
+    if (len != (long)TF_INFO_BYTES || memcmp(out, data, TF_INFO_BYTES) != 0) {
+        printf("FAIL device_info.bin: tf_pack_info gave different bytes\n");
+        bad++;
+    }
+    len = read_file(dir, "command_set_rate.bin");
+    if (len < 0 || tf_unpack_command(data, (size_t)len, &command, &argument) != TF_OK
+        || command != TF_CMD_SET_RATE || argument != 750000u) {
+        printf("FAIL command_set_rate.bin\n");
+        bad++;
+    }
+    data[5] ^= 1u;
+    if (tf_unpack_command(data, (size_t)len, &command, &argument) != TF_BAD_CRC) {
+        printf("FAIL command_set_rate.bin: corruption not detected\n");
+        bad++;
+    }
+    tf_pack_status(status, TF_CMD_TARE, 0, 7);
+    len = read_file(dir, "status_ok.bin");
+    if (len != (long)TF_STATUS_BYTES || memcmp(status, data, TF_STATUS_BYTES) != 0) {
+        printf("FAIL status_ok.bin: tf_pack_status gave different bytes\n");
+        bad++;
+    }
+    if (!bad) printf("ok   feature reports (device_info, command, status)\n");
+    return bad;
+}
+
 int main(int argc, char **argv)
 {
     const char *dir = argc > 1 ? argv[1] : "firmware_protocol/vectors";
@@ -140,6 +182,7 @@ int main(int argc, char **argv)
         total++;
     }
     fclose(index);
+    failures += check_features(dir);
     printf("%d vectors, %d failures\n", total, failures);
     return failures != 0 || total == 0;
 }

@@ -17,11 +17,17 @@ from typing import Any
 
 import numpy as np
 
+from tactedge.geometry import SensorGeometry
 from tactedge.protocol import (
     HID_REPORT_BYTES,
+    Command,
+    DeviceInfo,
     Flag,
     SampleFormat,
+    Status,
+    encode_command,
     encode_report,
+    encode_status,
     frame_bulk,
     report_size,
 )
@@ -116,6 +122,12 @@ def build() -> tuple[list[dict[str, Any]], dict[str, bytes]]:
               + frame_bulk(reports[1]) + bytes(broken) + frame_bulk(reports[3]) + b"\xa5")
     add("bulk_stream_resync", stream, "ok", "bulk", frames[:4] + frames[6:], None,
         "garbage, a false sync, one corrupt frame (its 2 frames lost), a trailing half sync")
+    # feature reports, checked field by field by the C test (test_vectors.c: check_features)
+    info = DeviceInfo("SKIN-0042", SensorGeometry(4, 4, 750.0, 8), frames_per_report=2,
+                      firmware=(1, 2, 3), boot_id=0xBEEF, streaming=True)
+    files["device_info.bin"] = info.encode()
+    files["command_set_rate.bin"] = encode_command(Command.SET_RATE, 750_000)
+    files["status_ok.bin"] = encode_status(Command.TARE, Status.OK, 7)
     return entries, files
 
 
