@@ -197,3 +197,27 @@ def test_url_parsing() -> None:
         SourceURL.parse("hid://12:zz").vid_pid(0, 0)
     assert not FaultPlan.parse("") and FaultPlan.parse("drop:0.5,reset@3,reset@9").at["reset"] == {
         3, 9}
+
+
+def test_backends_are_imported_lazily_and_entry_points_add_schemes(monkeypatch) -> None:
+    import subprocess
+    import sys
+    from types import SimpleNamespace
+
+    code = ("import sys, tactedge as te\n"
+            "s = te.open_sensor('sim://?speed=max'); s.read(1.0); s.close()\n"
+            "print(sorted(m for m in ('hid', 'hidraw', 'usb', 'tactedge.sources.hid',"
+            " 'tactedge.sources.usb') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+    import tactedge.sources as sources
+
+    ep = SimpleNamespace(name="fake", value="tactedge.sources.sim:SimSource")
+    monkeypatch.setattr(sources, "entry_points", lambda group: [ep] if group else [])
+    with open_sensor("fake://?speed=max", generator=ramp()) as s:
+        assert len(s.read(1.0)) > 0
+    bad = SimpleNamespace(name="bad", value="tactedge.frame:FrameBatch")
+    monkeypatch.setattr(sources, "entry_points", lambda group: [bad])
+    with pytest.raises(ConfigError, match="not a FrameSource"):
+        open_sensor("bad://")
