@@ -26,7 +26,7 @@ from .integrity import check as check_integrity
 from .integrity import seal
 from .onnx_export import Form, auto_int8_form, build_export_module, to_onnx_bytes
 from .quantize import QuantConfig, calibration_subset, quantize_int8
-from .report import count_macs, latency_ms, make_session
+from .report import count_macs, interleaved_ms, make_session, summarize_ms
 from .verify import (
     PARITY_TOL,
     agreement,
@@ -161,6 +161,10 @@ def _fp32(run: PreparedRun, form: Form) -> tuple[bytes, Any]:
     return to_onnx_bytes(module, int(cfg.length), int(cfg.taxels)), module
 
 
+def _call(session: Any, x: F32) -> Callable[[], object]:
+    return lambda: session.run(None, {"window": x})
+
+
 def _accuracy(logits: F32, labels: npt.NDArray[np.int64]) -> float:
     return float((logits.argmax(1) == labels).mean())
 
@@ -250,9 +254,7 @@ def export_prepared(
     report: dict[str, Any] = {
         "test_windows": len(run.test_y),
         "accuracy": {"fp32": _accuracy(logits32, run.test_y)},
-        "latency_ms": {"batch": 1, "threads": 1,
-                       "fp32": latency_ms(lambda: sess32.run(None, {"window": one}),
-                                          options.timing_repeats)},
+        "latency_ms": {"batch": 1, "threads": 1},
         "size_bytes": {"fp32": len(fp32)},
         "macs": count_macs(fp32)["total"],
         "graph_form": {"fp32": options.fp32_form},
@@ -283,14 +285,16 @@ def export_prepared(
         report["accuracy"]["int8"] = agree.get("accuracy_int8")
         report["top1_agreement"] = agree["top1_agreement"]
         report["accuracy_diff_pp"] = agree.get("accuracy_diff_pp")
-        report["latency_ms"]["int8"] = latency_ms(
-            lambda: sess8.run(None, {"window": one}), options.timing_repeats)
         report["size_bytes"]["int8"] = len(int8)
         report["graph_form"]["int8"] = form
         used = len(calibration_subset(run.calib_x, options.quant))
         report["quantization"] = {**options.quant.to_dict(), "calibration_windows": used,
                                   "calibration_source": run.calib_source}
         final = int8
+    timed = {"fp32": sess32} if options.precision == "fp32" else {"fp32": sess32, "int8": sess8}
+    times = interleaved_ms([_call(s, one) for s in timed.values()], options.timing_repeats)
+    for name, t in zip(timed, times, strict=True):
+        report["latency_ms"][name] = summarize_ms(t)
     report["verification"] = verification
 
     def build(integrity: dict[str, Any]) -> bytes:

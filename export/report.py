@@ -26,10 +26,12 @@ __all__ = [
     "CpuPeak",
     "count_macs",
     "cpu_peak",
+    "interleaved_ms",
     "latency_ms",
     "make_session",
     "peak_limits",
     "stable_softmax",
+    "summarize_ms",
 ]
 
 # Per-core multiply-accumulates per cycle the vector units sustain (two 512-bit ports):
@@ -179,22 +181,40 @@ def make_session(model: bytes | str | Path, threads: int = 1) -> Any:
         raise BundleCorruptError(f"onnxruntime cannot load the model: {exc}") from exc
 
 
-def latency_ms(
-    fn: Callable[[], object], repeats: int = 200, warmup: int = 10
-) -> dict[str, float]:
-    """p50 / p99 / mean wall time of ``fn()`` in milliseconds."""
+def interleaved_ms(
+    calls: list[Callable[[], object]], repeats: int, chunk: int = 10, warmup: int = 3
+) -> list[npt.NDArray[np.float64]]:
+    """Wall times (ms) of each call, ``repeats`` each, taken round-robin in chunks, so
+    that load from other processes falls on every call alike (the machine is shared)."""
     if repeats < 1:
         raise ConfigError(f"repeats must be >= 1, got {repeats}")
-    for _ in range(warmup):
-        fn()
-    times = np.empty(repeats)
-    for i in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times[i] = time.perf_counter() - t0
-    times *= 1e3
+    for c in calls:
+        for _ in range(warmup):
+            c()
+    times: list[list[float]] = [[] for _ in calls]
+    done = 0
+    while done < repeats:
+        n = min(chunk, repeats - done)
+        for i, c in enumerate(calls):
+            for _ in range(n):
+                t0 = time.perf_counter()
+                c()
+                times[i].append((time.perf_counter() - t0) * 1e3)
+        done += n
+    return [np.asarray(t) for t in times]
+
+
+def summarize_ms(times: npt.NDArray[np.float64]) -> dict[str, float]:
+    """p50 / p99 / mean of wall times in ms."""
     return {
         "p50": round(float(np.percentile(times, 50)), 4),
         "p99": round(float(np.percentile(times, 99)), 4),
         "mean": round(float(times.mean()), 4),
     }
+
+
+def latency_ms(
+    fn: Callable[[], object], repeats: int = 200, warmup: int = 10
+) -> dict[str, float]:
+    """p50 / p99 / mean wall time of ``fn()`` in milliseconds."""
+    return summarize_ms(interleaved_ms([fn], repeats, warmup=warmup)[0])

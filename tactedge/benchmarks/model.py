@@ -19,7 +19,6 @@ import json
 import os
 import sys
 import tempfile
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -90,24 +89,6 @@ def _predict(fn: Callable[[F32], F32], x: F32, batch: int = THROUGHPUT_BATCH) ->
                            for i in range(0, len(x), batch)])
 
 
-def _interleaved(calls: list[Callable[[], object]], repeats: int) -> list[npt.NDArray[np.float64]]:
-    """Per-call wall times (ms), ``repeats`` each, taken in round-robin chunks."""
-    for c in calls:
-        for _ in range(3):
-            c()
-    times: list[list[float]] = [[] for _ in calls]
-    done = 0
-    while done < repeats:
-        n = min(_CHUNK, repeats - done)
-        for i, c in enumerate(calls):
-            for _ in range(n):
-                t0 = time.perf_counter()
-                c()
-                times[i].append((time.perf_counter() - t0) * 1e3)
-        done += n
-    return [np.asarray(t) for t in times]
-
-
 def _bind(fn: Callable[[F32], F32], x: F32) -> Callable[[], object]:
     return lambda: fn(x)
 
@@ -115,6 +96,7 @@ def _bind(fn: Callable[[F32], F32], x: F32) -> Callable[[], object]:
 def measure(variants: list[Variant], test_x: F32, test_y: npt.NDArray[np.int64] | None,
             repeats: int = 200, batch_repeats: int = 20) -> None:
     """Fill each variant's ``results``: accuracy, agreement, latency, throughput."""
+    from tactedge.export.report import interleaved_ms
     if len(test_x) == 0:
         raise DatasetError("no test windows to measure on")
     one = np.ascontiguousarray(test_x[:1])
@@ -136,14 +118,14 @@ def measure(variants: list[Variant], test_x: F32, test_y: npt.NDArray[np.int64] 
             v.results["agreement_vs_ort_fp32"] = float((top1 == ref).mean())
     for threads in THREADS:
         fns = [v.make(threads) for v in variants]
-        lat = _interleaved([_bind(f, one) for f in fns], repeats)
+        lat = interleaved_ms([_bind(f, one) for f in fns], repeats, chunk=_CHUNK)
         for v, t in zip(variants, lat, strict=True):
             v.results.setdefault("latency_ms", {})[f"{threads}t"] = {
                 "p50": round(float(np.percentile(t, 50)), 4),
                 "p99": round(float(np.percentile(t, 99)), 4),
             }
     fns = [v.make(max(THREADS)) for v in variants]
-    thr = _interleaved([_bind(f, big) for f in fns], batch_repeats)
+    thr = interleaved_ms([_bind(f, big) for f in fns], batch_repeats, chunk=_CHUNK)
     for v, t in zip(variants, thr, strict=True):
         v.results["throughput_wps"] = round(THROUGHPUT_BATCH / (float(np.median(t)) / 1e3), 1)
         v.results["throughput_threads"] = max(THREADS)
