@@ -216,8 +216,8 @@ static inline tf_verdict tf_unpack_report(const uint8_t *in, size_t len, tf_head
     } else {
         for (i = 0; i < count; i++) {
             const uint8_t *q = p + (i / 2u) * 3u;
-            samples[i] = (i & 1u) ? (uint16_t)((q[1] >> 4) | (q[2] << 4))
-                                  : (uint16_t)(q[0] | ((q[1] & 0x0Fu) << 8));
+            samples[i] = (uint16_t)((i & 1u) ? ((unsigned)q[1] >> 4 | (unsigned)q[2] << 4)
+                                             : ((unsigned)q[0] | ((unsigned)q[1] & 0x0Fu) << 8));
         }
     }
     return TF_OK;

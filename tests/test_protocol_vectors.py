@@ -55,19 +55,31 @@ def test_committed_vectors_match_the_encoder(tmp_path: Path) -> None:
         assert f.read_bytes() == (VECTORS / f.name).read_bytes(), f"{f.name} is stale"
 
 
+SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-g"]
+
+
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 def test_c_header_passes_the_same_vectors(tmp_path: Path) -> None:
     exe = tmp_path / "test_vectors"
-    build = subprocess.run(
-        ["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-Wconversion", "-O1",
-         "-I", str(ROOT / "firmware_protocol"), str(ROOT / "firmware_protocol/test/test_vectors.c"),
-         "-o", str(exe)],
-        capture_output=True, text=True,
-    )
-    assert build.returncode == 0, build.stderr
-    run = subprocess.run([str(exe), str(VECTORS)], capture_output=True, text=True)
-    assert run.returncode == 0, run.stdout
+
+    def build(extra: list[str]) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            ["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-Wconversion", "-O1",
+             *extra, "-I", str(ROOT / "firmware_protocol"),
+             str(ROOT / "firmware_protocol/test/test_vectors.c"), "-o", str(exe)],
+            capture_output=True, text=True,
+        )
+
+    # with AddressSanitizer/UBSan where the toolchain has them: the fuzz rounds then prove
+    # the header never reads out of bounds
+    built = build(SANITIZE)
+    if built.returncode != 0 and "sanitize" in built.stderr + built.stdout:
+        built = build([])
+    assert built.returncode == 0, built.stderr
+    run = subprocess.run([str(exe), str(VECTORS), "50000"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout + run.stderr
     assert f"{len(INDEX)} vectors, 0 failures" in run.stdout
+    assert "ok   fuzz: 50000 buffers, 0 accepted" in run.stdout
 
 
 def test_feature_report_vectors_decode() -> None:

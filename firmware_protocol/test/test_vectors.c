@@ -1,6 +1,7 @@
 /* Host test of tactile_frame.h against the golden vectors.
  *   cc -std=c99 -Wall -Wextra -Werror -pedantic -I firmware_protocol \
  *      firmware_protocol/test/test_vectors.c -o test_vectors && ./test_vectors firmware_protocol/vectors
+ *   (optional second argument: fuzz rounds, default 100000; add -fsanitize=address,undefined)
  * Prints one line per vector and exits non-zero on any disagreement. */
 #include <stdio.h>
 #include <stdlib.h>
@@ -140,6 +141,41 @@ static int check_features(const char *dir)
     return bad;
 }
 
+/* Random and mutated buffers through every reader: under -fsanitize=address,undefined this
+ * proves the header never reads out of bounds, whatever arrives. */
+static uint32_t rng_state = 2463534242u;
+static uint32_t xorshift(void)
+{
+    rng_state ^= rng_state << 13; rng_state ^= rng_state >> 17; rng_state ^= rng_state << 5;
+    return rng_state;
+}
+
+static int fuzz(long rounds)
+{
+    static uint8_t buf[4096];
+    static const uint16_t adc[32] = {0};
+    tf_header h = {0, TF_U8, 2, 16, 0xBEEF, 1333, 0, 0};
+    long r, accepted = 0;
+    size_t good = tf_pack_report(buf, sizeof buf, &h, adc);
+    for (r = 0; r < rounds; r++) {
+        size_t len = xorshift() % 200u, i, pos = 0, n;
+        const uint8_t *rep;
+        if (r % 2) {
+            for (i = 0; i < len; i++) buf[i] = (uint8_t)xorshift();
+        } else {
+            h.seq = (uint32_t)r;
+            len = tf_pack_report(buf, sizeof buf, &h, adc);
+            buf[xorshift() % len] ^= (uint8_t)(1u + xorshift() % 255u);
+            if (r % 4 == 0) len = xorshift() % (len + 1u);
+        }
+        if (tf_unpack_report(buf, len, &h, samples, MAX_SAMPLES) == TF_OK) accepted++;
+        while (tf_bulk_next(buf, len, &pos, &rep, &n) == TF_OK) pos += TF_BULK_PREFIX + n;
+        h.format = TF_U8; h.frame_count = 2; h.taxels = 16;
+    }
+    printf("%s fuzz: %ld buffers, %ld accepted\n", accepted ? "FAIL" : "ok  ", rounds, accepted);
+    return good == 0 || accepted != 0;
+}
+
 int main(int argc, char **argv)
 {
     const char *dir = argc > 1 ? argv[1] : "firmware_protocol/vectors";
@@ -183,6 +219,7 @@ int main(int argc, char **argv)
     }
     fclose(index);
     failures += check_features(dir);
+    failures += fuzz(argc > 2 ? atol(argv[2]) : 100000);
     printf("%d vectors, %d failures\n", total, failures);
     return failures != 0 || total == 0;
 }
