@@ -167,9 +167,16 @@ class FakeUsbDevice:
         self._bus = bus
         self.idVendor, self.idProduct = skin.vid, skin.pid
         self.bus, self.address = 1, 7  # pyusb: bus number and device address
-        self.serial_number = skin.info.serial
         self.stream = bytearray()  # what the bulk IN endpoint will deliver
         self.configured = False
+
+    @property
+    def serial_number(self) -> str:
+        # pyusb opens the device to read string descriptors; without permission it raises
+        if not self.skin.permission:
+            raise ValueError("The device has no langid (permission issue, no string "
+                             "descriptors supported or device error)")
+        return self.skin.info.serial
 
     def _check(self) -> None:
         if not self.skin.plugged:

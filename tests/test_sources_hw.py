@@ -236,6 +236,8 @@ def test_usb_unplug_replug_and_errors() -> None:
     skin.permission = False
     with pytest.raises(DevicePermissionError, match="udev"):
         usb_source(bus, clock)
+    with pytest.raises(DevicePermissionError, match="cannot read the serial"):
+        usb_source(bus, clock, serial="SKIN-A")
     skin.permission, skin.busy = True, True
     with pytest.raises(DeviceBusyError, match="/dev/bus/usb/001/007"):
         usb_source(bus, clock)

@@ -149,16 +149,26 @@ class UsbSource(FrameSource):
         return f"usb://{self.vid:04X}:{self.pid:04X}{serial}"
 
     def _find(self) -> Any:
-        want = self.serial
-
-        def match(dev: Any) -> bool:
-            return want is None or _serial(self._util, dev) == want
-
         try:
-            return self._core.find(backend=self._backend, idVendor=self.vid, idProduct=self.pid,
-                                   custom_match=match)
+            found = list(self._core.find(find_all=True, backend=self._backend,
+                                         idVendor=self.vid, idProduct=self.pid))
         except self._core.USBError as exc:
             raise translate(self._core, exc, self.name) from exc
+        if self.serial is None:
+            return found[0] if found else None
+        unreadable = []
+        for dev in found:
+            serial = _serial(self._util, dev)
+            if serial == self.serial:
+                return dev
+            if not serial:
+                unreadable.append(_node(dev))
+        if unreadable:  # reading a serial needs the device opened: no permission, no serial
+            raise DevicePermissionError(
+                f"cannot read the serial of {', '.join(unreadable)} to find {self.name}; "
+                + UDEV_HINT
+            )
+        return None
 
     def _connect(self) -> DeviceInfo:
         dev = self._find()
