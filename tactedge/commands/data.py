@@ -84,9 +84,12 @@ def _print(summary: dict[str, Any], as_json: bool) -> None:
           f"{g['rows']}×{g['cols']} taxels @ {g['rate_hz']:g} Hz, {g['adc_bits']}-bit "
           f"({summary['dtype']})")
     pc = summary["per_class"]
-    print(f"  classes: {summary['classes']} ({pc['min']}..{pc['max']} per class"
-          + (f", EMPTY: {', '.join(pc['empty'])}" if pc["empty"] else "") + ")"
-          + (f", unlabelled: {summary['unlabelled']}" if summary["unlabelled"] else ""))
+    if summary["classes"]:
+        print(f"  classes: {summary['classes']} ({pc['min']}..{pc['max']} per class"
+              + (f", EMPTY: {', '.join(pc['empty'])}" if pc["empty"] else "") + ")"
+              + (f", unlabelled: {summary['unlabelled']}" if summary["unlabelled"] else ""))
+    else:
+        print(f"  no classes: an unlabelled corpus ({summary['unlabelled']} samples)")
     if summary["nonfinite_samples"]:
         print(f"  WARNING: {summary['nonfinite_samples']} samples contain NaN/Inf")
     for k, v in summary["provenance"].items():
