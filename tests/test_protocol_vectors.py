@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ INDEX = json.loads((VECTORS / "index.json").read_text())["vectors"]
 
 
 @pytest.mark.parametrize("vec", INDEX, ids=[v["name"] for v in INDEX])
-def test_python_decoder_gives_the_expected_verdict(vec: dict) -> None:
+def test_python_decoder_gives_the_expected_verdict(vec: dict[str, Any]) -> None:
     data = (VECTORS / vec["file"]).read_bytes()
     dec = Decoder()
     if vec["framing"] == "bulk":

@@ -84,7 +84,7 @@ def test_hid_url_and_serial_selection() -> None:
                   plugged(firmware(serial="B"), 3, b"/dev/hidraw2")]
     with open_sensor("hid://1209:0001?serial=B", hidapi=bus, clock=clock,
                      sleep=clock.sleep) as src:
-        assert src.serial == "B" and len(src.read(0.1)) == 6
+        assert isinstance(src, HidSource) and src.serial == "B" and len(src.read(0.1)) == 6
     assert [d["serial"] for d in enumerate_hid(hidapi=bus)] == ["A", "B"]
     assert enumerate_hid(0x1234, None, hidapi=bus) == []
 
@@ -122,7 +122,7 @@ def test_hid_reconnects_after_replug_and_accounts_the_gap() -> None:
         skin.plugged = True
 
     clock.at(back, replug)
-    got = []
+    got: list[FrameBatch] = []
     while not got:
         b = src.read(0.5)
         if len(b):

@@ -95,8 +95,8 @@ def test_unplug_without_reconnect_raises() -> None:
 def test_replug_resumes_within_a_second_with_the_gap_and_no_repeat() -> None:
     clock = FakeClock()
     with sim("unplug@20", clock=clock, speed=1.0, downtime=3.0, reconnect=True) as s:
-        batches = []
-        while s.counters.reconnects == 0 or sum(map(len, batches)) < 60:
+        batches: list[FrameBatch] = []
+        while s.counters.reconnects == 0 or sum(len(b) for b in batches) < 60:
             batches.append(s.read(0.5))
         every = FrameBatch.concat(batches)
         gap = int(np.flatnonzero(every.lost_before)[0])

@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from types import TracebackType
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, Self
 
 from tactedge.errors import DeviceDisconnectedError, SourceError
 from tactedge.frame import FrameBatch
@@ -178,7 +178,7 @@ class FrameSource:
             self._closed = True
             self._close_raw()
 
-    def __enter__(self) -> FrameSource:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(
