@@ -80,6 +80,11 @@ def run(args: argparse.Namespace) -> int:
                 elif not args.json:
                     sys.stdout.write(text + "\n")
                 sys.stdout.flush()
+            elif not src.connected and now - last_draw >= 1.0:
+                last_draw = now
+                sys.stdout.write(("\x1b[H\x1b[2J" if tty else "")
+                                 + "skin disconnected; waiting for it to come back\n")
+                sys.stdout.flush()
             if done:
                 break
         if args.json:
