@@ -61,18 +61,27 @@ def test_contact_is_visible_and_values_are_sane() -> None:
     assert np.all(w.std(axis=1) > 0.3)  # noise and texture: never a flat line
 
 
+def _lag(lead: np.ndarray, trail: np.ndarray, max_lag: int = 200) -> int:
+    """Steps by which ``trail`` repeats ``lead`` (band-passed 15-200 Hz, unbiased)."""
+    f = np.fft.rfftfreq(lead.size, 1 / 750)
+    band = (f > 15) & (f < 200)
+    a, b = (np.fft.irfft(np.fft.rfft(x - x.mean()) * band, x.size) for x in (lead, trail))
+    lags = np.arange(-max_lag, max_lag + 1)
+    xc = [np.dot(a[max(0, -k): a.size - max(0, k)], b[max(0, k): b.size - max(0, -k)])
+          / (a.size - abs(k)) for k in lags]
+    return int(lags[int(np.argmax(xc))])
+
+
 def test_texture_travels_along_the_sweep_with_the_pitch_delay() -> None:
-    """Taxels one pitch apart along the sweep see the same texture ~pitch/speed later."""
+    """The taxel behind along the sweep feels the texture ~pitch/speed after the one ahead."""
     ds = synthesize(materials=16, per_class=3, seed=3)
     wood = [i for i, m in enumerate(labelled_bank(16)) if m.family == "wood"]
     lags = []
     for i in np.flatnonzero(np.isin(ds.labels, wood)):
         x = ds.windows()[i].astype(float)
-        a, b = x[:, 5] - x[:, 5].mean(), x[:, 6] - x[:, 6].mean()  # same row, next column
-        xc = [float(np.dot(a[: 1000 - k], b[k:])) for k in range(0, 200)]
-        lags.append(int(np.argmax(xc)))
-    # 4 mm / (3 cm/s ±20 %) at 750 Hz: 83..125 steps; earlier taxels lead
-    assert 70 <= np.median(lags) <= 135, lags
+        lags.append(_lag(x[:, 6], x[:, 5]))  # same row; column 2 is ahead of column 1
+    # 4 mm / (3 cm/s ±20 %) at 750 Hz: 83..125 steps
+    assert 80 <= np.median(lags) <= 130, lags
 
 
 def test_unlabelled_corpus_has_other_materials_and_motions() -> None:
