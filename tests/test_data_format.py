@@ -99,6 +99,22 @@ def test_corrupt_files_are_refused(tmp_path: Path) -> None:
         load_dataset(tmp_path / "missing.tds")
 
 
+def test_os_errors_become_dataset_errors(tmp_path: Path,
+                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    import tactedge.data as data
+
+    p = tmp_path / "locked.tds"
+    save_dataset(_ds(), p)
+
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(data, "read_tactedge", refuse)
+    with pytest.raises(DatasetError, match="cannot read the file .Permission denied") as info:
+        load_dataset(p)
+    assert isinstance(info.value.__cause__, PermissionError)
+
+
 def test_newer_version_is_refused(tmp_path: Path) -> None:
     p = tmp_path / "v.tds"
     save_dataset(_ds(), p)

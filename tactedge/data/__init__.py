@@ -45,12 +45,15 @@ def load_dataset(
     p = Path(path)
     if not p.is_file():
         raise DatasetError(f"{p}: no such dataset file")
-    if _is_hdf5(p):
-        from tactedge.data.tactmat import read_tactmat
+    try:
+        if _is_hdf5(p):
+            from tactedge.data.tactmat import read_tactmat
 
-        ds = read_tactmat(p, check_hash=verify)
-    else:
-        ds = read_tactedge(p, mmap=mmap, verify=verify)
+            ds = read_tactmat(p, check_hash=verify)
+        else:
+            ds = read_tactedge(p, mmap=mmap, verify=verify)
+    except OSError as exc:  # permissions, I/O errors: say which file, keep the cause
+        raise DatasetError(f"{p}: cannot read the file ({exc.strerror or exc})") from exc
     if ds.nonfinite_count:
         _log.warning("%s: %d of %d samples contain NaN or Inf", p, ds.nonfinite_count, len(ds))
     return ds
