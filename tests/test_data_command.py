@@ -57,3 +57,14 @@ def test_bad_file_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture
     bad.write_bytes(b"\x00" * 100)
     assert main(["data", "info", str(bad)]) == 1
     assert "not a tactedge dataset" in capsys.readouterr().err
+
+
+def test_plot(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    data = tmp_path / "s.tds"
+    assert main(["data", "synth", "--out", str(data), "--materials", "2", "--per-class", "11",
+                 "--length", "30"]) == 0
+    png = tmp_path / "p.png"
+    assert main(["data", "plot", str(data), "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["data", "plot", str(data), "--out", str(png), "--index", "99"]) == 1

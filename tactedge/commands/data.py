@@ -35,6 +35,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--drop-nonfinite", action="store_true",
                    help="drop samples holding NaN/Inf instead of refusing")
 
+    pl = sub.add_parser("plot", help="draw samples of a dataset to a PNG (all taxels over time)")
+    pl.add_argument("path")
+    pl.add_argument("--out", required=True, help="PNG to write")
+    pl.add_argument("--index", type=int, nargs="+", help="sample indices (default: one per "
+                    "class for up to 6 classes)")
+
     sp = sub.add_parser("split", help="print the study's split of a dataset as JSON")
     sp.add_argument("path")
     sp.add_argument("--split", default="full", choices=("full", "50/50", "80/20", "95/5"))
@@ -44,7 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     action: str = args.action
-    handler = {"synth": _synth, "info": _info, "convert": _convert, "split": _split}[action]
+    handler = {"synth": _synth, "info": _info, "convert": _convert, "split": _split,
+               "plot": _plot}[action]
     return handler(args)
 
 
@@ -158,4 +165,44 @@ def _split(args: argparse.Namespace) -> int:
         atomic_write_text(args.out, text)
     else:
         print(text)
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from tactedge.data import load_dataset
+    from tactedge.errors import ConfigError, require
+
+    ds = load_dataset(args.path)
+    if args.index:
+        idx = list(args.index)
+        bad = [i for i in idx if not 0 <= i < len(ds)]
+        if bad:
+            raise ConfigError(f"sample indices {bad} outside 0..{len(ds) - 1}")
+    else:
+        classes = [c for c in range(ds.n_classes) if (ds.labels == c).any()][:6]
+        idx = [int(np.flatnonzero(ds.labels == c)[0]) for c in classes] or list(
+            range(min(3, len(ds))))
+    if not idx:
+        raise ConfigError(f"{args.path} holds no samples to plot")
+    mpl: Any = require("matplotlib", "plot", "drawing samples")
+    mpl.use("Agg")
+    plt: Any = require("matplotlib.pyplot", "plot", "drawing samples")
+    fig, axes = plt.subplots(len(idx), 1, figsize=(10, 2.2 * len(idx)), squeeze=False)
+    rate = ds.geometry.rate_hz
+    for ax, i in zip(axes[:, 0], idx, strict=True):
+        w = np.asarray(ds.windows()[i], dtype=np.float64)
+        ax.plot(np.arange(w.shape[0]) / rate, w, lw=0.5)
+        label = ds.class_names[ds.labels[i]] if ds.labels[i] >= 0 else "unlabelled"
+        ax.set_ylabel("digits")
+        ax.set_title(f"sample {i}: {label}", fontsize=9, loc="left")
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.tight_layout()
+    from pathlib import Path
+
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=100)
+    plt.close(fig)
+    print(f"wrote {args.out}", file=sys.stderr)
     return 0
