@@ -273,9 +273,10 @@ def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
         motion = np.zeros(mat_idx.size, np.int64)
     else:
         motion = rng.choice(4, size=mat_idx.size, p=[0.4, 0.2, 0.2, 0.2]).astype(np.int64)
+    # a sample is the middle 1.33 s of a SWEEP_S = 2 s sweep: the sweep is 1.5 samples long
     n_steps = int(round(length * 1.5))
     duration = n_steps / geometry.rate_hz
-    p = _sweep_params(rng, bank, mat_idx, motion, duration * SWEEP_S / SWEEP_S)
+    p = _sweep_params(rng, bank, mat_idx, motion, duration)
     days = _days(rng, _N_DAYS, geometry.taxels)
     skin = _Skin.make(geometry.taxels)
     start = (n_steps - length) // 2
