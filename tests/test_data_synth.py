@@ -155,3 +155,23 @@ def test_stream_windows_look_like_dataset_samples() -> None:
             f = _features(win[None])[0]
             hits += int(np.argmin(((centroids - f) ** 2).sum(1)) == j)
     assert hits >= 6  # of 8; chance is 2
+
+
+# Per-class mean level and mean within-sample std of synthesize(8, 2, seed=0, length=200)
+# under SYNTH_VERSION 2. A change to the generator's output must bump SYNTH_VERSION (the
+# shipped model and every recorded experiment name it) and update these numbers.
+_FINGERPRINT = {
+    2: ([40.99, 39.62, 40.55, 38.93, 37.45, 39.66, 36.64, 38.09],
+        [4.08, 3.41, 3.13, 2.53, 2.76, 2.35, 2.94, 2.76]),
+}
+
+
+def test_output_matches_the_synth_version_fingerprint() -> None:
+    ds = synthesize(materials=8, per_class=2, seed=0, length=200)
+    w = ds.windows().astype(float)
+    means = [float(w[ds.labels == c].mean()) for c in range(8)]
+    stds = [float(w[ds.labels == c].std(axis=1).mean()) for c in range(8)]
+    want_means, want_stds = _FINGERPRINT[SYNTH_VERSION]
+    # tolerant of last-bit float differences between platforms, not of model changes
+    assert np.allclose(means, want_means, atol=0.02), means
+    assert np.allclose(stds, want_stds, atol=0.02), stds
