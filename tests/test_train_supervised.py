@@ -163,3 +163,23 @@ def test_profiles_are_the_documented_protocols() -> None:
         lr_at(cpu, cpu.epochs)
     with pytest.raises(ConfigError):
         cpu.with_(epochs=0)
+
+
+def test_ctrl_c_keeps_the_best_epoch_so_far(
+    small_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import tactedge.train.supervised as sup
+
+    real = sup.lr_at
+
+    def interrupt_in_second_epoch(profile: object, epoch: int) -> float:
+        if epoch == 1:
+            raise KeyboardInterrupt
+        return real(profile, epoch)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(sup, "lr_at", interrupt_in_second_epoch)
+    config = train_supervised(TrainRequest(small_data, tmp_path / "r", SMALL.with_(epochs=5),
+                                           progress=False))
+    assert config["metrics"]["stopped"] == "interrupted"
+    assert config["metrics"]["epochs_run"] == 1 and config["metrics"]["best_epoch"] == 1
+    assert load_run(tmp_path / "r")[1]["metrics"]["stopped"] == "interrupted"

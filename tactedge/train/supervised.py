@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import random
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +36,7 @@ if TYPE_CHECKING:
     from tactedge.data import Dataset
 
 __all__ = [
+    "FitResult",
     "TrainRequest",
     "fit",
     "resolve_device",
@@ -58,6 +60,14 @@ class TrainRequest:
     force: bool = False
     progress: bool = True
     precision: str = "auto"  # auto | fp32 | bf16 (mixed precision; weights stay fp32)
+
+
+@dataclass(frozen=True)
+class FitResult:
+    state: dict[str, torch.Tensor]  # the best epoch's state_dict, on CPU
+    history: list[dict[str, float]]
+    best_epoch: int  # 1-based
+    stopped: str  # "completed" | "early" (patience) | "interrupted" (Ctrl-C)
 
 
 def seed_everything(seed: int) -> None:
@@ -120,6 +130,37 @@ def _evaluate(
     return loss / n, correct / n
 
 
+def _train_epoch(
+    model: TactileModel,
+    opt: torch.optim.Optimizer,
+    xt: torch.Tensor,
+    yt: torch.Tensor,
+    batches: list[npt.NDArray[np.int64]],
+    layout: torch.memory_format,
+    precision: str,
+    bar: Progress,
+    epoch: int,
+) -> tuple[float, float]:
+    """One pass over ``batches``; returns (mean loss, accuracy) on what it trained."""
+    device = xt.device
+    model.train()
+    run_loss, run_correct, seen = 0.0, 0, 0
+    for b, idx in enumerate(batches, 1):
+        it = torch.from_numpy(idx).to(device)
+        xb, yb = xt[it, None].contiguous(memory_format=layout), yt[it]
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+            logits, _ = model(xb)
+        loss = F.cross_entropy(logits.float(), yb)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()  # type: ignore[no-untyped-call]
+        opt.step()
+        run_loss += float(loss.detach()) * idx.size
+        run_correct += int((logits.detach().argmax(1) == yb).sum())
+        seen += idx.size
+        bar.step(epoch, b, len(batches), f"loss {run_loss / seen:.3f}")
+    return run_loss / max(1, seen), run_correct / max(1, seen)
+
+
 def fit(
     model: TactileModel,
     x_train: npt.NDArray[np.float32],
@@ -131,11 +172,13 @@ def fit(
     seed: int,
     progress: bool = True,
     precision: str = "fp32",
-) -> tuple[dict[str, torch.Tensor], list[dict[str, float]], int]:
-    """Train in place; return ``(best state_dict, per-epoch history, best epoch)``.
+) -> FitResult:
+    """Train in place; return the best state_dict, the per-epoch history and how it ended.
 
     ``x_*: [N, L, T]`` normalized windows; the best epoch is chosen on validation
     accuracy (ties: lower loss); with no validation samples, the last epoch wins.
+    Ctrl-C after the first epoch ends training and keeps the best epoch so far
+    (``stopped == "interrupted"``), so a long run is never thrown away.
     """
     if x_train.shape[0] < 2:
         raise ConfigError(f"need at least 2 training samples, got {x_train.shape[0]}")
@@ -143,69 +186,57 @@ def fit(
     layout = torch.channels_last if device.type == "cpu" else torch.contiguous_format
     model.to(device)
     model.to(memory_format=layout)  # type: ignore[call-overload]
-    xt = torch.from_numpy(x_train).to(device)
-    yt = torch.from_numpy(y_train).to(device)
-    xv = torch.from_numpy(x_val).to(device)
-    yv = torch.from_numpy(y_val).to(device)
+    xt, yt = torch.from_numpy(x_train).to(device), torch.from_numpy(y_train).to(device)
+    xv, yv = torch.from_numpy(x_val).to(device), torch.from_numpy(y_val).to(device)
     # Adam with coupled L2 (weight_decay), as the original TF training's L2 loss.
     opt = torch.optim.Adam(model.parameters(), lr=profile.lr, weight_decay=profile.weight_decay)
     rng = np.random.default_rng([seed, 7])
     bar = Progress(profile.epochs, enabled=progress)
     history: list[dict[str, float]] = []
-    best: tuple[float, float] = (-1.0, float("inf"))
+    best: tuple[float, float] = (-1.0, 0.0)  # (val accuracy, -val loss), larger is better
     best_state: dict[str, torch.Tensor] = {}
-    best_epoch, since_best = 0, 0
-    eval_batch = max(64, profile.batch_size)
-    for epoch in range(profile.epochs):
-        t0 = time.perf_counter()
-        lr = lr_at(profile, epoch)
-        for group in opt.param_groups:
-            group["lr"] = lr
-        model.train()
-        batches = _batches(rng.permutation(xt.shape[0]), profile.batch_size)
-        run_loss, run_correct, seen = 0.0, 0, 0
-        for b, idx in enumerate(batches, 1):
-            it = torch.from_numpy(idx).to(device)
-            xb, yb = xt[it, None].contiguous(memory_format=layout), yt[it]
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-                logits, _ = model(xb)
-            loss = F.cross_entropy(logits.float(), yb)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()  # type: ignore[no-untyped-call]
-            opt.step()
-            run_loss += float(loss.detach()) * idx.size
-            run_correct += int((logits.detach().argmax(1) == yb).sum())
-            seen += idx.size
-            bar.step(epoch + 1, b, len(batches), f"loss {run_loss / seen:.3f}")
-        val_loss, val_acc = _evaluate(model, xv, yv, eval_batch) if xv.shape[0] else (0.0, 0.0)
-        rec = {
-            "epoch": epoch + 1,
-            "lr": lr,
-            "train_loss": run_loss / max(1, seen),
-            "train_accuracy": run_correct / max(1, seen),
-            "val_loss": val_loss,
-            "val_accuracy": val_acc,
-            "seconds": time.perf_counter() - t0,
-        }
-        history.append(rec)
-        score = (val_acc, -val_loss) if xv.shape[0] else (float(epoch), 0.0)
-        improved = score > (best[0], -best[1])
-        if improved:
-            best = (score[0], -score[1])
-            best_state = {
-                k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()
-            }
-            best_epoch, since_best = epoch + 1, 0
-        else:
-            since_best += 1
-        bar.end_epoch(
-            epoch + 1,
-            f"loss {rec['train_loss']:.3f} acc {rec['train_accuracy']:.3f} "
-            f"val_loss {val_loss:.3f} val_acc {val_acc:.3f}{' *' if improved else ''}",
-        )
-        if profile.patience is not None and since_best >= profile.patience:
-            break
-    return best_state, history, best_epoch
+    best_epoch, since_best, stopped = 0, 0, "completed"
+    try:
+        for epoch in range(1, profile.epochs + 1):
+            t0 = time.perf_counter()
+            lr = lr_at(profile, epoch - 1)
+            for group in opt.param_groups:
+                group["lr"] = lr
+            batches = _batches(rng.permutation(xt.shape[0]), profile.batch_size)
+            loss, acc = _train_epoch(model, opt, xt, yt, batches, layout, precision, bar, epoch)
+            has_val = xv.shape[0] > 0
+            val_loss, val_acc = _evaluate(model, xv, yv, max(64, profile.batch_size)) \
+                if has_val else (0.0, 0.0)
+            history.append({
+                "epoch": epoch, "lr": lr, "train_loss": loss, "train_accuracy": acc,
+                "val_loss": val_loss, "val_accuracy": val_acc,
+                "seconds": time.perf_counter() - t0,
+            })
+            score = (val_acc, -val_loss) if has_val else (float(epoch), 0.0)
+            improved = score > best
+            if improved:
+                best, best_epoch, since_best = score, epoch, 0
+                best_state = {
+                    k: v.detach().to("cpu").contiguous().clone()
+                    for k, v in model.state_dict().items()
+                }
+            else:
+                since_best += 1
+            bar.end_epoch(
+                epoch,
+                f"loss {loss:.3f} acc {acc:.3f} val_loss {val_loss:.3f} "
+                f"val_acc {val_acc:.3f}{' *' if improved else ''}",
+            )
+            if profile.patience is not None and since_best >= profile.patience:
+                stopped = "early"
+                break
+    except KeyboardInterrupt:
+        if not best_state:
+            raise
+        stopped = "interrupted"
+        if progress:
+            print(f"\ninterrupted: keeping the best epoch so far ({best_epoch})", file=sys.stderr)
+    return FitResult(best_state, history, best_epoch, stopped)
 
 
 def _model_config(req: TrainRequest, length: int, taxels: int, classes: int) -> ModelConfig:
@@ -246,9 +277,10 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
     cfg = _model_config(req, length, taxels, k)
     model = build_model(cfg)
     t_fit = time.perf_counter()
-    best_state, history, best_epoch = fit(
+    result = fit(
         model, x_tr, y_tr, x_va, y_va, req.profile, device, req.seed, req.progress, precision
     )
+    best_state, history, best_epoch = result.state, result.history, result.best_epoch
     fit_seconds = time.perf_counter() - t_fit
     model.load_state_dict(best_state)
     logits = predict_logits(model, x_te, str(device))
@@ -285,6 +317,7 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
             "val_accuracy": best["val_accuracy"],
             "best_epoch": best_epoch,
             "epochs_run": len(history),
+            "stopped": result.stopped,
             "test": test,
         },
         "timing": {
