@@ -35,13 +35,18 @@ TARGET = ROOT / "tactedge" / "models" / "default.onnx"
 MAX_BYTES = 2 * 1024 * 1024
 # The demo's check: the int8 model on the live simulated skin must beat chance by this factor.
 MIN_SIM_ACCURACY_VS_CHANCE = 4.0
+# Tried in order until the export's int8-vs-fp32 verification passes (it refuses, never ships
+# a worse int8 model); percentile first, the export's measured default.
+CALIBRATIONS = ("percentile", "entropy", "minmax")
 
 
-def _tactedge(*args: str) -> dict[str, Any]:
+def _tactedge(*args: str, may_fail: bool = False) -> dict[str, Any] | None:
     cmd = [sys.executable, "-m", "tactedge", *args]
     print("+ tactedge " + shlex.join(args), file=sys.stderr, flush=True)
     t0 = time.monotonic()
     proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
+    if proc.returncode != 0 and may_fail:
+        return None
     if proc.returncode != 0:
         sys.exit(f"build_default_model: step failed ({proc.returncode}): "
                  f"tactedge {shlex.join(args)}")
@@ -78,6 +83,20 @@ def _complete_provenance(bundle: Path, extra: dict[str, Any]) -> bytes:
     return update_metadata(bundle.read_bytes(), provenance=extra)
 
 
+def _train_summary(run_dir: Path) -> dict[str, Any]:
+    """What ``tactedge train --json`` printed, rebuilt from the run's config (for --resume)."""
+    cfg = json.loads((run_dir / "config.json").read_text())
+    m, t = cfg.get("metrics", {}), cfg.get("timing", {})
+    split = cfg.get("split", {})
+    return {
+        "profile": (cfg.get("profile") or {}).get("name"),
+        "epochs_run": m.get("epochs_run"), "best_epoch": m.get("best_epoch"),
+        "split_sizes": split.get("sizes"), "test_accuracy": m.get("test_accuracy"),
+        "val_accuracy": m.get("val_accuracy"), "fit_seconds": t.get("fit_seconds"),
+        "threads": t.get("threads"),
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--profile", default="cpu", help="training profile (default: cpu)")
@@ -87,6 +106,10 @@ def main() -> int:
     parser.add_argument("--epochs", type=int, default=None, help="override the profile's epochs")
     parser.add_argument("--work", type=Path, default=None, help="keep intermediate files here")
     parser.add_argument("--out", type=Path, default=TARGET, help=f"default: {TARGET}")
+    parser.add_argument("--calibration", choices=CALIBRATIONS, default=None,
+                        help="only this int8 calibration (default: try them in order)")
+    parser.add_argument("--resume", action="store_true",
+                        help="reuse the corpus and run already in --work (after a failed step)")
     args = parser.parse_args()
 
     work_ctx = tempfile.TemporaryDirectory(prefix="tactedge-build-") if args.work is None else None
@@ -105,9 +128,21 @@ def main() -> int:
     export_args = ["export", str(run_dir), "--out", str(bundle), "--precision", "int8", "--json"]
 
     t0 = time.monotonic()
-    corpus = _tactedge(*synth_args)
-    trained = _tactedge(*train_args)
-    exported = _tactedge(*export_args)
+    resume = args.resume and (run_dir / "config.json").is_file()
+    if resume:
+        corpus = _tactedge("data", "info", str(data), "--json") or {}
+        trained = _train_summary(run_dir)
+    else:
+        corpus = _tactedge(*synth_args) or {}
+        trained = _tactedge(*train_args) or {}
+    exported = None
+    for method in (args.calibration,) if args.calibration else CALIBRATIONS:
+        exported = _tactedge(*export_args, "--calibration", method, may_fail=True)
+        if exported is not None:
+            export_args += ["--calibration", method]
+            break
+    if exported is None:
+        sys.exit("build_default_model: no calibration method passes the int8 verification")
 
     from tactedge.data.synth import SYNTH_VERSION
     from tactedge.runtime.bundle import Bundle
@@ -115,9 +150,9 @@ def main() -> int:
     meta = Bundle.load(bundle).metadata
     if meta.precision != "int8":
         sys.exit(f"build_default_model: exported {meta.precision}, expected int8")
-    demo = _tactedge("demo", "--model", str(bundle), "--speed", "max", "--seconds", "2",
-                     *[a for m in range(meta.num_classes) for a in ("--material", str(m))],
-                     "--json")["summary"]
+    demo = (_tactedge("demo", "--model", str(bundle), "--speed", "max", "--seconds", "2",
+                      *[a for m in range(meta.num_classes) for a in ("--material", str(m))],
+                      "--json") or {})["summary"]
     chance = 1.0 / meta.num_classes
     if demo["accuracy"] is None or demo["accuracy"] < MIN_SIM_ACCURACY_VS_CHANCE * chance:
         sys.exit(f"build_default_model: sim accuracy {demo['accuracy']} is too close to chance")
