@@ -108,6 +108,10 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=TARGET, help=f"default: {TARGET}")
     parser.add_argument("--calibration", choices=CALIBRATIONS, default=None,
                         help="only this int8 calibration (default: try them in order)")
+    parser.add_argument("--form", choices=("conv2d", "taxel-major"), default=None,
+                        help="int8 graph form passed to tactedge export (default: its own)")
+    parser.add_argument("--min-agreement", type=float, default=None,
+                        help="int8/fp32 top-1 agreement the export must verify (default: its own)")
     parser.add_argument("--resume", action="store_true",
                         help="reuse the corpus and run already in --work (after a failed step)")
     args = parser.parse_args()
@@ -126,6 +130,10 @@ def main() -> int:
     if args.epochs:
         train_args += ["--epochs", str(args.epochs)]
     export_args = ["export", str(run_dir), "--out", str(bundle), "--precision", "int8", "--json"]
+    if args.form:
+        export_args += ["--form", args.form]
+    if args.min_agreement is not None:
+        export_args += ["--min-agreement", str(args.min_agreement)]
 
     t0 = time.monotonic()
     resume = args.resume and (run_dir / "config.json").is_file()
