@@ -56,6 +56,7 @@ def _tactedge(*args: str, may_fail: bool = False) -> dict[str, Any] | None:
 
 
 def _atomic_copy(data: bytes, target: Path) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent)
     try:
         with os.fdopen(fd, "wb") as f:
