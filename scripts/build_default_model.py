@@ -75,13 +75,11 @@ def _atomic_copy(data: bytes, target: Path) -> None:
 
 
 def _complete_provenance(bundle: Path, extra: dict[str, Any]) -> bytes:
-    """The bundle's bytes with ``extra`` merged into its provenance, re-validated.
+    """The bundle's bytes with ``extra`` merged into its provenance: validated, re-sealed
+    (fresh integrity digest) and loaded back by the runtime, all by the export's own tool."""
+    from tactedge.export import update_metadata
 
-    Through the export's own helper, so the bundle's integrity digest is re-sealed
-    (and the runtime loader has accepted the result)."""
-    from tactedge.export.pipeline import update_metadata
-
-    return update_metadata(bundle.read_bytes(), provenance=extra)
+    return bytes(update_metadata(bundle.read_bytes(), provenance=extra))
 
 
 def _train_summary(run_dir: Path) -> dict[str, Any]:

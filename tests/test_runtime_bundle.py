@@ -91,3 +91,42 @@ def test_session_options_are_robot_friendly() -> None:
     assert so.intra_op_num_threads == 1
     assert so.get_session_config_entry("session.intra_op.allow_spinning") == "0"
     assert "ALL" in str(so.graph_optimization_level)
+
+
+def _sealed(meta_report_extra: dict[str, object] | None = None) -> bytes:
+    from dataclasses import replace
+
+    from tactedge.export.integrity import seal
+
+    meta = make_metadata()
+
+    def build(integrity: dict[str, object]) -> bytes:
+        report = {**meta.report, "integrity": integrity, **(meta_report_extra or {})}
+        return model_bytes(replace(meta, report=report))
+
+    data, _ = seal(build)
+    return data
+
+
+def test_sealed_bundle_loads_and_a_flipped_byte_is_refused(tmp_path: Path) -> None:
+    data = _sealed()
+    p = tmp_path / "sealed.onnx"
+    p.write_bytes(data)
+    assert Bundle.load(p).metadata.report["integrity"]["algorithm"] == "sha256-self-zeroed"
+    # Flip one byte inside the weights: still valid ONNX, quietly different answers.
+    w1 = np.random.default_rng(0).normal(0, 0.1, (20 * 16, 4)).astype(np.float32)
+    i = data.index(w1.tobytes()[:64]) + 9  # inside w1's raw data (same seed as the helper)
+    bad = bytearray(data)
+    bad[i] ^= 0x01
+    p.write_bytes(bytes(bad))
+    with pytest.raises(BundleCorruptError, match="integrity"):
+        Bundle.load(p)
+
+
+def test_unknown_integrity_record_is_refused(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    meta = make_metadata()
+    meta = replace(meta, report={"integrity": {"algorithm": "crc32", "value": "1"}})
+    with pytest.raises(BundleCorruptError, match="unknown integrity"):
+        Bundle.load(write_bundle(tmp_path / "x.onnx", meta))

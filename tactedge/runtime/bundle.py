@@ -8,6 +8,7 @@ outputs are exactly the ones the metadata declares.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -151,6 +152,7 @@ class Bundle:
             meta = BundleMetadata.from_json(text)
         except BundleError as exc:
             raise type(exc)(f"{where}: {exc}") from exc
+        _check_integrity(data, meta, where)
         _check_graph(session, meta, where)
         return cls(path=path, metadata=meta, session=session, threads=threads)
 
@@ -166,6 +168,35 @@ class Bundle:
         except Exception as exc:
             raise BundleError(f"inference failed: {_first_line(exc)}") from exc
         return logits, embedding
+
+
+INTEGRITY_ALGORITHM = "sha256-self-zeroed"
+
+
+def _check_integrity(data: bytes, meta: BundleMetadata, where: str) -> None:
+    """Verify ``report["integrity"]`` when the export sealed one.
+
+    ONNX has no checksum: a flipped byte in a weight still parses and runs, giving
+    quietly wrong answers. The export stores the SHA-256 of the file computed with the
+    digest's own 64 characters zeroed (``export/integrity.py``); this is the same check
+    in plain hashlib, so the robot needs nothing from the workstation side.
+    """
+    integrity = meta.report.get("integrity")
+    if integrity is None:
+        return  # unsealed (hand-built) bundles are accepted; `tactedge export` always seals
+    if not isinstance(integrity, dict) or integrity.get("algorithm") != INTEGRITY_ALGORITHM:
+        raise BundleCorruptError(f"{where}: unknown integrity record {integrity!r}")
+    digest = integrity.get("sha256")
+    if not (isinstance(digest, str) and len(digest) == 64):
+        raise BundleCorruptError(f"{where}: malformed integrity digest {digest!r}")
+    marker = digest.encode()
+    if data.count(marker) != 1 or (
+        hashlib.sha256(data.replace(marker, b"0" * 64)).hexdigest() != digest
+    ):
+        raise BundleCorruptError(
+            f"{where}: integrity check failed: the file is not the one that was exported "
+            "(damaged or edited after sealing)"
+        )
 
 
 def _first_line(exc: BaseException) -> str:
