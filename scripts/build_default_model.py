@@ -63,6 +63,7 @@ def _atomic_copy(data: bytes, target: Path) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # a package file, readable by every user (mkstemp makes 0600)
         os.replace(tmp, target)
     except BaseException:
         os.unlink(tmp)
