@@ -9,6 +9,8 @@ Choices, each measured on this project's model (``docs/export.md``):
 * QDQ, not QOperator: onnxruntime fuses DQ→Conv→Q into QLinearConv itself and
   keeps the graph readable; QOperator gives no speed-up and less portability.
 * Per-channel int8 weights (signed), uint8 activations (u8s8: the VNNI kernels' form).
+* MinMax calibration by default: on the trained model it keeps accuracy (±0 pp) and
+  agrees best with fp32; Entropy gave identical results, Percentile lost 1.1 pp.
 * The logit layer stays float (see :func:`_logit_layers`).
 * ``reduce_range`` off by default: it exists for CPUs without VNNI, where u8s8
   products can saturate; with VNNI it only costs precision. Offered as an option.
@@ -42,7 +44,7 @@ _CALIB_BATCH = 16
 class QuantConfig:
     """How to quantize; the defaults are the measured best (``docs/export.md``)."""
 
-    method: CalibrationName = "percentile"
+    method: CalibrationName = "minmax"
     per_channel: bool = True
     reduce_range: bool = False
     quant_format: QuantFormatName = "qdq"
