@@ -5,6 +5,10 @@ model are part of the package. By default it sweeps four materials for 3 s each
 in real time (``--speed 1``): about 12 s, six predictions per material, and the
 latency printed is what a robot would see (frame arrival → prediction), not a
 throughput figure. ``--speed max`` runs as fast as the CPU allows.
+
+The simulated skin idles between sweeps and makes and breaks contact; with a
+bundle that carries a contact gate those windows are counted as no-contact and
+not classified, and the accuracy is over the classified (in-contact) windows.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from tactedge.geometry import SensorGeometry
 
 if TYPE_CHECKING:
     from tactedge.runtime.classifier import Prediction
+    from tactedge.runtime.contact import ContactGate
 
 DEFAULT_MATERIALS = 4
 DEFAULT_SECONDS = 3.0
@@ -140,7 +145,9 @@ def run(args: argparse.Namespace) -> int:
         file=out,
     )
     records: list[dict[str, Any]] = []
-    totals = {"frames": 0, "lost_frames": 0, "windows": 0, "dropped_gap": 0}
+    totals = {"frames": 0, "lost_frames": 0, "windows": 0, "dropped_gap": 0, "no_contact": 0}
+    gate = clf.contact_gate
+    print(_gate_note(gate), file=out)
     t0 = time.perf_counter()
     try:
         for m in materials:
@@ -158,11 +165,22 @@ def run(args: argparse.Namespace) -> int:
     summary = _summary(
         records, totals, time.perf_counter() - t0, materials, args, str(model), clf.class_names
     )
+    summary["contact_gate"] = None if gate is None else gate.to_dict()
     if args.json:
         print(json.dumps({"summary": summary, "predictions": records}, indent=2))
     else:
         print(_format_summary(summary))
     return 0
+
+
+def _gate_note(gate: ContactGate | None) -> str:
+    if gate is None:
+        return "contact gate: none in this bundle (every window is classified, idle ones too)"
+    return (
+        f"contact gate: a window is classified only if >= {100 * gate.min_fraction:g} % of its "
+        f"frames have mean normalized level > {gate.frame_threshold:.3f} "
+        "(fitted on the training windows); the rest count as no-contact"
+    )
 
 
 def _record(true: str, material: int, pred: Prediction) -> dict[str, Any]:
@@ -233,10 +251,12 @@ def _format_summary(s: dict[str, Any]) -> str:
         )
     return "\n".join(
         [
-            f"summary: {s['predictions']} predictions, accuracy {acc}",
+            f"summary: {s['predictions']} predictions, accuracy {acc}"
+            + (" (windows in contact)" if s.get("no_contact") else ""),
             f"  latency p50 {ms(s['latency_ms_p50'])}, p99 {ms(s['latency_ms_p99'])}"
             f"  (inference p50 {ms(s['inference_ms_p50'])}, p99 {ms(s['inference_ms_p99'])})",
             f"  frames {s['frames']}, lost {s['lost_frames']}, windows {s['windows']}, "
-            f"dropped across gaps {s['dropped_gap']}, wall {s['wall_s']:.2f} s",
+            f"dropped across gaps {s['dropped_gap']}, no contact (not classified) "
+            f"{s.get('no_contact', 0)}, wall {s['wall_s']:.2f} s",
         ]
     )

@@ -8,6 +8,12 @@ window stitched across lost frames is not a sweep the model was trained on. The
 rest come out of the C windower already normalized exactly as in training (the
 bundle's ``Normalizer``, fused into the same pass) in a numpy-owned float32
 buffer that goes to onnxruntime as a ``[m, 1, L, T]`` view, without another copy.
+
+When the bundle carries a contact gate (:mod:`tactedge.runtime.contact`), windows
+not in steady contact are counted (``stats.no_contact``) and never reach the
+model: the model only knows materials, so "nothing touched" must be decided
+before it is asked. ``stream(..., emit_no_contact=True)`` also yields them, as a
+:class:`Prediction` with ``label None`` and ``index -1``.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from tactedge.errors import BundleCorruptError, ConfigError, PreprocessError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
 from tactedge.runtime.bundle import Bundle
+from tactedge.runtime.contact import ContactGate
 from tactedge.runtime.metadata import BundleMetadata
 
 if TYPE_CHECKING:
@@ -37,6 +44,9 @@ __all__ = ["Classifier", "Prediction", "PredictionStream", "StreamStats", "softm
 _CHUNK = 256
 
 F32 = npt.NDArray[np.float32]
+# The probabilities of a window not in contact: none (shared, read-only).
+_NO_PROBS: F32 = np.zeros(0, np.float32)
+_NO_PROBS.flags.writeable = False
 
 
 def softmax(logits: npt.ArrayLike) -> F32:
@@ -51,7 +61,10 @@ def softmax(logits: npt.ArrayLike) -> F32:
 
 @dataclass(frozen=True, slots=True)
 class Prediction:
-    """One classified window.
+    """One classified window (or, with ``emit_no_contact``, one window not in contact).
+
+A window the contact gate turned away has ``label None``, ``index -1``,
+``confidence 0.0``, empty ``probabilities`` and ``inference_ms 0.0``.
 
     ``t_end``: device time (µs) of the window's last frame. ``latency_ms``: host time
     from that frame's arrival (``FrameBatch.t_host``) to this prediction being ready;
@@ -59,7 +72,7 @@ class Prediction:
     device sequence number of the last frame.
     """
 
-    label: str
+    label: str | None
     index: int
     confidence: float
     probabilities: F32
@@ -81,6 +94,7 @@ class StreamStats:
     lost_frames: int = 0
     windows: int = 0
     dropped_gap: int = 0
+    no_contact: int = 0  # windows the contact gate kept from the model (not in predictions)
     predictions: int = 0
     reloads_seen: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
@@ -93,6 +107,7 @@ class _Serving:
     bundle: Bundle
     normalizer: Normalizer  # predict()'s; guarded by ``lock`` (instances are not thread-safe)
     fixed_batch: int | None
+    gate: ContactGate | None
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
@@ -106,7 +121,7 @@ def _serving(bundle: Bundle) -> _Serving:
         raise BundleCorruptError(f"the bundle's normalization is refused: {exc}") from exc
     dim0 = bundle.session.get_inputs()[0].shape[0]
     fixed = dim0 if isinstance(dim0, int) and dim0 > 0 else None
-    serving = _Serving(bundle, normalizer, fixed)
+    serving = _Serving(bundle, normalizer, fixed, meta.contact_gate)
     # Run once on a neutral window: a bundle that loads but cannot run is refused here,
     # before it replaces anything (and the first live window does not pay the warm-up).
     zeros = np.zeros((1, meta.window.length, meta.geometry.taxels), np.float32)
@@ -186,6 +201,22 @@ class Classifier:
         x = self._prepare(serving, raw)
         return _infer(serving, x)
 
+    @property
+    def contact_gate(self) -> ContactGate | None:
+        """The served bundle's contact gate; None when it has none (nothing is gated)."""
+        return self._serving.gate
+
+    def in_contact(self, raw: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+        """``raw: [N, L, T]`` (or ``[L, T]``) → ``bool [N]``: the contact gate's verdict.
+
+        All True for a bundle without a gate. :meth:`predict` itself stays ungated.
+        """
+        serving = self._serving
+        x = self._prepare(serving, raw)
+        if serving.gate is None:
+            return np.ones(x.shape[0], dtype=bool)
+        return serving.gate.in_contact(x)
+
     def classify(self, raw: npt.ArrayLike) -> list[Prediction]:
         """Like :meth:`predict`, as :class:`Prediction` objects (no device times: ``t_end`` -1)."""
         t0 = time.perf_counter()
@@ -194,11 +225,17 @@ class Classifier:
         names = self.class_names
         return [_prediction(names, p, -1, -1, ms, ms) for p in softmax(logits)]
 
-    def stream(self, source: Any, stride: int | None = None) -> PredictionStream:
+    def stream(
+        self, source: Any, stride: int | None = None, *, emit_no_contact: bool = False
+    ) -> PredictionStream:
         """Classify a :class:`~tactedge.sources.FrameSource` (any iterable of FrameBatch)
         with a sliding window of the bundle's length every ``stride`` frames (default:
-        the bundle's stride). The caller keeps ownership of ``source``."""
-        return PredictionStream(self, source, stride)
+        the bundle's stride). The caller keeps ownership of ``source``.
+
+        Windows the contact gate refuses are counted in ``stats.no_contact``; with
+        ``emit_no_contact`` they are also yielded (``label None``, ``index -1``), in
+        time order with the classified ones, so a controller sees "nothing touched"."""
+        return PredictionStream(self, source, stride, emit_no_contact)
 
     def _prepare(self, serving: _Serving, raw: npt.ArrayLike) -> F32:
         meta = serving.bundle.metadata
@@ -235,7 +272,9 @@ def _prediction(
 class PredictionStream(Iterator[Prediction]):
     """The iterator :meth:`Classifier.stream` returns; ``.stats`` counts as it goes."""
 
-    def __init__(self, clf: Classifier, source: Any, stride: int | None) -> None:
+    def __init__(
+        self, clf: Classifier, source: Any, stride: int | None, emit_no_contact: bool = False
+    ) -> None:
         if stride is not None and stride < 1:
             raise ConfigError(f"stride must be >= 1, got {stride}")
         geometry = getattr(source, "geometry", None)
@@ -245,6 +284,7 @@ class PredictionStream(Iterator[Prediction]):
         self._source: Iterable[FrameBatch] = source
         self._geometry: SensorGeometry | None = geometry
         self._stride = stride
+        self._emit_no_contact = emit_no_contact
         self.stats = StreamStats()
         self._gen = self._run()
 
@@ -310,9 +350,52 @@ class PredictionStream(Iterator[Prediction]):
                 stats.dropped_gap += dropped
                 if dropped == m:
                     continue
-                data = win.data if dropped == 0 else np.ascontiguousarray(win.data[keep])
-                last = a + (np.asarray(win.end)[keep] - 1 - base)  # index into this batch
-                yield from self._classify(serving, data, batch, last)
+                last = a + (np.asarray(win.end) - 1 - base)  # index into this batch
+                if serving.gate is not None:
+                    touch = serving.gate.in_contact(win.data)
+                    idle = keep & ~touch
+                    n_idle = int(idle.sum())
+                    if n_idle:
+                        self.stats.no_contact += n_idle
+                        keep = keep & touch
+                        if self._emit_no_contact:
+                            yield from self._gated(win.data, batch, last, idle, keep)
+                            continue
+                    if not keep.any():
+                        continue
+                data = win.data if keep.all() else np.ascontiguousarray(win.data[keep])
+                yield from self._classify(serving, data, batch, last[keep])
+
+    def _gated(
+        self,
+        windows: F32,
+        batch: FrameBatch,
+        last: npt.NDArray[np.int64],
+        idle: npt.NDArray[np.bool_],
+        keep: npt.NDArray[np.bool_],
+    ) -> Iterator[Prediction]:
+        """Windows in time order: the classified ones and, between them, the idle ones."""
+        serving = self._clf._serving
+        touched: Iterator[Prediction] = iter(())
+        if keep.any():
+            data = np.ascontiguousarray(windows[keep])
+            touched = self._classify(serving, data, batch, last[keep])
+        now = time.monotonic()
+        for i in np.flatnonzero(idle | keep):
+            if keep[i]:
+                yield next(touched)
+                continue
+            j = int(last[i])
+            yield Prediction(
+                label=None,
+                index=-1,
+                confidence=0.0,
+                probabilities=_NO_PROBS,
+                t_end=int(batch.t_device[j]),
+                latency_ms=(now - float(batch.t_host[j])) * 1e3,
+                inference_ms=0.0,
+                seq_end=int(batch.seq[j]),
+            )
 
     def _classify(
         self, serving: _Serving, data: F32, batch: FrameBatch, last: npt.NDArray[np.int64]

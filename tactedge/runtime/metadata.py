@@ -17,7 +17,12 @@ The document (``FORMAT_VERSION`` 1)::
      "inputs": {"window": ["N", 1, L, T]},
      "outputs": {"logits": ["N", K], "embedding": ["N", D]},
      "provenance": {"dataset", "method", "split", "seed", "code_version", ...},
-     "report": {...measured accuracy / latency...}}
+     "report": {...measured accuracy / latency...},
+     "contact": {"frame_threshold", "min_fraction", "statistic", "fit"}}   # OPTIONAL
+
+``contact`` (:class:`~tactedge.runtime.contact.ContactGate`) is optional: a bundle
+without it is served ungated, exactly as before the gate existed, and its JSON
+is unchanged (the key is written only when there is a gate).
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from typing import Any, Literal, cast
 
 from tactedge.errors import BundleCorruptError, BundleVersionError, ConfigError
 from tactedge.geometry import SensorGeometry, WindowSpec
+from tactedge.runtime.contact import ContactGate
 
 __all__ = [
     "BATCH_DIM",
@@ -57,6 +63,7 @@ _TOP_KEYS = frozenset(
         "precision", "inputs", "outputs", "provenance", "report",
     }
 )
+_OPTIONAL_KEYS = frozenset({"contact"})
 
 Precision = Literal["fp32", "int8"]
 
@@ -84,6 +91,7 @@ class BundleMetadata:
     provenance: dict[str, Any]
     report: dict[str, Any] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
+    contact: dict[str, Any] | None = None  # ContactGate.to_dict(); None: no gate
 
     def __post_init__(self) -> None:
         # Validate on construction so that the writer cannot produce what the reader refuses.
@@ -115,6 +123,8 @@ class BundleMetadata:
             raise _bad(f"provenance lacks {missing}")
         if not isinstance(self.report, dict):
             raise _bad("report must be an object")
+        if self.contact is not None:
+            self.contact_gate  # noqa: B018 -- validates
         for what, value in (("provenance", self.provenance), ("report", self.report)):
             try:
                 json.dumps(value, allow_nan=False)
@@ -122,6 +132,19 @@ class BundleMetadata:
                 raise _bad(f"{what} is not plain JSON: {exc}") from exc
 
     # -- derived ---------------------------------------------------------------------------
+
+    @property
+    def contact_gate(self) -> ContactGate | None:
+        """The contact gate, or None for a bundle served ungated."""
+        if self.contact is None:
+            return None
+        if self.normalization.get("mode") != "fixed":
+            # Per-window z-scoring removes the signal level the gate reads.
+            raise _bad("a contact gate needs fixed-mode normalization")
+        try:
+            return ContactGate.from_dict(self.contact)
+        except ConfigError as exc:
+            raise _bad(str(exc)) from exc
 
     @property
     def num_classes(self) -> int:
@@ -142,7 +165,7 @@ class BundleMetadata:
     # -- JSON ------------------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        doc = {
             "format": FORMAT,
             "format_version": self.format_version,
             "class_names": list(self.class_names),
@@ -155,6 +178,9 @@ class BundleMetadata:
             "provenance": self.provenance,
             "report": self.report,
         }
+        if self.contact is not None:
+            doc["contact"] = self.contact
+        return doc
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True, allow_nan=False)
@@ -186,7 +212,7 @@ class BundleMetadata:
         missing = sorted(_TOP_KEYS - doc.keys())
         if missing:
             raise _bad(f"missing fields {missing}")
-        unknown = sorted(doc.keys() - _TOP_KEYS)
+        unknown = sorted(doc.keys() - _TOP_KEYS - _OPTIONAL_KEYS)
         if unknown:
             raise _bad(f"unknown fields {unknown}")
         names = doc["class_names"]
@@ -209,6 +235,7 @@ class BundleMetadata:
             embedding_dim=int(emb[1]),
             provenance=doc["provenance"],
             report=doc["report"],
+            contact=doc.get("contact"),
         )
         # The declared shapes must agree with what geometry, window and classes imply.
         if doc["inputs"] != {INPUT_NAME: list(meta.input_shape)}:
