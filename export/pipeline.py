@@ -307,9 +307,12 @@ def export_prepared(
             embedding_dim=int(cfg.embedding_dim),
             provenance=_provenance(run, run_dir),
             report=_plain({**report, "integrity": integrity}),
+            contact=gate,
         )
         return with_metadata(final, METADATA_KEY, meta.to_json())
 
+    say("contact gate from the training split")
+    gate = _contact_gate(run)
     say("sealing, loading back through the runtime, writing")
     data, _ = seal(build)
     # The robot's own loader must accept exactly these bytes before they reach disk.
@@ -327,6 +330,26 @@ def export_prepared(
     atomic_write_bytes(out_path, data)
     log.info("wrote %s (%d bytes)", out_path, len(data))
     return ExportResult(path=out_path, metadata=meta, size_bytes=len(data))
+
+
+def _contact_gate(run: PreparedRun) -> dict[str, Any] | None:
+    """The runtime's contact gate (``tactedge.runtime.contact``) fitted on training windows.
+
+    ``run.calib_x`` holds the run's training split (evenly spaced, normalized as on the
+    robot) unless ``--calib`` named another dataset; then the gate is left out rather
+    than fitted on data the model was not trained on. None too for z-score
+    normalization, which removes the signal level the gate reads.
+    """
+    from tactedge.runtime.contact import ContactGate
+
+    if run.calib_source != f"{run.data_path}:train":
+        log.warning("no contact gate: calibration data is not the run's training split")
+        return None
+    if run.normalizer.mode != "fixed":
+        log.warning("no contact gate: it needs fixed-mode normalization")
+        return None
+    gate = ContactGate.fit_windows(run.calib_x[:, 0], source=run.calib_source)
+    return _plain(gate.to_dict())  # type: ignore[no-any-return]
 
 
 def update_metadata(
