@@ -32,6 +32,7 @@ def make_metadata(
     classes: int = 3,
     dim: int = 4,
     geometry: SensorGeometry | None = None,
+    contact: dict[str, Any] | None = None,
 ) -> BundleMetadata:
     g = geometry or SensorGeometry()
     return BundleMetadata(
@@ -49,6 +50,7 @@ def make_metadata(
             "code_version": "test",
         },
         report={"accuracy": None},
+        contact=contact,
     )
 
 
