@@ -31,8 +31,11 @@ def test_demo_short_with_the_shipped_model(capsys: pytest.CaptureFixture[str]) -
     s = doc["summary"]
     meta = Bundle.load(default_model_path()).metadata
     per = (1500 - meta.window.length) // meta.window.stride + 1
-    assert s["frames"] == 1500 and s["predictions"] == per == len(doc["predictions"])
-    assert 0.0 <= s["accuracy"] <= 1.0 and s["latency_ms_p99"] >= s["latency_ms_p50"] > 0
+    assert s["frames"] == 1500 and s["windows"] == per
+    # A gated bundle keeps idle / onset windows from the model: they are counted instead.
+    assert s["predictions"] + s["no_contact"] == per and s["predictions"] == len(doc["predictions"])
+    if s["predictions"]:
+        assert 0.0 <= s["accuracy"] <= 1.0 and s["latency_ms_p99"] >= s["latency_ms_p50"] > 0
     assert s["dropped_gap"] == 0 and s["lost_frames"] == 0
 
 
@@ -69,3 +72,20 @@ def test_info_human_and_json(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert doc["provenance"]["method"] == "linear"
     assert main(["info"]) == 0  # the shipped model
     assert "provenance:" in capsys.readouterr().out
+
+
+def test_demo_reports_windows_the_contact_gate_keeps_out(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A threshold above the normalizer's clip: no window can be in contact.
+    gate = {"frame_threshold": 100.0, "min_fraction": 0.95, "statistic": "mean_normalized"}
+    model = write_bundle(tmp_path / "gated.onnx", make_metadata(length=50, stride=25, contact=gate))
+    assert main(["demo", "--model", str(model), "--speed", "max", "--seconds", "0.2"]) == 0
+    out = capsys.readouterr().out
+    assert "contact gate: a window is classified only if" in out
+    assert "summary: 0 predictions" in out and "no contact (not classified) 15" in out
+    rc = main(["demo", "--model", str(model), "--speed", "max", "--seconds", "0.2", "--json"])
+    assert rc == 0
+    s = json.loads(capsys.readouterr().out)["summary"]
+    assert (s["windows"], s["no_contact"], s["predictions"], s["accuracy"]) == (15, 15, 0, None)
+    assert s["contact_gate"]["frame_threshold"] == 100.0
