@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -151,7 +151,8 @@ class ContactGate:
             "median": round(mid, 6),
             "source": source,
         }
-        gate = cls(frame_threshold=round(threshold, 6), min_fraction=min_fraction, fit=fit)
+        gate = cls(frame_threshold=round(threshold, 6), min_fraction=min_fraction)
         passed = float(gate.in_contact(x.astype(np.float32, copy=False)).mean())
-        gate.fit["train_windows_in_contact"] = round(passed, 6)
-        return gate
+        # Recorded so that a bundle shows how much steady contact its own gate lets through.
+        fit["train_windows_in_contact"] = round(passed, 6)
+        return replace(gate, fit=fit)

@@ -124,7 +124,7 @@ class BundleMetadata:
         if not isinstance(self.report, dict):
             raise _bad("report must be an object")
         if self.contact is not None:
-            self.contact_gate  # noqa: B018 -- validates
+            _ = self.contact_gate  # parses, so a bad gate is refused here
         for what, value in (("provenance", self.provenance), ("report", self.report)):
             try:
                 json.dumps(value, allow_nan=False)
