@@ -32,7 +32,9 @@ if TYPE_CHECKING:
     from tactedge.runtime.contact import ContactGate
 
 DEFAULT_MATERIALS = 4
-DEFAULT_SECONDS = 3.0
+# Long enough for two sweeps per material: the skin idles between sweeps and only
+# windows in steady contact are classified.
+DEFAULT_SECONDS = 5.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
