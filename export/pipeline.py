@@ -228,10 +228,10 @@ def export_prepared(
     run: PreparedRun, run_dir: str | os.PathLike[str], out: str | os.PathLike[str],
     options: ExportOptions, say: Callable[[str], None] = lambda _: None,
 ) -> ExportResult:
+    from tactedge._atomic import atomic_write_bytes
     from tactedge.geometry import SensorGeometry, WindowSpec
     from tactedge.runtime.bundle import Bundle
     from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
-    from tactedge.train.files import atomic_write_bytes
 
     cfg = run.model.cfg
     geometry = SensorGeometry.from_dict(run.config["geometry"])

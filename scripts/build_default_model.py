@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import subprocess
 import sys
@@ -53,26 +52,6 @@ def _tactedge(*args: str, may_fail: bool = False) -> dict[str, Any] | None:
     print(f"  done in {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
     out: dict[str, Any] = json.loads(proc.stdout) if proc.stdout.strip() else {}
     return out
-
-
-def _atomic_copy(data: bytes, target: Path) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # a package file, readable by every user (mkstemp makes 0600)
-        os.replace(tmp, target)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-    dfd = os.open(target.parent, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
 
 
 def _complete_provenance(bundle: Path, extra: dict[str, Any]) -> bytes:
@@ -152,6 +131,7 @@ def main() -> int:
     if exported is None:
         sys.exit("build_default_model: no calibration method passes the int8 verification")
 
+    from tactedge._atomic import atomic_write_bytes
     from tactedge.data.synth import SYNTH_VERSION
     from tactedge.runtime.bundle import Bundle
 
@@ -187,7 +167,7 @@ def main() -> int:
     final = _complete_provenance(bundle, extra)
     if len(final) > MAX_BYTES:
         sys.exit(f"build_default_model: bundle is {len(final)} bytes (> {MAX_BYTES})")
-    _atomic_copy(final, args.out)
+    atomic_write_bytes(args.out, final)
     acc = meta.report.get("accuracy", {})
     print(json.dumps({
         "out": str(args.out), "size_bytes": len(final), "profile": args.profile,

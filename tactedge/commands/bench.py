@@ -1,4 +1,4 @@
-"""``tactedge bench preprocess`` (the C core against its numpy twin) or ``tactedge bench BUNDLE``."""
+"""``tactedge bench preprocess`` (the C core against its numpy twin) or ``bench BUNDLE``."""
 
 from __future__ import annotations
 

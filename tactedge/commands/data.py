@@ -160,7 +160,7 @@ def _split(args: argparse.Namespace) -> int:
     sp = make_splits(ds.labels, args.split, args.seed, n_classes=ds.n_classes)
     text = json.dumps(sp.to_dict())
     if args.out:
-        from tactedge.data.format import atomic_write_text
+        from tactedge._atomic import atomic_write_text
 
         atomic_write_text(args.out, text)
     else:

@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import os
 import struct
-import tempfile
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -33,11 +32,12 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge._atomic import atomic_file
 from tactedge.errors import DatasetError, GeometryMismatchError
 from tactedge.geometry import SensorGeometry
 
 __all__ = [
-    "FORMAT_VERSION", "MAGIC", "Dataset", "atomic_write_text", "read_tactedge", "write_tactedge",
+    "FORMAT_VERSION", "MAGIC", "Dataset", "read_tactedge", "write_tactedge",
 ]
 
 MAGIC = b"\x89TDS\r\n\x1a\n"
@@ -228,29 +228,18 @@ def write_tactedge(ds: Dataset, path: str | os.PathLike[str]) -> None:
         header["data_offset"] = data_offset = data_offset2
         header["file_size"] = data_offset + end
         blob = encode()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    _share(fd)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(_PREFIX.pack(MAGIC, FORMAT_VERSION, 0, len(blob)))
-            f.write(blob)
-            for name, arr in cols.items():
-                f.seek(data_offset + table[name]["offset"])
-                table[name]["crc32"] = f"{_write_array(f, arr):08x}"
-            f.truncate(header["file_size"])
-            blob2 = encode()
-            assert len(blob2) == len(blob)
-            f.seek(0)
-            f.write(_PREFIX.pack(MAGIC, FORMAT_VERSION, zlib.crc32(blob2), len(blob2)))
-            f.write(blob2)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
+    with atomic_file(path, "wb") as f:
+        f.write(_PREFIX.pack(MAGIC, FORMAT_VERSION, 0, len(blob)))
+        f.write(blob)
+        for name, arr in cols.items():
+            f.seek(data_offset + table[name]["offset"])
+            table[name]["crc32"] = f"{_write_array(f, arr):08x}"
+        f.truncate(header["file_size"])
+        blob2 = encode()
+        assert len(blob2) == len(blob)
+        f.seek(0)
+        f.write(_PREFIX.pack(MAGIC, FORMAT_VERSION, zlib.crc32(blob2), len(blob2)))
+        f.write(blob2)
 
 
 def _write_array(f: Any, arr: npt.NDArray[Any]) -> int:
@@ -265,29 +254,6 @@ def _write_array(f: Any, arr: npt.NDArray[Any]) -> int:
         crc = zlib.crc32(buf, crc)
         f.write(buf)
     return crc
-
-
-def _share(fd: int) -> None:
-    # mkstemp creates 0600; a dataset is data, readable like any file the user writes.
-    umask = os.umask(0)
-    os.umask(umask)
-    try:
-        os.fchmod(fd, 0o666 & ~umask)
-    except (AttributeError, OSError):
-        pass  # platforms without fchmod keep mkstemp's mode
-
-
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return  # not every platform can open a directory; the rename is still atomic
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _check_dtype(name: str, s: str) -> np.dtype[Any]:
@@ -385,21 +351,3 @@ def _crc_of(arr: npt.NDArray[Any]) -> int:
     for lo, hi in _sample_chunks(arr):
         crc = zlib.crc32(np.ascontiguousarray(arr[lo:hi]).tobytes(), crc)
     return crc
-
-
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
-    """Write a small text file atomically (temp file in the same folder, fsync, rename)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    _share(fd)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(p.parent)

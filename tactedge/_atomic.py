@@ -1,0 +1,79 @@
+"""Atomic file writes: readers see the old file or the new one, never half of one.
+
+The one implementation every room uses (datasets, runs, bundles, plots): a
+temporary file in the destination's folder, fsync, ``os.replace``, then an
+fsync of the folder so the rename itself survives a power cut.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO, Any
+
+__all__ = ["atomic_file", "atomic_write_bytes", "atomic_write_text", "fsync_dir"]
+
+
+def fsync_dir(folder: Path) -> None:
+    """Persist a rename in ``folder`` (POSIX); a no-op where folders cannot be opened."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextmanager
+def atomic_file(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[Any]]:
+    """Open a temporary file that replaces ``path`` only if the block completes.
+
+    The file gets the permissions a plain ``open`` would give it (``0666 & ~umask``,
+    not mkstemp's 0600): datasets, bundles and plots are ordinary files that a
+    service account or another user may need to read.
+    """
+    if "w" not in mode:
+        raise ValueError(f"atomic_file writes a new file; mode {mode!r} has no 'w'")
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        try:
+            os.fchmod(fd, 0o666 & ~_umask())
+        except (AttributeError, OSError):
+            pass  # platforms without fchmod keep mkstemp's mode
+        encoding = None if "b" in mode else "utf-8"
+        with os.fdopen(fd, mode, encoding=encoding) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    fsync_dir(target.parent)
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_file(path, "wb") as f:
+        f.write(data)
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    with atomic_file(path, "w") as f:
+        f.write(text)
