@@ -1,7 +1,7 @@
 """Stream live predictions from a skin and print them.
 
     python examples/stream_predictions.py                       # simulated skin, material 3
-    python examples/stream_predictions.py hid://1209:7AC7 --model my.onnx
+    python examples/stream_predictions.py hid://1209:0001 --model my.onnx
 
 Any source URL works (sim://, hid://VID:PID, usb://VID:PID, replay://PATH). Ctrl-C stops.
 """

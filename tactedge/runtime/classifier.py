@@ -63,8 +63,8 @@ def softmax(logits: npt.ArrayLike) -> F32:
 class Prediction:
     """One classified window (or, with ``emit_no_contact``, one window not in contact).
 
-A window the contact gate turned away has ``label None``, ``index -1``,
-``confidence 0.0``, empty ``probabilities`` and ``inference_ms 0.0``.
+    A window the contact gate turned away has ``label None``, ``index -1``,
+    ``confidence 0.0``, empty ``probabilities`` and ``inference_ms 0.0``.
 
     ``t_end``: device time (µs) of the window's last frame. ``latency_ms``: host time
     from that frame's arrival (``FrameBatch.t_host``) to this prediction being ready;
