@@ -66,10 +66,10 @@ def _lag(lead: np.ndarray, trail: np.ndarray, max_lag: int = 200) -> int:
     f = np.fft.rfftfreq(lead.size, 1 / 750)
     band = (f > 15) & (f < 200)
     a, b = (np.fft.irfft(np.fft.rfft(x - x.mean()) * band, x.size) for x in (lead, trail))
-    lags = np.arange(-max_lag, max_lag + 1)
+    lags = range(-max_lag, max_lag + 1)
     xc = [np.dot(a[max(0, -k): a.size - max(0, k)], b[max(0, k): b.size - max(0, -k)])
           / (a.size - abs(k)) for k in lags]
-    return int(lags[int(np.argmax(xc))])
+    return lags[int(np.argmax(xc))]
 
 
 def test_texture_travels_along_the_sweep_with_the_pitch_delay() -> None:

@@ -41,6 +41,7 @@ def test_any_geometry_builds_without_code_changes(length: int, taxels: int, kern
     cfg = ModelConfig(length=length, taxels=taxels, classes=3)
     assert cfg.taxel_kernel == kernel
     model = build_model(cfg).eval()
+    assert isinstance(model, TacNet)
     logits, emb = model(torch.zeros(2, 1, length, taxels))
     assert logits.shape == (2, 3) and emb.shape == (2, 128 * taxels)
     c, t, tx = model.encoder.latent_shape()
