@@ -145,6 +145,27 @@ TE_HOT static void zscore_emit(const te_norm *p, const float *x, int64_t n, int6
     }
 }
 
+/* The same output in float32 lanes (twice the width of double): the mean is split
+ * into hi + lo floats, so x - hi is exact near the mean (Sterbenz) and the result
+ * keeps float32 precision relative to |y| even for a large offset; only used when
+ * 1/sd fits a float comfortably (see zscore_finite). */
+TE_HOT static void zscore_emit32(const te_norm *p, const float *x, int64_t n, int64_t P,
+                                 const float *restrict mhi, const float *restrict mlo,
+                                 const float *restrict itf, float *out) {
+    const float hi = p->clip, lo = -p->clip;
+    for (int64_t base = 0; base < n; base += P) {
+        const int64_t len = n - base < P ? n - base : P;
+        const float *xr = x + base;
+        float *o = out + base;
+        for (int64_t j = 0; j < len; j++) {
+            float y = ((xr[j] - mhi[j]) - mlo[j]) * itf[j];
+            y = y > hi ? hi : y;
+            y = y < lo ? lo : y;
+            o[j] = y;
+        }
+    }
+}
+
 /* A window without NaN/Inf (nearly all), in two passes over the data. The shifted
  * one-pass variance S2/n - (S1/n)² loses about log2(1 + (S1/n)²/var) bits, and
  * since K is one of the values, var >= (S1/n)²/n: at most log2(1 + n) bits, 10 for
@@ -185,12 +206,28 @@ static int zscore_finite(const te_norm *p, const float *x, int64_t length, float
         fold(a2, P, T, s2);
         for (int64_t t = 0; t < T; t++) s2[t] /= (double)length;
     }
+    int narrow = 1;
     for (int64_t t = 0; t < T; t++) {
         const double sd = sqrt(s2[t]);
         inv[t] = sd > 0.0 ? 1.0 / sd : 0.0; /* zero variance -> output 0, defined */
+        /* float lanes only where nothing can overflow: |x - mean| <= sqrt(L) sd */
+        narrow &= (inv[t] < 1e30) & (fabs(mean[t]) + sqrt((double)length) * sd < 1e37);
     }
-    tile(inv, P, T, it);
-    zscore_emit(p, x, n, P, mt, it, out);
+    if (narrow) {
+        /* a2 (P doubles) holds the hi/lo mean tiles, a1 the float 1/sd tile */
+        float *restrict mhi = (float *)a2, *restrict mlo = mhi + P, *restrict itf = (float *)a1;
+        for (int64_t r = 0; r < P; r += T)
+            for (int64_t t = 0; t < T; t++) {
+                const float h = (float)mean[t];
+                mhi[r + t] = h;
+                mlo[r + t] = (float)(mean[t] - (double)h);
+                itf[r + t] = (float)inv[t];
+            }
+        zscore_emit32(p, x, n, P, mhi, mlo, itf, out);
+    } else {
+        tile(inv, P, T, it);
+        zscore_emit(p, x, n, P, mt, it, out);
+    }
     return 0;
 }
 
