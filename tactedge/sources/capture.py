@@ -15,11 +15,11 @@ from __future__ import annotations
 import json
 import os
 import struct
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
+from tactedge._atomic import atomic_file
 from tactedge.errors import SourceError
 from tactedge.geometry import SensorGeometry
 
@@ -38,9 +38,10 @@ class CaptureWriter:
     def __init__(self, path: str | os.PathLike[str], geometry: SensorGeometry, framing: str,
                  meta: dict[str, Any] | None = None) -> None:
         self.path = Path(path)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", dir=self.path.parent or ".")
-        self._tmp = Path(tmp)
-        self._f: IO[bytes] = os.fdopen(fd, "wb")
+        # The shared atomic writer, held open across the session: commit() completes
+        # it (fsync, rename, folder fsync), abort() unwinds it (the temp file goes).
+        self._atomic = atomic_file(self.path, "wb")
+        self._f: IO[bytes] = self._atomic.__enter__()
         self._t0: float | None = None
         self.records = 0
         header = json.dumps({"format": FORMAT, "framing": framing,
@@ -57,16 +58,16 @@ class CaptureWriter:
             self.records += 1
 
     def commit(self) -> Path:
-        self._f.flush()
-        os.fsync(self._f.fileno())
-        self._f.close()
-        os.replace(self._tmp, self.path)
+        self._atomic.__exit__(None, None, None)
         return self.path
 
     def abort(self) -> None:
         if not self._f.closed:
-            self._f.close()
-        self._tmp.unlink(missing_ok=True)
+            self._atomic.__exit__(_Aborted, _Aborted(), None)
+
+
+class _Aborted(Exception):
+    """Thrown into the atomic writer so it removes the temporary file."""
 
 
 Record = tuple[float, int, bytes]
