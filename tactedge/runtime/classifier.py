@@ -359,7 +359,7 @@ class PredictionStream(Iterator[Prediction]):
                         self.stats.no_contact += n_idle
                         keep = keep & touch
                         if self._emit_no_contact:
-                            yield from self._gated(win.data, batch, last, idle, keep)
+                            yield from self._gated(serving, win.data, batch, last, idle, keep)
                             continue
                     if not keep.any():
                         continue
@@ -368,6 +368,7 @@ class PredictionStream(Iterator[Prediction]):
 
     def _gated(
         self,
+        serving: _Serving,
         windows: F32,
         batch: FrameBatch,
         last: npt.NDArray[np.int64],
@@ -375,7 +376,6 @@ class PredictionStream(Iterator[Prediction]):
         keep: npt.NDArray[np.bool_],
     ) -> Iterator[Prediction]:
         """Windows in time order: the classified ones and, between them, the idle ones."""
-        serving = self._clf._serving
         touched: Iterator[Prediction] = iter(())
         if keep.any():
             data = np.ascontiguousarray(windows[keep])
