@@ -30,6 +30,8 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 from tactedge.errors import ConfigError
 from tactedge.runtime.metadata import BATCH_DIM, INPUT_NAME, OUTPUT_NAMES
 
+from .first_layer import Band, InputGrid
+
 __all__ = ["FORMS", "MAX_BAND_BLOWUP", "OPSET", "Form", "TaxelMajorTacNet", "auto_int8_form",
            "build_export_module", "fold_batchnorm", "to_onnx_bytes"]
 
@@ -81,7 +83,7 @@ class TaxelMajorTacNet(nn.Module):
     exactly like the original ``[N, C, 1, T]``.
     """
 
-    def __init__(self, folded: nn.Module) -> None:
+    def __init__(self, folded: nn.Module, grid: InputGrid | None = None) -> None:
         super().__init__()
         net: Any = folded  # a TacNet: .cfg, .encoder.blocks[i].{conv, pool}, .head
         cfg = net.cfg
@@ -100,8 +102,15 @@ class TaxelMajorTacNet(nn.Module):
                 t_in = t_out + j - px
                 if 0 <= t_in < t:  # zero padding over taxels = missing band entries
                     banded[:, t_out, t_in, :] = w[:, 0, :, j]
-        self.conv1 = nn.Conv1d(t, c1 * t, kt, padding=pt)
-        self.conv1.weight = nn.Parameter(banded.reshape(c1 * t, t, kt).contiguous())
+        weight = banded.reshape(c1 * t, t, kt)
+        # The input split (export/first_layer.py): [xh, gain·r] meets [W, W/gain].
+        self.grid = grid
+        if grid is not None:
+            weight = torch.cat([weight, weight / grid.gain], dim=1)
+        self.band = Band(channels=c1, taxels=t, splits=1 if grid is None else 2, kt=kt,
+                         kx=kx, px=px)
+        self.conv1 = nn.Conv1d(weight.shape[1], c1 * t, kt, padding=pt)
+        self.conv1.weight = nn.Parameter(weight.contiguous())
         bias = first.bias.detach() if first.bias is not None else torch.zeros(c1)
         self.conv1.bias = nn.Parameter(bias.repeat_interleave(t).contiguous())
         self.c1 = c1
@@ -122,12 +131,22 @@ class TaxelMajorTacNet(nn.Module):
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         n = x.shape[0]
         y = x.reshape(n, self.length, self.taxels).transpose(1, 2)  # [N, T, L]
+        if self.grid is not None:
+            y = self._split(y, self.grid)
         y = F.max_pool1d(F.relu(self.conv1(y)), self.pool1, self.pool1, ceil_mode=True)
         y = y.reshape(n, self.c1, self.taxels, -1)  # [N, C, T, L']
         for conv, p in zip(self.convs, self.pools, strict=True):
             y = F.max_pool2d(F.relu(conv(y)), (1, p), (1, p), ceil_mode=True)
         z = torch.flatten(y, 1)
         return self.head(z), z
+
+
+    @staticmethod
+    def _split(y: Tensor, grid: InputGrid) -> Tensor:
+        """``[xh, gain·(y - xh)]`` on the channel axis; ``xh`` is ``y`` on the grid."""
+        q = torch.clamp(torch.round(y / grid.scale) + grid.zero_point, 0.0, 255.0)
+        xh = (q - grid.zero_point) * grid.scale
+        return torch.cat([xh, (y - xh) * float(grid.gain)], dim=1)
 
 
 def _is_tacnet(model: nn.Module) -> bool:
@@ -145,11 +164,13 @@ def auto_int8_form(model: nn.Module) -> Form:
     return "taxel-major" if taxels / kx <= MAX_BAND_BLOWUP else "conv2d"
 
 
-def build_export_module(model: nn.Module, form: Form = "conv2d") -> nn.Module:
+def build_export_module(model: nn.Module, form: Form = "conv2d",
+                        grid: InputGrid | None = None) -> nn.Module:
     """The eval-mode, BN-folded module that ``form`` exports, checked against ``model``.
 
     Models that are not TacNet (the linear baseline) have one form only; asking
-    for ``taxel-major`` there gives the plain graph.
+    for ``taxel-major`` there gives the plain graph. ``grid``: split the first
+    layer's input (``taxel-major`` TacNet only; see :mod:`.first_layer`).
     """
     if form not in FORMS:
         raise ConfigError(f"unknown graph form {form!r}; choose from {FORMS}")
@@ -157,7 +178,9 @@ def build_export_module(model: nn.Module, form: Form = "conv2d") -> nn.Module:
     folded = fold_batchnorm(model)
     out: nn.Module = folded
     if form == "taxel-major" and _is_tacnet(folded):
-        out = TaxelMajorTacNet(folded).eval()
+        out = TaxelMajorTacNet(folded, grid).eval()
+    elif grid is not None:
+        raise ConfigError("the input split needs the taxel-major form of a TacNet")
     cfg = getattr(model, "cfg", None)
     if cfg is not None:
         gen = torch.Generator().manual_seed(0)

@@ -25,7 +25,7 @@ from tactedge.errors import ConfigError, DatasetError, ExportError, Verification
 from .integrity import check as check_integrity
 from .integrity import seal
 from .onnx_export import Form, auto_int8_form, build_export_module, to_onnx_bytes
-from .quantize import QuantConfig, calibration_subset, quantize_int8
+from .quantize import QuantConfig, calibration_subset, export_int8
 from .report import count_macs, interleaved_ms, make_session, summarize_ms
 from .verify import (
     PARITY_TOL,
@@ -263,10 +263,9 @@ def export_prepared(
     if options.precision == "int8":
         form = auto_int8_form(run.model) if options.int8_form == "auto" else options.int8_form
         say(f"int8: {form} graph, {options.quant.method} calibration, checks")
-        src, _ = _fp32(run, form)
+        int8, src = export_int8(run.model, form, run.calib_x, options.quant)
         verification["int8_source_vs_torch"] = torch_parity(
             make_session(src), run.model, run.test_x[:32], options.parity_tol)
-        int8 = quantize_int8(src, run.calib_x, options.quant)
         verification["int8_graph"] = check_graph(int8)
         sess8 = make_session(int8)
         verification["int8_extremes"] = check_finite(sess8, extremes, "int8")

@@ -11,7 +11,10 @@ Choices, each measured on this project's model (``docs/export.md``):
 * Per-channel int8 weights (signed), uint8 activations (u8s8: the VNNI kernels' form).
 * MinMax calibration by default: on the trained model it keeps accuracy (±0 pp) and
   agrees best with fp32; Entropy gave identical results, Percentile lost 1.1 pp.
-* The logit layer stays float (see :func:`_logit_layers`).
+* The logit layer computes in float (see :func:`_logit_layers`); its weights are
+  stored float16 and cast at load, which keeps the bundle under 2 MB.
+* The first layer: a 12-bit input split and GPTQ rounding (``first_layer.py``);
+  they take int8/fp32 top-1 agreement from 97.5 % to 99.4 % on the shipped model.
 * ``reduce_range`` off by default: it exists for CPUs without VNNI, where u8s8
   products can saturate; with VNNI it only costs precision. Offered as an option.
 """
@@ -32,11 +35,15 @@ import numpy.typing as npt
 from tactedge.errors import ConfigError
 from tactedge.runtime.metadata import INPUT_NAME
 
-__all__ = ["CALIBRATION_METHODS", "QuantConfig", "calibration_subset", "quantize_int8"]
+from .first_layer import Band, InputGrid, conv1d_hessian, gptq_round, pack_banded
+
+__all__ = ["CALIBRATION_METHODS", "QuantConfig", "calibration_subset", "export_int8",
+           "quantize_int8"]
 
 CalibrationName = Literal["minmax", "entropy", "percentile"]
 CALIBRATION_METHODS: tuple[CalibrationName, ...] = ("minmax", "entropy", "percentile")
 QuantFormatName = Literal["qdq", "qoperator"]
+RoundingName = Literal["gptq", "nearest"]
 _CALIB_BATCH = 16
 
 
@@ -51,6 +58,10 @@ class QuantConfig:
     percentile: float = 99.999
     max_windows: int = 512
     float_logits: bool = True
+    fp16_logit_weights: bool = True
+    split_input: bool = True  # taxel-major form only
+    residual_gain: int = 16  # the split input keeps 8 + log2(gain) bits
+    rounding: RoundingName = "gptq"  # of the first layer's weights
 
     def __post_init__(self) -> None:
         if self.method not in CALIBRATION_METHODS:
@@ -61,6 +72,11 @@ class QuantConfig:
             raise ConfigError(f"unknown quantization format {self.quant_format!r} (qdq|qoperator)")
         if not 0.0 < self.percentile <= 100.0:
             raise ConfigError(f"percentile must be within (0, 100], got {self.percentile}")
+        if self.rounding not in ("gptq", "nearest"):
+            raise ConfigError(f"unknown rounding {self.rounding!r} (gptq|nearest)")
+        if self.residual_gain < 2 or self.residual_gain & (self.residual_gain - 1):
+            raise ConfigError(
+                f"residual_gain must be a power of two >= 2, got {self.residual_gain}")
         if self.max_windows < 1:
             raise ConfigError(f"max_windows must be >= 1, got {self.max_windows}")
 
@@ -74,6 +90,10 @@ class QuantConfig:
             "weights": "int8",
             "activations": "uint8",
             "float_logits": self.float_logits,
+            "fp16_logit_weights": self.fp16_logit_weights,
+            "first_layer_rounding": self.rounding,
+            "split_input": self.split_input,
+            "residual_gain": self.residual_gain if self.split_input else None,
         }
 
 
@@ -123,14 +143,38 @@ def _logit_layers(path: Path) -> list[str]:
     return [n.name for n in graph.node if "logits" in n.output and n.op_type in ("Gemm", "MatMul")]
 
 
+def export_int8(model: Any, form: str, calibration: npt.NDArray[np.float32],
+                config: QuantConfig = QuantConfig()) -> tuple[bytes, bytes]:
+    """``(int8, fp32 source)`` ONNX of the torch ``model`` in graph ``form``: the whole
+    int8 road (input split where the form has it, export, calibration, first-layer
+    rounding, compact band), so that the export and the bench build the same thing."""
+    from .onnx_export import TaxelMajorTacNet, _is_tacnet, build_export_module, to_onnx_bytes
+
+    grid = None
+    if config.split_input and form == "taxel-major" and _is_tacnet(model):
+        grid = InputGrid.fit(calibration_subset(np.asarray(calibration, np.float32), config),
+                             config.residual_gain)
+    module = build_export_module(model, form, grid)  # type: ignore[arg-type]
+    band = module.band if isinstance(module, TaxelMajorTacNet) else None
+    cfg = model.cfg
+    src = to_onnx_bytes(module, int(cfg.length), int(cfg.taxels))
+    return quantize_int8(src, calibration, config, grid, band), src
+
+
 def quantize_int8(
-    fp32_onnx: bytes, calibration: npt.NDArray[np.float32], config: QuantConfig = QuantConfig()
+    fp32_onnx: bytes, calibration: npt.NDArray[np.float32], config: QuantConfig = QuantConfig(),
+    grid: InputGrid | None = None, band: Band | None = None,
 ) -> bytes:
     """Static int8 ONNX (serialized) of ``fp32_onnx``, calibrated on ``calibration``.
 
     ``calibration``: normalized windows ``[n, 1, L, T]`` float32, from the training split;
     at most ``config.max_windows`` of them are used (evenly spaced, so every class is seen).
+    ``grid``: the graph splits the first layer's input on this grid (built with
+    :func:`~tactedge.export.onnx_export.build_export_module`); the split tensor is
+    quantized with exactly the grid's scale and zero point, and what computes it stays
+    float. ``band``: the first layer is this band; it is stored compact.
     """
+    import onnx
     from onnxruntime.quantization import (
         CalibrationMethod,
         QuantFormat,
@@ -159,7 +203,17 @@ def quantize_int8(
         src.write_bytes(fp32_onnx)
         # The symbolic shape pass is not needed for a static-shape CNN (and wants sympy).
         quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+        pre_proto = onnx.load(str(pre))
         exclude = _logit_layers(pre) if config.float_logits else []
+        first = _first_conv(pre_proto.graph)
+        if (grid is not None or band is not None) and first is None:
+            raise ConfigError("an input grid or band was given for a model without convolution")
+        if grid is not None:
+            # The split runs in float; its output goes onto the grid it was built for.
+            exclude += [n.name for n in _ancestors(pre_proto.graph, first.input[0])]
+            extra["TensorQuantOverrides"] = {first.input[0]: [{
+                "scale": np.array(grid.scale, dtype=np.float32),
+                "zero_point": np.array(grid.zero_point, dtype=np.uint8)}]}
         # onnxruntime's calibrators print progress to stdout, which --json owns.
         with contextlib.redirect_stdout(io.StringIO()):
             quantize_static(
@@ -175,4 +229,127 @@ def quantize_int8(
                 extra_options=extra,
                 nodes_to_exclude=exclude,
             )
-        return dst.read_bytes()
+        proto = onnx.load(str(dst))
+    if config.quant_format == "qdq" and first is not None:
+        weights = {i.name: i for i in pre_proto.graph.initializer}
+        if config.rounding == "gptq":
+            _gptq_first_layer(proto, weights[first.input[1]], calib, band, config.per_channel)
+        if band is not None:
+            pack_banded(proto, _weight_dq(proto.graph, first.name).input[0], band)
+    if config.fp16_logit_weights and config.float_logits:
+        _fp16_logit_weights(proto)
+    data: bytes = proto.SerializeToString()
+    return data
+
+
+def _first_conv(graph: Any) -> Any:
+    """The first Conv node (the exporter writes nodes in topological order), or None."""
+    return next((n for n in graph.node if n.op_type == "Conv"), None)
+
+
+def _ancestors(graph: Any, tensor: str) -> list[Any]:
+    """The nodes ``tensor`` is computed from, in graph order."""
+    producer = {o: i for i, n in enumerate(graph.node) for o in n.output}
+    seen: set[int] = set()
+    stack = [tensor]
+    while stack:
+        i = producer.get(stack.pop())
+        if i is not None and i not in seen:
+            seen.add(i)
+            stack.extend(graph.node[i].input)
+    return [graph.node[i] for i in sorted(seen)]
+
+
+def _weight_dq(graph: Any, conv_name: str) -> Any:
+    """The DequantizeLinear giving the (QDQ) convolution ``conv_name`` its weight."""
+    conv = next((n for n in graph.node if n.name == conv_name), None)
+    if conv is None:
+        raise ConfigError(f"quantized graph lost node {conv_name!r}")
+    dq = [n for n in graph.node if n.op_type == "DequantizeLinear" and conv.input[1] in n.output]
+    if len(dq) != 1:
+        raise ConfigError(f"{conv_name}: weight is not behind one DequantizeLinear")
+    return dq[0]
+
+
+def _conv_input(proto: Any, conv: Any, windows: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    """The first convolution's input as the int8 graph gives it (dequantized), from an
+    unoptimized session that runs every Q/DQ as written."""
+    import onnx
+    import onnxruntime as ort
+
+    probe = onnx.ModelProto()
+    probe.CopyFrom(proto)
+    nodes = [onnx.NodeProto.FromString(n.SerializeToString())  # only what the input needs
+             for n in _ancestors(probe.graph, conv.input[0])]
+    del probe.graph.node[:]
+    probe.graph.node.extend(nodes)
+    del probe.graph.output[:]
+    probe.graph.output.append(onnx.helper.make_tensor_value_info(conv.input[0],
+                                                                 onnx.TensorProto.FLOAT, None))
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    so.log_severity_level = 3
+    sess = ort.InferenceSession(probe.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    parts = [sess.run([conv.input[0]], {INPUT_NAME: windows[i : i + _CALIB_BATCH]})[0]
+             for i in range(0, len(windows), _CALIB_BATCH)]
+    return np.concatenate(parts).astype(np.float32)
+
+
+def _gptq_first_layer(proto: Any, weight: Any, windows: npt.NDArray[np.float32],
+                      band: Band | None, per_channel: bool) -> None:
+    """Re-round the first convolution's int8 weights by GPTQ, in place (same scales)."""
+    from onnx import numpy_helper
+
+    graph = proto.graph
+    conv = _first_conv(graph)
+    if conv is None:
+        return
+    dq = _weight_dq(graph, conv.name)
+    inits = {i.name: i for i in graph.initializer}
+    q_old = numpy_helper.to_array(inits[dq.input[0]])
+    w = numpy_helper.to_array(weight).astype(np.float64)
+    if w.ndim != 3 or q_old.shape != w.shape:
+        return  # GPTQ here is for the Conv1d first layer (taxel-major form)
+    scale = numpy_helper.to_array(inits[dq.input[1]]).astype(np.float64).reshape(-1)
+    if scale.size == 1 or not per_channel:
+        scale = np.full(w.shape[0], float(scale.reshape(-1)[0]))
+    attrs = {a.name: _attr(a) for a in conv.attribute}
+    pads = list(attrs.get("pads", [0, 0]))
+    if pads[0] != pads[-1] or list(attrs.get("strides", [1])) != [1] or \
+            list(attrs.get("dilations", [1])) != [1] or int(attrs.get("group", 1)) != 1:
+        return
+    h = conv1d_hessian(_conv_input(proto, conv, windows), w.shape[2], int(pads[0]))
+    mask = band.mask().reshape(w.shape[0], -1) if band is not None else None
+    q = gptq_round(w.reshape(w.shape[0], -1), h, scale, mask).reshape(w.shape)
+    inits[dq.input[0]].CopyFrom(numpy_helper.from_array(q.astype(q_old.dtype), dq.input[0]))
+
+
+def _attr(attr: Any) -> Any:
+    from onnx import helper
+
+    return helper.get_attribute_value(attr)
+
+
+def _fp16_logit_weights(proto: Any) -> None:
+    """Store the float logit layer's weight in float16 behind a Cast: the layer still
+    computes in float32 (onnxruntime folds the Cast at session start), the file holds
+    half the bytes there, and float16's 11-bit mantissa leaves top-1 as it was (int8
+    per row cost one test window in 360)."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    graph = proto.graph
+    inits = {i.name: i for i in graph.initializer}
+    targets = [n for n in graph.node
+               if "logits" in n.output and n.op_type == "Gemm" and n.input[1] in inits]
+    for node in targets:
+        name = node.input[1]
+        w = numpy_helper.to_array(inits[name])
+        if w.dtype != np.float32 or not np.isfinite(w.astype(np.float16)).all():
+            continue  # out of float16 range: keep float32
+        graph.initializer.remove(inits[name])
+        graph.initializer.append(numpy_helper.from_array(w.astype(np.float16), name + "_fp16"))
+        cast = helper.make_node("Cast", [name + "_fp16"], [name], name=name + "_cast",
+                                to=TensorProto.FLOAT)
+        rest = list(graph.node)
+        del graph.node[:]
+        graph.node.extend([cast, *rest])

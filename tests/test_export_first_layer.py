@@ -1,0 +1,213 @@
+"""The int8 first layer: input split, GPTQ rounding, compact band, int8 logit weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx import TensorProto, helper, numpy_helper
+from tactedge.export.first_layer import (
+    Band,
+    InputGrid,
+    conv1d_hessian,
+    gptq_round,
+    pack_banded,
+    unpack_banded,
+)
+from tactedge.export.onnx_export import build_export_module
+from tactedge.export.quantize import QuantConfig, _conv_input, _first_conv, export_int8
+from tactedge.export.report import make_session
+
+from tactedge.errors import ConfigError, ExportError
+from tactedge.train.model import build_model
+
+LENGTH, TAXELS = 60, 9
+
+
+def _windows(n: int, seed: int = 0) -> np.ndarray:
+    """Pressure-like windows: a large slow level plus a small fast ripple per taxel."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(LENGTH)[None, :, None]
+    level = rng.uniform(0.5, 6.0, (n, 1, TAXELS))
+    ripple = 0.05 * np.sin(t * rng.uniform(0.3, 1.5, (n, 1, TAXELS)))
+    return (level + ripple + 0.01 * rng.standard_normal((n, LENGTH, TAXELS)))[:, None].astype(
+        np.float32)
+
+
+def _model() -> torch.nn.Module:
+    torch.manual_seed(1)
+    return build_model({"length": LENGTH, "taxels": TAXELS, "classes": 4,
+                        "channels": [4, 8, 8], "hidden": 16}).eval()
+
+
+def test_grid_fit_leaves_room_for_the_residual() -> None:
+    x = _windows(8)
+    grid = InputGrid.fit(x, gain=16)
+    assert grid.margin <= grid.zero_point <= 255 - grid.margin
+    # All-positive data would put the zero point at 0: the fit widens the range below zero.
+    assert InputGrid.fit(np.abs(x) + 1.0, gain=16).zero_point >= grid.margin
+    with pytest.raises(ConfigError, match="power of two"):
+        InputGrid(scale=0.1, zero_point=100, gain=12)
+    with pytest.raises(ConfigError, match="no room"):
+        InputGrid(scale=0.1, zero_point=2, gain=16)
+    with pytest.raises(ConfigError, match="finite"):
+        InputGrid.fit(np.full((2, 1, 4, 4), np.nan, np.float32))
+
+
+@pytest.mark.parametrize("gain", [2, 16, 64])
+def test_split_keeps_8_plus_log2_gain_bits(gain: int) -> None:
+    x = _windows(4)
+    grid = InputGrid.fit(x, gain=gain)
+    parts = grid.split(x, axis=1)
+    xh, r = parts[:, :1], parts[:, 1:]
+    back = xh + r / gain
+    plain = grid.quantize(x)
+    assert np.abs(back - x).max() <= grid.scale / (2 * gain) * 1.001
+    assert np.abs(plain - x).max() <= grid.scale / 2 * 1.001
+    # The residual's integers stay within the margin around the zero point.
+    assert np.abs(np.round(r / grid.scale)).max() <= grid.gain // 2
+
+
+def test_split_module_is_the_same_function_in_float() -> None:
+    m = _model()
+    x = torch.from_numpy(_windows(3))
+    grid = InputGrid.fit(x.numpy(), gain=16)
+    plain = build_export_module(m, "taxel-major")
+    split = build_export_module(m, "taxel-major", grid)
+    assert split.conv1.in_channels == 2 * plain.conv1.in_channels
+    with torch.no_grad():
+        for a, b in zip(plain(x), split(x), strict=True):
+            assert torch.allclose(a, b, atol=1e-5)
+    with pytest.raises(ConfigError, match="taxel-major"):
+        build_export_module(m, "conv2d", grid)
+
+
+def test_int8_graph_sees_exactly_the_numpy_split() -> None:
+    """The quantized graph's first-conv input equals InputGrid.split: the twin the
+    GPTQ statistics are taken on is what the int8 convolution really reads."""
+    m, x = _model(), _windows(32)
+    int8, _ = export_int8(m, "taxel-major", x, QuantConfig(max_windows=32))
+    proto = onnx.load_from_string(int8)
+    grid = InputGrid.fit(x, gain=16)
+    seen = _conv_input(proto, _first_conv(proto.graph), x[:16])
+    want = grid.split(x[:16, 0].transpose(0, 2, 1), axis=1)
+    assert seen.shape == want.shape
+    assert np.abs(seen - want).max() <= 1e-6 * max(1.0, float(np.abs(want).max()))
+
+
+def _correlated(n: int, d: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    z = rng.standard_normal((n, d))
+    return np.cumsum(z, axis=1) / np.sqrt(np.arange(1, d + 1))  # neighbours correlate
+
+
+def test_gptq_beats_nearest_rounding_on_correlated_inputs() -> None:
+    rng = np.random.default_rng(1)
+    x = _correlated(4000, 30)
+    h = x.T @ x / len(x)
+    w = rng.standard_normal((12, 30))
+    scale = np.abs(w).max(1) / 127
+    q = gptq_round(w, h, scale)
+    assert q.dtype == np.int8 and np.abs(q.astype(int)).max() <= 127
+
+    def loss(qi: np.ndarray) -> float:
+        e = w - qi * scale[:, None]
+        return float(np.einsum("ij,jk,ik->", e, h, e))
+
+    nearest = np.clip(np.round(w / scale[:, None]), -127, 127)
+    assert loss(q) < 0.5 * loss(nearest)
+    # Uncorrelated inputs leave nothing to compensate: GPTQ is nearest rounding.
+    assert np.array_equal(gptq_round(w, np.eye(30), scale, damp=0.0), nearest.astype(np.int8))
+
+
+def test_gptq_respects_the_mask_and_dead_inputs() -> None:
+    rng = np.random.default_rng(2)
+    x = _correlated(2000, 20)
+    x[:, 7] = 0.0  # an input that never fires
+    h = x.T @ x / len(x)
+    w = rng.standard_normal((6, 20))
+    mask = rng.random((6, 20)) < 0.6
+    q = gptq_round(w, h, np.abs(w).max(1) / 127, mask=mask)
+    assert not q[~mask].any()
+    assert not q[:, 7].any()
+    with pytest.raises(ConfigError, match="do not fit"):
+        gptq_round(w, h[:5, :5], np.ones(6))
+
+
+def test_conv1d_hessian_matches_unfold() -> None:
+    x = np.random.default_rng(3).standard_normal((5, 3, 40)).astype(np.float32)
+    h = conv1d_hessian(x, kernel=7, padding=3, chunk=2)
+    p = torch.nn.functional.unfold(torch.from_numpy(x)[:, :, None, :], (1, 7), padding=(0, 3))
+    p = p.permute(0, 2, 1).reshape(-1, 21).double()
+    assert np.allclose(h, (p.T @ p / len(p)).numpy(), atol=1e-5)
+
+
+def _band(splits: int = 2) -> Band:
+    return Band(channels=3, taxels=TAXELS, splits=splits, kt=4, kx=5, px=2)
+
+
+def _banded_int8(band: Band, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    full = rng.integers(-127, 128, band.shape).astype(np.int8)
+    full[~band.mask()] = 0
+    return full
+
+
+@pytest.mark.parametrize("splits", [1, 2])
+def test_band_mask_matches_the_taxel_major_weight(splits: int) -> None:
+    m = _model()
+    grid = InputGrid.fit(_windows(2), gain=16) if splits == 2 else None
+    tm = build_export_module(m, "taxel-major", grid)
+    assert tm.band.shape == tuple(tm.conv1.weight.shape)
+    w = tm.conv1.weight.detach().numpy()
+    assert not w[~tm.band.mask()].any()  # nothing outside the band
+    assert (w[tm.band.mask()] != 0).mean() > 0.99  # and the band is all used
+
+
+def test_pack_banded_rebuilds_the_weight_in_onnxruntime() -> None:
+    band = _band()
+    full = _banded_int8(band)
+    scale = np.linspace(0.01, 0.02, band.shape[0]).astype(np.float32)
+    graph = helper.make_graph(
+        [helper.make_node("DequantizeLinear", ["w", "s", "z"], ["out"], axis=0)],
+        "g", [], [helper.make_tensor_value_info("out", TensorProto.FLOAT, list(band.shape))],
+        [numpy_helper.from_array(full, "w"), numpy_helper.from_array(scale, "s"),
+         numpy_helper.from_array(np.zeros(band.shape[0], np.int8), "z")])
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    before = make_session(proto.SerializeToString()).run(None, {})[0]
+    saved = pack_banded(proto, "w", band)
+    assert saved == full.nbytes - int(np.prod(band.compact_shape))
+    after = make_session(proto.SerializeToString()).run(None, {})[0]
+    assert np.array_equal(before, after)
+    assert np.array_equal(unpack_banded(np.zeros(band.compact_shape, np.int8), band),
+                          np.zeros(band.shape, np.int8))
+    off = full.copy()
+    off[0, -1, 0] = 1  # taxel 0 never reads the last taxel
+    assert not band.mask()[0, -1, 0]
+    graph.initializer[0].CopyFrom(numpy_helper.from_array(off, "w"))
+    with pytest.raises(ExportError, match="outside its band"):
+        pack_banded(helper.make_model(graph), "w", band)
+
+
+def test_int8_export_stores_band_and_logit_weights_compactly() -> None:
+    m, x = _model(), _windows(32)
+    plain, _ = export_int8(m, "taxel-major", x, QuantConfig(
+        max_windows=32, fp16_logit_weights=False, split_input=False))
+    small, _ = export_int8(m, "taxel-major", x, QuantConfig(max_windows=32, split_input=False))
+    proto = onnx.load_from_string(small)
+    ops = {n.op_type for n in proto.graph.node}
+    assert {"Pad", "Slice", "Transpose"} <= ops  # the band's rebuild
+    logit = next(n for n in proto.graph.node if "logits" in n.output)
+    assert logit.op_type == "Gemm"
+    cast = next(n for n in proto.graph.node if logit.input[1] in n.output)
+    assert cast.op_type == "Cast"
+    half = numpy_helper.to_array(next(i for i in proto.graph.initializer
+                                      if i.name == cast.input[0]))
+    w = numpy_helper.to_array(next(i for i in onnx.load_from_string(plain).graph.initializer
+                                   if i.name == logit.input[1]))
+    assert half.dtype == np.float16 and half.shape == w.shape and 2 * half.nbytes == w.nbytes
+    l_small = make_session(small).run(["logits"], {"window": x})[0]
+    l_plain = make_session(plain).run(["logits"], {"window": x})[0]
+    assert np.isfinite(l_small).all()
+    assert np.abs(l_small - l_plain).max() <= 1e-2 * max(1.0, float(np.abs(l_plain).max()))
