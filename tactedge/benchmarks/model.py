@@ -8,7 +8,8 @@ Without ``--baseline`` only the bundle itself is measured (numpy + onnxruntime;
 no torch). With ``--baseline RUN_DIR`` the run is re-exported in memory and the
 variants are: torch eager fp32, ORT fp32 in both graph forms, int8 in the
 ``conv2d`` form (QDQ and QOperator), int8 in the ``taxel-major`` form with each
-calibration method, and the bundle. Timings are interleaved round-robin across
+calibration method and with the first-layer remedies (input split, GPTQ rounding)
+one at a time, and the bundle. Timings are interleaved round-robin across
 variants so that load from other processes falls on all of them alike.
 """
 
@@ -162,7 +163,7 @@ def _baseline_variants(run_dir: str, data: str | None, bundle_bytes: bytes,
                        bundle_name: str) -> tuple[list[Variant], F32, npt.NDArray[np.int64]]:
     from tactedge.export.onnx_export import build_export_module, to_onnx_bytes
     from tactedge.export.pipeline import prepare_run
-    from tactedge.export.quantize import CALIBRATION_METHODS, QuantConfig, quantize_int8
+    from tactedge.export.quantize import CALIBRATION_METHODS, QuantConfig, export_int8
 
     prep = prepare_run(run_dir, data=data)
     cfg = prep.model.cfg
@@ -174,20 +175,26 @@ def _baseline_variants(run_dir: str, data: str | None, bundle_bytes: bytes,
         _torch_variant(prep.model),
         _ort_variant("ORT fp32 taxel-major", "fp32", fp32["taxel-major"]),
     ]
-    base = QuantConfig()
+    split = "12-bit input split"
     alternatives = [
-        ("ORT int8 conv2d QDQ", "conv2d", base, "TacNet-II form, QDQ per-channel"),
+        ("ORT int8 conv2d QDQ", "conv2d", QuantConfig(), "TacNet-II form, QDQ per-channel"),
         ("ORT int8 conv2d QOperator", "conv2d", QuantConfig(quant_format="qoperator"), ""),
         ("ORT int8 taxel-major QOperator", "taxel-major",
-         QuantConfig(quant_format="qoperator"), ""),
+         QuantConfig(quant_format="qoperator"), split),
+        ("ORT int8 taxel-major 8-bit input, nearest", "taxel-major",
+         QuantConfig(split_input=False, rounding="nearest"), "plain QDQ first layer"),
+        ("ORT int8 taxel-major 8-bit input, GPTQ", "taxel-major",
+         QuantConfig(split_input=False), "first layer GPTQ only"),
+        ("ORT int8 taxel-major split, nearest", "taxel-major",
+         QuantConfig(rounding="nearest"), f"{split} only"),
         ("ORT int8 taxel-major reduce_range", "taxel-major", QuantConfig(reduce_range=True), ""),
         ("ORT int8 taxel-major per-tensor", "taxel-major", QuantConfig(per_channel=False), ""),
     ]
     alternatives += [(f"ORT int8 taxel-major {m}", "taxel-major", QuantConfig(method=m), "")
-                     for m in CALIBRATION_METHODS]
+                     for m in CALIBRATION_METHODS if m != QuantConfig().method]
     for name, form, qc, note in alternatives:
-        variants.append(_ort_variant(name, "int8", quantize_int8(fp32[form], prep.calib_x, qc),
-                                     note or f"calibration {qc.method}"))
+        int8, _ = export_int8(prep.model, form, prep.calib_x, qc)
+        variants.append(_ort_variant(name, "int8", int8, note or f"calibration {qc.method}"))
     variants.append(_ort_variant(f"bundle ({bundle_name})", "bundle", bundle_bytes))
     return variants, prep.test_x, prep.test_y
 

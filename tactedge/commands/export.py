@@ -31,6 +31,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reduce-range", action="store_true",
                         help="7-bit weights, for CPUs without AVX-512 VNNI / AVX-VNNI")
     parser.add_argument("--per-tensor", action="store_true", help="per-tensor int8 weights")
+    parser.add_argument("--rounding", choices=["gptq", "nearest"], default=None,
+                        help="rounding of the first layer's int8 weights (default gptq)")
+    parser.add_argument("--no-input-split", action="store_true",
+                        help="quantize the window to 8 bits instead of the 12-bit split")
     parser.add_argument("--min-agreement", type=float, default=None, metavar="F",
                         help="fail unless int8 and fp32 agree on this fraction (default 0.97)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -53,6 +57,10 @@ def run(args: argparse.Namespace) -> int:
         changes["reduce_range"] = True
     if args.per_tensor:
         changes["per_channel"] = False
+    if args.rounding is not None:
+        changes["rounding"] = args.rounding
+    if args.no_input_split:
+        changes["split_input"] = False
     quant = replace(quant, **changes)
     opts: dict[str, Any] = {"precision": args.precision, "quant": quant}
     if args.form is not None:
