@@ -33,6 +33,9 @@ def test_int8_report_and_metadata_round_trip() -> None:
     assert rep["quantization"]["per_channel"] is True
     assert rep["quantization"]["format"] == "qdq"
     assert rep["quantization"]["calibration_source"].endswith(":train")
+    q = rep["quantization"]
+    assert q["split_input"] is True and q["residual_gain"] == 16
+    assert q["first_layer_rounding"] == "gptq" and q["fp16_logit_weights"] is True
     assert 0.0 <= rep["top1_agreement"] <= 1.0
     assert {"fp32", "int8"} <= set(rep["accuracy"])
     for prec, path in (("fp32", b.fp32), ("int8", b.int8)):
@@ -121,6 +124,26 @@ def test_int8_agreement_gate_fails_cleanly(tmp_path, monkeypatch) -> None:  # ty
     with pytest.raises(VerificationError, match="agrees with fp32 on only"):
         export_run(b.run, out, ExportOptions(precision="int8", timing_repeats=2))
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_cli_first_layer_switches(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    from tactedge.cli import main
+
+    b = built()
+    out = tmp_path / "plain.onnx"
+    rc = main(["export", str(b.run), "--out", str(out), "--rounding", "nearest",
+               "--no-input-split", "--min-agreement", "0", "--quiet", "--json"])
+    assert rc == 0
+    q = json.loads(capsys.readouterr().out)["report"]["quantization"]
+    assert q["first_layer_rounding"] == "nearest" and q["split_input"] is False
+    assert q["residual_gain"] is None
+    # Without the split the first convolution reads the 9 taxels, not 18 channels.
+    import onnx
+
+    graph = onnx.load(str(out)).graph
+    band = next(i for i in graph.initializer if i.name.endswith("_band"))
+    assert band.dims[1] == 1
+    assert out.stat().st_size < b.int8.stat().st_size
 
 
 def test_missing_dataset_is_a_clear_error(tmp_path) -> None:  # type: ignore[no-untyped-def]
