@@ -31,12 +31,14 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET = ROOT / "tactedge" / "models" / "default.onnx"
-MAX_BYTES = 2 * 1024 * 1024
+MAX_BYTES = 2_000_000  # "<= 2 MB", decimal
+# The shipped model must meet the project's int8 goal, not only the export's default floor.
+MIN_AGREEMENT = 0.99
 # The demo's check: the int8 model on the live simulated skin must beat chance by this factor.
 MIN_SIM_ACCURACY_VS_CHANCE = 4.0
 # Tried in order until the export's int8-vs-fp32 verification passes (it refuses, never ships
-# a worse int8 model); percentile first, the export's measured default.
-CALIBRATIONS = ("percentile", "entropy", "minmax")
+# a worse int8 model); minmax first, the export's measured default.
+CALIBRATIONS = ("minmax", "entropy", "percentile")
 
 
 def _tactedge(*args: str, may_fail: bool = False) -> dict[str, Any] | None:
@@ -54,12 +56,13 @@ def _tactedge(*args: str, may_fail: bool = False) -> dict[str, Any] | None:
     return out
 
 
-def _complete_provenance(bundle: Path, extra: dict[str, Any]) -> bytes:
-    """The bundle's bytes with ``extra`` merged into its provenance: validated, re-sealed
-    (fresh integrity digest) and loaded back by the runtime, all by the export's own tool."""
+def _complete_provenance(bundle: Path, extra: dict[str, Any], report: dict[str, Any]) -> bytes:
+    """The bundle's bytes with ``extra`` merged into its provenance and ``report`` into its
+    report: validated, re-sealed (fresh integrity digest) and loaded back by the runtime,
+    all by the export's own tool."""
     from tactedge.export import update_metadata
 
-    return bytes(update_metadata(bundle.read_bytes(), provenance=extra))
+    return bytes(update_metadata(bundle.read_bytes(), provenance=extra, report=report))
 
 
 def _train_summary(run_dir: Path) -> dict[str, Any]:
@@ -89,8 +92,9 @@ def main() -> int:
                         help="only this int8 calibration (default: try them in order)")
     parser.add_argument("--form", choices=("conv2d", "taxel-major"), default=None,
                         help="int8 graph form passed to tactedge export (default: its own)")
-    parser.add_argument("--min-agreement", type=float, default=None,
-                        help="int8/fp32 top-1 agreement the export must verify (default: its own)")
+    parser.add_argument("--min-agreement", type=float, default=MIN_AGREEMENT,
+                        help=f"int8/fp32 top-1 agreement the export must verify "
+                             f"(default {MIN_AGREEMENT})")
     parser.add_argument("--resume", action="store_true",
                         help="reuse the corpus and run already in --work (after a failed step)")
     args = parser.parse_args()
@@ -111,8 +115,7 @@ def main() -> int:
     export_args = ["export", str(run_dir), "--out", str(bundle), "--precision", "int8", "--json"]
     if args.form:
         export_args += ["--form", args.form]
-    if args.min_agreement is not None:
-        export_args += ["--min-agreement", str(args.min_agreement)]
+    export_args += ["--min-agreement", str(args.min_agreement)]
 
     t0 = time.monotonic()
     resume = args.resume and (run_dir / "config.json").is_file()
@@ -149,6 +152,7 @@ def main() -> int:
                     f"{args.per_class} --seed {seed} ({corpus.get('n', '?')} sweeps, "
                     f"{meta.num_classes} materials)"),
         "run_dir": "(temporary)",
+        "calibration": "the training split of that corpus",
         "training": {
             "profile": trained.get("profile"),
             "epochs_run": trained.get("epochs_run"),
@@ -164,7 +168,10 @@ def main() -> int:
         "commands": ["tactedge " + shlex.join(a).replace(str(work), "$WORK")
                      for a in (synth_args, train_args, export_args)],
     }
-    final = _complete_provenance(bundle, extra)
+    # The build's temporary paths mean nothing on the robot: name the corpus instead.
+    quant = {**meta.report.get("quantization", {}),
+             "calibration_source": "the training split of the corpus in provenance.dataset"}
+    final = _complete_provenance(bundle, extra, {"quantization": quant})
     if len(final) > MAX_BYTES:
         sys.exit(f"build_default_model: bundle is {len(final)} bytes (> {MAX_BYTES})")
     atomic_write_bytes(args.out, final)

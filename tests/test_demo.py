@@ -15,7 +15,7 @@ from tactedge.runtime.classifier import Classifier
 
 def test_default_model_ships_and_loads() -> None:
     path = default_model_path()
-    assert path.is_file() and path.stat().st_size <= 2 * 1024 * 1024
+    assert path.is_file() and path.stat().st_size <= 2_000_000  # "<= 2 MB"
     bundle = Bundle.load(path)
     meta = bundle.metadata
     assert meta.precision == "int8"
