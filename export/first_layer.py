@@ -33,7 +33,7 @@ import numpy.typing as npt
 
 from tactedge.errors import ConfigError, ExportError
 
-__all__ = ["Band", "InputGrid", "conv1d_hessian", "gptq_round", "pack_banded", "unpack_banded"]
+__all__ = ["Band", "InputGrid", "conv_hessian", "gptq_round", "pack_banded", "unpack_banded"]
 
 F32 = npt.NDArray[np.float32]
 _QMAX = 255  # uint8 activations
@@ -135,23 +135,29 @@ class Band:
         return np.ascontiguousarray(m).reshape(self.shape)
 
 
-def conv1d_hessian(inputs: F32, kernel: int, padding: int,
-                   chunk: int = 16) -> npt.NDArray[np.float64]:
-    """``E[p pᵀ]`` over every input patch ``p`` (``C·kernel`` long, channel-major as in
-    ``weight.reshape(out, -1)``) of a zero-padded Conv1d on ``inputs [n, C, L]``."""
+def conv_hessian(inputs: F32, kernel: tuple[int, ...], padding: tuple[int, ...],
+                 chunk: int = 16) -> npt.NDArray[np.float64]:
+    """``E[p pᵀ]`` over every input patch ``p`` (channel-major, then kernel positions, as
+    in ``weight.reshape(out, -1)``) of a zero-padded, stride-1 Conv1d or Conv2d on
+    ``inputs [n, C, *spatial]``; ``kernel`` and ``padding`` give one entry per spatial axis."""
     x = np.asarray(inputs, dtype=np.float32)
-    n, c, length = x.shape
-    d = c * kernel
+    dims = x.ndim - 2
+    if dims not in (1, 2) or len(kernel) != dims or len(padding) != dims:
+        raise ConfigError(f"conv_hessian: inputs {x.shape}, kernel {kernel}, padding {padding}")
+    d = x.shape[1] * int(np.prod(kernel))
+    axes = tuple(range(2, 2 + dims))
     h = np.zeros((d, d), dtype=np.float64)
     rows = 0
-    for i in range(0, n, chunk):
-        part = np.pad(x[i : i + chunk], ((0, 0), (0, 0), (padding, padding)))
-        win = np.lib.stride_tricks.sliding_window_view(part, kernel, axis=2)  # [b, C, L', k]
-        p = np.ascontiguousarray(win.transpose(0, 2, 1, 3)).reshape(-1, d)
+    for i in range(0, len(x), chunk):
+        part = np.pad(x[i : i + chunk], [(0, 0), (0, 0)] + [(p, p) for p in padding])
+        win = np.lib.stride_tricks.sliding_window_view(part, kernel, axis=axes)
+        # [b, C, *out, *k] -> [b, *out, C, *k] -> rows of C·prod(k)
+        order = (0, *range(2, 2 + dims), 1, *range(2 + dims, 2 + 2 * dims))
+        p = np.ascontiguousarray(win.transpose(order)).reshape(-1, d)
         h += (p.T @ p).astype(np.float64)
         rows += len(p)
     if rows == 0:
-        raise ConfigError("conv1d_hessian: no input patches")
+        raise ConfigError("conv_hessian: no input patches")
     return h / rows
 
 

@@ -32,8 +32,9 @@ from tactedge.runtime.metadata import BATCH_DIM, INPUT_NAME, OUTPUT_NAMES
 
 from .first_layer import Band, InputGrid
 
-__all__ = ["FORMS", "MAX_BAND_BLOWUP", "OPSET", "Form", "TaxelMajorTacNet", "auto_int8_form",
-           "build_export_module", "fold_batchnorm", "to_onnx_bytes"]
+__all__ = ["FORMS", "MAX_BAND_BLOWUP", "OPSET", "Form", "SplitConv2d", "TaxelMajorTacNet",
+           "auto_int8_form", "build_export_module", "fold_batchnorm", "split_input",
+           "to_onnx_bytes"]
 
 Form = Literal["conv2d", "taxel-major"]
 FORMS: tuple[Form, ...] = ("conv2d", "taxel-major")
@@ -132,7 +133,7 @@ class TaxelMajorTacNet(nn.Module):
         n = x.shape[0]
         y = x.reshape(n, self.length, self.taxels).transpose(1, 2)  # [N, T, L]
         if self.grid is not None:
-            y = self._split(y, self.grid)
+            y = split_input(y, self.grid)
         y = F.max_pool1d(F.relu(self.conv1(y)), self.pool1, self.pool1, ceil_mode=True)
         y = y.reshape(n, self.c1, self.taxels, -1)  # [N, C, T, L']
         for conv, p in zip(self.convs, self.pools, strict=True):
@@ -141,12 +142,35 @@ class TaxelMajorTacNet(nn.Module):
         return self.head(z), z
 
 
-    @staticmethod
-    def _split(y: Tensor, grid: InputGrid) -> Tensor:
-        """``[xh, gain·(y - xh)]`` on the channel axis; ``xh`` is ``y`` on the grid."""
-        q = torch.clamp(torch.round(y / grid.scale) + grid.zero_point, 0.0, 255.0)
-        xh = (q - grid.zero_point) * grid.scale
-        return torch.cat([xh, (y - xh) * float(grid.gain)], dim=1)
+
+
+def split_input(y: Tensor, grid: InputGrid) -> Tensor:
+    """``[xh, gain·(y - xh)]`` on the channel axis (1); ``xh`` is ``y`` on the grid."""
+    q = torch.clamp(torch.round(y / grid.scale) + grid.zero_point, 0.0, 255.0)
+    xh = (q - grid.zero_point) * grid.scale
+    return torch.cat([xh, (y - xh) * float(grid.gain)], dim=1)
+
+
+class SplitConv2d(nn.Module):
+    """A one-channel first Conv2d fed the input split of ``grid``: weights ``[W, W/gain]``
+    over ``[xh, gain·r]``, the same function in float (``conv2d`` form's first layer)."""
+
+    def __init__(self, conv: nn.Conv2d, grid: InputGrid) -> None:
+        super().__init__()
+        if conv.in_channels != 1 or conv.groups != 1:
+            raise ConfigError("the input split needs a single-channel first convolution")
+        self.grid = grid
+        w = conv.weight.detach()
+        c: Any = conv  # torch types the 2-d sizes as tuple[int, ...]
+        self.conv = nn.Conv2d(2, c.out_channels, c.kernel_size, stride=c.stride,
+                              padding=c.padding, dilation=c.dilation)
+        self.conv.weight = nn.Parameter(torch.cat([w, w / grid.gain], dim=1).contiguous())
+        bias = conv.bias.detach() if conv.bias is not None else torch.zeros(conv.out_channels)
+        self.conv.bias = nn.Parameter(bias.clone())
+
+    def forward(self, x: Tensor) -> Tensor:
+        out: Tensor = self.conv(split_input(x, self.grid))
+        return out
 
 
 def _is_tacnet(model: nn.Module) -> bool:
@@ -170,7 +194,7 @@ def build_export_module(model: nn.Module, form: Form = "conv2d",
 
     Models that are not TacNet (the linear baseline) have one form only; asking
     for ``taxel-major`` there gives the plain graph. ``grid``: split the first
-    layer's input (``taxel-major`` TacNet only; see :mod:`.first_layer`).
+    layer's input (TacNet only; see :mod:`.first_layer`).
     """
     if form not in FORMS:
         raise ConfigError(f"unknown graph form {form!r}; choose from {FORMS}")
@@ -180,7 +204,10 @@ def build_export_module(model: nn.Module, form: Form = "conv2d",
     if form == "taxel-major" and _is_tacnet(folded):
         out = TaxelMajorTacNet(folded, grid).eval()
     elif grid is not None:
-        raise ConfigError("the input split needs the taxel-major form of a TacNet")
+        if not _is_tacnet(folded):
+            raise ConfigError("the input split needs a TacNet")
+        first: Any = folded.encoder.blocks[0]  # type: ignore[index, union-attr]
+        first.conv = SplitConv2d(first.conv, grid)
     cfg = getattr(model, "cfg", None)
     if cfg is not None:
         gen = torch.Generator().manual_seed(0)

@@ -35,7 +35,7 @@ import numpy.typing as npt
 from tactedge.errors import ConfigError
 from tactedge.runtime.metadata import INPUT_NAME
 
-from .first_layer import Band, InputGrid, conv1d_hessian, gptq_round, pack_banded
+from .first_layer import Band, InputGrid, conv_hessian, gptq_round, pack_banded
 
 __all__ = ["CALIBRATION_METHODS", "QuantConfig", "calibration_subset", "export_int8",
            "quantize_int8"]
@@ -59,7 +59,7 @@ class QuantConfig:
     max_windows: int = 512
     float_logits: bool = True
     fp16_logit_weights: bool = True
-    split_input: bool = True  # taxel-major form only
+    split_input: bool = True  # TacNet's first layer, either graph form
     residual_gain: int = 16  # the split input keeps 8 + log2(gain) bits
     rounding: RoundingName = "gptq"  # of the first layer's weights
 
@@ -151,7 +151,7 @@ def export_int8(model: Any, form: str, calibration: npt.NDArray[np.float32],
     from .onnx_export import TaxelMajorTacNet, _is_tacnet, build_export_module, to_onnx_bytes
 
     grid = None
-    if config.split_input and form == "taxel-major" and _is_tacnet(model):
+    if config.split_input and _is_tacnet(model):
         grid = InputGrid.fit(calibration_subset(np.asarray(calibration, np.float32), config),
                              config.residual_gain)
     module = build_export_module(model, form, grid)  # type: ignore[arg-type]
@@ -308,17 +308,18 @@ def _gptq_first_layer(proto: Any, weight: Any, windows: npt.NDArray[np.float32],
     inits = {i.name: i for i in graph.initializer}
     q_old = numpy_helper.to_array(inits[dq.input[0]])
     w = numpy_helper.to_array(weight).astype(np.float64)
-    if w.ndim != 3 or q_old.shape != w.shape:
-        return  # GPTQ here is for the Conv1d first layer (taxel-major form)
+    if w.ndim not in (3, 4) or q_old.shape != w.shape:
+        return
     scale = numpy_helper.to_array(inits[dq.input[1]]).astype(np.float64).reshape(-1)
     if scale.size == 1 or not per_channel:
         scale = np.full(w.shape[0], float(scale.reshape(-1)[0]))
     attrs = {a.name: _attr(a) for a in conv.attribute}
-    pads = list(attrs.get("pads", [0, 0]))
-    if pads[0] != pads[-1] or list(attrs.get("strides", [1])) != [1] or \
-            list(attrs.get("dilations", [1])) != [1] or int(attrs.get("group", 1)) != 1:
-        return
-    h = conv1d_hessian(_conv_input(proto, conv, windows), w.shape[2], int(pads[0]))
+    dims = w.ndim - 2
+    pads = [int(p) for p in attrs.get("pads", [0] * 2 * dims)]
+    unit = all(int(v) == 1 for key in ("strides", "dilations") for v in attrs.get(key, [1]))
+    if pads[:dims] != pads[dims:] or not unit or int(attrs.get("group", 1)) != 1:
+        return  # GPTQ here is for the plain stride-1 first layer TacNet has
+    h = conv_hessian(_conv_input(proto, conv, windows), tuple(w.shape[2:]), tuple(pads[:dims]))
     mask = band.mask().reshape(w.shape[0], -1) if band is not None else None
     q = gptq_round(w.reshape(w.shape[0], -1), h, scale, mask).reshape(w.shape)
     inits[dq.input[0]].CopyFrom(numpy_helper.from_array(q.astype(q_old.dtype), dq.input[0]))

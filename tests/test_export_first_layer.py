@@ -10,7 +10,7 @@ from onnx import TensorProto, helper, numpy_helper
 from tactedge.export.first_layer import (
     Band,
     InputGrid,
-    conv1d_hessian,
+    conv_hessian,
     gptq_round,
     pack_banded,
     unpack_banded,
@@ -69,31 +69,58 @@ def test_split_keeps_8_plus_log2_gain_bits(gain: int) -> None:
     assert np.abs(np.round(r / grid.scale)).max() <= grid.gain // 2
 
 
-def test_split_module_is_the_same_function_in_float() -> None:
+@pytest.mark.parametrize("form", ["taxel-major", "conv2d"])
+def test_split_module_is_the_same_function_in_float(form: str) -> None:
     m = _model()
     x = torch.from_numpy(_windows(3))
     grid = InputGrid.fit(x.numpy(), gain=16)
-    plain = build_export_module(m, "taxel-major")
-    split = build_export_module(m, "taxel-major", grid)
-    assert split.conv1.in_channels == 2 * plain.conv1.in_channels
+    plain = build_export_module(m, form)  # type: ignore[arg-type]
+    split = build_export_module(m, form, grid)  # type: ignore[arg-type]
     with torch.no_grad():
         for a, b in zip(plain(x), split(x), strict=True):
             assert torch.allclose(a, b, atol=1e-5)
-    with pytest.raises(ConfigError, match="taxel-major"):
-        build_export_module(m, "conv2d", grid)
+    first = [c for c in split.modules() if isinstance(c, (torch.nn.Conv1d, torch.nn.Conv2d))][0]
+    plain_first = [c for c in plain.modules()
+                   if isinstance(c, (torch.nn.Conv1d, torch.nn.Conv2d))][0]
+    assert first.in_channels == 2 * plain_first.in_channels
 
 
-def test_int8_graph_sees_exactly_the_numpy_split() -> None:
+def test_split_needs_a_tacnet() -> None:
+    lin = build_model({"arch": "linear", "length": LENGTH, "taxels": TAXELS, "classes": 4})
+    with pytest.raises(ConfigError, match="needs a TacNet"):
+        build_export_module(lin, "conv2d", InputGrid.fit(_windows(2)))
+
+
+@pytest.mark.parametrize("form", ["taxel-major", "conv2d"])
+def test_int8_graph_sees_exactly_the_numpy_split(form: str) -> None:
     """The quantized graph's first-conv input equals InputGrid.split: the twin the
     GPTQ statistics are taken on is what the int8 convolution really reads."""
     m, x = _model(), _windows(32)
-    int8, _ = export_int8(m, "taxel-major", x, QuantConfig(max_windows=32))
+    int8, _ = export_int8(m, form, x, QuantConfig(max_windows=32))
     proto = onnx.load_from_string(int8)
     grid = InputGrid.fit(x, gain=16)
     seen = _conv_input(proto, _first_conv(proto.graph), x[:16])
-    want = grid.split(x[:16, 0].transpose(0, 2, 1), axis=1)
+    layout = x[:16, 0].transpose(0, 2, 1) if form == "taxel-major" else x[:16]
+    want = grid.split(layout, axis=1)
     assert seen.shape == want.shape
     assert np.abs(seen - want).max() <= 1e-6 * max(1.0, float(np.abs(want).max()))
+
+
+@pytest.mark.parametrize("form", ["taxel-major", "conv2d"])
+def test_gptq_changes_only_the_first_layer_integers(form: str) -> None:
+    m, x = _model(), _windows(32)
+    inits = {}
+    for rounding in ("nearest", "gptq"):
+        config = QuantConfig(max_windows=32, rounding=rounding)  # type: ignore[arg-type]
+        q, _ = export_int8(m, form, x, config)
+        inits[rounding] = {i.name: numpy_helper.to_array(i)
+                           for i in onnx.load_from_string(q).graph.initializer}
+    assert inits["nearest"].keys() == inits["gptq"].keys()
+    changed = [k for k in inits["gptq"]
+               if not np.array_equal(inits["gptq"][k], inits["nearest"][k])]
+    first = "conv1.weight_quantized_band" if form == "taxel-major" else \
+        "encoder.blocks.0.conv.conv.weight_quantized"
+    assert changed == [first]
 
 
 def _correlated(n: int, d: int, seed: int = 0) -> np.ndarray:
@@ -135,12 +162,19 @@ def test_gptq_respects_the_mask_and_dead_inputs() -> None:
         gptq_round(w, h[:5, :5], np.ones(6))
 
 
-def test_conv1d_hessian_matches_unfold() -> None:
+def test_conv_hessian_matches_unfold_1d_and_2d() -> None:
     x = np.random.default_rng(3).standard_normal((5, 3, 40)).astype(np.float32)
-    h = conv1d_hessian(x, kernel=7, padding=3, chunk=2)
+    h = conv_hessian(x, kernel=(7,), padding=(3,), chunk=2)
     p = torch.nn.functional.unfold(torch.from_numpy(x)[:, :, None, :], (1, 7), padding=(0, 3))
     p = p.permute(0, 2, 1).reshape(-1, 21).double()
     assert np.allclose(h, (p.T @ p / len(p)).numpy(), atol=1e-5)
+    x2 = np.random.default_rng(4).standard_normal((3, 2, 20, 6)).astype(np.float32)
+    h2 = conv_hessian(x2, kernel=(5, 3), padding=(2, 1))
+    p2 = torch.nn.functional.unfold(torch.from_numpy(x2), (5, 3), padding=(2, 1))
+    p2 = p2.permute(0, 2, 1).reshape(-1, 30).double()
+    assert np.allclose(h2, (p2.T @ p2 / len(p2)).numpy(), atol=1e-5)
+    with pytest.raises(ConfigError, match="conv_hessian"):
+        conv_hessian(x2, kernel=(5,), padding=(2,))
 
 
 def _band(splits: int = 2) -> Band:
