@@ -163,13 +163,14 @@ def conv_hessian(inputs: F32, kernel: tuple[int, ...], padding: tuple[int, ...],
 
 def gptq_round(weight: npt.NDArray[Any], hessian: npt.NDArray[np.float64],
                scale: npt.NDArray[Any], mask: npt.NDArray[np.bool_] | None = None,
-               damp: float = 0.01) -> npt.NDArray[np.int8]:
-    """Integers ``q`` (int8, ``|q| <= 127``) for ``weight [out, d]`` at the per-row
+               damp: float = 0.01, qmax: int = _WMAX) -> npt.NDArray[np.int8]:
+    """Integers ``q`` (int8, ``|q| <= qmax``) for ``weight [out, d]`` at the per-row
     ``scale [out]`` that minimize ``(W - s·q) H (W - s·q)ᵀ`` greedily: columns are
     rounded in order of decreasing ``H`` diagonal and each error is spread over the
     columns not yet rounded (GPTQ). ``mask [out, d]``: entries that must stay zero
     where False (rows sharing a mask are solved together). ``damp`` · mean diagonal
-    is added to ``H`` so that it inverts."""
+    is added to ``H`` so that it inverts. ``qmax``: 127, or 64 for onnxruntime's
+    ``reduce_range`` 7-bit weights."""
     w_all = np.asarray(weight, dtype=np.float64)
     out, d = w_all.shape
     s_all = np.asarray(scale, dtype=np.float64).reshape(-1)
@@ -178,6 +179,8 @@ def gptq_round(weight: npt.NDArray[Any], hessian: npt.NDArray[np.float64],
                           f"and scale {s_all.shape} do not fit")
     if not (s_all > 0).all():
         raise ConfigError("gptq_round: scales must be > 0")
+    if not 1 <= qmax <= _WMAX:
+        raise ConfigError(f"gptq_round: qmax must be within [1, {_WMAX}], got {qmax}")
     full = np.ones((out, d), dtype=bool) if mask is None else np.asarray(mask, bool).reshape(out, d)
     q_all = np.zeros((out, d), dtype=np.int8)
     patterns, group = np.unique(full, axis=0, return_inverse=True)
@@ -201,7 +204,7 @@ def gptq_round(weight: npt.NDArray[Any], hessian: npt.NDArray[np.float64],
                 f"gptq_round: the input second moment does not invert: {exc}") from exc
         q = np.zeros_like(w)
         for i in range(len(cols)):
-            q[:, i] = np.clip(np.round(w[:, i] / s), -_WMAX, _WMAX)
+            q[:, i] = np.clip(np.round(w[:, i] / s), -qmax, qmax)
             err = (w[:, i] - q[:, i] * s) / u[i, i]
             w[:, i + 1 :] -= np.outer(err, u[i, i + 1 :])
         q_all[np.ix_(rows, cols[order])] = q.astype(np.int8)

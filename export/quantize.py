@@ -14,7 +14,7 @@ Choices, each measured on this project's model (``docs/export.md``):
 * The logit layer computes in float (see :func:`_logit_layers`); its weights are
   stored float16 and cast at load, which keeps the bundle under 2 MB.
 * The first layer: a 12-bit input split and GPTQ rounding (``first_layer.py``);
-  they take int8/fp32 top-1 agreement from 97.5 % to 99.4 % on the shipped model.
+  they take int8/fp32 top-1 agreement from 97.5 % to 99.7 % on the shipped model.
 * ``reduce_range`` off by default: it exists for CPUs without VNNI, where u8s8
   products can saturate; with VNNI it only costs precision. Offered as an option.
 """
@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -45,6 +46,7 @@ CALIBRATION_METHODS: tuple[CalibrationName, ...] = ("minmax", "entropy", "percen
 QuantFormatName = Literal["qdq", "qoperator"]
 RoundingName = Literal["gptq", "nearest"]
 _CALIB_BATCH = 16
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -232,8 +234,10 @@ def quantize_int8(
         proto = onnx.load(str(dst))
     if config.quant_format == "qdq" and first is not None:
         weights = {i.name: i for i in pre_proto.graph.initializer}
-        if config.rounding == "gptq":
-            _gptq_first_layer(proto, weights[first.input[1]], calib, band, config.per_channel)
+        if config.rounding == "gptq" and not _gptq_first_layer(
+                proto, weights[first.input[1]], calib, band, config.per_channel):
+            log.warning("first layer %s left at nearest rounding: GPTQ here handles "
+                        "stride-1, ungrouped, symmetric-padded convolutions", first.name)
         if band is not None:
             pack_banded(proto, _weight_dq(proto.graph, first.name).input[0], band)
     if config.fp16_logit_weights and config.float_logits:
@@ -296,20 +300,21 @@ def _conv_input(proto: Any, conv: Any, windows: npt.NDArray[np.float32]) -> npt.
 
 
 def _gptq_first_layer(proto: Any, weight: Any, windows: npt.NDArray[np.float32],
-                      band: Band | None, per_channel: bool) -> None:
-    """Re-round the first convolution's int8 weights by GPTQ, in place (same scales)."""
+                      band: Band | None, per_channel: bool) -> bool:
+    """Re-round the first convolution's int8 weights by GPTQ, in place (same scales and
+    integer range); False, changing nothing, where the layer is not one it handles."""
     from onnx import numpy_helper
 
     graph = proto.graph
     conv = _first_conv(graph)
     if conv is None:
-        return
+        return False
     dq = _weight_dq(graph, conv.name)
     inits = {i.name: i for i in graph.initializer}
     q_old = numpy_helper.to_array(inits[dq.input[0]])
     w = numpy_helper.to_array(weight).astype(np.float64)
     if w.ndim not in (3, 4) or q_old.shape != w.shape:
-        return
+        return False
     scale = numpy_helper.to_array(inits[dq.input[1]]).astype(np.float64).reshape(-1)
     if scale.size == 1 or not per_channel:
         scale = np.full(w.shape[0], float(scale.reshape(-1)[0]))
@@ -318,11 +323,15 @@ def _gptq_first_layer(proto: Any, weight: Any, windows: npt.NDArray[np.float32],
     pads = [int(p) for p in attrs.get("pads", [0] * 2 * dims)]
     unit = all(int(v) == 1 for key in ("strides", "dilations") for v in attrs.get(key, [1]))
     if pads[:dims] != pads[dims:] or not unit or int(attrs.get("group", 1)) != 1:
-        return  # GPTQ here is for the plain stride-1 first layer TacNet has
+        return False  # GPTQ here is for the plain stride-1 first layer TacNet has
     h = conv_hessian(_conv_input(proto, conv, windows), tuple(w.shape[2:]), tuple(pads[:dims]))
     mask = band.mask().reshape(w.shape[0], -1) if band is not None else None
-    q = gptq_round(w.reshape(w.shape[0], -1), h, scale, mask).reshape(w.shape)
+    # Each row's largest weight sits at the integer limit (symmetric scales), so the
+    # largest integer is the range the quantizer used: 127, or 64 with reduce_range.
+    qmax = max(1, int(np.abs(q_old.astype(np.int32)).max()))
+    q = gptq_round(w.reshape(w.shape[0], -1), h, scale, mask, qmax=qmax).reshape(w.shape)
     inits[dq.input[0]].CopyFrom(numpy_helper.from_array(q.astype(q_old.dtype), dq.input[0]))
+    return True
 
 
 def _attr(attr: Any) -> Any:

@@ -245,3 +245,24 @@ def test_int8_export_stores_band_and_logit_weights_compactly() -> None:
     l_plain = make_session(plain).run(["logits"], {"window": x})[0]
     assert np.isfinite(l_small).all()
     assert np.abs(l_small - l_plain).max() <= 1e-2 * max(1.0, float(np.abs(l_plain).max()))
+
+
+def test_gptq_keeps_the_reduce_range_integer_limit() -> None:
+    m, x = _model(), _windows(32)
+    ints = {}
+    for rounding in ("nearest", "gptq"):
+        config = QuantConfig(max_windows=32, rounding=rounding,  # type: ignore[arg-type]
+                             reduce_range=True)
+        q, _ = export_int8(m, "taxel-major", x, config)
+        graph = onnx.load_from_string(q).graph
+        ints[rounding] = numpy_helper.to_array(
+            next(i for i in graph.initializer if i.name == "conv1.weight_quantized_band"))
+    limit = int(np.abs(ints["nearest"].astype(int)).max())
+    assert limit <= 64  # 7-bit weights
+    assert np.abs(ints["gptq"].astype(int)).max() <= limit
+    assert not np.array_equal(ints["gptq"], ints["nearest"])
+
+
+def test_gptq_round_refuses_a_bad_integer_limit() -> None:
+    with pytest.raises(ConfigError, match="qmax"):
+        gptq_round(np.ones((2, 3)), np.eye(3), np.ones(2), qmax=200)
