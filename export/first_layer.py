@@ -98,10 +98,6 @@ class InputGrid:
         r = self.quantize((np.asarray(x, np.float32) - xh) * np.float32(self.gain))
         return np.concatenate([xh, r], axis=axis)
 
-    def to_dict(self) -> dict[str, Any]:
-        return {"scale": self.scale, "zero_point": self.zero_point, "gain": self.gain,
-                "input_bits": 8 + int(np.log2(self.gain))}
-
 
 @dataclass(frozen=True)
 class Band:

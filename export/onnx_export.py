@@ -142,8 +142,6 @@ class TaxelMajorTacNet(nn.Module):
         return self.head(z), z
 
 
-
-
 def split_input(y: Tensor, grid: InputGrid) -> Tensor:
     """``[xh, gain·(y - xh)]`` on the channel axis (1); ``xh`` is ``y`` on the grid."""
     q = torch.clamp(torch.round(y / grid.scale) + grid.zero_point, 0.0, 255.0)
