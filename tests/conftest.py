@@ -2,7 +2,11 @@ from __future__ import annotations
 
 import os
 
+import pytest
 from hypothesis import HealthCheck, settings
+
+from tactedge import _preprocess_ref as ref
+from tactedge import preprocess as pp
 
 # Tests never depend on timing: no hypothesis deadlines, and a fixed profile so CI is repeatable.
 settings.register_profile(
@@ -14,3 +18,13 @@ settings.register_profile(
 )
 settings.register_profile("dev", deadline=None, max_examples=60)
 settings.load_profile(os.environ.get("TACTEDGE_HYPOTHESIS", "ci"))
+
+# Preprocessing tests run on both backends: the C core (when built) and the numpy reference.
+BACKENDS = [pytest.param(ref, id="numpy")]
+if pp.BACKEND == "c":
+    BACKENDS.insert(0, pytest.param(pp, id="c"))
+
+
+@pytest.fixture(params=BACKENDS)
+def be(request):  # type: ignore[no-untyped-def]
+    return request.param

@@ -7,11 +7,14 @@ with the same metadata document the export writes.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry, WindowSpec
 from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
 
@@ -113,3 +116,14 @@ def doc_with(meta: BundleMetadata, **changes: Any) -> str:
     doc = meta.to_dict()
     doc.update(changes)
     return json.dumps(doc)
+
+
+@dataclass
+class ListSource:
+    """A stand-in FrameSource: fixed batches, a geometry, iterable."""
+
+    batches: list[FrameBatch]
+    geometry: SensorGeometry = SensorGeometry()
+
+    def __iter__(self) -> Iterator[FrameBatch]:
+        return iter(self.batches)

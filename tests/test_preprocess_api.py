@@ -18,15 +18,6 @@ from tactedge import preprocess as pp
 from tactedge.errors import ConfigError, PreprocessError
 
 ROOT = Path(__file__).resolve().parents[1]
-BACKENDS = [pytest.param(ref, id="numpy")]
-if pp.BACKEND == "c":
-    BACKENDS.insert(0, pytest.param(pp, id="c"))
-
-
-@pytest.fixture(params=BACKENDS)
-def be(request):
-    return request.param
-
 
 def test_public_names_come_from_the_live_backend():
     assert tactedge.Windower is pp.Windower

@@ -11,16 +11,6 @@ import numpy as np
 import pytest
 
 from tactedge import _preprocess_ref as ref
-from tactedge import preprocess as pp
-
-BACKENDS = [pytest.param(ref, id="numpy")]
-if pp.BACKEND == "c":
-    BACKENDS.insert(0, pytest.param(pp, id="c"))
-
-
-@pytest.fixture(params=BACKENDS)
-def be(request):
-    return request.param
 
 
 def _zscore_exact(x: np.ndarray) -> np.ndarray:

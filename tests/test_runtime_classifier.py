@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
-from runtime_bundles import make_metadata, model_bytes, write_bundle
+from runtime_bundles import ListSource, make_metadata, model_bytes, write_bundle
 
 from tactedge.errors import BundleCorruptError, BundleGeometryError, ConfigError
 from tactedge.frame import FrameBatch
@@ -18,16 +17,6 @@ from tactedge.runtime.classifier import Classifier, softmax
 
 L, STRIDE, T = 20, 5, 16
 
-
-@dataclass
-class ListSource:
-    """A stand-in FrameSource: fixed batches, a geometry, iterable."""
-
-    batches: list[FrameBatch]
-    geometry: SensorGeometry = SensorGeometry()
-
-    def __iter__(self) -> Iterator[FrameBatch]:
-        return iter(self.batches)
 
 
 def frames(start: int, n: int, lost_first: int = 0, seed: int = 0) -> FrameBatch:

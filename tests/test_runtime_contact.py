@@ -3,18 +3,15 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from runtime_bundles import doc_with, make_metadata, model_bytes, write_bundle
+from runtime_bundles import ListSource, doc_with, make_metadata, model_bytes, write_bundle
 
 from tactedge.errors import BundleCorruptError, ConfigError
 from tactedge.frame import FrameBatch
-from tactedge.geometry import SensorGeometry
 from tactedge.runtime.bundle import Bundle
 from tactedge.runtime.classifier import Classifier
 from tactedge.runtime.contact import ContactGate
@@ -25,14 +22,6 @@ L, STRIDE, T = 20, 5, 16
 IDLE, TOUCH = 20, 150
 GATE = {"frame_threshold": -0.5, "min_fraction": 0.95, "statistic": "mean_normalized"}
 
-
-@dataclass
-class ListSource:
-    batches: list[FrameBatch]
-    geometry: SensorGeometry = SensorGeometry()
-
-    def __iter__(self) -> Iterator[FrameBatch]:
-        return iter(self.batches)
 
 
 def sweeps(levels: list[tuple[int, int]]) -> FrameBatch:
