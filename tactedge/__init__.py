@@ -26,12 +26,14 @@ if TYPE_CHECKING:
     from tactedge.preprocess import Normalizer, RunningStats, Windower
     from tactedge.runtime.bundle import Bundle, default_model_path
     from tactedge.runtime.classifier import Classifier, Prediction
+    from tactedge.runtime.fusion import DecisionFusion
     from tactedge.sources import FrameSource, open_sensor
 
 __all__ = [
     "Bundle",
     "Classifier",
     "Dataset",
+    "DecisionFusion",
     "Frame",
     "FrameBatch",
     "FrameSource",
@@ -61,6 +63,7 @@ _LAZY = {
     "default_model_path": "tactedge.runtime.bundle",
     "Classifier": "tactedge.runtime.classifier",
     "Prediction": "tactedge.runtime.classifier",
+    "DecisionFusion": "tactedge.runtime.fusion",
     "Dataset": "tactedge.data",
     "load_dataset": "tactedge.data",
     "save_dataset": "tactedge.data",
