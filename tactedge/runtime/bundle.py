@@ -8,7 +8,6 @@ outputs are exactly the ones the metadata declares.
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from tactedge.errors import (
     ConfigError,
 )
 from tactedge.geometry import SensorGeometry
+from tactedge.runtime import integrity
 from tactedge.runtime.metadata import (
     INPUT_NAME,
     METADATA_KEY,
@@ -170,29 +170,19 @@ class Bundle:
         return logits, embedding
 
 
-INTEGRITY_ALGORITHM = "sha256-self-zeroed"
+INTEGRITY_ALGORITHM = integrity.ALGORITHM
 
 
 def _check_integrity(data: bytes, meta: BundleMetadata, where: str) -> None:
-    """Verify ``report["integrity"]`` when the export sealed one.
-
-    ONNX has no checksum: a flipped byte in a weight still parses and runs, giving
-    quietly wrong answers. The export stores the SHA-256 of the file computed with the
-    digest's own 64 characters zeroed (``export/integrity.py``); this is the same check
-    in plain hashlib, so the robot needs nothing from the workstation side.
-    """
-    integrity = meta.report.get("integrity")
-    if integrity is None:
+    """Verify ``report["integrity"]`` when the bundle was sealed (:mod:`.integrity`)."""
+    record = meta.report.get("integrity")
+    if record is None:
         return  # unsealed (hand-built) bundles are accepted; `tactedge export` always seals
-    if not isinstance(integrity, dict) or integrity.get("algorithm") != INTEGRITY_ALGORITHM:
-        raise BundleCorruptError(f"{where}: unknown integrity record {integrity!r}")
-    digest = integrity.get("sha256")
-    if not (isinstance(digest, str) and len(digest) == 64):
-        raise BundleCorruptError(f"{where}: malformed integrity digest {digest!r}")
-    marker = digest.encode()
-    if data.count(marker) != 1 or (
-        hashlib.sha256(data.replace(marker, b"0" * 64)).hexdigest() != digest
-    ):
+    if not isinstance(record, dict) or record.get("algorithm") != INTEGRITY_ALGORITHM:
+        raise BundleCorruptError(f"{where}: unknown integrity record {record!r}")
+    if not integrity.is_record(record):
+        raise BundleCorruptError(f"{where}: malformed integrity digest {record.get('sha256')!r}")
+    if not integrity.check(data, record):
         raise BundleCorruptError(
             f"{where}: integrity check failed: the file is not the one that was exported "
             "(damaged or edited after sealing)"
