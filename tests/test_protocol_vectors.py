@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tactedge.protocol import Decoder
+from tactedge.protocol import Decoder, Flag
 
 ROOT = Path(__file__).resolve().parents[1]
 VECTORS = ROOT / "firmware_protocol" / "vectors"
@@ -41,6 +41,11 @@ def test_python_decoder_gives_the_expected_verdict(vec: dict[str, Any]) -> None:
         assert batch.t_device.tolist() == [f["t_us"] for f in vec["frames"]]
         assert batch.taxels.tolist() == [f["taxels"] for f in vec["frames"]]
         assert (batch.t_host == 5.0).all() and not batch.lost_before.any()
+        # §6: SATURATED exactly when a sample sits at 2^adc_bits - 1 (here the format's top)
+        top = (255, 4095, 65535)[vec["header"]["format"]]
+        flagged = bool(data[2] & Flag.SATURATED)
+        assert flagged == any(top in f["taxels"] for f in vec["frames"])
+        assert data[2] == vec["header"]["flags"] and c.saturated == int(flagged)
     else:
         assert len(batch) == 0
         assert (c.crc_errors, c.malformed) == ((1, 0) if vec["verdict"] == "crc_error" else (0, 1))

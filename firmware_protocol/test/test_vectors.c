@@ -39,9 +39,20 @@ static const char *verdict_name(tf_verdict v)
     }
 }
 
+/* PROTOCOL.md §6: SATURATED is set exactly when a sample equals 2^adc_bits - 1. The vectors use
+ * the full width of each format, so that is the format's maximum. */
+static int saturation_ok(const tf_header *h, const uint16_t *s)
+{
+    static const unsigned top[3] = {0xFFu, 0xFFFu, 0xFFFFu};
+    size_t i, count = (size_t)h->frame_count * h->taxels;
+    int at_top = 0;
+    for (i = 0; i < count; i++) at_top |= s[i] == top[h->format];
+    return at_top == ((h->flags & TF_FLAG_SATURATED) != 0);
+}
+
 static int check_hid(long len, const char *verdict, unsigned frames, unsigned taxels,
                      unsigned format, unsigned long seq, unsigned long t_us,
-                     unsigned long long sum)
+                     unsigned long long sum, unsigned flags)
 {
     tf_header h;
     tf_verdict v = tf_unpack_report(data, (size_t)len, &h, samples, MAX_SAMPLES);
@@ -55,9 +66,15 @@ static int check_hid(long len, const char *verdict, unsigned frames, unsigned ta
     count = (size_t)h.frame_count * h.taxels;
     for (i = 0; i < count; i++) s += samples[i];
     if (h.frame_count != frames || h.taxels != taxels || h.format != format || h.seq != seq
-        || h.t_us != t_us || s != sum) {
-        printf("  decoded n=%u T=%u fmt=%u seq=%lu t=%lu sum=%llu\n", h.frame_count, h.taxels,
-               h.format, (unsigned long)h.seq, (unsigned long)h.t_us, s);
+        || h.t_us != t_us || s != sum || h.flags != flags) {
+        printf("  decoded n=%u T=%u fmt=%u seq=%lu t=%lu sum=%llu flags=%u\n", h.frame_count,
+               h.taxels, h.format, (unsigned long)h.seq, (unsigned long)h.t_us, s, h.flags);
+        return 1;
+    }
+    if (!saturation_ok(&h, samples)) {
+        printf("  SATURATED is %s but a sample %s at the maximum\n",
+               (h.flags & TF_FLAG_SATURATED) ? "set" : "clear",
+               (h.flags & TF_FLAG_SATURATED) ? "is not" : "is");
         return 1;
     }
     size = tf_pack_report(repacked, sizeof repacked, &h, samples);
@@ -84,6 +101,11 @@ static int check_bulk(long len, unsigned frames, unsigned long seq, unsigned lon
         while ((v = tf_bulk_next(data, avail, &pos, &r, &n)) == TF_OK) {
             size_t i, count;
             tf_unpack_report(r, n, &h, samples, MAX_SAMPLES);
+            if (!saturation_ok(&h, samples)) {
+                printf("  bulk frame seq %lu: SATURATED disagrees with its samples\n",
+                       (unsigned long)h.seq);
+                return 1;
+            }
             if (got == 0) first = h.seq;
             count = (size_t)h.frame_count * h.taxels;
             for (i = 0; i < count; i++) s += samples[i];
@@ -196,14 +218,14 @@ int main(int argc, char **argv)
     }
     while (fgets(line, sizeof line, index)) {
         char file[256], framing[16], verdict[32];
-        unsigned frames, taxels, format;
+        unsigned frames, taxels, format, flags;
         unsigned long seq, t_us;
         unsigned long long sum;
         long len;
         int bad;
         if (line[0] == '#') continue;
-        if (sscanf(line, "%255s %15s %31s %u %u %u %lu %lu %llu", file, framing, verdict, &frames,
-                   &taxels, &format, &seq, &t_us, &sum) != 9) continue;
+        if (sscanf(line, "%255s %15s %31s %u %u %u %lu %lu %llu %u", file, framing, verdict,
+                   &frames, &taxels, &format, &seq, &t_us, &sum, &flags) != 10) continue;
         len = read_file(dir, file);
         if (len < 0) {
             printf("FAIL %s: cannot read\n", file);
@@ -212,7 +234,7 @@ int main(int argc, char **argv)
         }
         bad = strcmp(framing, "bulk") == 0
                   ? check_bulk(len, frames, seq, sum)
-                  : check_hid(len, verdict, frames, taxels, format, seq, t_us, sum);
+                  : check_hid(len, verdict, frames, taxels, format, seq, t_us, sum, flags);
         printf("%s %s\n", bad ? "FAIL" : "ok  ", file);
         failures += bad;
         total++;

@@ -35,12 +35,24 @@ from tactedge.protocol import (
 HERE = Path(__file__).resolve().parent
 
 
-def _frames(rng: np.random.Generator, n: int, t: int, fmt: SampleFormat) -> np.ndarray:
-    top = {SampleFormat.U8: 255, SampleFormat.U12: 4095, SampleFormat.U16: 65535}[fmt]
-    x = rng.integers(0, top + 1, (n, t))
-    x[0, 0] = top  # extremes in every vector
-    x[-1, -1] = 0
+TOP = {SampleFormat.U8: 255, SampleFormat.U12: 4095, SampleFormat.U16: 65535}
+
+
+def _frames(rng: np.random.Generator, n: int, t: int, fmt: SampleFormat,
+            extremes: bool = True) -> np.ndarray:
+    top = TOP[fmt]
+    x = rng.integers(0, top + 1 if extremes else top, (n, t))
+    if extremes:  # the format's extremes in most vectors
+        x[0, 0] = top
+        x[-1, -1] = 0
     return x
+
+
+def _saturated(x: np.ndarray, fmt: SampleFormat) -> int:
+    """PROTOCOL.md §6: SATURATED is set exactly when a sample sits at 2^adc_bits - 1. Every
+    vector uses the full width of its format (adc_bits 8, 12, 16), so that is the format's
+    maximum."""
+    return int(Flag.SATURATED) if (x == TOP[fmt]).any() else 0
 
 
 def build() -> tuple[list[dict[str, Any]], dict[str, bytes]]:
@@ -55,8 +67,10 @@ def build() -> tuple[list[dict[str, Any]], dict[str, bytes]]:
                         "verdict": verdict, "header": header, "frames": frames, "note": note})
 
     def report(name: str, n: int, t: int, fmt: SampleFormat, seq: int, t_us: int, flags: int,
-               pad: bool, period: int = 1333, boot: int = 0xBEEF) -> tuple[bytes, np.ndarray]:
-        x = _frames(rng, n, t, fmt)
+               pad: bool, period: int = 1333, boot: int = 0xBEEF,
+               extremes: bool = True) -> tuple[bytes, np.ndarray]:
+        x = _frames(rng, n, t, fmt, extremes)
+        flags |= _saturated(x, fmt)
         size = report_size(fmt, n, t)
         pad_to = HID_REPORT_BYTES if pad and size <= HID_REPORT_BYTES else None
         data = encode_report(seq, t_us, x, boot_id=boot, period_us=period, flags=flags, fmt=fmt,
@@ -77,6 +91,7 @@ def build() -> tuple[list[dict[str, Any]], dict[str, bytes]]:
     report("u16_4x4_one_frame", 1, 16, SampleFormat.U16, 0xFFFFFFFF, 0xFFFFF000, Flag.TARED, True)
     report("u8_16x16_large", 1, 256, SampleFormat.U8, 9, 9000, 0, False, period=1000)
     report("u12_16x16_four_frames", 4, 256, SampleFormat.U12, 123, 456, 0, False, period=1000)
+    report("u8_4x4_unsaturated", 2, 16, SampleFormat.U8, 3, 3999, 0, True, extremes=False)
 
     size = report_size(SampleFormat.U8, 2, 16)
 
@@ -113,7 +128,8 @@ def build() -> tuple[list[dict[str, Any]], dict[str, bytes]]:
     frames: list[dict[str, Any]] = []
     for k in range(4):
         x = _frames(rng, 2, 16, SampleFormat.U8)
-        reports.append(encode_report(10 + 2 * k, 2666 * k, x, boot_id=0x1234, period_us=1333))
+        reports.append(encode_report(10 + 2 * k, 2666 * k, x, boot_id=0x1234, period_us=1333,
+                                     flags=_saturated(x, SampleFormat.U8)))
         frames += [{"seq": 10 + 2 * k + i, "t_us": 2666 * k + 1333 * i, "taxels": x[i].tolist()}
                    for i in range(2)]
     broken = bytearray(frame_bulk(reports[2]))
@@ -132,16 +148,18 @@ def build() -> tuple[list[dict[str, Any]], dict[str, bytes]]:
 
 
 def render(entries: list[dict[str, Any]]) -> tuple[str, str]:
-    doc = {"protocol": 1, "crc": "CRC-32/ISO-HDLC", "vectors": entries}
-    lines = ["# file framing verdict frames taxels format first_seq first_t_us sample_sum"]
+    doc = {"protocol": 1, "crc": "CRC-32/ISO-HDLC", "adc_bits": "the full width of each format",
+           "vectors": entries}
+    lines = ["# file framing verdict frames taxels format first_seq first_t_us sample_sum flags"]
     for e in entries:
         fr = e["frames"]
         fmt = e["header"]["format"] if e["header"] else 0
+        flags = e["header"]["flags"] if e["header"] else 0
         t = len(fr[0]["taxels"]) if fr else 0
         total = sum(sum(f["taxels"]) for f in fr)
         first = (fr[0]["seq"], fr[0]["t_us"]) if fr else (0, 0)
         lines.append(f"{e['file']} {e['framing']} {e['verdict']} {len(fr)} {t} {fmt} "
-                     f"{first[0]} {first[1]} {total}")
+                     f"{first[0]} {first[1]} {total} {flags}")
     return json.dumps(doc, indent=1) + "\n", "\n".join(lines) + "\n"
 
 
