@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import pkgutil
 import subprocess
 import sys
 
@@ -9,21 +11,27 @@ import pytest
 
 import tactedge
 
-# Modules the robot imports. train/ and export are the only places torch may appear.
-ROBOT_MODULES = [
-    "tactedge",
-    "tactedge.errors",
-    "tactedge.geometry",
-    "tactedge.frame",
-    "tactedge.cli",
-    "tactedge.preprocess",
-    "tactedge.protocol",
-    "tactedge.sources",
-    "tactedge.data",
-    "tactedge.runtime.bundle",
-    "tactedge.runtime.classifier",
-    "tactedge.runtime.fusion",
-]
+# train/ is the only room of the package where torch may appear (export is installed as
+# tactedge.export from export/, outside this tree); __main__ runs the CLI when imported.
+TORCH_ROOMS = ("tactedge.train",)
+NOT_IMPORTABLE = ("tactedge.__main__",)
+
+
+def robot_modules() -> list[str]:
+    """Every module of the installed tactedge tree outside train/, found on disk (never
+    imported here, so a torch import in train/__init__ cannot hide in this process)."""
+    out: list[str] = []
+
+    def walk(path: str, prefix: str) -> None:
+        for m in pkgutil.iter_modules([path], prefix):
+            if m.name.startswith(TORCH_ROOMS) or m.name in NOT_IMPORTABLE:
+                continue
+            out.append(m.name)
+            if m.ispkg:
+                walk(os.path.join(path, m.name.rpartition(".")[2]), m.name + ".")
+
+    walk(tactedge.__path__[0], "tactedge.")
+    return ["tactedge", *sorted(out)]
 
 
 def test_version_flag() -> None:
@@ -46,10 +54,19 @@ def test_public_names_are_exactly_the_intended_ones() -> None:
         assert getattr(tactedge, name) is not None
 
 
+def test_robot_module_list_comes_from_the_tree() -> None:
+    mods = robot_modules()
+    # Spot checks that the walk descends into every room, not that the list is complete.
+    for m in ("tactedge.cli", "tactedge.runtime.contact", "tactedge.commands.export",
+              "tactedge.sources.usb", "tactedge.data.format", "tactedge.benchmarks.model"):
+        assert m in mods
+    assert not [m for m in mods if m.startswith("tactedge.train")]
+
+
 def test_robot_side_never_imports_torch() -> None:
     code = (
         "import importlib, sys\n"
-        f"for m in {ROBOT_MODULES!r}:\n"
+        f"for m in {robot_modules()!r}:\n"
         "    importlib.import_module(m)\n"
         "import tactedge\n"
         "for name in tactedge.__all__: getattr(tactedge, name)\n"

@@ -16,12 +16,65 @@ from tactedge.sources.capture import CaptureWriter, read_capture
 SIM = "sim://?material=2&seed=4&speed=max"
 
 
-def test_devices_lists_nothing_here_without_failing(capsys) -> None:
+def _fake_buses(monkeypatch: pytest.MonkeyPatch, hid: list[dict], usb: list[dict]) -> list:  # type: ignore[type-arg]
+    """Replace both enumerations, so the test sees the same buses on every machine."""
+    import tactedge.sources.hid as hid_mod
+    import tactedge.sources.usb as usb_mod
+
+    asked: list[tuple[str, int | None, int | None]] = []
+
+    def fake(bus: str, found: list[dict]):  # type: ignore[no-untyped-def,type-arg]
+        def enumerate_bus(  # type: ignore[no-untyped-def]
+            vid: int | None = None, pid: int | None = None, **_: object
+        ):
+            asked.append((bus, vid, pid))
+            return [dict(d) for d in found]
+        return enumerate_bus
+
+    monkeypatch.setattr(hid_mod, "enumerate_hid", fake("hid", hid))
+    monkeypatch.setattr(usb_mod, "enumerate_usb", fake("usb", usb))
+    return asked
+
+
+def test_devices_with_no_skin_plugged_in(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    asked = _fake_buses(monkeypatch, hid=[], usb=[])
     assert main(["devices", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert doc["devices"] == [] and isinstance(doc["problems"], list)
+    assert doc == {"devices": [], "problems": []}
+    assert asked == [("hid", 0x1209, 0x0001), ("usb", 0x1209, 0x0001)]
     assert main(["devices"]) == 0
     assert "no skins with VID:PID 1209:0001" in capsys.readouterr().out
+
+
+def test_devices_lists_a_plugged_in_skin_with_its_url(
+    monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    skin = {"bus": "hid", "vid": 0x1209, "pid": 0x0001, "serial": "SK-7", "path": "/dev/hidraw3",
+            "product": "tactile skin", "manufacturer": "", "interface": 0}
+    _fake_buses(monkeypatch, hid=[skin], usb=[])
+    assert main(["devices", "--json"]) == 0
+    (dev,) = json.loads(capsys.readouterr().out)["devices"]
+    assert dev["url"] == "hid://1209:0001?serial=SK-7" and dev["path"] == "/dev/hidraw3"
+    assert main(["devices", "--bus", "hid"]) == 0
+    out = capsys.readouterr().out
+    assert "hid://1209:0001?serial=SK-7" in out and "no skins" not in out
+
+
+def test_devices_reports_a_bus_that_fails_and_goes_on(
+    monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    import tactedge.sources.usb as usb_mod
+
+    _fake_buses(monkeypatch, hid=[], usb=[])
+
+    def broken(*_: object, **__: object) -> list:  # type: ignore[type-arg]
+        raise OSError("libusb: access denied")
+
+    monkeypatch.setattr(usb_mod, "enumerate_usb", broken)
+    assert main(["devices", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["devices"] == []
+    assert doc["problems"] == ["usb: enumeration failed: libusb: access denied"]
 
 
 def test_view_once_draws_the_grid_and_counters(capsys) -> None:
