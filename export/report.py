@@ -165,15 +165,14 @@ def peak_limits(macs: int, peak: CpuPeak) -> dict[str, float]:
 
 
 def make_session(model: bytes | str | Path, threads: int = 1) -> Any:
-    """An onnxruntime CPU session as the daemon runs it: ``threads`` intra-op threads,
-    no spinning (a spinning pool burns the core the reader thread needs)."""
+    """An onnxruntime CPU session with exactly the robot's options
+    (:func:`tactedge.runtime.bundle.session_options`): the latency the report and the
+    bench measure is the latency of the session the runtime builds."""
     import onnxruntime as ort
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    so.log_severity_level = 3
+    from tactedge.runtime.bundle import session_options
+
+    so = session_options(threads)
     src = str(model) if isinstance(model, Path) else model
     try:
         return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])

@@ -93,3 +93,34 @@ def test_onnx_graph_contract(form: str) -> None:
     gemm = 8 * 3 * 16 + 16 * 4
     assert macs == {"Conv": conv, "Gemm": gemm, "total": conv + gemm}
     assert count_macs(data, batch=4)["total"] == 4 * (conv + gemm)
+
+
+def _options(session: object) -> dict[str, object]:
+    """What decides how a session runs, read back from the live session."""
+    from tactedge.runtime.bundle import SESSION_CONFIG
+
+    so = session.get_session_options()  # type: ignore[attr-defined]
+    seen: dict[str, object] = {
+        a: str(getattr(so, a))
+        for a in ("intra_op_num_threads", "inter_op_num_threads", "execution_mode",
+                  "execution_order", "graph_optimization_level", "enable_cpu_mem_arena",
+                  "enable_mem_pattern", "use_deterministic_compute", "log_severity_level")
+    }
+    for key in SESSION_CONFIG:
+        try:
+            seen[key] = so.get_session_config_entry(key)
+        except RuntimeError:  # onnxruntime: "does not have configuration with key"
+            seen[key] = None
+    return seen
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_report_latency_session_is_the_runtime_session(threads: int) -> None:
+    """export's report and the bench time sessions with the runtime's very options."""
+    from tactedge.runtime.bundle import Bundle, default_model_path
+
+    data = default_model_path().read_bytes()
+    robot = _options(Bundle.from_bytes(data, threads=threads).session)
+    assert robot["session.inter_op.allow_spinning"] == "0"
+    assert robot["intra_op_num_threads"] == str(threads)
+    assert _options(make_session(data, threads)) == robot

@@ -60,11 +60,21 @@ def _ort() -> Any:
     return onnxruntime
 
 
+# Session config entries every robot-side session carries (see session_options).
+SESSION_CONFIG = {
+    "session.intra_op.allow_spinning": "0",
+    "session.inter_op.allow_spinning": "0",
+}
+
+
 def session_options(threads: int = 1) -> onnxruntime.SessionOptions:
-    """Options for a robot-side session.
+    """Options for a robot-side session: the one place they are made.
 
     One intra-op thread by default and no spinning: the robot's CPU is shared with
     control loops, and an idle spinning pool would steal their cycles between windows.
+    The export's and the bench's latency figures are measured on sessions built from
+    these same options (``tactedge.export.report.make_session``), so that they are the
+    figures of what the robot runs.
     """
     if threads < 1:
         raise ConfigError(f"threads must be >= 1, got {threads}")
@@ -74,8 +84,8 @@ def session_options(threads: int = 1) -> onnxruntime.SessionOptions:
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    for key, value in SESSION_CONFIG.items():
+        so.add_session_config_entry(key, value)
     so.log_severity_level = 3
     return so
 
