@@ -14,7 +14,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["atomic_file", "atomic_write_bytes", "atomic_write_text", "fsync_dir"]
+__all__ = [
+    "atomic_file", "atomic_write_bytes", "atomic_write_text", "fsync_dir", "process_umask",
+]
 
 
 def fsync_dir(folder: Path) -> None:
@@ -31,10 +33,32 @@ def fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def _umask() -> int:
-    mask = os.umask(0)
+def _umask_by_setting() -> int:
+    # os.umask can only be read by setting it: never do this once threads run (a file or
+    # socket another thread creates in between would get mode 0666/0777).
+    mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+# Read once at import time, when the importing (main) thread is normally the only one.
+_UMASK_AT_IMPORT = _umask_by_setting()
+
+
+def process_umask() -> int:
+    """The process umask, read without changing it (``/proc/self/status`` on Linux).
+
+    Where the kernel does not report it (other systems, Linux before 4.7) this is the
+    umask at import time: nothing in tactedge changes the umask afterwards.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    return _UMASK_AT_IMPORT
 
 
 @contextmanager
@@ -52,7 +76,7 @@ def atomic_file(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[A
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
         try:
-            os.fchmod(fd, 0o666 & ~_umask())
+            os.fchmod(fd, 0o666 & ~process_umask())
         except (AttributeError, OSError):
             pass  # platforms without fchmod keep mkstemp's mode
         encoding = None if "b" in mode else "utf-8"

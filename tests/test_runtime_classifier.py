@@ -187,3 +187,99 @@ def test_stream_over_a_lossy_sim_skin_drops_gap_spanning_windows(tmp_path: Path)
     assert s.dropped_gap > 0 and s.windows >= s.predictions + s.dropped_gap
     seqs = [p.seq_end for p in preds]
     assert seqs == sorted(seqs)
+
+
+def test_reload_checks_the_geometry_before_the_swap(tmp_path: Path, bundle_path: Path) -> None:
+    clf = Classifier.load(bundle_path)
+    other = write_bundle(
+        tmp_path / "g.onnx", make_metadata(geometry=SensorGeometry(rows=2, cols=8))
+    )
+    with pytest.raises(BundleGeometryError, match="2×8"):
+        clf.reload(other, geometry=SensorGeometry())
+    assert clf.bundle.path == bundle_path  # the old model still serves
+    good = write_bundle(tmp_path / "good.onnx", seed=5)
+    clf.reload(good, geometry=SensorGeometry())
+    assert clf.bundle.path == good
+
+
+def test_a_stream_never_swaps_in_a_model_its_source_cannot_feed(
+    tmp_path: Path, bundle_path: Path
+) -> None:
+    clf = Classifier.load(bundle_path)
+    other = write_bundle(
+        tmp_path / "g.onnx", make_metadata(geometry=SensorGeometry(rows=2, cols=8))
+    )
+    good = write_bundle(tmp_path / "good.onnx", seed=5)
+    stream = clf.stream(ListSource([]))
+    digest = clf.bundle.digest
+
+    def poll_batch(start: int) -> list:  # type: ignore[type-arg]
+        return list(stream._process(frames(start, 40)))
+
+    first = poll_batch(0)
+    clf.reload(other)  # no geometry given: the classifier takes it, the stream must not
+    kept = poll_batch(40)
+    assert stream.stats.reloads_refused == 1 and stream.model.path == bundle_path
+    assert {p.model for p in first + kept} == {digest}
+    assert [p.seq_end for p in first + kept] == list(range(L - 1, 80, STRIDE))
+    clf.reload(good)
+    after = poll_batch(80)
+    assert {p.model for p in after} == {clf.bundle.digest} != {digest}
+    assert stream.stats.reloads_refused == 1
+
+
+class _ReadSource:
+    """A FrameSource-like stand-in with read(timeout): None in the list is a timeout."""
+
+    geometry = SensorGeometry()
+
+    def __init__(self, batches: list[FrameBatch | None]) -> None:
+        self.batches = list(batches)
+        self.timeouts: list[float] = []
+
+    def read(self, timeout: float | None = None) -> FrameBatch:
+        self.timeouts.append(-1.0 if timeout is None else timeout)
+        b = self.batches.pop(0) if self.batches else None
+        return frames(0, 0) if b is None else b
+
+    def __iter__(self) -> Iterator[FrameBatch]:
+        while self.batches:
+            yield self.read(None)
+
+
+def test_poll_gives_control_back_on_a_timeout(bundle_path: Path) -> None:
+    clf = Classifier.load(bundle_path)
+    src = _ReadSource([None, frames(0, 40), None, None, frames(40, 40)])
+    stream = clf.stream(src)
+    got = [stream.poll(0.05) for _ in range(6)]
+    assert [len(g) for g in got] == [0, 5, 0, 0, 8, 0]
+    assert src.timeouts == [0.05] * 6
+    # The same windows as plain iteration over the same frames.
+    it = list(clf.stream(ListSource([frames(0, 40), frames(40, 40)])))
+    assert [p.seq_end for g in got for p in g] == [p.seq_end for p in it]
+    assert stream.stats.predictions == 13 and stream.stats.frames == 80
+
+
+def test_poll_needs_a_source_that_can_read(bundle_path: Path) -> None:
+    clf = Classifier.load(bundle_path)
+    with pytest.raises(ConfigError, match="read"):
+        clf.stream(ListSource([])).poll(0.1)
+
+
+def test_every_prediction_names_its_model(tmp_path: Path, bundle_path: Path) -> None:
+    import hashlib
+
+    clf = Classifier.load(bundle_path)
+    assert clf.bundle.digest == hashlib.sha256(bundle_path.read_bytes()).hexdigest()
+    preds = list(clf.stream(ListSource([frames(0, 40)])))
+    assert preds and {p.model for p in preds} == {clf.bundle.digest}
+    assert {p.model for p in clf.classify(np.zeros((2, L, T), np.uint8))} == {clf.bundle.digest}
+
+
+def test_a_sealed_bundle_is_named_by_its_integrity_digest() -> None:
+    from tactedge.runtime.bundle import Bundle, default_model_path
+
+    bundle = Bundle.load(default_model_path())
+    sealed = bundle.metadata.report.get("integrity")
+    assert isinstance(sealed, dict)
+    assert bundle.digest == sealed["sha256"] and len(bundle.digest) == 64

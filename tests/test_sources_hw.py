@@ -135,6 +135,56 @@ def test_hid_reconnects_after_replug_and_accounts_the_gap() -> None:
     assert skin.opened == 2
 
 
+def test_a_source_closed_while_it_waits_for_a_replug_stops_and_never_restarts() -> None:
+    # The daemon closes the source from its signal handler while the reader thread is in
+    # the reconnect wait: read() must return, without reopening the skin or sending START.
+    clock = FakeClock()
+    bus = FakeHidBus(clock)
+    fw = firmware()
+    skin = plugged(fw, 5)
+    bus.skins.append(skin)
+    src = hid_source(bus, clock, reconnect=True)
+    src.read(0.1)
+    skin.plugged = False
+
+    def close_then_replug() -> None:
+        src.close()
+        skin.plugged = True
+        skin.reports.extend(fw.next_report() for _ in range(5))
+
+    clock.at(clock.now + 0.2, close_then_replug)
+    assert len(src.read(None)) == 0  # returns instead of waiting (or reconnecting) forever
+    assert src.closed and skin.opened == 1
+    assert skin.commands.count(encode_command(Command.START)) == 1
+    assert src.counters.reconnects == 0
+    with pytest.raises(SourceError, match="closed"):
+        src.read(0.1)
+
+
+def test_a_close_during_a_reconnect_releases_what_it_reopened() -> None:
+    clock = FakeClock()
+    bus = FakeHidBus(clock)
+    skin = plugged(firmware(), 5)
+    bus.skins.append(skin)
+    src = hid_source(bus, clock, reconnect=True)
+    src.read(0.1)
+    skin.plugged = False
+    with pytest.raises(DeviceDisconnectedError):
+        src._read_raw(0.1)
+    src._on_disconnect()
+    skin.plugged = True
+    reopen = src._reconnect
+
+    def reconnect_racing_a_close() -> bool:
+        src.close()  # another thread closes (nothing open yet) while the skin is reopened
+        return reopen()
+
+    src._reconnect = reconnect_racing_a_close  # type: ignore[method-assign]
+    assert len(src.read(0.5)) == 0
+    assert skin.commands[-1] == encode_command(Command.STOP)  # the reopened skin is stopped
+    assert src._dev is None and src.counters.reconnects == 0
+
+
 def test_hid_not_found_permission_and_busy(tmp_path: Path, monkeypatch) -> None:
     clock = FakeClock()
     bus = FakeHidBus(clock)

@@ -8,6 +8,7 @@ outputs are exactly the ones the metadata declares.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -111,12 +112,18 @@ def check_geometry(meta: BundleMetadata, geometry: SensorGeometry) -> None:
 
 @dataclass(frozen=True, eq=False)
 class Bundle:
-    """A loaded, validated bundle: its metadata and a ready onnxruntime session."""
+    """A loaded, validated bundle: its metadata and a ready onnxruntime session.
+
+    ``digest``: the bundle's identity, a SHA-256 hex digest — the sealed integrity
+    digest when the export wrote one, else the SHA-256 of the file's bytes. Every
+    :class:`~tactedge.runtime.classifier.Prediction` names the model that made it by it.
+    """
 
     path: Path | None
     metadata: BundleMetadata
     session: onnxruntime.InferenceSession
     threads: int
+    digest: str = ""
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], threads: int = 1) -> Bundle:
@@ -162,9 +169,10 @@ class Bundle:
             meta = BundleMetadata.from_json(text)
         except BundleError as exc:
             raise type(exc)(f"{where}: {exc}") from exc
-        _check_integrity(data, meta, where)
+        sealed = _check_integrity(data, meta, where)
         _check_graph(session, meta, where)
-        return cls(path=path, metadata=meta, session=session, threads=threads)
+        digest = sealed or hashlib.sha256(data).hexdigest()
+        return cls(path=path, metadata=meta, session=session, threads=threads, digest=digest)
 
     def check_geometry(self, geometry: SensorGeometry) -> None:
         check_geometry(self.metadata, geometry)
@@ -183,11 +191,12 @@ class Bundle:
 INTEGRITY_ALGORITHM = integrity.ALGORITHM
 
 
-def _check_integrity(data: bytes, meta: BundleMetadata, where: str) -> None:
-    """Verify ``report["integrity"]`` when the bundle was sealed (:mod:`.integrity`)."""
+def _check_integrity(data: bytes, meta: BundleMetadata, where: str) -> str | None:
+    """Verify ``report["integrity"]`` when the bundle was sealed (:mod:`.integrity`);
+    the sealed digest, or None for an unsealed bundle."""
     record = meta.report.get("integrity")
     if record is None:
-        return  # unsealed (hand-built) bundles are accepted; `tactedge export` always seals
+        return None  # unsealed (hand-built) bundles are accepted; `tactedge export` always seals
     if not isinstance(record, dict) or record.get("algorithm") != INTEGRITY_ALGORITHM:
         raise BundleCorruptError(f"{where}: unknown integrity record {record!r}")
     if not integrity.is_record(record):
@@ -197,6 +206,7 @@ def _check_integrity(data: bytes, meta: BundleMetadata, where: str) -> None:
             f"{where}: integrity check failed: the file is not the one that was exported "
             "(damaged or edited after sealing)"
         )
+    return str(record["sha256"])
 
 
 def _first_line(exc: BaseException) -> str:

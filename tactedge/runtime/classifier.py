@@ -18,6 +18,7 @@ before it is asked. ``stream(..., emit_no_contact=True)`` also yields them, as a
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 import time
@@ -28,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from tactedge.errors import BundleCorruptError, ConfigError, PreprocessError
+from tactedge.errors import BundleCorruptError, BundleGeometryError, ConfigError, PreprocessError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
 from tactedge.runtime.bundle import Bundle
@@ -39,6 +40,8 @@ if TYPE_CHECKING:
     from tactedge.preprocess import Normalizer
 
 __all__ = ["Classifier", "Prediction", "PredictionStream", "StreamStats", "softmax"]
+
+log = logging.getLogger(__name__)
 
 # Largest batch handed to onnxruntime at once by predict(): bounds memory on the robot.
 _CHUNK = 256
@@ -69,7 +72,8 @@ class Prediction:
     ``t_end``: device time (µs) of the window's last frame. ``latency_ms``: host time
     from that frame's arrival (``FrameBatch.t_host``) to this prediction being ready;
     ``inference_ms``: the part of it spent in the onnxruntime call. ``seq_end``: the
-    device sequence number of the last frame.
+    device sequence number of the last frame. ``model``: the :attr:`Bundle.digest` of
+    the model that made it (across a hot reload, which model said what).
     """
 
     label: str | None
@@ -80,6 +84,7 @@ class Prediction:
     latency_ms: float
     inference_ms: float = 0.0
     seq_end: int = -1
+    model: str = ""
 
 
 @dataclass
@@ -97,6 +102,7 @@ class StreamStats:
     no_contact: int = 0  # windows the contact gate kept from the model (not in predictions)
     predictions: int = 0
     reloads_seen: int = 0
+    reloads_refused: int = 0  # reloaded models this stream's source cannot feed (kept the old)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -173,14 +179,22 @@ class Classifier:
     def normalizer(self) -> Normalizer:
         return self._serving.normalizer
 
-    def reload(self, path: str | os.PathLike[str]) -> BundleMetadata:
+    def reload(
+        self, path: str | os.PathLike[str], *, geometry: SensorGeometry | None = None
+    ) -> BundleMetadata:
         """Serve the bundle at ``path`` instead, or raise and keep serving the old one.
 
-        The new session is built, validated and run once before the swap; any
+        The new bundle is loaded, validated, checked against ``geometry`` (the source
+        it must serve; :class:`~tactedge.errors.BundleGeometryError` if it cannot feed
+        it) and run once, all before the swap; any
         :class:`~tactedge.errors.BundleError` leaves the current model untouched.
-        Streams pick the new model up at their next batch.
+        Streams pick the new model up at their next batch; a stream whose source
+        cannot feed it keeps the model it had (``stats.reloads_refused``).
         """
-        new = _serving(Bundle.load(path, threads=self.bundle.threads))
+        bundle = Bundle.load(path, threads=self.bundle.threads)
+        if geometry is not None:
+            bundle.check_geometry(geometry)
+        new = _serving(bundle)
         with self._lock:
             self._serving = new
             self._version += 1
@@ -223,7 +237,8 @@ class Classifier:
         logits, _ = self.predict(raw)
         ms = (time.perf_counter() - t0) * 1e3
         names = self.class_names
-        return [_prediction(names, p, -1, -1, ms, ms) for p in softmax(logits)]
+        digest = self.bundle.digest
+        return [_prediction(names, p, -1, -1, ms, ms, digest) for p in softmax(logits)]
 
     def stream(
         self, source: Any, stride: int | None = None, *, emit_no_contact: bool = False
@@ -254,7 +269,13 @@ class Classifier:
 
 
 def _prediction(
-    names: tuple[str, ...], probs: F32, t_end: int, seq_end: int, latency: float, infer: float
+    names: tuple[str, ...],
+    probs: F32,
+    t_end: int,
+    seq_end: int,
+    latency: float,
+    infer: float,
+    model: str,
 ) -> Prediction:
     k = int(np.argmax(probs))
     return Prediction(
@@ -266,11 +287,18 @@ def _prediction(
         latency_ms=latency,
         inference_ms=infer,
         seq_end=seq_end,
+        model=model,
     )
 
 
 class PredictionStream(Iterator[Prediction]):
-    """The iterator :meth:`Classifier.stream` returns; ``.stats`` counts as it goes."""
+    """The iterator :meth:`Classifier.stream` returns; ``.stats`` counts as it goes.
+
+    Two ways to drive it, one at a time: iterate (blocks until the next prediction),
+    or :meth:`poll` (reads at most one batch and gives control back, so a service
+    loop can tick a watchdog while the skin is silent or unplugged). Both run the
+    same per-batch code.
+    """
 
     def __init__(
         self, clf: Classifier, source: Any, stride: int | None, emit_no_contact: bool = False
@@ -286,7 +314,15 @@ class PredictionStream(Iterator[Prediction]):
         self._stride = stride
         self._emit_no_contact = emit_no_contact
         self.stats = StreamStats()
+        self._serving = clf._serving
+        self._refused: _Serving | None = None  # a reloaded model this source cannot feed
+        self._windower = self._make_windower(self._serving.bundle.metadata)
         self._gen = self._run()
+
+    @property
+    def model(self) -> Bundle:
+        """The bundle this stream classifies with now (it may lag a refused reload)."""
+        return self._serving.bundle
 
     def __iter__(self) -> PredictionStream:
         return self
@@ -297,7 +333,20 @@ class PredictionStream(Iterator[Prediction]):
     def close(self) -> None:
         self._gen.close()
 
-    def _windower(self, meta: BundleMetadata) -> Any:
+    def poll(self, timeout: float) -> list[Prediction]:
+        """Read at most one batch (``source.read(timeout)``) and classify it.
+
+        Returns the predictions it produced: an empty list when ``timeout`` seconds
+        pass without frames (a silent or unplugged skin) or when the batch completed
+        no window. Needs a source with ``read(timeout)`` (every FrameSource).
+        """
+        read = getattr(self._source, "read", None)
+        if read is None:
+            raise ConfigError("poll() needs a source with read(timeout), e.g. a FrameSource")
+        batch: FrameBatch = read(timeout)
+        return list(self._process(batch))
+
+    def _make_windower(self, meta: BundleMetadata) -> Any:
         from tactedge.preprocess import Normalizer, Windower
 
         # This stream's own normalizer, fused into the C windower: windows come out
@@ -307,65 +356,78 @@ class PredictionStream(Iterator[Prediction]):
         return Windower(meta.window.length, stride, meta.geometry.taxels, normalizer=self._norm)
 
     def _run(self) -> Generator[Prediction, None, None]:
-        clf, stats = self._clf, self.stats
-        serving = clf._serving
-        windower = self._windower(serving.bundle.metadata)
         for batch in self._source:
-            n = len(batch)
-            if n == 0:
-                continue  # a read timeout; nothing to do
-            if clf._serving is not serving:
-                # Reloaded: a new window shape needs a new Windower; same shape keeps history.
-                old, serving = serving.bundle.metadata, clf._serving
-                new = serving.bundle.metadata
-                stats.reloads_seen += 1
-                if self._geometry is not None:
-                    # A reloaded model the source cannot feed ends the stream, loudly.
-                    serving.bundle.check_geometry(self._geometry)
-                if (new.window, new.geometry, new.normalization) != (
-                    old.window,
-                    old.geometry,
-                    old.normalization,
-                ):
-                    windower = self._windower(new)
-            stats.batches += 1
-            stats.frames += n
-            lost = batch.lost_before
-            cuts = np.flatnonzero(lost > 0)
-            stats.lost_frames += int(lost[cuts].sum()) if cuts.size else 0
-            starts = [0, *[int(c) for c in cuts if c > 0], n]
-            for a, b in zip(starts[:-1], starts[1:], strict=True):
-                if lost[a] > 0 and windower.frames_pushed > 0:
-                    windower.mark_gap()
-                    stats.gaps += 1
-                base = windower.frames_pushed
-                win = windower.push(batch.taxels[a:b])
-                stats.nonfinite, stats.saturated = self._norm.nonfinite, self._norm.saturated
-                m = int(win.end.shape[0])
-                if m == 0:
-                    continue
-                stats.windows += m
-                keep = ~np.asarray(win.spans_gap, dtype=bool)
-                dropped = m - int(keep.sum())
-                stats.dropped_gap += dropped
-                if dropped == m:
-                    continue
-                last = a + (np.asarray(win.end) - 1 - base)  # index into this batch
-                if serving.gate is not None:
-                    touch = serving.gate.in_contact(win.data)
-                    idle = keep & ~touch
-                    n_idle = int(idle.sum())
-                    if n_idle:
-                        self.stats.no_contact += n_idle
-                        keep = keep & touch
-                        if self._emit_no_contact:
-                            yield from self._gated(serving, win.data, batch, last, idle, keep)
-                            continue
-                    if not keep.any():
-                        continue
-                data = win.data if keep.all() else np.ascontiguousarray(win.data[keep])
-                yield from self._classify(serving, data, batch, last[keep])
+            yield from self._process(batch)
 
+    def _follow_reload(self) -> None:
+        """Take the classifier's new model, unless this stream's source cannot feed it."""
+        new_serving = self._clf._serving
+        old, new = self._serving.bundle.metadata, new_serving.bundle.metadata
+        self.stats.reloads_seen += 1
+        if self._geometry is not None:
+            try:
+                new_serving.bundle.check_geometry(self._geometry)
+            except BundleGeometryError as exc:
+                if self._refused is not new_serving:
+                    self._refused = new_serving
+                    self.stats.reloads_refused += 1
+                    log.warning("stream keeps its model: the reloaded one is refused: %s", exc)
+                return
+        self._serving = new_serving
+        # A new window shape needs a new Windower; the same shape keeps the history.
+        if (new.window, new.geometry, new.normalization) != (
+            old.window,
+            old.geometry,
+            old.normalization,
+        ):
+            self._windower = self._make_windower(new)
+
+    def _process(self, batch: FrameBatch) -> Iterator[Prediction]:
+        """Everything one batch does: split at gaps, window, gate, classify."""
+        n = len(batch)
+        if n == 0:
+            return  # a read timeout; nothing to do
+        stats = self.stats
+        if self._clf._serving is not self._serving and self._clf._serving is not self._refused:
+            self._follow_reload()
+        serving, windower = self._serving, self._windower
+        stats.batches += 1
+        stats.frames += n
+        lost = batch.lost_before
+        cuts = np.flatnonzero(lost > 0)
+        stats.lost_frames += int(lost[cuts].sum()) if cuts.size else 0
+        starts = [0, *[int(c) for c in cuts if c > 0], n]
+        for a, b in zip(starts[:-1], starts[1:], strict=True):
+            if lost[a] > 0 and windower.frames_pushed > 0:
+                windower.mark_gap()
+                stats.gaps += 1
+            base = windower.frames_pushed
+            win = windower.push(batch.taxels[a:b])
+            stats.nonfinite, stats.saturated = self._norm.nonfinite, self._norm.saturated
+            m = int(win.end.shape[0])
+            if m == 0:
+                continue
+            stats.windows += m
+            keep = ~np.asarray(win.spans_gap, dtype=bool)
+            dropped = m - int(keep.sum())
+            stats.dropped_gap += dropped
+            if dropped == m:
+                continue
+            last = a + (np.asarray(win.end) - 1 - base)  # index into this batch
+            if serving.gate is not None:
+                touch = serving.gate.in_contact(win.data)
+                idle = keep & ~touch
+                n_idle = int(idle.sum())
+                if n_idle:
+                    stats.no_contact += n_idle
+                    keep = keep & touch
+                    if self._emit_no_contact:
+                        yield from self._gated(serving, win.data, batch, last, idle, keep)
+                        continue
+                if not keep.any():
+                    continue
+            data = win.data if keep.all() else np.ascontiguousarray(win.data[keep])
+            yield from self._classify(serving, data, batch, last[keep])
     def _gated(
         self,
         serving: _Serving,
@@ -395,6 +457,7 @@ class PredictionStream(Iterator[Prediction]):
                 latency_ms=(now - float(batch.t_host[j])) * 1e3,
                 inference_ms=0.0,
                 seq_end=int(batch.seq[j]),
+                model=serving.bundle.digest,
             )
 
     def _classify(
@@ -406,6 +469,7 @@ class PredictionStream(Iterator[Prediction]):
         infer_ms = (time.perf_counter() - t0) * 1e3
         now = time.monotonic()
         names = serving.bundle.metadata.class_names
+        digest = serving.bundle.digest
         for i, p in enumerate(probs):
             j = int(last[i])
             self.stats.predictions += 1
@@ -416,4 +480,5 @@ class PredictionStream(Iterator[Prediction]):
                 int(batch.seq[j]),
                 (now - float(batch.t_host[j])) * 1e3,
                 infer_ms,
+                digest,
             )

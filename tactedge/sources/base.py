@@ -136,12 +136,14 @@ class FrameSource:
     def read(self, timeout: float | None = None) -> FrameBatch:
         """The next frames; an empty batch when ``timeout`` seconds pass without any.
 
-        ``timeout=None`` waits until frames arrive (or the stream ends).
+        ``timeout=None`` waits until frames arrive (or the stream ends). A source
+        closed from another thread meanwhile stops: this call returns an empty batch
+        and never reconnects (or restarts the device) after the close.
         """
         if self._closed:
             raise SourceError(f"{self.scheme}:// source is closed")
         deadline = None if timeout is None else self._clock() + max(0.0, timeout)
-        while not self._exhausted:
+        while not self._exhausted and not self._closed:
             now = self._clock()
             if self._down_since is not None and not self._try_reconnect(now):
                 wake = self._retry_at if deadline is None else min(self._retry_at, deadline)
@@ -153,6 +155,8 @@ class FrameSource:
             try:
                 raw = self._read_raw(remaining)
             except DeviceDisconnectedError:
+                if self._closed:
+                    break  # closed under us: the backend's handle is gone, not the device
                 self._on_disconnect()
                 continue
             except EndOfStream:
@@ -169,7 +173,7 @@ class FrameSource:
                 return batch
             if deadline is not None and self._clock() >= deadline:
                 break
-        if not self._exhausted:
+        if not self._exhausted and not self._closed:
             self._extra["timeouts"] += 1
         return self._empty()
 
@@ -226,7 +230,14 @@ class FrameSource:
                 f"the {self.scheme}:// device did not come back within "
                 f"{self.reconnect_timeout:g} s"
             )
+        if self._closed:
+            return False
         if self._reconnect():
+            if self._closed:
+                # close() ran in another thread while the device was reopened: release
+                # what the reconnect just acquired (a STOP to the device, the handle)
+                self._close_raw()
+                return False
             log.warning("%r reconnected after %.2f s", self, now - self._down_since)
             self._down_since = None
             self._extra["reconnects"] += 1
