@@ -1,4 +1,5 @@
-"""``tactedge bench preprocess`` (the C core against its numpy twin) or ``bench BUNDLE``."""
+"""``tactedge bench preprocess`` (the C core against its numpy twin), ``bench fusion``
+(single windows against fused decisions on the simulated skin) or ``bench BUNDLE``."""
 
 from __future__ import annotations
 
@@ -7,17 +8,28 @@ import importlib
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("target", help="'preprocess', or the path of a model bundle (.onnx)")
+    parser.add_argument(
+        "target", help="'preprocess', 'fusion', or the path of a model bundle (.onnx)"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON document")
     parser.add_argument("--baseline", metavar="RUN_DIR", help="torch eager baseline (bundle only)")
     parser.add_argument("--plot", metavar="PNG", help="accuracy against latency plot (bundle only)")
     parser.add_argument("--data", metavar="PATH", help="dataset for accuracy (bundle only)")
     parser.add_argument("--repeats", type=int, default=None, help="timing repetitions")
+    parser.add_argument("--model", default=None, help="bundle (fusion; default: the shipped model)")
+    parser.add_argument("--seeds", type=int, default=2, help="simulated days (fusion; default 2)")
+    parser.add_argument(
+        "--sweeps", type=int, default=10, help="sweeps per material (fusion; default 10)"
+    )
+    parser.add_argument("--stride", type=int, default=75, help="window stride (fusion; default 75)")
+    parser.add_argument(
+        "--materials", type=int, default=None, help="materials toured (fusion; default all)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.target == "preprocess":
-        module = importlib.import_module("tactedge.benchmarks.preprocess")
+    if args.target in ("preprocess", "fusion"):
+        module = importlib.import_module(f"tactedge.benchmarks.{args.target}")
     else:
         module = importlib.import_module("tactedge.benchmarks.model")
     return int(module.run(args))
