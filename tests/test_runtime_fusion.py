@@ -129,6 +129,17 @@ def test_other_model_predictions_are_not_fused() -> None:
     assert fusion.update(nxt) is nxt and fusion.mismatched == 1 and fusion.fused == 1
 
 
+def test_another_model_digest_starts_a_new_episode() -> None:
+    from dataclasses import replace
+
+    fusion = DecisionFusion(3, STRIDE, NAMES)
+    fusion.update(replace(_pred([0.1, 0.1, 0.8], 999), model="aaaa"))
+    same = replace(_pred([0.1, 0.2, 0.7], 999 + STRIDE), model="aaaa")
+    assert fusion.update(same) is not same and fusion.fused == 2
+    other = replace(_pred([0.8, 0.1, 0.1], 999 + 2 * STRIDE), model="bbbb")
+    assert fusion.update(other) is other and fusion.fused == 1
+
+
 def test_reset_forgets() -> None:
     fusion = DecisionFusion(3, STRIDE, NAMES)
     fusion.update(_pred([0.1, 0.1, 0.8], 999))

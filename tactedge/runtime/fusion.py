@@ -131,4 +131,4 @@ class DecisionFusion:
         """Is ``pred`` the window right after ``last`` in the same stream and model?"""
         if pred.seq_end - last.seq_end != self.stride or pred.t_end <= last.t_end:
             return False
-        return bool(getattr(pred, "model", None) == getattr(last, "model", None))
+        return pred.model == last.model
