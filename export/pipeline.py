@@ -116,8 +116,8 @@ def prepare_run(
     not be the run's test data); by default calibration uses the run's training split.
     """
     from tactedge.data import load_dataset
+    from tactedge.data.prepare import check_matches, normalize, supervised_labels
     from tactedge.preprocess import Normalizer
-    from tactedge.train.prepare import check_matches, normalize, supervised_labels
     from tactedge.train.run import load_run
 
     model, config, splits = load_run(run_dir)

@@ -13,9 +13,9 @@ torch = pytest.importorskip("torch")
 
 from tactedge.cli import main  # noqa: E402
 from tactedge.data import Dataset, load_dataset, save_dataset  # noqa: E402
+from tactedge.data.prepare import supervised_labels  # noqa: E402
 from tactedge.errors import ConfigError, DatasetError, GeometryMismatchError  # noqa: E402
 from tactedge.geometry import SensorGeometry  # noqa: E402
-from tactedge.train.prepare import supervised_labels  # noqa: E402
 from tactedge.train.profiles import PROFILES, get_profile  # noqa: E402
 from tactedge.train.run import load_run  # noqa: E402
 from tactedge.train.supervised import TrainRequest, train_supervised  # noqa: E402
@@ -143,7 +143,7 @@ def test_train_refuses_bad_arguments(small_data: Path, tmp_path: Path) -> None:
     with pytest.raises(DatasetError):
         train_supervised(TrainRequest(tmp_path / "missing.tds", tmp_path / "x", SMALL))
     with pytest.raises(GeometryMismatchError):
-        from tactedge.train.prepare import check_matches
+        from tactedge.data.prepare import check_matches
 
         ds = load_dataset(small_data)
         check_matches(ds, {"geometry": SensorGeometry(3, 3).to_dict(),

@@ -136,9 +136,9 @@ def measure(variants: list[Variant], test_x: F32, test_y: npt.NDArray[np.int64] 
 def _test_windows_from_bundle(bundle: Any, data: str | None) -> tuple[F32, npt.NDArray[np.int64]]:
     """The bundle's test split, rebuilt from its provenance (dataset, split, seed)."""
     from tactedge.data import load_dataset
+    from tactedge.data.prepare import normalize, supervised_labels
     from tactedge.data.splits import make_splits
     from tactedge.preprocess import Normalizer
-    from tactedge.train.prepare import normalize, supervised_labels
 
     meta = bundle.metadata
     prov = meta.provenance

@@ -55,9 +55,10 @@ def _test_indices_from_provenance(prov: dict[str, Any], labels: npt.NDArray[np.i
 
 def _eval_run(run_dir: Path, args: argparse.Namespace) -> dict[str, Any]:
     from tactedge.data import load_dataset
+    from tactedge.data.prepare import check_matches, normalize, supervised_labels
+    from tactedge.evaluate import classification_report
     from tactedge.preprocess import Normalizer
-    from tactedge.train.evaluate import classification_report, predict_logits
-    from tactedge.train.prepare import check_matches, normalize, supervised_labels
+    from tactedge.train.evaluate import predict_logits
     from tactedge.train.run import load_run
 
     model, config, splits = load_run(run_dir)
@@ -77,10 +78,10 @@ def _eval_run(run_dir: Path, args: argparse.Namespace) -> dict[str, Any]:
 
 def _eval_bundle(path: Path, args: argparse.Namespace) -> dict[str, Any]:
     from tactedge.data import load_dataset
+    from tactedge.data.prepare import check_matches, supervised_labels
     from tactedge.errors import GeometryMismatchError
+    from tactedge.evaluate import classification_report
     from tactedge.runtime.classifier import Classifier
-    from tactedge.train.evaluate import classification_report
-    from tactedge.train.prepare import check_matches, supervised_labels
 
     clf = Classifier.load(path)
     meta = clf.metadata
@@ -133,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         raise ConfigError(f"{target}: neither a run directory nor a bundle file")
     if args.plot:
-        from tactedge.train.evaluate import plot_confusion
+        from tactedge.evaluate import plot_confusion
 
         plot_confusion(result, list(result["per_class_accuracy"]), Path(args.plot),
                        title=f"{result.get('method')} {result['split']}: "

@@ -1,28 +1,19 @@
-"""Scores on the fixed test set: accuracy, per-class accuracy, confusion matrix, Fig. 4 plot."""
+"""Scoring a torch model: logits of normalized windows, loss and accuracy of a classifier."""
 
 from __future__ import annotations
 
-import io
-from pathlib import Path
-from typing import TYPE_CHECKING, Any
-
 import numpy as np
 import numpy.typing as npt
+import torch
+import torch.nn.functional as F
 
-from tactedge.errors import ConfigError, require
-
-if TYPE_CHECKING:
-    import torch
-
-__all__ = ["classification_report", "plot_confusion", "predict_logits"]
+__all__ = ["loss_and_accuracy", "predict_logits"]
 
 
 def predict_logits(
     model: torch.nn.Module, x: npt.NDArray[np.float32], device: str = "cpu", batch: int = 128
 ) -> npt.NDArray[np.float32]:
     """Logits ``[N, K]`` of normalized windows ``x: [N, L, T]`` (eval mode, no autograd)."""
-    import torch
-
     model.eval()
     outs: list[npt.NDArray[np.float32]] = []
     with torch.inference_mode():
@@ -35,66 +26,16 @@ def predict_logits(
     return np.concatenate(outs)
 
 
-def classification_report(
-    y_true: npt.ArrayLike, y_pred: npt.ArrayLike, class_names: tuple[str, ...] | list[str]
-) -> dict[str, Any]:
-    """Accuracy, per-class accuracy (recall) and the confusion matrix, as plain JSON.
-
-    ``confusion[i][j]`` counts samples of true class ``i`` predicted as ``j``;
-    ``confusion_normalized`` divides each row by its count (rows of absent classes stay 0).
-    """
-    t = np.asarray(y_true, dtype=np.int64)
-    p = np.asarray(y_pred, dtype=np.int64)
-    k = len(class_names)
-    if t.shape != p.shape or t.ndim != 1:
-        raise ConfigError(f"y_true {t.shape} and y_pred {p.shape} must be equal 1-D shapes")
-    if t.size and (min(t.min(), p.min()) < 0 or max(t.max(), p.max()) >= k):
-        raise ConfigError(f"labels must lie in 0..{k - 1}")
-    cm = np.zeros((k, k), dtype=np.int64)
-    np.add.at(cm, (t, p), 1)
-    support = cm.sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        norm = np.where(support[:, None] > 0, cm / np.maximum(support[:, None], 1), 0.0)
-    per_class = {
-        name: (float(norm[i, i]) if support[i] else None) for i, name in enumerate(class_names)
-    }
-    return {
-        "n": int(t.size),
-        "accuracy": float((t == p).mean()) if t.size else float("nan"),
-        "per_class_accuracy": per_class,
-        "support": [int(s) for s in support],
-        "confusion": cm.tolist(),
-        "confusion_normalized": [[round(float(v), 6) for v in row] for row in norm],
-    }
-
-
-def plot_confusion(
-    report: dict[str, Any], class_names: tuple[str, ...] | list[str], path: Path, title: str = ""
-) -> None:
-    """Normalized confusion matrix as a PNG (like the study's Fig. 4), written atomically."""
-    require("matplotlib", "plot", "the confusion-matrix plot")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from tactedge.train.files import atomic_write_bytes
-
-    norm = np.asarray(report["confusion_normalized"], dtype=np.float64)
-    k = len(class_names)
-    size = max(4.0, 0.28 * k + 2.0)
-    fig, ax = plt.subplots(figsize=(size + 1.0, size))
-    try:
-        im = ax.imshow(norm, vmin=0.0, vmax=1.0, cmap="Blues")
-        ax.set_xticks(range(k), labels=list(class_names), rotation=90, fontsize=7)
-        ax.set_yticks(range(k), labels=list(class_names), fontsize=7)
-        ax.set_xlabel("predicted material")
-        ax.set_ylabel("true material")
-        ax.set_title(title or f"accuracy {report['accuracy']:.1%} (n = {report['n']})")
-        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
-        fig.tight_layout()
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=120)
-    finally:
-        plt.close(fig)
-    atomic_write_bytes(Path(path), buf.getvalue())
+def loss_and_accuracy(
+    model: torch.nn.Module, x: torch.Tensor, y: torch.Tensor, batch: int
+) -> tuple[float, float]:
+    """``(mean cross-entropy, accuracy)`` on ``x: [N, L, T]`` (already on the model's device)."""
+    model.eval()
+    loss, correct = 0.0, 0
+    with torch.inference_mode():
+        for i in range(0, x.shape[0], batch):
+            logits, _ = model(x[i : i + batch, None])
+            loss += float(F.cross_entropy(logits, y[i : i + batch], reduction="sum"))
+            correct += int((logits.argmax(1) == y[i : i + batch]).sum())
+    n = max(1, x.shape[0])
+    return loss / n, correct / n

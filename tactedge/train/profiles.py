@@ -16,11 +16,11 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, replace
 from typing import Any, Literal
 
 from tactedge.errors import ConfigError
+from tactedge.train.schedules import lr_at  # re-exported: a profile's lr per epoch
 
 __all__ = ["PROFILES", "Profile", "get_profile", "lr_at"]
 
@@ -73,18 +73,3 @@ def get_profile(name: str) -> Profile:
         return PROFILES[name]
     except KeyError:
         raise ConfigError(f"unknown profile {name!r}; choose one of {sorted(PROFILES)}") from None
-
-
-def lr_at(profile: Profile, epoch: int) -> float:
-    """The learning rate of ``epoch`` (0-based) under ``profile``: a pure function."""
-    if not 0 <= epoch < profile.epochs:
-        raise ValueError(f"epoch {epoch} outside 0..{profile.epochs - 1}")
-    if epoch < profile.warmup_epochs:
-        return profile.lr * (epoch + 1) / (profile.warmup_epochs + 1)
-    if profile.schedule == "step":
-        return profile.lr * (profile.step_factor if epoch >= profile.step_epoch else 1.0)
-    if profile.schedule == "cosine":
-        span = max(1, profile.epochs - profile.warmup_epochs)
-        t = (epoch - profile.warmup_epochs) / span
-        return profile.lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * t)))
-    return profile.lr

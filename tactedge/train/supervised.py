@@ -1,7 +1,7 @@
 """Supervised training of TacNet-II (or the linear baseline) into a RUN_DIR.
 
 One call, :func:`train_supervised`, does the whole protocol: load the dataset,
-refuse bad input (see :mod:`tactedge.train.prepare`), draw the study's split,
+refuse bad input (see :mod:`tactedge.data.prepare`), draw the study's split,
 fit the robot's :class:`Normalizer` on the training part, train with Adam under
 a :class:`~tactedge.train.profiles.Profile`, keep the checkpoint with the best
 validation accuracy (ties: lower validation loss), score it on the fixed test
@@ -12,8 +12,6 @@ set, and write the run atomically (``model.pt``, ``split.json``, then
 from __future__ import annotations
 
 import os
-import random
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,12 +22,22 @@ import numpy.typing as npt
 import torch
 import torch.nn.functional as F
 
+from tactedge.data.prepare import fit_normalizer, normalize, supervised_labels
 from tactedge.errors import ConfigError
-from tactedge.train.evaluate import classification_report, predict_logits
+from tactedge.evaluate import classification_report
+from tactedge.train.device import memory_layout, resolve_device, resolve_precision
+from tactedge.train.evaluate import loss_and_accuracy, predict_logits
+from tactedge.train.loop import (
+    Evaluation,
+    LoopConfig,
+    LoopResult,
+    StepContext,
+    StepOut,
+    seed_everything,
+    train_loop,
+)
 from tactedge.train.model import ModelConfig, TactileModel, build_model
-from tactedge.train.prepare import fit_normalizer, normalize, supervised_labels
 from tactedge.train.profiles import Profile, lr_at
-from tactedge.train.progress import Progress
 from tactedge.train.run import RUN_FORMAT, save_run
 
 if TYPE_CHECKING:
@@ -62,103 +70,7 @@ class TrainRequest:
     precision: str = "auto"  # auto | fp32 | bf16 (mixed precision; weights stay fp32)
 
 
-@dataclass(frozen=True)
-class FitResult:
-    state: dict[str, torch.Tensor]  # the best epoch's state_dict, on CPU
-    history: list[dict[str, float]]
-    best_epoch: int  # 1-based
-    stopped: str  # "completed" | "early" (patience) | "interrupted" (Ctrl-C)
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-    # Reproducible convolutions on CUDA; on CPU these are already deterministic.
-    torch.backends.cudnn.deterministic = True
-    torch.backends.cudnn.benchmark = False
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"device {name!r} requested but CUDA is not available")
-    try:
-        return torch.device(name)
-    except RuntimeError as exc:
-        raise ConfigError(f"unknown device {name!r}") from exc
-
-
-def resolve_precision(name: str, device: torch.device) -> str:
-    """``"bf16"`` (autocast, fp32 master weights) or ``"fp32"``.
-
-    ``auto`` picks bf16 only where the hardware does bf16 natively (CPU with
-    AVX512-BF16/AMX, CUDA with bf16); there it trains ~1.6× faster per epoch on
-    the 2-core reference machine (measured side by side), elsewhere it would be slower.
-    """
-    if name not in ("auto", "fp32", "bf16"):
-        raise ConfigError(f"unknown precision {name!r} (auto | fp32 | bf16)")
-    if name != "auto":
-        return name
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    cpu = getattr(torch, "cpu", None)
-    native = bool(cpu is not None and getattr(cpu, "_is_avx512_bf16_supported", lambda: False)())
-    return "bf16" if native else "fp32"
-
-
-def _batches(order: npt.NDArray[np.int64], size: int) -> list[npt.NDArray[np.int64]]:
-    out = [order[i : i + size] for i in range(0, order.size, size)]
-    # BatchNorm cannot train on a batch of one; that sample waits for the next epoch.
-    if len(out) > 1 and out[-1].size == 1:
-        out.pop()
-    return out
-
-
-def _evaluate(
-    model: TactileModel, x: torch.Tensor, y: torch.Tensor, batch: int
-) -> tuple[float, float]:
-    model.eval()
-    loss, correct = 0.0, 0
-    with torch.inference_mode():
-        for i in range(0, x.shape[0], batch):
-            logits, _ = model(x[i : i + batch, None])
-            loss += float(F.cross_entropy(logits, y[i : i + batch], reduction="sum"))
-            correct += int((logits.argmax(1) == y[i : i + batch]).sum())
-    n = max(1, x.shape[0])
-    return loss / n, correct / n
-
-
-def _train_epoch(
-    model: TactileModel,
-    opt: torch.optim.Optimizer,
-    xt: torch.Tensor,
-    yt: torch.Tensor,
-    batches: list[npt.NDArray[np.int64]],
-    layout: torch.memory_format,
-    precision: str,
-    bar: Progress,
-    epoch: int,
-) -> tuple[float, float]:
-    """One pass over ``batches``; returns (mean loss, accuracy) on what it trained."""
-    device = xt.device
-    model.train()
-    run_loss, run_correct, seen = 0.0, 0, 0
-    for b, idx in enumerate(batches, 1):
-        it = torch.from_numpy(idx).to(device)
-        xb, yb = xt[it, None].contiguous(memory_format=layout), yt[it]
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-            logits, _ = model(xb)
-        loss = F.cross_entropy(logits.float(), yb)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()  # type: ignore[no-untyped-call]
-        opt.step()
-        run_loss += float(loss.detach()) * idx.size
-        run_correct += int((logits.detach().argmax(1) == yb).sum())
-        seen += idx.size
-        bar.step(epoch, b, len(batches), f"loss {run_loss / seen:.3f}")
-    return run_loss / max(1, seen), run_correct / max(1, seen)
+FitResult = LoopResult  # the name fit() has always returned
 
 
 def fit(
@@ -172,6 +84,7 @@ def fit(
     seed: int,
     progress: bool = True,
     precision: str = "fp32",
+    param_groups: list[dict[str, Any]] | None = None,
 ) -> FitResult:
     """Train in place; return the best state_dict, the per-epoch history and how it ended.
 
@@ -179,64 +92,40 @@ def fit(
     accuracy (ties: lower loss); with no validation samples, the last epoch wins.
     Ctrl-C after the first epoch ends training and keeps the best epoch so far
     (``stopped == "interrupted"``), so a long run is never thrown away.
+    ``param_groups`` (optional) replaces ``model.parameters()`` for Adam, e.g. an
+    encoder group with ``lr_scale`` below the classifier's (fine-tuning).
     """
     if x_train.shape[0] < 2:
         raise ConfigError(f"need at least 2 training samples, got {x_train.shape[0]}")
-    # channels-last lets oneDNN pick its fastest convolutions on CPU (measured).
-    layout = torch.channels_last if device.type == "cpu" else torch.contiguous_format
+    layout = memory_layout(device)
     model.to(device)
     model.to(memory_format=layout)  # type: ignore[call-overload]
     xt, yt = torch.from_numpy(x_train).to(device), torch.from_numpy(y_train).to(device)
     xv, yv = torch.from_numpy(x_val).to(device), torch.from_numpy(y_val).to(device)
     # Adam with coupled L2 (weight_decay), as the original TF training's L2 loss.
-    opt = torch.optim.Adam(model.parameters(), lr=profile.lr, weight_decay=profile.weight_decay)
-    rng = np.random.default_rng([seed, 7])
-    bar = Progress(profile.epochs, enabled=progress)
-    history: list[dict[str, float]] = []
-    best: tuple[float, float] = (-1.0, 0.0)  # (val accuracy, -val loss), larger is better
-    best_state: dict[str, torch.Tensor] = {}
-    best_epoch, since_best, stopped = 0, 0, "completed"
-    try:
-        for epoch in range(1, profile.epochs + 1):
-            t0 = time.perf_counter()
-            lr = lr_at(profile, epoch - 1)
-            for group in opt.param_groups:
-                group["lr"] = lr
-            batches = _batches(rng.permutation(xt.shape[0]), profile.batch_size)
-            loss, acc = _train_epoch(model, opt, xt, yt, batches, layout, precision, bar, epoch)
-            has_val = xv.shape[0] > 0
-            val_loss, val_acc = _evaluate(model, xv, yv, max(64, profile.batch_size)) \
-                if has_val else (0.0, 0.0)
-            history.append({
-                "epoch": epoch, "lr": lr, "train_loss": loss, "train_accuracy": acc,
-                "val_loss": val_loss, "val_accuracy": val_acc,
-                "seconds": time.perf_counter() - t0,
-            })
-            score = (val_acc, -val_loss) if has_val else (float(epoch), 0.0)
-            improved = score > best
-            if improved:
-                best, best_epoch, since_best = score, epoch, 0
-                best_state = {
-                    k: v.detach().to("cpu").contiguous().clone()
-                    for k, v in model.state_dict().items()
-                }
-            else:
-                since_best += 1
-            bar.end_epoch(
-                epoch,
-                f"loss {loss:.3f} acc {acc:.3f} val_loss {val_loss:.3f} "
-                f"val_acc {val_acc:.3f}{' *' if improved else ''}",
-            )
-            if profile.patience is not None and since_best >= profile.patience:
-                stopped = "early"
-                break
-    except KeyboardInterrupt:
-        if not best_state:
-            raise
-        stopped = "interrupted"
-        if progress:
-            print(f"\ninterrupted: keeping the best epoch so far ({best_epoch})", file=sys.stderr)
-    return FitResult(best_state, history, best_epoch, stopped)
+    groups: Any = param_groups if param_groups is not None else model.parameters()
+    opt = torch.optim.Adam(groups, lr=profile.lr, weight_decay=profile.weight_decay)
+
+    def step(idx: npt.NDArray[np.int64], ctx: StepContext) -> StepOut:
+        it = torch.from_numpy(idx).to(device)
+        xb, yb = xt[it, None].contiguous(memory_format=layout), yt[it]
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+            logits, _ = model(xb)
+        loss = F.cross_entropy(logits.float(), yb)
+        correct = float((logits.detach().argmax(1) == yb).sum())
+        return StepOut(loss, int(idx.size), {"accuracy": correct})
+
+    def evaluate(epoch: int) -> Evaluation:
+        if xv.shape[0] == 0:  # nothing to select on: the last epoch wins
+            return Evaluation((float(epoch), 0.0), {"val_loss": 0.0, "val_accuracy": 0.0})
+        val_loss, val_acc = loss_and_accuracy(model, xv, yv, max(64, profile.batch_size))
+        return Evaluation((val_acc, -val_loss), {"val_loss": val_loss, "val_accuracy": val_acc})
+
+    cfg = LoopConfig(profile.epochs, profile.batch_size, seed, profile.patience)
+    return train_loop(
+        model, opt, xt.shape[0], step, lambda ctx: lr_at(profile, ctx.epoch - 1), cfg,
+        evaluate=evaluate, progress=progress,
+    )
 
 
 def _model_config(req: TrainRequest, length: int, taxels: int, classes: int) -> ModelConfig:

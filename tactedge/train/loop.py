@@ -1,0 +1,195 @@
+"""One training loop for every method: epochs, batches, lr, best checkpoint, Ctrl-C.
+
+A method hands :func:`train_loop` three things and nothing else:
+
+* ``step(idx, ctx) -> StepOut``: forward one batch (``idx`` indexes the training
+  samples) and return its loss; the loop does ``zero_grad``/``backward``/``step``.
+  Masks are drawn here from ``ctx`` (seed, epoch, step), never inside a model.
+* ``lr(ctx) -> float``: the learning rate of this step (a pure function of the
+  step; :mod:`tactedge.train.schedules`). A param group with an ``lr_scale``
+  gets ``lr × lr_scale`` (fine-tuning's encoder vs classifier rates).
+* optionally ``evaluate(epoch) -> Evaluation``: a score (larger is better) that
+  picks the checkpoint kept, and metrics for the history. Without it the last
+  epoch is kept (pretraining).
+
+``after_step(ctx)`` runs after each optimizer step (the JEPA target encoder's
+EMA update). Determinism: the batch order comes from
+``numpy.random.default_rng([seed, 7])``, one permutation per epoch, and the
+loop itself draws nothing else, so a seeded run repeats bit for bit on CPU.
+"""
+
+from __future__ import annotations
+
+import random
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import Tensor, nn
+
+from tactedge.errors import ConfigError
+from tactedge.train.progress import Progress
+
+__all__ = [
+    "Evaluation",
+    "LoopConfig",
+    "LoopResult",
+    "StepContext",
+    "StepOut",
+    "batches",
+    "seed_everything",
+    "snapshot",
+    "train_loop",
+]
+
+I64 = npt.NDArray[np.int64]
+ORDER_STREAM = 7  # default_rng([seed, 7]) draws the batch order (kept from the first release)
+
+
+@dataclass(frozen=True)
+class StepContext:
+    epoch: int  # 1-based
+    step: int  # 1-based within the epoch
+    global_step: int  # 0-based over the whole run
+    steps_per_epoch: int
+    max_steps: int
+    seed: int
+
+
+@dataclass(frozen=True)
+class StepOut:
+    loss: Tensor  # scalar to minimise
+    n: int  # samples in the batch (weights the running mean)
+    sums: dict[str, float] = field(default_factory=dict)  # per-batch sums -> train_<key>
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    score: tuple[float, ...]  # larger is better; picks the checkpoint kept
+    metrics: dict[str, float] = field(default_factory=dict)  # into the epoch's history
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    epochs: int
+    batch_size: int
+    seed: int
+    patience: int | None = None  # epochs without a better score before stopping
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ConfigError(f"need epochs, batch_size >= 1, got {self.epochs}, {self.batch_size}")
+
+
+@dataclass(frozen=True)
+class LoopResult:
+    state: dict[str, Tensor]  # the kept epoch's state_dict, on CPU
+    history: list[dict[str, float]]
+    best_epoch: int  # 1-based
+    stopped: str  # "completed" | "early" (patience) | "interrupted" (Ctrl-C)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    # Reproducible convolutions on CUDA; on CPU these are already deterministic.
+    torch.backends.cudnn.deterministic = True
+    torch.backends.cudnn.benchmark = False
+
+
+def batches(order: I64, size: int) -> list[I64]:
+    """``order`` cut into batches of ``size``; a trailing batch of one waits for the next epoch
+    (BatchNorm cannot train on a single sample)."""
+    out = [order[i : i + size] for i in range(0, order.size, size)]
+    if len(out) > 1 and out[-1].size == 1:
+        out.pop()
+    return out
+
+
+def snapshot(module: nn.Module) -> dict[str, Tensor]:
+    """A detached CPU copy of ``module.state_dict()`` (contiguous, so it saves as written)."""
+    return {k: v.detach().to("cpu").contiguous().clone() for k, v in module.state_dict().items()}
+
+
+def _summary(values: dict[str, float]) -> str:
+    return " ".join(f"{k.removeprefix('train_')} {v:.3f}" for k, v in values.items())
+
+
+def train_loop(
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    n_samples: int,
+    step: Callable[[I64, StepContext], StepOut],
+    lr: Callable[[StepContext], float],
+    cfg: LoopConfig,
+    evaluate: Callable[[int], Evaluation] | None = None,
+    after_step: Callable[[StepContext], None] | None = None,
+    progress: bool = True,
+    what: str = "epoch",
+) -> LoopResult:
+    """Train ``model`` in place over ``n_samples`` training samples; see the module docstring.
+
+    Ctrl-C after the first epoch ends training and keeps the best epoch so far
+    (``stopped == "interrupted"``), so a long run is never thrown away.
+    """
+    if n_samples < 2:
+        raise ConfigError(f"need at least 2 training samples, got {n_samples}")
+    rng = np.random.default_rng([cfg.seed, ORDER_STREAM])
+    steps_per_epoch = len(batches(np.arange(n_samples, dtype=np.int64), cfg.batch_size))
+    max_steps = steps_per_epoch * cfg.epochs
+    bar = Progress(cfg.epochs, what=what, enabled=progress)
+    history: list[dict[str, float]] = []
+    best: tuple[float, ...] = ()
+    best_state: dict[str, Tensor] = {}
+    best_epoch, since_best, stopped, global_step = 0, 0, "completed", 0
+    try:
+        for epoch in range(1, cfg.epochs + 1):
+            t0 = time.perf_counter()
+            model.train()
+            plan = batches(rng.permutation(n_samples).astype(np.int64), cfg.batch_size)
+            sums: dict[str, float] = {"loss": 0.0}
+            seen, first_lr = 0, 0.0
+            for b, idx in enumerate(plan, 1):
+                ctx = StepContext(epoch, b, global_step, steps_per_epoch, max_steps, cfg.seed)
+                rate = lr(ctx)
+                first_lr = rate if b == 1 else first_lr
+                for group in optimizer.param_groups:
+                    group["lr"] = rate * group.get("lr_scale", 1.0)
+                out = step(idx, ctx)
+                optimizer.zero_grad(set_to_none=True)
+                out.loss.backward()  # type: ignore[no-untyped-call]
+                optimizer.step()
+                if after_step is not None:
+                    after_step(ctx)
+                global_step += 1
+                sums["loss"] += float(out.loss.detach()) * out.n
+                for k, v in out.sums.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                seen += out.n
+                bar.step(epoch, b, len(plan), f"loss {sums['loss'] / seen:.3f}")
+            train = {f"train_{k}": v / max(1, seen) for k, v in sums.items()}
+            ev = evaluate(epoch) if evaluate is not None else Evaluation((float(epoch),))
+            history.append({"epoch": epoch, "lr": first_lr, **train, **ev.metrics,
+                            "seconds": time.perf_counter() - t0})
+            improved = ev.score > best
+            if improved:
+                best, best_epoch, since_best = ev.score, epoch, 0
+                best_state = snapshot(model)
+            else:
+                since_best += 1
+            bar.end_epoch(epoch, _summary({**train, **ev.metrics}) + (" *" if improved else ""))
+            if cfg.patience is not None and since_best >= cfg.patience:
+                stopped = "early"
+                break
+    except KeyboardInterrupt:
+        if not best_state:
+            raise
+        stopped = "interrupted"
+        if progress:
+            print(f"\ninterrupted: keeping the best epoch so far ({best_epoch})", file=sys.stderr)
+    return LoopResult(best_state, history, best_epoch, stopped)
