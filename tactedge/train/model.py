@@ -47,6 +47,7 @@ __all__ = [
     "TacNetEncoder",
     "TacNetHead",
     "TactileModel",
+    "build_encoder",
     "build_model",
     "pool_schedule",
 ]
@@ -98,10 +99,15 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.length < 1 or self.taxels < 1:
             raise ConfigError(f"model needs length, taxels >= 1, got {self.length}, {self.taxels}")
-        if self.classes < 2:
-            raise ConfigError(f"a classifier needs at least 2 classes, got {self.classes}")
         if self.arch not in ("tacnet", "linear"):
             raise ConfigError(f"unknown model arch {self.arch!r} (tacnet | linear)")
+        if self.classes == 0 and self.arch == "linear":
+            raise ConfigError("the linear baseline has no encoder: it needs classes >= 2")
+        if self.classes != 0 and self.classes < 2:
+            raise ConfigError(
+                f"a classifier needs at least 2 classes, got {self.classes} "
+                "(0 = a headless encoder)"
+            )
         if self.head not in ("tacnet", "mlp3"):
             raise ConfigError(f"unknown head {self.head!r} (tacnet | mlp3)")
         if not self.channels or any(c < 1 for c in self.channels):
@@ -119,6 +125,11 @@ class ModelConfig:
             t = math.ceil(t / p)
         if t != 1:
             raise ConfigError(f"pools {self.pools} leave {t} time steps of {self.length}, not 1")
+
+    @property
+    def headless(self) -> bool:
+        """``classes == 0``: an encoder only (what pretraining produces), no head."""
+        return self.classes == 0
 
     @property
     def taxel_kernel(self) -> int:
@@ -286,6 +297,20 @@ TactileModel = TacNet | LinearBaseline
 def build_model(model_cfg: dict[str, Any] | ModelConfig) -> TactileModel:
     """The model a ``config.json["model"]`` dict describes, freshly initialised."""
     cfg = model_cfg if isinstance(model_cfg, ModelConfig) else ModelConfig.from_dict(model_cfg)
+    if cfg.headless:
+        raise ConfigError("a headless config (classes 0) builds an encoder: use build_encoder")
     if cfg.arch == "linear":
         return LinearBaseline(cfg)
     return TacNet(cfg)
+
+
+def build_encoder(model_cfg: dict[str, Any] | ModelConfig) -> TacNetEncoder:
+    """The TacNet-II encoder of a config (headless or not), freshly initialised.
+
+    Its state_dict keys are those of ``TacNet(cfg).encoder``, so a pretrained
+    encoder loads into a classifier with ``model.encoder.load_state_dict``.
+    """
+    cfg = model_cfg if isinstance(model_cfg, ModelConfig) else ModelConfig.from_dict(model_cfg)
+    if cfg.arch != "tacnet":
+        raise ConfigError(f"arch {cfg.arch!r} has no encoder to pretrain")
+    return TacNetEncoder(cfg)
