@@ -21,7 +21,7 @@ from tactedge.train.encoder_ckpt import (  # noqa: E402
     read_indices,
     save_encoder,
 )
-from tactedge.train.model import ModelConfig, build_encoder, build_model  # noqa: E402
+from tactedge.train.model import ModelConfig, TacNet, build_encoder, build_model  # noqa: E402
 
 GEOM = SensorGeometry(3, 3)
 
@@ -46,6 +46,7 @@ def test_headless_config_builds_an_encoder_only() -> None:
     assert enc(torch.zeros(2, 1, 60, 9)).shape == (2, 16, 1, 9)
     # The keys are those of a classifier's encoder: fine-tuning loads it as is.
     clf = build_model(cfg.with_(classes=3))
+    assert isinstance(clf, TacNet)
     clf.encoder.load_state_dict(enc.state_dict(), strict=True)
 
 

@@ -8,6 +8,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from collections.abc import Callable  # noqa: E402
+
+from torch import Tensor, nn  # noqa: E402
+from torch.optim import Optimizer  # noqa: E402
+
 from tactedge.errors import ConfigError  # noqa: E402
 from tactedge.train.loop import (  # noqa: E402
     Evaluation,
@@ -22,13 +27,13 @@ X = torch.linspace(-1, 1, 40).reshape(20, 2)
 Y = X @ torch.tensor([[2.0], [-1.0]])
 
 
-def _setup(seed: int = 0) -> tuple[torch.nn.Module, torch.optim.Optimizer]:
+def _setup(seed: int = 0) -> tuple[nn.Module, Optimizer]:
     torch.manual_seed(seed)
     model = torch.nn.Linear(2, 1)
     return model, torch.optim.SGD(model.parameters(), lr=0.1)
 
 
-def _step(model: torch.nn.Module, seen: list[StepContext]):  # type: ignore[no-untyped-def]
+def _step(model: nn.Module, seen: list[StepContext]) -> Callable[..., StepOut]:
     def step(idx: npt.NDArray[np.int64], ctx: StepContext) -> StepOut:
         seen.append(ctx)
         it = torch.from_numpy(idx)
@@ -40,7 +45,7 @@ def _step(model: torch.nn.Module, seen: list[StepContext]):  # type: ignore[no-u
 def test_best_epoch_is_kept_and_patience_stops() -> None:
     model, opt = _setup()
     scores = [0.1, 0.5, 0.3, 0.2, 0.4, 0.9]
-    states: list[dict[str, torch.Tensor]] = []
+    states: list[dict[str, Tensor]] = []
 
     def evaluate(epoch: int) -> Evaluation:
         states.append({k: v.clone() for k, v in model.state_dict().items()})
@@ -77,7 +82,7 @@ def test_lr_per_step_and_group_scale() -> None:
 
 
 def test_same_seed_same_weights_other_seed_other_order() -> None:
-    def run(seed: int) -> dict[str, torch.Tensor]:
+    def run(seed: int) -> dict[str, Tensor]:
         model, opt = _setup()
         return train_loop(model, opt, 20, _step(model, []), lambda c: 0.1,
                           LoopConfig(epochs=3, batch_size=3, seed=seed), progress=False).state
