@@ -3,6 +3,17 @@
 Each command lives in its own module exposing ``add_arguments(parser)`` and
 ``run(args) -> int``; only the module of the command being run is imported, so
 ``tactedge --version`` or ``tactedge devices`` never loads torch or onnxruntime.
+
+What every command gets from here, once:
+
+- a ``TactedgeError`` is one line on stderr, exit status 1;
+- a missing optional module (``torch`` on the robot-side install) is one line
+  naming the extra to install, exit status 1;
+- Ctrl-C exits 130 and SIGTERM 143 (128 + the signal), after the command has
+  stopped the way it stops on Ctrl-C (``tactedge._signals``);
+- a closed stdout (``tactedge info | head -1``) ends the command silently with
+  status 141, what a tool killed by SIGPIPE reports (Python's recipe: the rest of
+  the output goes to /dev/null so the interpreter's last flush cannot fail).
 """
 
 from __future__ import annotations
@@ -10,11 +21,15 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from collections.abc import Sequence
 
+from tactedge._signals import interrupt_status, sigterm_interrupts
 from tactedge._version import __version__
-from tactedge.errors import TactedgeError
+from tactedge.errors import TactedgeError, missing_extra
+
+STDOUT_CLOSED = 141  # 128 + SIGPIPE
 
 # command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -38,6 +53,21 @@ def _epilog() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        try:
+            return _main(argv)
+        finally:
+            sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit
+    except BrokenPipeError:
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass  # stdout is not a file descriptor (captured): nothing left to flush into
+        return STDOUT_CLOSED
+
+
+def _main(argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     top = argparse.ArgumentParser(
         prog="tactedge",
@@ -58,14 +88,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
     )
     module_name, help_ = COMMANDS[ns.command]
-    module = importlib.import_module(module_name)
-    parser = argparse.ArgumentParser(prog=f"tactedge {ns.command}", description=help_)
-    module.add_arguments(parser)
-    args = parser.parse_args(ns.args)
     try:
-        return int(module.run(args))
+        module = importlib.import_module(module_name)
+        parser = argparse.ArgumentParser(prog=f"tactedge {ns.command}", description=help_)
+        module.add_arguments(parser)
+        args = parser.parse_args(ns.args)
+        with sigterm_interrupts():
+            return int(module.run(args))
     except TactedgeError as exc:
         print(f"tactedge {ns.command}: error: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        return 130
+    except ImportError as exc:
+        missing = missing_extra(exc, f"tactedge {ns.command}")
+        if missing is None:
+            raise
+        print(f"tactedge {ns.command}: error: {missing}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as exc:
+        return interrupt_status(exc)

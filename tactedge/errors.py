@@ -47,6 +47,7 @@ __all__ = [
     "SourceTimeoutError",
     "TactedgeError",
     "VerificationError",
+    "missing_extra",
     "require",
 ]
 
@@ -134,6 +135,27 @@ class ExportError(TactedgeError):
 
 class VerificationError(ExportError):
     """The exported graph failed a verification check; no bundle was written."""
+
+
+# The optional modules of pyproject.toml's extras, by top-level import name.
+EXTRAS: dict[str, str] = {
+    "torch": "train", "onnx": "train", "onnxscript": "train",
+    "hid": "hid", "usb": "usb", "libusb_package": "usb",
+    "h5py": "tactmat", "matplotlib": "plot",
+}
+
+
+def missing_extra(exc: ImportError, purpose: str = "") -> MissingDependencyError | None:
+    """The error naming the extra to install, when ``exc`` is a missing optional module.
+
+    The CLI turns any such ``ModuleNotFoundError`` (``import torch`` on the robot-side
+    install, which has no ``train`` extra) into one line; None for any other import error.
+    """
+    if isinstance(exc, MissingDependencyError):
+        return exc
+    name = (exc.name or "").partition(".")[0] if isinstance(exc, ModuleNotFoundError) else ""
+    extra = EXTRAS.get(name)
+    return None if extra is None else MissingDependencyError(name, extra, purpose)
 
 
 def require(module: str, extra: str, purpose: str = "") -> object:

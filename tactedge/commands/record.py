@@ -2,11 +2,21 @@
 
 Frames are cut into windows of ``--length`` frames every ``--stride`` frames
 (default: non-overlapping 1000-step windows, the study's sample length); a
-window that would span a gap in the stream is not kept (counted instead). The
-dataset is written once, atomically, via ``save_dataset``; on Ctrl-C the
-complete windows so far are saved the same way, so there is never a
-half-written file. ``--capture FILE.tecap`` also keeps the raw bytes for
-``replay://``.
+window that would span a gap in the stream is not kept (counted instead).
+
+A session is never lost:
+
+- every output path is checked before the first frame is read (its folder
+  exists and takes a new file, it is not a folder, ``--force`` to replace);
+  so is the request itself (``--seconds`` long enough for one window);
+- while it records, the raw bytes go to ``OUT.partial`` (or
+  ``CAPTURE.partial`` with ``--capture``), flushed on every read;
+- Ctrl-C (exit 130) and SIGTERM (exit 143) stop the recording, and what was
+  recorded is written; the dataset is written once, atomically (``save_dataset``);
+- after SIGKILL or a power cut the ``.partial`` file is still there: a later
+  ``record`` to the same place refuses and names it, and
+  ``tactedge record --recover PATH.partial`` turns it into the dataset (and the
+  capture) that the recording would have written.
 """
 
 from __future__ import annotations
@@ -14,27 +24,42 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
+if TYPE_CHECKING:
+    from tactedge.data import Dataset
+    from tactedge.geometry import SensorGeometry
+    from tactedge.sources.base import FrameSource
+
+DEFAULT_LENGTH = 1000
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("url", help="sim://..., hid://VID:PID, usb://VID:PID, replay://PATH")
-    parser.add_argument("--seconds", type=float, required=True, help="how long to record")
-    parser.add_argument("--label", required=True, help="material name of this session")
-    parser.add_argument("--out", required=True, help="dataset file to write")
-    parser.add_argument("--length", type=int, default=1000, help="window length (default 1000)")
+    parser.add_argument("url", nargs="?",
+                        help="sim://..., hid://VID:PID, usb://VID:PID, replay://PATH")
+    parser.add_argument("--seconds", type=float, help="how long to record")
+    parser.add_argument("--label", help="material name of this session")
+    parser.add_argument("--out", help="dataset file to write")
+    parser.add_argument("--length", type=int, default=None,
+                        help=f"window length (default {DEFAULT_LENGTH})")
     parser.add_argument("--stride", type=int, default=None, help="default: --length")
     parser.add_argument("--capture", default=None, help="also write the raw bytes (.tecap)")
     parser.add_argument("--session", default=None, help="session id (default: start time)")
-    parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    parser.add_argument("--force", action="store_true",
+                        help="replace --out and --capture if they exist")
     parser.add_argument("--reconnect", action="store_true",
                         help="wait for an unplugged skin and go on (no window spans the gap)")
+    parser.add_argument("--recover", metavar="PARTIAL",
+                        help="turn the .partial file of a killed recording into its dataset "
+                             "(and capture); no URL needed")
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 
 
@@ -44,14 +69,15 @@ class _Cutter:
     def __init__(self, length: int, stride: int, taxels: int, dtype: Any) -> None:
         self.length, self.stride = length, stride
         self.buf = np.empty((0, taxels), dtype)
-        self.starts: list[int] = []
         self.windows: list[npt.NDArray[Any]] = []
         self.t_start: list[int] = []
         self.dropped_partial = 0
+        self.frames = 0
         self._t = np.empty(0, np.int64)
 
     def push(self, taxels: npt.NDArray[Any], t_device: npt.NDArray[np.int64],
              lost_before: npt.NDArray[np.int64]) -> None:
+        self.frames += len(taxels)
         cuts = np.flatnonzero(lost_before)
         bounds = [0, *cuts.tolist(), len(taxels)]
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
@@ -69,6 +95,32 @@ class _Cutter:
                 self._t = self._t[self.stride :]
 
 
+@dataclass(frozen=True)
+class _Plan:
+    """What one recording writes, fixed before the first frame; kept in the journal's header."""
+
+    url: str
+    label: str
+    out: Path
+    capture: Path | None
+    length: int
+    stride: int
+    session: str
+    started: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"url": self.url, "label": self.label, "out": os.path.abspath(self.out),
+                "capture": None if self.capture is None else os.path.abspath(self.capture),
+                "length": self.length, "stride": self.stride, "session": self.session,
+                "started": self.started}
+
+    @property
+    def journal(self) -> Path:
+        from tactedge._atomic import partial_path
+
+        return partial_path(self.capture if self.capture is not None else self.out)
+
+
 def _progress(done: float, total: float, windows: int, counters: Any) -> None:
     width = 30
     k = int(width * min(1.0, done / total)) if total > 0 else width
@@ -77,92 +129,245 @@ def _progress(done: float, total: float, windows: int, counters: Any) -> None:
     sys.stderr.flush()
 
 
+def _window_args(length: int | None, stride: int | None) -> tuple[int, int]:
+    from tactedge.errors import ConfigError
+
+    length = DEFAULT_LENGTH if length is None else length
+    stride = length if stride is None else stride
+    for flag, value in (("--length", length), ("--stride", stride)):
+        if value < 1:
+            raise ConfigError(f"{flag} must be positive, got {value}")
+    return length, stride
+
+
+def _check_outputs(out: Path, capture: Path | None, force: bool) -> None:
+    from tactedge._atomic import check_writable, partial_path
+    from tactedge.errors import ConfigError
+
+    check_writable(out, force, "--out")
+    if capture is not None:
+        check_writable(capture, force, "--capture")
+        if os.path.abspath(capture) == os.path.abspath(out):
+            raise ConfigError(f"--out and --capture are the same file: {out}")
+    for target in (out,) if capture is None else (out, capture):
+        journal = partial_path(target)
+        if journal.exists():
+            raise ConfigError(
+                f"an unfinished recording is at {journal} (the recorder was stopped before it "
+                f"could finish); recover it with: tactedge record --recover {journal} "
+                "(or delete it)")
+
+
+def _check_long_enough(seconds: float, length: int, g: SensorGeometry) -> None:
+    from tactedge.errors import ConfigError
+
+    frames = int(seconds * g.rate_hz)
+    if frames < length:
+        raise ConfigError(
+            f"--seconds {seconds:g} at {g.rate_hz:g} Hz is {frames} frames, and one window "
+            f"needs --length {length} frames ({length / g.rate_hz:.3g} s): record at least "
+            f"{length / g.rate_hz:.3g} s or shorten --length")
+
+
+def _dataset(plan: _Plan, cutter: _Cutter, g: SensorGeometry, dtype: Any,
+             meta: dict[str, Any]) -> Dataset:
+    from tactedge.data import Dataset
+
+    n = len(cutter.windows)
+    samples = (np.stack(cutter.windows) if n else np.empty((0, plan.length, g.taxels), dtype))
+    return Dataset(
+        samples=samples.reshape(n, plan.length, g.rows, g.cols),
+        labels=np.zeros(n, np.int64),
+        class_names=(plan.label,),
+        geometry=g,
+        provenance={"session": np.array([plan.session] * n, dtype=str) if n
+                    else np.empty(0, "U1"),
+                    "t_device_us": np.array(cutter.t_start, np.int64)},
+        meta={"recorded_with": "tactedge record", "url": plan.url, "started": plan.started,
+              "window": {"length": plan.length, "stride": plan.stride},
+              "dropped_partial_windows": cutter.dropped_partial, **meta},
+    )
+
+
+def _no_window(plan: _Plan, cutter: _Cutter) -> str:
+    return (f"no complete window: {cutter.frames} frames arrived, a window needs "
+            f"{plan.length} contiguous frames; nothing written to {plan.out}")
+
+
 def run(args: argparse.Namespace) -> int:
-    from tactedge.data import Dataset, save_dataset
-    from tactedge.errors import ConfigError, SourceError
+    if args.recover is not None:
+        return _recover(args)
+    from tactedge.errors import ConfigError
+
+    missing = [flag for flag, v in (("URL", args.url), ("--seconds", args.seconds),
+                                    ("--label", args.label), ("--out", args.out)) if v is None]
+    if missing:
+        raise ConfigError(f"record needs {', '.join(missing)} (or --recover PARTIAL)")
+    if not args.seconds > 0:
+        raise ConfigError(f"--seconds must be positive, got {args.seconds:g}")
+    length, stride = _window_args(args.length, args.stride)
+    started = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+    plan = _Plan(args.url, args.label, Path(args.out),
+                 None if args.capture is None else Path(args.capture), length, stride,
+                 args.session or started, started)
+    _check_outputs(plan.out, plan.capture, args.force)
+    return _record(plan, args)
+
+
+def _record(plan: _Plan, args: argparse.Namespace) -> int:
+    from tactedge.data import save_dataset
+    from tactedge.errors import SourceError
     from tactedge.sources import open_sensor
     from tactedge.sources.capture import CaptureWriter
 
-    out = Path(args.out)
-    stride = args.stride or args.length
-    if args.seconds <= 0 or args.length < 1 or stride < 1:
-        raise ConfigError("--seconds, --length and --stride must be positive")
-    if out.exists() and not args.force:
-        raise ConfigError(f"{out} exists; pass --force to replace it")
-    if not out.parent.is_dir():
-        raise ConfigError(f"{out.parent} is not a directory")
-    started = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
-    session = args.session or started
-    interrupted = False
+    status = 0
     failure: SourceError | None = None
-    with open_sensor(args.url, reconnect=args.reconnect) as src:
+    with open_sensor(plan.url, reconnect=args.reconnect) as src:
         g = src.geometry
-        capture = None
-        if args.capture:
-            capture = CaptureWriter(args.capture, g, src.framing,
-                                    {"url": args.url, "started": started, "label": args.label})
-            src.tap = capture
+        _check_long_enough(args.seconds, plan.length, g)
+        journal = CaptureWriter(plan.capture, g, src.framing,
+                                {"url": plan.url, "started": plan.started, "label": plan.label,
+                                 "recording": plan.to_dict()}, journal=plan.journal)
+        src.tap = journal
         try:
             first = src.read(1.0)
         except BaseException:
-            if capture is not None:
-                capture.abort()
+            journal.abort()
             raise
-        cutter = _Cutter(args.length, stride, g.taxels, first.taxels.dtype)
-        batch = first
-        t0 = time.monotonic()
-        # recording time is device time when the device runs faster than real time (sim, replay)
-        frames = 0
-        shown = -1.0
-        tty = sys.stderr.isatty()
+        cutter = _Cutter(plan.length, plan.stride, g.taxels, first.taxels.dtype)
         try:
-            while True:
-                if len(batch):
-                    cutter.push(batch.taxels, batch.t_device, batch.lost_before)
-                    frames += len(batch)
-                elapsed = max(time.monotonic() - t0, frames / g.rate_hz)
-                finished = elapsed >= args.seconds or src.exhausted
-                if not args.json and (finished or (tty and elapsed - shown >= 0.2)):
-                    shown = elapsed
-                    _progress(min(elapsed, args.seconds), args.seconds, len(cutter.windows),
-                              src.counters)
-                if finished:
-                    break
-                batch = src.read(0.5)
-        except KeyboardInterrupt:
-            interrupted = True
-        except SourceError as exc:  # keep what was recorded; say why it stopped
-            interrupted, failure = True, exc
+            status, failure = _loop(src, cutter, first, args)
         except BaseException:
-            if capture is not None:
-                capture.abort()
+            _keep(journal)
             raise
         counters = src.counters.as_dict()
-        if capture is not None:
-            capture.commit()
     if not args.json:
         sys.stderr.write("\n")
+    interrupted = status != 0 or failure is not None
     n = len(cutter.windows)
-    samples = (np.stack(cutter.windows) if n else np.empty((0, args.length, g.taxels),
-                                                          first.taxels.dtype))
-    ds = Dataset(
-        samples=samples.reshape(n, args.length, g.rows, g.cols),
-        labels=np.zeros(n, np.int64),
-        class_names=(args.label,),
-        geometry=g,
-        provenance={"session": np.array([session] * n, dtype=str) if n else np.empty(0, "U1"),
-                    "t_device_us": np.array(cutter.t_start, np.int64)},
-        meta={"recorded_with": "tactedge record", "url": args.url, "started": started,
-              "window": {"length": args.length, "stride": stride}, "counters": counters,
-              "interrupted": interrupted, "dropped_partial_windows": cutter.dropped_partial},
-    )
-    save_dataset(ds, out)
-    summary = {"out": str(out), "windows": n, "frames": frames, "interrupted": interrupted,
-               "capture": args.capture, **{k: counters[k] for k in ("lost", "crc_errors")}}
-    print(json.dumps(summary) if args.json else
-          f"wrote {n} windows of {args.length} frames ({args.label}) to {out}"
-          + (" (interrupted)" if interrupted else ""))
+    try:
+        if n:
+            save_dataset(_dataset(plan, cutter, g, first.taxels.dtype,
+                                  {"counters": counters, "interrupted": interrupted}), plan.out)
+    except BaseException:
+        _keep(journal)
+        raise
+    if plan.capture is not None:
+        journal.commit()
+    else:
+        journal.abort()  # the dataset is safely written; the raw bytes were only insurance
+    summary = {"out": str(plan.out) if n else None, "windows": n, "frames": cutter.frames,
+               "interrupted": interrupted, "capture": args.capture,
+               **{k: counters[k] for k in ("lost", "crc_errors")}}
+    if args.json:
+        print(json.dumps(summary))
+    elif n:
+        print(f"wrote {n} windows of {plan.length} frames ({plan.label}) to {plan.out}"
+              + (" (interrupted)" if interrupted else ""))
     if failure is not None:
         print(f"tactedge record: stopped early: {failure}", file=sys.stderr)
-        return 1
-    return 130 if interrupted else 0
+    if not n:
+        print(f"tactedge record: error: {_no_window(plan, cutter)}", file=sys.stderr)
+    if status:
+        return status
+    return 1 if failure is not None or not n else 0
+
+
+def _loop(src: FrameSource, cutter: _Cutter, first: Any,
+          args: argparse.Namespace) -> tuple[int, Any]:
+    """Read until ``--seconds`` or the end of the source; the exit status of a stop, if any."""
+    from tactedge._signals import interrupt_status
+    from tactedge.errors import SourceError
+
+    g = src.geometry
+    batch = first
+    t0 = time.monotonic()
+    shown = -1.0
+    tty = sys.stderr.isatty()
+    try:
+        while True:
+            if len(batch):
+                cutter.push(batch.taxels, batch.t_device, batch.lost_before)
+            # recording time is device time when the device runs faster than real time
+            elapsed = max(time.monotonic() - t0, cutter.frames / g.rate_hz)
+            finished = elapsed >= args.seconds or src.exhausted
+            if not args.json and (finished or (tty and elapsed - shown >= 0.2)):
+                shown = elapsed
+                _progress(min(elapsed, args.seconds), args.seconds, len(cutter.windows),
+                          src.counters)
+            if finished:
+                return 0, None
+            batch = src.read(0.5)
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (tactedge._signals)
+        return interrupt_status(exc), None
+    except SourceError as exc:  # keep what was recorded; say why it stopped
+        return 0, exc
+
+
+def _keep(journal: Any) -> None:
+    """Something failed after frames were recorded: leave the journal, and say how to use it."""
+    if not journal.records:
+        journal.abort()
+        return
+    path = journal.close()
+    print(f"tactedge record: the raw recording so far is kept in {path}; "
+          f"recover it with: tactedge record --recover {path}", file=sys.stderr)
+
+
+def _recover(args: argparse.Namespace) -> int:
+    from tactedge._atomic import check_writable, fsync_dir
+    from tactedge.data import save_dataset
+    from tactedge.errors import ConfigError
+    from tactedge.sources.capture import read_capture
+    from tactedge.sources.replay import ReplaySource
+
+    journal = Path(args.recover)
+    header, _ = read_capture(journal)
+    rec: dict[str, Any] = dict(header.get("recording") or {})
+    out = args.out or rec.get("out")
+    label = args.label or rec.get("label")
+    if out is None or label is None:
+        raise ConfigError(f"{journal} does not say where its recording goes; "
+                          "pass --out PATH and --label NAME")
+    length, stride = _window_args(args.length if args.length is not None else rec.get("length"),
+                                  args.stride if args.stride is not None else rec.get("stride"))
+    capture = rec.get("capture") if args.capture is None else args.capture
+    started = str(rec.get("started") or header.get("started") or "")
+    plan = _Plan(str(rec.get("url") or header.get("url") or ""), str(label), Path(out),
+                 None if capture is None else Path(capture), length, stride,
+                 args.session or str(rec.get("session") or started), started)
+    check_writable(plan.out, args.force, "--out")
+    if plan.capture is not None:
+        check_writable(plan.capture, args.force, "--capture")
+    with ReplaySource(journal, speed=None) as src:
+        g = src.geometry
+        cutter: _Cutter | None = None
+        dtype: Any = np.uint8 if g.adc_bits <= 8 else np.uint16
+        for batch in src:
+            if cutter is None:
+                cutter = _Cutter(length, stride, g.taxels, batch.taxels.dtype)
+                dtype = batch.taxels.dtype
+            if len(batch):
+                cutter.push(batch.taxels, batch.t_device, batch.lost_before)
+        counters = src.counters.as_dict()
+    cutter = cutter or _Cutter(length, stride, g.taxels, dtype)
+    n = len(cutter.windows)
+    if not n:
+        raise ConfigError(_no_window(plan, cutter) + f"; {journal} is left as it was")
+    save_dataset(_dataset(plan, cutter, g, dtype, {"counters": counters, "interrupted": True,
+                                                   "recovered_from": journal.name}), plan.out)
+    if plan.capture is not None:
+        os.replace(journal, plan.capture)
+        fsync_dir(plan.capture.parent)
+    else:
+        journal.unlink()
+    summary = {"out": str(plan.out), "windows": n, "frames": cutter.frames,
+               "capture": None if plan.capture is None else str(plan.capture),
+               "recovered_from": str(journal),
+               **{k: counters[k] for k in ("lost", "crc_errors")}}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"recovered {n} windows of {length} frames ({plan.label}) from {journal} "
+              f"to {plan.out}" + (f"; the raw capture is {plan.capture}" if plan.capture else ""))
+    return 0

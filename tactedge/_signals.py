@@ -1,0 +1,56 @@
+"""SIGTERM as a clean stop: what systemd, ``timeout`` and container runtimes send.
+
+While a command runs, SIGTERM raises :class:`Terminated`, a ``KeyboardInterrupt``,
+so every place that already stops cleanly on Ctrl-C (``record`` keeps and writes
+what it recorded, atomic writers remove their temporary files) does the same on
+SIGTERM. The exit status is the shell's convention, 128 + the signal number:
+130 for SIGINT, 143 for SIGTERM.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from types import FrameType
+
+__all__ = ["Terminated", "interrupt_status", "sigterm_interrupts"]
+
+
+class Terminated(KeyboardInterrupt):
+    """The process was asked to stop by a signal other than SIGINT."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(f"stopped by {signal.Signals(signum).name}")
+        self.signum = signum
+
+
+def interrupt_status(exc: BaseException) -> int:
+    """The exit status for a stop by ``exc``: 128 + its signal (130 for a plain Ctrl-C)."""
+    return 128 + int(getattr(exc, "signum", signal.SIGINT))
+
+
+def _raise_terminated(signum: int, frame: FrameType | None) -> None:
+    raise Terminated(signum)
+
+
+@contextmanager
+def sigterm_interrupts() -> Iterator[None]:
+    """Within the block, SIGTERM raises :class:`Terminated` in the main thread.
+
+    A SIGTERM that the parent set to be ignored stays ignored; outside the main
+    thread (where Python cannot install handlers) nothing changes.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous is not signal.SIG_DFL:
+        yield
+        return
+    signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
