@@ -39,6 +39,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("tactedge.commands.record", "record labelled sweeps into a dataset file"),
     "data": ("tactedge.commands.data", "synthesize, inspect and convert datasets"),
     "train": ("tactedge.commands.train", "supervised TacNet-II training"),
+    "experiment": ("tactedge.commands.experiment", "the study's Table II grid: pretraining "
+                   "methods × settings × seeds"),
     "eval": ("tactedge.commands.eval", "accuracy and confusion matrix on the fixed test set"),
     "export": ("tactedge.commands.export", "export a run to an fp32 or int8 ONNX bundle"),
     "bench": ("tactedge.commands.bench", "benchmarks: 'preprocess' or a model bundle"),

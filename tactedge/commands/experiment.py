@@ -1,0 +1,65 @@
+"""``tactedge experiment table2``: the study's Table II grid (methods × settings × seeds)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
+    t = sub.add_parser("table2", help="no pretraining / JEPA / MAE / AE × the study's settings")
+    t.add_argument("--data", metavar="PATH", help="labelled dataset (required unless "
+                   "--report-only)")
+    t.add_argument("--unlabelled", metavar="PATH",
+                   help="unlabelled corpus for the 'unlabelled/100' setting (without it, only "
+                   "the no-pretraining baseline runs in that column)")
+    t.add_argument("--profile", default="cpu", choices=["smoke", "cpu", "paper"],
+                   help="smoke (CI), cpu (this machine), paper (the study's protocol)")
+    t.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per cell (default 3)")
+    t.add_argument("--out", required=True, metavar="DIR", help="grid directory (resumable)")
+    t.add_argument("--jobs", type=int, default=1, help="cells in parallel (processes)")
+    t.add_argument("--threads", type=int, help="torch threads per job (default cores / jobs)")
+    t.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    t.add_argument("--methods", nargs="+", choices=["none", "jepa", "mae", "ae"],
+                   help="only these rows")
+    t.add_argument("--settings", nargs="+", choices=["unlabelled/100", "50/50", "80/20", "95/5"],
+                   help="only these columns")
+    t.add_argument("--report-only", action="store_true",
+                   help="train nothing: rebuild the tables and plots from the finished cells")
+    t.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    t.add_argument("--json", action="store_true", help="print the table as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tactedge import table2
+    from tactedge.errors import ConfigError
+    from tactedge.train.experiment import GridRequest, plan_cells, report, run_grid
+
+    def say(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    req = GridRequest(
+        data=Path(args.data or ""), out=Path(args.out), profile=args.profile, seeds=args.seeds,
+        unlabelled=Path(args.unlabelled) if args.unlabelled else None, jobs=args.jobs,
+        device=args.device, threads=args.threads,
+        methods=tuple(args.methods or table2.METHODS),
+        settings=tuple(args.settings or table2.SETTINGS), progress=say,
+    )
+    if args.report_only:
+        plan = plan_cells(req)
+        doc = report(req.out, req, plan)
+    else:
+        if not args.data:
+            raise ConfigError("--data is required (unless --report-only)")
+        doc = run_grid(req)
+    if args.json:
+        doc.pop("markdown", None)
+        print(json.dumps(doc, indent=2))
+    else:
+        print(doc["markdown"], end="")
+        print(f"-> {args.out}/table2.md, table2.json, table2.png, time.png")
+    return 0

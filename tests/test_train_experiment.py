@@ -1,0 +1,148 @@
+"""``tactedge experiment table2``: the grid's shape, its resume, a kill mid-grid, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from tactedge.cli import main  # noqa: E402
+from tactedge.data import Dataset, save_dataset  # noqa: E402
+from tactedge.data.synth import synthesize  # noqa: E402
+from tactedge.errors import ConfigError, GeometryMismatchError  # noqa: E402
+from tactedge.train.experiment import GridRequest, plan_cells, run_grid  # noqa: E402
+
+EASY = [0, 8, 16, 24]  # one material of each of four families: an easy 4-class set
+
+
+def _easy(path: Path, per_class: int = 40, length: int = 100) -> Path:
+    ds = synthesize(materials=36, per_class=per_class, seed=0, length=length)
+    sel = np.flatnonzero(np.isin(ds.labels, EASY))
+    labels = np.searchsorted(EASY, ds.labels[sel]).astype(np.int64)
+    save_dataset(Dataset(samples=np.ascontiguousarray(ds.samples[sel]), labels=labels,
+                         class_names=tuple(ds.class_names[k] for k in EASY),
+                         geometry=ds.geometry), path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    d = tmp_path_factory.mktemp("grid-data")
+    un = d / "unlabelled.tds"
+    save_dataset(synthesize(per_class=1, length=100, corpus="unlabelled"), un)
+    return _easy(d / "easy.tds"), un
+
+
+def _accuracies(out: Path) -> dict[str, object]:
+    doc = json.loads((out / "table2.json").read_text())
+    return {m: {s: e["accuracies"] for s, e in row.items()} for m, row in doc["table"].items()}
+
+
+def _grid(data: Path, out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "tactedge", "experiment", "table2", "--data", str(data),
+            "--profile", "smoke", "--out", str(out), "--threads", "1", "--quiet", *extra]
+
+
+@pytest.mark.slow
+def test_smoke_grid_shape_resume_and_baseline_beats_chance(
+    data: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    labelled, unlabelled = data
+    out = tmp_path / "grid"
+    args = ["experiment", "table2", "--data", str(labelled), "--unlabelled", str(unlabelled),
+            "--profile", "smoke", "--seeds", "1", "--out", str(out), "--threads", "1",
+            "--quiet", "--json"]
+    assert main(args) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert list(doc["table"]) == ["none", "jepa", "mae", "ae"]
+    for row in doc["table"].values():
+        assert list(row) == ["unlabelled/100", "50/50", "80/20", "95/5"]
+    none = doc["table"]["none"]
+    assert all(e["n"] == 1 and e["std"] is None for e in none.values())
+    assert none["95/5"]["study"] == 22.2
+    # chance is 25 % on four classes; the full labelled set learns far more in 2 epochs
+    assert none["unlabelled/100"]["mean"] > 50.0
+    for c in doc["cost"]:
+        assert c["finetune_epochs"] == 2 and c["finetune_seconds"] > 0
+        assert c["total_seconds"] >= c["finetune_seconds"]
+    for name in ("table2.md", "table2.json", "table2.png", "time.png", "grid.json"):
+        assert (out / name).is_file()
+    cells = sorted((out / "cells").glob("*.json"))
+    assert len(cells) == doc["cells_finished"] >= 4
+    # resume: nothing left to run, the finished cells are not touched
+    stamps = {p: p.stat().st_mtime_ns for p in cells}
+    assert main(args) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["table"] == doc["table"]
+    assert {p: p.stat().st_mtime_ns for p in cells} == stamps
+
+
+@pytest.mark.slow
+def test_sigkill_mid_grid_then_rerun_gives_the_same_table(
+    data: tuple[Path, Path], tmp_path: Path
+) -> None:
+    labelled, _ = data
+    grid = ("--methods", "none", "--seeds", "2")
+    clean = tmp_path / "clean"
+    subprocess.run(_grid(labelled, clean, *grid), check=True, capture_output=True)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(_grid(labelled, killed, *grid), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 300
+        while not list((killed / "cells").glob("*.json")) and time.monotonic() < deadline:
+            if proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    n_before = len(list((killed / "cells").glob("*.json")))
+    assert 1 <= n_before < 8, "the kill must land mid-grid"
+    assert not (killed / "table2.png").exists()  # the first run never finished
+    subprocess.run(_grid(labelled, killed, *grid), check=True, capture_output=True)
+    assert len(list((killed / "cells").glob("*.json"))) == 8
+    assert _accuracies(killed) == _accuracies(clean)
+
+
+def test_plan_order_and_refusals(data: tuple[Path, Path], tmp_path: Path) -> None:
+    labelled, unlabelled = data
+    req = GridRequest(data=labelled, out=tmp_path / "g", profile="smoke", seeds=2)
+    cells = plan_cells(req)
+    # without a corpus only the baseline runs in the unlabelled column
+    assert [(c.method, c.seed) for c in cells if c.setting == "unlabelled/100"] == [
+        ("none", 0), ("none", 1)]
+    assert [c.seed for c in cells] == sorted(c.seed for c in cells)
+    assert cells[0].setting == "95/5" and len(cells) == 2 * (3 * 4 + 1)
+    assert len(plan_cells(GridRequest(data=labelled, out=tmp_path, unlabelled=unlabelled,
+                                      seeds=1))) == 16
+    with pytest.raises(ConfigError, match="profile"):
+        plan_cells(GridRequest(data=labelled, out=tmp_path, profile="fast"))
+    with pytest.raises(ConfigError, match="unknown methods"):
+        plan_cells(GridRequest(data=labelled, out=tmp_path, methods=("byol",)))
+    short = tmp_path / "short.tds"
+    save_dataset(synthesize(per_class=1, length=64, corpus="unlabelled"), short)
+    with pytest.raises(GeometryMismatchError, match="unlabelled corpus"):
+        run_grid(GridRequest(data=labelled, out=tmp_path / "x", unlabelled=short,
+                             profile="smoke", seeds=1))
+    assert not (tmp_path / "x").exists()  # refused before anything was written
+
+
+def test_an_out_dir_keeps_one_profile(data: tuple[Path, Path], tmp_path: Path) -> None:
+    labelled, _ = data
+    out = tmp_path / "g"
+    out.mkdir()
+    (out / "grid.json").write_text(json.dumps({"format": "tactedge-table2-grid/1",
+                                               "profile": "paper", "data_sha256": "x"}))
+    with pytest.raises(ConfigError, match="holds a grid with profile"):
+        run_grid(GridRequest(data=labelled, out=out, profile="smoke", seeds=1,
+                             methods=("none",), settings=("95/5",)))
