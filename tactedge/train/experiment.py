@@ -279,8 +279,8 @@ def encoder_key(cell: Cell) -> dict[str, Any]:
     """What the encoder of ``cell`` depends on; its SHA-256 names the cache entry."""
     from tactedge import __version__
     from tactedge.data import load_dataset
+    from tactedge.data.prepare import supervised_labels
     from tactedge.data.splits import make_splits
-    from tactedge.train.prepare import supervised_labels
 
     if cell.setting == "unlabelled/100":
         return {"method": cell.method, "data_sha256": cell.unlabelled_sha256, "part": "all",
