@@ -35,8 +35,9 @@ def test_synth_info_split(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     assert doc["name"] == "95/5" and len(doc["test"]) == 30
 
 
-def test_convert_refuses_nan_unless_asked(tmp_path: Path,
-                                          capsys: pytest.CaptureFixture[str]) -> None:
+def test_convert_drops_and_counts_nonfinite_samples(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     h5py = pytest.importorskip("h5py")
     raw = np.full((2, 11, 20, 4, 4), 20.5)
     raw[1, 4, 0, 0, 0] = np.nan
@@ -45,11 +46,18 @@ def test_convert_refuses_nan_unless_asked(tmp_path: Path,
         f.create_dataset("samples", data=raw)
         f.create_dataset("materials", data=[b"a", b"b"])
     dst = tmp_path / "t.tds"
+    assert main(["data", "convert", str(src), "--out", str(dst)]) == 0
+    assert "dropped 1 of 22 samples holding NaN/Inf" in capsys.readouterr().err
+    back = load_dataset(dst)
+    assert len(back) == 21 and back.meta["dropped_nonfinite"] == 1
+    raw[0, :2, 0, 0, 0] = np.inf  # 3 of 22 samples: a broken recording, nothing written
+    with h5py.File(src, "w") as f:
+        f.create_dataset("samples", data=raw)
+        f.create_dataset("materials", data=[b"a", b"b"])
+    dst.unlink()
     assert main(["data", "convert", str(src), "--out", str(dst)]) == 1
-    assert "1 of 22 samples contain NaN" in capsys.readouterr().err
+    assert "3 of 22 samples hold NaN/Inf" in capsys.readouterr().err
     assert not dst.exists()
-    assert main(["data", "convert", str(src), "--out", str(dst), "--drop-nonfinite"]) == 0
-    assert len(load_dataset(dst)) == 21
 
 
 def test_bad_file_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

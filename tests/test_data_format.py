@@ -179,21 +179,39 @@ def test_validation_errors() -> None:
 
 
 def test_nonfinite_samples_are_counted_saved_and_dropped(tmp_path: Path) -> None:
-    ds = _ds(dtype="float32")
+    ds = _ds(n=40, dtype="float32")
     ds.samples[2, 3, 1, 1] = np.nan
     ds.samples[7, 0, 0, 0] = np.inf
     assert ds.nonfinite_count == 2
-    with pytest.raises(DatasetError, match="2 of 12 samples"):
-        ds.require_finite()
-    save_dataset(ds, tmp_path / "n.tds")
+    save_dataset(ds, tmp_path / "n.tds")  # files keep what they are given, counted
     back = load_dataset(tmp_path / "n.tds")
-    assert back.nonfinite_count == 2
+    assert back.nonfinite_count == 2 and len(back) == 40
     clean = back.drop_nonfinite()
-    assert len(clean) == 10 and clean.nonfinite_count == 0
+    assert len(clean) == 38 and clean.nonfinite_count == 0
     assert clean.meta["dropped_nonfinite"] == 2
-    assert list(clean.provenance["day"]) == [i % 4 for i in range(12) if i not in (2, 7)]
-    clean.require_finite()
+    assert list(clean.provenance["day"]) == [i % 4 for i in range(40) if i not in (2, 7)]
     assert _ds().drop_nonfinite().nonfinite_count == 0
+
+
+def test_nonfinite_rule_refuses_a_broken_recording() -> None:
+    """More than MAX_NONFINITE_FRACTION (5 %) of the labelled samples non-finite: refused,
+    by the same check that training applies (tactedge.train.prepare.supervised_labels)."""
+    from tactedge.data.format import MAX_NONFINITE_FRACTION, check_nonfinite
+
+    assert MAX_NONFINITE_FRACTION == 0.05
+    ds = _ds(n=40, dtype="float32")
+    ds.samples[:2, 0, 0, 0] = np.nan  # 2 of 40 = 5 %: still dropped
+    assert len(ds.drop_nonfinite()) == 38
+    ds.samples[2, 0, 0, 0] = np.inf  # 3 of 40 = 7.5 %
+    with pytest.raises(DatasetError, match="3 of 40 samples hold NaN/Inf"):
+        ds.drop_nonfinite()
+    # Only labelled samples count when there are any; unlabelled ones are dropped too.
+    bad, labelled = np.zeros(40, bool), np.ones(40, bool)
+    bad[:3] = True
+    labelled[:3] = False
+    assert check_nonfinite(bad, labelled) == 0
+    with pytest.raises(DatasetError):
+        check_nonfinite(bad, np.ones(40, bool))
 
 
 def test_class_counts_and_subset() -> None:

@@ -1,10 +1,11 @@
-"""``tactedge data synth|info|convert|split``: make, inspect and convert datasets."""
+"""``tactedge data synth|info|convert|import|split|plot``: make, inspect and convert datasets."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 
@@ -32,8 +33,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c = sub.add_parser("convert", help="convert a dataset (e.g. tactmat.h5) to the tactedge format")
     c.add_argument("path")
     c.add_argument("--out", required=True)
-    c.add_argument("--drop-nonfinite", action="store_true",
-                   help="drop samples holding NaN/Inf instead of refusing")
+    # The non-finite rule always applies (dropped and counted); kept for old scripts.
+    c.add_argument("--drop-nonfinite", action="store_true", help=argparse.SUPPRESS)
+
+    im = sub.add_parser(
+        "import", help="a dataset from numpy arrays (.npy / .npz) in any axis order",
+        description="Import samples and labels held as numpy arrays. The layout names the "
+                    "samples array's axes: N samples, L steps, R rows and C cols, or T taxels "
+                    "flattened row-major (e.g. N,R,C,L or N,L,T).")
+    im.add_argument("path", help="samples: a .npy file, or a .npz holding samples (and labels)")
+    im.add_argument("--out", required=True, help="dataset file to write")
+    im.add_argument("--layout", required=True, help="axis order of the samples, e.g. N,R,C,L")
+    im.add_argument("--rate", type=float, required=True, help="sample rate, Hz")
+    im.add_argument("--adc-bits", type=int, default=8,
+                    help="the ADC's resolution; values at 2**bits-1 count as saturated "
+                         "(default 8)")
+    im.add_argument("--rows", type=int, default=None, help="taxel rows (needed with a T axis)")
+    im.add_argument("--cols", type=int, default=None, help="taxel columns (needed with T)")
+    im.add_argument("--samples-key", default=None,
+                    help="array name in a .npz (default: 'samples', or its only array)")
+    lab = im.add_mutually_exclusive_group()
+    lab.add_argument("--labels", default=None,
+                     help="a .npy of labels, or the name of an array in the .npz "
+                          "(default: the .npz's 'labels')")
+    lab.add_argument("--unlabelled", action="store_true", help="an unlabelled corpus")
+    names = im.add_mutually_exclusive_group()
+    names.add_argument("--classes", default=None, help="class names, comma-separated")
+    names.add_argument("--classes-file", default=None, help="class names, one a line")
+    im.add_argument("--force", action="store_true", help="replace an existing --out")
+    im.add_argument("--json", action="store_true", help="print a JSON summary")
 
     pl = sub.add_parser("plot", help="draw samples of a dataset to a PNG (all taxels over time)")
     pl.add_argument("path")
@@ -50,8 +78,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     action: str = args.action
-    handler = {"synth": _synth, "info": _info, "convert": _convert, "split": _split,
-               "plot": _plot}[action]
+    handler = {"synth": _synth, "info": _info, "convert": _convert, "import": _import,
+               "split": _split, "plot": _plot}[action]
     return handler(args)
 
 
@@ -139,16 +167,136 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _drop_nonfinite(ds: Any) -> Any:
+    """The dataset rule, said aloud: samples holding NaN/Inf are dropped and counted."""
+    clean = ds.drop_nonfinite()
+    if clean is not ds:
+        print(f"dropped {len(ds) - len(clean)} of {len(ds)} samples holding NaN/Inf",
+              file=sys.stderr)
+    return clean
+
+
 def _convert(args: argparse.Namespace) -> int:
     from tactedge.data import load_dataset, save_dataset
 
-    ds = load_dataset(args.path)
-    if args.drop_nonfinite:
-        ds = ds.drop_nonfinite()
-    else:
-        ds.require_finite()
+    ds = _drop_nonfinite(load_dataset(args.path))
     save_dataset(ds, args.out)
     print(f"wrote {args.out}: {len(ds)} samples", file=sys.stderr)
+    return 0
+
+
+def _load_npy(path: Path, what: str) -> Any:
+    import numpy as np
+
+    from tactedge.errors import DatasetError
+
+    try:
+        return np.load(path, mmap_mode="r", allow_pickle=False)
+    except FileNotFoundError as exc:
+        raise DatasetError(f"{path}: no such {what} file") from exc
+    except (OSError, ValueError, EOFError) as exc:
+        raise DatasetError(f"{path}: not a numpy .npy/.npz file ({exc})") from exc
+
+
+def _import_arrays(args: argparse.Namespace) -> tuple[Any, Any, str]:
+    """``(samples, labels or None, samples name)`` from the files the user named."""
+    import numpy as np
+
+    from tactedge.errors import DatasetError
+
+    src = Path(args.path)
+    loaded = _load_npy(src, "samples")
+    labels = None
+    if isinstance(loaded, np.lib.npyio.NpzFile):
+        with loaded as npz:
+            keys = list(npz.files)
+            key = args.samples_key or ("samples" if "samples" in keys else
+                                       keys[0] if len(keys) == 1 else None)
+            if key is None or key not in keys:
+                raise DatasetError(f"{src}: no samples array {key or 'samples'!r} "
+                                   f"(it holds {keys}; choose one with --samples-key)")
+            samples = npz[key]
+            lab_key = args.labels if args.labels in keys else (
+                "labels" if args.labels is None and "labels" in keys else None)
+            if lab_key is not None and not args.unlabelled:
+                labels = npz[lab_key]
+        name = f"{src.name}:{key}"
+    else:
+        if args.samples_key:
+            raise DatasetError("--samples-key names an array inside a .npz; "
+                               f"{src.name} is a single .npy array")
+        samples, name = loaded, src.name
+    if labels is None and args.labels is not None:
+        lab_path = Path(args.labels)
+        if not lab_path.is_file():
+            raise DatasetError(f"--labels {args.labels}: no such file (nor an array of {src.name})")
+        labels = _load_npy(lab_path, "labels")
+        if isinstance(labels, np.lib.npyio.NpzFile):
+            raise DatasetError(f"--labels {args.labels}: give a .npy array, not a .npz")
+        labels = np.asarray(labels)
+    if labels is None and not args.unlabelled:
+        raise DatasetError("no labels: give --labels FILE.npy (or a .npz key), "
+                           "or --unlabelled for a corpus without labels")
+    return samples, labels, name
+
+
+def _check_out(out: Path, force: bool) -> None:
+    """Refuse an output that cannot be written before reading any input."""
+    from tactedge.errors import ConfigError
+
+    if out.is_dir():
+        raise ConfigError(f"--out {out} is a directory; name the dataset file")
+    if not out.parent.is_dir():
+        raise ConfigError(f"--out {out}: the folder {out.parent} does not exist")
+    if out.exists() and not force:
+        raise ConfigError(f"--out {out} exists (pass --force to replace it)")
+
+
+def _class_names(args: argparse.Namespace) -> list[str] | None:
+    from tactedge.errors import DatasetError
+
+    if args.classes is not None:
+        names = [c.strip() for c in args.classes.split(",")]
+    elif args.classes_file is not None:
+        try:
+            text = Path(args.classes_file).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise DatasetError(f"--classes-file {args.classes_file}: cannot read it "
+                               f"({exc.strerror or exc})") from exc
+        names = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    else:
+        return None
+    if not names or any(not c for c in names):
+        raise DatasetError("class names must not be empty")
+    return names
+
+
+def _import(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from tactedge.data import save_dataset
+    from tactedge.data.arrays import dataset_from_arrays
+    from tactedge.errors import ConfigError
+
+    if not args.rate > 0:
+        raise ConfigError(f"--rate must be a positive sample rate in Hz, got {args.rate:g}")
+    out = Path(args.out)
+    _check_out(out, args.force)
+    samples, labels, name = _import_arrays(args)
+    ds = dataset_from_arrays(
+        samples, labels, layout=args.layout, rate_hz=args.rate, adc_bits=args.adc_bits,
+        rows=args.rows, cols=args.cols, class_names=_class_names(args),
+        meta={"generator": "tactedge data import", "source": name,
+              "source_shape": [int(d) for d in np.shape(samples)],
+              "source_dtype": str(samples.dtype), "layout": args.layout.upper()},
+    )
+    ds = _drop_nonfinite(ds)
+    save_dataset(ds, out)
+    if args.json:
+        _print(_summary(ds, str(out)), True)
+    else:
+        print(f"wrote {out}: {len(ds)} samples × {ds.length} steps, {ds.geometry.rows}×"
+              f"{ds.geometry.cols} taxels, {ds.n_classes} classes", file=sys.stderr)
     return 0
 
 
@@ -199,8 +347,6 @@ def _plot(args: argparse.Namespace) -> int:
         ax.set_title(f"sample {i}: {label}", fontsize=9, loc="left")
     axes[-1, 0].set_xlabel("time [s]")
     fig.tight_layout()
-    from pathlib import Path
-
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=100)
     plt.close(fig)

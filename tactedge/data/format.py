@@ -37,7 +37,8 @@ from tactedge.errors import DatasetError, GeometryMismatchError
 from tactedge.geometry import SensorGeometry
 
 __all__ = [
-    "FORMAT_VERSION", "MAGIC", "Dataset", "read_tactedge", "write_tactedge",
+    "FORMAT_VERSION", "MAGIC", "MAX_NONFINITE_FRACTION", "Dataset", "check_nonfinite",
+    "read_tactedge", "write_tactedge",
 ]
 
 MAGIC = b"\x89TDS\r\n\x1a\n"
@@ -48,6 +49,22 @@ _CHUNK_BYTES = 16 << 20
 _SAMPLE_DTYPES = ("uint8", "uint16", "float32")
 # dtypes a provenance column may have; 'U' (fixed-width unicode) is checked separately.
 _PROV_KINDS = "biuf"
+# The non-finite rule (docs/dataset-format.md): a sample holding any NaN/Inf is dropped
+# whole and counted; more than this fraction of the samples that count is a broken
+# recording, refused.
+MAX_NONFINITE_FRACTION = 0.05
+
+
+def check_nonfinite(bad: npt.NDArray[np.bool_], counted: npt.NDArray[np.bool_]) -> int:
+    """How many of the ``counted`` samples are non-finite (``bad``); :class:`DatasetError`
+    when that is more than :data:`MAX_NONFINITE_FRACTION` of them."""
+    n_bad, n = int((bad & counted).sum()), int(counted.sum())
+    if n_bad > MAX_NONFINITE_FRACTION * n:
+        raise DatasetError(
+            f"{n_bad} of {n} samples hold NaN/Inf values (more than "
+            f"{MAX_NONFINITE_FRACTION:.0%}): refusing a broken recording"
+        )
+    return n_bad
 
 
 def _align(n: int) -> int:
@@ -142,15 +159,6 @@ class Dataset:
         """How many samples hold a NaN or Inf (computed once)."""
         return int(self.nonfinite_mask().sum())
 
-    def require_finite(self) -> None:
-        """Raise :class:`DatasetError` if any sample holds NaN/Inf, saying how many."""
-        if self.nonfinite_count:
-            raise DatasetError(
-                f"{self.nonfinite_count} of {len(self)} samples contain NaN or Inf; "
-                "drop them explicitly (Dataset.drop_nonfinite(), or the command's "
-                "--drop-nonfinite option)"
-            )
-
     def subset(self, index: npt.ArrayLike) -> Dataset:
         """A new in-memory dataset holding the samples at ``index`` (in that order)."""
         idx = np.asarray(index, dtype=np.int64)
@@ -164,8 +172,15 @@ class Dataset:
         )
 
     def drop_nonfinite(self) -> Dataset:
-        """The documented cleaning rule: a sample with any NaN/Inf is dropped whole."""
-        keep = np.flatnonzero(~self.nonfinite_mask())
+        """The non-finite rule: a sample with any NaN/Inf is dropped whole and counted
+        (``meta["dropped_nonfinite"]``); :class:`DatasetError` if more than
+        :data:`MAX_NONFINITE_FRACTION` of the labelled samples (of all samples, in an
+        unlabelled corpus) are non-finite. Training applies the same rule in place,
+        treating such samples as unlabelled so that indices into the file stay valid."""
+        bad = self.nonfinite_mask()
+        labelled = self.labels >= 0
+        check_nonfinite(bad, labelled if labelled.any() else np.ones(len(self), bool))
+        keep = np.flatnonzero(~bad)
         if keep.size == len(self):
             return self
         out = self.subset(keep)

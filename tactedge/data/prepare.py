@@ -10,11 +10,12 @@ Bad input is refused with a message, never silently trained on:
   :class:`GeometryMismatchError`;
 * a label outside ``0..K-1`` (``-1`` = unlabelled is allowed and skipped), or a
   class with no labelled sample → :class:`DatasetError`;
-* **non-finite samples** (NaN/Inf, possible in float32 recordings): the rule is
-  *drop and count*. Such a sample is treated as unlabelled, so it is in no
-  train / val / test part (the split is still drawn over the whole dataset, so
-  indices stay valid and eval applies the same rule to the same file). The count
-  goes into the run's ``data.nonfinite_samples``. If more than
+* **non-finite samples** (NaN/Inf, possible in float32 recordings): the dataset
+  rule (``tactedge.data.format.check_nonfinite``, ``docs/dataset-format.md``) is
+  *dropped whole and counted*. Here such a sample is treated as unlabelled, so it
+  is in no train / val / test part (the split is still drawn over the whole
+  dataset, so indices stay valid and eval applies the same rule to the same
+  file). The count goes into the run's ``data.nonfinite_samples``. If more than
   :data:`MAX_NONFINITE_FRACTION` of the labelled samples are non-finite the
   dataset is refused: that is a broken recording, not noise.
 """
@@ -26,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge.data.format import MAX_NONFINITE_FRACTION, check_nonfinite
 from tactedge.errors import DatasetError, GeometryMismatchError
 
 if TYPE_CHECKING:
@@ -40,22 +42,10 @@ __all__ = [
     "supervised_labels",
 ]
 
-MAX_NONFINITE_FRACTION = 0.05
 _CHUNK = 256  # samples per normalization chunk: bounded memory on memmapped corpora
 
 F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
-
-
-def _nonfinite_mask(samples: npt.NDArray[Any]) -> npt.NDArray[np.bool_]:
-    n = samples.shape[0]
-    if samples.dtype.kind != "f":
-        return np.zeros(n, dtype=bool)
-    bad = np.zeros(n, dtype=bool)
-    for i in range(0, n, _CHUNK):
-        chunk = samples[i : i + _CHUNK].reshape(min(_CHUNK, n - i), -1)
-        bad[i : i + _CHUNK] = ~np.isfinite(chunk).all(axis=1)
-    return bad
 
 
 def supervised_labels(ds: Dataset) -> tuple[I64, int]:
@@ -79,13 +69,8 @@ def supervised_labels(ds: Dataset) -> tuple[I64, int]:
     labelled = int((labels >= 0).sum())
     if labelled == 0:
         raise DatasetError("the dataset has no labelled sample (an unlabelled corpus?)")
-    nonfinite = _nonfinite_mask(ds.samples) & (labels >= 0)
-    n_bad = int(nonfinite.sum())
-    if n_bad > MAX_NONFINITE_FRACTION * labelled:
-        raise DatasetError(
-            f"{n_bad} of {labelled} labelled samples hold NaN/Inf values "
-            f"(more than {MAX_NONFINITE_FRACTION:.0%}): refusing a broken recording"
-        )
+    nonfinite = ds.nonfinite_mask() & (labels >= 0)
+    n_bad = check_nonfinite(nonfinite, labels >= 0)
     labels[nonfinite] = -1
     counts = np.bincount(labels[labels >= 0], minlength=k)
     empty = [ds.class_names[c] for c in np.flatnonzero(counts == 0)]
