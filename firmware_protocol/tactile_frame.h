@@ -58,8 +58,8 @@ typedef struct {
     uint8_t format;      /* enum tf_format */
     uint8_t frame_count; /* 1..255 */
     uint16_t taxels;     /* samples per frame, row-major */
-    uint16_t boot_id;    /* random, nonzero, fixed from power-up to reset */
-    uint16_t period_us;  /* frame period */
+    uint16_t boot_id;    /* random, 1..65535 (0 is malformed), fixed from power-up to reset */
+    uint16_t period_us;  /* frame period in µs, 1..65535 (0 is malformed) */
     uint32_t seq;        /* sequence number of the first frame; +1 per frame, 0 at boot */
     uint32_t t_us;       /* device time of the first frame, µs since boot, wraps */
 } tf_header;
@@ -150,15 +150,30 @@ static inline size_t tf_report_size(uint8_t format, size_t frames, size_t taxels
     return TF_OVERHEAD + tf_payload_size(format, frames * taxels);
 }
 
+/* The size a frames report header (at r, 20 bytes readable) implies, or 0 if the header is
+ * impossible (PROTOCOL.md §9.5): id, version, format, frame count, taxels, boot id, period. */
+static inline size_t tf_implied_size(const uint8_t *r)
+{
+    size_t size;
+    if (r[0] != TF_REPORT_FRAMES || r[1] != TF_PROTOCOL_VERSION || r[3] > TF_U16 || r[4] == 0
+        || tf_get16(r + 6) == 0 || tf_get16(r + 8) == 0 || tf_get16(r + 10) == 0)
+        return 0;
+    size = tf_report_size(r[3], r[4], tf_get16(r + 6));
+    return size > TF_MAX_REPORT_BYTES ? 0 : size;
+}
+
 /* Pack one frames report into out[cap]. samples: frame_count * taxels values, frame after
  * frame. Returns the bytes written (the caller zero-pads to its HID report size), 0 on a bad
- * header or a too small buffer. */
+ * header (including boot_id 0 or period_us 0) or a too small buffer. Set TF_FLAG_SATURATED
+ * in h->flags exactly when a sample equals 2^adc_bits - 1 (tf_saturated). */
 static inline size_t tf_pack_report(uint8_t *out, size_t cap, const tf_header *h,
                                     const uint16_t *samples)
 {
     size_t count, size, i;
     uint8_t *p;
-    if (h->format > TF_U16 || h->frame_count == 0 || h->taxels == 0) return 0;
+    if (h->format > TF_U16 || h->frame_count == 0 || h->taxels == 0 || h->boot_id == 0
+        || h->period_us == 0)
+        return 0;
     count = (size_t)h->frame_count * h->taxels;
     size = tf_report_size(h->format, h->frame_count, h->taxels);
     if (size > cap || size > TF_MAX_REPORT_BYTES) return 0;
@@ -195,11 +210,9 @@ static inline tf_verdict tf_unpack_report(const uint8_t *in, size_t len, tf_head
 {
     size_t count, size, i;
     const uint8_t *p;
-    if (len < TF_OVERHEAD || in[0] != TF_REPORT_FRAMES || in[1] != TF_PROTOCOL_VERSION
-        || in[3] > TF_U16 || in[4] == 0 || tf_get16(in + 6) == 0)
-        return TF_MALFORMED;
-    size = tf_report_size(in[3], in[4], tf_get16(in + 6));
-    if (size > len || size > TF_MAX_REPORT_BYTES) return TF_MALFORMED;
+    if (len < TF_OVERHEAD) return TF_MALFORMED;
+    size = tf_implied_size(in);
+    if (size == 0 || size > len) return TF_MALFORMED;
     if (tf_crc32_update(0, in, size - TF_CRC_SIZE) != tf_get32(in + size - TF_CRC_SIZE))
         return TF_BAD_CRC;
     h->flags = in[2]; h->format = in[3]; h->frame_count = in[4];
@@ -237,6 +250,16 @@ typedef struct {
     uint8_t fw_major, fw_minor, fw_patch;
     char serial[16];        /* ASCII, NUL-padded (need not be NUL-terminated) */
 } tf_info;
+
+/* 1 if any of count samples is at the ADC maximum 2^adc_bits - 1: the SATURATED rule of §6. */
+static inline int tf_saturated(const uint16_t *samples, size_t count, uint8_t adc_bits)
+{
+    size_t i;
+    uint32_t top = (uint32_t)((1ul << adc_bits) - 1u);
+    for (i = 0; i < count; i++)
+        if (samples[i] == top) return 1;
+    return 0;
+}
 
 /* The smallest sample format that holds adc_bits (PROTOCOL.md §5: it MUST be used). */
 static inline uint8_t tf_format_for_bits(uint8_t adc_bits)
@@ -291,39 +314,76 @@ static inline size_t tf_bulk_wrap(uint8_t *out, size_t cap, const uint8_t *repor
     return n + TF_BULK_PREFIX;
 }
 
-/* Find the next valid bulk frame in buf[len] at or after *pos. On TF_OK, *pos is the frame's
- * sync and *report / *n its report; continue at *pos + TF_BULK_PREFIX + *n. Returns
- * TF_TOO_SMALL when more bytes are needed (keep buf from *pos on), TF_MALFORMED if no sync
- * is left. Invalid candidates are skipped one byte at a time (resynchronisation). */
-static inline tf_verdict tf_bulk_next(const uint8_t *buf, size_t len, size_t *pos,
-                                      const uint8_t **report, size_t *n)
+/* What a bulk reader counts (PROTOCOL.md §7). Zero it before the first call. quiet is an
+ * offset into the caller's buffer: a caller that drops k bytes from the front of its buffer
+ * subtracts k from it (down to 0). */
+typedef struct {
+    unsigned long garbage_bytes; /* bytes not part of a valid frame, each once */
+    unsigned long malformed;     /* frame starts with an impossible header (one per span) */
+    unsigned long crc_errors;    /* frame starts whose CRC failed (one per span) */
+    size_t quiet;                /* a rejection starting before buf[quiet] is not counted */
+} tf_bulk_counts;
+
+static inline void tf_bulk_reject(tf_bulk_counts *c, unsigned long *what, size_t i, size_t m)
 {
-    size_t i = *pos;
+    if (c == NULL) return;
+    c->garbage_bytes++; /* the sync byte; the bytes after it are counted as the scan passes */
+    if (i >= c->quiet) {
+        (*what)++;
+        c->quiet = i + TF_BULK_PREFIX + m;
+    }
+}
+
+/* Find the next valid bulk frame in buf[len] at or after *pos, counting into *c (may be NULL).
+ * On TF_OK, *pos is the frame's sync and *report / *n its report; continue at
+ * *pos + TF_BULK_PREFIX + *n. Returns TF_TOO_SMALL when more bytes are needed (call again
+ * from *pos with the same buffer grown), TF_MALFORMED if no sync is left (*pos: where to go
+ * on). Invalid frame starts are skipped one byte at a time (resynchronisation). */
+static inline tf_verdict tf_bulk_scan(const uint8_t *buf, size_t len, size_t *pos,
+                                      const uint8_t **report, size_t *n, tf_bulk_counts *c)
+{
+    size_t i = *pos, end;
     for (; i + 1 < len; i++) {
-        uint16_t m;
-        tf_header h;
-        if (buf[i] != TF_SYNC0 || buf[i + 1] != TF_SYNC1) continue;
+        size_t m;
+        const uint8_t *r;
+        if (buf[i] != TF_SYNC0 || buf[i + 1] != TF_SYNC1) {
+            if (c != NULL) c->garbage_bytes++;
+            continue;
+        }
         *pos = i;
         if (len - i < TF_BULK_PREFIX + TF_HEADER_SIZE) return TF_TOO_SMALL;
         m = tf_get16(buf + i + 2);
-        /* the check word is ~length: length + check == 0xFFFF */
-        if ((unsigned long)m + tf_get16(buf + i + 4) != 0xFFFFul || m < TF_OVERHEAD) continue;
-        {
-            const uint8_t *r = buf + i + TF_BULK_PREFIX;
-            size_t size;
-            if (r[0] != TF_REPORT_FRAMES || r[1] != TF_PROTOCOL_VERSION || r[3] > TF_U16
-                || r[4] == 0 || tf_get16(r + 6) == 0) continue;
-            size = tf_report_size(r[3], r[4], tf_get16(r + 6));
-            if (size != m) continue;
-            if (len - i < TF_BULK_PREFIX + m) return TF_TOO_SMALL;
-            if (tf_unpack_report(r, m, &h, NULL, 0) != TF_OK) continue;
-            *report = r;
-            *n = m;
-            return TF_OK;
+        /* the check word is ~length; a length no report has is a false sync, not a frame */
+        if (m + tf_get16(buf + i + 4) != 0xFFFFu || m < TF_OVERHEAD || m > TF_MAX_REPORT_BYTES) {
+            if (c != NULL) c->garbage_bytes++;
+            continue;
         }
+        r = buf + i + TF_BULK_PREFIX;
+        if (tf_implied_size(r) != m) {
+            if (c != NULL) tf_bulk_reject(c, &c->malformed, i, m);
+            continue;
+        }
+        if (len - i < TF_BULK_PREFIX + m) return TF_TOO_SMALL;
+        if (tf_crc32_update(0, r, m - TF_CRC_SIZE) != tf_get32(r + m - TF_CRC_SIZE)) {
+            if (c != NULL) tf_bulk_reject(c, &c->crc_errors, i, m);
+            continue;
+        }
+        *report = r;
+        *n = m;
+        if (c != NULL) c->quiet = 0; /* a valid frame ends every span */
+        return TF_OK;
     }
-    *pos = (len > 0 && buf[len - 1] == TF_SYNC0) ? len - 1 : len;
+    end = (len > 0 && buf[len - 1] == TF_SYNC0) ? len - 1 : len; /* keep a trailing half sync */
+    if (c != NULL && end > i) c->garbage_bytes += (unsigned long)(end - i);
+    *pos = end > *pos ? end : *pos;
     return TF_MALFORMED;
+}
+
+/* tf_bulk_scan without counting. */
+static inline tf_verdict tf_bulk_next(const uint8_t *buf, size_t len, size_t *pos,
+                                      const uint8_t **report, size_t *n)
+{
+    return tf_bulk_scan(buf, len, pos, report, n, NULL);
 }
 
 #ifdef __cplusplus

@@ -156,10 +156,13 @@ def encode_report(
     to a fixed HID report size."""
     if taxels.ndim != 2 or not 1 <= taxels.shape[0] <= 255 or not 1 <= taxels.shape[1] <= 65535:
         raise ConfigError(f"a report carries [1..255, 1..65535] samples, got {taxels.shape}")
+    if not 1 <= boot_id <= 0xFFFF or not 1 <= period_us <= 0xFFFF:
+        raise ConfigError(f"boot_id and period_us must be within 1..65535 (0 is malformed, "
+                          f"PROTOCOL.md §4), got {boot_id} and {period_us}")
     n, t = taxels.shape
     head = HEADER.pack(
         REPORT_FRAMES, PROTOCOL_VERSION, flags & 0xFF, int(fmt), n, 0, t,
-        boot_id & 0xFFFF, period_us & 0xFFFF, seq & 0xFFFFFFFF, t_us & 0xFFFFFFFF,
+        boot_id, period_us, seq & 0xFFFFFFFF, t_us & 0xFFFFFFFF,
     )
     body = head + pack_samples(fmt, taxels)
     if len(body) + CRC.size > MAX_REPORT_BYTES:
@@ -178,18 +181,48 @@ def frame_bulk(report: bytes) -> bytes:
     return BULK_PREFIX.pack(SYNC, n, n ^ 0xFFFF) + report
 
 
+def period_us_for(rate_hz: float) -> int:
+    """A frames report's ``period_us`` for a skin sampled at ``rate_hz`` (rounded)."""
+    return round(1e6 / rate_hz)
+
+
+def device_info_problem(geometry: SensorGeometry, frames_per_report: int,
+                        boot_id: int) -> str | None:
+    """Why no protocol-v1 report stream could carry what a DEVICE_INFO says (§8), or None."""
+    g, fmt = geometry, SampleFormat.for_bits(geometry.adc_bits)
+    if not 1 <= frames_per_report <= 255:
+        return f"frames per report must be within 1..255, got {frames_per_report}"
+    if not 1 <= boot_id <= 0xFFFF:
+        return f"boot_id must be nonzero (1..65535), got {boot_id}"
+    period = period_us_for(g.rate_hz)
+    if not 1 <= period <= 0xFFFF:
+        return (f"a {g.rate_hz:g} Hz skin has a frame period of {period} µs, outside the "
+                f"1..65535 µs a report's period_us holds")
+    size = report_size(fmt, frames_per_report, g.taxels)
+    if size > MAX_REPORT_BYTES:
+        return (f"{frames_per_report} frame(s) of {g.rows}x{g.cols} {g.adc_bits}-bit samples "
+                f"make a {size}-byte report; a report holds at most {MAX_REPORT_BYTES} bytes")
+    return None
+
+
 @dataclass(frozen=True)
 class DeviceInfo:
-    """The DEVICE_INFO feature report: what the skin says about itself."""
+    """The DEVICE_INFO feature report: what the skin says about itself. A skin that no
+    report could carry (§8: frames per report, boot id, period, report size) is refused."""
 
     serial: str
     geometry: SensorGeometry
     frames_per_report: int = 1
     firmware: tuple[int, int, int] = (1, 0, 0)
-    boot_id: int = 0
+    boot_id: int = 1  # random and nonzero on a real skin
     streaming: bool = False
     tared: bool = False
     bulk: bool = False
+
+    def __post_init__(self) -> None:
+        problem = device_info_problem(self.geometry, self.frames_per_report, self.boot_id)
+        if problem is not None:
+            raise ConfigError(f"not a protocol-v1 skin: {problem}")
 
     @property
     def sample_format(self) -> SampleFormat:
@@ -227,6 +260,9 @@ class DeviceInfo:
                 f"DEVICE_INFO says format {_fmt} for {bits}-bit samples; protocol v1 requires "
                 f"{int(SampleFormat.for_bits(bits))} (the smallest that holds them)"
             )
+        problem = device_info_problem(geometry, fpr, boot)
+        if problem is not None:
+            raise ProtocolError(f"DEVICE_INFO describes a skin no report could carry: {problem}")
         return cls(
             serial=serial.rstrip(b"\0").decode("ascii", "replace"), geometry=geometry,
             frames_per_report=fpr, firmware=(major, minor, patch), boot_id=boot,

@@ -56,7 +56,7 @@ from tactedge.frame import FrameBatch
 __all__ = [
     "HID_REPORT_BYTES", "MAX_REPORT_BYTES", "PROTOCOL_VERSION", "REPORT_COMMAND", "REPORT_FRAMES",
     "REPORT_INFO", "REPORT_INFO_BYTES", "REPORT_STATUS",
-    "REPORT_STATUS_BYTES", "SYNC", "TEST_PID", "TEST_VID",
+    "RELEARN_AFTER", "REPORT_STATUS_BYTES", "SYNC", "TEST_PID", "TEST_VID",
     "Command", "Decoder", "DecoderCounters", "DeviceInfo", "Flag", "SampleFormat", "Status",
     "decode_status", "encode_command", "encode_report", "encode_status", "frame_bulk",
     "frames_per_report", "pack_samples", "payload_size", "report_size", "unpack_samples",
@@ -69,25 +69,28 @@ _FORMATS = tuple(SampleFormat)
 # plain ints: IntFlag arithmetic costs microseconds per report in the hot path
 _OVERRUN, _SATURATED, _BOOT = int(Flag.OVERRUN), int(Flag.SATURATED), int(Flag.BOOT)
 _FAST_MIN = 4  # reports per call from which the vectorized path pays
+RELEARN_AFTER = 8  # consecutive valid reports of one other layout that re-teach an unpinned decoder
 
 
 @dataclass
 class DecoderCounters:
-    """What the decoder saw. Corrupt reports are ``crc_errors + malformed``."""
+    """What the decoder saw (PROTOCOL.md §9 defines each). Corrupt input is
+    ``crc_errors + malformed``; on a bulk stream each of those is one frame start (§7)."""
 
-    reports: int = 0  # valid reports accepted
+    reports: int = 0  # CRC-valid reports of the stream's layout, delivered or not
     frames: int = 0  # frames delivered
-    crc_errors: int = 0  # well-formed reports whose CRC failed
-    malformed: int = 0  # impossible header: wrong id/version/format/length
-    wrong_layout: int = 0  # valid reports whose taxel count or format differs from the stream's
-    lost: int = 0  # frames missing by sequence number (known count)
+    crc_errors: int = 0  # reports (bulk: frame starts) with a plausible header whose CRC failed
+    malformed: int = 0  # impossible header: id/version/format/count/taxels/boot id/period/length
+    wrong_layout: int = 0  # CRC-valid reports whose taxel count or format is not the stream's
+    relearns: int = 0  # an unpinned decoder adopted another layout (RELEARN_AFTER reports)
+    lost: int = 0  # frames missing by sequence number within one boot (exact count)
     gaps: int = 0  # discontinuities marked in lost_before (losses, resets, reconnects)
     duplicates: int = 0  # frames received again, dropped
     late: int = 0  # frames that arrived after their gap was reported, dropped
     resets: int = 0  # device resets: boot id changed or sequence restarted
-    overruns: int = 0  # reports the device flagged OVERRUN
-    saturated: int = 0  # reports the device flagged SATURATED
-    garbage_bytes: int = 0  # bulk bytes skipped while resynchronising
+    overruns: int = 0  # delivered reports the device flagged OVERRUN
+    saturated: int = 0  # delivered reports the device flagged SATURATED
+    garbage_bytes: int = 0  # bulk bytes not part of a CRC-valid frame (each counted once)
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -96,10 +99,13 @@ class DecoderCounters:
 class Decoder:
     """Streaming decoder of one device's frames.
 
-    ``taxels`` and ``fmt`` pin the stream's layout (from DEVICE_INFO); left
-    ``None`` they are taken from the first valid report. ``reorder_window``: a
-    sequence number this far behind the expected one is a late or duplicate
-    frame; further behind, a restart (device reset).
+    ``taxels`` and ``fmt`` pin the stream's layout (from DEVICE_INFO:
+    :meth:`for_device`); a pinned decoder drops every report of another layout.
+    Left ``None`` they are taken from the first valid report, and re-learnt
+    after :data:`RELEARN_AFTER` consecutive valid reports of one other layout
+    (counted in ``relearns``; a stray report costs one report, not the stream).
+    ``reorder_window``: a sequence number this far behind the expected one is a
+    late or duplicate frame; further behind, a restart (device reset).
     """
 
     def __init__(
@@ -114,14 +120,23 @@ class Decoder:
         self.counters = DecoderCounters()
         self._taxels = taxels
         self._fmt = fmt
+        self._pinned = taxels is not None or fmt is not None
+        self._other: tuple[int, SampleFormat] | None = None  # a layout seen in a row ...
+        self._streak = 0  # ... this many times since the last report of the stream's layout
         self._window = reorder_window
         self._buf = bytearray()
+        self._quiet = 0  # bulk: rejections starting before this offset of _buf are not counted
         self._boot: int | None = None
-        self._next = 0  # expected next sequence number, unwrapped
-        self._t_base = 0
-        self._t_last = 0
+        self._next = 0  # expected next sequence number, unwrapped (64-bit)
+        self._s_ref: int | None = None  # seq of the last delivered report's first frame ...
+        self._t_ref = 0  # ... and its unwrapped device time in µs (s_ref None: none yet)
         self._pending_gap = False
         self._holes: deque[tuple[int, int]] = deque()  # recent [start, end) seq ranges lost
+
+    @classmethod
+    def for_device(cls, info: DeviceInfo, *, reorder_window: int = 1024) -> Decoder:
+        """A decoder pinned to the layout a skin's DEVICE_INFO announces."""
+        return cls(info.geometry.taxels, info.sample_format, reorder_window=reorder_window)
 
     @property
     def taxels(self) -> int | None:
@@ -131,6 +146,11 @@ class Decoder:
     def sample_format(self) -> SampleFormat | None:
         return self._fmt
 
+    @property
+    def buffered_bytes(self) -> int:
+        """Bulk bytes kept for the next feed (the start of a frame not yet complete)."""
+        return len(self._buf)
+
     def mark_gap(self) -> None:
         """The next delivered frame does not follow the last one (reconnect, host overflow).
 
@@ -138,6 +158,7 @@ class Decoder:
         self._pending_gap = True
         self.counters.garbage_bytes += len(self._buf)
         self._buf.clear()
+        self._quiet = 0
 
     # -- input --------------------------------------------------------------------------
 
@@ -160,7 +181,8 @@ class Decoder:
     ) -> FrameBatch | None:
         """The common case, vectorized: equal-length, valid, contiguous reports of the current
         boot. Returns ``None`` (and changes nothing) when any report needs the careful path."""
-        if self._boot is None or self._taxels is None or self._fmt is None or self._pending_gap:
+        if (self._boot is None or self._taxels is None or self._fmt is None or self._pending_gap
+                or self._s_ref is None):
             return None
         length = len(reports[0])
         if length < OVERHEAD or any(len(r) != length for r in reports):
@@ -183,6 +205,9 @@ class Decoder:
         flags = arr[:, 2]
         if (flags & _BOOT).any():
             return None
+        period = arr[:, 10].astype(np.int64) | arr[:, 11].astype(np.int64) << 8
+        if not period.all():
+            return None
         view = memoryview(joined)
         crc = np.fromiter(
             (zlib.crc32(view[i : i + size - 4]) for i in range(0, k * length, length)),
@@ -199,13 +224,19 @@ class Decoder:
         c.reports += k
         c.overruns += int(np.count_nonzero(flags & _OVERRUN))
         c.saturated += int(np.count_nonzero(flags & _SATURATED))
+        self._streak = 0
+        # §9 time: each report's time is the value = t_us (mod 2^32) nearest the time its
+        # sequence distance from the previous delivered report predicts (_unwrap_time, batched)
         t32 = np.ascontiguousarray(arr[:, 16:20]).view("<u4").ravel().astype(np.int64)
-        steps = np.diff(t32, prepend=max(self._t_last, 0))
-        wraps = np.cumsum(steps < -_HALF) * _U32
-        t64 = self._t_base + t32 + wraps
-        self._t_base += int(wraps[-1])
-        self._t_last = int(t32[-1])
-        period = (arr[:, 10].astype(np.int64) | arr[:, 11].astype(np.int64) << 8)
+        advance = np.full(k, n, np.int64)
+        advance[0] = self._next - self._s_ref
+        advance *= period
+        prev = np.empty(k, np.int64)
+        prev[0] = self._t_ref & (_U32 - 1)
+        prev[1:] = t32[:-1]
+        t64 = self._t_ref + np.cumsum(advance + (t32 - prev - advance + _HALF) % _U32 - _HALF)
+        self._t_ref = int(t64[-1])
+        self._s_ref = self._next + (k - 1) * n
         total = k * n
         payload = np.ascontiguousarray(arr[:, HEADER.size : size - 4])
         if self._fmt is SampleFormat.U12 and (n * t) % 2:
@@ -230,36 +261,50 @@ class Decoder:
         buf += data
         fast = self._fast_stream(buf, t_host)
         acc = _Accumulator()
+        c = self.counters
         pos = 0
         end = len(buf)
+        # §7: a sync whose check word fails or whose length no report has is a false sync
+        # (its byte is garbage, nothing else); a frame start with an impossible header is
+        # malformed, one whose CRC fails a crc_error, each counted only outside the span of
+        # the last counted rejection (so corrupt counts are one per corrupt frame, bounded)
         while True:
             i = buf.find(SYNC, pos)
             if i < 0:
                 keep = end - 1 if end > pos and buf[end - 1] == SYNC[0] else end
-                self.counters.garbage_bytes += keep - pos
+                c.garbage_bytes += keep - pos
                 pos = keep
                 break
-            self.counters.garbage_bytes += i - pos
+            c.garbage_bytes += i - pos
             pos = i
             if end - i < _PREFIX + HEADER.size:
                 break  # wait for the header
             _, n, check = BULK_PREFIX.unpack_from(buf, i)
-            size = self._expected_size(buf, i + _PREFIX)
-            if n ^ 0xFFFF != check or size is None or size != n:
-                if n ^ 0xFFFF == check:  # a real frame start with a broken header
-                    self.counters.malformed += 1
-                self.counters.garbage_bytes += 1
+            if n ^ 0xFFFF != check or not OVERHEAD <= n <= MAX_REPORT_BYTES:
+                c.garbage_bytes += 1  # a false sync
+                pos = i + 1
+                continue
+            if self._expected_size(buf, i + _PREFIX) != n:
+                if i >= self._quiet:
+                    c.malformed += 1
+                    self._quiet = i + _PREFIX + n
+                c.garbage_bytes += 1
                 pos = i + 1
                 continue
             if end - i < _PREFIX + n:
                 break  # wait for the rest of this frame
-            ok = self._report(memoryview(buf)[i + _PREFIX : i + _PREFIX + n], t_host, acc, False)
-            if ok:
-                pos = i + _PREFIX + n
+            counted = i >= self._quiet
+            if self._report(memoryview(buf)[i + _PREFIX : i + _PREFIX + n], t_host, acc, False,
+                            counted):
+                pos = i + _PREFIX + n  # a CRC-valid frame is consumed whole, even if dropped
+                self._quiet = 0
             else:
-                self.counters.garbage_bytes += 1
+                if counted:
+                    self._quiet = i + _PREFIX + n
+                c.garbage_bytes += 1
                 pos = i + 1
         del buf[:pos]
+        self._quiet = max(0, self._quiet - pos)
         rest = self._emit(acc)
         if fast is None or not len(rest):
             return rest if fast is None else fast
@@ -281,52 +326,76 @@ class Decoder:
         batch = self._fast_reports(slices, t_host, exact=True)
         if batch is not None:
             del buf[:pos]
+            self._quiet = 0
         return batch
 
     # -- one report ---------------------------------------------------------------------
 
     @staticmethod
     def _expected_size(buf: bytes | bytearray | memoryview, at: int) -> int | None:
-        rid, ver, _fl, fmt, n, _rs, t = HEADER.unpack_from(buf, at)[:7]
-        if rid != REPORT_FRAMES or ver != PROTOCOL_VERSION or fmt > 2 or n == 0 or t == 0:
+        rid, ver, _fl, fmt, n, _rs, t, boot, period = HEADER.unpack_from(buf, at)[:9]
+        if (rid != REPORT_FRAMES or ver != PROTOCOL_VERSION or fmt > 2 or n == 0 or t == 0
+                or boot == 0 or period == 0):
             return None
         size = OVERHEAD + payload_size(_FORMATS[fmt], n * t)
         return size if size <= MAX_REPORT_BYTES else None
 
-    def _report(self, r: memoryview, t_host: float, acc: _Accumulator, padded: bool) -> bool:
+    def _report(self, r: memoryview, t_host: float, acc: _Accumulator, padded: bool,
+                count: bool = True) -> bool:
+        """One report; ``True`` when its CRC holds (a bulk frame then is consumed whole).
+        ``count``: a rejection counts as malformed / crc_error (bulk: outside a quiet span)."""
         c = self.counters
-        if len(r) < OVERHEAD:
-            c.malformed += 1
-            return False
-        size = self._expected_size(r, 0)
+        size = self._expected_size(r, 0) if len(r) >= OVERHEAD else None
         if size is None or size > len(r) or (not padded and size != len(r)):
-            c.malformed += 1
+            c.malformed += count
             return False
         (crc,) = CRC.unpack_from(r, size - CRC.size)
         if zlib.crc32(r[: size - CRC.size]) != crc:
-            c.crc_errors += 1
+            c.crc_errors += count
             return False
         _, _, flags, fmt_i, n, _, t, boot, period, seq32, t32 = HEADER.unpack_from(r)
         fmt = _FORMATS[fmt_i]
-        if self._taxels is None:
-            self._taxels = t
-        if self._fmt is None:
-            self._fmt = fmt
         if t != self._taxels or fmt is not self._fmt:
-            c.wrong_layout += 1
-            return False
+            if not self._relayout(t, fmt, not acc.rows):
+                c.wrong_layout += 1
+                return True
+        elif self._streak:
+            self._streak = 0
         c.reports += 1
+        first, lost_before = self._sequence(seq32, n, boot, flags)
+        if first >= n:
+            return True  # nothing new in this report
         if flags & _OVERRUN:
             c.overruns += 1
         if flags & _SATURATED:
             c.saturated += 1
-        first, lost_before = self._sequence(seq32, n, boot, flags)
-        if first >= n:
-            return True  # nothing new in this report
-        self._time(t32)
-        t0 = self._t_base + t32
-        acc.add(r[HEADER.size : size - CRC.size], fmt, n, t, first, self._next - n + first,
-                t0, period, lost_before, t_host)
+        s = self._next - n  # this report's first frame, unwrapped
+        acc.add(r[HEADER.size : size - CRC.size], fmt, n, t, first, s + first,
+                self._unwrap_time(t32, s, period), period, lost_before, t_host)
+        return True
+
+    def _relayout(self, t: int, fmt: SampleFormat, call_empty: bool) -> bool:
+        """A valid report of a layout other than the stream's: learn it (first report, or
+        RELEARN_AFTER in a row on an unpinned decoder) or say no (it is dropped). A call's
+        batch holds one layout, so a relearn due in a call that already holds frames waits
+        for the first report of that layout in a later call."""
+        if self._taxels is None or self._fmt is None:
+            self._taxels = t if self._taxels is None else self._taxels
+            self._fmt = fmt if self._fmt is None else self._fmt
+            if t == self._taxels and fmt is self._fmt:
+                return True
+        if self._pinned:
+            return False
+        if self._other != (t, fmt):
+            self._other, self._streak = (t, fmt), 0
+        self._streak += 1
+        if self._streak < RELEARN_AFTER or not call_empty:
+            return False
+        self._taxels, self._fmt = t, fmt
+        self._other, self._streak = None, 0
+        self.counters.relearns += 1
+        self._boot = None  # a new stream: nothing counted lost, a discontinuity marked
+        self._pending_gap = True
         return True
 
     def _sequence(self, seq32: int, n: int, boot: int, flags: int) -> tuple[int, int]:
@@ -342,16 +411,14 @@ class Decoder:
                 or (bool(flags & _BOOT) and delta < 0)
             )
         if restart:
+            # §9: a reset starts a new stream; lost counts gaps within one boot only, so
+            # nothing before the new stream's first report is lost (a discontinuity of 1)
+            lost = 1 if self._boot is not None or self._pending_gap else 0
             if self._boot is not None:
                 c.resets += 1
-                c.lost += seq32  # frames of the new boot we never saw
-                lost = max(1, seq32)
-            else:
-                lost = 1 if self._pending_gap else 0
             self._boot = boot
             self._next = seq32 + n
-            self._t_base = 0
-            self._t_last = -1
+            self._s_ref = None
             self._holes.clear()
             self._pending_gap = False
             if lost:
@@ -387,11 +454,18 @@ class Decoder:
     def _in_hole(self, s: int) -> bool:
         return any(a <= s < b for a, b in self._holes)
 
-    def _time(self, t32: int) -> None:
-        # device time is 32-bit µs (wraps every 71.6 min); unwrap it per boot
-        if self._t_last >= 0 and t32 < self._t_last and self._t_last - t32 > _HALF:
-            self._t_base += _U32
-        self._t_last = t32
+    def _unwrap_time(self, t32: int, s: int, period: int) -> int:
+        """§9: device time is 32-bit µs (wraps every 71.6 min). The first report of a boot
+        is taken as sent; later ones get the value = t32 (mod 2^32) nearest to the time
+        predicted from the last delivered report, ``t_ref + (s - s_ref) * period_us``, so a
+        gap of any length within a boot unwraps exactly while the period is right to 1/2."""
+        if self._s_ref is None:
+            t = t32
+        else:
+            pred = self._t_ref + (s - self._s_ref) * period
+            t = pred + (t32 - pred + _HALF) % _U32 - _HALF
+        self._t_ref, self._s_ref = t, s
+        return t
 
     def _emit(self, acc: _Accumulator) -> FrameBatch:
         taxels = self._taxels or 1

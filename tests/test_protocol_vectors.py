@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from tactedge.frame import FrameBatch
 from tactedge.protocol import Decoder, Flag
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -19,22 +20,51 @@ VECTORS = ROOT / "firmware_protocol" / "vectors"
 INDEX = json.loads((VECTORS / "index.json").read_text())["vectors"]
 
 
+def _frames(batches: list[FrameBatch]) -> list[dict[str, Any]]:
+    return [{"seq": int(b.seq[i]), "t_us": int(b.t_device[i]), "lost_before": int(b.lost_before[i]),
+             "taxels": b.taxels[i].tolist()} for b in batches for i in range(len(b))]
+
+
+def _records(data: bytes) -> list[bytes]:
+    out, pos = [], 0
+    while pos < len(data):
+        n = int.from_bytes(data[pos : pos + 2], "little")
+        out.append(data[pos + 2 : pos + 2 + n])
+        pos += 2 + n
+    return out
+
+
 @pytest.mark.parametrize("vec", INDEX, ids=[v["name"] for v in INDEX])
 def test_python_decoder_gives_the_expected_verdict(vec: dict[str, Any]) -> None:
     data = (VECTORS / vec["file"]).read_bytes()
     dec = Decoder()
+    if vec["framing"] == "hid_stream":
+        # §9 on a sequence of reports: one per call (the careful path) and all in one call
+        # (the vectorized path where it applies) give the same frames and the same counters
+        reports = _records(data)
+        runs = [(dec, [dec.feed_reports([r], 0.0) for r in reports])]
+        if vec["one_call"]:
+            whole = Decoder()
+            runs.append((whole, [whole.feed_reports(reports, 0.0)]))
+        for decoder, batches in runs:
+            got = _frames(batches)
+            assert [f["seq"] for f in got] == [f["seq"] for f in vec["frames"]]
+            assert got == vec["frames"]
+            assert decoder.counters.as_dict() == vec["counters"]
+        return
     if vec["framing"] == "bulk":
-        # byte by byte: the verdict may not depend on how the stream is chunked
+        # byte by byte: the verdict and the counts may not depend on how the stream is chunked
         batches = [dec.feed_stream(data[i : i + 1], 0.0) for i in range(len(data))]
-        got = [b for b in batches if len(b)]
-        seq = np.concatenate([b.seq for b in got])
-        taxels = np.concatenate([b.taxels for b in got])
+        full = [b for b in batches if len(b)]
+        seq = np.concatenate([b.seq for b in full])
+        taxels = np.concatenate([b.taxels for b in full])
         assert seq.tolist() == [f["seq"] for f in vec["frames"]]
         assert taxels.tolist() == [f["taxels"] for f in vec["frames"]]
-        assert dec.counters.crc_errors == 1 and dec.counters.garbage_bytes > 0
+        assert dec.counters.as_dict() == vec["counters"]
         return
     batch = dec.feed_reports([data], 5.0)
     c = dec.counters
+    assert c.as_dict() == vec["counters"]
     if vec["verdict"] == "ok":
         assert c.crc_errors == c.malformed == 0
         assert batch.seq.tolist() == [f["seq"] for f in vec["frames"]]
@@ -84,7 +114,8 @@ def test_c_header_passes_the_same_vectors(tmp_path: Path) -> None:
     assert built.returncode == 0, built.stderr
     run = subprocess.run([str(exe), str(VECTORS), "50000"], capture_output=True, text=True)
     assert run.returncode == 0, run.stdout + run.stderr
-    assert f"{len(INDEX)} vectors, 0 failures" in run.stdout
+    in_c = [v for v in INDEX if v["framing"] != "hid_stream"]  # the C header has no stream state
+    assert f"{len(in_c)} vectors, 0 failures" in run.stdout
     assert "ok   fuzz: 50000 buffers, 0 accepted" in run.stdout
 
 

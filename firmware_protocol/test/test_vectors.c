@@ -85,7 +85,8 @@ static int check_hid(long len, const char *verdict, unsigned frames, unsigned ta
     return 0;
 }
 
-static int check_bulk(long len, unsigned frames, unsigned long seq, unsigned long long sum)
+static int check_bulk(long len, unsigned frames, unsigned long seq, unsigned long long sum,
+                      unsigned long garbage, unsigned long malformed, unsigned long crc_errors)
 {
     size_t pos = 0, n;
     const uint8_t *r;
@@ -93,12 +94,14 @@ static int check_bulk(long len, unsigned frames, unsigned long seq, unsigned lon
     unsigned long first = 0;
     unsigned long long s = 0;
     tf_header h;
+    tf_bulk_counts counts;
+    memset(&counts, 0, sizeof counts);
     /* feed it in ragged chunks, as a USB stack would, to prove chunk independence */
     size_t avail = 0;
     while (avail < (size_t)len || pos < avail) {
         tf_verdict v;
         avail = avail + 7 > (size_t)len ? (size_t)len : avail + 7;
-        while ((v = tf_bulk_next(data, avail, &pos, &r, &n)) == TF_OK) {
+        while ((v = tf_bulk_scan(data, avail, &pos, &r, &n, &counts)) == TF_OK) {
             size_t i, count;
             tf_unpack_report(r, n, &h, samples, MAX_SAMPLES);
             if (!saturation_ok(&h, samples)) {
@@ -116,6 +119,14 @@ static int check_bulk(long len, unsigned frames, unsigned long seq, unsigned lon
     }
     if (got != frames || first != seq || s != sum) {
         printf("  bulk found %u frames (first seq %lu, sum %llu)\n", got, first, s);
+        return 1;
+    }
+    /* PROTOCOL.md §7: what a reader counts is part of the contract */
+    if (counts.garbage_bytes != garbage || counts.malformed != malformed
+        || counts.crc_errors != crc_errors) {
+        printf("  bulk counted garbage %lu malformed %lu crc_errors %lu, expected %lu %lu %lu\n",
+               counts.garbage_bytes, counts.malformed, counts.crc_errors, garbage, malformed,
+               crc_errors);
         return 1;
     }
     return 0;
@@ -177,11 +188,20 @@ static int fuzz(long rounds)
     static uint8_t buf[4096];
     static const uint16_t adc[32] = {0};
     tf_header h = {0, TF_U8, 2, 16, 0xBEEF, 1333, 0, 0};
-    long r, accepted = 0;
+    tf_header zero_boot = {0, TF_U8, 2, 16, 0, 1333, 0, 0};
+    tf_header zero_period = {0, TF_U8, 2, 16, 1, 0, 0, 0};
+    long r, accepted = 0, unbounded = 0;
     size_t good = tf_pack_report(buf, sizeof buf, &h, adc);
+    if (tf_pack_report(buf, sizeof buf, &zero_boot, adc) != 0
+        || tf_pack_report(buf, sizeof buf, &zero_period, adc) != 0) {
+        printf("FAIL tf_pack_report packs boot_id 0 or period_us 0\n");
+        return 1;
+    }
     for (r = 0; r < rounds; r++) {
         size_t len = xorshift() % 200u, i, pos = 0, n;
         const uint8_t *rep;
+        tf_bulk_counts counts;
+        memset(&counts, 0, sizeof counts);
         if (r % 2) {
             for (i = 0; i < len; i++) buf[i] = (uint8_t)xorshift();
         } else {
@@ -191,11 +211,15 @@ static int fuzz(long rounds)
             if (r % 4 == 0) len = xorshift() % (len + 1u);
         }
         if (tf_unpack_report(buf, len, &h, samples, MAX_SAMPLES) == TF_OK) accepted++;
-        while (tf_bulk_next(buf, len, &pos, &rep, &n) == TF_OK) pos += TF_BULK_PREFIX + n;
+        while (tf_bulk_scan(buf, len, &pos, &rep, &n, &counts) == TF_OK) pos += TF_BULK_PREFIX + n;
+        /* §7: counted frame starts are >= 30 bytes apart, and every byte is seen once */
+        if (counts.malformed + counts.crc_errors > (len + 29u) / 30u || counts.garbage_bytes > len)
+            unbounded++;
         h.format = TF_U8; h.frame_count = 2; h.taxels = 16;
     }
-    printf("%s fuzz: %ld buffers, %ld accepted\n", accepted ? "FAIL" : "ok  ", rounds, accepted);
-    return good == 0 || accepted != 0;
+    printf("%s fuzz: %ld buffers, %ld accepted, %ld over the count bound\n",
+           accepted || unbounded ? "FAIL" : "ok  ", rounds, accepted, unbounded);
+    return good == 0 || accepted != 0 || unbounded != 0;
 }
 
 int main(int argc, char **argv)
@@ -219,13 +243,15 @@ int main(int argc, char **argv)
     while (fgets(line, sizeof line, index)) {
         char file[256], framing[16], verdict[32];
         unsigned frames, taxels, format, flags;
+        unsigned long garbage, malformed, crc_errors;
         unsigned long seq, t_us;
         unsigned long long sum;
         long len;
         int bad;
         if (line[0] == '#') continue;
-        if (sscanf(line, "%255s %15s %31s %u %u %u %lu %lu %llu %u", file, framing, verdict,
-                   &frames, &taxels, &format, &seq, &t_us, &sum, &flags) != 10) continue;
+        if (sscanf(line, "%255s %15s %31s %u %u %u %lu %lu %llu %u %lu %lu %lu", file, framing,
+                   verdict, &frames, &taxels, &format, &seq, &t_us, &sum, &flags, &garbage,
+                   &malformed, &crc_errors) != 13) continue;
         len = read_file(dir, file);
         if (len < 0) {
             printf("FAIL %s: cannot read\n", file);
@@ -233,7 +259,7 @@ int main(int argc, char **argv)
             continue;
         }
         bad = strcmp(framing, "bulk") == 0
-                  ? check_bulk(len, frames, seq, sum)
+                  ? check_bulk(len, frames, seq, sum, garbage, malformed, crc_errors)
                   : check_hid(len, verdict, frames, taxels, format, seq, t_us, sum, flags);
         printf("%s %s\n", bad ? "FAIL" : "ok  ", file);
         failures += bad;

@@ -42,6 +42,7 @@ class SourceCounters:
     crc_errors: int = 0
     malformed: int = 0
     wrong_layout: int = 0
+    relearns: int = 0
     lost: int = 0
     gaps: int = 0
     duplicates: int = 0
