@@ -82,7 +82,7 @@ def test_demo_reports_windows_the_contact_gate_keeps_out(
     model = write_bundle(tmp_path / "gated.onnx", make_metadata(length=50, stride=25, contact=gate))
     assert main(["demo", "--model", str(model), "--speed", "max", "--seconds", "0.2"]) == 0
     out = capsys.readouterr().out
-    assert "contact gate: a window is classified only if" in out
+    assert "contact gate: windows in which the skin touches nothing" in out
     assert "summary: 0 predictions" in out and "no contact (not classified) 15" in out
     rc = main(["demo", "--model", str(model), "--speed", "max", "--seconds", "0.2", "--json"])
     assert rc == 0

@@ -1,14 +1,17 @@
 """``tactedge demo``: simulated skin → C preprocessing → int8 model, live, with latency.
 
 Works offline on a fresh install: the simulated skin (``sim://``) and the shipped
-model are part of the package. By default it sweeps four materials for 3 s each
-in real time (``--speed 1``): about 12 s, six predictions per material, and the
+model are part of the package. By default it sweeps four materials for
+``DEFAULT_SECONDS`` each in real time (``--speed 1``); its first lines say how many
+frames and windows that makes with the model's window and stride, and the
 latency printed is what a robot would see (frame arrival → prediction), not a
 throughput figure. ``--speed max`` runs as fast as the CPU allows.
 
-The simulated skin idles between sweeps and makes and breaks contact; with a
-bundle that carries a contact gate those windows are counted as no-contact and
-not classified, and the accuracy is over the classified (in-contact) windows.
+The simulated skin rests between sweeps and presses on and lifts off; with a
+bundle that carries a contact gate, windows where the skin touches nothing are
+counted as no-contact and not classified, and the accuracy is over the
+classified (in-contact) windows. Ctrl-C (or SIGTERM) stops it with the summary
+of what ran so far and exit status 130 (143).
 """
 
 from __future__ import annotations
@@ -122,6 +125,7 @@ def _percentile(values: list[float], q: float) -> float | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tactedge._signals import interrupt_status
     from tactedge.data.materials import labelled_bank
     from tactedge.runtime.bundle import default_model_path
     from tactedge.runtime.classifier import Classifier
@@ -146,42 +150,63 @@ def run(args: argparse.Namespace) -> int:
         f"stride {meta.window.stride})",
         file=out,
     )
+    w = meta.window
+    per = _windows_per_material(frames_each, w.length, w.stride)
+    print(
+        f"{len(materials)} material{'s' if len(materials) > 1 else ''} × {args.seconds:g} s "
+        f"= {frames_each} frames each: "
+        f"{per} windows of {w.length} frames (stride {w.stride}) per material",
+        file=out,
+    )
     records: list[dict[str, Any]] = []
     totals = {"frames": 0, "lost_frames": 0, "windows": 0, "dropped_gap": 0, "no_contact": 0}
     gate = clf.contact_gate
     print(_gate_note(gate), file=out)
     t0 = time.perf_counter()
+    status = 0
     try:
         for m in materials:
             url = f"sim://?material={m}&seed={args.seed}&speed={speed}"
             with open_sensor(url) as skin:
                 stream = clf.stream(_Limited(skin, frames_each))
-                for pred in stream:
-                    records.append(_record(sim_names[m], m, pred))
-                    if not args.json:
-                        print(_line(records[-1]), flush=True)
-                for key in totals:
-                    totals[key] += int(getattr(stream.stats, key))
-    except KeyboardInterrupt:
+                try:
+                    for pred in stream:
+                        records.append(_record(sim_names[m], m, pred))
+                        if not args.json:
+                            print(_line(records[-1]), flush=True)
+                finally:  # an interrupted material counts what it got this far
+                    for key in totals:
+                        totals[key] += int(getattr(stream.stats, key))
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (tactedge._signals)
+        status = interrupt_status(exc)
         print("interrupted", file=out)
     summary = _summary(
         records, totals, time.perf_counter() - t0, materials, args, str(model), clf.class_names
     )
-    summary["contact_gate"] = None if gate is None else gate.to_dict()
+    summary.update(interrupted=bool(status), frames_per_material=frames_each,
+                   windows_per_material=per, window={"length": w.length, "stride": w.stride},
+                   contact_gate=None if gate is None else gate.to_dict())
     if args.json:
         print(json.dumps({"summary": summary, "predictions": records}, indent=2))
     else:
         print(_format_summary(summary))
-    return 0
+    return status
+
+
+def _windows_per_material(frames: int, length: int, stride: int) -> int:
+    return 0 if frames < length else (frames - length) // stride + 1
 
 
 def _gate_note(gate: ContactGate | None) -> str:
     if gate is None:
-        return "contact gate: none in this bundle (every window is classified, idle ones too)"
+        return ("contact gate: none in this bundle, so every window is classified, also those "
+                "in which the skin touches nothing")
     return (
-        f"contact gate: a window is classified only if >= {100 * gate.min_fraction:g} % of its "
-        f"frames have mean normalized level > {gate.frame_threshold:.3f} "
-        "(fitted on the training windows); the rest count as no-contact"
+        "contact gate: windows in which the skin touches nothing (between sweeps, or while "
+        "it presses on or lifts off) are not classified, only counted as 'no contact'; a "
+        f"window counts as touching when at least {100 * gate.min_fraction:g} % of its frames "
+        "press about as hard as the lightest steady contact in the training data "
+        f"(threshold {gate.frame_threshold:.3f}, normalized)"
     )
 
 
@@ -240,12 +265,28 @@ def _summary(
     }
 
 
+def _why_not_scored(s: dict[str, Any]) -> str:
+    """Why a demo has no accuracy, in the words of what happened."""
+    length = s["window"]["length"]
+    if s["windows"] == 0:
+        return (f"no window formed: the skin sent {s['frames']} frames, "
+                f"{s['frames_per_material']} per material at most, and a window needs "
+                f"{length} frames of one material; give a longer --seconds")
+    if s["predictions"] == 0 and s["no_contact"] == s["windows"] - s["dropped_gap"]:
+        return (f"no window was in contact: the contact gate set all {s['no_contact']} aside "
+                "as 'nothing touched' (the simulated skin rests between sweeps); a longer "
+                "--seconds covers more sweeps")
+    if s["predictions"] == 0:
+        return f"every window spanned a gap in the stream ({s['dropped_gap']} dropped)"
+    return "the model's classes are not the simulated materials"
+
+
 def _format_summary(s: dict[str, Any]) -> str:
     def ms(v: float | None) -> str:
         return "n/a" if v is None else f"{v:.2f} ms"
 
     if s["accuracy"] is None:
-        acc = "n/a (the model's classes are not the simulated materials)"
+        acc = f"n/a ({_why_not_scored(s)})"
     else:
         acc = (
             f"{100 * s['accuracy']:.1f} % ({s['correct']}/{s['scored']}) "
