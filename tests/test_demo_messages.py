@@ -55,7 +55,7 @@ def test_ctrl_c_exits_130_with_the_counts_so_far(tmp_path: Path) -> None:
          "--seconds", "600"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert proc.stdout is not None
-    seen = []
+    seen: list[str] = []
     deadline = time.monotonic() + 120  # ends a hung test only; nothing asserts a time
     while len(seen) < 3:
         line = proc.stdout.readline()
