@@ -77,8 +77,8 @@ class PreparedRun:
     test_x: F32  # [n, 1, L, T]
     test_y: npt.NDArray[np.int64]
     calib_x: F32  # [m, 1, L, T], training split only
-    data_path: str
-    calib_source: str
+    data_path: str  # where the dataset is on this machine (never written into a bundle)
+    calib_source: str  # "NAME:train" | "NAME:labelled": file names, nothing machine-specific
 
 
 @dataclass(frozen=True)
@@ -134,13 +134,13 @@ def prepare_run(
     if test.size == 0:
         raise DatasetError("the run's test split is empty")
     test_x = normalize(normalizer, ds, test)[:, None]
-    calib_source = f"{path}:train"
+    calib_source = f"{path.name}:train"
     if calib is not None and Path(calib).resolve() != path.resolve():
         cds = load_dataset(calib)
         check_matches(cds, config)
         clabels, _ = supervised_labels(cds)
         cidx = np.flatnonzero(clabels >= 0).astype(np.int64)
-        calib_source = f"{calib}:labelled"
+        calib_source = f"{Path(calib).name}:labelled"
     else:
         cds, cidx = ds, np.asarray(splits.train, dtype=np.int64)
         cidx = cidx[labels[cidx] >= 0]
@@ -184,7 +184,20 @@ def with_metadata(model: bytes, key: str, value: str) -> bytes:
     return data
 
 
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """SHA-256 of a file, read in 1 MiB blocks (a dataset need not fit in RAM)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def _provenance(run: PreparedRun, run_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """Where the bundle came from, in terms that mean the same on every machine: file
+    names and content digests, never the paths of the machine that exported it."""
     import onnxruntime
     import torch
 
@@ -193,13 +206,14 @@ def _provenance(run: PreparedRun, run_dir: str | os.PathLike[str]) -> dict[str, 
     cfg = run.config
     split = cfg.get("split") or {}
     return {
-        "dataset": run.data_path,
+        "dataset": Path(run.data_path).name,
+        "dataset_sha256": file_sha256(run.data_path),
         "method": cfg.get("method", "supervised"),
         "split": split.get("name") if isinstance(split, dict) else split,
         "split_seed": split.get("seed") if isinstance(split, dict) else None,
         "seed": cfg.get("seed"),
         "code_version": cfg.get("code_version"),
-        "run_dir": str(Path(run_dir)),
+        "run_dir": Path(run_dir).resolve().name,
         "calibration": run.calib_source,
         "exporter": {"tactedge": __version__, "torch": torch.__version__,
                      "onnxruntime": onnxruntime.__version__, "python": platform.python_version()},
@@ -341,7 +355,7 @@ def _contact_gate(run: PreparedRun) -> dict[str, Any] | None:
     """
     from tactedge.runtime.contact import ContactGate
 
-    if run.calib_source != f"{run.data_path}:train":
+    if run.calib_source != f"{Path(run.data_path).name}:train":
         log.warning("no contact gate: calibration data is not the run's training split")
         return None
     if run.normalizer.mode != "fixed":

@@ -65,6 +65,23 @@ def _complete_provenance(bundle: Path, extra: dict[str, Any], report: dict[str, 
     return bytes(update_metadata(bundle.read_bytes(), provenance=extra, report=report))
 
 
+def _portable(args: list[str], work: Path) -> list[str]:
+    """Command-line arguments with nothing of this machine in them: the work folder
+    becomes ``$WORK``, a path in the checkout becomes relative to it, any other absolute
+    path its file name (provenance is read on other machines)."""
+    out = []
+    for a in args:
+        a = a.replace(str(work), "$WORK")
+        p = Path(a)
+        if p.is_absolute():
+            try:
+                a = str(p.resolve().relative_to(ROOT))
+            except ValueError:
+                a = p.name
+        out.append(a)
+    return out
+
+
 def _train_summary(run_dir: Path) -> dict[str, Any]:
     """What ``tactedge train --json`` printed, rebuilt from the run's config (for --resume)."""
     cfg = json.loads((run_dir / "config.json").read_text())
@@ -164,8 +181,9 @@ def main() -> int:
             "threads": trained.get("threads"),
         },
         "sim_check": {k: demo[k] for k in ("predictions", "accuracy", "materials")},
-        "built_by": "python scripts/build_default_model.py " + shlex.join(sys.argv[1:]),
-        "commands": ["tactedge " + shlex.join(a).replace(str(work), "$WORK")
+        "built_by": "python scripts/build_default_model.py "
+                    + shlex.join(_portable(sys.argv[1:], work)),
+        "commands": ["tactedge " + shlex.join(_portable(a, work))
                      for a in (synth_args, train_args, export_args)],
     }
     # The build's temporary paths mean nothing on the robot: name the corpus instead.

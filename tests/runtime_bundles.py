@@ -7,6 +7,7 @@ with the same metadata document the export writes.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -127,3 +128,31 @@ class ListSource:
 
     def __iter__(self) -> Iterator[FrameBatch]:
         return iter(self.batches)
+
+
+# An absolute POSIX path with at least one folder ("/tmp/x", "/home/u/..."), or a Windows drive.
+_ABSOLUTE = re.compile(r"(?:^|[\s\"'=:,(\[])/[\w.$-]+/|(?:^|[\s\"'=(])[A-Za-z]:\\")
+
+
+def machine_specific(doc: Any, where: str = "") -> list[str]:
+    """Every string in a metadata document that names a path of the machine that wrote it:
+    an absolute path, or the temp folder. ``[]`` for a portable document."""
+    import tempfile
+
+    tmp = tempfile.gettempdir()
+    if isinstance(doc, dict):
+        return [f for k, v in doc.items() for f in machine_specific(v, f"{where}.{k}")]
+    if isinstance(doc, list):
+        return [f for i, v in enumerate(doc) for f in machine_specific(v, f"{where}[{i}]")]
+    if isinstance(doc, str) and (_ABSOLUTE.search(doc) or tmp in doc or "/tmp" in doc):
+        return [f"{where} = {doc!r}"]
+    return []
+
+
+def bundle_document(path: Path) -> dict[str, Any]:
+    """The bundle's metadata JSON as written, read with onnx (not the runtime's parser)."""
+    import onnx
+
+    props = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    doc: dict[str, Any] = json.loads(props[METADATA_KEY])
+    return doc

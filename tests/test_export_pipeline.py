@@ -162,3 +162,21 @@ def test_update_metadata_reseals_the_bundle() -> None:
     assert meta.provenance["built_by"] == "test" and meta.report["note"] == "amended"
     assert check(data, meta.report["integrity"])
     assert meta.report["accuracy"] == b.int8_report["accuracy"]
+
+
+def test_bundle_provenance_is_names_and_digests() -> None:
+    """Nothing of the exporting machine (its temp folder, absolute paths) in the bundle."""
+    import hashlib
+
+    from runtime_bundles import bundle_document, machine_specific
+
+    b = built()
+    for path in (b.fp32, b.int8):
+        doc = bundle_document(path)
+        assert machine_specific(doc) == [], path
+        assert str(b.root) not in json.dumps(doc)
+        prov = doc["provenance"]
+        assert prov["dataset"] == b.data.name and prov["run_dir"] == b.run.name
+        assert prov["dataset_sha256"] == hashlib.sha256(b.data.read_bytes()).hexdigest()
+        assert prov["calibration"] == f"{b.data.name}:train"
+    assert bundle_document(b.int8)["contact"]["fit"]["source"] == f"{b.data.name}:train"
