@@ -89,3 +89,14 @@ def test_demo_reports_windows_the_contact_gate_keeps_out(
     s = json.loads(capsys.readouterr().out)["summary"]
     assert (s["windows"], s["no_contact"], s["predictions"], s["accuracy"]) == (15, 15, 0, None)
     assert s["contact_gate"]["frame_threshold"] == 100.0
+
+
+def test_shipped_model_metadata_names_no_path_of_the_build_machine() -> None:
+    from runtime_bundles import bundle_document, machine_specific
+
+    doc = bundle_document(default_model_path())
+    assert machine_specific(doc) == []
+    # the detector itself: what the build once wrote is caught
+    assert machine_specific({"built_by": "x --work /tmp/lead/build --resume"})
+    assert machine_specific({"source": "/home/u/synth.tedata:train"})
+    assert machine_specific({"c": ["tactedge train --data $WORK/s.tds", "50/50", "a/b"]}) == []
