@@ -9,7 +9,7 @@ from fakes_hw import FakeClock, FakeHidBus, FakeSkin
 
 from tactedge._crc import crc32
 from tactedge._wire import CRC, HEADER
-from tactedge.errors import ConfigError, ProtocolError
+from tactedge.errors import ConfigError, ProtocolError, SourceError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
 from tactedge.protocol import (
@@ -274,3 +274,25 @@ def test_nested_false_frames_are_counted_once_per_span_and_bounded() -> None:
     c = dec.counters
     assert c.crc_errors + c.malformed <= len(stream) // 30
     assert c.crc_errors == 1000 and c.frames == 0
+
+
+def test_a_skin_no_report_could_carry_is_refused_at_open_with_the_reason() -> None:
+    good = SimFirmware(SensorGeometry(), lambda n: np.zeros((n, T), np.uint8), seed=1)
+    body = bytearray(good.info().encode()[:-4])
+    body[10] = 0  # frames per report 0
+    bad = bytes(body) + CRC.pack(crc32(bytes(body)))
+
+    class Info:  # what the skin answers to GET_REPORT(DEVICE_INFO)
+        serial = "S"
+
+        def encode(self) -> bytes:
+            return bad
+
+    clock = FakeClock()
+    bus = FakeHidBus(clock)
+    bus.skins.append(FakeSkin(Info()))  # type: ignore[arg-type]
+    with pytest.raises(SourceError, match="no report could carry: frames per report"):
+        HidSource(hidapi=bus, clock=clock, sleep=clock.sleep)
+    # the emulator refuses what a real skin would be refused for, before any frame
+    with pytest.raises(ConfigError, match="period"):
+        SimFirmware(SensorGeometry(4, 4, 10.0, 8), lambda n: np.zeros((n, T), np.uint8))

@@ -43,10 +43,8 @@ static const char *verdict_name(tf_verdict v)
  * the full width of each format, so that is the format's maximum. */
 static int saturation_ok(const tf_header *h, const uint16_t *s)
 {
-    static const unsigned top[3] = {0xFFu, 0xFFFu, 0xFFFFu};
-    size_t i, count = (size_t)h->frame_count * h->taxels;
-    int at_top = 0;
-    for (i = 0; i < count; i++) at_top |= s[i] == top[h->format];
+    static const uint8_t bits[3] = {8u, 12u, 16u};
+    int at_top = tf_saturated(s, (size_t)h->frame_count * h->taxels, bits[h->format]);
     return at_top == ((h->flags & TF_FLAG_SATURATED) != 0);
 }
 

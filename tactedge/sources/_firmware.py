@@ -14,6 +14,8 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from tactedge._wire import device_info_problem, period_us_for
+from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
 from tactedge.protocol import (
     HID_REPORT_BYTES,
@@ -48,9 +50,13 @@ class SimFirmware:
         self.serial = serial
         self.fmt = SampleFormat.for_bits(geometry.adc_bits)
         self.fpr = frames_per_report(geometry.taxels, self.fmt)
+        problem = device_info_problem(geometry, self.fpr, 1)
+        if problem is not None:  # what a real skin's DEVICE_INFO would be refused for
+            raise ConfigError(f"no protocol-v1 skin is {geometry.rows}x{geometry.cols} at "
+                              f"{geometry.rate_hz:g} Hz, {geometry.adc_bits}-bit: {problem}")
         size = report_size(self.fmt, self.fpr, geometry.taxels)
         self.report_bytes = max(HID_REPORT_BYTES, size)
-        self.period_us = max(1, round(1e6 / geometry.rate_hz))
+        self.period_us = period_us_for(geometry.rate_hz)
         self._rng = np.random.default_rng([seed, 0xF1])
         self.boots = 0
         self.boot()
