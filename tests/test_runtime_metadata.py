@@ -78,7 +78,7 @@ def test_normalization_must_match_taxels_and_be_finite() -> None:
 def test_unknown_version_is_a_version_error() -> None:
     # Checked before anything else: a newer format may differ in every other field.
     with pytest.raises(BundleVersionError, match="upgrade"):
-        BundleMetadata.from_json(json.dumps({"format": "tactedge-bundle", "format_version": 2}))
+        BundleMetadata.from_json(json.dumps({"format": "tactedge-bundle", "format_version": 3}))
 
 
 def test_writer_cannot_build_what_the_reader_refuses() -> None:

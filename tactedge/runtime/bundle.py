@@ -26,6 +26,7 @@ from tactedge.errors import (
 from tactedge.geometry import SensorGeometry
 from tactedge.runtime import integrity
 from tactedge.runtime.metadata import (
+    BATCH_DIM,
     INPUT_NAME,
     METADATA_KEY,
     OUTPUT_NAMES,
@@ -180,11 +181,22 @@ class Bundle:
     def run(
         self, x: npt.NDArray[np.float32]
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """Raw session call. ``x: [N, 1, L, T]`` float32, already normalized."""
+        """Session call. ``x: [N, 1, L, T]`` float32, already normalized.
+
+        A bundle with a ``head`` (format version 2, :mod:`tactedge.runtime.head`)
+        serves that head's logits on the graph's embedding instead of the graph's own.
+        """
+        head = self.metadata.head_model
+        names = list(OUTPUT_NAMES)
+        if head is not None and head.input == "hidden":
+            names.append(head.tensor)
         try:
-            logits, embedding = self.session.run(OUTPUT_NAMES, {INPUT_NAME: x})
+            outs = self.session.run(names, {INPUT_NAME: x})
         except Exception as exc:
             raise BundleError(f"inference failed: {_first_line(exc)}") from exc
+        logits, embedding = outs[0], outs[1]
+        if head is not None:
+            logits = head.logits(outs[-1])
         return logits, embedding
 
 
@@ -247,4 +259,12 @@ def _check_graph(session: Any, meta: BundleMetadata, where: str) -> None:
         if not _dims_match(list(o.shape), shape):
             raise BundleCorruptError(
                 f"{where}: output {name!r} shape {o.shape} disagrees with metadata {list(shape)}"
+            )
+    head = meta.head_model
+    if head is not None and head.input == "hidden":
+        o = outputs.get(head.tensor)
+        if o is None or not _dims_match(list(o.shape), (BATCH_DIM, head.dim)):
+            raise BundleCorruptError(
+                f"{where}: the head reads graph output {head.tensor!r} [N, {head.dim}], "
+                "which the graph does not provide"
             )

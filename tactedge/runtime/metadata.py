@@ -6,9 +6,9 @@ so the robot never needs the ``onnx`` package. Parsing is strict: a bundle
 whose metadata is incomplete or inconsistent is refused rather than guessed at,
 because a wrong normalization or class order gives confident, wrong answers.
 
-The document (``FORMAT_VERSION`` 1)::
+The document (``FORMAT_VERSION`` 2; version 1 bundles are still read)::
 
-    {"format": "tactedge-bundle", "format_version": 1,
+    {"format": "tactedge-bundle", "format_version": 2,
      "class_names": [...K names...],
      "geometry": {"rows", "cols", "rate_hz", "adc_bits"},
      "window": {"length", "stride"},
@@ -18,11 +18,22 @@ The document (``FORMAT_VERSION`` 1)::
      "outputs": {"logits": ["N", K], "embedding": ["N", D]},
      "provenance": {"dataset", "method", "split", "seed", "code_version", ...},
      "report": {...measured accuracy / latency...},
-     "contact": {"frame_threshold", "min_fraction", "statistic", "fit"}}   # OPTIONAL
+     "contact": {"frame_threshold", "min_fraction", "statistic", "fit"},   # OPTIONAL
+     "head": {...},      # OPTIONAL, version 2: runtime.head.Head.to_dict()
+     "memory": {...}}    # OPTIONAL, version 2: runtime.head.ClassMemory.to_dict()
 
 ``contact`` (:class:`~tactedge.runtime.contact.ContactGate`) is optional: a bundle
 without it is served ungated, exactly as before the gate existed, and its JSON
 is unchanged (the key is written only when there is a gate).
+
+Version 2 adds what a bundle written on the robot needs (``docs/recalibration.md``):
+``head``, a classification head applied in numpy to the graph's ``embedding``
+in place of the graph's own logits (``outputs.logits`` then declares the
+graph's size, ``head.graph_classes``, and ``class_names`` name the head's
+outputs); ``memory``, per-class statistics of the embedding that a later
+recalibration can learn against; and ``provenance["lineage"]``, how the bundle
+came from its parent (:data:`LINEAGE_KEYS`). A version 1 document is read as
+before and written back as version 1; it may carry none of the three.
 """
 
 from __future__ import annotations
@@ -30,26 +41,32 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any, Literal, cast
 
 from tactedge.errors import BundleCorruptError, BundleVersionError, ConfigError
 from tactedge.geometry import SensorGeometry, WindowSpec
 from tactedge.runtime.contact import ContactGate
+from tactedge.runtime.head import ClassMemory, Head
 
 __all__ = [
     "BATCH_DIM",
     "FORMAT",
     "FORMAT_VERSION",
     "INPUT_NAME",
+    "LINEAGE_KEYS",
     "METADATA_KEY",
     "OUTPUT_NAMES",
     "PROVENANCE_KEYS",
+    "READ_VERSIONS",
     "BundleMetadata",
 ]
 
 METADATA_KEY = "tactedge"
 FORMAT = "tactedge-bundle"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# Every version this runtime reads; a bundle keeps its own version when re-written.
+READ_VERSIONS = (1, 2)
 INPUT_NAME = "window"
 OUTPUT_NAMES = ("logits", "embedding")
 # The symbolic batch dimension, as the ONNX graph names it.
@@ -63,7 +80,10 @@ _TOP_KEYS = frozenset(
         "precision", "inputs", "outputs", "provenance", "report",
     }
 )
-_OPTIONAL_KEYS = frozenset({"contact"})
+_OPTIONAL_KEYS = frozenset({"contact", "head", "memory"})
+_V2_KEYS = frozenset({"head", "memory"})
+# provenance["lineage"] of a recalibrated bundle (version 2).
+LINEAGE_KEYS = ("parent", "shots", "mode", "k", "method", "regularisation")
 
 Precision = Literal["fp32", "int8"]
 
@@ -92,6 +112,8 @@ class BundleMetadata:
     report: dict[str, Any] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
     contact: dict[str, Any] | None = None  # ContactGate.to_dict(); None: no gate
+    head: dict[str, Any] | None = None  # Head.to_dict() (version 2); None: the graph's logits
+    memory: dict[str, Any] | None = None  # ClassMemory.to_dict() (version 2)
 
     def __post_init__(self) -> None:
         # Validate on construction so that the writer cannot produce what the reader refuses.
@@ -110,11 +132,13 @@ class BundleMetadata:
             raise _bad(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if not _is_int(self.embedding_dim) or self.embedding_dim < 1:
             raise _bad(f"embedding_dim must be a positive integer, got {self.embedding_dim!r}")
-        if self.format_version != FORMAT_VERSION:
+        if self.format_version not in READ_VERSIONS:
             raise BundleVersionError(
                 f"bundle format version {self.format_version!r} is not supported "
-                f"(this runtime reads version {FORMAT_VERSION})"
+                f"(this runtime reads versions {list(READ_VERSIONS)})"
             )
+        if self.format_version < 2 and (self.head is not None or self.memory is not None):
+            raise _bad("head and memory need format version 2")
         _check_normalization(self.normalization, self.geometry.taxels)
         if not isinstance(self.provenance, dict):
             raise _bad("provenance must be an object")
@@ -125,6 +149,23 @@ class BundleMetadata:
             raise _bad("report must be an object")
         if self.contact is not None:
             _ = self.contact_gate  # parses, so a bad gate is refused here
+        if self.head is not None:
+            head = self.head_model
+            assert head is not None
+            dim_ok = head.input != "embedding" or head.dim == self.embedding_dim
+            if head.num_classes != self.num_classes or not dim_ok:
+                raise _bad(
+                    f"head maps {head.dim} → {head.num_classes}; the bundle needs "
+                    f"{self.embedding_dim} → {self.num_classes} (embedding → class_names)"
+                )
+        if self.memory is not None:
+            memory = self.class_memory
+            assert memory is not None
+            head = self.head_model
+            want = head.dim if head is not None else self.embedding_dim
+            if memory.dim != want:
+                raise _bad(f"memory has dimension {memory.dim}, the head's input has {want}")
+        _check_lineage(self.provenance, self.format_version)
         for what, value in (("provenance", self.provenance), ("report", self.report)):
             try:
                 json.dumps(value, allow_nan=False)
@@ -146,9 +187,34 @@ class BundleMetadata:
         except ConfigError as exc:
             raise _bad(str(exc)) from exc
 
+    @cached_property
+    def head_model(self) -> Head | None:
+        """The head applied to the embedding, or None: the graph's logits are served."""
+        if self.head is None:
+            return None
+        try:
+            return Head.from_dict(self.head)
+        except ConfigError as exc:
+            raise _bad(str(exc)) from exc
+
+    @cached_property
+    def class_memory(self) -> ClassMemory | None:
+        if self.memory is None:
+            return None
+        try:
+            return ClassMemory.from_dict(self.memory)
+        except ConfigError as exc:
+            raise _bad(str(exc)) from exc
+
     @property
     def num_classes(self) -> int:
         return len(self.class_names)
+
+    @property
+    def graph_classes(self) -> int:
+        """Size of the graph's own ``logits`` output (the head's input is the embedding)."""
+        head = self.head_model
+        return head.graph_classes if head is not None else self.num_classes
 
     @property
     def input_shape(self) -> tuple[str | int, ...]:
@@ -158,7 +224,7 @@ class BundleMetadata:
     @property
     def output_shapes(self) -> dict[str, tuple[str | int, ...]]:
         return {
-            "logits": (BATCH_DIM, self.num_classes),
+            "logits": (BATCH_DIM, self.graph_classes),
             "embedding": (BATCH_DIM, self.embedding_dim),
         }
 
@@ -180,6 +246,10 @@ class BundleMetadata:
         }
         if self.contact is not None:
             doc["contact"] = self.contact
+        if self.head is not None:
+            doc["head"] = self.head
+        if self.memory is not None:
+            doc["memory"] = self.memory
         return doc
 
     def to_json(self) -> str:
@@ -203,18 +273,19 @@ class BundleMetadata:
         version = doc.get("format_version")
         if not _is_int(version):
             raise _bad(f"format_version must be an integer, got {version!r}")
-        if version != FORMAT_VERSION:
+        if version not in READ_VERSIONS:
             # Checked before the other fields: a newer format may legitimately differ.
             raise BundleVersionError(
                 f"bundle format version {version} is not supported "
-                f"(this runtime reads version {FORMAT_VERSION}); upgrade tactedge"
+                f"(this runtime reads versions {list(READ_VERSIONS)}); upgrade tactedge"
             )
         missing = sorted(_TOP_KEYS - doc.keys())
         if missing:
             raise _bad(f"missing fields {missing}")
-        unknown = sorted(doc.keys() - _TOP_KEYS - _OPTIONAL_KEYS)
+        allowed = _OPTIONAL_KEYS if version >= 2 else _OPTIONAL_KEYS - _V2_KEYS
+        unknown = sorted(doc.keys() - _TOP_KEYS - allowed)
         if unknown:
-            raise _bad(f"unknown fields {unknown}")
+            raise _bad(f"unknown fields {unknown} (format version {version})")
         names = doc["class_names"]
         if not isinstance(names, list):
             raise _bad("class_names must be a list")
@@ -236,6 +307,9 @@ class BundleMetadata:
             provenance=doc["provenance"],
             report=doc["report"],
             contact=doc.get("contact"),
+            head=doc.get("head"),
+            memory=doc.get("memory"),
+            format_version=version,
         )
         # The declared shapes must agree with what geometry, window and classes imply.
         if doc["inputs"] != {INPUT_NAME: list(meta.input_shape)}:
@@ -247,6 +321,23 @@ class BundleMetadata:
         if outputs != expected:
             raise _bad(f"outputs must be {expected}, got {outputs!r}")
         return meta
+
+
+def _check_lineage(provenance: dict[str, Any], version: int) -> None:
+    lineage = provenance.get("lineage")
+    if lineage is None:
+        return
+    if version < 2:
+        raise _bad("provenance lineage needs format version 2")
+    if not isinstance(lineage, dict):
+        raise _bad("provenance lineage must be an object")
+    missing = [k for k in LINEAGE_KEYS if k not in lineage]
+    if missing:
+        raise _bad(f"provenance lineage lacks {missing}")
+    parent = lineage["parent"]
+    if not (isinstance(parent, dict) and isinstance(parent.get("sha256"), str)
+            and len(parent["sha256"]) == 64):
+        raise _bad("provenance lineage parent must name the parent's sha256")
 
 
 def _is_int(x: object) -> bool:

@@ -1,0 +1,191 @@
+"""Rewrite an ONNX file's ``metadata_props`` without the ``onnx`` package.
+
+A bundle is one serialized ``ModelProto``. Its metadata entries are field 14
+(``repeated StringStringEntryProto``: ``key`` = 1, ``value`` = 2), and protobuf
+readers accept top-level fields in any order, so replacing an entry only needs
+a walk over the top-level fields: every other byte of the file (graph, weights,
+opsets) is copied unchanged. This is what lets the robot write a new bundle
+(:mod:`tactedge.recalibrate`) with numpy and the standard library only;
+``docs/recalibration.md`` has the measured cost of the alternative (the ``onnx``
+package on the robot).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+
+from tactedge.errors import BundleCorruptError
+
+__all__ = ["graph_outputs", "last_layer_input", "producer", "read_props", "with_output",
+           "with_props"]
+
+_METADATA_PROPS = 14  # ModelProto.metadata_props
+_WIRE_VARINT, _WIRE_I64, _WIRE_LEN, _WIRE_I32 = 0, 1, 2, 5
+
+
+def _varint(data: bytes, i: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        if i >= len(data) or shift > 63:
+            raise BundleCorruptError("not an ONNX model: truncated protobuf varint")
+        b = data[i]
+        i += 1
+        value |= (b & 0x7F) << shift
+        if b < 0x80:
+            return value, i
+        shift += 7
+
+
+def _encode_varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        b = value & 0x7F
+        value >>= 7
+        if value:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def _fields(data: bytes) -> Iterator[tuple[int, int, int, int, int]]:
+    """``(field, wire, start, payload_start, end)`` of each top-level field."""
+    i = 0
+    while i < len(data):
+        start = i
+        tag, i = _varint(data, i)
+        field, wire = tag >> 3, tag & 7
+        if field == 0:
+            raise BundleCorruptError("not an ONNX model: protobuf field number 0")
+        if wire == _WIRE_VARINT:
+            _, i = _varint(data, i)
+            payload = i
+        elif wire == _WIRE_I64:
+            payload, i = i, i + 8
+        elif wire == _WIRE_I32:
+            payload, i = i, i + 4
+        elif wire == _WIRE_LEN:
+            n, payload = _varint(data, i)
+            i = payload + n
+        else:
+            raise BundleCorruptError(f"not an ONNX model: protobuf wire type {wire}")
+        if i > len(data):
+            raise BundleCorruptError("not an ONNX model: truncated protobuf field")
+        yield field, wire, start, payload, i
+
+
+def _entry(data: bytes) -> tuple[str, str]:
+    key = value = b""
+    for field, wire, _, payload, end in _fields(data):
+        if wire == _WIRE_LEN and field == 1:
+            key = data[payload:end]
+        elif wire == _WIRE_LEN and field == 2:
+            value = data[payload:end]
+    try:
+        return key.decode("utf-8"), value.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise BundleCorruptError("metadata entry is not UTF-8") from exc
+
+
+def read_props(data: bytes) -> dict[str, str]:
+    """The file's ``metadata_props`` as a dict (the last entry wins, as in onnxruntime)."""
+    out: dict[str, str] = {}
+    for field, wire, _, payload, end in _fields(data):
+        if field == _METADATA_PROPS and wire == _WIRE_LEN:
+            key, value = _entry(data[payload:end])
+            out[key] = value
+    return out
+
+
+def _len_field(field: int, payload: bytes) -> bytes:
+    return _encode_varint((field << 3) | _WIRE_LEN) + _encode_varint(len(payload)) + payload
+
+
+def with_props(data: bytes, props: Mapping[str, str]) -> bytes:
+    """``data`` with each ``props[key]`` set (earlier entries of those keys removed)."""
+    parts: list[bytes] = []
+    for field, wire, start, payload, end in _fields(data):
+        if field == _METADATA_PROPS and wire == _WIRE_LEN:
+            key, _ = _entry(data[payload:end])
+            if key in props:
+                continue
+        parts.append(data[start:end])
+    for key, value in props.items():
+        entry = _len_field(1, key.encode("utf-8")) + _len_field(2, value.encode("utf-8"))
+        parts.append(_len_field(_METADATA_PROPS, entry))
+    return b"".join(parts)
+
+
+_GRAPH = 7  # ModelProto.graph
+_NODE, _GRAPH_OUTPUT = 1, 12  # GraphProto.node, GraphProto.output
+_NODE_INPUT, _NODE_OUTPUT, _NODE_OP_TYPE = 1, 2, 4  # NodeProto.input, .output, .op_type
+
+
+def _strings(data: bytes, field: int) -> list[str]:
+    return [data[p:e].decode("utf-8", "replace") for f, w, _, p, e in _fields(data)
+            if f == field and w == _WIRE_LEN]
+
+
+def _graph(data: bytes) -> tuple[int, int, int]:
+    for field, wire, start, payload, end in _fields(data):
+        if field == _GRAPH and wire == _WIRE_LEN:
+            return start, payload, end
+    raise BundleCorruptError("not an ONNX model: no graph")
+
+
+def graph_outputs(data: bytes) -> list[str]:
+    """Names of the graph's outputs, in order."""
+    _, p, e = _graph(data)
+    g = data[p:e]
+    return [_strings(g[gp:ge], 1)[0] for f, w, _, gp, ge in _fields(g)
+            if f == _GRAPH_OUTPUT and w == _WIRE_LEN]
+
+
+def producer(data: bytes, tensor: str) -> tuple[str, list[str]]:
+    """``(op_type, inputs)`` of the node that produces ``tensor``."""
+    _, p, e = _graph(data)
+    g = data[p:e]
+    for f, w, _, np_, ne in _fields(g):
+        if f == _NODE and w == _WIRE_LEN:
+            node = g[np_:ne]
+            if tensor in _strings(node, _NODE_OUTPUT):
+                op = _strings(node, _NODE_OP_TYPE)
+                return (op[0] if op else ""), _strings(node, _NODE_INPUT)
+    raise BundleCorruptError(f"no node of the graph produces {tensor!r}")
+
+
+def last_layer_input(data: bytes, tensor: str = "logits") -> str:
+    """The tensor the graph's last dense layer (Gemm / MatMul, then any Add or Identity)
+    reads to produce ``tensor``: for TacNet-II, the hidden layer of the head."""
+    t = tensor
+    for _ in range(8):
+        op, inputs = producer(data, t)
+        if op in ("Gemm", "MatMul") and inputs:
+            return inputs[0]
+        if op in ("Add", "Identity") and inputs:
+            t = inputs[0]
+            continue
+        break
+    raise BundleCorruptError(f"cannot find the dense layer that produces {tensor!r}")
+
+
+def _dim(d: int | str) -> bytes:
+    if isinstance(d, str):
+        return _len_field(1, _len_field(2, d.encode()))  # dim_param
+    return _len_field(1, b"\x08" + _encode_varint(d))  # dim_value
+
+
+def _value_info(name: str, batch: str, dim: int | str) -> bytes:
+    dims = _dim(batch) + _dim(dim)
+    tensor = b"\x08\x01" + _len_field(2, dims)  # elem_type FLOAT, shape
+    return _len_field(1, name.encode()) + _len_field(2, _len_field(1, tensor))
+
+
+def with_output(data: bytes, tensor: str, dim: int | str, batch: str = "N") -> bytes:
+    """``data`` with the float tensor ``tensor [batch, dim]`` added to the graph's outputs
+    (an intermediate the graph computes anyway; the weights are not touched)."""
+    if tensor in graph_outputs(data):
+        return data
+    start, p, e = _graph(data)
+    graph = data[p:e] + _len_field(_GRAPH_OUTPUT, _value_info(tensor, batch, dim))
+    return data[:start] + _len_field(_GRAPH, graph) + data[e:]

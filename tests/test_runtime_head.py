@@ -1,0 +1,175 @@
+"""Metadata version 2: a head carried beside the graph, read back by the runtime; version 1
+bundles (the shipped model, a hand-built fixture) still load and run as before."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from runtime_bundles import make_metadata, model_bytes
+
+from tactedge.errors import BundleCorruptError, ConfigError
+from tactedge.runtime import onnx_props
+from tactedge.runtime.bundle import Bundle, default_model_path
+from tactedge.runtime.head import ClassMemory, Head
+from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
+
+
+def _head(k: int = 3, d: int = 4, kind: str = "linear", seed: int = 0) -> Head:
+    rng = np.random.default_rng(seed)
+    return Head(
+        kind=kind,  # type: ignore[arg-type]
+        mean=rng.normal(0, 1, d).astype(np.float32),
+        scale=rng.uniform(0.5, 2, d).astype(np.float32),
+        weight=rng.normal(0, 1, (k, d)).astype(np.float32),
+        bias=rng.normal(0, 1, k).astype(np.float32),
+        graph_classes=3,
+        temperature=7.0,
+    )
+
+
+def _v2(meta: BundleMetadata, head: Head, names: tuple[str, ...]) -> BundleMetadata:
+    return replace(meta, class_names=names, format_version=2, head=head.to_dict())
+
+
+def test_head_json_round_trip_is_exact() -> None:
+    h = _head(kind="cosine")
+    back = Head.from_dict(json.loads(json.dumps(h.to_dict())))
+    for a in ("mean", "scale", "weight", "bias"):
+        assert np.array_equal(getattr(back, a), getattr(h, a))
+    e = np.random.default_rng(1).normal(0, 1, (5, 4)).astype(np.float32)
+    assert np.array_equal(back.logits(e), h.logits(e))
+
+
+def test_linear_and_cosine_logits_match_their_formulas() -> None:
+    e = np.random.default_rng(2).normal(0, 3, (6, 4))
+    lin, cos = _head(), _head(kind="cosine")
+    u = (e - lin.mean) / lin.scale
+    assert np.allclose(lin.logits(e), u @ lin.weight.T + lin.bias, atol=1e-4)
+    un = u / np.linalg.norm(u, axis=1, keepdims=True)
+    assert np.allclose(cos.logits(e), 7.0 * un @ cos.weight.T + cos.bias, atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"kind": "mlp"}, "kind"),
+        ({"input": "logits"}, "input"),
+        ({"graph_classes": 0}, "graph_classes"),
+        ({"temperature": -1.0}, "temperature"),
+        ({"extra": 1}, "unknown"),
+    ],
+)
+def test_bad_head_fields_are_refused(change: dict[str, object], match: str) -> None:
+    d = _head().to_dict()
+    d.update(change)
+    with pytest.raises(ConfigError, match=match):
+        Head.from_dict(d)
+
+
+def test_nonfinite_head_is_refused() -> None:
+    w = _head().weight.copy()
+    w[0, 0] = np.nan
+    with pytest.raises(ConfigError, match="non-finite"):
+        replace(_head(), weight=w)
+
+
+def test_a_v2_bundle_serves_the_head_on_the_embedding() -> None:
+    base = make_metadata()
+    names = ("a", "b", "c", "d", "e")
+    head = replace(_head(k=5), graph_classes=base.num_classes)
+    meta = _v2(base, head, names)
+    data = onnx_props.with_props(model_bytes(base), {METADATA_KEY: meta.to_json()})
+    b = Bundle.from_bytes(data)
+    assert b.metadata.format_version == 2 and b.metadata.class_names == names
+    x = np.random.default_rng(0).normal(0, 1, (3, 1, 20, 16)).astype(np.float32)
+    logits, emb = b.run(x)
+    assert logits.shape == (3, 5)
+    assert np.allclose(logits, head.logits(emb), atol=1e-5)
+    # the graph's own logits (3 classes) are still declared, and checked, as the graph's
+    assert b.metadata.output_shapes["logits"] == ("N", 3)
+
+
+def test_head_size_must_match_class_names() -> None:
+    base = make_metadata()
+    with pytest.raises(BundleCorruptError, match="head maps"):
+        _v2(base, replace(_head(k=4), graph_classes=3), ("a", "b", "c", "d", "e"))
+
+
+def test_version_1_cannot_carry_a_head_or_lineage() -> None:
+    base = make_metadata()
+    with pytest.raises(BundleCorruptError, match="version 2"):
+        replace(base, format_version=1, head=_head().to_dict())
+    doc = base.to_dict()
+    doc["format_version"] = 1
+    doc["provenance"]["lineage"] = {}
+    with pytest.raises(BundleCorruptError, match="version 2"):
+        BundleMetadata.from_dict(doc)
+    doc = base.to_dict()
+    doc["format_version"] = 1
+    doc["head"] = _head().to_dict()
+    with pytest.raises(BundleCorruptError, match="unknown fields"):
+        BundleMetadata.from_dict(doc)
+
+
+def test_a_version_1_fixture_loads_and_keeps_its_version(tmp_path: Path) -> None:
+    doc = make_metadata().to_dict()
+    doc["format_version"] = 1
+    p = tmp_path / "v1.onnx"
+    p.write_bytes(model_bytes(metadata_text=json.dumps(doc)))
+    b = Bundle.load(p)
+    assert b.metadata.format_version == 1 and b.metadata.head_model is None
+    assert json.loads(b.metadata.to_json())["format_version"] == 1
+    logits, _ = b.run(np.zeros((1, 1, 20, 16), np.float32))
+    assert logits.shape == (1, 3)
+
+
+def test_the_shipped_version_1_model_still_loads() -> None:
+    b = Bundle.load(default_model_path())
+    assert b.metadata.format_version == 1 and b.metadata.head_model is None
+    assert b.metadata.report.get("integrity") is not None  # sealed, and the seal checks
+
+
+def test_memory_round_trip_and_refusals() -> None:
+    m = ClassMemory(("a", "b"), np.ones((2, 4), np.float32), np.ones(4, np.float32), (3, 1))
+    back = ClassMemory.from_dict(json.loads(json.dumps(m.to_dict())))
+    assert back.class_names == m.class_names and np.array_equal(back.mean, m.mean)
+    with pytest.raises(ConfigError, match="count"):
+        ClassMemory(("a", "b"), m.mean, m.std, (3,))
+    meta = replace(make_metadata(), format_version=2, memory=m.to_dict())
+    assert BundleMetadata.from_json(meta.to_json()).class_memory is not None
+
+
+def test_hidden_head_needs_the_graph_output() -> None:
+    base = make_metadata()
+    head = replace(_head(k=3, d=3), input="hidden", tensor="z")
+    meta = _v2(base, head, base.class_names)
+    data = onnx_props.with_props(model_bytes(base), {METADATA_KEY: meta.to_json()})
+    with pytest.raises(BundleCorruptError, match="does not provide"):
+        Bundle.from_bytes(data)
+    exposed = onnx_props.with_output(data, "z", 3)
+    b = Bundle.from_bytes(exposed)
+    logits, _ = b.run(np.zeros((2, 1, 20, 16), np.float32))
+    assert logits.shape == (2, 3)
+
+
+def test_props_rewrite_agrees_with_the_onnx_package() -> None:
+    onnx = pytest.importorskip("onnx")
+    data = model_bytes()
+    new = onnx_props.with_props(data, {METADATA_KEY: "x", "other": "y"})
+    proto = onnx.load_from_string(new)
+    props = {p.key: p.value for p in proto.metadata_props}
+    assert props == {METADATA_KEY: "x", "other": "y"}
+    assert onnx_props.read_props(new) == props
+    # the graph is untouched, byte for byte
+    assert proto.graph.SerializeToString() == onnx.load_from_string(data).graph.SerializeToString()
+    assert onnx_props.graph_outputs(new) == ["logits", "embedding"]
+
+
+@pytest.mark.parametrize("data", [b"\x0a\xff", b"\x07", b"\x08"])
+def test_props_refuse_broken_protobuf(data: bytes) -> None:
+    with pytest.raises(BundleCorruptError):
+        onnx_props.read_props(data)
