@@ -48,14 +48,17 @@ _SESSION = 10  # TactMat: the material was changed every 10 sweeps
 
 @dataclass(frozen=True)
 class _Skin:
-    """One physical skin: per-taxel gain and offset (fixed by WORLD_SEED)."""
+    """One physical skin: per-taxel gain and offset (fixed by WORLD_SEED and ``skin``).
+
+    ``skin=0`` is the skin every dataset has used so far; another number draws
+    another skin (a replaced one: new per-taxel gains and offsets, same materials)."""
 
     gain: npt.NDArray[np.float64]  # [T]
     offset: npt.NDArray[np.float64]  # [T] digits at 8 bits
 
     @classmethod
-    def make(cls, taxels: int) -> _Skin:
-        rng = np.random.default_rng([WORLD_SEED, 7, taxels])
+    def make(cls, taxels: int, skin: int = 0) -> _Skin:
+        rng = np.random.default_rng([WORLD_SEED, 7, taxels] + ([skin] if skin else []))
         return cls(gain=np.exp(rng.normal(0, 0.15, taxels)), offset=rng.normal(18, 5, taxels))
 
 
@@ -244,12 +247,15 @@ def _quantize(digits: npt.NDArray[np.float32], geometry: SensorGeometry) -> npt.
 
 def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
                geometry: SensorGeometry | None = None, length: int = 1000,
-               corpus: Literal["labelled", "unlabelled"] = "labelled") -> Dataset:
+               corpus: Literal["labelled", "unlabelled"] = "labelled", skin: int = 0) -> Dataset:
     """A synthetic dataset: ``materials × per_class`` sweeps ``[N, length, rows, cols]``.
 
     ``corpus="unlabelled"``: the pretraining corpus of another set-up — other
     materials (62 of them, ``per_class`` each; 100 gives ~6200 samples) and other
     motions (pressing, rotating, other speeds), all labels -1.
+
+    ``skin``: which physical skin (0, the default, is the one the shipped model was
+    trained on; another value is a replaced skin with its own per-taxel gain and offset).
     """
     geometry = geometry or SensorGeometry()
     if per_class < 1 or length < 8:
@@ -278,14 +284,16 @@ def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
     duration = n_steps / geometry.rate_hz
     p = _sweep_params(rng, bank, mat_idx, motion, duration)
     days = _days(rng, _N_DAYS, geometry.taxels)
-    skin = _Skin.make(geometry.taxels)
+    if not (isinstance(skin, int) and skin >= 0):
+        raise ConfigError(f"skin must be a non-negative integer, got {skin!r}")
+    the_skin = _Skin.make(geometry.taxels, skin)
     start = (n_steps - length) // 2
     out = np.empty((mat_idx.size, length, geometry.taxels),
                    np.uint8 if geometry.adc_bits <= 8 else np.uint16)
     for lo in range(0, mat_idx.size, _CHUNK):
         hi = min(mat_idx.size, lo + _CHUNK)
         part = {k: v[lo:hi] for k, v in p.items()}
-        digits = _render(part, bank, geometry, n_steps, skin, days, day_idx[lo:hi])
+        digits = _render(part, bank, geometry, n_steps, the_skin, days, day_idx[lo:hi])
         out[lo:hi] = _quantize(digits[:, start:start + length], geometry)
     labelled = corpus == "labelled"
     motions = np.array(["sweep", "press", "rotate", "speed"])
@@ -306,7 +314,7 @@ def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
         meta={"generator": "tactedge.data.synth", "synth_version": SYNTH_VERSION,
               "seed": int(seed), "corpus": corpus, "materials": n_mat,
               "per_class": int(per_class), "length": int(length),
-              "families": [m.family for m in bank]},
+              "families": [m.family for m in bank], **({"skin": skin} if skin else {})},
     )
 
 
