@@ -42,8 +42,9 @@ def heatmap(frame: npt.NDArray[Any], rows: int, cols: int, top: int) -> list[str
     return lines
 
 
-def status_line(frames: int, rate: float, counters: Any) -> str:
-    return (f"{frames} frames  {rate:7.1f} Hz  lost {counters.lost}  crc {counters.crc_errors}"
+def status_line(frames: int, rate: float, counters: Any, what: str = "") -> str:
+    return (f"{what}{frames} frames  {rate:7.1f} Hz  lost {counters.lost}"
+            f"  crc {counters.crc_errors}"
             f"  malformed {counters.malformed}  resets {counters.resets}"
             f"  reconnects {counters.reconnects}")
 
@@ -55,6 +56,9 @@ def run(args: argparse.Namespace) -> int:
     frames = 0
     with open_sensor(args.url, reconnect=args.reconnect) as src:
         g = src.geometry
+        # a simulated skin says which of the world's materials it sweeps
+        name = getattr(src, "material_name", None)
+        what = f"sim material {getattr(src, 'material', '?')} ({name})  " if name else ""
         start = time.monotonic()
         last_draw = 0.0
         recent: list[tuple[float, int]] = []
@@ -74,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
             if len(batch) and (done or now - last_draw >= _REFRESH_S):
                 last_draw = now
                 picture = heatmap(batch.taxels[-1], g.rows, g.cols, g.adc_max)
-                text = "\n".join(picture + [status_line(frames, rate, src.counters)])
+                text = "\n".join(picture + [status_line(frames, rate, src.counters, what)])
                 if tty:
                     sys.stdout.write("\x1b[H\x1b[2J" + text + "\n")
                 elif not args.json:

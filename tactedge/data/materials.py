@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["FAMILIES", "Material", "labelled_bank", "unlabelled_bank"]
+__all__ = ["FAMILIES", "WORLD_MATERIALS", "Material", "check_world_material", "labelled_bank",
+           "unlabelled_bank"]
 
 WORLD_SEED = 0x7AC7ED6E
 
@@ -78,6 +79,9 @@ _CENTRES = {
 for _name, _values in _CENTRES.items():
     _family(_name, _MEMBERS[_name], *_values)
 
+# The named materials of the labelled world: what sim:// can simulate (0..35).
+WORLD_MATERIALS = sum(len(members) for members in _MEMBERS.values())
+
 # How far a member strays from its family centre, per parameter: (kind, scale);
 # "log" multiplies by exp(N(0, s)), "lin" adds N(0, s) and clips to the valid range.
 _SPREAD: dict[str, tuple[str, float]] = {
@@ -117,6 +121,24 @@ def labelled_bank(n: int, spread: float = 0.8) -> list[Material]:
         out.append(_member(centre, f"material-{len(out) + 1:02d}", rng, spread))
         i += 1
     return out[:n]
+
+
+def check_world_material(index: int) -> Material:
+    """The labelled world's material ``index``, or a ``ConfigError`` that gives the range.
+
+    A live skin (``sim://?material=``) sweeps one of the ``WORLD_MATERIALS`` named
+    materials; ``labelled_bank(n)`` with ``n`` beyond them invents numbered ones for
+    bigger synthetic datasets, which a ``sim://`` index never reaches.
+    """
+    from tactedge.errors import ConfigError
+
+    bank = labelled_bank(WORLD_MATERIALS)
+    if not 0 <= index < WORLD_MATERIALS:
+        raise ConfigError(
+            f"material {index} is not one of the simulated world's {WORLD_MATERIALS} materials: "
+            f"give 0..{WORLD_MATERIALS - 1} (0 {bank[0].name}, 1 {bank[1].name}, ..., "
+            f"{WORLD_MATERIALS - 1} {bank[-1].name}; docs/synthetic-skin.md lists them)")
+    return bank[index]
 
 
 def unlabelled_bank(n: int = 62) -> list[Material]:

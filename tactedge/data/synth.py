@@ -27,7 +27,14 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.data.format import Dataset
-from tactedge.data.materials import WORLD_SEED, Material, labelled_bank, unlabelled_bank
+from tactedge.data.materials import (
+    WORLD_MATERIALS,
+    WORLD_SEED,
+    Material,
+    check_world_material,
+    labelled_bank,
+    unlabelled_bank,
+)
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
 
@@ -330,11 +337,9 @@ class SweepStream:
     def __init__(self, material: int, seed: int = 0, geometry: SensorGeometry | None = None,
                  length: int = 1000) -> None:
         self.geometry = geometry or SensorGeometry()
-        n_mat = max(36, material + 1)
-        if material < 0:
-            raise ConfigError(f"material must be >= 0, got {material}")
+        self.material_info = check_world_material(material)
         self.material = material
-        self._bank = labelled_bank(n_mat)
+        self._bank = labelled_bank(WORLD_MATERIALS)
         self._rng = np.random.default_rng([seed, SYNTH_VERSION, 2, material])
         self._day = _days(self._rng, 1, self.geometry.taxels)
         self._skin = _Skin.make(self.geometry.taxels)

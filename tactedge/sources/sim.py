@@ -3,6 +3,10 @@
 ``sim://?material=3&seed=1&rate=750&rows=4&cols=4&bits=8&speed=1.0|max
 &framing=hid|bulk&faults=drop:0.01,corrupt:0.01,unplug@2000&downtime=0.5``
 
+``material`` is one of the simulated world's 36 named materials, 0..35 in the
+labelled bank's order (0 cotton ... 35 corduroy, ``docs/synthetic-skin.md``);
+any other index is refused with that range.
+
 The whole decode path runs on its bytes. Faults, each ``kind:probability``
 (per report) or ``kind@N`` (at the N-th report, 0-based; may repeat):
 
@@ -104,10 +108,14 @@ class SimSource(FrameSource):
             raise ConfigError(f"sim:// speed must be positive or None (max), got {speed}")
         if downtime < 0 or reports_per_read < 1:
             raise ConfigError("sim:// needs downtime >= 0 and reports_per_read >= 1")
+        self.material: int | None = None
+        self.material_name: str | None = None  # None with a caller's own generator
         if generator is None:
             from tactedge.data.synth import SweepStream
 
-            generator = SweepStream(material, seed, geometry).read
+            stream = SweepStream(material, seed, geometry)
+            self.material, self.material_name = material, stream.material_info.name
+            generator = stream.read
         self.plan = faults if isinstance(faults, FaultPlan) else FaultPlan.parse(faults)
         self.firmware = SimFirmware(
             geometry, generator, seed=seed, serial=serial or f"SIM{material:02d}{seed % 1000:03d}",
