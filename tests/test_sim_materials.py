@@ -8,6 +8,7 @@ from tactedge.cli import main
 from tactedge.data.materials import WORLD_MATERIALS, labelled_bank
 from tactedge.errors import ConfigError
 from tactedge.sources import open_sensor
+from tactedge.sources.sim import SimSource
 
 
 @pytest.mark.parametrize("material", [-1, 36, 999])
@@ -27,6 +28,7 @@ def test_every_world_material_streams_and_view_names_it(capsys: pytest.CaptureFi
     assert WORLD_MATERIALS == 36 and len(set(names)) == 36
     for k in (0, 35):
         with open_sensor(f"sim://?material={k}&speed=max") as skin:
+            assert isinstance(skin, SimSource)
             assert len(skin.read(1.0)) > 0 and skin.material_name == names[k]
     assert main(["view", "sim://?material=35&speed=max", "--once"]) == 0
     assert capsys.readouterr().out.splitlines()[-1].startswith("sim material 35 (corduroy)")
