@@ -1,0 +1,83 @@
+"""Data-parallel pretraining: two gloo processes match one process with the same global batch."""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import dist_toy  # noqa: E402
+
+from tactedge.train.distributed import (  # noqa: E402
+    SINGLE,
+    DistContext,
+    GlobalBatchNorm,
+    global_batchnorm,
+    global_moments,
+)
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_rows_cover_a_batch_once_in_order() -> None:
+    for n in (1, 2, 9, 13):
+        for world in (1, 2, 3):
+            parts = [DistContext(r, world).rows(n) for r in range(world)]
+            got = np.concatenate([np.arange(n)[p] for p in parts])
+            assert got.tolist() == list(range(n))
+            sizes = [p.stop - p.start for p in parts]
+            assert max(sizes) - min(sizes) <= 1
+
+
+def test_single_process_changes_nothing() -> None:
+    torch.manual_seed(0)
+    bn = torch.nn.BatchNorm2d(3)
+    g = global_batchnorm(torch.nn.Sequential(bn))[0]
+    assert isinstance(g, GlobalBatchNorm) and g.weight is bn.weight
+    x = torch.randn(5, 3, 7, 2)
+    ref = torch.nn.BatchNorm2d(3)
+    ref.load_state_dict(bn.state_dict())
+    assert torch.equal(g(x), ref(x))
+    assert torch.equal(g.running_var, ref.running_var)
+    mean, var, count = global_moments(x)
+    assert float(count) == 5 * 7 * 2
+    assert torch.allclose(mean, x.mean((0, 2, 3)), atol=1e-6)
+    assert torch.allclose(var, x.var((0, 2, 3), unbiased=False), atol=1e-6)
+    m = (torch.arange(7) < 3).to(x.dtype)[None, None, :, None]
+    mean_m, _, count_m = global_moments(x, m)
+    assert float(count_m) == 5 * 3 * 2
+    assert torch.allclose(mean_m, x[:, :, :3].mean((0, 2, 3)), atol=1e-6)
+    out = SINGLE.step_out(torch.tensor(2.0), 4, 4, {"a": 1.0})
+    assert (float(out.loss), out.n, out.sums) == (2.0, 4, {"a": 1.0})
+
+
+@pytest.mark.slow
+def test_two_gloo_ranks_match_one_process_for_20_steps(tmp_path: Path) -> None:
+    mp = torch.multiprocessing
+    mp.spawn(dist_toy.rank_main, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
+    ranks = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(2)]
+    single = dist_toy.run()
+    ref = np.asarray(single["losses"])
+    assert ref.size == 20 and np.all(np.isfinite(ref))
+    assert ref[-1] < ref[0]  # it learns something, so the steps are not all alike
+    for r in ranks:
+        got = np.asarray(r["losses"])
+        assert got.shape == ref.shape
+        rel = np.abs(got - ref) / np.abs(ref)
+        assert rel.max() < 1e-5, f"step losses differ by {rel.max():.2e} relative"
+    # every rank holds the same weights and the same EMA target (BatchNorm buffers included)
+    for part in ("context", "target"):
+        a, b = ranks[0][part], ranks[1][part]
+        for k in a:
+            np.testing.assert_allclose(a[k], b[k], rtol=0, atol=0, err_msg=f"{part}.{k}")
+            np.testing.assert_allclose(a[k], single[part][k], rtol=1e-4, atol=1e-6,
+                                       err_msg=f"{part}.{k} vs one process")
