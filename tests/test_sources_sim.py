@@ -221,3 +221,31 @@ def test_backends_are_imported_lazily_and_entry_points_add_schemes(monkeypatch) 
     monkeypatch.setattr(sources, "entry_points", lambda group: [bad])
     with pytest.raises(ConfigError, match="not a FrameSource"):
         open_sensor("bad://")
+
+
+@pytest.mark.parametrize("framing, extra", [("hid", ""), ("bulk", ",garbage:0.02")])
+def test_injected_counters_account_for_every_numbered_frame(framing: str, extra: str) -> None:
+    """sim.frames = decoded + dropped + corrupted + overflow, under the soak's fault mix.
+
+    Not with ``dup``: a duplicated first report of a boot carries the BOOT flag again
+    and the decoder takes it for one more reboot (its frames are delivered twice); nor
+    with ``reorder``, whose late report the decoder may, after an overflow, take for
+    a restart."""
+    faults = "drop:0.02,corrupt:0.02,reset:0.005,unplug:0.004,saturate:0.01" + extra
+    clock = FakeClock()
+    with sim(faults, clock=clock, speed=1.0, downtime=0.2, reconnect=True, seed=3,
+             framing=framing) as s:
+        delivered = reads = 0
+        while s.injected.reports < 6000:
+            delivered += len(s.read(0.5))
+            reads += 1
+            if reads % 500 == 0:
+                clock.now += 1.0  # the reader stalls: the device buffer overflows
+        c, inj = s.counters, s.injected
+        assert min(inj.dropped, inj.corrupted, inj.resets, inj.unplugs, inj.overflow_frames) > 0
+        assert delivered == c.frames
+        if framing == "hid":  # on a bulk stream a corrupt frame may resync as garbage bytes
+            assert c.crc_errors + c.malformed == inj.corrupted
+        assert inj.frames == (c.frames + inj.dropped_frames + inj.corrupted_frames
+                              + inj.overflow_frames)
+        assert inj.reports * s.firmware.fpr + inj.overflow_frames == inj.frames

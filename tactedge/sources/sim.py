@@ -16,13 +16,22 @@ The whole decode path runs on its bytes. Faults, each ``kind:probability``
 - ``saturate`` a hard press: 50 frames at the ADC maximum on some taxels;
 - ``reset`` the device reboots (new boot id, sequence from 0);
 - ``unplug`` the device vanishes for ``downtime`` seconds, then comes back rebooted.
+
+``SimSource.injected`` counts what the emulator did (:class:`SimCounters`): the ground
+truth a soak test holds the decoder's and the stream's counters against. Every frame
+the device numbered was delivered, or sent in a dropped or corrupted report, or
+skipped in a device-buffer overflow: ``injected.frames = counters.frames +
+dropped_frames + corrupted_frames + overflow_frames``, exactly, for any mix of drop,
+corrupt, garbage, saturate, reset and unplug. (``dup`` and ``reorder`` break the
+equality on purpose: the decoder refuses duplicates and late frames, counted as
+such, except a duplicated boot report, which reads as one more reboot.)
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -34,7 +43,7 @@ from tactedge.sources import SourceURL
 from tactedge.sources._firmware import FrameGenerator, SimFirmware
 from tactedge.sources.base import FrameSource, RawChunk
 
-__all__ = ["FAULT_KINDS", "FaultPlan", "SimSource"]
+__all__ = ["FAULT_KINDS", "FaultPlan", "SimCounters", "SimSource"]
 
 FAULT_KINDS = ("drop", "corrupt", "dup", "reorder", "garbage", "saturate", "reset", "unplug")
 SATURATION_FRAMES = 50
@@ -76,6 +85,33 @@ class FaultPlan:
 
     def __bool__(self) -> bool:
         return bool(self.rates or self.at)
+
+
+@dataclass
+class SimCounters:
+    """What the emulated skin and its wire did (mutable: it grows as the source runs).
+
+    ``frames``: frames the device numbered (in every report it made, plus those an
+    overflow skipped); ``*_frames``: how many of them went with each fault;
+    ``corrupted``: corrupt reports on the wire (one sent twice counts twice).
+    """
+
+    frames: int = 0
+    reports: int = 0
+    dropped: int = 0
+    dropped_frames: int = 0
+    corrupted: int = 0
+    corrupted_frames: int = 0
+    overflow_frames: int = 0
+    duplicated: int = 0
+    reordered: int = 0
+    garbage: int = 0
+    saturations: int = 0
+    resets: int = 0
+    unplugs: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
 
 
 class SimSource(FrameSource):
@@ -130,6 +166,7 @@ class SimSource(FrameSource):
         self._held: bytes | None = None  # a report being reordered
         self._unplugged = False
         self._up_at = 0.0
+        self.injected = SimCounters()
         super().__init__(geometry, clock=clock, sleep=sleep, **common)
         self._restart_clock()
 
@@ -178,6 +215,8 @@ class SimSource(FrameSource):
                 if k > MAX_BACKLOG_REPORTS:  # the reader fell behind: the device buffer overflowed
                     skipped = (k - MAX_BACKLOG_REPORTS) * fpr
                     self.firmware.skip(skipped)
+                    self.injected.frames += skipped
+                    self.injected.overflow_frames += skipped
                     self._produced += skipped
                     k = MAX_BACKLOG_REPORTS
                 return k
@@ -193,6 +232,7 @@ class SimSource(FrameSource):
         k = self._due_reports(timeout)
         out: list[bytes] = []
         fw = self.firmware
+        c = self.injected
         for _ in range(k):
             i = self._index
             self._index += 1
@@ -200,17 +240,30 @@ class SimSource(FrameSource):
             if self._hit("unplug", i):
                 self._unplugged = True
                 self._up_at = self._clock() + self.downtime
+                c.unplugs += 1
                 break
             if self._hit("reset", i):
                 fw.boot()
+                c.resets += 1
             if self._hit("saturate", i):
                 fw.saturate(SATURATION_FRAMES)
+                c.saturations += 1
+            seq = fw.seq
             report = fw.next_report()
+            n = fw.seq - seq
+            c.reports += 1
+            c.frames += n
             if self._hit("drop", i):
+                c.dropped += 1
+                c.dropped_frames += n
                 continue
-            if self._hit("corrupt", i):
+            corrupt = self._hit("corrupt", i)
+            if corrupt:
                 report = self._corrupt(report)
+                c.corrupted += 1
+                c.corrupted_frames += n
             if self._hit("garbage", i):
+                c.garbage += 1
                 out.append(self._rng.integers(0, 256, int(self._rng.integers(1, 40)), np.uint8)
                            .tobytes())
             if self._held is not None:
@@ -218,10 +271,13 @@ class SimSource(FrameSource):
                 self._held = None
                 continue
             if self._hit("reorder", i):
+                c.reordered += 1
                 self._held = report
                 continue
             out.append(report)
             if self._hit("dup", i):
+                c.duplicated += 1
+                c.corrupted += corrupt  # a corrupt report sent twice: two on the wire
                 out.append(report)
         if not out and self._unplugged:
             raise DeviceDisconnectedError("sim:// skin unplugged")
@@ -245,7 +301,10 @@ class SimSource(FrameSource):
         if self._clock() < self._up_at:
             return False
         self._unplugged = False
-        self._held = None
+        if self._held is not None:  # a report held back for reordering never arrives
+            self.injected.dropped += 1
+            self.injected.dropped_frames += self.firmware.fpr
+            self._held = None
         self.firmware.boot()  # it lost bus power: a fresh boot
         self._restart_clock()
         return True
