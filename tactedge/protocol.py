@@ -63,6 +63,7 @@ __all__ = [
 ]
 
 _U32 = 1 << 32
+_MASK = _U32 - 1
 _HALF = 1 << 31
 _PREFIX = BULK_PREFIX.size
 _FORMATS = tuple(SampleFormat)
@@ -122,7 +123,8 @@ class Decoder:
         self._fmt = fmt
         self._pinned = taxels is not None or fmt is not None
         self._other: tuple[int, SampleFormat] | None = None  # a layout seen in a row ...
-        self._streak = 0  # ... this many times since the last report of the stream's layout
+        self._streak = 0  # ... this many times ...
+        self._streak_mark = 0  # ... while counters.reports (the stream's layout) stood here
         self._window = reorder_window
         self._buf = bytearray()
         self._quiet = 0  # bulk: rejections starting before this offset of _buf are not counted
@@ -224,9 +226,8 @@ class Decoder:
         c.reports += k
         c.overruns += int(np.count_nonzero(flags & _OVERRUN))
         c.saturated += int(np.count_nonzero(flags & _SATURATED))
-        self._streak = 0
-        # §9 time: each report's time is the value = t_us (mod 2^32) nearest the time its
-        # sequence distance from the previous delivered report predicts (_unwrap_time, batched)
+        # §9.3 time, batched: each report's time is the value = t_us (mod 2^32) nearest the
+        # time its sequence distance from the previous delivered report predicts (_report)
         t32 = np.ascontiguousarray(arr[:, 16:20]).view("<u4").ravel().astype(np.int64)
         advance = np.full(k, n, np.int64)
         advance[0] = self._next - self._s_ref
@@ -295,7 +296,7 @@ class Decoder:
                 break  # wait for the rest of this frame
             counted = i >= self._quiet
             if self._report(memoryview(buf)[i + _PREFIX : i + _PREFIX + n], t_host, acc, False,
-                            counted):
+                            counted, n):
                 pos = i + _PREFIX + n  # a CRC-valid frame is consumed whole, even if dropped
                 self._quiet = 0
             else:
@@ -341,14 +342,16 @@ class Decoder:
         return size if size <= MAX_REPORT_BYTES else None
 
     def _report(self, r: memoryview, t_host: float, acc: _Accumulator, padded: bool,
-                count: bool = True) -> bool:
+                count: bool = True, size: int | None = None) -> bool:
         """One report; ``True`` when its CRC holds (a bulk frame then is consumed whole).
-        ``count``: a rejection counts as malformed / crc_error (bulk: outside a quiet span)."""
+        ``count``: a rejection counts as malformed / crc_error (bulk: outside a quiet span).
+        ``size``: the caller has checked the header already and this is the size it implies."""
         c = self.counters
-        size = self._expected_size(r, 0) if len(r) >= OVERHEAD else None
-        if size is None or size > len(r) or (not padded and size != len(r)):
-            c.malformed += count
-            return False
+        if size is None:
+            size = self._expected_size(r, 0) if len(r) >= OVERHEAD else None
+            if size is None or size > len(r) or (not padded and size != len(r)):
+                c.malformed += count
+                return False
         (crc,) = CRC.unpack_from(r, size - CRC.size)
         if zlib.crc32(r[: size - CRC.size]) != crc:
             c.crc_errors += count
@@ -359,8 +362,6 @@ class Decoder:
             if not self._relayout(t, fmt, not acc.rows):
                 c.wrong_layout += 1
                 return True
-        elif self._streak:
-            self._streak = 0
         c.reports += 1
         first, lost_before = self._sequence(seq32, n, boot, flags)
         if first >= n:
@@ -370,8 +371,19 @@ class Decoder:
         if flags & _SATURATED:
             c.saturated += 1
         s = self._next - n  # this report's first frame, unwrapped
-        acc.add(r[HEADER.size : size - CRC.size], fmt, n, t, first, s + first,
-                self._unwrap_time(t32, s, period), period, lost_before, t_host)
+        # §9.3, inline (the per-report path): the first report of a stream is taken as sent;
+        # later ones get the value = t32 (mod 2^32) nearest to the time predicted from the
+        # last delivered report, t_ref + (s - s_ref) * period_us, so a gap of any length
+        # within a boot unwraps exactly while period_us is right to 1/2 µs
+        if self._s_ref is None:
+            t0 = t32
+        else:
+            pred = self._t_ref + (s - self._s_ref) * period
+            t0 = pred + ((t32 - pred + _HALF) & _MASK) - _HALF
+        self._t_ref = t0
+        self._s_ref = s
+        acc.add(r[HEADER.size : size - CRC.size], fmt, n, t, first, s + first, t0, period,
+                lost_before, t_host)
         return True
 
     def _relayout(self, t: int, fmt: SampleFormat, call_empty: bool) -> bool:
@@ -386,13 +398,14 @@ class Decoder:
                 return True
         if self._pinned:
             return False
-        if self._other != (t, fmt):
-            self._other, self._streak = (t, fmt), 0
+        if self._other != (t, fmt) or self._streak_mark != self.counters.reports:
+            # a new run: another layout, or a report of the stream's layout came between
+            self._other, self._streak, self._streak_mark = (t, fmt), 0, self.counters.reports
         self._streak += 1
         if self._streak < RELEARN_AFTER or not call_empty:
             return False
         self._taxels, self._fmt = t, fmt
-        self._other, self._streak = None, 0
+        self._other = None
         self.counters.relearns += 1
         self._boot = None  # a new stream: nothing counted lost, a discontinuity marked
         self._pending_gap = True
@@ -453,19 +466,6 @@ class Decoder:
 
     def _in_hole(self, s: int) -> bool:
         return any(a <= s < b for a, b in self._holes)
-
-    def _unwrap_time(self, t32: int, s: int, period: int) -> int:
-        """§9: device time is 32-bit µs (wraps every 71.6 min). The first report of a boot
-        is taken as sent; later ones get the value = t32 (mod 2^32) nearest to the time
-        predicted from the last delivered report, ``t_ref + (s - s_ref) * period_us``, so a
-        gap of any length within a boot unwraps exactly while the period is right to 1/2."""
-        if self._s_ref is None:
-            t = t32
-        else:
-            pred = self._t_ref + (s - self._s_ref) * period
-            t = pred + (t32 - pred + _HALF) % _U32 - _HALF
-        self._t_ref, self._s_ref = t, s
-        return t
 
     def _emit(self, acc: _Accumulator) -> FrameBatch:
         taxels = self._taxels or 1
