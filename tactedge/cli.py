@@ -45,6 +45,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("tactedge.commands.export", "export a run to an fp32 or int8 ONNX bundle"),
     "bench": ("tactedge.commands.bench", "benchmarks: 'preprocess' or a model bundle"),
     "info": ("tactedge.commands.info", "print a bundle's metadata"),
+    "recalibrate": ("tactedge.commands.recalibrate",
+                    "fit a new head from a few labelled touches; write a new bundle"),
 }
 
 

@@ -21,8 +21,10 @@ translated at the boundary into these classes, with the original kept as
     │   ├── BundleCorruptError             not a readable ONNX file / metadata broken
     │   ├── BundleVersionError             unknown bundle format version
     │   └── BundleGeometryError            the source cannot supply the bundle's geometry
-    └── ExportError                        a run cannot be exported to a bundle
-        └── VerificationError              the exported graph failed a check; nothing written
+    ├── ExportError                        a run cannot be exported to a bundle
+    │   └── VerificationError              the exported graph failed a check; nothing written
+    └── RecalibrationError                 a new head cannot be fitted or written; nothing written
+        └── ShotError                      a recorded sample is unusable (names the sample)
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ __all__ = [
     "MissingDependencyError",
     "PreprocessError",
     "ProtocolError",
+    "RecalibrationError",
+    "ShotError",
     "SourceError",
     "SourceTimeoutError",
     "TactedgeError",
@@ -166,3 +170,11 @@ def require(module: str, extra: str, purpose: str = "") -> object:
         return importlib.import_module(module)
     except ImportError as exc:
         raise MissingDependencyError(module, extra, purpose) from exc
+
+
+class RecalibrationError(TactedgeError):
+    """A recalibration cannot fit or write a head; the parent bundle is untouched."""
+
+
+class ShotError(RecalibrationError):
+    """A recorded sample (a shot) is unusable: NaN, saturated, not in contact, a duplicate."""

@@ -1,0 +1,177 @@
+"""``tactedge recalibrate --model M --out M2``: teach the hand new or drifted materials.
+
+Shots come from a recorded dataset (``--data PATH``, e.g. from ``tactedge
+record``) or are captured live (``--source URL --labels oak,felt --shots K``:
+a prompt per touch, contact waited for, each window checked, bad touches
+redone; no prompts when stdin is not a terminal). The parent bundle is only
+read; the new one is sealed, loaded back and written atomically. ``--install
+PATH`` then replaces the daemon's model file atomically and asks a running
+daemon (``--socket``) to reload. Torch is never imported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import sys
+from pathlib import Path
+from typing import Any
+
+from tactedge.errors import ConfigError, RecalibrationError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", default=None, help="parent bundle (default: the shipped one)")
+    parser.add_argument("--out", required=True, help="the new bundle to write")
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", help="recorded, labelled dataset of the shots")
+    src.add_argument("--source", help="live skin URL (sim://, hid://, usb://, replay://)")
+    parser.add_argument("--labels", default=None, help="with --source: comma-separated labels")
+    parser.add_argument("--shots", type=int, default=5, help="with --source: touches per label")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--add", action="store_true", help="add the shots' classes to the known ones")
+    mode.add_argument("--replace", action="store_true",
+                      help="refit the named known classes from the shots")
+    parser.add_argument("--method", choices=("auto", "logreg", "prototype"), default="auto",
+                        help="head: logistic regression, nearest prototype, or auto "
+                             "(prototype when a class has a single shot)")
+    parser.add_argument("--features", choices=("hidden", "embedding"), default="hidden",
+                        help="fit on the hidden layer of the trained head (default) or the "
+                             "encoder output")
+    parser.add_argument("--memory-from", default=None,
+                        help="labelled dataset of the known classes, for a bundle that carries "
+                             "no class memory (--add / --replace)")
+    parser.add_argument("--install", default=None, metavar="PATH",
+                        help="also replace this model file (the daemon's) atomically")
+    parser.add_argument("--socket", default=None,
+                        help="with --install: the daemon's Unix socket to ask for a reload")
+    parser.add_argument("--timeout", type=float, default=30.0,
+                        help="with --source: seconds to wait for each touch")
+    parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def _shots_from_data(path: str) -> Any:
+    from tactedge.data import load_dataset
+    from tactedge.recalibrate import Shots
+
+    return Shots.from_dataset(load_dataset(path), source=str(path))
+
+
+def _capture(args: argparse.Namespace, parent: bytes) -> Any:
+    from tactedge.recalibrate.capture import Capture
+    from tactedge.runtime.bundle import Bundle
+    from tactedge.sources import open_sensor
+
+    if not args.labels:
+        raise ConfigError("--source needs --labels a,b,...")
+    labels = [s.strip() for s in args.labels.split(",") if s.strip()]
+    if args.shots < 1:
+        raise ConfigError(f"--shots must be >= 1, got {args.shots}")
+    meta = Bundle.from_bytes(parent).metadata
+    interactive = sys.stdin.isatty()
+    with open_sensor(args.source) as skin:
+        geometry = getattr(skin, "geometry", None)
+        if geometry is not None:
+            from tactedge.runtime.bundle import check_geometry
+
+            check_geometry(meta, geometry)
+        cap = Capture(meta, skin, say=lambda s: print(s, file=sys.stderr, flush=True),
+                      ask=input if interactive else None, timeout_s=args.timeout)
+        return cap.collect(labels, args.shots)
+
+
+def reload_daemon(sock_path: str, timeout: float = 5.0) -> dict[str, Any]:
+    """Ask the daemon at ``sock_path`` to reload (``docs/daemon-protocol.md``)."""
+    import tactedge
+
+    client_cls = getattr(tactedge, "DaemonClient", None)
+    if client_cls is not None:
+        with client_cls(sock_path) as client:
+            return dict(client.reload())
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(timeout)
+        s.connect(sock_path)
+        s.sendall(b'{"request": "reload"}\n')
+        buf = b""
+        while not buf.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+    reply: dict[str, Any] = json.loads(buf.decode() or "{}")
+    return reply
+
+
+def run(args: argparse.Namespace) -> int:
+    from tactedge.recalibrate import Options, recalibrate
+    from tactedge.recalibrate.core import Mode
+    from tactedge.recalibrate.writer import write_bundle
+    from tactedge.runtime.bundle import default_model_path
+
+    parent_path = Path(args.model) if args.model else default_model_path()
+    out = Path(args.out)
+    if out.exists() and out.resolve() == parent_path.resolve():
+        raise RecalibrationError(f"--out {out} is the parent bundle; it is never modified")
+    if out.exists() and not args.force:
+        raise ConfigError(f"{out} exists (use --force to replace it)")
+    if args.socket and not args.install:
+        raise ConfigError("--socket needs --install")
+    try:
+        parent = parent_path.read_bytes()
+    except OSError as exc:
+        raise RecalibrationError(f"cannot read the parent bundle {parent_path}: {exc}") from exc
+    shots = _shots_from_data(args.data) if args.data else _capture(args, parent)
+    memory = _shots_from_data(args.memory_from) if args.memory_from else None
+    mode: Mode = "add" if args.add else "replace" if args.replace else "fresh"
+    options = Options(mode=mode, method=args.method, features=args.features)
+    result = recalibrate(parent, shots, options, memory_from=memory)
+    write_bundle(out, result.data, parent=parent_path)
+    report = dict(result.report)
+    report["out"] = str(out)
+    report["parent_path"] = str(parent_path)
+    if args.install:
+        write_bundle(args.install, result.data, parent=parent_path)
+        report["installed"] = str(args.install)
+        if args.socket:
+            try:
+                report["daemon_reload"] = reload_daemon(args.socket)
+            except OSError as exc:
+                report["daemon_reload"] = {"ok": False, "error": str(exc)}
+    if args.json:
+        print(json.dumps(report, indent=2, sort_keys=True))
+    else:
+        print(format_report(report))
+    return 0
+
+
+def format_report(r: dict[str, Any]) -> str:
+    lines = [
+        f"wrote {r['out']}  ({r['classes']} classes, {r['shots']} shots, mode {r['mode']}, "
+        f"head {r['method']}, {r['seconds']:.1f} s)",
+        "leave-one-out accuracy on the shots: "
+        + (f"{r['loo_accuracy']:.1%} of {r['loo_samples']}" if r["loo_accuracy"] is not None
+           else "n/a (a single shot per class)"),
+    ]
+    conv = r["convergence"]
+    lines.append(f"solver: {conv['solver']}, converged {conv['converged']} after "
+                 f"{conv['iterations']} iterations; regularisation {r['regularisation']}")
+    per = r["per_class_accuracy"]
+    if per:
+        worst = sorted(per.items(), key=lambda kv: kv[1])[:5]
+        lines.append("weakest classes: " + ", ".join(f"{k} {v:.0%}" for k, v in worst))
+    if r["confusable_pairs"]:
+        lines.append("confusable: " + ", ".join(
+            f"{a}/{b} ×{p['confusions']}" for p in r["confusable_pairs"] for a, b in
+            [p["classes"]]))
+    ch = r["changed"]
+    lines.append(f"vs the parent: added {ch['added'] or 'none'}, removed "
+                 f"{len(ch['removed'])}, refitted {ch['refitted'] or 'none'}, kept from "
+                 f"memory {len(ch['kept_from_memory'])}; {ch['head']}")
+    for w in r["warnings"]:
+        lines.append(f"warning: {w}")
+    if "installed" in r:
+        lines.append(f"installed as {r['installed']}"
+                     + (f"; daemon: {r['daemon_reload']}" if "daemon_reload" in r else ""))
+    return "\n".join(lines)

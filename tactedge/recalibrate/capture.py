@@ -1,0 +1,119 @@
+"""Interactive capture: one labelled touch at a time from a live skin.
+
+For each label and shot the technician is prompted, the stream is read until
+a whole window is in contact (the bundle's contact gate, every frame), the
+window is checked (:func:`tactedge.recalibrate.shots.problems`) and, when a
+check fails, the touch is asked for again. The clock and the prompt are
+injectable so that tests drive it with a fake source and no terminal.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from tactedge.errors import ShotError
+from tactedge.frame import FrameBatch
+from tactedge.recalibrate.shots import Shots, problems
+from tactedge.runtime.metadata import BundleMetadata
+
+__all__ = ["Capture"]
+
+
+@dataclass
+class Capture:
+    """Collect ``shots`` windows per label from ``source`` (an iterable of FrameBatch)."""
+
+    meta: BundleMetadata
+    source: Iterable[FrameBatch]
+    say: Callable[[str], None]
+    ask: Callable[[str], str] | None = None  # None: non-interactive (accept checked touches)
+    timeout_s: float = 30.0
+    max_tries: int = 5
+    clock: Callable[[], float] = time.monotonic
+
+    def __post_init__(self) -> None:
+        from tactedge.preprocess import Normalizer
+
+        self._norm = Normalizer.from_dict(self.meta.normalization)
+        self._frames: Iterator[FrameBatch] = iter(self.source)
+        self._buf = np.empty((0, self.meta.geometry.taxels), np.float32)
+        self.redone = 0
+
+    def _next_window(self) -> npt.NDArray[Any]:
+        """The next window of L frames in contact throughout (no gap inside)."""
+        length = self.meta.window.length
+        gate = self.meta.contact_gate
+        start = self.clock()
+        while self.clock() - start < self.timeout_s:
+            try:
+                batch = next(self._frames)
+            except StopIteration:
+                raise ShotError("the source ended before a touch was recorded") from None
+            if len(batch) == 0:
+                continue
+            lost = np.asarray(batch.lost_before)
+            cut = np.flatnonzero(lost > 0)
+            frames = np.asarray(batch.taxels)
+            if cut.size:
+                self._buf = self._buf[:0]
+                frames = frames[int(cut[-1]):]
+            self._buf = np.concatenate([self._buf, frames.astype(np.float32)])
+            if gate is not None and len(self._buf):
+                x = self._norm(self._buf[None])[0]
+                touching = gate.frame_statistic(x[None])[0] > gate.frame_threshold
+                # Keep only the frames after the last one out of contact: a window must be
+                # in contact from its first frame to its last.
+                idle = np.flatnonzero(~touching)
+                if idle.size and len(self._buf) - int(idle[-1]) - 1 < length:
+                    tail = self._buf[int(idle[-1]) + 1:]
+                    if len(tail) < length:
+                        self._buf = tail
+                        continue
+            if len(self._buf) >= length:
+                window = self._buf[-length:].copy()
+                self._buf = self._buf[:0]
+                return window
+        raise ShotError(f"no steady contact within {self.timeout_s:g} s")
+
+    def collect(self, labels: list[str], shots: int) -> Shots:
+        raws: list[npt.NDArray[Any]] = []
+        names: list[str] = []
+        dtype = np.uint8 if self.meta.geometry.adc_bits <= 8 else np.uint16
+        total = len(labels) * shots
+        for label in labels:
+            prev: npt.NDArray[Any] | None = None
+            for k in range(shots):
+                for _attempt in range(self.max_tries):
+                    where = f"[{len(raws) + 1}/{total}] {label}: touch {k + 1} of {shots}"
+                    if self.ask is not None:
+                        self.ask(f"{where} — press Enter, then touch and slide")
+                    else:
+                        self.say(where)
+                    w = self._next_window()
+                    raw = np.clip(np.rint(w), 0, self.meta.geometry.adc_max).astype(dtype) \
+                        if np.isfinite(w).all() else w
+                    x = self._norm(raw[None])[0]
+                    bad = problems(raw, x, self.meta.contact_gate, self.meta.geometry.adc_max,
+                                   prev)
+                    if not bad and self.ask is not None:
+                        answer = self.ask("  ok — Enter to keep it, r to redo: ").strip().lower()
+                        if answer.startswith("r"):
+                            bad = ["redo asked for"]
+                    if not bad:
+                        raws.append(raw)
+                        names.append(label)
+                        prev = raw
+                        break
+                    self.redone += 1
+                    self.say(f"  redo: {'; '.join(bad)}")
+                else:
+                    raise ShotError(f"{label}: no usable touch after {self.max_tries} tries")
+        return Shots(np.stack(raws), tuple(names), source="interactive capture")
+
+

@@ -1,0 +1,381 @@
+"""One recalibration: a parent bundle and labelled shots in, a new bundle's bytes out.
+
+The road, in named steps: check the shots → normalize them as the parent does →
+features from the parent's graph → the label set of the mode (``fresh``,
+``add``, ``replace``), with the class memory standing in for known classes that
+have no shots → refuse classes the shots cannot tell apart → fit the head
+(:mod:`.heads`) → leave-one-out report → metadata version 2 with lineage →
+seal and verify (:mod:`.writer`). Nothing is written here; the parent is only read.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from tactedge.errors import ConfigError, PreprocessError, RecalibrationError, ShotError
+from tactedge.recalibrate.features import FeatureGraph, Features
+from tactedge.recalibrate.heads import HeadFit, fit_linear_head, fit_prototype_head
+from tactedge.recalibrate.logreg import fit_logreg
+from tactedge.recalibrate.shots import Shots, problems
+from tactedge.recalibrate.writer import bundle_bytes
+from tactedge.runtime import integrity
+from tactedge.runtime.bundle import Bundle
+from tactedge.runtime.head import ClassMemory
+from tactedge.runtime.metadata import BundleMetadata
+
+__all__ = ["MODES", "Options", "Result", "class_memory", "recalibrate"]
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+Mode = Literal["fresh", "add", "replace"]
+Method = Literal["auto", "logreg", "prototype"]
+MODES: tuple[Mode, ...] = ("fresh", "add", "replace")
+# Two classes whose mean features differ by less than this (RMS over standardised
+# dimensions) cannot be told apart: the recalibration is refused.
+SAME_CLASS_RMS = 1e-3
+# Exact leave-one-out refits for the report up to this many samples; k-fold beyond.
+_LOO_MAX = 600
+
+
+@dataclass(frozen=True)
+class Options:
+    mode: Mode = "fresh"
+    method: Method = "auto"
+    features: Features = "hidden"
+    memory_per_class: int = 10  # pseudo-samples per known class drawn from the memory
+    seed: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class Result:
+    data: bytes
+    metadata: BundleMetadata
+    report: dict[str, Any] = field(default_factory=dict)
+
+
+def _normalized(parent: Bundle, shots: Shots) -> npt.NDArray[np.float32]:
+    from tactedge.preprocess import Normalizer
+
+    meta = parent.metadata
+    want = (meta.window.length, meta.geometry.taxels)
+    if shots.raw.shape[1:] != want:
+        raise ShotError(
+            f"shots are windows {list(shots.raw.shape[1:])}; the bundle needs {list(want)} "
+            "(window length × taxels)"
+        )
+    try:
+        norm = Normalizer.from_dict(meta.normalization)
+        out: npt.NDArray[np.float32] = norm(shots.raw)
+    except (ConfigError, PreprocessError) as exc:
+        raise RecalibrationError(f"cannot normalize the shots: {exc}") from exc
+    return out
+
+
+def _shot_warnings(parent: Bundle, shots: Shots, x: npt.NDArray[np.float32]) -> list[str]:
+    meta = parent.metadata
+    out = []
+    for i in range(len(shots)):
+        prev = shots.raw[i - 1] if i and shots.labels[i - 1] == shots.labels[i] else None
+        for p in problems(shots.raw[i], x[i], meta.contact_gate, meta.geometry.adc_max, prev):
+            out.append(f"{shots.describe(i)}: {p}")
+    return out
+
+
+def class_memory(feat: F64, labels: I64, names: tuple[str, ...]) -> ClassMemory:
+    """Per-class means and the pooled within-class std of ``feat`` (labels index names)."""
+    k = len(names)
+    counts = np.bincount(labels, minlength=k)
+    if (counts == 0).any():
+        raise RecalibrationError(f"no samples of {[names[c] for c in np.flatnonzero(counts == 0)]}")
+    mean = np.stack([feat[labels == c].mean(axis=0) for c in range(k)])
+    resid = feat - mean[labels]
+    dof = len(labels) - k
+    std = np.sqrt((resid**2).sum(axis=0) / dof) if dof > 0 else feat.std(axis=0)
+    return ClassMemory(names, mean.astype(np.float32), std.astype(np.float32),
+                       tuple(int(c) for c in counts))
+
+
+def _label_set(mode: Mode, parent: tuple[str, ...], shot_names: list[str],
+               memory: ClassMemory | None) -> tuple[tuple[str, ...], list[str]]:
+    """``(class names, names that come from the memory)``."""
+    new = [s for s in shot_names if s not in parent]
+    if mode == "fresh":
+        return tuple(shot_names), []
+    if mode == "replace" and new:
+        raise RecalibrationError(
+            f"--replace only refits known classes; {new} are not in the bundle (use --add)"
+        )
+    names = parent + tuple(new)
+    from_memory = [c for c in parent if c not in shot_names]
+    if from_memory:
+        known = set(memory.class_names) if memory is not None else set()
+        lacking = [c for c in from_memory if c not in known]
+        if lacking:
+            raise RecalibrationError(
+                f"{len(lacking)} known classes have no shots and the bundle carries no class "
+                f"memory for them (e.g. {lacking[:3]}); record them too, use a fresh label "
+                "set, or give --memory-from a labelled dataset of them"
+            )
+    return names, from_memory
+
+
+def _refuse_indistinct(feat: F64, y: I64, names: tuple[str, ...], new: set[str],
+                       means: dict[int, F64]) -> list[str]:
+    """Refuse a new class the features cannot tell from another; warn when it lies
+    closer to one than the classes' own spread. ``means``: exact class means (memory)."""
+    mu = np.stack([means[c] if c in means else feat[y == c].mean(axis=0)
+                   for c in range(len(names))])
+    spread = feat.std(axis=0)
+    spread[spread == 0] = 1.0
+    u = mu / spread
+    resid = (feat - mu[y]) / spread
+    within = float(np.sqrt(np.mean(resid**2)))
+    warnings = []
+    for a in range(len(names)):
+        for b in range(a + 1, len(names)):
+            if names[a] not in new and names[b] not in new:
+                continue
+            rms = float(np.sqrt(np.mean((u[a] - u[b]) ** 2)))
+            if rms < within:
+                warnings.append(
+                    f"classes {names[a]!r} and {names[b]!r} lie closer together ({rms:.2f}) "
+                    f"than a class's own spread ({within:.2f}); expect confusions"
+                )
+            if rms < SAME_CLASS_RMS:
+                raise RecalibrationError(
+                    f"classes {names[a]!r} and {names[b]!r} cannot be told apart "
+                    f"(their shots give the same features, RMS difference {rms:.1e}); "
+                    "record the new material again or drop one label"
+                )
+    return warnings
+
+
+def _loo(fit: HeadFit, feat: F64, y: I64, k: int, is_shot: npt.NDArray[np.bool_],
+         weight: F64 | None) -> tuple[I64, str]:
+    """Held-out prediction of every shot: exact leave-one-out (warm-started refits of the
+    chosen model) up to _LOO_MAX samples, otherwise 5-fold."""
+    idx = np.flatnonzero(is_shot)
+    pred = np.full(len(y), -1, np.int64)
+    counts = np.bincount(y, minlength=k)
+    if fit.method == "prototype":
+        for i in idx:
+            if counts[y[i]] < 2:
+                continue
+            keep = np.arange(len(y)) != i
+            h = fit_prototype_head(feat[keep], y[keep], k, fit.head.graph_classes)
+            pred[i] = int(h.head.logits(feat[i : i + 1]).argmax())
+        return pred, "leave-one-out"
+    lam = float(fit.regularisation["l2"])
+    head = fit.head
+    u = (feat - head.mean) / head.scale
+    for i in idx if len(y) <= _LOO_MAX else idx[:: max(1, len(idx) // _LOO_MAX)]:
+        if counts[y[i]] < 2:
+            continue
+        keep = np.arange(len(y)) != i
+        w = None if weight is None else weight[keep]
+        # Warm start from the full fit, in the full standardised space (no projection).
+        r = fit_logreg(u[keep], y[keep], k, lam, sample_weight=w,
+                       init=(head.weight.astype(np.float64), head.bias.astype(np.float64)),
+                       tol=1e-4, max_iter=100)
+        pred[i] = int((u[i] @ r.weight.T + r.bias).argmax())
+    return pred, "leave-one-out"
+
+
+def _report_accuracy(pred: I64, y: I64, names: tuple[str, ...], is_shot: npt.NDArray[np.bool_]
+                     ) -> dict[str, Any]:
+    held = is_shot & (pred >= 0)
+    per_class: dict[str, Any] = {}
+    pairs: dict[tuple[str, str], int] = {}
+    for c, name in enumerate(names):
+        sel = held & (y == c)
+        if sel.any():
+            per_class[name] = round(float((pred[sel] == c).mean()), 4)
+    for i in np.flatnonzero(held & (pred != y)):
+        a, b = sorted((names[y[i]], names[pred[i]]))
+        pairs[(a, b)] = pairs.get((a, b), 0) + 1
+    confusable = [{"classes": [a, b], "confusions": n}
+                  for (a, b), n in sorted(pairs.items(), key=lambda kv: -kv[1])]
+    return {
+        "loo_accuracy": round(float((pred[held] == y[held]).mean()), 4) if held.any() else None,
+        "loo_samples": int(held.sum()),
+        "per_class_accuracy": per_class,
+        "confusable_pairs": confusable[:10],
+    }
+
+
+def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
+                memory_from: Shots | None = None) -> Result:
+    """Fit a new head for ``parent_data`` on ``shots``; the new bundle's bytes and a report.
+
+    ``memory_from``: labelled windows of the parent's classes (e.g. its training split)
+    from which a class memory is computed when the parent carries none.
+    """
+    t0 = time.perf_counter()
+    if options.mode not in MODES:
+        raise ConfigError(f"mode must be one of {MODES}, got {options.mode!r}")
+    if options.method not in ("auto", "logreg", "prototype"):
+        raise ConfigError(f"method must be auto, logreg or prototype, got {options.method!r}")
+    parent = Bundle.from_bytes(parent_data)
+    pmeta = parent.metadata
+    shots.refuse_nonfinite()
+    x = _normalized(parent, shots)
+    warnings = _shot_warnings(parent, shots, x)
+    graph = FeatureGraph.of(parent_data, pmeta, options.features)
+    feat = graph(x)
+    if not np.isfinite(feat).all():
+        i = int(np.flatnonzero(~np.isfinite(feat).all(axis=1))[0])
+        raise ShotError(f"{shots.describe(i)} gives non-finite features")
+
+    memory = pmeta.class_memory
+    if memory is not None and memory.dim != graph.dim:
+        memory = None  # fitted on other features: unusable here
+    if memory_from is not None:
+        memory_from.refuse_nonfinite()
+        mfeat = graph(_normalized(parent, memory_from))
+        mnames = tuple(dict.fromkeys(memory_from.labels))
+        mlab = np.array([mnames.index(s) for s in memory_from.labels], np.int64)
+        memory = class_memory(mfeat, mlab, mnames)
+
+    shot_names = list(dict.fromkeys(shots.labels))
+    names, from_memory = _label_set(options.mode, pmeta.class_names, shot_names, memory)
+    if len(names) < 2:
+        raise RecalibrationError(
+            f"a head needs at least two classes; the shots name only {shot_names}"
+        )
+    y_shot = np.array([names.index(s) for s in shots.labels], np.int64)
+    feats, ys = [feat], [y_shot]
+    if from_memory:
+        assert memory is not None
+        rng = np.random.default_rng(options.seed)
+        m = options.memory_per_class
+        for c in from_memory:
+            j = memory.class_names.index(c)
+            draw = memory.mean[j] + memory.std * rng.standard_normal((m, memory.dim))
+            feats.append(draw.astype(np.float64))
+            ys.append(np.full(m, names.index(c), np.int64))
+    all_feat = np.concatenate(feats)
+    y = np.concatenate(ys)
+    is_shot = np.zeros(len(y), bool)
+    is_shot[: len(y_shot)] = True
+    new = set(names) - (set(pmeta.class_names) - set(shot_names)) if options.mode != "fresh" \
+        else set(names)
+    exact = {}
+    if memory is not None:
+        exact = {names.index(c): memory.mean[memory.class_names.index(c)].astype(np.float64)
+                 for c in from_memory}
+    warnings += _refuse_indistinct(all_feat, y, names, new, exact)
+
+    counts = np.bincount(y_shot, minlength=len(names))
+    shot_min = int(counts[counts > 0].min())
+    method = options.method
+    if method == "auto":
+        method = "logreg" if shot_min >= 2 or from_memory else "prototype"
+    fitter = fit_linear_head if method == "logreg" else fit_prototype_head
+    fit = fitter(all_feat, y, len(names), pmeta.graph_classes)
+    if not fit.convergence["converged"]:
+        warnings.append(
+            f"the solver stopped after {fit.convergence['iterations']} iterations without "
+            f"converging (gradient {fit.convergence['grad_max']:.2e}); the head may be poor"
+        )
+    head = replace(fit.head, input=graph.features, tensor=graph.tensor)
+    pred, how = _loo(fit, all_feat, y, len(names), is_shot, None)
+    acc = _report_accuracy(pred, y, names, is_shot)
+
+    new_memory = _merge_memory(memory, all_feat[is_shot], y_shot, names, from_memory)
+    lineage = {
+        "parent": {"sha256": integrity.file_digest(parent_data),
+                   "format_version": pmeta.format_version,
+                   "classes": len(pmeta.class_names)},
+        "shots": {"sha256": shots.digest(), "source": shots.source, "windows": len(shots)},
+        "mode": options.mode,
+        "k": {"min": shot_min, "max": int(counts.max()), "per_class": shots.counts()},
+        "method": method,
+        "regularisation": fit.regularisation,
+        "features": graph.features,
+    }
+    parent_prov = {k: v for k, v in pmeta.provenance.items() if k != "lineage"}
+    changed = {
+        "added": [c for c in names if c not in pmeta.class_names],
+        "removed": [c for c in pmeta.class_names if c not in names],
+        "refitted": [c for c in names if c in pmeta.class_names and c in shot_names],
+        "kept_from_memory": from_memory,
+        "head": f"{method} on {graph.features} [{graph.dim}] (was: "
+                + ("the graph's own head" if pmeta.head_model is None
+                   else f"{pmeta.head_model.fit.get('method', '?')} head") + ")",
+    }
+    report = {
+        **acc,
+        "loo_method": how,
+        "method": method,
+        "mode": options.mode,
+        "classes": len(names),
+        "shots": len(shots),
+        "convergence": fit.convergence,
+        "regularisation": fit.regularisation,
+        "cv": fit.cv,
+        "changed": changed,
+        "warnings": warnings,
+        "fit_seconds": round(fit.seconds, 3),
+    }
+    meta = replace(
+        pmeta,
+        class_names=names,
+        format_version=2,
+        head=head.to_dict(),
+        memory=None if new_memory is None else new_memory.to_dict(),
+        provenance={**parent_prov, "method": f"recalibrated ({method})", "lineage": lineage},
+        report={"recalibration": _plain(report),
+                "parent": {k: pmeta.report[k] for k in ("accuracy", "latency_ms", "size_bytes")
+                           if k in pmeta.report}},
+    )
+    data = bundle_bytes(graph.data, meta)
+    report["seconds"] = round(time.perf_counter() - t0, 3)
+    report["size_bytes"] = {"parent": len(parent_data), "new": len(data)}
+    return Result(data=data, metadata=meta, report=report)
+
+
+def _merge_memory(old: ClassMemory | None, feat: F64, y: I64, names: tuple[str, ...],
+                  from_memory: list[str]) -> ClassMemory | None:
+    """The new bundle's memory: shot means for classes with shots, the old memory's
+    entries for the others; the old pooled std when there was one."""
+    k = len(names)
+    counts = np.bincount(y, minlength=k)
+    mean = np.zeros((k, feat.shape[1]), np.float32)
+    count = []
+    for c, name in enumerate(names):
+        if counts[c]:
+            mean[c] = feat[y == c].mean(axis=0)
+            count.append(int(counts[c]))
+        elif old is not None and name in old.class_names:
+            j = old.class_names.index(name)
+            mean[c] = old.mean[j]
+            count.append(old.count[j])
+        else:
+            return None
+    if old is not None:
+        std = old.std
+    else:
+        resid = feat - mean[y]
+        dof = len(y) - int((counts > 0).sum())
+        std = (np.sqrt((resid**2).sum(axis=0) / dof) if dof > 0 else feat.std(axis=0))
+    return ClassMemory(names, mean, std.astype(np.float32), tuple(count))
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        return float(f"{v:.6g}") if np.isfinite(v) else None
+    return obj

@@ -1,0 +1,255 @@
+"""Fitting a head on embeddings: standardisation, logistic regression with its λ chosen
+on the shots, and the nearest-prototype head.
+
+Everything here is numpy in float64 (embeddings of very large magnitude are
+centred before anything is squared) and returns a :class:`tactedge.runtime.head.Head`
+that the runtime applies as it is.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from tactedge.errors import RecalibrationError
+from tactedge.recalibrate.logreg import FitResult, Projection, fit_logreg, log_loss, prototype_init
+from tactedge.runtime.head import Head
+
+__all__ = [
+    "LAMBDAS",
+    "HeadFit",
+    "Standardizer",
+    "choose_lambda",
+    "fit_linear_head",
+    "fit_prototype_head",
+    "folds",
+]
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+# λ grid (per-sample objective), searched by k-fold on the shots; warm-started from the largest.
+LAMBDAS = (1.0, 0.3, 0.1, 0.03, 0.01, 0.003, 0.001)
+_MAX_FOLDS = 5
+# A dimension whose spread is below this fraction of the typical one is constant: kept at 0.
+_CONST_RTOL = 1e-6
+# Shrinkage of the class means toward the grand mean, in shots (prototype head).
+SHRINK = 1.0
+# Cosine temperature of a 1-shot prototype head (no held-out shot to fit it on).
+TAU_ONE_SHOT = 16.0
+
+
+@dataclass(frozen=True)
+class Standardizer:
+    """``u = (e − mean) / scale`` per dimension; constant dimensions get scale 1 (u = 0)."""
+
+    mean: F64
+    scale: F64
+    constant_mask: npt.NDArray[np.bool_]  # dimensions constant on the shots
+
+    @property
+    def constant(self) -> int:
+        return int(self.constant_mask.sum())
+
+    @classmethod
+    def fit(cls, e: F64) -> Standardizer:
+        mean = e.mean(axis=0)
+        std = (e - mean).std(axis=0)
+        typical = float(np.median(std[std > 0])) if (std > 0).any() else 1.0
+        const = std <= _CONST_RTOL * typical
+        scale = np.where(const, 1.0, std)
+        # float32 at runtime: a scale below float32's range would turn u into inf
+        scale = np.maximum(scale, np.finfo(np.float32).tiny * 1e6)
+        return cls(mean, scale, const)
+
+    def __call__(self, e: F64) -> F64:
+        out: F64 = (e - self.mean) / self.scale
+        return out
+
+
+@dataclass(frozen=True)
+class HeadFit:
+    head: Head
+    method: str  # "logreg" | "prototype"
+    regularisation: dict[str, Any]
+    convergence: dict[str, Any]
+    cv: list[dict[str, Any]] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def folds(y: I64, k: int, seed: int = 0) -> list[I64]:
+    """Stratified fold index of each sample: ``min(5, fewest shots of a class)`` folds.
+
+    Classes with a single sample are never held out (no fold without them would
+    know the class); an empty list means no cross-validation is possible.
+    """
+    counts = np.bincount(y, minlength=k)
+    n_folds = min(_MAX_FOLDS, int(counts[counts > 1].min()) if (counts > 1).any() else 0)
+    if n_folds < 2:
+        return []
+    rng = np.random.default_rng(seed)
+    fold = np.full(len(y), -1, np.int64)
+    for c in range(k):
+        idx = np.flatnonzero(y == c)
+        if idx.size < 2:
+            continue
+        fold[rng.permutation(idx)] = np.arange(idx.size) % n_folds
+    return [np.flatnonzero(fold == f) for f in range(n_folds)]
+
+
+def choose_lambda(
+    z: F64, y: I64, k: int, weight: F64 | None = None, lambdas: tuple[float, ...] = LAMBDAS
+) -> tuple[float, list[dict[str, Any]]]:
+    """λ with the lowest held-out log-loss over :func:`folds` (ties: the larger λ)."""
+    parts = folds(y, k)
+    if not parts:
+        return lambdas[len(lambdas) // 2], []
+    table = []
+    best = (np.inf, lambdas[0])
+    inits: dict[int, tuple[F64, F64]] = {}
+    for lam in lambdas:
+        losses, correct = [], 0
+        for f, held in enumerate(parts):
+            train = np.setdiff1d(np.arange(len(y)), held)
+            w = None if weight is None else weight[train]
+            init = inits.get(f) or prototype_init(z[train], y[train], k)
+            fit = fit_logreg(z[train], y[train], k, lam, sample_weight=w, init=init,
+                             tol=1e-4, max_iter=200)
+            inits[f] = (fit.weight, fit.bias)
+            logits = z[held] @ fit.weight.T + fit.bias
+            losses.append(log_loss(logits, y[held]) * len(held))
+            correct += int((logits.argmax(1) == y[held]).sum())
+        n_held = sum(len(h) for h in parts)
+        loss = float(sum(losses) / n_held)
+        table.append({"lambda": lam, "cv_log_loss": round(loss, 5),
+                      "cv_accuracy": round(correct / n_held, 4), "folds": len(parts)})
+        if loss < best[0] - 1e-9:
+            best = (loss, lam)
+    return best[1], table
+
+
+def _check(e: F64, y: I64, k: int) -> None:
+    if e.ndim != 2 or e.shape[0] != y.shape[0] or e.shape[0] == 0:
+        raise RecalibrationError(f"need embeddings [N, D] for N labels, got {list(e.shape)}")
+    if not np.isfinite(e).all():
+        bad = int(np.flatnonzero(~np.isfinite(e).all(axis=1))[0])
+        raise RecalibrationError(f"embedding of sample {bad} is not finite")
+    if k < 2:
+        raise RecalibrationError("a classification head needs at least two classes")
+    missing = sorted(set(range(k)) - set(np.unique(y).tolist()))
+    if missing:
+        raise RecalibrationError(f"classes {missing} have no samples")
+
+
+def fit_linear_head(
+    e: F64, y: I64, k: int, graph_classes: int, *, weight: F64 | None = None,
+    lam: float | None = None, tol: float = 1e-5, max_iter: int = 1000,
+) -> HeadFit:
+    """Multinomial logistic regression on standardised ``e [N, D]``; λ from
+    :func:`choose_lambda` unless given. ``weight`` (sums to 1): per-sample weights."""
+    t0 = time.perf_counter()
+    _check(e, y, k)
+    std = Standardizer.fit(e)
+    u = std(e)
+    proj = Projection.of(u)
+    z = proj(u)
+    table: list[dict[str, Any]] = []
+    how = "given"
+    if lam is None:
+        lam, table = choose_lambda(z, y, k, weight)
+        how = f"{table[0]['folds']}-fold cross-validation on the shots" if table else (
+            "default (too few shots per class to cross-validate)")
+    fit: FitResult = fit_logreg(z, y, k, lam, sample_weight=weight, tol=tol, max_iter=max_iter)
+    w_full = fit.weight @ proj.basis.T  # [K, D] in standardised coordinates
+    # A dimension constant on the shots carries no evidence: exactly no weight (live data
+    # may vary there; rounding in the basis must not make it count).
+    w_full[:, std.constant_mask] = 0.0
+    head = Head(
+        kind="linear",
+        mean=std.mean.astype(np.float32),
+        scale=std.scale.astype(np.float32),
+        weight=w_full.astype(np.float32),
+        bias=fit.bias.astype(np.float32),
+        graph_classes=graph_classes,
+        fit={"method": "logreg", "lambda": lam},
+    )
+    return HeadFit(
+        head=head,
+        method="logreg",
+        regularisation={"l2": lam, "chosen_by": how, "rank": int(z.shape[1]),
+                        "constant_dims": std.constant},
+        convergence={"solver": "L-BFGS", "converged": fit.converged,
+                     "iterations": fit.iterations, "grad_max": fit.grad_max,
+                     "tol": tol, "loss": fit.loss},
+        cv=table,
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def _unit(a: F64) -> F64:
+    n = np.sqrt((a * a).sum(axis=-1, keepdims=True))
+    out: F64 = a / np.maximum(n, 1e-300)
+    return out
+
+
+def _prototypes(u: F64, y: I64, k: int, shrink: float) -> F64:
+    v = _unit(u)
+    grand = v.mean(axis=0)
+    protos = np.empty((k, u.shape[1]))
+    for c in range(k):
+        sel = v[y == c]
+        protos[c] = (sel.sum(axis=0) + shrink * grand) / (len(sel) + shrink)
+    return _unit(protos)
+
+
+def fit_prototype_head(
+    e: F64, y: I64, k: int, graph_classes: int, *, shrink: float = SHRINK
+) -> HeadFit:
+    """Nearest prototype by cosine on standardised ``e``: class means of unit vectors,
+    shrunk toward the grand mean by ``shrink`` shots. The temperature is fitted by
+    leave-one-out log-loss when every class has two shots or more."""
+    t0 = time.perf_counter()
+    _check(e, y, k)
+    std = Standardizer.fit(e)
+    u = std(e)
+    protos = _prototypes(u, y, k, shrink)
+    protos[:, std.constant_mask] = 0.0
+    counts = np.bincount(y, minlength=k)
+    tau, how = TAU_ONE_SHOT, "fixed (a class has a single shot)"
+    if counts.min() >= 2:
+        # Leave-one-out cosines: each shot against prototypes without itself.
+        v = _unit(u)
+        grand = v.mean(axis=0)
+        sums = np.stack([v[y == c].sum(axis=0) for c in range(k)])
+        cos = np.empty((len(y), k))
+        for i in range(len(y)):
+            s = sums.copy()
+            s[y[i]] -= v[i]
+            n = counts.astype(np.float64).copy()
+            n[y[i]] -= 1
+            p = _unit((s + shrink * grand) / (n + shrink)[:, None])
+            cos[i] = p @ v[i]
+        taus = np.geomspace(1.0, 100.0, 25)
+        losses = [log_loss(t * cos, y) for t in taus]
+        tau, how = float(taus[int(np.argmin(losses))]), "leave-one-out log-loss"
+    head = Head(
+        kind="cosine",
+        mean=std.mean.astype(np.float32),
+        scale=std.scale.astype(np.float32),
+        weight=protos.astype(np.float32),
+        bias=np.zeros(k, np.float32),
+        graph_classes=graph_classes,
+        temperature=tau,
+        fit={"method": "prototype", "shrink": shrink},
+    )
+    return HeadFit(
+        head=head,
+        method="prototype",
+        regularisation={"shrink": shrink, "temperature": tau, "chosen_by": how,
+                        "constant_dims": std.constant},
+        convergence={"solver": "closed form", "converged": True, "iterations": 0},
+        seconds=time.perf_counter() - t0,
+    )
