@@ -4,6 +4,7 @@ import contextlib
 import io
 import json
 
+import pytest
 from export_runs import built
 
 from tactedge.cli import main
@@ -36,10 +37,23 @@ def test_bench_with_baseline_side_by_side_and_plot(tmp_path) -> None:  # type: i
     names = [v["name"] for v in doc["variants"]]
     assert names[0] == "ORT fp32 conv2d" and "torch eager fp32" in names
     assert any("QOperator" in n for n in names) and names[-1].startswith("bundle")
+    n = doc["test_windows"]
+    assert n == b.int8_report["test_windows"]
+    by_name = {v["name"]: v for v in doc["variants"]}
     for v in doc["variants"]:
-        assert v["finite"] and 0.0 <= v["accuracy"] <= 1.0
-        assert 0.0 <= v["agreement_vs_ort_fp32"] <= 1.0
+        assert v["finite"]
+        # accuracy and agreement are counts of these n windows, not just numbers in [0, 1]
+        for key in ("accuracy", "agreement_vs_ort_fp32"):
+            assert abs(v[key] * n - round(v[key] * n)) < 1e-6, (v["name"], key)
     assert doc["variants"][0]["agreement_vs_ort_fp32"] == 1.0
+    # The same graphs on the same windows give the export's own figures.
+    assert by_name["ORT fp32 conv2d"]["accuracy"] == pytest.approx(
+        b.int8_report["accuracy"]["fp32"])
+    bundle = doc["variants"][-1]
+    assert bundle["accuracy"] == pytest.approx(b.int8_report["accuracy"]["int8"])
+    assert bundle["agreement_vs_ort_fp32"] == pytest.approx(b.int8_report["top1_agreement"])
+    # torch and onnxruntime run one fp32 network: they pick the same class nearly always.
+    assert by_name["torch eager fp32"]["agreement_vs_ort_fp32"] >= 0.95
     assert doc["speedup_bundle_vs_ort_fp32"] > 0 and doc["speedup_bundle_vs_torch"] > 0
     assert doc["limits"]["macs_conv2d_graph"]["total"] > 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

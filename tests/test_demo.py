@@ -34,8 +34,12 @@ def test_demo_short_with_the_shipped_model(capsys: pytest.CaptureFixture[str]) -
     assert s["frames"] == 1500 and s["windows"] == per
     # A gated bundle keeps idle / onset windows from the model: they are counted instead.
     assert s["predictions"] + s["no_contact"] == per and s["predictions"] == len(doc["predictions"])
-    if s["predictions"]:
-        assert 0.0 <= s["accuracy"] <= 1.0 and s["latency_ms_p99"] >= s["latency_ms_p50"] > 0
+    # These 1500 frames of material 0 (seeded) hold a steady contact the gate lets through.
+    assert s["predictions"] >= 1
+    preds = doc["predictions"]
+    assert all(p["true"] == meta.class_names[0] for p in preds)
+    assert s["accuracy"] == pytest.approx(sum(p["label"] == p["true"] for p in preds) / len(preds))
+    assert s["latency_ms_p99"] >= s["latency_ms_p50"] > 0
     assert s["dropped_gap"] == 0 and s["lost_frames"] == 0
 
 

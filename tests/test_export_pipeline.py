@@ -36,8 +36,15 @@ def test_int8_report_and_metadata_round_trip() -> None:
     q = rep["quantization"]
     assert q["split_input"] is True and q["residual_gain"] == 16
     assert q["first_layer_rounding"] == "gptq" and q["fp16_logit_weights"] is True
-    assert 0.0 <= rep["top1_agreement"] <= 1.0
     assert {"fp32", "int8"} <= set(rep["accuracy"])
+    # The report's figures are those of the written bundles on the run's test windows.
+    prep = prepare_run(b.run)
+    top1 = {p: Bundle.load(getattr(b, p)).run(np.ascontiguousarray(prep.test_x))[0].argmax(1)
+            for p in ("fp32", "int8")}
+    assert rep["test_windows"] == len(prep.test_y)
+    assert rep["top1_agreement"] == pytest.approx(float((top1["fp32"] == top1["int8"]).mean()))
+    assert rep["accuracy"]["int8"] == pytest.approx(float((top1["int8"] == prep.test_y).mean()))
+    assert rep["accuracy"]["fp32"] == pytest.approx(float((top1["fp32"] == prep.test_y).mean()))
     for prec, path in (("fp32", b.fp32), ("int8", b.int8)):
         bundle = Bundle.load(path)
         meta = bundle.metadata

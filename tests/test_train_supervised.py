@@ -49,7 +49,6 @@ def test_non_default_geometry_end_to_end(
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["split"] == "full" and summary["seed"] == 3 and summary["profile"] == "smoke"
-    assert 0.0 <= summary["test_accuracy"] <= 1.0
     model, config, splits = load_run(run_dir)
     assert config["format"] == "tactedge-run/1"
     assert config["model"]["taxels"] == 9 and config["model"]["length"] == 200
@@ -65,8 +64,13 @@ def test_non_default_geometry_end_to_end(
     assert rc == 0
     result = json.loads(capsys.readouterr().out)
     assert result["n"] == 30
+    confusion = np.asarray(result["confusion"])
+    assert confusion.shape == (3, 3) and confusion.sum() == 30
+    assert (confusion.sum(axis=1) == 10).all()  # 10 test windows per class
+    # train's summary, the run's config and eval's confusion matrix tell one story
+    assert result["accuracy"] == pytest.approx(np.trace(confusion) / 30)
+    assert summary["test_accuracy"] == pytest.approx(result["accuracy"])
     assert result["accuracy"] == pytest.approx(config["metrics"]["test_accuracy"])
-    assert np.asarray(result["confusion"]).sum() == 30
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     # A dataset of another geometry is refused with a clear message and a failing exit code.
@@ -183,3 +187,36 @@ def test_ctrl_c_keeps_the_best_epoch_so_far(
     assert config["metrics"]["stopped"] == "interrupted"
     assert config["metrics"]["epochs_run"] == 1 and config["metrics"]["best_epoch"] == 1
     assert load_run(tmp_path / "r")[1]["metrics"]["stopped"] == "interrupted"
+
+
+def _easy_materials(tmp_path: Path, shuffle: bool = False) -> Path:
+    """Four synthetic materials far apart (a fabric, a wood, a metal, a foam), 40 each."""
+    from tactedge.data.synth import synthesize
+
+    full = synthesize(materials=25, per_class=40, seed=5, geometry=SensorGeometry(2, 2),
+                      length=150)
+    names = ("cotton", "pine", "aluminium", "foam")
+    pick = [full.class_names.index(n) for n in names]
+    sub = full.subset(np.flatnonzero(np.isin(full.labels, pick)))
+    labels = np.searchsorted(pick, sub.labels).astype(np.int64)
+    if shuffle:
+        labels = np.random.default_rng(0).permutation(labels)
+    path = tmp_path / ("shuffled.tds" if shuffle else "easy.tds")
+    save_dataset(Dataset(sub.samples, labels, names, sub.geometry), path)
+    return path
+
+
+def test_training_learns_well_separated_materials(tmp_path: Path) -> None:
+    """A short run on an easy set beats chance (25 %) by far; with the labels shuffled the
+    same run does not: the accuracy comes from the labels, not from the pipeline."""
+    profile = get_profile("smoke").with_(epochs=8, batch_size=8)
+    small = {"channels": [8, 16, 32], "hidden": 64}
+    scores = {}
+    for shuffle in (False, True):
+        config = train_supervised(TrainRequest(
+            _easy_materials(tmp_path, shuffle), tmp_path / f"run{int(shuffle)}", profile,
+            seed=0, progress=False, threads=1, model=dict(small)))
+        assert config["split"]["sizes"]["test"] == 40
+        scores[shuffle] = config["metrics"]["test_accuracy"]
+    assert scores[False] >= 0.75, scores  # 3x chance; measured 0.975-1.0 over seeds 5, 1, 2
+    assert scores[True] <= 0.5, scores
