@@ -9,7 +9,9 @@ whose sequence numbers are lost) and random blobs (never sent by a device).
 Checked after every feed: no exception escapes; every corrupt report is
 counted (``crc_errors + malformed``); exactly the valid frames are delivered,
 in order, in the same feed as they arrive (recovery after garbage is
-immediate); the frames of corrupted reports are accounted as lost. Then the
+immediate); the frames of corrupted reports are accounted as lost; on the bulk
+stream every byte is a valid frame's, garbage or still buffered, and the
+corrupt counts stay within PROTOCOL.md §7's bound (one per 30 bytes). Then the
 decoder's throughput on a clean stream is measured on one core and printed as
 a multiple of the sensor's frame rate. ``tests/test_protocol_fuzz.py`` runs the
 same checks under hypothesis in a short form.
@@ -53,6 +55,8 @@ class FuzzResult:
     lost: int = 0
     late_recoveries: int = 0
     unaccounted: int = 0  # frames of corrupted reports neither lost nor trailing the stream
+    unbalanced_bytes: int = 0  # bulk: bytes fed - valid frame bytes - garbage - buffered
+    over_bound: int = 0  # bulk: crc_errors + malformed beyond ceil(bytes / 30)
     seconds: float = 0.0
 
 
@@ -158,6 +162,7 @@ def fuzz_bulk(n: int, seed: int = 0) -> FuzzResult:
     delivered: list[int] = []
     expected: list[int] = []
     leading, trailing = 0, 0
+    fed_bytes = valid_bytes = 0
     t0 = time.perf_counter()
     while res.fed < n or pending:
         if res.fed < n:
@@ -179,12 +184,14 @@ def fuzz_bulk(n: int, seed: int = 0) -> FuzzResult:
                 trailing = 0
                 expected += [seq, seq + 1]
                 complete_upto.append((len(pending) + len(wire), seq))
+                valid_bytes += len(wire)
             pending += wire
             res.fed += 1
             if rng.random() < 0.7 and res.fed < n:
                 continue
         cut = len(pending) if res.fed >= n else int(rng.integers(1, len(pending) + 1))
         got = dec.feed_stream(bytes(pending[:cut]), 0.0)
+        fed_bytes += cut
         delivered += got.seq.tolist()
         del pending[:cut]
         done = [s for end, s in complete_upto if end <= cut]
@@ -199,6 +206,8 @@ def fuzz_bulk(n: int, seed: int = 0) -> FuzzResult:
     res.lost = c.lost
     # a corrupted frame is counted corrupt, or (prefix hit) skipped as garbage; either way lost
     res.unaccounted = FPR * (res.corrupt - trailing - leading) - c.lost
+    res.unbalanced_bytes = fed_bytes - valid_bytes - c.garbage_bytes - dec.buffered_bytes
+    res.over_bound = max(0, res.counted_corrupt - -(-fed_bytes // 30))
     return res
 
 
@@ -260,6 +269,9 @@ def main(argv: list[str] | None = None) -> int:
         problems.append(f"bulk: {bulk.late_recoveries} valid frames not recovered at once")
     if bulk.unaccounted:
         problems.append(f"bulk: {bulk.unaccounted} frames of corrupted frames not accounted")
+    if bulk.unbalanced_bytes or bulk.over_bound:
+        problems.append(f"bulk: {bulk.unbalanced_bytes} bytes unaccounted, corrupt counts "
+                        f"{bulk.over_bound} over the bound")
     speed = bench(args.bench)
     doc = {"hid": asdict(hid), "bulk": asdict(bulk), "bench": speed, "problems": problems}
     if args.json:

@@ -3,12 +3,15 @@ each is settled in the text and pinned here."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from fakes_hw import FakeClock, FakeHidBus, FakeSkin
 
 from tactedge._crc import crc32
 from tactedge._wire import CRC, HEADER
+from tactedge.data import Dataset, save_dataset
 from tactedge.errors import ConfigError, ProtocolError, SourceError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
@@ -23,6 +26,7 @@ from tactedge.protocol import (
 )
 from tactedge.sources._firmware import SimFirmware
 from tactedge.sources.hid import HidSource
+from tactedge.sources.replay import ReplaySource
 
 T = 16
 P = 1333
@@ -296,3 +300,12 @@ def test_a_skin_no_report_could_carry_is_refused_at_open_with_the_reason() -> No
     # the emulator refuses what a real skin would be refused for, before any frame
     with pytest.raises(ConfigError, match="period"):
         SimFirmware(SensorGeometry(4, 4, 10.0, 8), lambda n: np.zeros((n, T), np.uint8))
+
+
+def test_replaying_a_dataset_no_report_could_carry_is_refused_at_open(tmp_path: Path) -> None:
+    slow = SensorGeometry(4, 4, 10.0, 8)  # a 100 000 µs period: no period_us holds it
+    ds = Dataset(samples=np.zeros((2, 8, 4, 4), np.uint8), labels=np.zeros(2, np.int64),
+                 class_names=("a",), geometry=slow)
+    save_dataset(ds, tmp_path / "slow.tds")
+    with pytest.raises(SourceError, match="cannot carry this dataset's frames: .*period"):
+        ReplaySource(tmp_path / "slow.tds", speed=None)

@@ -33,6 +33,7 @@ def test_hid_fuzz_counts_every_corrupt_report(seed: int, p_corrupt: float, p_ran
 def test_bulk_fuzz_recovers_at_once(seed: int) -> None:
     res = fuzz.fuzz_bulk(300, seed)
     assert res.late_recoveries == 0 and res.frames == 2 * res.valid and res.unaccounted == 0
+    assert res.unbalanced_bytes == 0 and res.over_bound == 0
 
 
 @given(st.lists(st.tuples(st.sampled_from(fuzz.MUTATIONS + ("valid", "random")),

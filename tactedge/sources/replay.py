@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from tactedge._wire import device_info_problem, period_us_for
 from tactedge.errors import ConfigError, SourceError
 from tactedge.geometry import SensorGeometry
 from tactedge.protocol import SampleFormat, encode_report, frames_per_report
@@ -54,6 +55,11 @@ class ReplaySource(FrameSource):
             ds = load_dataset(self.path)
             self.header = {"format": "tactedge-dataset", "meta": ds.meta}
             geometry = ds.geometry
+            fmt = SampleFormat.for_bits(geometry.adc_bits)
+            problem = device_info_problem(geometry, frames_per_report(geometry.taxels, fmt), 1)
+            if problem is not None:  # its windows travel as protocol-v1 reports
+                raise SourceError(f"replay://{self.path}: protocol v1 cannot carry this "
+                                  f"dataset's frames: {problem}")
             self._records = iter(())
             self._windows = iter(ds.windows())
         self._seq = 0
@@ -114,7 +120,7 @@ class ReplaySource(FrameSource):
             self._decoder.mark_gap()  # windows of a dataset are not contiguous in time
         fmt = SampleFormat.for_bits(self.geometry.adc_bits)
         fpr = frames_per_report(self.geometry.taxels, fmt)
-        period = max(1, round(1e6 / self.geometry.rate_hz))
+        period = period_us_for(self.geometry.rate_hz)
         reports = []
         for i in range(0, len(frames), fpr):
             part = frames[i : i + fpr]
