@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 
 from tactedge.frame import FrameBatch
-from tactedge.protocol import Decoder, Flag
+from tactedge._crc import crc32
+from tactedge._wire import HEADER
+from tactedge.protocol import Decoder, Flag, SampleFormat, encode_report, frame_bulk
 
 ROOT = Path(__file__).resolve().parents[1]
 VECTORS = ROOT / "firmware_protocol" / "vectors"
@@ -94,9 +96,12 @@ def test_committed_vectors_match_the_encoder(tmp_path: Path) -> None:
 SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-g"]
 
 
-@pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
-def test_c_header_passes_the_same_vectors(tmp_path: Path) -> None:
-    exe = tmp_path / "test_vectors"
+@pytest.fixture(scope="module")
+def c_test(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """test_vectors.c built against tactile_frame.h (with ASan/UBSan where available)."""
+    if shutil.which("gcc") is None:
+        pytest.skip("needs gcc")
+    exe = tmp_path_factory.mktemp("c") / "test_vectors"
 
     def build(extra: list[str]) -> subprocess.CompletedProcess[str]:
         return subprocess.run(
@@ -112,7 +117,11 @@ def test_c_header_passes_the_same_vectors(tmp_path: Path) -> None:
     if built.returncode != 0 and "sanitize" in built.stderr + built.stdout:
         built = build([])
     assert built.returncode == 0, built.stderr
-    run = subprocess.run([str(exe), str(VECTORS), "50000"], capture_output=True, text=True)
+    return exe
+
+
+def test_c_header_passes_the_same_vectors(c_test: Path) -> None:
+    run = subprocess.run([str(c_test), str(VECTORS), "50000"], capture_output=True, text=True)
     assert run.returncode == 0, run.stdout + run.stderr
     in_c = [v for v in INDEX if v["framing"] != "hid_stream"]  # the C header has no stream state
     assert f"{len(in_c)} vectors, 0 failures" in run.stdout
@@ -126,3 +135,70 @@ def test_feature_report_vectors_decode() -> None:
     assert (info.serial, info.geometry.taxels, info.geometry.rate_hz) == ("SKIN-0042", 16, 750.0)
     assert (info.frames_per_report, info.firmware, info.boot_id) == (2, (1, 2, 3), 0xBEEF)
     assert decode_status((VECTORS / "status_ok.bin").read_bytes()) == (4, 0, 7)
+
+
+def _adversarial_stream(rng: np.random.Generator) -> bytes:
+    """Valid frames among corrupt, torn, nested, false-sync, foreign and other-layout ones."""
+    def report(seq: int, **fields: int) -> bytes:
+        x = rng.integers(0, 255, (2, 16), np.uint8)
+        r = encode_report(seq, seq * 1333, x, boot_id=9, period_us=1333)
+        if fields:
+            head = dict(zip(_FIELDS, HEADER.unpack_from(r), strict=True)) | fields
+            body = HEADER.pack(*head.values()) + r[HEADER.size : -4]
+            r = body + crc32(body).to_bytes(4, "little")
+        return frame_bulk(r)
+
+    out, seq = bytearray(), 0
+    while len(out) < 30_000:
+        kind = int(rng.integers(9))
+        seq += 2
+        if kind == 0:  # random junk, sometimes with sync words in it
+            junk = bytearray(rng.integers(0, 256, int(rng.integers(1, 80)), np.uint8).tobytes())
+            for i in rng.integers(0, len(junk), int(rng.integers(0, 3))):
+                junk[int(i) : int(i) + 2] = b"\xa5\x5a"
+            out += junk
+        elif kind == 1:  # one byte flipped anywhere, prefix included
+            w = bytearray(report(seq))
+            w[int(rng.integers(len(w)))] ^= int(rng.integers(1, 256))
+            out += w
+        elif kind == 2:  # torn
+            out += report(seq)[: int(rng.integers(1, 62))]
+        elif kind == 3:  # nested plausible headers
+            out += report(seq)[:26] * int(rng.integers(1, 5))
+        elif kind == 4:  # a false sync: check word right or wrong, any length
+            n = int(rng.integers(0, 65536))
+            out += b"\xa5\x5a" + n.to_bytes(2, "little") + (
+                (n ^ 0xFFFF) if rng.random() < 0.5 else int(rng.integers(65536))
+            ).to_bytes(2, "little")
+        elif kind == 5:  # CRC-valid but impossible: version 2, boot_id 0, period 0
+            out += report(seq, **[{"version": 2}, {"boot_id": 0}, {"period_us": 0}][seq % 3])
+        elif kind == 6:  # a valid frame of another layout
+            x = rng.integers(0, 255, (1, 9), np.uint8)
+            out += frame_bulk(encode_report(seq, 0, x, boot_id=9, period_us=1333))
+        else:
+            out += report(seq)
+    return bytes(out)
+
+
+_FIELDS = ("report_id", "version", "flags", "format", "frame_count", "reserved", "taxels",
+           "boot_id", "period_us", "seq", "t_us")
+
+
+@pytest.mark.parametrize("seed, chunk", [(1, 1), (2, 7), (3, 64), (4, 4096), (5, 30_000)])
+def test_c_and_python_count_adversarial_bulk_streams_alike(c_test: Path, tmp_path: Path,
+                                                          seed: int, chunk: int) -> None:
+    stream = _adversarial_stream(np.random.default_rng(seed))
+    path = tmp_path / "stream.bin"
+    path.write_bytes(stream)
+    run = subprocess.run([str(c_test), "--bulk-counts", str(path), str(chunk)],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout + run.stderr
+    frames, garbage, malformed, crc_errors = map(int, run.stdout.split())
+    dec = Decoder(16, SampleFormat.U8)
+    for i in range(0, len(stream), chunk):
+        dec.feed_stream(stream[i : i + chunk], 0.0)
+    c = dec.counters
+    assert (c.reports + c.wrong_layout, c.garbage_bytes, c.malformed, c.crc_errors) == (
+        frames, garbage, malformed, crc_errors)
+    assert c.malformed > 0 and c.crc_errors > 0 and c.wrong_layout > 0  # the mix is there
+    assert c.malformed + c.crc_errors <= -(-len(stream) // 30)  # §7's bound

@@ -2,7 +2,11 @@
  *   cc -std=c99 -Wall -Wextra -Werror -pedantic -I firmware_protocol \
  *      firmware_protocol/test/test_vectors.c -o test_vectors && ./test_vectors firmware_protocol/vectors
  *   (optional second argument: fuzz rounds, default 100000; add -fsanitize=address,undefined)
- * Prints one line per vector and exits non-zero on any disagreement. */
+ * Prints one line per vector and exits non-zero on any disagreement.
+ *   ./test_vectors --bulk-counts FILE CHUNK
+ * reads FILE as one bulk stream fed CHUNK bytes at a time and prints what tf_bulk_scan found
+ * and counted: "frames garbage_bytes malformed crc_errors" (the Python test compares it with
+ * the Python decoder on random adversarial streams). */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -16,17 +20,21 @@ static uint8_t data[MAX_FILE];
 static uint8_t repacked[MAX_FILE];
 static uint16_t samples[MAX_SAMPLES];
 
-static long read_file(const char *dir, const char *name)
+static long read_path(const char *path)
 {
-    char path[1024];
-    FILE *f;
+    FILE *f = fopen(path, "rb");
     long n;
-    snprintf(path, sizeof path, "%s/%s", dir, name);
-    f = fopen(path, "rb");
     if (!f) return -1;
     n = (long)fread(data, 1, sizeof data, f);
     fclose(f);
     return n;
+}
+
+static long read_file(const char *dir, const char *name)
+{
+    char path[1024];
+    snprintf(path, sizeof path, "%s/%s", dir, name);
+    return read_path(path);
 }
 
 static const char *verdict_name(tf_verdict v)
@@ -220,6 +228,28 @@ static int fuzz(long rounds)
     return good == 0 || accepted != 0 || unbounded != 0;
 }
 
+static int bulk_counts(const char *file, size_t chunk)
+{
+    size_t pos = 0, n, avail = 0, len;
+    const uint8_t *r;
+    unsigned long frames = 0;
+    tf_bulk_counts counts;
+    long got = read_path(file);
+    if (got < 0 || chunk == 0) return 2;
+    len = (size_t)got;
+    memset(&counts, 0, sizeof counts);
+    while (avail < len) {
+        avail = avail + chunk > len ? len : avail + chunk;
+        while (tf_bulk_scan(data, avail, &pos, &r, &n, &counts) == TF_OK) {
+            frames++;
+            pos += TF_BULK_PREFIX + n;
+        }
+    }
+    printf("%lu %lu %lu %lu\n", frames, counts.garbage_bytes, counts.malformed,
+           counts.crc_errors);
+    return 0;
+}
+
 int main(int argc, char **argv)
 {
     const char *dir = argc > 1 ? argv[1] : "firmware_protocol/vectors";
@@ -228,6 +258,8 @@ int main(int argc, char **argv)
     int failures = 0, total = 0;
     static const uint8_t check[] = "123456789";
 
+    if (argc == 4 && strcmp(argv[1], "--bulk-counts") == 0)
+        return bulk_counts(argv[2], (size_t)atol(argv[3]));
     if (tf_crc32_update(0, check, 9) != 0xCBF43926u) {
         printf("CRC check value wrong\n");
         return 1;
