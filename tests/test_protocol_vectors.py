@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tactedge.frame import FrameBatch
 from tactedge._crc import crc32
 from tactedge._wire import HEADER
+from tactedge.frame import FrameBatch
 from tactedge.protocol import Decoder, Flag, SampleFormat, encode_report, frame_bulk
 
 ROOT = Path(__file__).resolve().parents[1]
