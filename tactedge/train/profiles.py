@@ -22,7 +22,16 @@ from typing import Any, Literal
 from tactedge.errors import ConfigError
 from tactedge.train.schedules import lr_at  # re-exported: a profile's lr per epoch
 
-__all__ = ["PROFILES", "Profile", "get_profile", "lr_at"]
+__all__ = [
+    "PRETRAIN_PROFILES",
+    "PROFILES",
+    "TABLE_I",
+    "FineTuning",
+    "Profile",
+    "get_pretrain_profile",
+    "get_profile",
+    "lr_at",
+]
 
 Schedule = Literal["constant", "step", "cosine"]
 
@@ -73,3 +82,45 @@ def get_profile(name: str) -> Profile:
         return PROFILES[name]
     except KeyError:
         raise ConfigError(f"unknown profile {name!r}; choose one of {sorted(PROFILES)}") from None
+
+
+# Pretraining (AE, MAE, JEPA). The study gives 150 epochs (Table I) but no pretraining
+# batch size or learning rate; ``paper`` takes TacNet-II's (batch 36, Adam 1e-4) and
+# Table I's weight decay (an inference, recorded in every ENC_DIR's profile).
+PRETRAIN_PROFILES: dict[str, Profile] = {
+    "smoke": Profile("smoke", epochs=2, batch_size=16, lr=1e-3),
+    # 2-core workstation: ~12 epochs at batch 64 with a 10x peak lr under warm-up + cosine.
+    "cpu": Profile("cpu", epochs=12, batch_size=64, lr=1e-3, schedule="cosine", warmup_epochs=1),
+    "paper": Profile("paper", epochs=150, batch_size=36, lr=1e-4),
+}
+
+
+@dataclass(frozen=True)
+class FineTuning:
+    """Table I's per-method fine-tuning settings (``encoder_lr``/``classifier_lr`` at the
+    ``paper`` profile's lr of 1e-4; other profiles keep the ratio)."""
+
+    dropout: float
+    encoder_lr: float
+    classifier_lr: float = 1e-4
+
+    @property
+    def encoder_lr_scale(self) -> float:
+        return self.encoder_lr / self.classifier_lr
+
+
+TABLE_I: dict[str, FineTuning] = {
+    "supervised": FineTuning(dropout=0.3, encoder_lr=1e-4),
+    "ae": FineTuning(dropout=0.3, encoder_lr=1e-4),
+    "jepa": FineTuning(dropout=0.5, encoder_lr=1e-4),
+    "mae": FineTuning(dropout=0.5, encoder_lr=5e-5),
+}
+
+
+def get_pretrain_profile(name: str) -> Profile:
+    try:
+        return PRETRAIN_PROFILES[name]
+    except KeyError:
+        raise ConfigError(
+            f"unknown pretraining profile {name!r}; choose one of {sorted(PRETRAIN_PROFILES)}"
+        ) from None

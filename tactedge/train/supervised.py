@@ -25,6 +25,8 @@ import torch.nn.functional as F
 from tactedge.data.prepare import fit_normalizer, normalize, supervised_labels
 from tactedge.errors import ConfigError
 from tactedge.evaluate import classification_report
+from tactedge.preprocess import Normalizer
+from tactedge.train import finetune
 from tactedge.train.device import memory_layout, resolve_device, resolve_precision
 from tactedge.train.evaluate import loss_and_accuracy, predict_logits
 from tactedge.train.loop import (
@@ -36,7 +38,7 @@ from tactedge.train.loop import (
     seed_everything,
     train_loop,
 )
-from tactedge.train.model import ModelConfig, TactileModel, build_model
+from tactedge.train.model import ModelConfig, TacNet, TactileModel, build_model
 from tactedge.train.profiles import Profile, lr_at
 from tactedge.train.run import RUN_FORMAT, save_run
 
@@ -68,6 +70,7 @@ class TrainRequest:
     force: bool = False
     progress: bool = True
     precision: str = "auto"  # auto | fp32 | bf16 (mixed precision; weights stay fp32)
+    init: Path | None = None  # an ENC_DIR to fine-tune from (tactedge.train.finetune)
 
 
 FitResult = LoopResult  # the name fit() has always returned
@@ -134,6 +137,32 @@ def _model_config(req: TrainRequest, length: int, taxels: int, classes: int) -> 
     return ModelConfig.from_dict({**ModelConfig().to_dict(), "pools": [], **overrides, **base})
 
 
+def _method(cfg: ModelConfig, enc: dict[str, Any] | None) -> str:
+    if enc is not None:
+        return str(enc["method"])
+    return "linear" if cfg.arch == "linear" else "supervised"
+
+
+def _init_summary(req: TrainRequest, enc: dict[str, Any] | None,
+                  groups: list[dict[str, Any]] | None) -> dict[str, Any] | None:
+    """What a fine-tuned run started from (None for a run from random weights)."""
+    if enc is None or req.init is None:
+        return None
+    timing, metrics = enc.get("timing", {}), enc.get("metrics", {})
+    return {
+        "encoder": str(Path(req.init).resolve()),
+        "method": enc["method"],
+        "latent": enc.get("pretrain", {}).get("latent"),
+        "profile": enc.get("profile", {}).get("name"),
+        "seed": enc.get("seed"),
+        "split": enc.get("split"),
+        "data": enc.get("data", {}).get("path"),
+        "pretrain_epochs": metrics.get("epochs_run"),
+        "pretrain_seconds": timing.get("fit_seconds"),
+        "encoder_lr_scale": groups[0]["lr_scale"] if groups else 1.0,
+    }
+
+
 def _load(path: Path) -> Dataset:
     from tactedge.data import load_dataset
 
@@ -148,6 +177,10 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
     out = Path(req.out)
     if (out / "config.json").exists() and not req.force:
         raise ConfigError(f"{out} already holds a run; choose another --out (or --force)")
+    if req.init is not None and req.arch != "tacnet":
+        raise ConfigError(
+            f"--init fine-tunes a pretrained TacNet-II encoder; --model {req.arch} has no encoder"
+        )
     t_start = time.perf_counter()
     if req.threads:
         torch.set_num_threads(req.threads)
@@ -157,17 +190,32 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
     labels, n_nonfinite = supervised_labels(ds)
     k = len(ds.class_names)
     splits = make_splits(labels, req.split, req.seed, n_classes=k)
-    norm = fit_normalizer(ds, splits.train)
+    length, taxels = ds.samples.shape[1], ds.geometry.taxels
+    enc = None
+    if req.init is not None:
+        enc = finetune.read_init(req.init, req.arch, req.model, ds.geometry.to_dict(), length)
+        finetune.check_no_leak(enc, req.init, Path(req.data), splits.test)
+        norm = Normalizer.from_dict(enc["normalization"])  # fitted once, on the pretraining data
+    else:
+        norm = fit_normalizer(ds, splits.train)
     x_tr, x_va, x_te = (normalize(norm, ds, idx) for idx in (splits.train, splits.val, splits.test))
     y_tr, y_va, y_te = (labels[idx] for idx in (splits.train, splits.val, splits.test))
 
-    length, taxels = ds.samples.shape[1], ds.geometry.taxels
     seed_everything(req.seed)
-    cfg = _model_config(req, length, taxels, k)
-    model = build_model(cfg)
+    groups = None
+    if enc is not None and req.init is not None:
+        cfg = finetune.init_config(enc, req.model, k)
+        model = build_model(cfg)
+        assert isinstance(model, TacNet)
+        finetune.load_init(model, req.init)
+        groups = finetune.param_groups(model, str(enc["method"]))
+    else:
+        cfg = _model_config(req, length, taxels, k)
+        model = build_model(cfg)
     t_fit = time.perf_counter()
     result = fit(
-        model, x_tr, y_tr, x_va, y_va, req.profile, device, req.seed, req.progress, precision
+        model, x_tr, y_tr, x_va, y_va, req.profile, device, req.seed, req.progress, precision,
+        param_groups=groups,
     )
     best_state, history, best_epoch = result.state, result.history, result.best_epoch
     fit_seconds = time.perf_counter() - t_fit
@@ -197,7 +245,8 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
             "seed": splits.seed,
             "sizes": {p: int(v.size) for p, v in splits.parts().items()},
         },
-        "method": "linear" if cfg.arch == "linear" else "supervised",
+        "method": _method(cfg, enc),
+        "init": _init_summary(req, enc, groups),
         "profile": req.profile.to_dict(),
         "seed": req.seed,
         "code_version": __version__,

@@ -1,0 +1,239 @@
+"""Self-supervised pretraining of the TacNet-II encoder into an ENC_DIR.
+
+:func:`pretrain` walks named steps a reader can follow: choose the samples
+(a split's ``pretrain`` part, or a whole unlabelled corpus), fit the
+normalizer **once** on them, build the headless encoder and the method
+(:mod:`tactedge.train.methods`), check every setting before the first step
+(:func:`check_request`), run the shared :func:`~tactedge.train.loop.train_loop`
+with masks drawn per step by the data pipeline, and write the ENC_DIR
+(:mod:`tactedge.train.encoder_ckpt`).
+
+Deterministic: the same request and seed give bit-identical weights on CPU
+(initialisation from ``seed_everything(seed)``, batch order and masks from
+numpy generators keyed by the seed).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from tactedge.data.prepare import fit_normalizer, normalize, supervised_labels
+from tactedge.errors import ConfigError, DatasetError
+from tactedge.train.device import resolve_device, resolve_precision
+from tactedge.train.encoder_ckpt import ENCODER_FORMAT, save_encoder
+from tactedge.train.loop import (
+    Evaluation,
+    LoopConfig,
+    StepContext,
+    StepOut,
+    seed_everything,
+    train_loop,
+)
+from tactedge.train.masks import MaskSettings, TimeBlockMasker
+from tactedge.train.methods import JEPA, METHODS, Method, build_method
+from tactedge.train.methods.batch import MethodBatch
+from tactedge.train.methods.latent import LatentSpec, latent_spec
+from tactedge.train.model import ModelConfig, build_encoder
+from tactedge.train.profiles import Profile, lr_at
+
+if TYPE_CHECKING:
+    from tactedge.data import Dataset
+
+__all__ = ["CollapseWarning", "PretrainRequest", "check_request", "pretrain", "select_samples"]
+
+I64 = npt.NDArray[np.int64]
+
+
+class CollapseWarning(UserWarning):
+    """The JEPA target embeddings stopped spreading (representation collapse)."""
+
+
+@dataclass(frozen=True)
+class PretrainRequest:
+    data: Path
+    out: Path
+    method: str  # ae | mae | jepa
+    profile: Profile
+    split: str | None = None  # use this split's pretrain part (None: unlabelled=True)
+    unlabelled: bool = False  # every usable sample of data (an unlabelled corpus)
+    seed: int = 0
+    latent: str = "prepool"  # prepool | reshape
+    reshape_positions: int = 16
+    masks: MaskSettings = field(default_factory=MaskSettings)
+    jepa_loss: str = "l2"  # l2 (the study) | smooth_l1 (CNN-JEPA's code)
+    jepa_keep: str = "target"  # target (EMA, as I-JEPA) | context
+    model: dict[str, Any] = field(default_factory=dict)  # ModelConfig overrides
+    device: str = "auto"
+    precision: str = "fp32"
+    threads: int | None = None
+    force: bool = False
+    progress: bool = True
+
+
+def select_samples(ds: Dataset, req: PretrainRequest) -> tuple[I64, int, dict[str, Any] | None]:
+    """``(indices pretrained on, non-finite dropped, split summary or None)``."""
+    from tactedge.data.splits import make_splits
+
+    if (req.split is None) == (not req.unlabelled):
+        raise ConfigError("pretraining needs exactly one of --split NAME or --unlabelled")
+    if req.unlabelled:
+        bad = ds.nonfinite_mask()
+        from tactedge.data.format import check_nonfinite
+
+        n_bad = check_nonfinite(bad, np.ones(len(ds), dtype=bool))
+        return np.flatnonzero(~bad).astype(np.int64), n_bad, None
+    assert req.split is not None
+    labels, n_bad = supervised_labels(ds)
+    splits = make_splits(labels, req.split, req.seed, n_classes=len(ds.class_names))
+    bad = ds.nonfinite_mask()
+    idx = splits.pretrain[~bad[splits.pretrain]]
+    if idx.size == 0:
+        raise ConfigError(
+            f"split {req.split!r} leaves no pretraining samples; choose 50/50, 80/20 or 95/5, "
+            "or pretrain on an unlabelled corpus with --unlabelled"
+        )
+    summary = {"name": splits.name, "seed": splits.seed,
+               "sizes": {p: int(v.size) for p, v in splits.parts().items()}}
+    return idx.astype(np.int64), n_bad, summary
+
+
+def check_request(req: PretrainRequest, cfg: ModelConfig) -> tuple[LatentSpec, TimeBlockMasker]:
+    """Every refusal that can be made before training starts (ConfigError naming the value)."""
+    if req.method not in METHODS:
+        raise ConfigError(f"unknown pretraining method {req.method!r}; choose one of {METHODS}")
+    if req.jepa_loss not in ("l2", "smooth_l1"):
+        raise ConfigError(f"unknown JEPA loss {req.jepa_loss!r} (l2 | smooth_l1)")
+    if req.jepa_keep not in ("target", "context"):
+        raise ConfigError(f"unknown JEPA encoder to keep {req.jepa_keep!r} (target | context)")
+    spec = latent_spec(cfg, req.latent, req.reshape_positions)
+    masker = TimeBlockMasker(spec.cells(), req.masks)  # refuses ratios and targets that cannot fit
+    return spec, masker
+
+
+def _model_config(req: PretrainRequest, length: int, taxels: int) -> ModelConfig:
+    base = {"length": length, "taxels": taxels, "classes": 0, "arch": "tacnet"}
+    overrides = {k: v for k, v in req.model.items() if k not in base}
+    return ModelConfig.from_dict({**ModelConfig().to_dict(), "pools": [], **overrides, **base})
+
+
+def _run(method: Method, x: torch.Tensor, masker: TimeBlockMasker, req: PretrainRequest,
+         device: torch.device, precision: str) -> tuple[Any, list[float]]:
+    params = [p for p in method.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=req.profile.lr, weight_decay=req.profile.weight_decay)
+    spreads: list[float] = []
+    epoch_spread: list[tuple[float, int]] = []
+
+    def step(idx: I64, ctx: StepContext) -> StepOut:
+        xb = x[torch.from_numpy(idx).to(device), None]
+        kind = method.masks
+        masks = None if kind is None else getattr(masker, kind)(idx.size, req.seed, ctx.epoch,
+                                                                 ctx.step)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+            loss, metrics = method(MethodBatch.of(xb, masks))
+        if "target_std" in metrics:
+            epoch_spread.append((metrics["target_std"], int(idx.size)))
+        return StepOut(loss.float(), int(idx.size), {k: v * idx.size for k, v in metrics.items()})
+
+    def evaluate(epoch: int) -> Evaluation:
+        if epoch_spread:
+            s = sum(v * n for v, n in epoch_spread) / sum(n for _, n in epoch_spread)
+            spreads.append(s)
+            epoch_spread.clear()
+            limit = method.collapse_threshold() if isinstance(method, JEPA) else 0.0
+            if s < limit:
+                warnings.warn(
+                    f"epoch {epoch}: target embeddings spread {s:.2e} per dimension, below "
+                    f"{limit:.2e}: the JEPA representation is collapsing", CollapseWarning,
+                    stacklevel=2)
+        return Evaluation((float(epoch),))
+
+    after = getattr(method, "after_step", None)
+    result = train_loop(
+        method, opt, x.shape[0], step, lambda ctx: lr_at(req.profile, ctx.epoch - 1),
+        LoopConfig(req.profile.epochs, req.profile.batch_size, req.seed),
+        evaluate=evaluate, after_step=after, progress=req.progress, what=f"{method.name} epoch",
+    )
+    return result, spreads
+
+
+def pretrain(req: PretrainRequest) -> dict[str, Any]:
+    """Pretrain per the module docstring; write the ENC_DIR and return its config."""
+    from tactedge import __version__
+    from tactedge.data import load_dataset
+
+    out = Path(req.out)
+    if (out / "config.json").exists() and not req.force:
+        raise ConfigError(f"{out} already holds an encoder; choose another --out (or --force)")
+    t_start = time.perf_counter()
+    if req.threads:
+        torch.set_num_threads(req.threads)
+    device = resolve_device(req.device)
+    precision = resolve_precision(req.precision, device)
+    ds = load_dataset(Path(req.data))
+    length, taxels = ds.samples.shape[1], ds.geometry.taxels
+    cfg = _model_config(req, length, taxels)
+    spec, masker = check_request(req, cfg)
+    idx, n_bad, split = select_samples(ds, req)
+    if idx.size < 2:
+        raise DatasetError(f"need at least 2 pretraining samples, got {idx.size}")
+    norm = fit_normalizer(ds, idx)
+    x = torch.from_numpy(normalize(norm, ds, idx)).to(device)
+
+    seed_everything(req.seed)
+    encoder = build_encoder(cfg)
+    method = build_method(req.method, encoder, spec, cfg, jepa_loss=req.jepa_loss,
+                          jepa_keep=req.jepa_keep).to(device)
+    t_fit = time.perf_counter()
+    result, spreads = _run(method, x, masker, req, device, precision)
+    fit_seconds = time.perf_counter() - t_fit
+    method.load_state_dict(result.state)
+    kept = method.kept_encoder().to("cpu")
+
+    history = result.history
+    config: dict[str, Any] = {
+        "format": ENCODER_FORMAT,
+        "model": cfg.to_dict(),
+        "geometry": ds.geometry.to_dict(),
+        "window": {"length": length, "stride": max(1, length // 4)},
+        "normalization": norm.to_dict(),
+        "method": req.method,
+        "pretrain": {
+            "latent": req.latent, "latent_shape": [spec.channels, spec.positions, spec.taxels],
+            "reshape_positions": req.reshape_positions if req.latent == "reshape" else None,
+            "masks": req.masks.to_dict() if req.method != "ae" else None,
+            "jepa_loss": req.jepa_loss if req.method == "jepa" else None,
+            "jepa_keep": req.jepa_keep if req.method == "jepa" else None,
+            "momentum": [0.996, 1.0] if req.method == "jepa" else None,
+        },
+        "data": {"path": str(Path(req.data).resolve()), "samples": int(len(ds)),
+                 "used": int(idx.size), "nonfinite_samples": n_bad, "meta": ds.meta},
+        "split": split,
+        "profile": req.profile.to_dict(),
+        "seed": req.seed,
+        "code_version": __version__,
+        "metrics": {
+            "final_loss": history[-1]["train_loss"],
+            "epochs_run": len(history),
+            "stopped": result.stopped,
+            "target_std": spreads[-1] if spreads else None,
+        },
+        "timing": {
+            "device": str(device), "precision": precision, "threads": torch.get_num_threads(),
+            "fit_seconds": round(fit_seconds, 3),
+            "seconds_per_epoch": round(fit_seconds / max(1, len(history)), 3),
+            "total_seconds": round(time.perf_counter() - t_start, 3),
+            "cpu_count": os.cpu_count(),
+        },
+        "history": history,
+    }
+    save_encoder(out, kept, config, idx)
+    return config
