@@ -38,7 +38,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "view": ("tactedge.commands.view", "live terminal heatmap of a skin"),
     "record": ("tactedge.commands.record", "record labelled sweeps into a dataset file"),
     "data": ("tactedge.commands.data", "synthesize, inspect and convert datasets"),
-    "train": ("tactedge.commands.train", "supervised TacNet-II training"),
+    "pretrain": ("tactedge.commands.pretrain", "self-supervised pretraining: AE, MAE, JEPA"),
+    "train": ("tactedge.commands.train", "TacNet-II training, from scratch or --init ENC_DIR"),
     "experiment": ("tactedge.commands.experiment", "the study's Table II grid: pretraining "
                    "methods × settings × seeds"),
     "eval": ("tactedge.commands.eval", "accuracy and confusion matrix on the fixed test set"),

@@ -45,7 +45,7 @@ def test_jepa_targets_cover_the_encoded_sequence_and_leave_the_context() -> None
     sizes = m.targets.sum(axis=2)
     assert (sizes == 2).all()  # 15–20 % of 10 positions
     assert all(_runs(t) == 1 for t in m.targets.reshape(-1, 10))  # each target is one block
-    covered = m.targets.any(axis=1)
+    covered: np.ndarray = np.asarray(m.targets.any(axis=1))
     assert not (m.visible & covered[:, cells]).any()  # no context step under a target
     assert not (m.visible_latent & covered).any()
     assert m.visible.any(axis=1).all()

@@ -1,4 +1,4 @@
-"""``tactedge train --data PATH --out RUN_DIR``: supervised TacNet-II (or linear) training."""
+"""``tactedge train --data PATH --out RUN_DIR [--init ENC_DIR]``: TacNet-II (or linear) training."""
 
 from __future__ import annotations
 
@@ -32,6 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epochs", type=int, help="override the profile's epoch count")
     parser.add_argument("--batch-size", type=int, help="override the profile's batch size")
     parser.add_argument("--lr", type=float, help="override the profile's peak learning rate")
+    parser.add_argument(
+        "--init", metavar="ENC_DIR",
+        help="fine-tune from a pretrained encoder (tactedge pretrain) with Table I's dropout and "
+             "learning rates for its method",
+    )
     parser.add_argument("--force", action="store_true", help="overwrite an existing run")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.add_argument("--json", action="store_true", help="print the run summary as JSON")
@@ -56,6 +61,8 @@ def _summary(config: dict[str, Any], out: str) -> dict[str, Any]:
         "device": t["device"],
         "precision": t["precision"],
         "threads": t["threads"],
+        "init": (config.get("init") or {}).get("encoder"),
+        "pretrain_seconds": (config.get("init") or {}).get("pretrain_seconds"),
     }
 
 
@@ -80,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
         data=Path(args.data), out=Path(args.out), profile=profile, split=args.split,
         seed=args.seed, device=args.device, arch=args.model, threads=args.threads,
         model=model, force=args.force, progress=not args.quiet, precision=args.precision,
+        init=Path(args.init) if args.init else None,
     )
     config = train_supervised(req)
     summary = _summary(config, args.out)

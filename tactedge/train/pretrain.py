@@ -48,7 +48,14 @@ from tactedge.train.profiles import Profile, lr_at
 if TYPE_CHECKING:
     from tactedge.data import Dataset
 
-__all__ = ["CollapseWarning", "PretrainRequest", "check_request", "pretrain", "select_samples"]
+__all__ = [
+    "CollapseWarning",
+    "PretrainRequest",
+    "check_request",
+    "pretrain",
+    "run_job",
+    "select_samples",
+]
 
 I64 = npt.NDArray[np.int64]
 
@@ -237,3 +244,21 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
     }
     save_encoder(out, kept, config, idx)
     return config
+
+
+def run_job(job: Any) -> dict[str, Any]:
+    """Pretrain for the experiment grid: ``job`` has ``method, data, split (None: the whole
+    file is an unlabelled corpus), seed, profile (a pretraining profile name), device,
+    threads, out``. Returns ``{epochs, final_loss, samples, seconds}``; an unfinished
+    ENC_DIR from a killed run is overwritten."""
+    from tactedge.train.profiles import get_pretrain_profile
+
+    config = pretrain(PretrainRequest(
+        data=Path(job.data), out=Path(job.out), method=job.method,
+        profile=get_pretrain_profile(job.profile), split=job.split,
+        unlabelled=job.split is None, seed=int(job.seed), device=job.device,
+        threads=job.threads, force=True, progress=False,
+    ))
+    m = config["metrics"]
+    return {"epochs": m["epochs_run"], "final_loss": m["final_loss"],
+            "samples": config["data"]["used"], "seconds": config["timing"]["fit_seconds"]}
