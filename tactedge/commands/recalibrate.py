@@ -42,6 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--memory-from", default=None,
                         help="labelled dataset of the known classes, for a bundle that carries "
                              "no class memory (--add / --replace)")
+    parser.add_argument("--drift", choices=("none", "offsets", "auto"), default="none",
+                        help="refit the normalizer to a new skin or day from the shots: offsets, "
+                             "or offsets and scales (auto); the contact gate is refitted too")
+    parser.add_argument("--drift-only", action="store_true",
+                        help="with --drift: change only the normalizer and gate, keep the head")
     parser.add_argument("--install", default=None, metavar="PATH",
                         help="also replace this model file (the daemon's) atomically")
     parser.add_argument("--socket", default=None,
@@ -125,7 +130,10 @@ def run(args: argparse.Namespace) -> int:
     shots = _shots_from_data(args.data) if args.data else _capture(args, parent)
     memory = _shots_from_data(args.memory_from) if args.memory_from else None
     mode: Mode = "add" if args.add else "replace" if args.replace else "fresh"
-    options = Options(mode=mode, method=args.method, features=args.features)
+    if args.drift_only and args.drift == "none":
+        raise ConfigError("--drift-only needs --drift offsets|auto")
+    options = Options(mode=mode, method=args.method, features=args.features, drift=args.drift,
+                      fit_head=not args.drift_only)
     result = recalibrate(parent, shots, options, memory_from=memory)
     write_bundle(out, result.data, parent=parent_path)
     report = dict(result.report)
@@ -147,6 +155,17 @@ def run(args: argparse.Namespace) -> int:
 
 
 def format_report(r: dict[str, Any]) -> str:
+    if r.get("mode") == "drift":
+        d = r["drift"]
+        return "\n".join([
+            f"wrote {r['out']}  (normalizer and gate refitted from {r['shots']} shots, "
+            f"{r['seconds']:.1f} s; head kept)",
+            f"offsets moved {d['offset_change_mean_abs']:.2f} units on average, "
+            f"{d['scales_fitted']} scales refitted; gate threshold {d['gate_threshold']}",
+            f"accuracy on the shots: {r.get('shots_accuracy_before')} before, "
+            f"{r.get('shots_accuracy_after')} after",
+            *[f"warning: {w}" for w in r["warnings"]],
+        ])
     lines = [
         f"wrote {r['out']}  ({r['classes']} classes, {r['shots']} shots, mode {r['mode']}, "
         f"head {r['method']}, {r['seconds']:.1f} s)",

@@ -18,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.errors import ConfigError, PreprocessError, RecalibrationError, ShotError
+from tactedge.recalibrate.drift import refit_gate, refit_normalization
 from tactedge.recalibrate.features import FeatureGraph, Features
 from tactedge.recalibrate.heads import HeadFit, fit_linear_head, fit_prototype_head
 from tactedge.recalibrate.logreg import fit_logreg
@@ -34,6 +35,7 @@ F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 Mode = Literal["fresh", "add", "replace"]
 Method = Literal["auto", "logreg", "prototype"]
+Drift = Literal["none", "offsets", "auto"]
 MODES: tuple[Mode, ...] = ("fresh", "add", "replace")
 # Two classes whose mean features differ by less than this (RMS over standardised
 # dimensions) cannot be told apart: the recalibration is refused.
@@ -49,6 +51,8 @@ class Options:
     features: Features = "hidden"
     memory_per_class: int = 10  # pseudo-samples per known class drawn from the memory
     seed: int = 0
+    drift: Drift = "none"  # refit the normalizer: offsets, or "auto" (scales too, given data)
+    fit_head: bool = True  # False: only the normalizer and gate (drift) change
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,7 +62,8 @@ class Result:
     report: dict[str, Any] = field(default_factory=dict)
 
 
-def _normalized(parent: Bundle, shots: Shots) -> npt.NDArray[np.float32]:
+def _normalized(parent: Bundle, shots: Shots, normalization: dict[str, Any] | None = None
+                ) -> npt.NDArray[np.float32]:
     from tactedge.preprocess import Normalizer
 
     meta = parent.metadata
@@ -69,7 +74,7 @@ def _normalized(parent: Bundle, shots: Shots) -> npt.NDArray[np.float32]:
             "(window length × taxels)"
         )
     try:
-        norm = Normalizer.from_dict(meta.normalization)
+        norm = Normalizer.from_dict(normalization or meta.normalization)
         out: npt.NDArray[np.float32] = norm(shots.raw)
     except (ConfigError, PreprocessError) as exc:
         raise RecalibrationError(f"cannot normalize the shots: {exc}") from exc
@@ -86,8 +91,10 @@ def _shot_warnings(parent: Bundle, shots: Shots, x: npt.NDArray[np.float32]) -> 
     return out
 
 
-def class_memory(feat: F64, labels: I64, names: tuple[str, ...]) -> ClassMemory:
-    """Per-class means and the pooled within-class std of ``feat`` (labels index names)."""
+def class_memory(feat: F64, labels: I64, names: tuple[str, ...],
+                 x: npt.NDArray[np.float32] | None = None) -> ClassMemory:
+    """Per-class means and the pooled within-class std of ``feat`` (labels index names);
+    with the normalized windows ``x [N, L, T]``, each class's mean level per taxel too."""
     k = len(names)
     counts = np.bincount(labels, minlength=k)
     if (counts == 0).any():
@@ -96,8 +103,14 @@ def class_memory(feat: F64, labels: I64, names: tuple[str, ...]) -> ClassMemory:
     resid = feat - mean[labels]
     dof = len(labels) - k
     std = np.sqrt((resid**2).sum(axis=0) / dof) if dof > 0 else feat.std(axis=0)
+    level = spread = None
+    if x is not None:
+        level = np.stack([x[labels == c].mean(axis=(0, 1), dtype=np.float64)
+                          for c in range(k)]).astype(np.float32)
+        spread = np.stack([x[labels == c].std(axis=1, dtype=np.float64).mean(axis=0)
+                           for c in range(k)]).astype(np.float32)
     return ClassMemory(names, mean.astype(np.float32), std.astype(np.float32),
-                       tuple(int(c) for c in counts))
+                       tuple(int(c) for c in counts), level, spread)
 
 
 def _label_set(mode: Mode, parent: tuple[str, ...], shot_names: list[str],
@@ -223,23 +236,40 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
     parent = Bundle.from_bytes(parent_data)
     pmeta = parent.metadata
     shots.refuse_nonfinite()
-    x = _normalized(parent, shots)
-    warnings = _shot_warnings(parent, shots, x)
     graph = FeatureGraph.of(parent_data, pmeta, options.features)
-    feat = graph(x)
-    if not np.isfinite(feat).all():
-        i = int(np.flatnonzero(~np.isfinite(feat).all(axis=1))[0])
-        raise ShotError(f"{shots.describe(i)} gives non-finite features")
-
     memory = pmeta.class_memory
     if memory is not None and memory.dim != graph.dim:
         memory = None  # fitted on other features: unusable here
     if memory_from is not None:
         memory_from.refuse_nonfinite()
-        mfeat = graph(_normalized(parent, memory_from))
+        xm = _normalized(parent, memory_from)
         mnames = tuple(dict.fromkeys(memory_from.labels))
         mlab = np.array([mnames.index(s) for s in memory_from.labels], np.int64)
-        memory = class_memory(mfeat, mlab, mnames)
+        memory = class_memory(graph(xm), mlab, mnames, xm)
+        del xm
+
+    normalization, contact, drift_report = pmeta.normalization, pmeta.contact, None
+    if options.drift != "none":
+        if memory is None:
+            raise RecalibrationError("a drift refit needs class memory (--memory-from)")
+        normalization, drift_report = refit_normalization(
+            pmeta.normalization, shots.raw, shots.labels, memory, scales=options.drift == "auto")
+        x = _normalized(parent, shots, normalization)
+        gate = refit_gate(pmeta.contact_gate, x)
+        contact = None if gate is None else _plain(gate.to_dict())
+        drift_report["gate_threshold"] = {
+            "old": None if pmeta.contact_gate is None else pmeta.contact_gate.frame_threshold,
+            "new": None if gate is None else gate.frame_threshold}
+    else:
+        x = _normalized(parent, shots)
+    warnings = _shot_warnings(parent, shots, x)
+    feat = graph(x)
+    if not np.isfinite(feat).all():
+        i = int(np.flatnonzero(~np.isfinite(feat).all(axis=1))[0])
+        raise ShotError(f"{shots.describe(i)} gives non-finite features")
+    if not options.fit_head:
+        return _drift_only(parent_data, parent, shots, x, normalization, contact, drift_report,
+                           warnings, t0)
 
     shot_names = list(dict.fromkeys(shots.labels))
     names, from_memory = _label_set(options.mode, pmeta.class_names, shot_names, memory)
@@ -286,7 +316,7 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
     pred, how = _loo(fit, all_feat, y, len(names), is_shot, None)
     acc = _report_accuracy(pred, y, names, is_shot)
 
-    new_memory = _merge_memory(memory, all_feat[is_shot], y_shot, names, from_memory)
+    new_memory = _merge_memory(memory, all_feat[is_shot], y_shot, names, from_memory, x)
     lineage = {
         "parent": {"sha256": integrity.file_digest(parent_data),
                    "format_version": pmeta.format_version,
@@ -321,9 +351,12 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
         "changed": changed,
         "warnings": warnings,
         "fit_seconds": round(fit.seconds, 3),
+        "drift": drift_report,
     }
     meta = replace(
         pmeta,
+        normalization=normalization,
+        contact=contact,
         class_names=names,
         format_version=2,
         head=head.to_dict(),
@@ -340,21 +373,31 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
 
 
 def _merge_memory(old: ClassMemory | None, feat: F64, y: I64, names: tuple[str, ...],
-                  from_memory: list[str]) -> ClassMemory | None:
+                  from_memory: list[str], x: npt.NDArray[np.float32]) -> ClassMemory | None:
     """The new bundle's memory: shot means for classes with shots, the old memory's
     entries for the others; the old pooled std when there was one."""
     k = len(names)
     counts = np.bincount(y, minlength=k)
     mean = np.zeros((k, feat.shape[1]), np.float32)
+    level: npt.NDArray[np.float32] | None = np.zeros((k, x.shape[2]), np.float32)
+    spread: npt.NDArray[np.float32] | None = np.zeros((k, x.shape[2]), np.float32)
     count = []
     for c, name in enumerate(names):
         if counts[c]:
             mean[c] = feat[y == c].mean(axis=0)
             count.append(int(counts[c]))
+            if level is not None and spread is not None:
+                level[c] = x[y == c].mean(axis=(0, 1), dtype=np.float64)
+                spread[c] = x[y == c].std(axis=1, dtype=np.float64).mean(axis=0)
         elif old is not None and name in old.class_names:
             j = old.class_names.index(name)
             mean[c] = old.mean[j]
             count.append(old.count[j])
+            if level is not None and spread is not None:
+                if old.level is None or old.spread is None:
+                    level = spread = None
+                else:
+                    level[c], spread[c] = old.level[j], old.spread[j]
         else:
             return None
     if old is not None:
@@ -363,7 +406,52 @@ def _merge_memory(old: ClassMemory | None, feat: F64, y: I64, names: tuple[str, 
         resid = feat - mean[y]
         dof = len(y) - int((counts > 0).sum())
         std = (np.sqrt((resid**2).sum(axis=0) / dof) if dof > 0 else feat.std(axis=0))
-    return ClassMemory(names, mean, std.astype(np.float32), tuple(count))
+    return ClassMemory(names, mean, std.astype(np.float32), tuple(count), level, spread)
+
+
+def _drift_only(parent_data: bytes, parent: Bundle, shots: Shots,
+                x: npt.NDArray[np.float32], normalization: dict[str, Any],
+                contact: dict[str, Any] | None, drift: dict[str, Any] | None,
+                warnings: list[str], t0: float) -> Result:
+    """A new bundle whose only change is the normalizer and gate: the parent's head kept."""
+    if drift is None:
+        raise RecalibrationError("nothing to do: no head fit and no drift refit asked for")
+    pmeta = parent.metadata
+    names = pmeta.class_names
+    lab = np.array(shots.labels)
+    known = np.isin(lab, names)
+    meta = replace(
+        pmeta,
+        normalization=normalization,
+        contact=contact,
+        format_version=2,
+        memory=pmeta.memory,  # features unchanged: the parent's memory (if any) still holds
+        provenance={**{k: v for k, v in pmeta.provenance.items() if k != "lineage"},
+                    "lineage": {
+                        "parent": {"sha256": integrity.file_digest(parent_data),
+                                   "format_version": pmeta.format_version,
+                                   "classes": len(names)},
+                        "shots": {"sha256": shots.digest(), "source": shots.source,
+                                  "windows": len(shots)},
+                        "mode": "drift", "k": {"per_class": shots.counts()},
+                        "method": "normalizer refit", "regularisation": None}},
+        report={"recalibration": _plain({"drift": drift}),
+                "parent": {k: pmeta.report[k] for k in ("accuracy", "latency_ms", "size_bytes")
+                           if k in pmeta.report}},
+    )
+    data = bundle_bytes(parent_data, meta)
+    accuracy: dict[str, Any] = {}
+    if known.any():
+        idx = np.array([names.index(s) for s in lab[known]])
+        before = parent.run(_normalized(parent, shots)[known][:, None])[0]
+        after = Bundle.from_bytes(data).run(x[known][:, None])[0]
+        accuracy = {"shots_accuracy_before": round(float((before.argmax(1) == idx).mean()), 4),
+                    "shots_accuracy_after": round(float((after.argmax(1) == idx).mean()), 4)}
+    report = {"mode": "drift", "method": "normalizer refit", "drift": drift, **accuracy,
+              "classes": len(names), "shots": len(shots), "warnings": warnings,
+              "seconds": round(time.perf_counter() - t0, 3),
+              "size_bytes": {"parent": len(parent_data), "new": len(data)}}
+    return Result(data=data, metadata=meta, report=report)
 
 
 def _plain(obj: Any) -> Any:

@@ -180,7 +180,9 @@ class Head:
 @dataclass(frozen=True, eq=False)
 class ClassMemory:
     """Per-class statistics of the embedding: ``mean [K, D]``, pooled within-class
-    ``std [D]``, ``count [K]`` windows behind each mean.
+    ``std [D]``, ``count [K]`` windows behind each mean; optionally ``level [K, T]``,
+    each class's mean normalized value per taxel (what a drift refit of the
+    normalizer matches a new skin's recording against).
 
     What a later recalibration learns the known classes against when the
     technician records only new ones (``--add``): pseudo-embeddings drawn from
@@ -191,9 +193,16 @@ class ClassMemory:
     mean: F32
     std: F32
     count: tuple[int, ...]
+    level: F32 | None = None
+    spread: F32 | None = None  # [K, T]: mean over windows of the std over time per taxel
 
     def __post_init__(self) -> None:
         k = len(self.class_names)
+        if self.level is not None and (self.level.ndim != 2 or self.level.shape[0] != k):
+            raise ConfigError(f"memory level must be [{k}, T], got {list(self.level.shape)}")
+        if self.spread is not None and (self.level is None
+                                        or self.spread.shape != self.level.shape):
+            raise ConfigError("memory spread must be [K, T], like level")
         if k < 1 or len(set(self.class_names)) != k:
             raise ConfigError("memory class_names must be unique and non-empty")
         if self.mean.ndim != 2 or self.mean.shape[0] != k:
@@ -210,17 +219,25 @@ class ClassMemory:
         return int(self.mean.shape[1])
 
     def to_dict(self) -> dict[str, Any]:
-        return {"class_names": list(self.class_names), "mean": encode_array(self.mean),
-                "std": encode_array(self.std), "count": list(self.count)}
+        d = {"class_names": list(self.class_names), "mean": encode_array(self.mean),
+             "std": encode_array(self.std), "count": list(self.count)}
+        if self.level is not None:
+            d["level"] = encode_array(self.level)
+        if self.spread is not None:
+            d["spread"] = encode_array(self.spread)
+        return d
 
     @classmethod
     def from_dict(cls, d: Any) -> ClassMemory:
-        if not isinstance(d, dict) or set(d) != {"class_names", "mean", "std", "count"}:
-            raise ConfigError("memory must be {'class_names', 'mean', 'std', 'count'}")
+        need = {"class_names", "mean", "std", "count"}
+        if not isinstance(d, dict) or not need <= set(d) <= need | {"level", "spread"}:
+            raise ConfigError("memory must be {'class_names', 'mean', 'std', 'count'[, 'level']}")
         names, count = d["class_names"], d["count"]
         if not (isinstance(names, list) and all(isinstance(n, str) and n for n in names)):
             raise ConfigError("memory class_names must be a list of names")
         if not isinstance(count, list):
             raise ConfigError("memory count must be a list")
+        level = decode_array(d["level"], "memory level") if "level" in d else None
+        spread = decode_array(d["spread"], "memory spread") if "spread" in d else None
         return cls(tuple(names), decode_array(d["mean"], "memory mean"),
-                   decode_array(d["std"], "memory std"), tuple(count))
+                   decode_array(d["std"], "memory std"), tuple(count), level, spread)

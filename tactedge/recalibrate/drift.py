@@ -1,0 +1,94 @@
+"""Drift: refit the bundle's normalizer (and its contact gate) to a new skin or day.
+
+A replaced skin or a new day changes each taxel's offset and gain. The model
+only ever sees normalized values ``(raw − offset_t) / scale_t``, so the cure is
+to find the offset and scale under which the technician's recording of known
+materials looks, taxel by taxel, as those materials looked in training. The
+class memory carries each class's mean normalized value per taxel
+(``ClassMemory.level [K, T]``); for every taxel the recording's raw class means
+``r[k, t]`` are fitted as ``r = offset_t + scale_t · level[k, t]``:
+
+* one recorded class (or classes at nearly the same level): the offset only,
+  the scale kept;
+* at least :data:`MIN_CLASSES_FOR_SCALE` classes: offset and scale, by least
+  squares over the classes (a scale that comes out non-positive or implausible
+  is refused for that taxel and its offset refitted alone).
+
+The contact gate is then refitted on the recording under the new normalizer,
+by the same rule the export uses (:meth:`ContactGate.fit_windows`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from tactedge.errors import RecalibrationError
+from tactedge.runtime.contact import ContactGate
+from tactedge.runtime.head import ClassMemory
+
+__all__ = ["MIN_CLASSES_FOR_SCALE", "refit_normalization"]
+
+MIN_CLASSES_FOR_SCALE = 3
+# A refitted scale outside [1/4, 4] × the old one is not a skin's gain change: keep the old.
+_SCALE_RANGE = 4.0
+
+
+def refit_normalization(
+    normalization: dict[str, Any],
+    raw: npt.NDArray[Any],
+    labels: tuple[str, ...],
+    memory: ClassMemory,
+    scales: bool = True,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(new Normalizer.to_dict(), report)`` from recorded windows ``raw [N, L, T]``."""
+    if normalization.get("mode") != "fixed":
+        raise RecalibrationError("a drift refit needs fixed-mode normalization")
+    if memory.level is None:
+        raise RecalibrationError(
+            "the bundle's class memory has no taxel levels; give --memory-from a labelled "
+            "dataset of the original skin"
+        )
+    known = [c for c in dict.fromkeys(labels) if c in memory.class_names]
+    if not known:
+        raise RecalibrationError("none of the recorded classes is in the class memory")
+    lab = np.array(labels)
+    off = np.asarray(normalization["offset"], np.float64)
+    sc = np.asarray(normalization["scale"], np.float64)
+    lv = np.stack([memory.level[memory.class_names.index(c)] for c in known]).astype(np.float64)
+    r = np.stack([raw[lab == c].astype(np.float64).mean(axis=(0, 1)) for c in known])
+    new_off, new_sc = off.copy(), sc.copy()
+    fitted_scale = np.zeros(off.shape[0], bool)
+    if scales and memory.spread is not None:
+        # A gain change scales each taxel's texture amplitude: the ratio of the recording's
+        # within-window spread to the memory's gives the new scale, whatever the offset.
+        sp = np.stack([memory.spread[memory.class_names.index(c)] for c in known]).astype(
+            np.float64)
+        rec = np.stack([raw[lab == c].astype(np.float64).std(axis=1).mean(axis=0)
+                        for c in known])
+        ratio = np.median(rec / np.maximum(sp * sc, 1e-12), axis=0)
+        ok = (ratio > 1 / _SCALE_RANGE) & (ratio < _SCALE_RANGE) & (len(known) >= 1)
+        new_sc = np.where(ok, sc * ratio, sc)
+        fitted_scale = ok
+    for t in range(off.shape[0]):
+        new_off[t] = float(np.mean(r[:, t] - new_sc[t] * lv[:, t]))
+    out = dict(normalization)
+    out["offset"] = [float(v) for v in new_off]
+    out["scale"] = [float(v) for v in new_sc]
+    report = {
+        "classes": known,
+        "windows": int(np.isin(lab, known).sum()),
+        "scales_fitted": int(fitted_scale.sum()),
+        "offset_change_mean_abs": float(np.abs(new_off - off).mean()),
+        "scale_change_mean_rel": float(np.abs(new_sc / sc - 1).mean()),
+    }
+    return out, report
+
+
+def refit_gate(old: ContactGate | None, x: npt.NDArray[np.float32]) -> ContactGate | None:
+    """The gate refitted on the recording ``x [N, L, T]`` (normalized by the new normalizer)."""
+    if old is None:
+        return None
+    return ContactGate.fit_windows(x, min_fraction=old.min_fraction, source="recalibration")
