@@ -6,6 +6,6 @@ runtime loader and the robot-side bundle writer use too.
 
 from __future__ import annotations
 
-from tactedge.runtime.integrity import ALGORITHM, PLACEHOLDER, check, seal
+from tactedge.runtime.integrity import ALGORITHM, PLACEHOLDER, check, file_sha256, seal
 
-__all__ = ["ALGORITHM", "PLACEHOLDER", "check", "seal"]
+__all__ = ["ALGORITHM", "PLACEHOLDER", "check", "file_sha256", "seal"]

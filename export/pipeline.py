@@ -23,7 +23,7 @@ import numpy.typing as npt
 from tactedge.errors import ConfigError, DatasetError, ExportError, VerificationError
 
 from .integrity import check as check_integrity
-from .integrity import seal
+from .integrity import file_sha256, seal
 from .onnx_export import Form, auto_int8_form, build_export_module, to_onnx_bytes
 from .quantize import QuantConfig, calibration_subset, export_int8
 from .report import count_macs, interleaved_ms, make_session, summarize_ms
@@ -182,17 +182,6 @@ def with_metadata(model: bytes, key: str, value: str) -> bytes:
     proto.producer_name = "tactedge"
     data: bytes = proto.SerializeToString()
     return data
-
-
-def file_sha256(path: str | os.PathLike[str]) -> str:
-    """SHA-256 of a file, read in 1 MiB blocks (a dataset need not fit in RAM)."""
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _provenance(run: PreparedRun, run_dir: str | os.PathLike[str]) -> dict[str, Any]:

@@ -4,6 +4,7 @@ import contextlib
 import io
 import json
 
+import numpy as np
 import pytest
 from export_runs import built
 
@@ -57,3 +58,20 @@ def test_bench_with_baseline_side_by_side_and_plot(tmp_path) -> None:  # type: i
     assert doc["speedup_bundle_vs_ort_fp32"] > 0 and doc["speedup_bundle_vs_torch"] > 0
     assert doc["limits"]["macs_conv2d_graph"]["total"] > 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bench_bundle_alone_refuses_a_dataset_that_is_not_its_own(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import shutil
+
+    from tactedge.data import load_dataset, save_dataset
+
+    b = built()
+    bundle = tmp_path / "int8.onnx"
+    shutil.copy(b.int8, bundle)
+    # same file name beside the bundle, other content: provenance's digest tells them apart
+    ds = load_dataset(b.int8.parent / "small.tedata")
+    save_dataset(ds.subset(np.arange(len(ds) - 1)), tmp_path / "small.tedata")
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = main(["bench", str(bundle), "--repeats", "1", "--json"])
+    assert rc == 1

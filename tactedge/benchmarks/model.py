@@ -133,7 +133,29 @@ def measure(variants: list[Variant], test_x: F32, test_y: npt.NDArray[np.int64] 
         v.results["size_bytes"] = v.size_bytes
 
 
-def _test_windows_from_bundle(bundle: Any, data: str | None) -> tuple[F32, npt.NDArray[np.int64]]:
+def _provenance_dataset(bundle_path: Path, prov: dict[str, Any]) -> Path:
+    """The dataset a bundle's provenance names (a file name and its SHA-256), looked up
+    beside the bundle, then in the working directory; refused when its digest differs."""
+    from tactedge.runtime.integrity import file_sha256
+
+    name = prov.get("dataset")
+    if not isinstance(name, str) or not name:
+        raise DatasetError("no test data: the bundle's provenance names no dataset; "
+                           "pass --data PATH")
+    tried = [bundle_path.parent / name, Path(name)]
+    path = next((p for p in tried if p.is_file()), None)
+    if path is None:
+        where = " or ".join(str(p) for p in dict.fromkeys(tried))
+        raise DatasetError(f"no test data: {name} is not at {where}; pass --data PATH")
+    want = prov.get("dataset_sha256")
+    if isinstance(want, str) and file_sha256(path) != want:
+        raise DatasetError(f"{path} is not the dataset the bundle was made from "
+                           "(its SHA-256 differs); pass --data PATH")
+    return path
+
+
+def _test_windows_from_bundle(bundle: Any, bundle_path: Path,
+                              data: str | None) -> tuple[F32, npt.NDArray[np.int64]]:
     """The bundle's test split, rebuilt from its provenance (dataset, split, seed)."""
     from tactedge.data import load_dataset
     from tactedge.data.prepare import normalize, supervised_labels
@@ -142,9 +164,7 @@ def _test_windows_from_bundle(bundle: Any, data: str | None) -> tuple[F32, npt.N
 
     meta = bundle.metadata
     prov = meta.provenance
-    path = Path(data) if data else Path(str(prov.get("dataset")))
-    if not path.exists():
-        raise DatasetError(f"no test data: {path} is not there; pass --data PATH")
+    path = Path(data) if data else _provenance_dataset(bundle_path, prov)
     ds = load_dataset(path)
     if tuple(ds.class_names) != tuple(meta.class_names):
         raise DatasetError(f"{path}: its classes differ from the bundle's")
@@ -265,7 +285,7 @@ def run(args: argparse.Namespace) -> int:
     if args.baseline:
         variants, test_x, test_y = _baseline_variants(args.baseline, args.data, data, path.name)
     else:
-        test_x, test_y = _test_windows_from_bundle(bundle, args.data)
+        test_x, test_y = _test_windows_from_bundle(bundle, path, args.data)
         variants = [_ort_variant(f"bundle ({path.name})", bundle.metadata.precision, data)]
     measure(variants, test_x, test_y, repeats=repeats, batch_repeats=max(5, repeats // 10))
     fp32 = next((v for v in variants if v.name == "ORT fp32 conv2d"), None)

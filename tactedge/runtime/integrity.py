@@ -14,10 +14,11 @@ re-exports this module), the runtime loader and the robot-side bundle writer
 from __future__ import annotations
 
 import hashlib
+import os
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["ALGORITHM", "PLACEHOLDER", "check", "file_digest", "is_record", "seal"]
+__all__ = ["ALGORITHM", "PLACEHOLDER", "check", "file_digest", "file_sha256", "is_record", "seal"]
 
 ALGORITHM = "sha256-self-zeroed"
 PLACEHOLDER = "0" * 64
@@ -57,3 +58,13 @@ def check(data: bytes, integrity: Any) -> bool:
 def file_digest(data: bytes) -> str:
     """SHA-256 of the file as it is: what lineage records name a parent bundle by."""
     return hashlib.sha256(data).hexdigest()
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """SHA-256 of a file read in 1 MiB blocks (a dataset need not fit in RAM): how
+    provenance names a dataset, the same on every machine."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
