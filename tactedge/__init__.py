@@ -22,6 +22,7 @@ from tactedge.frame import Frame, FrameBatch
 from tactedge.geometry import SensorGeometry, WindowSpec
 
 if TYPE_CHECKING:
+    from tactedge.daemon.client import DaemonClient
     from tactedge.data import Dataset, load_dataset, save_dataset
     from tactedge.preprocess import Normalizer, RunningStats, Windower
     from tactedge.runtime.bundle import Bundle, default_model_path
@@ -32,6 +33,7 @@ if TYPE_CHECKING:
 __all__ = [
     "Bundle",
     "Classifier",
+    "DaemonClient",
     "Dataset",
     "DecisionFusion",
     "Frame",
@@ -64,6 +66,7 @@ _LAZY = {
     "Classifier": "tactedge.runtime.classifier",
     "Prediction": "tactedge.runtime.classifier",
     "DecisionFusion": "tactedge.runtime.fusion",
+    "DaemonClient": "tactedge.daemon.client",
     "Dataset": "tactedge.data",
     "load_dataset": "tactedge.data",
     "save_dataset": "tactedge.data",

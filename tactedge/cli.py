@@ -48,6 +48,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("tactedge.commands.info", "print a bundle's metadata"),
     "recalibrate": ("tactedge.commands.recalibrate",
                     "fit a new head from a few labelled touches; write a new bundle"),
+    "daemon": ("tactedge.commands.daemon", "the service on the hand: predictions on a Unix socket"),
+    "watch": ("tactedge.commands.watch", "live view of a running daemon: label, rates, health"),
 }
 
 

@@ -23,8 +23,10 @@ translated at the boundary into these classes, with the original kept as
     │   └── BundleGeometryError            the source cannot supply the bundle's geometry
     ├── ExportError                        a run cannot be exported to a bundle
     │   └── VerificationError              the exported graph failed a check; nothing written
-    └── RecalibrationError                 a new head cannot be fitted or written; nothing written
-        └── ShotError                      a recorded sample is unusable (names the sample)
+    ├── RecalibrationError                 a new head cannot be fitted or written; nothing written
+    │   └── ShotError                      a recorded sample is unusable (names the sample)
+    └── DaemonError                        the daemon cannot serve (socket in use) or a client
+                                           cannot reach it or was refused
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ __all__ = [
     "BundleGeometryError",
     "BundleVersionError",
     "ConfigError",
+    "DaemonError",
     "DatasetError",
     "DeviceBusyError",
     "DeviceDisconnectedError",
@@ -178,3 +181,7 @@ class RecalibrationError(TactedgeError):
 
 class ShotError(RecalibrationError):
     """A recorded sample (a shot) is unusable: NaN, saturated, not in contact, a duplicate."""
+
+
+class DaemonError(TactedgeError):
+    """The daemon cannot serve (its socket is in use), or a client cannot reach it."""

@@ -44,7 +44,8 @@ def test_version_flag() -> None:
 def test_public_names_are_exactly_the_intended_ones() -> None:
     assert sorted(tactedge.__all__) == sorted(
         [
-            "Bundle", "Classifier", "Dataset", "DecisionFusion", "Frame", "FrameBatch",
+            "Bundle", "Classifier", "DaemonClient", "Dataset", "DecisionFusion", "Frame",
+            "FrameBatch",
             "FrameSource", "Normalizer", "Prediction", "RunningStats", "SensorGeometry",
             "WindowSpec", "Windower", "__version__", "default_model_path", "errors", "load_dataset",
             "open_sensor", "save_dataset",

@@ -1,0 +1,80 @@
+"""``tactedge daemon``: read the skin, classify every window, serve predictions on a socket.
+
+Every option is also a key of ``--config FILE.toml`` (flags win). See
+``docs/daemon.md`` for running it under systemd, ``docs/daemon-protocol.md`` for
+the socket protocol.
+"""
+
+from __future__ import annotations
+
+import argparse
+import faulthandler
+import json
+import logging
+import signal
+import sys
+import time
+from typing import Any
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    a = parser.add_argument
+    a("--config", metavar="FILE.toml", help="settings file; every key is also a flag, flags win")
+    a("--source", help="skin URL (default hid://1209:0001; e.g. sim://?material=3&seed=1)")
+    a("--model", help="bundle (.onnx); default: the shipped model. SIGHUP re-reads it")
+    a("--socket", help="socket path (default: $RUNTIME_DIRECTORY/tactedge.sock under systemd, "
+                       "else $XDG_RUNTIME_DIR/tactedge/tactedge.sock)")
+    a("--stride", type=int, help="frames between windows (default: the bundle's)")
+    a("--fuse", type=int, help="decision fusion over the last N in-contact windows (1 = off)")
+    a("--group", help="give the socket (mode 0660) to this group")
+    a("--models-dir", help="folder that `reload {\"model\": NAME}` may load from (nothing else)")
+    a("--log-format", choices=("text", "json"), help="log lines on stderr (default text)")
+    a("--status-period", type=float, help="seconds between status events (default 1)")
+    a("--client-queue", type=int, help="events queued per client before the oldest drop (256)")
+    a("--stall-timeout", type=float, help="disconnect a client that reads nothing this long (5 s)")
+    a("--max-clients", type=int, help="connections served at once (default 32)")
+    a("--threads", type=int, help="inference threads (default 1)")
+
+
+_FLAGS = ("source", "model", "socket", "stride", "fuse", "group", "models_dir", "log_format",
+          "status_period", "client_queue", "stall_timeout", "max_clients", "threads")
+
+
+class _JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        doc: dict[str, Any] = {
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
+            + f".{int(record.msecs):03d}Z",
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
+        if record.exc_info:
+            doc["exception"] = self.formatException(record.exc_info)
+        return json.dumps(doc)
+
+
+def _logging(fmt: str) -> None:
+    root = logging.getLogger()
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_JsonFormatter() if fmt == "json" else
+                         logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    root.addHandler(handler)
+    if root.level > logging.INFO or root.level == logging.NOTSET:
+        root.setLevel(logging.INFO)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tactedge.daemon.config import DaemonConfig, load_toml
+    from tactedge.daemon.service import Service
+
+    # `kill -USR1 PID` prints every thread's stack to the log: a wedged service explains itself
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    file_values = load_toml(args.config) if args.config else {}
+    cfg = DaemonConfig.build(file_values, {k: getattr(args, k) for k in _FLAGS})
+    _logging(cfg.log_format)
+    return Service(cfg).run()

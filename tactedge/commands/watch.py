@@ -1,0 +1,99 @@
+"""``tactedge watch [SOCKET]``: a live terminal view of a running daemon.
+
+Shows the current label and confidence, the frame and decision rates, latency,
+the skin's connection, clients and drops, redrawn in place. ``--json`` passes
+the daemon's event lines through unchanged (one JSON object per line), for
+pipes and scripts. It reconnects when the daemon restarts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("socket", nargs="?", default=None,
+                        help="daemon socket (default: the one the daemon uses)")
+    parser.add_argument("--json", action="store_true", help="print the events as JSON lines")
+    parser.add_argument("--probabilities", action="store_true",
+                        help="ask for the class probabilities too")
+    parser.add_argument("--count", type=int, default=None, metavar="N",
+                        help="stop after N prediction events")
+    parser.add_argument("--no-reconnect", action="store_true",
+                        help="exit when the daemon goes away instead of waiting for it")
+
+
+def _screen(hello: dict[str, Any], pred: dict[str, Any] | None,
+            status: dict[str, Any] | None) -> str:
+    model = hello.get("model", {})
+    lines = [f"tactedge daemon {hello.get('daemon', '?')} (pid {hello.get('pid', '?')}), "
+             f"model {str(model.get('digest', '?'))[:12]}, {len(model.get('class_names', []))} "
+             f"classes, stride {hello.get('stride')}, fuse {hello.get('fuse')}"]
+    if pred is None:
+        lines.append("label: (waiting for the first window)")
+    elif pred.get("label") is None:
+        lines.append("label: -- nothing in contact --")
+    else:
+        lines.append(f"label: {pred['label']:<16} confidence {pred['confidence']:.2f}"
+                     f"  (fused over {pred.get('fused', 1)})  latency {pred['latency_ms']:.2f} ms")
+    if status is not None:
+        src = status.get("source", {})
+        lat = status.get("latency_ms", {})
+        e2e, inf = lat.get("end_to_end", {}), lat.get("inference", {})
+        clients = status.get("clients", {})
+        c = src.get("counters", {})
+        lines.append(
+            f"skin: {'connected' if src.get('connected') else 'UNPLUGGED'}  "
+            f"{status.get('frame_rate_hz', 0):.0f} frames/s  "
+            f"{status.get('prediction_rate_hz', 0):.1f} windows/s  "
+            f"lost {c.get('lost', 0)}  corrupt {c.get('crc_errors', 0) + c.get('malformed', 0)}"
+            f"  reconnects {c.get('reconnects', 0)}")
+        lines.append(f"latency p50/p99: inference {_ms(inf)}  end-to-end {_ms(e2e)}")
+        lines.append(f"clients {clients.get('connected', 0)}  dropped events "
+                     f"{clients.get('dropped_events', 0)}  stalled {clients.get('stalled', 0)}"
+                     f"  uptime {status.get('uptime_s', 0):.0f} s")
+    return "\x1b[H\x1b[J" + "\n".join(lines) + "\n"
+
+
+def _ms(d: dict[str, Any]) -> str:
+    if d.get("p50") is None:
+        return "-"
+    return f"{d['p50']:.2f}/{d['p99']:.2f} ms"
+
+
+def run(args: argparse.Namespace) -> int:
+    from tactedge.daemon.client import DaemonClient
+
+    seen = 0
+    pred: dict[str, Any] | None = None
+    status: dict[str, Any] | None = None
+    with DaemonClient(args.socket, reconnect=not args.no_reconnect,
+                      probabilities=args.probabilities) as client:
+        if args.json:
+            print(json.dumps(client.hello), flush=True)
+        try:
+            for ev in client.events():
+                kind = ev.get("event")
+                if args.json:
+                    print(json.dumps(ev), flush=True)
+                elif kind == "prediction":
+                    pred = ev
+                elif kind == "status":
+                    status = ev
+                if not args.json and kind in ("prediction", "status", "hello"):
+                    sys.stdout.write(_screen(client.hello, pred, status))
+                    sys.stdout.flush()
+                if kind == "prediction":
+                    seen += 1
+                    if args.count is not None and seen >= args.count:
+                        return 0
+                if kind == "bye" and args.no_reconnect:
+                    return 0
+        except BrokenPipeError:
+            return 0
+    return 0

@@ -1,0 +1,12 @@
+"""The service on the robot hand: ``tactedge daemon`` and its clients.
+
+- :mod:`~tactedge.daemon.config`: settings (TOML file + flags) and the socket's default path;
+- :mod:`~tactedge.daemon.protocol`: the NDJSON socket protocol, version 1
+  (``docs/daemon-protocol.md``);
+- :mod:`~tactedge.daemon.server`: the Unix socket server (one I/O thread, bounded queues);
+- :mod:`~tactedge.daemon.notify`: the systemd notify protocol;
+- :mod:`~tactedge.daemon.service`: the serving loop (read, classify, publish, reload);
+- :mod:`~tactedge.daemon.client`: :class:`DaemonClient`, the SDK side.
+
+Robot-side only: numpy, onnxruntime, cffi; never torch, never the onnx package.
+"""

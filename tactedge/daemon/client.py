@@ -1,0 +1,263 @@
+"""The SDK side of the daemon: :class:`DaemonClient`, in the standard library only.
+
+::
+
+    import tactedge as te
+
+    with te.DaemonClient() as daemon:            # the default socket, or DaemonClient(path)
+        print(daemon.hello["model"]["class_names"])
+        for pred in daemon:                      # prediction events, as dicts
+            print(pred["label"], pred["confidence"])
+
+It reconnects (with backoff) when the daemon restarts, and re-sends the
+subscription; ``hello`` then describes the new daemon.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import time
+from collections import deque
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Self
+
+from tactedge.daemon.config import default_socket_path
+from tactedge.errors import DaemonError
+
+__all__ = ["DaemonClient"]
+
+log = logging.getLogger(__name__)
+
+Event = dict[str, Any]
+_MAX_LINE = 1 << 20  # a daemon line is a few KiB at most; more means the peer is not one
+
+
+class DaemonClient:
+    """A connection to ``tactedge daemon``.
+
+    ``path``: the socket (default: ``$TACTEDGE_SOCKET``, the system service's, else
+    the per-user one the daemon picks). ``reconnect``: when the daemon goes away
+    (restart, ``bye``), wait for it with exponential backoff from ``backoff`` to
+    ``backoff_max`` seconds and go on; ``reconnect_timeout`` gives up (DaemonError).
+    ``events`` / ``probabilities``: the subscription (sent on every connect).
+    ``timeout``: how long one read may wait for the daemon before DaemonError
+    (None: forever; the daemon sends status at least once a period).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str] | None = None,
+        *,
+        reconnect: bool = True,
+        reconnect_timeout: float | None = None,
+        backoff: float = 0.1,
+        backoff_max: float = 2.0,
+        events: Sequence[str] | None = None,
+        probabilities: bool = False,
+        timeout: float | None = None,
+    ) -> None:
+        self.path = Path(path) if path is not None else default_socket_path(for_client=True)
+        self.reconnect = reconnect
+        self.reconnect_timeout = reconnect_timeout
+        self._backoff = (backoff, backoff_max)
+        self._events = list(events) if events is not None else None
+        self._probabilities = probabilities
+        self.timeout = timeout
+        self._sock: socket.socket | None = None
+        self._buf = bytearray()
+        self._pending: deque[Event] = deque()
+        self._next_id = 1
+        self.hello: Event = {}
+        self.connects = 0
+        self.dropped = 0  # events the daemon dropped for this client (its queue was full)
+        self._connect_first()
+
+    # -- connection --------------------------------------------------------------------
+
+    def _connect_first(self) -> None:
+        try:
+            self._connect()
+        except (OSError, DaemonError) as exc:
+            if not self.reconnect:
+                raise DaemonError(f"cannot reach the daemon at {self.path}: {exc}") from exc
+            self._reconnect()
+
+    def _connect(self) -> None:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        try:
+            sock.settimeout(self.timeout if self.timeout is not None else 10.0)
+            sock.connect(str(self.path))
+            sock.settimeout(self.timeout)
+        except OSError:
+            sock.close()
+            raise
+        self._sock, self._buf = sock, bytearray()
+        self._pending.clear()
+        hello = self._read_event()
+        if hello.get("event") != "hello":
+            self.close()
+            raise DaemonError(f"{self.path}: expected hello, got {hello.get('event')!r}")
+        if hello.get("protocol") != 1:
+            self.close()
+            raise DaemonError(f"{self.path}: daemon speaks protocol {hello.get('protocol')!r}, "
+                              "this client 1")
+        self.hello = hello
+        self.connects += 1
+        if self._events is not None or self._probabilities:
+            self._request("subscribe", self._subscription())
+
+    def _subscription(self) -> dict[str, Any]:
+        args: dict[str, Any] = {"probabilities": self._probabilities}
+        if self._events is not None:
+            args["events"] = self._events
+        return args
+
+    def _reconnect(self) -> None:
+        self.close()
+        delay, start = self._backoff[0], time.monotonic()
+        while True:
+            if (self.reconnect_timeout is not None
+                    and time.monotonic() - start > self.reconnect_timeout):
+                raise DaemonError(f"the daemon at {self.path} did not come back within "
+                                  f"{self.reconnect_timeout:g} s")
+            try:
+                self._connect()
+                log.info("connected to the daemon at %s", self.path)
+                return
+            except (OSError, DaemonError) as exc:
+                log.debug("daemon not reachable yet: %s", exc)
+                self.close()
+            time.sleep(delay)
+            delay = min(delay * 2, self._backoff[1])
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    # -- reading -----------------------------------------------------------------------
+
+    def _read_event(self) -> Event:
+        if self._sock is None:
+            raise DaemonError("not connected")
+        while True:
+            nl = self._buf.find(b"\n")
+            if nl >= 0:
+                line = bytes(self._buf[:nl])
+                del self._buf[: nl + 1]
+                try:
+                    doc = json.loads(line)
+                except ValueError as exc:
+                    raise DaemonError(f"{self.path}: not a protocol line: {line[:80]!r}") from exc
+                if not isinstance(doc, dict):
+                    raise DaemonError(f"{self.path}: not a protocol line: {line[:80]!r}")
+                self.dropped += int(doc.get("dropped", 0))
+                return doc
+            if len(self._buf) > _MAX_LINE:
+                raise DaemonError(f"{self.path}: line longer than {_MAX_LINE} bytes")
+            try:
+                data = self._sock.recv(65536)
+            except TimeoutError as exc:
+                raise DaemonError(f"no word from the daemon for {self.timeout} s") from exc
+            if not data:
+                raise ConnectionResetError("the daemon closed the connection")
+            self._buf += data
+
+    def _next(self) -> Event:
+        """The next event; reconnects (if allowed) when the daemon goes away."""
+        while True:
+            if self._pending:
+                return self._pending.popleft()
+            try:
+                if self._sock is None:
+                    raise ConnectionResetError("not connected")
+                ev = self._read_event()
+            except OSError:
+                if not self.reconnect:
+                    self.close()
+                    raise DaemonError(f"lost the daemon at {self.path}") from None
+                self._reconnect()
+                continue
+            if ev.get("event") == "bye" and self.reconnect:
+                self._reconnect()
+            return ev
+
+    def events(self) -> Iterator[Event]:
+        """Every event (prediction, status, model, bye, hello after a reconnect...)."""
+        last = self.connects
+        while True:
+            ev = self._next()
+            if self.connects != last:  # a new daemon: tell the caller with its hello
+                last = self.connects
+                yield self.hello
+            yield ev
+
+    def predictions(self) -> Iterator[Event]:
+        """Only the prediction events."""
+        return (ev for ev in self.events() if ev.get("event") == "prediction")
+
+    def __iter__(self) -> Iterator[Event]:
+        return self.predictions()
+
+    # -- requests ----------------------------------------------------------------------
+
+    def _request(self, kind: str, args: dict[str, Any] | None = None) -> Event:
+        rid = self._next_id
+        self._next_id += 1
+        doc = {"request": kind, "id": rid, **(args or {})}
+        if self._sock is None:
+            self._reconnect()
+        assert self._sock is not None
+        self._sock.sendall(json.dumps(doc).encode() + b"\n")
+        held: list[Event] = []
+        while True:
+            ev = self._read_event()
+            if ev.get("event") == "reply" and ev.get("id") == rid:
+                self._pending.extend(held)  # events that came meanwhile, for iteration
+                return ev
+            held.append(ev)
+            if len(held) > 10_000:
+                raise DaemonError(f"no reply to {kind!r} from the daemon")
+
+    def _checked(self, kind: str, args: dict[str, Any] | None = None) -> Event:
+        try:
+            ev = self._request(kind, args)
+        except OSError as exc:
+            raise DaemonError(f"lost the daemon at {self.path} during {kind!r}") from exc
+        if not ev.get("ok"):
+            raise DaemonError(f"the daemon refused {kind!r}: {ev.get('error')}")
+        return ev
+
+    def status(self) -> Event:
+        """The daemon's current status (the body of a status event)."""
+        body: Event = self._checked("status")["status"]
+        return body
+
+    def reload(self, name: str | None = None) -> Event:
+        """Reload the configured model, or ``name`` from the daemon's --models-dir.
+        Returns the model now served; DaemonError (with the reason) if refused."""
+        model: Event = self._checked("reload", {} if name is None else {"model": name})["model"]
+        return model
+
+    def subscribe(self, events: Sequence[str] | None = None,
+                  probabilities: bool | None = None) -> Event:
+        """Change which events come (``prediction``, ``status``, ``model``) and whether
+        predictions carry probabilities; kept across reconnects."""
+        if events is not None:
+            self._events = list(events)
+        if probabilities is not None:
+            self._probabilities = probabilities
+        sub: Event = self._checked("subscribe", self._subscription())["subscription"]
+        return sub

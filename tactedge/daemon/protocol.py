@@ -1,0 +1,190 @@
+"""The daemon's socket protocol, version 1: newline-delimited JSON over a Unix stream socket.
+
+``docs/daemon-protocol.md`` is the normative text; this module is its one
+implementation on the daemon side (encoding events, parsing requests). Every
+line is one JSON object and ends with ``\\n``; events carry ``"event"``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from tactedge.runtime.bundle import Bundle
+    from tactedge.runtime.classifier import Prediction
+
+__all__ = [
+    "EVENTS",
+    "MAX_REQUEST_BYTES",
+    "PROTOCOL_VERSION",
+    "REQUESTS",
+    "Request",
+    "RequestError",
+    "encode",
+    "model_info",
+    "parse_request",
+    "prediction_lines",
+    "with_dropped",
+]
+
+PROTOCOL_VERSION = 1
+# A request line longer than this (without its newline) is refused, never buffered.
+MAX_REQUEST_BYTES = 4096
+EVENTS = ("prediction", "status", "model")  # what a client can subscribe to
+REQUESTS = ("status", "reload", "subscribe")
+_ARGS = {"status": frozenset(), "reload": frozenset({"model"}),
+         "subscribe": frozenset({"events", "probabilities"})}
+
+
+class RequestError(ValueError):
+    """A request line the daemon refuses (the reason goes back in the reply)."""
+
+    def __init__(self, message: str, request: str | None = None, rid: Any = None) -> None:
+        super().__init__(message)
+        self.request = request
+        self.id = rid
+
+
+@dataclass(frozen=True)
+class Request:
+    kind: str
+    args: dict[str, Any] = field(default_factory=dict)
+    id: str | int | None = None
+
+
+def encode(doc: dict[str, Any]) -> bytes:
+    """One protocol line. NaN / infinity never reach the wire (they are not JSON)."""
+    return json.dumps(doc, separators=(",", ":"), allow_nan=False).encode() + b"\n"
+
+
+def with_dropped(line: bytes, dropped: int) -> bytes:
+    """``line`` with ``"dropped": N`` added (events this client lost just before it)."""
+    return line[:-2] + b',"dropped":%d}\n' % dropped
+
+
+def _finite(x: float, digits: int = 4) -> float | None:
+    return round(x, digits) if math.isfinite(x) else None
+
+
+def prediction_lines(
+    pred: Prediction, seq: int, t_host: float, fused: int, probabilities: bool
+) -> tuple[bytes, bytes | None]:
+    """The event without probabilities, and (if asked) the one with them."""
+    doc: dict[str, Any] = {
+        "event": "prediction",
+        "seq": seq,
+        "label": pred.label,
+        "index": pred.index,
+        "confidence": _finite(float(pred.confidence), 6),
+        "t_end": pred.t_end,
+        "seq_end": pred.seq_end,
+        "t_host": round(t_host, 6),
+        "latency_ms": _finite(pred.latency_ms),
+        "inference_ms": _finite(pred.inference_ms),
+        "fused": fused,
+        "model": pred.model,
+    }
+    plain = encode(doc)
+    if not probabilities:
+        return plain, None
+    doc["probabilities"] = [round(float(p), 6) for p in pred.probabilities]
+    return plain, encode(doc)
+
+
+def model_info(bundle: Bundle) -> dict[str, Any]:
+    """What a client needs to know of the model being served (hello, model events)."""
+    meta = bundle.metadata
+    g = meta.geometry
+    return {
+        "digest": bundle.digest,
+        "path": None if bundle.path is None else str(bundle.path),
+        "class_names": list(meta.class_names),
+        "geometry": {"rows": g.rows, "cols": g.cols, "rate_hz": g.rate_hz,
+                     "adc_bits": g.adc_bits},
+        "window": {"length": meta.window.length, "stride": meta.window.stride},
+        "precision": meta.precision,
+        "contact_gate": meta.contact is not None,
+    }
+
+
+def _subscription(args: dict[str, Any]) -> None:
+    events = args.get("events")
+    if events is not None and (
+        not isinstance(events, list) or not all(isinstance(e, str) and e in EVENTS
+                                                for e in events)
+    ):
+        raise RequestError(f"subscribe: 'events' must be a list drawn from {list(EVENTS)}",
+                           "subscribe")
+    probs = args.get("probabilities")
+    if probs is not None and not isinstance(probs, bool):
+        raise RequestError("subscribe: 'probabilities' must be true or false", "subscribe")
+
+
+def parse_request(line: bytes) -> Request:
+    """One request line: a JSON object ``{"request": KIND, ...}``, or ``KIND`` optionally
+    followed by a JSON object of arguments (``reload {"model": "b.onnx"}``), for shells."""
+    try:
+        text = line.decode("utf-8").strip()
+    except UnicodeDecodeError as exc:
+        raise RequestError("request is not UTF-8") from exc
+    if not text:
+        raise RequestError("empty request")
+    if text[0] in "{[":
+        doc = _json_object(text)
+        kind = doc.pop("request", None)
+    else:
+        kind, _, rest = text.partition(" ")
+        if kind not in REQUESTS:
+            raise RequestError(f"unknown request {kind[:40]!r} (known: {', '.join(REQUESTS)})")
+        doc = _json_object(rest) if rest.strip() else {}
+        if "request" in doc:
+            raise RequestError("give the request kind once (as the word or as 'request')")
+    rid = doc.pop("id", None)
+    if rid is not None and (isinstance(rid, bool) or not isinstance(rid, (str, int))):
+        raise RequestError("'id' must be a string or an integer")
+    if not isinstance(kind, str) or kind not in REQUESTS:
+        raise RequestError(f"unknown request {kind!r} (known: {', '.join(REQUESTS)})",
+                           None, rid)
+    unknown = sorted(set(doc) - _ARGS[kind])
+    if unknown:
+        raise RequestError(f"{kind}: unknown argument(s) {', '.join(unknown)}", kind, rid)
+    if kind == "subscribe":
+        try:
+            _subscription(doc)
+        except RequestError as exc:
+            exc.id = rid
+            raise
+    if kind == "reload" and doc.get("model") is not None and not isinstance(doc["model"], str):
+        raise RequestError("reload: 'model' must be a file name (a string)", kind, rid)
+    return Request(kind, doc, rid)
+
+
+def _json_object(text: str) -> dict[str, Any]:
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise RequestError(f"malformed JSON: {exc.msg} at column {exc.colno}") from exc
+    except (ValueError, RecursionError) as exc:  # e.g. nesting deeper than the parser goes
+        raise RequestError("malformed JSON") from exc
+    if not isinstance(doc, dict):
+        raise RequestError("a request must be a JSON object")
+    return doc
+
+
+def reply(request: str | None, rid: Any, ok: bool, error: str | None = None,
+          **result: Any) -> bytes:
+    doc: dict[str, Any] = {"event": "reply", "request": request, "ok": ok}
+    if rid is not None:
+        doc["id"] = rid
+    if error is not None:
+        doc["error"] = error
+    doc.update(result)
+    return encode(doc)
+
+
+def subscribed(events: Iterable[str]) -> list[str]:
+    return [e for e in EVENTS if e in set(events)]

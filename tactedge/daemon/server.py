@@ -1,0 +1,473 @@
+"""The Unix socket server: many clients, none of which can wedge the daemon.
+
+One I/O thread runs a ``selectors`` loop over non-blocking sockets. The serving
+thread only appends encoded lines to per-client bounded queues (``publish``) and
+wakes the loop through a pipe: it never waits on a client. A client that does
+not read loses its oldest queued events (counted, and told as ``"dropped"`` in
+the next event it gets) and is disconnected once nothing could be written to it
+for ``stall_timeout`` seconds; one that vanishes mid-write (EPIPE, ECONNRESET)
+is dropped. Memory is bounded by ``max_clients × (queue + 1) × line size`` plus
+a request buffer of :data:`~tactedge.daemon.protocol.MAX_REQUEST_BYTES` each.
+"""
+
+from __future__ import annotations
+
+import grp
+import logging
+import os
+import selectors
+import socket
+import stat
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from tactedge.daemon import protocol
+from tactedge.daemon.config import MAX_SOCKET_PATH, private_dir
+from tactedge.errors import ConfigError, DaemonError
+
+__all__ = ["Client", "ServerCounters", "SocketServer", "bind_socket"]
+
+log = logging.getLogger(__name__)
+
+_SELECT_S = 0.25  # how often the loop looks for stalled clients without other events
+_RECV = 4096
+
+
+class Client:
+    """One connection: its outgoing queue, its request buffer and its subscription."""
+
+    def __init__(self, sock: socket.socket, cid: int, now: float) -> None:
+        self.sock = sock
+        self.id = cid
+        self.out: deque[bytes] = deque()
+        self.current: memoryview | None = None  # the line being written (never cut)
+        self.inbuf = bytearray()
+        self.discarding = False  # inside an over-long request line
+        self.dropped = 0  # events lost since the last one delivered
+        self.dropped_total = 0
+        self.progress_at = now  # last successful write, or when output became pending
+        self.events: set[str] = set(protocol.EVENTS)
+        self.probabilities = False
+        self.want_write = False
+        self.eof = False
+        self.closed = False
+
+    @property
+    def pending(self) -> bool:
+        return self.current is not None or bool(self.out)
+
+
+@dataclass
+class ServerCounters:
+    accepted: int = 0
+    refused: int = 0  # over max_clients
+    dropped_events: int = 0  # lines dropped from full queues, all clients
+    stalled: int = 0  # clients disconnected for not reading
+    vanished: int = 0  # clients gone mid-write (EPIPE / ECONNRESET)
+    bad_requests: int = 0
+
+
+def bind_socket(path: Path, group: str | None, *, private: bool = False) -> socket.socket:
+    """A listening socket at ``path`` (mode 0660, ``group`` if given).
+
+    A socket file left by a daemon that was killed is detected (nothing accepts a
+    connection on it: ECONNREFUSED) and replaced; a live one is refused, since two
+    daemons must not share a path; any other file there is left alone and refused.
+    """
+    if len(os.fsencode(path)) > MAX_SOCKET_PATH:
+        raise ConfigError(f"socket path too long for AF_UNIX ({MAX_SOCKET_PATH} bytes): {path}")
+    if private:
+        private_dir(path.parent)
+    else:
+        try:
+            path.parent.mkdir(mode=0o755, parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"cannot create {path.parent}: {exc.strerror}") from exc
+    _clear_stale(path)
+    gid = -1
+    if group is not None:
+        try:
+            gid = grp.getgrnam(group).gr_gid
+        except KeyError:
+            raise ConfigError(f"--group {group!r}: no such group") from None
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+    try:
+        sock.bind(str(path))
+        # Not yet listening: nobody can connect before the mode and group are right.
+        os.chmod(path, 0o660)
+        if gid != -1:
+            try:
+                os.chown(path, -1, gid)
+            except PermissionError:
+                raise ConfigError(
+                    f"--group {group!r}: cannot give the socket to that group "
+                    "(the daemon's user must be a member of it)"
+                ) from None
+        sock.listen(16)
+        sock.setblocking(False)
+    except BaseException:
+        sock.close()
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+        raise
+    return sock
+
+
+def _clear_stale(path: Path) -> None:
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    if not stat.S_ISSOCK(st.st_mode):
+        raise ConfigError(f"{path} exists and is not a socket; refusing to replace it")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    probe.settimeout(2.0)
+    try:
+        probe.connect(str(path))
+    except ConnectionRefusedError:
+        log.warning("removing a stale socket at %s (its daemon is gone)", path)
+        os.unlink(path)
+        return
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise DaemonError(f"cannot probe the socket at {path}: {exc.strerror or exc}") from exc
+    finally:
+        probe.close()
+    raise DaemonError(
+        f"another tactedge daemon is serving on {path}; two daemons must not share a "
+        "socket (stop that one, or give this one --socket)"
+    )
+
+
+class SocketServer:
+    """Serves ``hello`` on connect, published events, and requests.
+
+    ``on_request(client_id, request)`` is called from the I/O thread with each parsed
+    request, or the encoded refusal of a malformed one, for the serving loop to answer
+    in order (with :meth:`send_to`, :meth:`subscribe`); False when it is backed up.
+    """
+
+    def __init__(
+        self,
+        sock: socket.socket,
+        path: Path,
+        hello: Callable[[], bytes],
+        on_request: Callable[[int, protocol.Request | bytes], bool],
+        *,
+        queue_max: int = 256,
+        stall_timeout: float = 5.0,
+        max_clients: int = 32,
+    ) -> None:
+        self.path = path
+        self._ino = os.stat(path).st_ino
+        self._listen = sock
+        self._hello = hello
+        self._on_request = on_request
+        self.queue_max = queue_max
+        self.stall_timeout = stall_timeout
+        self.max_clients = max_clients
+        self.counters = ServerCounters()
+        self._clients: dict[int, Client] = {}
+        self._lock = threading.Lock()
+        self._next_id = 1
+        self._sel = selectors.DefaultSelector()
+        self._wake_r, self._wake_w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
+        self._wake_pending = False
+        self._stop_at: float | None = None  # flushing until this time, then closing
+        self._any_probs = False
+        self._thread = threading.Thread(target=self._loop, name="tactedge-io", daemon=True)
+
+    # -- serving thread side -----------------------------------------------------------
+
+    def start(self) -> None:
+        self._sel.register(self._listen, selectors.EVENT_READ, "listen")
+        self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
+        self._thread.start()
+
+    @property
+    def clients(self) -> int:
+        return len(self._clients)
+
+    @property
+    def any_probabilities(self) -> bool:
+        """Does some client want probabilities (so the serving loop encodes them)?"""
+        return self._any_probs
+
+    def publish(self, event: str, line: bytes, with_probs: bytes | None = None) -> None:
+        """Queue ``line`` for every client subscribed to ``event``; never blocks on them."""
+        now = time.monotonic()
+        with self._lock:
+            for c in self._clients.values():
+                if event in c.events and not c.closed:
+                    self._push(c, with_probs if with_probs and c.probabilities else line, now)
+        self._wake()
+
+    def send_to(self, cid: int, line: bytes) -> None:
+        with self._lock:
+            c = self._clients.get(cid)
+            if c is not None and not c.closed:
+                self._push(c, line, time.monotonic())
+        self._wake()
+
+    def stop(self, bye: bytes, flush_timeout: float = 0.5) -> None:
+        """Say goodbye, flush what clients will take within ``flush_timeout``, close all,
+        remove the socket file (if it is still ours)."""
+        with self._lock:
+            now = time.monotonic()
+            for c in self._clients.values():
+                self._push(c, bye, now)
+            self._stop_at = now + flush_timeout
+        self._wake()
+        self._thread.join(flush_timeout + 1.0)
+        self._remove_socket()
+
+    # -- internals ---------------------------------------------------------------------
+
+    def _push(self, c: Client, line: bytes, now: float) -> None:
+        if not line:
+            return
+        if not c.pending:
+            c.progress_at = now
+        c.out.append(line)
+        if len(c.out) > self.queue_max:
+            c.out.popleft()
+            c.dropped += 1
+            c.dropped_total += 1
+            self.counters.dropped_events += 1
+
+    def _wake(self) -> None:
+        if self._wake_pending:
+            return
+        self._wake_pending = True
+        try:
+            os.write(self._wake_w, b"\0")
+        except BlockingIOError:
+            pass
+
+    def _remove_socket(self) -> None:
+        try:
+            if os.stat(self.path).st_ino == self._ino:
+                os.unlink(self.path)
+        except OSError:
+            pass
+
+    def _loop(self) -> None:
+        try:
+            while True:
+                if self._stop_at is not None and self._listen.fileno() != -1:
+                    self._sel.unregister(self._listen)
+                    self._listen.close()
+                for key, mask in self._sel.select(_SELECT_S):
+                    if key.data == "listen":
+                        self._accept()
+                    elif key.data == "wake":
+                        self._drain_wake()
+                    else:
+                        c: Client = key.data
+                        if mask & selectors.EVENT_READ and not c.closed:
+                            self._read(c)
+                        if mask & selectors.EVENT_WRITE and not c.closed:
+                            self._write(c)
+                if self._housekeeping():
+                    break
+        except Exception:  # the I/O thread must never die silently
+            log.exception("socket server loop failed")
+        finally:
+            for c in list(self._clients.values()):
+                self._close(c)
+            if self._listen.fileno() != -1:
+                self._listen.close()
+            self._sel.close()
+            os.close(self._wake_r)
+            os.close(self._wake_w)
+
+    def _drain_wake(self) -> None:
+        self._wake_pending = False
+        try:
+            while os.read(self._wake_r, 512):
+                pass
+        except BlockingIOError:
+            pass
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                sock, _ = self._listen.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # EMFILE and the like: log, keep serving the others
+                log.warning("accept failed: %s", exc)
+                return
+            sock.setblocking(False)
+            if len(self._clients) >= self.max_clients:
+                self.counters.refused += 1
+                try:
+                    sock.send(protocol.encode({"event": "error", "error":
+                                               f"too many clients ({self.max_clients})"}))
+                except OSError:
+                    pass
+                sock.close()
+                continue
+            now = time.monotonic()
+            with self._lock:
+                c = Client(sock, self._next_id, now)
+                self._next_id += 1
+                self._clients[c.id] = c
+                self._push(c, self._hello(), now)
+                self.counters.accepted += 1
+            self._sel.register(sock, selectors.EVENT_READ, c)
+            self._write(c)
+
+    def _read(self, c: Client) -> None:
+        try:
+            data = c.sock.recv(_RECV)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self._close(c, vanished=True)
+            return
+        if not data:
+            # Shut down for writing (e.g. `echo status | socat ...`): keep sending to it
+            # until it closes; it can still read the replies to what it sent.
+            c.eof = True
+            self._interest(c)
+            return
+        c.inbuf += data
+        while True:
+            nl = c.inbuf.find(b"\n")
+            if nl < 0:
+                if len(c.inbuf) > protocol.MAX_REQUEST_BYTES:
+                    c.inbuf.clear()
+                    if not c.discarding:
+                        c.discarding = True
+                        self._refuse(c, None, None, "request longer than "
+                                     f"{protocol.MAX_REQUEST_BYTES} bytes")
+                return
+            line = bytes(c.inbuf[:nl])
+            del c.inbuf[: nl + 1]
+            if c.discarding:
+                c.discarding = False  # the rest of the over-long line
+                continue
+            if len(line) > protocol.MAX_REQUEST_BYTES:
+                self._refuse(c, None, None, f"request longer than {protocol.MAX_REQUEST_BYTES}"
+                             " bytes")
+                continue
+            self._request(c, line)
+
+    def _refuse(self, c: Client, request: str | None, rid: object, why: str) -> None:
+        self.counters.bad_requests += 1
+        if not self._on_request(c.id, protocol.reply(request, rid, False, why)):
+            self.send_to(c.id, protocol.reply(request, rid, False, why))
+
+    def _request(self, c: Client, line: bytes) -> None:
+        # Parsed here, answered in order by the serving loop (one queue): a client gets
+        # its replies in the order of its requests.
+        try:
+            req = protocol.parse_request(line)
+        except protocol.RequestError as exc:
+            self._refuse(c, exc.request, exc.id, str(exc))
+            return
+        if not self._on_request(c.id, req):
+            self.counters.bad_requests += 1
+            self.send_to(c.id, protocol.reply(req.kind, req.id, False,
+                                              "the daemon is busy; try again"))
+
+    def subscribe(self, cid: int, events: list[str] | None, probabilities: bool | None
+                  ) -> dict[str, object] | None:
+        """Change a client's subscription; its new state, or None if it is gone."""
+        with self._lock:
+            c = self._clients.get(cid)
+            if c is None:
+                return None
+            if events is not None:
+                c.events = set(events)
+            if probabilities is not None:
+                c.probabilities = probabilities
+            self._any_probs = any(x.probabilities for x in self._clients.values())
+            return {"events": protocol.subscribed(c.events), "probabilities": c.probabilities}
+
+    def _write(self, c: Client) -> None:
+        # At most a queue's worth per call: a fast reader whose queue refills as fast as it
+        # drains must not keep this thread from the other clients (and the stall checks).
+        for _ in range(self.queue_max + 1):
+            if c.current is None:
+                with self._lock:
+                    if not c.out:
+                        break
+                    line = c.out.popleft()
+                    if c.dropped:
+                        line = protocol.with_dropped(line, c.dropped)
+                        c.dropped = 0
+                c.current = memoryview(line)
+            try:
+                n = c.sock.send(c.current)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:  # EPIPE, ECONNRESET: it went away mid-write
+                log.debug("client %d gone mid-write: %s", c.id, exc)
+                self._close(c, vanished=True)
+                return
+            c.progress_at = time.monotonic()
+            c.current = c.current[n:] if n < len(c.current) else None
+        self._interest(c)
+
+    def _interest(self, c: Client) -> None:
+        want = c.pending
+        mask = (0 if c.eof else selectors.EVENT_READ) | (selectors.EVENT_WRITE if want else 0)
+        if c.closed:
+            return
+        if mask == 0:
+            if self._registered(c):
+                self._sel.unregister(c.sock)
+        elif self._registered(c):
+            self._sel.modify(c.sock, mask, c)
+        else:
+            self._sel.register(c.sock, mask, c)
+        c.want_write = want
+
+    def _registered(self, c: Client) -> bool:
+        try:
+            self._sel.get_key(c.sock)
+        except KeyError:
+            return False
+        return True
+
+    def _housekeeping(self) -> bool:
+        """Write to clients with new output, drop stalled ones; True when done stopping."""
+        now = time.monotonic()
+        for c in list(self._clients.values()):
+            if c.closed:
+                continue
+            if c.pending and not c.want_write:
+                self._write(c)
+            if c.closed:
+                continue
+            if c.pending and now - c.progress_at > self.stall_timeout:
+                log.warning("client %d stopped reading for %.1f s: disconnected (%d events "
+                            "dropped)", c.id, now - c.progress_at, c.dropped_total)
+                self.counters.stalled += 1
+                self._close(c)
+        if self._stop_at is None:
+            return False
+        return now >= self._stop_at or not any(c.pending for c in self._clients.values())
+
+    def _close(self, c: Client, vanished: bool = False) -> None:
+        if c.closed:
+            return
+        c.closed = True
+        if vanished:
+            self.counters.vanished += 1
+        if self._registered(c):
+            self._sel.unregister(c.sock)
+        c.sock.close()
+        with self._lock:
+            self._clients.pop(c.id, None)
+            self._any_probs = any(x.probabilities for x in self._clients.values())
+

@@ -1,0 +1,370 @@
+"""The serving loop: read the skin, classify every window, publish, stay answerable.
+
+One thread (the main one: it also receives the signals) reads and classifies
+with :meth:`PredictionStream.poll`, so it gets control back at least every
+:data:`POLL_S` seconds even when the skin is silent or unplugged: that is where
+the watchdog ticks, status is published and requests are answered. The socket
+I/O runs in its own thread (:mod:`tactedge.daemon.server`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import time
+from collections import deque
+from dataclasses import asdict
+from pathlib import Path
+from types import FrameType
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from tactedge._version import __version__
+from tactedge.daemon import protocol
+from tactedge.daemon.config import DaemonConfig, default_socket_path
+from tactedge.daemon.notify import Notifier
+from tactedge.daemon.server import SocketServer, bind_socket
+from tactedge.errors import DaemonError, TactedgeError
+
+if TYPE_CHECKING:
+    from tactedge.runtime.classifier import Classifier, Prediction, PredictionStream
+    from tactedge.runtime.fusion import DecisionFusion
+    from tactedge.sources.base import FrameSource
+
+__all__ = ["POLL_S", "Service", "resolve_model_name"]
+
+log = logging.getLogger(__name__)
+
+POLL_S = 0.1  # longest the loop waits for frames before it looks after everything else
+FLUSH_S = 0.5  # on shutdown, how long clients get to take what is queued for them
+_LATENCY_SAMPLES = 20_000  # per status period, at most (memory bound at any frame rate)
+
+
+def resolve_model_name(models_dir: str | None, name: str) -> Path:
+    """``name`` as a plain file inside ``models_dir``; DaemonError for anything else.
+
+    A socket client must not make the daemon parse an arbitrary file: no path
+    separators, no ``..``, nothing hidden, and no symlink that leads outside.
+    """
+    if models_dir is None:
+        raise DaemonError("reload by name needs --models-dir (none is configured)")
+    if (not name or "/" in name or "\\" in name or "\0" in name or name in (".", "..")
+            or name.startswith(".")):
+        raise DaemonError(f"model name {name!r} must be a plain file name inside --models-dir")
+    root = Path(models_dir).resolve()
+    path = (root / name).resolve()
+    if path.parent != root:
+        raise DaemonError(f"model {name!r} leads outside --models-dir; refused")
+    if not path.is_file():
+        raise DaemonError(f"no model {name!r} in {root}")
+    return path
+
+
+def _pct(values: deque[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p99": None}
+    a = np.fromiter(values, np.float64, len(values))
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"p50": round(float(p50), 4), "p99": round(float(p99), 4)}
+
+
+class Service:
+    """``tactedge daemon``: built from a :class:`DaemonConfig`, run with :meth:`run`."""
+
+    def __init__(self, cfg: DaemonConfig, notifier: Notifier | None = None) -> None:
+        self.cfg = cfg
+        self.notifier = notifier or Notifier.from_env()
+        self._requests: queue.Queue[tuple[int, protocol.Request | bytes]] = queue.Queue(256)
+        self._stop = False
+        self._hup = False
+        self._pred_seq = 0
+        self._inf: deque[float] = deque(maxlen=_LATENCY_SAMPLES)
+        self._e2e: deque[float] = deque(maxlen=_LATENCY_SAMPLES)
+        self._last_period: dict[str, Any] = {}
+        self._reloads = {"ok": 0, "failed": 0}
+        self._hello = b""
+        self._connected = True
+        self._down_since: float | None = None
+        self.started = time.monotonic()
+
+    # -- setup -------------------------------------------------------------------------
+
+    def _model_path(self) -> Path:
+        if self.cfg.model is not None:
+            return Path(self.cfg.model)
+        from tactedge.runtime.bundle import default_model_path
+
+        return default_model_path()
+
+    def _open(self) -> tuple[Classifier, FrameSource, PredictionStream]:
+        from tactedge.runtime.classifier import Classifier
+        from tactedge.sources import open_sensor
+
+        clf = Classifier.load(self._model_path(), threads=self.cfg.threads)
+        source = open_sensor(self.cfg.source, reconnect=True)
+        try:
+            stream = clf.stream(source, self.cfg.stride, emit_no_contact=True)
+        except BaseException:
+            source.close()
+            raise
+        return clf, source, stream
+
+    def _stride(self) -> int:
+        return self.cfg.stride or self.clf.metadata.window.stride
+
+    def _fusion(self) -> DecisionFusion | None:
+        if self.cfg.fuse <= 1:
+            return None
+        from tactedge.runtime.fusion import DecisionFusion
+
+        return DecisionFusion(self.cfg.fuse, self._stride(), self.clf.class_names)
+
+    def _make_hello(self) -> bytes:
+        g = self.source.geometry
+        return protocol.encode({
+            "event": "hello",
+            "protocol": protocol.PROTOCOL_VERSION,
+            "daemon": __version__,
+            "pid": os.getpid(),
+            # the classifier's: a reload is geometry-checked, so the stream takes it too
+            "model": protocol.model_info(self.clf.bundle),
+            "source": {"url": self.cfg.source, "geometry": {
+                "rows": g.rows, "cols": g.cols, "rate_hz": g.rate_hz, "adc_bits": g.adc_bits}},
+            "stride": self._stride(),
+            "fuse": self.cfg.fuse,
+            "status_period_s": self.cfg.status_period,
+            "events": list(protocol.EVENTS),
+            "probabilities": False,
+        })
+
+    def _signal(self, signum: int, frame: FrameType | None) -> None:
+        if signum == signal.SIGHUP:
+            self._hup = True
+        else:
+            self._stop = True
+
+    def request_stop(self) -> None:
+        self._stop = True
+
+    # -- the loop ----------------------------------------------------------------------
+
+    def run(self) -> int:
+        """Serve until SIGTERM/SIGINT (0), or until the source fails for good (error)."""
+        # Ours from the start: a stop asked for while the model loads is honoured once
+        # the socket exists, so nothing is left behind.
+        old = {s: signal.signal(s, self._signal)
+               for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
+        try:
+            return self._run()
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+    def _run(self) -> int:
+        self.clf, self.source, self.stream = self._open()
+        self.fusion = self._fusion()
+        self._hello = self._make_hello()
+        path = Path(self.cfg.socket) if self.cfg.socket else default_socket_path()
+        private = self.cfg.socket is None and not os.environ.get("RUNTIME_DIRECTORY") and \
+            not os.environ.get("XDG_RUNTIME_DIR")
+        try:
+            sock = bind_socket(path, self.cfg.group, private=private)
+        except BaseException:
+            self.source.close()
+            raise
+        self.server = SocketServer(
+            sock, path, lambda: self._hello, self._enqueue, queue_max=self.cfg.client_queue,
+            stall_timeout=self.cfg.stall_timeout, max_clients=self.cfg.max_clients,
+        )
+        self.server.start()
+        self.ready_after_s = time.monotonic() - self.started
+        log.info("serving %s on %s (model %s, ready after %.3f s)", self.cfg.source, path,
+                 self.clf.bundle.digest[:12], self.ready_after_s)
+        self.notifier.ready(self._status_text())
+        try:
+            self._serve()
+        except BaseException as exc:
+            log.error("stopping: %s", exc)
+            self._shutdown()
+            raise
+        self._shutdown()
+        return 0
+
+    def _serve(self) -> None:
+        period = self.cfg.status_period
+        wd = self.notifier.watchdog_interval
+        now = time.monotonic()
+        next_status, next_wd = now + period, now
+        self._period_start = now
+        self._period_frames = 0
+        self._period_preds = 0
+        while not self._stop:
+            preds = self.stream.poll(POLL_S)
+            if preds:
+                self._publish(preds, time.monotonic())
+            self._answer_requests()
+            if self._hup:
+                self._hup = False
+                self._reload(None, "SIGHUP")
+            now = time.monotonic()
+            if wd is not None and now >= next_wd:
+                self.notifier.watchdog()  # only from here: proof that this loop runs
+                next_wd = now + wd
+            self._watch_connection(now)
+            if now >= next_status:
+                self._publish_status(now)
+                next_status = max(next_status + period, now)
+
+    def _shutdown(self) -> None:
+        self.notifier.stopping()
+        self.source.close()
+        server = getattr(self, "server", None)
+        if server is not None:
+            server.stop(protocol.encode({"event": "bye", "reason": "stopping"}), FLUSH_S)
+        self.notifier.close()
+
+    # -- predictions -------------------------------------------------------------------
+
+    def _publish(self, preds: list[Prediction], t_ready: float) -> None:
+        server = self.server
+        probs = server.any_probabilities
+        for p in preds:
+            fused = 0 if p.label is None else 1
+            if self.fusion is not None:
+                p = self.fusion.update(p)
+                fused = self.fusion.fused
+            self._pred_seq += 1
+            t_host = t_ready - p.latency_ms / 1e3
+            line, with_probs = protocol.prediction_lines(p, self._pred_seq, t_host, fused, probs)
+            server.publish("prediction", line, with_probs)
+            if p.label is not None:
+                self._inf.append(p.inference_ms)
+                self._e2e.append((time.monotonic() - t_host) * 1e3)
+        self._period_preds += len(preds)
+
+    # -- requests, reload --------------------------------------------------------------
+
+    def _enqueue(self, cid: int, req: protocol.Request | bytes) -> bool:
+        """From the I/O thread: hand a request to this loop (False when it is backed up)."""
+        try:
+            self._requests.put_nowait((cid, req))
+        except queue.Full:
+            return False
+        return True
+
+    def _answer_requests(self) -> None:
+        while True:
+            try:
+                cid, req = self._requests.get_nowait()
+            except queue.Empty:
+                return
+            if isinstance(req, bytes):  # a refusal, kept in order with the other replies
+                self.server.send_to(cid, req)
+            elif req.kind == "subscribe":
+                sub = self.server.subscribe(cid, req.args.get("events"),
+                                            req.args.get("probabilities"))
+                if sub is not None:
+                    self.server.send_to(cid, protocol.reply("subscribe", req.id, True,
+                                                            subscription=sub))
+            elif req.kind == "status":
+                body = self._status_body(time.monotonic())
+                self.server.send_to(cid, protocol.reply("status", req.id, True, status=body))
+            elif req.kind == "reload":
+                ok, why = self._reload(req.args.get("model"), "request")
+                self.server.send_to(cid, protocol.reply(
+                    "reload", req.id, ok, None if ok else why,
+                    model=protocol.model_info(self.clf.bundle)))
+
+    def _reload(self, name: str | None, origin: str) -> tuple[bool, str | None]:
+        """Load, geometry-check, test-run, swap; on any failure the old model keeps serving."""
+        self.notifier.reloading()
+        before = self.clf.bundle.digest
+        why: str | None = None
+        try:
+            path = self._model_path() if name is None else resolve_model_name(
+                self.cfg.models_dir, name)
+            self.clf.reload(path, geometry=self.source.geometry)
+        except TactedgeError as exc:
+            why = str(exc)
+        ok = why is None
+        self._reloads["ok" if ok else "failed"] += 1
+        if ok:
+            log.info("reloaded (%s): model %s -> %s", origin, before[:12],
+                     self.clf.bundle.digest[:12])
+            if self.fusion is not None:
+                self.fusion.stride = self._stride()
+                self.fusion.set_classes(self.clf.class_names)
+        else:
+            log.warning("reload (%s) refused, model %s keeps serving: %s", origin,
+                        before[:12], why)
+        doc: dict[str, Any] = {"event": "model", "ok": ok, "origin": origin,
+                               "requested": name, "model": protocol.model_info(self.clf.bundle)}
+        if why is not None:
+            doc["reason"] = why
+        self._hello = self._make_hello()
+        self.server.publish("model", protocol.encode(doc))
+        self.notifier.ready(self._status_text())
+        return ok, why
+
+    # -- status ------------------------------------------------------------------------
+
+    def _watch_connection(self, now: float) -> None:
+        connected = self.source.connected
+        if connected == self._connected:
+            return
+        self._connected = connected
+        self._down_since = None if connected else now
+        if connected:
+            log.warning("the skin is back")
+        else:
+            log.warning("the skin is unplugged; waiting for it (the service keeps running)")
+        self.notifier.status(self._status_text())
+
+    def _status_text(self) -> str:
+        clients = self.server.clients if hasattr(self, "server") else 0
+        model = self.clf.bundle.digest[:12]
+        if not self.source.connected:
+            since = 0.0 if self._down_since is None else time.monotonic() - self._down_since
+            return (f"skin UNPLUGGED for {since:.0f} s, waiting for it; model {model}; "
+                    f"{clients} clients")
+        rate = self._last_period.get("prediction_rate_hz")
+        rate_text = "" if rate is None else f"{rate:.1f} windows/s; "
+        return f"serving; skin connected; {rate_text}model {model}; {clients} clients"
+
+    def _publish_status(self, now: float) -> None:
+        dt = max(now - self._period_start, 1e-9)
+        frames = self.stream.stats.frames
+        self._last_period = {
+            "period_s": round(dt, 4),
+            "frame_rate_hz": round((frames - self._period_frames) / dt, 2),
+            "prediction_rate_hz": round(self._period_preds / dt, 2),
+            "latency_ms": {"inference": _pct(self._inf), "end_to_end": _pct(self._e2e),
+                           "windows": len(self._inf)},
+        }
+        self._inf.clear()
+        self._e2e.clear()
+        self._period_start, self._period_frames, self._period_preds = now, frames, 0
+        body = self._status_body(now)
+        self.server.publish("status", protocol.encode({"event": "status", **body}))
+        self.notifier.status(self._status_text())
+
+    def _status_body(self, now: float) -> dict[str, Any]:
+        stats = asdict(self.stream.stats)
+        stats.pop("extra", None)
+        c = self.server.counters
+        return {
+            "uptime_s": round(now - self.started, 3),
+            "source": {"url": self.cfg.source, "connected": self.source.connected,
+                       "counters": self.source.counters.as_dict()},
+            "stream": stats,
+            **self._last_period,
+            "clients": {"connected": self.server.clients, **asdict(c)},
+            "model": self.clf.bundle.digest,
+            "stream_model": self.stream.model.digest,
+            "reloads": dict(self._reloads),
+            "fuse": self.cfg.fuse,
+            "predictions": self._pred_seq,
+        }

@@ -1,0 +1,230 @@
+"""The daemon as a real process: protocol round trips, bad requests, slow and vanishing
+clients, the socket file (mode, group, stale, live)."""
+
+from __future__ import annotations
+
+import grp
+import os
+import socket
+import stat
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from daemon_harness import TINY_SIM, Daemon, LineClient
+from runtime_bundles import write_bundle
+
+
+@pytest.fixture
+def tiny(tmp_path: Path) -> Path:
+    return write_bundle(tmp_path / "tiny.onnx")
+
+
+def test_hello_predictions_status_and_subscribe(tmp_path: Path, tiny: Path) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--status-period", "0.2")
+    try:
+        c = d.client()
+        h = c.hello
+        assert h["event"] == "hello" and h["protocol"] == 1 and h["pid"] == d.proc.pid
+        assert h["model"]["class_names"] == ["material_0", "material_1", "material_2"]
+        assert h["model"]["window"] == {"length": 20, "stride": 5}
+        assert h["model"]["geometry"]["rows"] == 4 and len(h["model"]["digest"]) == 64
+        p = c.until(lambda e: e["event"] == "prediction")
+        assert p["model"] == h["model"]["digest"] and p["label"] in h["model"]["class_names"]
+        assert "probabilities" not in p and p["fused"] == 1
+        s = c.until(lambda e: e["event"] == "status")
+        assert s["source"]["connected"] is True and s["source"]["counters"]["frames"] > 0
+        assert s["clients"]["connected"] == 1 and s["model"] == h["model"]["digest"]
+        for key in ("frame_rate_hz", "prediction_rate_hz", "uptime_s", "stream"):
+            assert key in s
+        assert set(s["latency_ms"]) == {"inference", "end_to_end", "windows"}
+        r = c.reply('{"request": "subscribe", "events": ["prediction"], "probabilities": true,'
+                    ' "id": "s1"}')
+        assert r == {"event": "reply", "request": "subscribe", "ok": True, "id": "s1",
+                     "subscription": {"events": ["prediction"], "probabilities": True}}
+        p = c.read()  # from here on: only predictions, with probabilities
+        assert p["event"] == "prediction" and len(p["probabilities"]) == 3
+        assert abs(sum(p["probabilities"]) - 1.0) < 1e-3
+        r = c.reply("status")  # the word form, as a shell client sends it
+        assert r["ok"] and r["request"] == "status" and r["status"]["clients"]["connected"] == 1
+    finally:
+        assert d.stop() == 0
+
+
+def test_bad_requests_get_an_error_and_harm_nobody(tmp_path: Path, tiny: Path) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--status-period", "0.2")
+    try:
+        bystander = d.client()
+        bystander.send('{"request": "subscribe", "events": ["status"]}')
+        c = d.client()
+        c.send('subscribe {"events": []}')  # this one hears replies only
+        assert c.until(lambda e: e["event"] == "reply")["ok"]
+        cases = {
+            b"not json at all": "unknown request",
+            b"{bad json": "malformed JSON",
+            b"[1, 2]": "JSON object",
+            b'{"request": "explode"}': "unknown request",
+            b'{"request": "status", "verbose": 1}': "unknown argument",
+            b'{"request": "subscribe", "events": ["everything"]}': "events",
+            b'{"request": "reload", "model": 3}': "file name",
+            b"\xff\xfe": "UTF-8",
+            b"[" * 4000: "malformed JSON",
+            b"x" * 5000: "longer than 4096",
+        }
+        for line, why in cases.items():
+            r = c.reply(line)
+            assert r["ok"] is False and why in r["error"], (line[:20], r)
+        r = c.reply('{"request": "nope", "id": 42}')
+        assert r["id"] == 42 and not r["ok"]
+        # A line far beyond the cap, in pieces, without a newline for a while.
+        c.sock.sendall(b"y" * 20000)
+        r = c.until(lambda e: e["event"] == "reply")
+        assert "longer than" in r["error"]
+        c.send("")  # ends the over-long line; nothing more is said about it
+        assert c.reply("status")["ok"]  # the same client is still served
+        s = bystander.until(lambda e: e["event"] == "status" and e["clients"]["bad_requests"] >= 12)
+        assert s["clients"]["connected"] == 2
+    finally:
+        assert d.stop() == 0
+
+
+def test_a_client_that_reads_late_is_told_how_many_events_it_lost(
+    tmp_path: Path, tiny: Path
+) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--status-period", "0.2",
+               "--client-queue", "8", "--stall-timeout", "600")
+    try:
+        watcher = d.client()
+        watcher.send('subscribe {"events": ["status"]}')
+        slow = d.client(rcvbuf=4096)
+        slow.send('subscribe {"events": ["prediction"]}')
+        # Not reading: the kernel buffer fills, then the 8-line queue overflows.
+        watcher.until(lambda e: e["event"] == "status" and e["clients"]["dropped_events"] > 50)
+        seqs: list[int] = []
+        told = 0
+        for ev in slow.events():
+            if ev["event"] != "prediction":
+                continue
+            if ev.get("dropped"):
+                assert seqs, "the first line after subscribing cannot have dropped anything"
+                assert ev["seq"] - seqs[-1] - 1 == ev["dropped"]  # exactly the lost ones
+                told += ev["dropped"]
+            elif seqs:
+                assert ev["seq"] == seqs[-1] + 1
+            seqs.append(ev["seq"])
+            if told and len(seqs) > 200:
+                break
+        assert told > 50
+    finally:
+        assert d.stop() == 0
+
+
+def test_a_client_that_never_reads_is_disconnected_and_others_go_on(
+    tmp_path: Path, tiny: Path
+) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--status-period", "0.2",
+               "--client-queue", "8", "--stall-timeout", "1")
+    try:
+        watcher = d.client()
+        watcher.send('subscribe {"events": ["status"]}')
+        stuck = d.client(rcvbuf=4096)
+        s = watcher.until(lambda e: e["event"] == "status" and e["clients"]["stalled"] == 1)
+        assert s["clients"]["connected"] == 1 and s["clients"]["dropped_events"] > 0
+        with pytest.raises(EOFError):  # what the kernel still held, then the end
+            while True:
+                stuck.read_line()
+        # The others were never slowed: the watcher lost nothing and predictions go on.
+        later = watcher.until(lambda e: e["event"] == "status"
+                              and e["stream"]["predictions"] > s["stream"]["predictions"])
+        assert "dropped" not in later
+    finally:
+        assert d.stop() == 0
+
+
+def test_a_client_vanishing_mid_write_is_dropped_cleanly(tmp_path: Path, tiny: Path) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--status-period", "0.2")
+    try:
+        watcher = d.client()
+        watcher.send('subscribe {"events": ["status"]}')
+        for _ in range(3):
+            c = d.client(rcvbuf=4096)
+            c.send('subscribe {"probabilities": true}')
+            c.read_line()
+            # RST on close (SO_LINGER 0) with unread data: ECONNRESET / EPIPE for the daemon
+            c.sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00\x00\x00\x00\x00")
+            c.close()
+        s = watcher.until(lambda e: e["event"] == "status" and e["clients"]["vanished"] >= 3
+                          and e["clients"]["connected"] == 1)
+        assert s["source"]["connected"]
+        assert watcher.reply("status")["ok"]
+    finally:
+        assert d.stop() == 0
+
+
+def test_socket_mode_and_group(tmp_path: Path, tiny: Path) -> None:
+    group = grp.getgrgid(os.getgid()).gr_name
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--group", group)
+    try:
+        st = os.stat(d.socket)
+        assert stat.S_ISSOCK(st.st_mode) and stat.S_IMODE(st.st_mode) == 0o660
+        assert st.st_gid == os.getgid()
+    finally:
+        assert d.stop() == 0
+    assert not d.socket.exists()
+    bad = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--group",
+                 "no-such-group-xyz", wait_ready=False)
+    assert bad.wait() == 1 and "no such group" in bad.log()
+
+
+def test_a_stale_socket_is_replaced_and_a_live_one_refused(tmp_path: Path, tiny: Path) -> None:
+    path = tmp_path / "d.sock"
+    dead = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    dead.bind(str(path))  # what a killed daemon leaves: a socket file nobody listens on
+    dead.close()
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
+    try:
+        assert "stale socket" in d.log()
+        second = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), wait_ready=False)
+        assert second.wait() == 1
+        assert "another tactedge daemon is serving" in second.log()
+        assert d.client().hello["pid"] == d.proc.pid  # the first one still serves
+    finally:
+        assert d.stop() == 0
+    path.write_text("not a socket")
+    third = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), wait_ready=False)
+    assert third.wait() == 1 and "not a socket" in third.log()
+    assert path.read_text() == "not a socket"
+
+
+def test_a_killed_daemon_leaves_a_socket_the_next_one_takes(tmp_path: Path, tiny: Path) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
+    d.proc.kill()
+    d.wait()
+    assert d.socket.exists()
+    again = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
+    try:
+        assert LineClient(again.socket).hello["pid"] == again.proc.pid
+    finally:
+        assert again.stop() == 0
+
+
+def test_the_daemon_never_imports_torch_or_onnx(tmp_path: Path, tiny: Path) -> None:
+    sock = tmp_path / "d.sock"
+    code = f"""
+import os, signal, sys, threading, time
+from tactedge.cli import main
+def check():
+    while not os.path.exists({str(sock)!r}):
+        time.sleep(0.05)
+    bad = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'onnx'))
+    print('LOADED=' + ','.join(bad) + ';RUNTIME=' + str('onnxruntime' in sys.modules), flush=True)
+    os.kill(os.getpid(), signal.SIGTERM)
+threading.Thread(target=check, daemon=True).start()
+sys.exit(main(['daemon', '--source', {TINY_SIM!r}, '--model', {str(tiny)!r},
+               '--socket', {str(sock)!r}]))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "LOADED=;RUNTIME=True" in out.stdout
