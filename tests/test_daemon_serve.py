@@ -7,6 +7,7 @@ import grp
 import os
 import socket
 import stat
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -152,7 +153,7 @@ def test_a_client_vanishing_mid_write_is_dropped_cleanly(tmp_path: Path, tiny: P
             c.send('subscribe {"probabilities": true}')
             c.read_line()
             # RST on close (SO_LINGER 0) with unread data: ECONNRESET / EPIPE for the daemon
-            c.sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00\x00\x00\x00\x00")
+            c.sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
             c.close()
         s = watcher.until(lambda e: e["event"] == "status" and e["clients"]["vanished"] >= 3
                           and e["clients"]["connected"] == 1)

@@ -109,7 +109,8 @@ class DaemonClient:
         self.hello = hello
         self.connects += 1
         if self._events is not None or self._probabilities:
-            self._request("subscribe", self._subscription())
+            # what came before the subscription applied is not what was asked for: dropped
+            self._request("subscribe", self._subscription(), keep=False)
 
     def _subscription(self) -> dict[str, Any]:
         args: dict[str, Any] = {"probabilities": self._probabilities}
@@ -190,8 +191,8 @@ class DaemonClient:
                     raise DaemonError(f"lost the daemon at {self.path}") from None
                 self._reconnect()
                 continue
-            if ev.get("event") == "bye" and self.reconnect:
-                self._reconnect()
+            if ev.get("event") == "bye":
+                self.close()  # the daemon is stopping; the next read waits for the next one
             return ev
 
     def events(self) -> Iterator[Event]:
@@ -213,7 +214,8 @@ class DaemonClient:
 
     # -- requests ----------------------------------------------------------------------
 
-    def _request(self, kind: str, args: dict[str, Any] | None = None) -> Event:
+    def _request(self, kind: str, args: dict[str, Any] | None = None, keep: bool = True
+                 ) -> Event:
         rid = self._next_id
         self._next_id += 1
         doc = {"request": kind, "id": rid, **(args or {})}
@@ -225,7 +227,8 @@ class DaemonClient:
         while True:
             ev = self._read_event()
             if ev.get("event") == "reply" and ev.get("id") == rid:
-                self._pending.extend(held)  # events that came meanwhile, for iteration
+                if keep:
+                    self._pending.extend(held)  # events that came meanwhile, for iteration
                 return ev
             held.append(ev)
             if len(held) > 10_000:

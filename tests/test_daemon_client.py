@@ -1,0 +1,103 @@
+"""The SDK side against a real daemon: DaemonClient and `tactedge watch`."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+from daemon_harness import HANG_S, TINY_SIM, Daemon
+from runtime_bundles import write_bundle
+
+import tactedge
+from tactedge.errors import DaemonError
+
+
+@pytest.fixture
+def tiny(tmp_path: Path) -> Path:
+    return write_bundle(tmp_path / "tiny.onnx")
+
+
+def test_client_hello_predictions_status_reload_subscribe(tmp_path: Path, tiny: Path) -> None:
+    models = tmp_path / "models"
+    models.mkdir()
+    write_bundle(models / "b.onnx", seed=4)
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--models-dir",
+               str(models), "--status-period", "0.2")
+    try:
+        with tactedge.DaemonClient(d.socket, reconnect=False, timeout=HANG_S) as client:
+            assert client.hello["protocol"] == 1
+            preds = []
+            for p in client:
+                preds.append(p)
+                if len(preds) == 5:
+                    break
+            assert all(p["event"] == "prediction" for p in preds)
+            status = client.status()
+            assert status["clients"]["connected"] == 1 and status["source"]["connected"]
+            with pytest.raises(DaemonError, match="plain file name"):
+                client.reload("../tiny.onnx")
+            model = client.reload("b.onnx")
+            assert model["path"] == str(models / "b.onnx")
+            assert client.subscribe(["status"], probabilities=True) == {
+                "events": ["status"], "probabilities": True}
+            ev = next(client.events())
+            # Events that arrived while waiting for a reply are kept, in order.
+            assert ev["event"] in ("prediction", "model", "status")
+            assert any(e["event"] == "status" for e in client.events())
+    finally:
+        assert d.stop() == 0
+
+
+def test_client_without_a_daemon_says_so(tmp_path: Path) -> None:
+    with pytest.raises(DaemonError, match="cannot reach the daemon"):
+        tactedge.DaemonClient(tmp_path / "none.sock", reconnect=False)
+    with pytest.raises(DaemonError, match="did not come back"):
+        tactedge.DaemonClient(tmp_path / "none.sock", reconnect_timeout=0.3, backoff=0.05)
+
+
+def test_client_reconnects_when_the_daemon_restarts(tmp_path: Path, tiny: Path) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
+    client = tactedge.DaemonClient(d.socket, events=["prediction"], backoff=0.05,
+                                   backoff_max=0.2, timeout=HANG_S, reconnect_timeout=HANG_S)
+    first_pid = client.hello["pid"]
+    events = client.events()
+    assert next(events)["event"] == "prediction"
+    d.signal(signal.SIGTERM)
+    assert d.wait() == 0
+    box: dict[str, Daemon] = {}
+    starter = threading.Thread(target=lambda: box.update(d=Daemon(
+        tmp_path, "--source", TINY_SIM, "--model", str(tiny))))
+    starter.start()
+    try:
+        hello = next(e for e in events if e["event"] == "hello")
+        assert hello["pid"] != first_pid and client.connects == 2
+        nxt = next(events)
+        assert nxt["event"] == "prediction"  # the subscription came along
+    finally:
+        starter.join(HANG_S)
+        client.close()
+        assert box["d"].stop() == 0
+
+
+def test_watch_json_and_screen(tmp_path: Path, tiny: Path) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--status-period", "0.1")
+    try:
+        cmd = [sys.executable, "-m", "tactedge", "watch", str(d.socket), "--no-reconnect"]
+        out = subprocess.run([*cmd, "--json", "--count", "3", "--probabilities"],
+                             capture_output=True, text=True, timeout=HANG_S, check=True)
+        lines = [json.loads(x) for x in out.stdout.splitlines()]
+        assert lines[0]["event"] == "hello"
+        preds = [x for x in lines if x["event"] == "prediction"]
+        assert len(preds) == 3 and all(len(p["probabilities"]) == 3 for p in preds)
+        out = subprocess.run([*cmd, "--count", "40"], capture_output=True, text=True,
+                             timeout=HANG_S, check=True)
+        screen = out.stdout.split("\x1b[H\x1b[J")[-1]
+        assert "label: material_" in screen and "confidence" in screen
+        assert d.client().hello["model"]["digest"][:12] in screen
+    finally:
+        assert d.stop() == 0
