@@ -107,7 +107,7 @@ def compare(table: Mapping[str, Mapping[str, Mapping[str, Any]]],
             if not a or not b or not a["n"] or not b["n"]:
                 continue
             delta = a["mean"] - b["mean"]
-            spread = (a["std"] or 0.0) + (b["std"] or 0.0)
+            spread = None if a["std"] is None or b["std"] is None else a["std"] + b["std"]
             enough = a["n"] >= MIN_SEEDS and b["n"] >= MIN_SEEDS
             pa = dict(zip(a["seeds"], a["accuracies"], strict=True))
             pb = dict(zip(b["seeds"], b["accuracies"], strict=True))
@@ -116,8 +116,10 @@ def compare(table: Mapping[str, Mapping[str, Mapping[str, Any]]],
             rows.append({
                 "method": m, "setting": s, "delta_pp": delta, "spread_pp": spread,
                 "n_method": a["n"], "n_baseline": b["n"],
-                "beats_by_more_than_spread": bool(enough and delta > spread),
-                "meets_goal": bool(enough and delta >= GOAL_PP and delta > spread),
+                "beats_by_more_than_spread": bool(enough and spread is not None
+                                                  and delta > spread),
+                "meets_goal": bool(enough and spread is not None and delta >= GOAL_PP
+                                   and delta > spread),
                 "paired_n": len(paired), "paired_mean_pp": pm, "paired_std_pp": ps,
                 "study_delta_pp": (STUDY.get(m, {}).get(s, math.nan)
                                    - STUDY.get(baseline, {}).get(s, math.nan)),
@@ -163,7 +165,8 @@ def render_markdown(table: Mapping[str, Mapping[str, Mapping[str, Any]]],
             pm = "—" if c["paired_mean_pp"] is None else f"{c['paired_mean_pp']:+.1f}{ps}"
             lines.append(
                 f"| {METHOD_LABELS.get(c['method'], c['method'])} | {c['setting']} | "
-                f"{c['delta_pp']:+.1f} | {c['spread_pp']:.1f} | "
+                f"{c['delta_pp']:+.1f} | "
+                f"{'—' if c['spread_pp'] is None else format(c['spread_pp'], '.1f')} | "
                 f"{'yes' if c['beats_by_more_than_spread'] else 'no'} | "
                 f"{pm} (n={c['paired_n']}) | {c['study_delta_pp']:+.1f} |"
             )

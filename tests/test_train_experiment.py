@@ -24,7 +24,7 @@ from tactedge.train.experiment import GridRequest, plan_cells, run_grid  # noqa:
 EASY = [0, 8, 16, 24]  # one material of each of four families: an easy 4-class set
 
 
-def _easy(path: Path, per_class: int = 40, length: int = 100) -> Path:
+def _easy(path: Path, per_class: int = 40, length: int = 200) -> Path:
     ds = synthesize(materials=36, per_class=per_class, seed=0, length=length)
     sel = np.flatnonzero(np.isin(ds.labels, EASY))
     labels = np.searchsorted(EASY, ds.labels[sel]).astype(np.int64)
@@ -38,7 +38,7 @@ def _easy(path: Path, per_class: int = 40, length: int = 100) -> Path:
 def data(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     d = tmp_path_factory.mktemp("grid-data")
     un = d / "unlabelled.tds"
-    save_dataset(synthesize(per_class=1, length=100, corpus="unlabelled"), un)
+    save_dataset(synthesize(per_class=1, length=200, corpus="unlabelled"), un)
     return _easy(d / "easy.tds"), un
 
 
@@ -71,9 +71,13 @@ def test_smoke_grid_shape_resume_and_baseline_beats_chance(
     assert none["95/5"]["study"] == 22.2
     # chance is 25 % on four classes; the full labelled set learns far more in 2 epochs
     assert none["unlabelled/100"]["mean"] > 50.0
+    assert doc["complete"] and doc["cells_finished"] == 16  # every method in every column
     for c in doc["cost"]:
         assert c["finetune_epochs"] == 2 and c["finetune_seconds"] > 0
-        assert c["total_seconds"] >= c["finetune_seconds"]
+        pretrained = c["method"] != "none"
+        assert c["pretrain_epochs"] == (2 if pretrained else 0)
+        assert (c["pretrain_seconds"] > 0) == pretrained
+        assert c["total_seconds"] >= c["finetune_seconds"] + c["pretrain_seconds"] - 1e-9
     for name in ("table2.md", "table2.json", "table2.png", "time.png", "grid.json"):
         assert (out / name).is_file()
     cells = sorted((out / "cells").glob("*.json"))
@@ -121,8 +125,11 @@ def test_plan_order_and_refusals(data: tuple[Path, Path], tmp_path: Path) -> Non
     # without a corpus only the baseline runs in the unlabelled column
     assert [(c.method, c.seed) for c in cells if c.setting == "unlabelled/100"] == [
         ("none", 0), ("none", 1)]
-    assert [c.seed for c in cells] == sorted(c.seed for c in cells)
-    assert cells[0].setting == "95/5" and len(cells) == 2 * (3 * 4 + 1)
+    order = ["95/5", "80/20", "50/50", "unlabelled/100"]
+    assert [(order.index(c.setting), c.seed) for c in cells] == sorted(
+        (order.index(c.setting), c.seed) for c in cells)
+    assert [c.method for c in cells[:4]] == ["none", "jepa", "mae", "ae"]
+    assert len(cells) == 2 * (3 * 4 + 1)
     assert len(plan_cells(GridRequest(data=labelled, out=tmp_path, unlabelled=unlabelled,
                                       seeds=1))) == 16
     with pytest.raises(ConfigError, match="profile"):
@@ -146,3 +153,30 @@ def test_an_out_dir_keeps_one_profile(data: tuple[Path, Path], tmp_path: Path) -
     with pytest.raises(ConfigError, match="holds a grid with profile"):
         run_grid(GridRequest(data=labelled, out=out, profile="smoke", seeds=1,
                              methods=("none",), settings=("95/5",)))
+
+
+def test_a_cut_short_fine_tuning_is_not_a_finished_cell(
+    data: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ctrl-C / SIGTERM make the loop keep its best epoch so far; the grid must not record
+    that as the cell's result (a rerun trains it fully)."""
+    import tactedge.train.supervised as sup
+    from tactedge.train.experiment import Cell, _read_cell, run_cell
+
+    real = sup.train_supervised
+
+    def interrupted(req: sup.TrainRequest) -> dict[str, object]:
+        config = real(req)
+        config["metrics"]["stopped"] = "interrupted"
+        return config
+
+    monkeypatch.setattr(sup, "train_supervised", interrupted)
+    cell = Cell("none", "95/5", 0, data=data[0], profile="smoke", device="cpu", threads=1,
+                out=tmp_path)
+    with pytest.raises(KeyboardInterrupt):
+        run_cell(cell)
+    assert not (tmp_path / "cells").exists()
+    old = tmp_path / "old.json"  # such a cell written by an older version is ignored
+    old.write_text(json.dumps({"format": "tactedge-table2-cell/1",
+                               "finetune": {"stopped": "interrupted"}}))
+    assert _read_cell(old) is None

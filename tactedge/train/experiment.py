@@ -9,7 +9,8 @@ One **cell** is ``(method, setting, seed)``:
    file's SHA-256, the split and its pretraining indices, seed, pretraining
    profile, code version): cells whose pretraining data are identical share one;
 2. *fine-tune* on the split's downstream ``train`` part with Table I's
-   per-method settings (model selection on its ``val`` part); setting
+   per-method settings (:data:`tactedge.train.profiles.TABLE_I`, applied by
+   ``train --init``; model selection on its ``val`` part); setting
    ``unlabelled/100`` fine-tunes on the full labelled training set;
 3. *score* on the fixed test set (it depends on the seed only, so every setting
    and method of one seed is scored on the same samples).
@@ -44,13 +45,12 @@ from typing import Any
 from tactedge import table2
 from tactedge.errors import ConfigError, DatasetError, GeometryMismatchError
 from tactedge.train.files import write_json
-from tactedge.train.profiles import Profile, get_profile
+from tactedge.train.profiles import TABLE_I, Profile, get_profile
 
 __all__ = [
     "CELL_FORMAT",
     "GRID_PROFILES",
     "PRETRAINERS",
-    "TABLE1",
     "Cell",
     "GridProfile",
     "GridRequest",
@@ -64,27 +64,12 @@ __all__ = [
 
 CELL_FORMAT = "tactedge-table2-cell/1"
 GRID_FORMAT = "tactedge-table2-grid/1"
-# Settings run first that the goals are about and that fine-tune fastest.
+# Run order of the settings: the goals are about 95/5 and 80/20, and they fine-tune fastest.
 SETTING_ORDER = ("95/5", "80/20", "50/50", "unlabelled/100")
 
 
-@dataclass(frozen=True)
-class FinetuneSettings:
-    """Table I: per-method fine-tuning (dropout; encoder lr relative to the classifier's)."""
-
-    dropout: float
-    encoder_lr_scale: float = 1.0  # encoder lr = classifier lr × this (MAE: 5e-5 / 1e-4)
-
-
-TABLE1: dict[str, FinetuneSettings] = {
-    "none": FinetuneSettings(0.3),
-    "jepa": FinetuneSettings(0.5),
-    "mae": FinetuneSettings(0.5, 0.5),
-    "ae": FinetuneSettings(0.3),
-}
-
 # method -> "module:function" taking a PretrainJob; imported only when used.
-PRETRAINERS: dict[str, str] = {}
+PRETRAINERS: dict[str, str] = {m: "tactedge.train.pretrain:run_job" for m in ("jepa", "mae", "ae")}
 
 
 @dataclass(frozen=True)
@@ -205,7 +190,9 @@ def _check_data(req: GridRequest) -> None:
 
 
 def plan_cells(req: GridRequest) -> list[Cell]:
-    """Every cell of the grid, in run order (seed, then setting, then method)."""
+    """Every cell of the grid, in run order: setting (95/5 and 80/20 first: the goals are
+    about them and they fine-tune fastest), then seed, then method — so a grid stopped
+    early has whole seeds of the first settings rather than one seed of everything."""
     if req.profile not in GRID_PROFILES:
         raise ConfigError(f"unknown profile {req.profile!r}; choose one of {sorted(GRID_PROFILES)}")
     if req.seeds < 1 or req.jobs < 1:
@@ -216,10 +203,10 @@ def plan_cells(req: GridRequest) -> list[Cell]:
         raise ConfigError(f"unknown methods/settings {bad}; methods {list(table2.METHODS)}, "
                           f"settings {list(table2.SETTINGS)}")
     cells = []
-    for seed in range(req.seeds):
-        for s in SETTING_ORDER:
-            if s not in req.settings:
-                continue
+    for s in SETTING_ORDER:
+        if s not in req.settings:
+            continue
+        for seed in range(req.seeds):
             for m in table2.METHODS:
                 if m not in req.methods:
                     continue
@@ -238,7 +225,11 @@ def _read_cell(path: Path) -> dict[str, Any] | None:
         rec: Any = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    return rec if isinstance(rec, dict) and rec.get("format") == CELL_FORMAT else None
+    if not isinstance(rec, dict) or rec.get("format") != CELL_FORMAT:
+        return None
+    if (rec.get("finetune") or {}).get("stopped") == "interrupted":
+        return None  # cut short by Ctrl-C / SIGTERM (older runs wrote such cells): rerun it
+    return rec
 
 
 def finished_cells(out: Path) -> list[dict[str, Any]]:
@@ -317,10 +308,14 @@ def _pretrain(cell: Cell) -> dict[str, Any]:
             )
             t0, c0 = time.perf_counter(), time.process_time()
             info = fn(job) or {}
+            enc = _read_json(enc_dir / "config.json") or {}
+            if (enc.get("metrics") or {}).get("stopped") == "interrupted":
+                # Ctrl-C / SIGTERM cut pretraining short: not an encoder of this profile
+                raise KeyboardInterrupt
             cost = {"key": key, "digest": digest, "seconds": time.perf_counter() - t0,
                     "cpu_seconds": time.process_time() - c0,
-                    "epochs": info.get("epochs"), "final_loss": info.get("final_loss"),
-                    "samples": info.get("samples")}
+                    "fit_seconds": info.get("seconds"), "epochs": info.get("epochs"),
+                    "final_loss": info.get("final_loss"), "samples": info.get("samples")}
             write_json(record, cost)  # last: marks the encoder complete
     return {**cost, "dir": str(enc_dir), "cached": cached}
 
@@ -336,15 +331,14 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 def _finetune(cell: Cell, enc_dir: Path | None) -> dict[str, Any]:
     from tactedge.train.supervised import TrainRequest, train_supervised
 
-    settings = TABLE1[cell.method]
-    extra: dict[str, Any] = {}
-    if enc_dir is not None:
-        extra["init"] = enc_dir
+    # Table I: a fine-tuned run takes its method's dropout and encoder lr from the ENC_DIR
+    # (tactedge.train.finetune); the baseline gets the supervised row explicitly.
+    model = {} if enc_dir is not None else {"dropout": TABLE_I["supervised"].dropout}
     req = TrainRequest(
         data=cell.data, out=cell.out / "runs" / cell.id,
         profile=GRID_PROFILES[cell.profile].finetune, split=cell.split, seed=cell.seed,
-        device=cell.device, threads=cell.threads, model={"dropout": settings.dropout},
-        force=True, progress=False, **extra,
+        device=cell.device, threads=cell.threads, model=model, force=True, progress=False,
+        init=enc_dir,
     )
     return train_supervised(req)
 
@@ -362,6 +356,8 @@ def run_cell(cell: Cell) -> dict[str, Any]:
     t1, c1 = time.perf_counter(), time.process_time()
     config = _finetune(cell, Path(pre["dir"]) if pre else None)
     ft_seconds, ft_cpu = time.perf_counter() - t1, time.process_time() - c1
+    if config["metrics"]["stopped"] == "interrupted":
+        raise KeyboardInterrupt  # a cut-short fine-tuning is not a finished cell
     m, sizes = config["metrics"], config["split"]["sizes"]
     pre_seconds = float(pre["seconds"]) if pre else 0.0
     record = {
@@ -369,14 +365,13 @@ def run_cell(cell: Cell) -> dict[str, Any]:
         "method": cell.method, "setting": cell.setting, "seed": cell.seed,
         "profile": cell.profile,
         "test_accuracy": m["test_accuracy"], "val_accuracy": m["val_accuracy"],
-        "sizes": {"pretrain": (None if cell.setting == "unlabelled/100" and pre
-                               else sizes["pretrain"]),
+        "sizes": {"pretrain": pre.get("samples") if pre else 0,
                   "train": sizes["train"], "val": sizes["val"], "test": sizes["test"]},
         "pretrain": pre,
         "finetune": {"epochs_run": m["epochs_run"], "best_epoch": m["best_epoch"],
                      "stopped": m["stopped"], "seconds": ft_seconds, "cpu_seconds": ft_cpu,
-                     "dropout": TABLE1[cell.method].dropout,
-                     "encoder_lr_scale": TABLE1[cell.method].encoder_lr_scale,
+                     "dropout": config["model"]["dropout"],
+                     "encoder_lr_scale": (config.get("init") or {}).get("encoder_lr_scale", 1.0),
                      "profile": config["profile"]},
         # pretraining counts fully even when the encoder came from the cache
         "total_seconds": pre_seconds + ft_seconds,
