@@ -14,7 +14,14 @@ Torch-free and onnx-free (numpy, onnxruntime, the standard library). The room:
 
 from __future__ import annotations
 
-from tactedge.recalibrate.core import MODES, Options, Result, class_memory, recalibrate
+from tactedge.recalibrate.core import (
+    MODES,
+    Options,
+    Result,
+    class_memory,
+    memory_of,
+    recalibrate,
+)
 from tactedge.recalibrate.shots import Shots
 
-__all__ = ["MODES", "Options", "Result", "Shots", "class_memory", "recalibrate"]
+__all__ = ["MODES", "Options", "Result", "Shots", "class_memory", "memory_of", "recalibrate"]

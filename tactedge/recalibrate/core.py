@@ -29,7 +29,7 @@ from tactedge.runtime.bundle import Bundle
 from tactedge.runtime.head import ClassMemory
 from tactedge.runtime.metadata import BundleMetadata
 
-__all__ = ["MODES", "Options", "Result", "class_memory", "recalibrate"]
+__all__ = ["MODES", "Options", "Result", "class_memory", "memory_of", "recalibrate"]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -221,12 +221,25 @@ def _report_accuracy(pred: I64, y: I64, names: tuple[str, ...], is_shot: npt.NDA
     }
 
 
+def memory_of(parent_data: bytes, shots: Shots, features: Features = "hidden") -> ClassMemory:
+    """The class memory of labelled windows ``shots`` under the parent's graph and
+    normalizer (e.g. from its training split, for a bundle that carries none)."""
+    parent = Bundle.from_bytes(parent_data)
+    graph = FeatureGraph.of(parent_data, parent.metadata, features)
+    shots.refuse_nonfinite()
+    x = _normalized(parent, shots)
+    names = tuple(dict.fromkeys(shots.labels))
+    labels = np.array([names.index(s) for s in shots.labels], np.int64)
+    return class_memory(graph(x), labels, names, x)
+
+
 def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
-                memory_from: Shots | None = None) -> Result:
+                memory_from: Shots | None = None, memory: ClassMemory | None = None) -> Result:
     """Fit a new head for ``parent_data`` on ``shots``; the new bundle's bytes and a report.
 
     ``memory_from``: labelled windows of the parent's classes (e.g. its training split)
-    from which a class memory is computed when the parent carries none.
+    from which a class memory is computed when the parent carries none; ``memory``: one
+    computed before (:func:`memory_of`). Either replaces the parent's own.
     """
     t0 = time.perf_counter()
     if options.mode not in MODES:
@@ -237,16 +250,12 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
     pmeta = parent.metadata
     shots.refuse_nonfinite()
     graph = FeatureGraph.of(parent_data, pmeta, options.features)
-    memory = pmeta.class_memory
+    if memory is None:
+        memory = pmeta.class_memory
+    if memory_from is not None:
+        memory = memory_of(parent_data, memory_from, options.features)
     if memory is not None and memory.dim != graph.dim:
         memory = None  # fitted on other features: unusable here
-    if memory_from is not None:
-        memory_from.refuse_nonfinite()
-        xm = _normalized(parent, memory_from)
-        mnames = tuple(dict.fromkeys(memory_from.labels))
-        mlab = np.array([mnames.index(s) for s in memory_from.labels], np.int64)
-        memory = class_memory(graph(xm), mlab, mnames, xm)
-        del xm
 
     normalization, contact, drift_report = pmeta.normalization, pmeta.contact, None
     if options.drift != "none":
