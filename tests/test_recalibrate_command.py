@@ -83,34 +83,31 @@ def test_out_equal_to_parent_is_refused(tmp_path: Path,
     assert parent.read_bytes() == before
 
 
-def test_install_replaces_the_daemon_model_and_asks_for_a_reload(tmp_path: Path) -> None:
-    import socket
-    import threading
+def test_install_replaces_the_daemon_model_and_a_running_daemon_reloads(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from daemon_harness import TINY_SIM, Daemon
 
     parent = _parent(tmp_path)
     installed = tmp_path / "daemon.onnx"
     installed.write_bytes(parent.read_bytes())
-    sock_path = str(tmp_path / "d.sock")
-    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    server.bind(sock_path)
-    server.listen(1)
-    got: list[bytes] = []
-
-    def serve() -> None:
-        conn, _ = server.accept()
-        with conn:
-            got.append(conn.recv(4096))
-            conn.sendall(b'{"ok": true}\n')
-
-    t = threading.Thread(target=serve, daemon=True)
-    t.start()
-    data = _dataset(class_windows(LABELS, 3), tmp_path / "shots.tedata")
-    assert main(["recalibrate", "--model", str(parent), "--out", str(tmp_path / "n.onnx"),
-                 "--data", str(data), "--install", str(installed), "--socket", sock_path]) == 0
-    t.join(5)
-    server.close()
-    assert Bundle.load(installed).metadata.class_names == tuple(LABELS)
-    assert json.loads(got[0]) == {"request": "reload"}
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(installed))
+    try:
+        data = _dataset(class_windows(LABELS, 3), tmp_path / "shots.tedata")
+        conf = tmp_path / "daemon.toml"
+        conf.write_text(f'model = "{installed}"\nsocket = "{d.socket}"\n')
+        assert main(["recalibrate", "--model", str(installed), "--out",
+                     str(tmp_path / "n.onnx"), "--data", str(data), "--install",
+                     "--daemon-config", str(conf), "--json"]) == 0
+        assert Bundle.load(installed).metadata.class_names == tuple(LABELS)
+        # the daemon's model was the parent: its old bytes are kept beside it
+        assert (tmp_path / "daemon.onnx.previous").read_bytes() == parent.read_bytes()
+        reloaded = json.loads(capsys.readouterr().out)["daemon_reload"]
+        assert reloaded["ok"] is True
+        assert reloaded["model"]["class_names"] == LABELS
+        assert reloaded["model"]["digest"] == Bundle.load(installed).digest
+    finally:
+        assert d.stop() == 0
 
 
 def test_interactive_capture_waits_for_contact_and_redoes_bad_touches() -> None:

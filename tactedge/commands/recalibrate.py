@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import sys
 from pathlib import Path
 from typing import Any
@@ -47,10 +46,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "or offsets and scales (auto); the contact gate is refitted too")
     parser.add_argument("--drift-only", action="store_true",
                         help="with --drift: change only the normalizer and gate, keep the head")
-    parser.add_argument("--install", default=None, metavar="PATH",
-                        help="also replace this model file (the daemon's) atomically")
+    parser.add_argument("--install", nargs="?", const="", default=None, metavar="PATH",
+                        help="also replace the daemon's model file atomically (PATH, else the "
+                             "'model' of --daemon-config) and ask a running daemon to reload")
+    parser.add_argument("--daemon-config", default=None, metavar="FILE.toml",
+                        help="the daemon's settings file (its 'model' and 'socket')")
     parser.add_argument("--socket", default=None,
-                        help="with --install: the daemon's Unix socket to ask for a reload")
+                        help="with --install: the daemon's socket (default: its config's, "
+                             "else the daemon's default)")
     parser.add_argument("--timeout", type=float, default=30.0,
                         help="with --source: seconds to wait for each touch")
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
@@ -87,26 +90,32 @@ def _capture(args: argparse.Namespace, parent: bytes) -> Any:
         return cap.collect(labels, args.shots)
 
 
-def reload_daemon(sock_path: str, timeout: float = 5.0) -> dict[str, Any]:
-    """Ask the daemon at ``sock_path`` to reload (``docs/daemon-protocol.md``)."""
-    import tactedge
+def _install_target(args: argparse.Namespace) -> tuple[Path, str | None]:
+    """The daemon's model file and socket, from --install PATH or --daemon-config."""
+    values: dict[str, Any] = {}
+    if args.daemon_config:
+        from tactedge.daemon.config import load_toml
 
-    client_cls = getattr(tactedge, "DaemonClient", None)
-    if client_cls is not None:
-        with client_cls(sock_path) as client:
-            return dict(client.reload())
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.settimeout(timeout)
-        s.connect(sock_path)
-        s.sendall(b'{"request": "reload"}\n')
-        buf = b""
-        while not buf.endswith(b"\n"):
-            chunk = s.recv(65536)
-            if not chunk:
-                break
-            buf += chunk
-    reply: dict[str, Any] = json.loads(buf.decode() or "{}")
-    return reply
+        values = {k.replace("-", "_"): v for k, v in load_toml(args.daemon_config).items()}
+    target = args.install or values.get("model")
+    if not target:
+        raise ConfigError("--install needs a PATH or a --daemon-config naming the daemon's model")
+    sock = args.socket or values.get("socket")
+    return Path(str(target)), (str(sock) if sock else None)
+
+
+def reload_daemon(sock_path: str | None, timeout: float = 10.0) -> dict[str, Any]:
+    """Ask a running daemon to reload its configured model (``DaemonClient.reload``);
+    ``{"ok": False, ...}`` when none answers (it loads the new file at its next start)."""
+    from tactedge.daemon.client import DaemonClient
+    from tactedge.errors import TactedgeError
+
+    try:
+        with DaemonClient(sock_path, reconnect=False, timeout=timeout) as client:
+            model = client.reload()
+    except (TactedgeError, OSError) as exc:
+        return {"ok": False, "error": str(exc)}
+    return {"ok": True, "model": model}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -121,8 +130,9 @@ def run(args: argparse.Namespace) -> int:
         raise RecalibrationError(f"--out {out} is the parent bundle; it is never modified")
     if out.exists() and not args.force:
         raise ConfigError(f"{out} exists (use --force to replace it)")
-    if args.socket and not args.install:
-        raise ConfigError("--socket needs --install")
+    if (args.socket or args.daemon_config) and args.install is None:
+        raise ConfigError("--socket and --daemon-config go with --install")
+    install = _install_target(args) if args.install is not None else None
     try:
         parent = parent_path.read_bytes()
     except OSError as exc:
@@ -139,14 +149,18 @@ def run(args: argparse.Namespace) -> int:
     report = dict(result.report)
     report["out"] = str(out)
     report["parent_path"] = str(parent_path)
-    if args.install:
-        write_bundle(args.install, result.data, parent=parent_path)
-        report["installed"] = str(args.install)
-        if args.socket:
-            try:
-                report["daemon_reload"] = reload_daemon(args.socket)
-            except OSError as exc:
-                report["daemon_reload"] = {"ok": False, "error": str(exc)}
+    if install is not None:
+        target, sock = install
+        if target.exists() and target.resolve() == parent_path.resolve():
+            # Recalibrating the daemon's own model: its bytes are kept beside it first.
+            previous = target.with_name(target.name + ".previous")
+            write_bundle(previous, parent)
+            report["previous"] = str(previous)
+        # The daemon's file is replaced whole (temp file, fsync, rename): a daemon that
+        # loads it at any moment sees the old model or the new one.
+        write_bundle(target, result.data)
+        report["installed"] = str(target)
+        report["daemon_reload"] = reload_daemon(sock)
     if args.json:
         print(json.dumps(report, indent=2, sort_keys=True))
     else:
