@@ -355,10 +355,14 @@ class Service:
         stats = asdict(self.stream.stats)
         stats.pop("extra", None)
         c = self.server.counters
+        source: dict[str, Any] = {"url": self.cfg.source, "connected": self.source.connected,
+                                  "counters": self.source.counters.as_dict()}
+        injected = getattr(self.source, "injected", None)
+        if injected is not None:  # sim://: what the emulator did, the ground truth of a soak
+            source["injected"] = injected.as_dict()
         return {
             "uptime_s": round(now - self.started, 3),
-            "source": {"url": self.cfg.source, "connected": self.source.connected,
-                       "counters": self.source.counters.as_dict()},
+            "source": source,
             "stream": stats,
             **self._last_period,
             "clients": {"connected": self.server.clients, **asdict(c)},
