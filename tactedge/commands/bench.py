@@ -1,5 +1,6 @@
 """``tactedge bench preprocess`` (the C core against its numpy twin), ``bench fusion``
-(single windows against fused decisions on the simulated skin) or ``bench BUNDLE``."""
+(single windows against fused decisions on the simulated skin), ``bench daemon`` (the
+daemon process on the simulated skin: latency, CPU, memory, start-up) or ``bench BUNDLE``."""
 
 from __future__ import annotations
 
@@ -9,14 +10,17 @@ import importlib
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "target", help="'preprocess', 'fusion', or the path of a model bundle (.onnx)"
+        "target",
+        help="'preprocess', 'fusion', 'daemon', or the path of a model bundle (.onnx)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON document")
     parser.add_argument("--baseline", metavar="RUN_DIR", help="torch eager baseline (bundle only)")
     parser.add_argument("--plot", metavar="PNG", help="accuracy against latency plot (bundle only)")
     parser.add_argument("--data", metavar="PATH", help="dataset for accuracy (bundle only)")
     parser.add_argument("--repeats", type=int, default=None, help="timing repetitions")
-    parser.add_argument("--model", default=None, help="bundle (fusion; default: the shipped model)")
+    parser.add_argument(
+        "--model", default=None, help="bundle (fusion, daemon; default: the shipped model)"
+    )
     parser.add_argument("--seeds", type=int, default=2, help="simulated days (fusion; default 2)")
     parser.add_argument(
         "--sweeps", type=int, default=10, help="sweeps per material (fusion; default 10)"
@@ -25,10 +29,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--materials", type=int, default=None, help="materials toured (fusion; default all)"
     )
+    parser.add_argument(
+        "--seconds", type=float, default=120.0, help="real-time run (daemon; default 120)"
+    )
+    parser.add_argument("--fuse", type=int, default=1, help="daemon --fuse N (daemon; default 1)")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.target in ("preprocess", "fusion"):
+    if args.target in ("preprocess", "fusion", "daemon"):
         module = importlib.import_module(f"tactedge.benchmarks.{args.target}")
     else:
         module = importlib.import_module("tactedge.benchmarks.model")

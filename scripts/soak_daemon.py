@@ -1,0 +1,560 @@
+#!/usr/bin/env python3
+"""Soak the daemon: a faulty simulated skin, unruly clients, bad reloads; then account.
+
+    python scripts/soak_daemon.py --minutes 30 [--json] [--workdir DIR]
+
+Runs the real ``tactedge daemon`` process on ``sim://`` in real time with a
+fault mix (dropped and corrupted reports, the skin unplugged and replugged about
+once a minute, device resets) and, while it runs:
+
+* a steady client subscribed to everything for the whole run;
+* clients joining and leaving: reading a few events and closing, closing
+  without reading, vanishing with unread data, reconnecting;
+* stalling clients that subscribe with probabilities and never read (the daemon
+  must drop their oldest events and then disconnect them);
+* malformed, oversized and unknown requests;
+* reloads in the middle: a corrupt bundle, a bundle of another geometry (both
+  must be refused while the old model keeps serving), a good one, and SIGHUP.
+
+At the end, with a stalled client still connected, it checks (every check is
+in the output; the exit code is 1 unless all pass):
+
+* frame accounting, from the counters of the daemon's last ``status`` event
+  (``source`` = the decoder's counters, ``stream`` = the windower's), see
+  :func:`account`;
+* zero unhandled exceptions in the daemon's log (no ``Traceback``, no
+  ``Exception in thread``);
+* RSS growth <= 5 MB from minute 5 to the end (from half-time in soaks shorter
+  than 10 minutes: a short soak reports it, it does not judge it);
+* the daemon still serves: a new client gets ``hello`` and predictions;
+* SIGTERM: exit 0 within 2 s, the socket file gone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+REPORTS_PER_S = 375  # 750 Hz, two frames per HID report
+RSS_GROWTH_MB = 5.0
+
+
+# -- bundles ------------------------------------------------------------------------------
+
+
+def make_bundles(models: Path) -> dict[str, Path]:
+    """good.onnx (the shipped model), good2.onnx (a copy), corrupt.onnx (truncated),
+    rate1000.onnx (the shipped model relabelled for a 1000 Hz skin, properly sealed)."""
+    from tactedge.runtime.bundle import default_model_path
+
+    models.mkdir(parents=True, exist_ok=True)
+    src = default_model_path()
+    data = src.read_bytes()
+    out = {"good": models / "good.onnx", "good2": models / "good2.onnx",
+           "corrupt": models / "corrupt.onnx", "geometry": models / "rate1000.onnx"}
+    out["good"].write_bytes(data)
+    out["good2"].write_bytes(data)
+    out["corrupt"].write_bytes(data[: len(data) // 3])
+    out["geometry"].write_bytes(_other_geometry(data))
+    return out
+
+
+def _other_geometry(data: bytes) -> bytes:
+    from tactedge.runtime.integrity import seal
+    from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
+    from tactedge.runtime.onnx_props import read_props, with_props
+
+    props = read_props(data)
+    doc = json.loads(props[METADATA_KEY])
+    doc["geometry"]["rate_hz"] = 1000.0
+
+    def build(integrity: dict[str, Any]) -> bytes:
+        doc["report"]["integrity"] = integrity
+        text = BundleMetadata.from_dict(doc).to_json()
+        return with_props(data, {**props, METADATA_KEY: text})
+
+    sealed, _ = seal(build)
+    return sealed
+
+
+# -- the daemon ---------------------------------------------------------------------------
+
+
+def _rss_kb(pid: int, key: str = "VmRSS") -> int:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return -1
+
+
+def start_daemon(work: Path, minutes: float, seed: int) -> tuple[subprocess.Popen[bytes], Path,
+                                                                  Path, str]:
+    sock = work / "d.sock"
+    log = work / "daemon.log"
+    p_unplug = 1.0 / (60 * REPORTS_PER_S)  # about once a minute
+    # a gap every ~4 s (a window spans 1.33 s: about a third of them are dropped), a
+    # reset every ~5 min, an unplug every ~minute and one early on, so short soaks see it
+    faults = f"drop:0.0003,corrupt:0.0003,reset:{1.0 / (300 * REPORTS_PER_S):.3g}," \
+             f"unplug:{p_unplug:.3g},unplug@{int(REPORTS_PER_S * 8)}"
+    url = f"sim://?material=3&seed={seed}&reconnect=1&downtime=1.0&faults={faults}"
+    cmd = [sys.executable, "-m", "tactedge", "daemon", "--source", url,
+           "--socket", str(sock), "--model", str(work / "models" / "good.onnx"),
+           "--models-dir", str(work / "models"), "--stride", "75",
+           "--log-format", "json", "--stall-timeout", "2"]
+    logf = open(log, "wb")  # noqa: SIM115 - the daemon writes it until it exits
+    env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC")}
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT,
+                            env=env)
+    logf.close()
+    deadline = time.monotonic() + 30
+    while not sock.exists():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise SystemExit("the daemon did not start:\n" + log.read_text(errors="replace"))
+        time.sleep(0.05)
+    return proc, sock, log, url
+
+
+# -- clients ------------------------------------------------------------------------------
+
+
+class Conn:
+    """A line-oriented client connection."""
+
+    def __init__(self, path: Path, timeout: float = 10.0) -> None:
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock.settimeout(timeout)
+        self.sock.connect(str(path))
+        self.buf = b""
+
+    def send(self, line: str | bytes) -> None:
+        data = line.encode() if isinstance(line, str) else line
+        self.sock.sendall(data if data.endswith(b"\n") else data + b"\n")
+
+    def line(self) -> dict[str, Any] | None:
+        while b"\n" not in self.buf:
+            chunk = self.sock.recv(65536)
+            if not chunk:
+                return None
+            self.buf += chunk
+        line, self.buf = self.buf.split(b"\n", 1)
+        doc: dict[str, Any] = json.loads(line)
+        return doc
+
+    def until(self, pred: Any, timeout: float = 10.0) -> dict[str, Any] | None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            ev = self.line()
+            if ev is None:
+                return None
+            if pred(ev):
+                return ev
+        return None
+
+    def close(self) -> None:
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+
+
+@dataclass
+class Tally:
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    counts: dict[str, int] = field(default_factory=dict)
+    errors: list[str] = field(default_factory=list)
+    statuses: list[dict[str, Any]] = field(default_factory=list)
+    models: list[dict[str, Any]] = field(default_factory=list)
+    replies: list[dict[str, Any]] = field(default_factory=list)
+
+    def add(self, key: str, n: int = 1) -> None:
+        with self.lock:
+            self.counts[key] = self.counts.get(key, 0) + n
+
+    def error(self, msg: str) -> None:
+        with self.lock:
+            self.errors.append(msg)
+
+
+def steady_client(path: Path, stop: threading.Event, tally: Tally) -> None:
+    """Connected for the whole run; everything subscribed; checks every event parses."""
+    c = Conn(path, timeout=15.0)
+    try:
+        hello = c.line()
+        if not hello or hello.get("event") != "hello":
+            tally.error(f"steady client: first line is not hello: {hello}")
+            return
+        c.send('{"request":"subscribe","events":["prediction","status","model"]}')
+        while not stop.is_set():
+            ev = c.line()
+            if ev is None:
+                tally.error("steady client: the daemon closed the connection")
+                return
+            kind = ev.get("event")
+            tally.add(f"steady_{kind}")
+            if kind == "status":
+                with tally.lock:
+                    tally.statuses.append(ev)
+                    del tally.statuses[:-3]
+            elif kind == "model":
+                with tally.lock:
+                    tally.models.append(ev)
+            elif kind == "reply":
+                with tally.lock:
+                    tally.replies.append(ev)
+            if "dropped" in ev:
+                tally.add("steady_dropped_told", int(ev["dropped"]))
+    except (OSError, ValueError) as exc:
+        tally.error(f"steady client: {type(exc).__name__}: {exc}")
+    finally:
+        c.close()
+
+
+def churn_client(path: Path, stop: threading.Event, tally: Tally, seed: int) -> None:
+    """Join, do something rude or ordinary, leave; again and again."""
+    rng = random.Random(seed)
+    while not stop.is_set():
+        mode = rng.choice(["read_some", "close_at_once", "vanish_unread", "bad_requests",
+                           "status"])
+        try:
+            c = Conn(path)
+            hello = c.line()
+            if not hello or hello.get("event") != "hello":
+                tally.error(f"churn client: no hello ({hello})")
+            if mode == "read_some":
+                c.send('{"request":"subscribe","events":["prediction"],"probabilities":true}')
+                for _ in range(rng.randint(1, 20)):
+                    if c.line() is None:
+                        break
+            elif mode == "vanish_unread":
+                c.send('{"request":"subscribe","events":["prediction","status"],'
+                       '"probabilities":true}')
+                time.sleep(rng.uniform(0.1, 1.5))
+                # unread data in our buffer: close with RST, mid-write for the daemon
+                c.sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00"
+                                  b"\x00\x00\x00\x00")
+            elif mode == "bad_requests":
+                for bad in (b"{not json", b'{"request":"format_disk"}', b"\xff\xfe",
+                            b'{"request":"reload","model":"../../etc/passwd"}',
+                            b'{"request":"subscribe","events":"all"}', b"x" * 10000):
+                    c.send(bad)
+                    rep = c.until(lambda e: e.get("event") == "reply", 5.0)
+                    if rep is None or rep.get("ok") is not False:
+                        tally.error(f"bad request {bad[:30]!r} got {rep}")
+                    tally.add("bad_requests_refused")
+            elif mode == "status":
+                c.send('{"request":"status","id":7}')
+                rep = c.until(lambda e: e.get("event") in ("reply", "status") and
+                              e.get("id", 7) == 7, 5.0)
+                if rep is None:
+                    tally.error("status request: no answer")
+            c.close()
+            tally.add(f"churn_{mode}")
+        except (OSError, ValueError) as exc:
+            tally.add("churn_connection_errors")
+            if not stop.is_set():
+                tally.error(f"churn client ({mode}): {type(exc).__name__}: {exc}")
+        stop.wait(rng.uniform(0.05, 0.6))
+
+
+def stalling_client(path: Path, stop: threading.Event, tally: Tally) -> None:
+    """Subscribe with probabilities, never read; expect to be cut off; come back."""
+    while not stop.is_set():
+        try:
+            c = Conn(path)
+            c.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            c.send('{"request":"subscribe","events":["prediction","status"],'
+                   '"probabilities":true}')
+            t0 = time.monotonic()
+            stop.wait(30.0)
+            if stop.is_set():
+                c.close()
+                return
+            # now drain: a disconnected stalled client sees the end of the stream
+            c.sock.settimeout(2.0)
+            ended = False
+            try:
+                while time.monotonic() - t0 < 45:
+                    if not c.sock.recv(65536):
+                        ended = True
+                        break
+            except (TimeoutError, ConnectionResetError):
+                ended = isinstance(sys.exc_info()[1], ConnectionResetError)
+            tally.add("stalled_cut_off" if ended else "stalled_not_cut_off")
+            c.close()
+        except OSError as exc:
+            tally.error(f"stalling client: {type(exc).__name__}: {exc}")
+            stop.wait(1.0)
+
+
+# -- accounting ---------------------------------------------------------------------------
+
+
+def account(status: dict[str, Any]) -> dict[str, Any]:
+    """The frame and window accounting, from one ``status`` event.
+
+    Three sets of counters, kept by three different parts: ``source.injected``
+    (what the simulated skin did: :class:`tactedge.sources.sim.SimCounters`),
+    ``source.counters`` (what the decoder saw) and ``stream`` (what the windower and
+    the model did: ``StreamStats``). The checks:
+
+    * every frame the skin numbered is decoded, or went in a dropped or a corrupted
+      report, or was skipped by a device-buffer overflow:
+      ``injected.frames = counters.frames + dropped_frames + corrupted_frames +
+      overflow_frames``;
+    * every corrupt report on the wire was refused by the decoder:
+      ``crc_errors + malformed = injected.corrupted``;
+    * every decoded frame was windowed: ``counters.frames = stream.frames``;
+    * every window had exactly one fate: ``windows = dropped_gap + no_contact +
+      predictions``.
+
+    ``stream.lost_frames`` (the sum of ``lost_before``) is reported beside
+    ``counters.lost``: it exceeds it by one for each gap of unknown size (a
+    reconnect, a reboot first seen at sequence 0).
+    """
+    src = status["source"]["counters"]
+    inj = status["source"].get("injected") or {}
+    st = status["stream"]
+    checks = {
+        "skin frames = decoded + dropped + corrupted + overflow": bool(inj) and
+            inj["frames"] == src["frames"] + inj["dropped_frames"] + inj["corrupted_frames"]
+            + inj["overflow_frames"],
+        "corrupt reports sent = refused": bool(inj) and
+            src["crc_errors"] + src["malformed"] == inj["corrupted"],
+        "decoded = windowed": src["frames"] == st["frames"],
+        "published = classified + no-contact":
+            status.get("predictions") == st["predictions"] + st["no_contact"],
+        "windows = gap-dropped + no-contact + classified":
+            st["windows"] == st["dropped_gap"] + st["no_contact"] + st["predictions"],
+    }
+    return {
+        "skin_frames": inj.get("frames"),
+        "frames_decoded": src["frames"],
+        "frames_in_dropped_reports": inj.get("dropped_frames"),
+        "frames_in_corrupt_reports": inj.get("corrupted_frames"),
+        "frames_skipped_overflow": inj.get("overflow_frames"),
+        "frames_windowed": st["frames"],
+        "lost_by_sequence": src["lost"],
+        "lost_in_stream": st["lost_frames"],
+        "corrupt_reports": {"sent": inj.get("corrupted"), "crc_errors": src["crc_errors"],
+                            "malformed": src["malformed"]},
+        "unplugs": inj.get("unplugs"), "resets": inj.get("resets"),
+        "disconnects": src["disconnects"], "reconnects": src["reconnects"],
+        "gaps": st["gaps"],
+        "windows": st["windows"],
+        "dropped_gap": st["dropped_gap"],
+        "no_contact": st["no_contact"],
+        "classified": st["predictions"],
+        "published": status.get("predictions"),
+        "checks": checks,
+    }
+
+
+# -- the run ------------------------------------------------------------------------------
+
+
+def soak(minutes: float, work: Path, seed: int = 7) -> dict[str, Any]:
+    total = minutes * 60.0
+    bundles = make_bundles(work / "models")
+    proc, sock, log, url = start_daemon(work, minutes, seed)
+    t0 = time.monotonic()
+    stop = threading.Event()
+    tally = Tally()
+    threads = [threading.Thread(target=steady_client, args=(sock, stop, tally), daemon=True)]
+    threads += [threading.Thread(target=churn_client, args=(sock, stop, tally, seed + i),
+                                 daemon=True) for i in range(3)]
+    threads += [threading.Thread(target=stalling_client, args=(sock, stop, tally), daemon=True)]
+    for t in threads:
+        t.start()
+    rss: list[tuple[float, int]] = []
+    plan = [(0.30, "corrupt"), (0.45, "geometry"), (0.60, "good2"), (0.75, "SIGHUP")]
+    reloads: list[dict[str, Any]] = []
+    try:
+        while (now := time.monotonic() - t0) < total:
+            if proc.poll() is not None:
+                tally.error(f"the daemon exited early with {proc.returncode}")
+                break
+            rss.append((now, _rss_kb(proc.pid)))
+            while plan and now >= plan[0][0] * total:
+                _, what = plan.pop(0)
+                reloads.append(_reload(sock, proc, what, bundles, tally))
+            time.sleep(min(1.0, max(0.05, total - now)))
+        while plan:  # a very short soak still does every reload
+            reloads.append(_reload(sock, proc, plan.pop(0)[1], bundles, tally))
+        final = _final_status(sock)
+        serves = _still_serves(sock)
+        stalled = Conn(sock)  # a stalled client connected at SIGTERM time
+        stalled.send('{"request":"subscribe","events":["prediction","status"],'
+                     '"probabilities":true}')
+        time.sleep(0.5)
+        peak = _rss_kb(proc.pid, "VmHWM")
+    finally:
+        stop.set()
+        t_term = time.monotonic()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            code: int | None = proc.wait(10.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            code = None
+        term_s = time.monotonic() - t_term
+    for t in threads:
+        t.join(5.0)
+    text = log.read_text(errors="replace")
+    tracebacks = text.count("Traceback") + text.count("Exception in thread")
+    rss_from = 300.0 if total >= 600 else total / 2
+    base = [kb for t, kb in rss if t >= rss_from]
+    growth = (rss[-1][1] - base[0]) / 1024 if base and rss else None
+    acct = account(final["status"]) if final.get("status") else None
+    checks: dict[str, bool] = {
+        "frame accounting": bool(acct and all(acct["checks"].values())),
+        "no unhandled exceptions": tracebacks == 0,
+        "still serves": serves,
+        "no client errors": not tally.errors,
+        "corrupt reload refused": _refused(reloads, "corrupt"),
+        "other geometry refused": _refused(reloads, "geometry"),
+        "good reload served": _served(reloads, "good2"),
+        "SIGTERM exit 0 within 2 s": code == 0 and term_s <= 2.0,
+        "socket removed": not sock.exists(),
+    }
+    if total >= 600:
+        checks[f"RSS growth <= {RSS_GROWTH_MB:g} MB from minute 5"] = (
+            growth is not None and growth <= RSS_GROWTH_MB)
+    return {
+        "minutes": minutes,
+        "source": url,
+        "cpu": _cpu(),
+        "passed": all(checks.values()),
+        "checks": checks,
+        "accounting": acct,
+        "final_status": final.get("status"),
+        "rss_mb": {"start": round(rss[0][1] / 1024, 1) if rss else None,
+                   "at_" + ("minute_5" if total >= 600 else "half_time"):
+                       round(base[0] / 1024, 1) if base else None,
+                   "end": round(rss[-1][1] / 1024, 1) if rss else None,
+                   "growth": None if growth is None else round(growth, 2),
+                   "peak": round(peak / 1024, 1)},
+        "reloads": reloads,
+        "clients": dict(sorted(tally.counts.items())),
+        "client_errors": tally.errors[:20],
+        "daemon_log": {"lines": text.count("\n"), "tracebacks": tracebacks},
+        "sigterm": {"exit_code": code, "seconds": round(term_s, 3)},
+    }
+
+
+def _reload(sock: Path, proc: subprocess.Popen[bytes], what: str, bundles: dict[str, Path],
+            tally: Tally) -> dict[str, Any]:
+    c = Conn(sock)
+    try:
+        c.line()  # hello
+        c.send('{"request":"subscribe","events":["model"]}')
+        # the subscription must be in force before the reload publishes its event
+        c.until(lambda e: e.get("event") == "reply" and e.get("request") == "subscribe", 10.0)
+        if what == "SIGHUP":
+            proc.send_signal(signal.SIGHUP)
+        else:
+            c.send(json.dumps({"request": "reload", "model": bundles[what].name, "id": what}))
+        ev = c.until(lambda e: e.get("event") == "model", 30.0)
+        return {"what": what, "event": ev}
+    except (OSError, ValueError) as exc:
+        tally.error(f"reload {what}: {type(exc).__name__}: {exc}")
+        return {"what": what, "event": None}
+    finally:
+        c.close()
+
+
+def _ok(ev: dict[str, Any] | None) -> bool | None:
+    if not ev:
+        return None
+    return bool(ev.get("ok", ev.get("status") in ("loaded", "ok", "reloaded")))
+
+
+def _refused(reloads: list[dict[str, Any]], what: str) -> bool:
+    return any(r["what"] == what and _ok(r["event"]) is False for r in reloads)
+
+
+def _served(reloads: list[dict[str, Any]], what: str) -> bool:
+    return any(r["what"] == what and _ok(r["event"]) is True for r in reloads)
+
+
+def _final_status(sock: Path) -> dict[str, Any]:
+    c = Conn(sock)
+    try:
+        c.line()
+        c.send('{"request":"status","id":"final"}')
+        ev = c.until(lambda e: e.get("event") in ("status", "reply") and
+                     e.get("id") == "final", 10.0)
+        if ev is None:
+            return {}
+        return {"status": ev.get("status", ev)}
+    finally:
+        c.close()
+
+
+def _still_serves(sock: Path) -> bool:
+    c = Conn(sock)
+    try:
+        hello = c.line()
+        c.send('{"request":"subscribe","events":["prediction"]}')
+        ev = c.until(lambda e: e.get("event") == "prediction", 15.0)
+        return bool(hello and hello.get("event") == "hello" and ev)
+    except OSError:
+        return False
+    finally:
+        c.close()
+
+
+def _cpu() -> str:
+    with open("/proc/cpuinfo") as f:
+        for line in f:
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return "unknown"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--minutes", type=float, required=True)
+    ap.add_argument("--json", action="store_true", help="print one JSON document")
+    ap.add_argument("--workdir", type=Path, default=None, help="keep bundles and the log here")
+    ap.add_argument("--seed", type=int, default=7)
+    args = ap.parse_args(argv)
+    if not args.minutes > 0:
+        ap.error("--minutes must be positive")
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="tactedge-soak-"))
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        doc = soak(args.minutes, work, args.seed)
+    finally:
+        if args.workdir is None:
+            shutil.rmtree(work, ignore_errors=True)
+    if args.json:
+        print(json.dumps(doc, indent=2))
+    else:
+        for name, ok in doc["checks"].items():
+            print(f"{'ok    ' if ok else 'FAILED'} {name}")
+        print(json.dumps({k: doc[k] for k in ("accounting", "rss_mb", "sigterm", "clients")},
+                         indent=2))
+    return 0 if doc["passed"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,30 @@
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+
+import pytest
+
+from tactedge.cli import main
+
+
+@pytest.mark.slow
+def test_bench_daemon_short_run_json() -> None:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = main(["bench", "daemon", "--json", "--seconds", "3"])
+    assert rc == 0
+    doc = json.loads(out.getvalue())
+    rt, alone, flat = doc["real_time"], doc["sim_alone"], doc["flat_out"]
+    # the daemon really ran, served a client and stopped cleanly
+    assert rt["events"] > 0 and rt["exit_code"] == 0 and flat["exit_code"] == 0
+    assert "READY=1" in "\n".join(rt["notify"]) and rt["ready_s"] > 0
+    assert rt["forbidden_mapped"] == [] and doc["met"]["no_torch_onnx"]
+    assert rt["peak_rss_mb"] >= rt["rss_mb"] > 0
+    assert rt["cpu_s"] >= 0 and alone["frames"] > 0 and alone["cpu_share"] >= 0
+    # flat out produces windows far faster than one every 100 ms
+    assert flat["events_per_s"] > rt["events_per_s"]
+    if rt["classified"]:
+        assert rt["e2e_ms"]["p99"] >= rt["e2e_ms"]["p50"] > 0
+        assert rt["inference_ms"]["p50"] > 0

@@ -1,0 +1,77 @@
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "soak_daemon.py"
+
+
+def _load() -> Any:
+    spec = importlib.util.spec_from_file_location("soak_daemon", SCRIPT)
+    assert spec and spec.loader
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["soak_daemon"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _status(**stream: int) -> dict[str, Any]:
+    st = {"frames": 1000, "lost_frames": 42, "gaps": 2, "windows": 12, "dropped_gap": 2,
+          "no_contact": 6, "predictions": 4}
+    st.update(stream)
+    counters = {"frames": 1000, "lost": 40, "crc_errors": 3, "malformed": 1,
+                "disconnects": 1, "reconnects": 1}
+    injected = {"frames": 1100, "dropped_frames": 20, "corrupted_frames": 8, "corrupted": 4,
+                "overflow_frames": 72, "unplugs": 1, "resets": 0}
+    return {"source": {"counters": counters, "injected": injected}, "stream": st,
+            "predictions": 10}  # published: 4 classified + 6 not in contact
+
+
+def test_accounting_balances_and_catches_a_lost_frame() -> None:
+    soak = _load()
+    ok = soak.account(_status())
+    assert all(ok["checks"].values()) and ok["skin_frames"] == 1100
+    assert not all(soak.account(_status(frames=999))["checks"].values())
+    assert not all(soak.account(_status(predictions=5))["checks"].values())
+    doc = _status()
+    doc["source"]["injected"]["frames"] += 2
+    assert not all(soak.account(doc)["checks"].values())
+    doc = _status()
+    doc["source"]["counters"]["crc_errors"] -= 1
+    assert not all(soak.account(doc)["checks"].values())
+    del doc["source"]["injected"]
+    assert not all(soak.account(doc)["checks"].values())
+
+
+@pytest.mark.slow
+def test_short_soak_passes(tmp_path: Path) -> None:
+    soak = _load()
+    doc = soak.soak(0.5, tmp_path)
+    failed = [k for k, v in doc["checks"].items() if not v]
+    assert not failed, (failed, doc)
+    assert doc["clients"].get("steady_prediction", 0) > 0
+    assert doc["accounting"]["frames_decoded"] > 0
+
+
+def test_status_carries_the_emulators_ground_truth(tmp_path: Path) -> None:
+    from daemon_harness import TINY_SIM, Daemon
+    from runtime_bundles import write_bundle
+
+    tiny = write_bundle(tmp_path / "tiny.onnx")
+    d = Daemon(tmp_path, "--source", TINY_SIM + "&faults=drop:0.05", "--model", str(tiny),
+               "--status-period", "0.2")
+    try:
+        c = d.client()
+        c.send('{"request": "subscribe", "events": ["status"]}')
+        s = c.until(lambda e: e["event"] == "status" and e["source"]["counters"]["frames"] > 0
+                    and e["source"]["injected"]["dropped"] > 0)
+        inj, got = s["source"]["injected"], s["source"]["counters"]
+        # taken between two reads of the serving loop: every numbered frame is accounted for
+        assert inj["frames"] == got["frames"] + inj["dropped_frames"] + inj["overflow_frames"]
+        assert s["stream"]["frames"] == got["frames"]
+    finally:
+        d.stop()
