@@ -10,9 +10,13 @@ statistics it never sees in fine-tuning. Running statistics are updated from
 the same visible-only moments, with the module's own momentum and PyTorch's
 unbiased running variance.
 
-CNN-JEPA's own code emulates sparsity this way too (masking after each layer);
-its BatchNorm, however, uses all positions. A public TactMat re-implementation
-bypassed the sparse encoder altogether; this one is the whole encoder, masked.
+CNN-JEPA builds its sparse encoder on SparK's (Tian et al. 2023), whose
+sparse BatchNorm also normalizes over active positions only, by gathering them
+and keeping the active mask in a module-level global set before each forward.
+Here the mask is an argument (no global state, re-entrant) and the moments are
+mask-weighted sums (static shapes, no gather). A public TactMat
+re-implementation bypassed the sparse encoder altogether; this one is the
+whole encoder, masked.
 """
 
 from __future__ import annotations
