@@ -134,3 +134,23 @@ def test_jepa_loss_counts_target_positions_and_ema_follows_the_schedule() -> Non
         assert torch.allclose(p_t, 0.996 * p_b + 0.004 * p, atol=1e-6)
     assert all(not p.requires_grad for p in jepa.target.parameters())
     assert np.isclose(jepa.collapse_threshold(), 0.1 / 4.0)
+
+
+def test_collator_draws_the_step_masks_over_whole_time_spans() -> None:
+    from tactedge.train.methods.batch import MaskCollator
+
+    spec = latent_spec(CFG, "prepool")
+    masker = TimeBlockMasker(spec.cells(), MaskSettings())
+    windows = torch.randn(10, 150, 9)
+    collate = MaskCollator(windows, masker, "mae", seed=3)
+    idx = np.array([4, 1, 7], dtype=np.int64)
+    batch = collate(idx, StepContext(2, 5, 9, 4, 8, 3))
+    assert torch.equal(batch.x, windows[idx][:, None])
+    want = masker.mae(3, 3, 2, 5)
+    assert batch.visible is not None and np.array_equal(batch.visible.numpy(), want.visible)
+    # Applied as the methods apply it, a mask hides every taxel of a hidden step, none else.
+    hidden = batch.x * batch.visible.float()[:, None, :, None] == 0
+    per_step = hidden[:, 0].all(dim=2)
+    assert torch.equal(per_step, ~batch.visible)
+    plain = MaskCollator(windows, masker, None, 0)(idx, StepContext(1, 1, 0, 1, 1, 0))
+    assert plain.visible is None

@@ -40,7 +40,7 @@ from tactedge.train.loop import (
 )
 from tactedge.train.masks import MaskSettings, TimeBlockMasker
 from tactedge.train.methods import JEPA, METHODS, Method, build_method
-from tactedge.train.methods.batch import MethodBatch
+from tactedge.train.methods.batch import MaskCollator
 from tactedge.train.methods.latent import LatentSpec, latent_spec
 from tactedge.train.model import ModelConfig, build_encoder
 from tactedge.train.profiles import Profile, lr_at
@@ -139,13 +139,12 @@ def _run(method: Method, x: torch.Tensor, masker: TimeBlockMasker, req: Pretrain
     spreads: list[float] = []
     epoch_spread: list[tuple[float, int]] = []
 
+    collate = MaskCollator(x, masker, method.masks, req.seed)
+
     def step(idx: I64, ctx: StepContext) -> StepOut:
-        xb = x[torch.from_numpy(idx).to(device), None]
-        kind = method.masks
-        masks = None if kind is None else getattr(masker, kind)(idx.size, req.seed, ctx.epoch,
-                                                                 ctx.step)
+        batch = collate(idx, ctx)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-            loss, metrics = method(MethodBatch.of(xb, masks))
+            loss, metrics = method(batch)
         if "target_std" in metrics:
             epoch_spread.append((metrics["target_std"], int(idx.size)))
         return StepOut(loss.float(), int(idx.size), {k: v * idx.size for k, v in metrics.items()})

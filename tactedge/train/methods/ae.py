@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 from torch import Tensor, nn
 
-from tactedge.train.methods.batch import MethodBatch
+from tactedge.train.methods.batch import MaskKind, MethodBatch
 from tactedge.train.methods.decoder import Decoder
 from tactedge.train.methods.latent import LatentSpec, encode
 from tactedge.train.model import ModelConfig, TacNetEncoder
@@ -14,7 +16,7 @@ __all__ = ["AE"]
 
 class AE(nn.Module):
     name = "ae"
-    masks = None  # no mask: the whole window is seen and reconstructed
+    masks: ClassVar[MaskKind | None] = None  # no mask: the whole window is seen and reconstructed
 
     def __init__(self, encoder: TacNetEncoder, spec: LatentSpec, cfg: ModelConfig) -> None:
         super().__init__()

@@ -1,15 +1,26 @@
-"""What a pretraining step hands a method: windows and, for MAE/JEPA, their time masks."""
+"""What a pretraining step hands a method: windows and, for MAE/JEPA, their time masks.
+
+:class:`MaskCollator` is the data pipeline of one step — ``(idx, ctx) -> MethodBatch``:
+the windows ``x[idx]`` and the masks of (seed, epoch, step) drawn by a
+:class:`~tactedge.train.masks.TimeBlockMasker`. A method never draws a mask.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
+import numpy as np
+import numpy.typing as npt
 import torch
 from torch import Tensor
 
-from tactedge.train.masks import MaskSet
+from tactedge.train.loop import StepContext
+from tactedge.train.masks import MaskSet, TimeBlockMasker
 
-__all__ = ["MethodBatch"]
+__all__ = ["MaskCollator", "MaskKind", "MethodBatch"]
+
+MaskKind = Literal["mae", "jepa"]
 
 
 @dataclass(frozen=True)
@@ -30,3 +41,18 @@ class MethodBatch:
         return cls(x, torch.from_numpy(masks.visible).to(dev),
                    torch.from_numpy(masks.visible_latent).to(dev),
                    torch.from_numpy(masks.targets).to(dev))
+
+
+class MaskCollator:
+    """``windows: [N, L, T]`` (normalized, on the training device) -> batches with masks."""
+
+    def __init__(self, windows: Tensor, masker: TimeBlockMasker,
+                 kind: MaskKind | None, seed: int) -> None:
+        self.windows, self.masker, self.kind, self.seed = windows, masker, kind, seed
+
+    def __call__(self, idx: npt.NDArray[np.int64], ctx: StepContext) -> MethodBatch:
+        x = self.windows[torch.from_numpy(idx).to(self.windows.device), None]
+        if self.kind is None:
+            return MethodBatch(x)
+        draw = self.masker.mae if self.kind == "mae" else self.masker.jepa
+        return MethodBatch.of(x, draw(int(idx.size), self.seed, ctx.epoch, ctx.step))

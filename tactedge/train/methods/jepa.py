@@ -19,14 +19,14 @@ is logged (``train_target_std``): collapse drives it to 0, healthy spread is abo
 from __future__ import annotations
 
 import copy
-from typing import Literal
+from typing import ClassVar, Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from tactedge.train.loop import StepContext
-from tactedge.train.methods.batch import MethodBatch
+from tactedge.train.methods.batch import MaskKind, MethodBatch
 from tactedge.train.methods.ema import update_momentum
 from tactedge.train.methods.latent import LatentSpec, encode
 from tactedge.train.methods.predictor import Predictor
@@ -42,7 +42,7 @@ Loss = Literal["l2", "smooth_l1"]
 
 class JEPA(nn.Module):
     name = "jepa"
-    masks = "jepa"
+    masks: ClassVar[MaskKind | None] = "jepa"
 
     def __init__(self, encoder: TacNetEncoder, spec: LatentSpec, cfg: ModelConfig,
                  loss: Loss = "l2", momentum: tuple[float, float] = (0.996, 1.0),

@@ -8,10 +8,12 @@ normalized mean); a latent position is "hidden" when no step under it was seen.
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import torch
 from torch import Tensor, nn
 
-from tactedge.train.methods.batch import MethodBatch
+from tactedge.train.methods.batch import MaskKind, MethodBatch
 from tactedge.train.methods.decoder import Decoder
 from tactedge.train.methods.latent import LatentSpec, encode
 from tactedge.train.model import ModelConfig, TacNetEncoder
@@ -21,7 +23,7 @@ __all__ = ["MAE"]
 
 class MAE(nn.Module):
     name = "mae"
-    masks = "mae"
+    masks: ClassVar[MaskKind | None] = "mae"
 
     def __init__(self, encoder: TacNetEncoder, spec: LatentSpec, cfg: ModelConfig) -> None:
         super().__init__()
