@@ -50,7 +50,7 @@ def test_json_report_and_the_new_bundle_loads(tmp_path: Path,
                "--json"])
     assert rc == 0
     rep = json.loads(capsys.readouterr().out)
-    assert rep["classes"] == 3 and rep["loo_accuracy"] is not None
+    assert rep["classes"] == 3 and rep["held_out_accuracy"] is not None
     assert set(rep["per_class_accuracy"]) == set(LABELS)
     assert rep["changed"]["added"] == LABELS and rep["convergence"]["converged"]
     assert parent.read_bytes() == before  # the parent is never modified
@@ -69,7 +69,7 @@ def test_human_report_names_what_changed(tmp_path: Path,
     assert main(["recalibrate", "--model", str(parent), "--out", str(tmp_path / "n.onnx"),
                  "--data", str(data)]) == 0
     text = capsys.readouterr().out
-    assert "leave-one-out accuracy" in text and "vs the parent" in text
+    assert "leave-one-out" in text and "vs the parent" in text
 
 
 def test_out_equal_to_parent_is_refused(tmp_path: Path,

@@ -48,7 +48,7 @@ def _load(data: bytes) -> Bundle:
 def test_one_shot_per_class_uses_the_prototype_head_and_loads() -> None:
     r = recalibrate(_parent(), class_windows(LABELS, 1), Options(mode="fresh"))
     assert r.report["method"] == "prototype"
-    assert r.report["loo_accuracy"] is None  # nothing to hold out with one shot
+    assert r.report["held_out_accuracy"] is None  # nothing to hold out with one shot
     b = _load(r.data)
     assert b.metadata.class_names == tuple(LABELS)
     test = class_windows(LABELS, 3, seed=5)

@@ -183,9 +183,9 @@ def format_report(r: dict[str, Any]) -> str:
     lines = [
         f"wrote {r['out']}  ({r['classes']} classes, {r['shots']} shots, mode {r['mode']}, "
         f"head {r['method']}, {r['seconds']:.1f} s)",
-        "leave-one-out accuracy on the shots: "
-        + (f"{r['loo_accuracy']:.1%} of {r['loo_samples']}" if r["loo_accuracy"] is not None
-           else "n/a (a single shot per class)"),
+        f"accuracy on the shots, each held out ({r.get('held_out_method', 'n/a')}): "
+        + (f"{r['held_out_accuracy']:.1%} of {r['held_out_samples']}"
+           if r["held_out_accuracy"] is not None else "n/a (a single shot per class)"),
     ]
     conv = r["convergence"]
     lines.append(f"solver: {conv['solver']}, converged {conv['converged']} after "

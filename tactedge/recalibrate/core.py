@@ -21,7 +21,7 @@ from tactedge.errors import ConfigError, PreprocessError, RecalibrationError, Sh
 from tactedge.recalibrate.drift import refit_gate, refit_normalization
 from tactedge.recalibrate.features import FeatureGraph, Features
 from tactedge.recalibrate.heads import HeadFit, fit_linear_head, fit_prototype_head
-from tactedge.recalibrate.logreg import fit_logreg
+from tactedge.recalibrate.logreg import Projection, fit_logreg
 from tactedge.recalibrate.shots import Shots, problems
 from tactedge.recalibrate.writer import bundle_bytes
 from tactedge.runtime import integrity
@@ -40,8 +40,13 @@ MODES: tuple[Mode, ...] = ("fresh", "add", "replace")
 # Two classes whose mean features differ by less than this (RMS over standardised
 # dimensions) cannot be told apart: the recalibration is refused.
 SAME_CLASS_RMS = 1e-3
-# Exact leave-one-out refits for the report up to this many samples; k-fold beyond.
-_LOO_MAX = 600
+# Exact leave-one-out refits for the report up to this many shots; beyond, the held-out
+# predictions of the λ search's k-fold (already paid for) are reported, and said so.
+_LOO_MAX = 100
+# Each leave-one-out refit starts at the full optimum, one sample away. A looser stop
+# (1e-3, 50 iterations) was measured to flip 4 of 180 held-out predictions (36 × 5, an
+# optimistic 87.8 % instead of 85.6 %): the report pays for converged refits.
+_LOO_TOL, _LOO_ITER = 1e-5, 500
 
 
 @dataclass(frozen=True)
@@ -169,9 +174,9 @@ def _refuse_indistinct(feat: F64, y: I64, names: tuple[str, ...], new: set[str],
 
 
 def _loo(fit: HeadFit, feat: F64, y: I64, k: int, is_shot: npt.NDArray[np.bool_],
-         weight: F64 | None) -> tuple[I64, str]:
+         weight: F64 | None) -> tuple[I64, str, dict[str, int]]:
     """Held-out prediction of every shot: exact leave-one-out (warm-started refits of the
-    chosen model) up to _LOO_MAX samples, otherwise 5-fold."""
+    chosen model) up to _LOO_MAX shots, otherwise the λ search's k-fold predictions."""
     idx = np.flatnonzero(is_shot)
     pred = np.full(len(y), -1, np.int64)
     counts = np.bincount(y, minlength=k)
@@ -182,21 +187,31 @@ def _loo(fit: HeadFit, feat: F64, y: I64, k: int, is_shot: npt.NDArray[np.bool_]
             keep = np.arange(len(y)) != i
             h = fit_prototype_head(feat[keep], y[keep], k, fit.head.graph_classes)
             pred[i] = int(h.head.logits(feat[i : i + 1]).argmax())
-        return pred, "leave-one-out"
+        return pred, "leave-one-out", {}
+    if len(idx) > _LOO_MAX and fit.cv_pred is not None:
+        pred[idx] = fit.cv_pred[idx]
+        n_folds = fit.cv[0]["folds"] if fit.cv else 0
+        return pred, f"{n_folds}-fold cross-validation (more than {_LOO_MAX} shots)", {}
     lam = float(fit.regularisation["l2"])
     head = fit.head
     u = (feat - head.mean) / head.scale
-    for i in idx if len(y) <= _LOO_MAX else idx[:: max(1, len(idx) // _LOO_MAX)]:
+    # The row space of all samples contains every leave-one-out problem's: the refits are
+    # exact in those r ≤ N coordinates, warm-started from the full fit.
+    proj = Projection.of(u)
+    z = proj(u)
+    init = (head.weight.astype(np.float64) @ proj.basis, head.bias.astype(np.float64))
+    refits = {"refits": 0, "converged": 0}
+    for i in idx:
         if counts[y[i]] < 2:
             continue
         keep = np.arange(len(y)) != i
         w = None if weight is None else weight[keep]
-        # Warm start from the full fit, in the full standardised space (no projection).
-        r = fit_logreg(u[keep], y[keep], k, lam, sample_weight=w,
-                       init=(head.weight.astype(np.float64), head.bias.astype(np.float64)),
-                       tol=1e-4, max_iter=100)
-        pred[i] = int((u[i] @ r.weight.T + r.bias).argmax())
-    return pred, "leave-one-out"
+        r = fit_logreg(z[keep], y[keep], k, lam, sample_weight=w, init=init,
+                       tol=_LOO_TOL, max_iter=_LOO_ITER)
+        pred[i] = int((z[i] @ r.weight.T + r.bias).argmax())
+        refits["refits"] += 1
+        refits["converged"] += int(r.converged)
+    return pred, "leave-one-out", refits
 
 
 def _report_accuracy(pred: I64, y: I64, names: tuple[str, ...], is_shot: npt.NDArray[np.bool_]
@@ -214,8 +229,9 @@ def _report_accuracy(pred: I64, y: I64, names: tuple[str, ...], is_shot: npt.NDA
     confusable = [{"classes": [a, b], "confusions": n}
                   for (a, b), n in sorted(pairs.items(), key=lambda kv: -kv[1])]
     return {
-        "loo_accuracy": round(float((pred[held] == y[held]).mean()), 4) if held.any() else None,
-        "loo_samples": int(held.sum()),
+        "held_out_accuracy": (round(float((pred[held] == y[held]).mean()), 4)
+                              if held.any() else None),
+        "held_out_samples": int(held.sum()),
         "per_class_accuracy": per_class,
         "confusable_pairs": confusable[:10],
     }
@@ -322,7 +338,10 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
             f"converging (gradient {fit.convergence['grad_max']:.2e}); the head may be poor"
         )
     head = replace(fit.head, input=graph.features, tensor=graph.tensor)
-    pred, how = _loo(fit, all_feat, y, len(names), is_shot, None)
+    pred, how, refits = _loo(fit, all_feat, y, len(names), is_shot, None)
+    if refits and refits["converged"] < refits["refits"]:
+        warnings.append(f"{refits['refits'] - refits['converged']} of {refits['refits']} "
+                        "leave-one-out refits stopped before converging")
     acc = _report_accuracy(pred, y, names, is_shot)
 
     new_memory = _merge_memory(memory, all_feat[is_shot], y_shot, names, from_memory, x)
@@ -349,7 +368,8 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
     }
     report = {
         **acc,
-        "loo_method": how,
+        "held_out_method": how,
+        "held_out_refits": refits,
         "method": method,
         "mode": options.mode,
         "classes": len(names),

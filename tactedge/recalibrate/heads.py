@@ -32,7 +32,7 @@ __all__ = [
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 # λ grid (per-sample objective), searched by k-fold on the shots; warm-started from the largest.
-LAMBDAS = (1.0, 0.3, 0.1, 0.03, 0.01, 0.003, 0.001)
+LAMBDAS = (1.0, 0.1, 0.03, 0.01, 0.003, 0.001)
 _MAX_FOLDS = 5
 # A dimension whose spread is below this fraction of the typical one is constant: kept at 0.
 _CONST_RTOL = 1e-6
@@ -78,6 +78,7 @@ class HeadFit:
     convergence: dict[str, Any]
     cv: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
+    cv_pred: I64 | None = None  # held-out prediction of each sample at the chosen λ
 
 
 def folds(y: I64, k: int, seed: int = 0) -> list[I64]:
@@ -102,16 +103,19 @@ def folds(y: I64, k: int, seed: int = 0) -> list[I64]:
 
 def choose_lambda(
     z: F64, y: I64, k: int, weight: F64 | None = None, lambdas: tuple[float, ...] = LAMBDAS
-) -> tuple[float, list[dict[str, Any]]]:
-    """λ with the lowest held-out log-loss over :func:`folds` (ties: the larger λ)."""
+) -> tuple[float, list[dict[str, Any]], I64 | None]:
+    """λ with the lowest held-out log-loss over :func:`folds` (ties: the larger λ), the
+    table, and the held-out predictions at that λ (-1 where a sample was never held out)."""
     parts = folds(y, k)
     if not parts:
-        return lambdas[len(lambdas) // 2], []
+        return lambdas[len(lambdas) // 2], [], None
     table = []
     best = (np.inf, lambdas[0])
+    preds: dict[float, I64] = {}
     inits: dict[int, tuple[F64, F64]] = {}
     for lam in lambdas:
         losses, correct = [], 0
+        pred = np.full(len(y), -1, np.int64)
         for f, held in enumerate(parts):
             train = np.setdiff1d(np.arange(len(y)), held)
             w = None if weight is None else weight[train]
@@ -122,13 +126,15 @@ def choose_lambda(
             logits = z[held] @ fit.weight.T + fit.bias
             losses.append(log_loss(logits, y[held]) * len(held))
             correct += int((logits.argmax(1) == y[held]).sum())
+            pred[held] = logits.argmax(1)
         n_held = sum(len(h) for h in parts)
         loss = float(sum(losses) / n_held)
         table.append({"lambda": lam, "cv_log_loss": round(loss, 5),
                       "cv_accuracy": round(correct / n_held, 4), "folds": len(parts)})
+        preds[lam] = pred
         if loss < best[0] - 1e-9:
             best = (loss, lam)
-    return best[1], table
+    return best[1], table, preds[best[1]]
 
 
 def _check(e: F64, y: I64, k: int) -> None:
@@ -158,8 +164,9 @@ def fit_linear_head(
     z = proj(u)
     table: list[dict[str, Any]] = []
     how = "given"
+    cv_pred = None
     if lam is None:
-        lam, table = choose_lambda(z, y, k, weight)
+        lam, table, cv_pred = choose_lambda(z, y, k, weight)
         how = f"{table[0]['folds']}-fold cross-validation on the shots" if table else (
             "default (too few shots per class to cross-validate)")
     fit: FitResult = fit_logreg(z, y, k, lam, sample_weight=weight, tol=tol, max_iter=max_iter)
@@ -186,6 +193,7 @@ def fit_linear_head(
                      "tol": tol, "loss": fit.loss},
         cv=table,
         seconds=time.perf_counter() - t0,
+        cv_pred=cv_pred,
     )
 
 

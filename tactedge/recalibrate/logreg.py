@@ -129,6 +129,12 @@ def fit_logreg(
     w = np.full(n, 1.0 / n) if sample_weight is None else sample_weight / sample_weight.sum()
     a0, b0 = init if init is not None else prototype_init(x, y, k)
     theta = np.concatenate([a0.ravel(), b0])
+    # Diagonal preconditioner: the data term's curvature per coordinate is at most
+    # ~¼·mean(x_j²) (softmax), plus λ. In the projected coordinates xᵀx is diagonal, so
+    # this is most of the Hessian's conditioning; L-BFGS corrects the rest.
+    col = (w[:, None] * x * x).sum(axis=0)
+    diag = np.concatenate([np.tile(1.0 / (0.25 * col + lam), k),
+                           np.full(k, 1.0 / (0.25 + lam * _BIAS_L2))])
     f, g = _objective(theta, x, onehot, lam, w)
     s_hist: list[F64] = []
     y_hist: list[F64] = []
@@ -145,9 +151,10 @@ def fit_logreg(
             alphas.append((rho, al))
             q -= al * yv
         if y_hist:
-            q *= float(s_hist[-1] @ y_hist[-1]) / float(y_hist[-1] @ y_hist[-1])
+            yl = y_hist[-1]
+            q *= diag * (float(s_hist[-1] @ yl) / float(yl @ (diag * yl)))
         else:
-            q /= max(1.0, float(np.abs(g).max()))
+            q *= diag
         for (rho, al), s, yv in zip(reversed(alphas), s_hist, y_hist, strict=True):
             q += s * (al - rho * float(yv @ q))
         d = -q
