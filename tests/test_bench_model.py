@@ -10,6 +10,9 @@ from export_runs import built
 
 from tactedge.cli import main
 
+# Every test here needs the smoke-trained run and its exported bundles (minutes).
+pytestmark = pytest.mark.slow
+
 
 def _bench(*args: str) -> dict:  # type: ignore[type-arg]
     out = io.StringIO()

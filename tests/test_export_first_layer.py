@@ -69,6 +69,7 @@ def test_split_keeps_8_plus_log2_gain_bits(gain: int) -> None:
     assert np.abs(np.round(r / grid.scale)).max() <= grid.gain // 2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("form", ["taxel-major", "conv2d"])
 def test_split_module_is_the_same_function_in_float(form: str) -> None:
     m = _model()
@@ -91,6 +92,7 @@ def test_split_needs_a_tacnet() -> None:
         build_export_module(lin, "conv2d", InputGrid.fit(_windows(2)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("form", ["taxel-major", "conv2d"])
 def test_int8_graph_sees_exactly_the_numpy_split(form: str) -> None:
     """The quantized graph's first-conv input equals InputGrid.split: the twin the
@@ -106,6 +108,7 @@ def test_int8_graph_sees_exactly_the_numpy_split(form: str) -> None:
     assert np.abs(seen - want).max() <= 1e-6 * max(1.0, float(np.abs(want).max()))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("form", ["taxel-major", "conv2d"])
 def test_gptq_changes_only_the_first_layer_integers(form: str) -> None:
     m, x = _model(), _windows(32)
@@ -224,6 +227,7 @@ def test_pack_banded_rebuilds_the_weight_in_onnxruntime() -> None:
         pack_banded(helper.make_model(graph), "w", band)
 
 
+@pytest.mark.slow
 def test_int8_export_stores_band_and_logit_weights_compactly() -> None:
     m, x = _model(), _windows(32)
     plain, _ = export_int8(m, "taxel-major", x, QuantConfig(
@@ -247,6 +251,7 @@ def test_int8_export_stores_band_and_logit_weights_compactly() -> None:
     assert np.abs(l_small - l_plain).max() <= 1e-2 * max(1.0, float(np.abs(l_plain).max()))
 
 
+@pytest.mark.slow
 def test_gptq_keeps_the_reduce_range_integer_limit() -> None:
     m, x = _model(), _windows(32)
     ints = {}

@@ -12,6 +12,9 @@ from tactedge.errors import BundleCorruptError, DatasetError, VerificationError
 from tactedge.runtime.bundle import Bundle
 from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
 
+# Every test here needs the smoke-trained run and its exported bundles (minutes).
+pytestmark = pytest.mark.slow
+
 
 def test_cli_export_fp32_json_report() -> None:
     b = built()

@@ -120,6 +120,7 @@ def c_test(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return exe
 
 
+@pytest.mark.slow
 def test_c_header_passes_the_same_vectors(c_test: Path) -> None:
     run = subprocess.run([str(c_test), str(VECTORS), "50000"], capture_output=True, text=True)
     assert run.returncode == 0, run.stdout + run.stderr

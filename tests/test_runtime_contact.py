@@ -144,6 +144,7 @@ def test_metadata_round_trips_the_gate() -> None:
     assert back.contact == GATE and back.contact_gate == ContactGate.from_dict(GATE)
 
 
+@pytest.mark.slow
 def test_export_fits_the_gate_on_the_training_split() -> None:
     pytest.importorskip("torch")
     from export_runs import built

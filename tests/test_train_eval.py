@@ -41,6 +41,7 @@ def test_plot_writes_a_png(tmp_path: Path) -> None:
     assert [p.name for p in tmp_path.iterdir()] == ["cm.png"]  # no temp file left behind
 
 
+@pytest.mark.slow
 def test_bundle_is_scored_through_the_runtime(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

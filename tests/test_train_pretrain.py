@@ -78,6 +78,7 @@ def test_pretraining_is_bit_for_bit_deterministic(data: Path, tmp_path: Path,
     assert c["seed"] == 2
 
 
+@pytest.mark.slow
 def test_pretrain_finetune_export_and_the_robot_loads_it(data: Path, tmp_path: Path,
                                                          capsys: pytest.CaptureFixture[str]
                                                          ) -> None:
@@ -230,6 +231,7 @@ def test_refuse_split_without_pretraining_part(data: Path, tmp_path: Path) -> No
         pretrain(_req(data, tmp_path / "e", "ae", split=None))
 
 
+@pytest.mark.slow
 def test_unlabelled_corpus(tmp_path: Path) -> None:
     corpus = _data(tmp_path / "u.tds", corpus="unlabelled")
     with warnings.catch_warnings():

@@ -38,6 +38,7 @@ def small_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _synth(tmp_path_factory.mktemp("data") / "small.tds")
 
 
+@pytest.mark.slow
 def test_non_default_geometry_end_to_end(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
