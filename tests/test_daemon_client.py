@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -99,5 +100,40 @@ def test_watch_json_and_screen(tmp_path: Path, tiny: Path) -> None:
         screen = out.stdout.split("\x1b[H\x1b[J")[-1]
         assert "label: material_" in screen and "confidence" in screen
         assert d.client().hello["model"]["digest"][:12] in screen
+    finally:
+        assert d.stop() == 0
+
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def test_the_subscriber_example(tmp_path: Path, tiny: Path) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
+    try:
+        out = subprocess.run([sys.executable, str(EXAMPLES / "daemon_subscriber.py"),
+                              str(d.socket), "--count", "5", "--min-confidence", "0"],
+                             capture_output=True, text=True, timeout=HANG_S, check=True)
+        lines = out.stdout.splitlines()
+        assert lines[0].startswith("daemon ") and "3 materials" in lines[0]
+        assert sum(ln.startswith("#") for ln in lines) == 5
+        assert lines[-1].startswith("5 predictions")
+    finally:
+        assert d.stop() == 0
+
+
+@pytest.mark.skipif(shutil.which("socat") is None or shutil.which("jq") is None,
+                    reason="the shell example needs socat and jq")
+def test_the_shell_example(tmp_path: Path, tiny: Path) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
+    try:
+        proc = subprocess.Popen(["sh", str(EXAMPLES / "daemon_shell.sh"), str(d.socket)],
+                                stdout=subprocess.PIPE, text=True)
+        assert proc.stdout is not None
+        status = json.loads(proc.stdout.readline())
+        assert status["connected"] is True and len(status["model"]) == 64
+        seq, label, confidence = proc.stdout.readline().split()
+        assert int(seq) >= 1 and label.startswith("material_") and 0 <= float(confidence) <= 1
+        proc.terminate()
+        proc.wait(HANG_S)
     finally:
         assert d.stop() == 0

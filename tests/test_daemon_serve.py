@@ -102,21 +102,29 @@ def test_a_client_that_reads_late_is_told_how_many_events_it_lost(
         slow.send('subscribe {"events": ["prediction"]}')
         # Not reading: the kernel buffer fills, then the 8-line queue overflows.
         watcher.until(lambda e: e["event"] == "status" and e["clients"]["dropped_events"] > 50)
+        slow.send("status")  # its reply waits in the full queue, and is never dropped
+        watcher.until(lambda e: e["event"] == "status" and e["clients"]["dropped_events"] > 500)
         seqs: list[int] = []
         told = 0
+        replies = []
+        unaccounted = 0  # drops told by lines since the last prediction
         for ev in slow.events():
+            unaccounted += ev.get("dropped", 0)
+            told += ev.get("dropped", 0)
+            if ev["event"] == "reply":
+                replies.append(ev)
             if ev["event"] != "prediction":
                 continue
-            if ev.get("dropped"):
-                assert seqs, "the first line after subscribing cannot have dropped anything"
-                assert ev["seq"] - seqs[-1] - 1 == ev["dropped"]  # exactly the lost ones
-                told += ev["dropped"]
-            elif seqs:
-                assert ev["seq"] == seqs[-1] + 1
+            if seqs:  # exactly the lost ones are told, by the line right after them
+                assert ev["seq"] - seqs[-1] - 1 == unaccounted
+            else:
+                assert unaccounted == 0, "nothing can be lost before the first line"
+            unaccounted = 0
             seqs.append(ev["seq"])
-            if told and len(seqs) > 200:
+            if told and len(replies) == 2 and len(seqs) > 200:
                 break
         assert told > 50
+        assert [r["request"] for r in replies] == ["subscribe", "status"]
     finally:
         assert d.stop() == 0
 

@@ -24,6 +24,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from tactedge.daemon import protocol
 from tactedge.daemon.config import MAX_SOCKET_PATH, private_dir
@@ -43,11 +44,14 @@ class Client:
     def __init__(self, sock: socket.socket, cid: int, now: float) -> None:
         self.sock = sock
         self.id = cid
-        self.out: deque[bytes] = deque()
+        # [line, kept, dropped before it]: replies, hello and bye are kept; only events drop
+        self.out: deque[list[Any]] = deque()
+        self.kept = 0  # kept lines in ``out``
+        self.flooding = False  # more unread replies than a queue holds: to be closed
         self.current: memoryview | None = None  # the line being written (never cut)
         self.inbuf = bytearray()
         self.discarding = False  # inside an over-long request line
-        self.dropped = 0  # events lost since the last one delivered
+        self.dropped = 0  # events lost after the last queued line (told by the next one)
         self.dropped_total = 0
         self.progress_at = now  # last successful write, or when output became pending
         self.events: set[str] = set(protocol.EVENTS)
@@ -206,7 +210,8 @@ class SocketServer:
         with self._lock:
             for c in self._clients.values():
                 if event in c.events and not c.closed:
-                    self._push(c, with_probs if with_probs and c.probabilities else line, now)
+                    self._push(c, with_probs if with_probs and c.probabilities else line, now,
+                               keep=False)
         self._wake()
 
     def send_to(self, cid: int, line: bytes) -> None:
@@ -230,15 +235,26 @@ class SocketServer:
 
     # -- internals ---------------------------------------------------------------------
 
-    def _push(self, c: Client, line: bytes, now: float) -> None:
+    def _push(self, c: Client, line: bytes, now: float, keep: bool = True) -> None:
+        """Queue ``line``; over ``queue_max`` events, the oldest event goes (replies stay)."""
         if not line:
             return
         if not c.pending:
             c.progress_at = now
-        c.out.append(line)
-        if len(c.out) > self.queue_max:
-            c.out.popleft()
-            c.dropped += 1
+        c.out.append([line, keep, c.dropped])
+        c.dropped = 0
+        if keep:
+            c.kept += 1
+            if c.kept > self.queue_max:
+                c.flooding = True  # it asks and never reads the answers
+            return
+        if len(c.out) - c.kept > self.queue_max:
+            for i, entry in enumerate(c.out):
+                if not entry[1]:
+                    del c.out[i]
+                    # the line after it tells of it (and of what was dropped before it)
+                    c.out[i][2] += 1 + entry[2]  # i < len: the line just queued is after it
+                    break
             c.dropped_total += 1
             self.counters.dropped_events += 1
 
@@ -401,10 +417,10 @@ class SocketServer:
                 with self._lock:
                     if not c.out:
                         break
-                    line = c.out.popleft()
-                    if c.dropped:
-                        line = protocol.with_dropped(line, c.dropped)
-                        c.dropped = 0
+                    line, kept, dropped = c.out.popleft()
+                    c.kept -= kept
+                    if dropped:
+                        line = protocol.with_dropped(line, dropped)
                 c.current = memoryview(line)
             try:
                 n = c.sock.send(c.current)
@@ -448,6 +464,11 @@ class SocketServer:
             if c.pending and not c.want_write:
                 self._write(c)
             if c.closed:
+                continue
+            if c.flooding:
+                log.warning("client %d sends requests and reads no replies: disconnected", c.id)
+                self.counters.stalled += 1
+                self._close(c)
                 continue
             if c.pending and now - c.progress_at > self.stall_timeout:
                 log.warning("client %d stopped reading for %.1f s: disconnected (%d events "
