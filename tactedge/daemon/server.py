@@ -1,8 +1,9 @@
 """The Unix socket server: many clients, none of which can wedge the daemon.
 
 One I/O thread runs a ``selectors`` loop over non-blocking sockets. The serving
-thread only appends encoded lines to per-client bounded queues (``publish``) and
-wakes the loop through a pipe: it never waits on a client. A client that does
+thread sends a line at once to a client with nothing queued (one non-blocking
+``send``) and otherwise appends it to the client's bounded queue and wakes the
+loop through a pipe (``publish``): it never waits on a client. A client that does
 not read loses its oldest queued events (counted, and told as ``"dropped"`` in
 the next event it gets) and is disconnected once nothing could be written to it
 for ``stall_timeout`` seconds; one that vanishes mid-write (EPIPE, ECONNRESET)
@@ -205,14 +206,48 @@ class SocketServer:
         return self._any_probs
 
     def publish(self, event: str, line: bytes, with_probs: bytes | None = None) -> None:
-        """Queue ``line`` for every client subscribed to ``event``; never blocks on them."""
+        """Give ``line`` to every client subscribed to ``event``; never blocks on them.
+
+        A client with nothing queued gets it at once, by a non-blocking send from this
+        (the serving) thread; the rest is queued for the I/O thread. Handing every line
+        to the I/O thread costs a thread wake-up and a GIL hand-over per event, and
+        right after an inference the serving thread has used its time slice, so on a
+        busy machine the I/O thread waits for it to be scheduled again:
+        ``tactedge bench daemon --seconds 60`` on 2 shared cores measured prediction →
+        client p50 7.0 ms with the hand-over (load 9.4) and 1.6 ms without (load 12);
+        the send itself takes a few tens of microseconds."""
         now = time.monotonic()
+        wake = False
         with self._lock:
             for c in self._clients.values():
                 if event in c.events and not c.closed:
-                    self._push(c, with_probs if with_probs and c.probabilities else line, now,
-                               keep=False)
-        self._wake()
+                    out = with_probs if with_probs and c.probabilities else line
+                    if not self._send_now(c, out, now):
+                        self._push(c, out, now, keep=False)
+                        wake = True
+        if wake:
+            self._wake()
+
+    def _send_now(self, c: Client, line: bytes, now: float) -> bool:
+        """Under ``_lock``: send ``line`` right away if nothing is queued before it.
+
+        False: queue it. A partial send leaves the rest as the line being written, for
+        the I/O thread (which the caller wakes). Errors are left to the I/O thread too,
+        which closes and counts a vanished client on its next write."""
+        if c.pending or not line:
+            return False
+        if c.dropped:
+            line = protocol.with_dropped(line, c.dropped)
+        try:
+            n = c.sock.send(line)
+        except OSError:  # EAGAIN: its buffer is full; EPIPE & co: gone (the I/O thread sees)
+            return False
+        c.dropped = 0
+        c.progress_at = now
+        if n < len(line):
+            c.current = memoryview(line)[n:]
+            self._wake()
+        return True
 
     def send_to(self, cid: int, line: bytes) -> None:
         with self._lock:
@@ -487,8 +522,8 @@ class SocketServer:
             self.counters.vanished += 1
         if self._registered(c):
             self._sel.unregister(c.sock)
-        c.sock.close()
-        with self._lock:
+        with self._lock:  # never while publish() sends on it (its fd could be reused)
+            c.sock.close()
             self._clients.pop(c.id, None)
             self._any_probs = any(x.probabilities for x in self._clients.values())
 
