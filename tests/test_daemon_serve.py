@@ -237,3 +237,23 @@ sys.exit(main(['daemon', '--source', {TINY_SIM!r}, '--model', {str(tiny)!r},
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert "LOADED=;RUNTIME=True" in out.stdout
+
+
+def test_fuse_publishes_fused_decisions(tmp_path: Path, tiny: Path) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--fuse", "3")
+    try:
+        c = d.client()
+        assert c.hello["fuse"] == 3
+        c.send('subscribe {"events": ["prediction"], "probabilities": true}')
+        fused = [c.until(lambda e: e["event"] == "prediction" and "probabilities" in e)
+                 for _ in range(30)]
+        counts = [p["fused"] for p in fused]
+        assert max(counts) == 3 and min(counts) >= 1
+        for p in fused:  # the published decision is the fused distribution's argmax
+            probs = p["probabilities"]
+            assert p["index"] == probs.index(max(probs)) and p["confidence"] == max(probs)
+    finally:
+        assert d.stop() == 0
+    bad = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--fuse", "0",
+                 wait_ready=False)
+    assert bad.wait() == 1 and "fuse must be >= 1" in bad.log()
