@@ -241,3 +241,17 @@ def test_unlabelled_corpus(tmp_path: Path) -> None:
                                masks=MaskSettings(targets=2)))
     assert config["split"] is None and config["data"]["used"] == config["data"]["samples"]
     assert config["pretrain"]["latent_shape"] == [2, 8, 9]
+
+
+def test_train_patience_flag(data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                             ) -> None:
+    base = ["train", "--data", str(data), "--split", "50/50", "--seed", "1", "--profile", "smoke",
+            "--epochs", "2", "--threads", "1", "--quiet", "--device", "cpu"]
+    assert main([*base, "--out", str(tmp_path / "a"), "--patience", "none"]) == 0
+    assert json.loads((tmp_path / "a" / "config.json").read_text())["profile"]["patience"] is None
+    assert main([*base, "--out", str(tmp_path / "b"), "--patience", "3"]) == 0
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["profile"]["patience"] == 3
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main([*base, "--out", str(tmp_path / "c"), "--patience", "0"])
+    assert "patience must be >= 1 or 'none', got 0" in capsys.readouterr().err

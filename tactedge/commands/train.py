@@ -33,6 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, help="override the profile's batch size")
     parser.add_argument("--lr", type=float, help="override the profile's peak learning rate")
     parser.add_argument(
+        "--patience", type=_patience, metavar="N|none", default=argparse.SUPPRESS,
+        help="epochs without a better validation accuracy before stopping; 'none' trains every "
+             "epoch and keeps the best (advised with few labels: a tiny validation set stops "
+             "fine-tuning early on noise)",
+    )
+    parser.add_argument(
         "--init", metavar="ENC_DIR",
         help="fine-tune from a pretrained encoder (tactedge pretrain) with Table I's dropout and "
              "learning rates for its method",
@@ -40,6 +46,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="overwrite an existing run")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.add_argument("--json", action="store_true", help="print the run summary as JSON")
+
+
+def _patience(text: str) -> int | None:
+    if text.lower() == "none":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"patience must be an integer >= 1 or 'none', got "
+                                         f"{text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"patience must be >= 1 or 'none', got {value}")
+    return value
 
 
 def _summary(config: dict[str, Any], out: str) -> dict[str, Any]:
@@ -76,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
         for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr))
         if v is not None
     }
+    if "patience" in vars(args):  # absent unless given (None means: no early stopping)
+        changes["patience"] = args.patience
     if changes:
         profile = profile.with_(**changes)
     model: dict[str, Any] = {}
