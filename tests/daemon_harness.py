@@ -76,7 +76,7 @@ class Daemon:
 
     def __init__(self, tmp: Path, *args: str, env: dict[str, str] | None = None,
                  wait_ready: bool = True, socket_path: Path | None = None,
-                 watchdog_usec: int | None = 100_000) -> None:
+                 watchdog_usec: int | None = 100_000, explicit_socket: bool = True) -> None:
         self.socket = socket_path or tmp / "d.sock"
         self.notify = NotifyListener(tmp / f"notify-{time.monotonic_ns()}.sock")
         e = dict(os.environ)
@@ -87,7 +87,8 @@ class Daemon:
         e.update(env or {})
         self.stderr_path = tmp / f"daemon-{time.monotonic_ns()}.log"
         self._stderr = open(self.stderr_path, "wb")  # noqa: SIM115 - closed in wait()
-        argv = [sys.executable, "-m", "tactedge", "daemon", "--socket", str(self.socket), *args]
+        where = ["--socket", str(self.socket)] if explicit_socket else []
+        argv = [sys.executable, "-m", "tactedge", "daemon", *where, *args]
         self.proc = subprocess.Popen(argv, env=e, stdout=subprocess.DEVNULL, stderr=self._stderr)
         self.t_start = time.monotonic()
         if wait_ready:

@@ -174,3 +174,18 @@ def test_notify_is_silent_without_a_socket_and_never_raises(tmp_path: Path, monk
     monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "n.sock"))
     monkeypatch.setenv("WATCHDOG_PID", str(os.getpid() + 1))
     assert Notifier.from_env().watchdog_interval is None  # another process's watchdog
+
+
+def test_the_private_socket_folder_must_be_ours_and_closed(tmp_path: Path) -> None:
+    from tactedge.daemon.config import private_dir
+
+    fresh = tmp_path / "fresh"
+    private_dir(fresh)
+    assert (fresh.stat().st_mode & 0o777) == 0o700
+    private_dir(fresh)  # again: fine
+    fresh.chmod(0o755)
+    with pytest.raises(ConfigError, match="open to others"):
+        private_dir(fresh)
+    (tmp_path / "link").symlink_to(fresh)
+    with pytest.raises(ConfigError, match="symlink"):
+        private_dir(tmp_path / "link")

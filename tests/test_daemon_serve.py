@@ -257,3 +257,26 @@ def test_fuse_publishes_fused_decisions(tmp_path: Path, tiny: Path) -> None:
     bad = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--fuse", "0",
                  wait_ready=False)
     assert bad.wait() == 1 and "fuse must be >= 1" in bad.log()
+
+
+def test_default_socket_paths_and_a_missing_folder(tmp_path: Path, tiny: Path) -> None:
+    runtime = tmp_path / "xdg"
+    runtime.mkdir()
+    env = {"XDG_RUNTIME_DIR": str(runtime), "RUNTIME_DIRECTORY": ""}
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), env=env,
+               socket_path=runtime / "tactedge" / "tactedge.sock", explicit_socket=False)
+    try:
+        assert stat.S_IMODE(os.stat(runtime / "tactedge").st_mode) == 0o700
+        assert d.client().hello["pid"] == d.proc.pid
+    finally:
+        assert d.stop() == 0
+    systemd = tmp_path / "run-tactedge"
+    systemd.mkdir()
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny),
+               env={"RUNTIME_DIRECTORY": str(systemd)}, socket_path=systemd / "tactedge.sock",
+               explicit_socket=False)
+    assert d.client().hello["pid"] == d.proc.pid and d.stop() == 0
+    missing = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), wait_ready=False,
+                     socket_path=tmp_path / "no" / "such" / "d.sock")
+    assert missing.wait() == 1 and "does not exist" in missing.log()
+    assert not (tmp_path / "no").exists()

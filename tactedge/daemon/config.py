@@ -136,7 +136,7 @@ def private_dir(folder: Path) -> None:
         raise ConfigError(f"cannot create the socket folder {folder}: {exc.strerror}") from exc
     if not stat.S_ISDIR(st.st_mode):
         raise ConfigError(f"{folder} is not a folder (a symlink?); not putting the socket there")
-    if folder.parent == Path("/tmp") and (st.st_uid != os.getuid() or st.st_mode & 0o077):
+    if st.st_uid != os.getuid() or st.st_mode & 0o077:
         raise ConfigError(
             f"{folder} belongs to someone else or is open to others; refusing it "
             "(set XDG_RUNTIME_DIR or --socket)"

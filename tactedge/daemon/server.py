@@ -76,22 +76,27 @@ class ServerCounters:
     bad_requests: int = 0
 
 
-def bind_socket(path: Path, group: str | None, *, private: bool = False) -> socket.socket:
+def bind_socket(path: Path, group: str | None, *, folder: str = "existing") -> socket.socket:
     """A listening socket at ``path`` (mode 0660, ``group`` if given).
 
+    ``folder``: ``"existing"`` (a path given by the user: its folder must exist),
+    ``"create"`` (a default location: created 0700 if missing) or ``"private"``
+    (the /tmp fallback: created 0700, and refused unless it is ours and closed).
     A socket file left by a daemon that was killed is detected (nothing accepts a
     connection on it: ECONNREFUSED) and replaced; a live one is refused, since two
     daemons must not share a path; any other file there is left alone and refused.
     """
     if len(os.fsencode(path)) > MAX_SOCKET_PATH:
         raise ConfigError(f"socket path too long for AF_UNIX ({MAX_SOCKET_PATH} bytes): {path}")
-    if private:
+    if folder == "private":
         private_dir(path.parent)
-    else:
+    elif folder == "create":
         try:
-            path.parent.mkdir(mode=0o755, parents=True, exist_ok=True)
+            path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
         except OSError as exc:
             raise ConfigError(f"cannot create {path.parent}: {exc.strerror}") from exc
+    elif not path.parent.is_dir():
+        raise ConfigError(f"the socket's folder {path.parent} does not exist")
     _clear_stale(path)
     gid = -1
     if group is not None:

@@ -186,10 +186,13 @@ class Service:
         self.fusion = self._fusion()
         self._hello = self._make_hello()
         path = Path(self.cfg.socket) if self.cfg.socket else default_socket_path()
-        private = self.cfg.socket is None and not os.environ.get("RUNTIME_DIRECTORY") and \
-            not os.environ.get("XDG_RUNTIME_DIR")
+        folder = "existing"
+        if self.cfg.socket is None:
+            under_manager = os.environ.get("RUNTIME_DIRECTORY") or os.environ.get(
+                "XDG_RUNTIME_DIR")
+            folder = "create" if under_manager else "private"
         try:
-            sock = bind_socket(path, self.cfg.group, private=private)
+            sock = bind_socket(path, self.cfg.group, folder=folder)
         except BaseException:
             self.source.close()
             raise
