@@ -38,7 +38,7 @@ import numpy.typing as npt
 from tactedge.recalibrate.core import Method
 from tactedge.recalibrate.features import Features
 
-KS = (1, 2, 4, 8, 16)
+KS = (1, 2, 4, 5, 8, 16)  # 5: the goal figure
 NEW_PER_CLASS = 30  # k ≤ 16 shots, the rest (≥ 14 per material) held out
 DRIFT_CLASSES = 9
 

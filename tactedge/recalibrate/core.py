@@ -58,6 +58,7 @@ class Options:
     seed: int = 0
     drift: Drift = "none"  # refit the normalizer: offsets, or "auto" (scales too, given data)
     fit_head: bool = True  # False: only the normalizer and gate (drift) change
+    balance: bool = True  # logistic regression weighs every class alike, whatever its shots
 
 
 @dataclass(frozen=True, eq=False)
@@ -330,15 +331,22 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
     method = options.method
     if method == "auto":
         method = "logreg" if shot_min >= 2 or from_memory else "prototype"
-    fitter = fit_linear_head if method == "logreg" else fit_prototype_head
-    fit = fitter(all_feat, y, len(names), pmeta.graph_classes)
+    weight = None
+    if method == "logreg" and options.balance:
+        # One shot of a new material against 10 memory samples of each known one would
+        # otherwise count a tenth as much: each class gets the same total weight.
+        per = np.bincount(y, minlength=len(names)).astype(np.float64)
+        weight = 1.0 / (len(names) * per[y])
+    fit = (fit_linear_head(all_feat, y, len(names), pmeta.graph_classes, weight=weight)
+           if method == "logreg" else fit_prototype_head(all_feat, y, len(names),
+                                                         pmeta.graph_classes))
     if not fit.convergence["converged"]:
         warnings.append(
             f"the solver stopped after {fit.convergence['iterations']} iterations without "
             f"converging (gradient {fit.convergence['grad_max']:.2e}); the head may be poor"
         )
     head = replace(fit.head, input=graph.features, tensor=graph.tensor)
-    pred, how, refits = _loo(fit, all_feat, y, len(names), is_shot, None)
+    pred, how, refits = _loo(fit, all_feat, y, len(names), is_shot, weight)
     if refits and refits["converged"] < refits["refits"]:
         warnings.append(f"{refits['refits'] - refits['converged']} of {refits['refits']} "
                         "leave-one-out refits stopped before converging")
