@@ -191,7 +191,8 @@ def _goal(out_dir: Path, parent_path: Path, ds: Any) -> dict[str, Any]:
                           check=True)
     status: dict[str, Any] = json.loads(proc.stderr.strip().splitlines()[-1])
     rep = json.loads(proc.stdout)
-    status.update({"held_out_accuracy": rep["held_out_accuracy"], "convergence": rep["convergence"],
+    status.update({"held_out_accuracy": rep["held_out_accuracy"],
+                   "held_out_method": rep["held_out_method"], "convergence": rep["convergence"],
                    "regularisation": rep["regularisation"]})
     return status
 
@@ -321,7 +322,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None, help="write the figures here")
     ap.add_argument("--plot", default=None, help="write the PNG here")
     ap.add_argument("--ks", default=",".join(map(str, KS)))
+    ap.add_argument("--tables", default=None, metavar="RESULT.json",
+                    help="only print the page's tables from an earlier --json result")
     args = ap.parse_args(argv)
+    if args.tables:
+        print(tables(json.loads(Path(args.tables).read_text())))
+        return 0
     from tactedge.data.splits import make_splits
     from tactedge.data.synth import synthesize
     from tactedge.recalibrate import Options, Shots, recalibrate
@@ -391,6 +397,37 @@ def _cpu() -> str:
     except OSError:
         pass
     return "unknown"
+
+
+
+def tables(result: dict[str, Any]) -> str:
+    """The page's tables, from a result JSON (``--tables result.json``)."""
+    out = []
+    if "new" in result:
+        out.append("| k | head | features | new 6 % | old 36 % | Δ old pp | fit + write s |")
+        out.append("|---|---|---|---|---|---|---|")
+        base = result.get("base_old_accuracy")
+        for r in result["new"]:
+            d = "" if base is None else f"{100 * (r['old_accuracy'] - base):+.1f}"
+            out.append(f"| {r['k']} | {r['method']} | {r['features']} | "
+                       f"{100 * r['new_accuracy']:.1f} | {100 * r['old_accuracy']:.1f} | {d} | "
+                       f"{r['seconds']:.1f} |")
+    if "drift" in result:
+        out.append("")
+        out.append("| windows per material (9 recorded) | touch s | refit | accuracy % "
+                   "| share of the loss recovered | s |")
+        out.append("|---|---|---|---|---|---|")
+        none = next(r["accuracy"] for r in result["drift"] if r["k"] == 0)
+        base = result.get("base_old_accuracy")
+        for r in result["drift"]:
+            if r["k"] == 0:
+                out.append(f"| 0 | 0 | none (parent as is) | {100 * none:.1f} | 0 | |")
+                continue
+            share = "" if base is None or base == none else \
+                f"{(r['accuracy'] - none) / (base - none):.0%}"
+            out.append(f"| {r['k']} | {r['seconds_of_touch']} | {r['method']} | "
+                       f"{100 * r['accuracy']:.1f} | {share} | {r['seconds']:.1f} |")
+    return "\n".join(out)
 
 
 if __name__ == "__main__":
