@@ -95,11 +95,16 @@ def test_sigterm_under_load_with_a_stalled_client(tmp_path: Path) -> None:
     assert d.notify.messages[-1] == "STOPPING=1"
 
 
-def test_sigint_stops_it_too(tmp_path: Path) -> None:
+def test_sigint_stops_it_too_and_json_logs_are_json(tmp_path: Path) -> None:
+    import json
+
     tiny = write_bundle(tmp_path / "m.onnx")
-    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--log-format", "json")
     d.signal(signal.SIGINT)
     assert d.wait() == 0 and not d.socket.exists()
+    records = [json.loads(line) for line in d.log().splitlines()]
+    assert records and all({"time", "level", "logger", "message"} <= set(r) for r in records)
+    assert any("serving" in r["message"] for r in records)
 
 
 def test_sighup_and_reload_requests_with_good_and_bad_bundles(tmp_path: Path) -> None:
