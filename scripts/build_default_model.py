@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Rebuild the shipped default model, tactedge/models/default.onnx, from scratch.
 
-    python scripts/build_default_model.py                 # cpu profile (~20-30 min on 2 cores)
+    python scripts/build_default_model.py                 # cpu profile (about 40 min of training
+                                                          # on 2 shared cores: docs/training.md)
     python scripts/build_default_model.py --profile smoke # minutes; accuracy means nothing
 
 Only the project's own commands are used, in order:
