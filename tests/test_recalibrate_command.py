@@ -72,6 +72,21 @@ def test_human_report_names_what_changed(tmp_path: Path,
     assert "leave-one-out" in text and "vs the parent" in text
 
 
+def test_info_names_the_head_of_a_recalibrated_bundle(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    parent = _parent(tmp_path)
+    data = _dataset(class_windows(LABELS, 3), tmp_path / "shots.tedata")
+    out = tmp_path / "n.onnx"
+    assert main(["recalibrate", "--model", str(parent), "--out", str(out), "--data",
+                 str(data), "--json"]) == 0
+    capsys.readouterr()
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "v2" in text and "head        linear on embedding [8] → 3 classes" in text
+    assert "lineage.mode" in text
+
+
 def test_out_equal_to_parent_is_refused(tmp_path: Path,
                                         capsys: pytest.CaptureFixture[str]) -> None:
     parent = _parent(tmp_path)

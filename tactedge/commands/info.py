@@ -78,6 +78,14 @@ def format_metadata(doc: dict[str, Any], path: str) -> str:
         f"  scale     {' '.join(f'{x:.3g}' for x in n['scale'])}",
         f"classes     {len(names)}: {', '.join(names)}",
     ]
+    head = doc.get("head")
+    if head is not None:  # format version 2: a head served in place of the graph's logits
+        k, d = head["weight"]["shape"]
+        lines.append(f"head        {head['kind']} on {head['input']} [{d}] → {k} classes "
+                     f"(replaces the graph's {head['graph_classes']}; {head['fit']})")
+    if doc.get("memory") is not None:
+        lines.append(f"memory      {len(doc['memory']['class_names'])} classes "
+                     "(what tactedge recalibrate --add learns against)")
     lines += _section("provenance", doc["provenance"])
     # The export's parity checks are long; --json has them, the summary line says they ran.
     lines += _section("report", doc["report"], skip=("verification",))
