@@ -87,6 +87,21 @@ def test_info_names_the_head_of_a_recalibrated_bundle(
     assert "lineage.mode" in text
 
 
+def test_a_recorded_nan_is_refused_naming_the_sample_and_nothing_is_written(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    parent = _parent(tmp_path)
+    shots = class_windows(LABELS, 3)
+    raw = shots.raw.astype(np.float32)
+    raw[4, 2, 9] = np.nan
+    data = _dataset(Shots(raw, shots.labels), tmp_path / "shots.tedata")
+    out = tmp_path / "n.onnx"
+    rc = main(["recalibrate", "--model", str(parent), "--out", str(out), "--data", str(data)])
+    assert rc == 1 and not out.exists()
+    err = capsys.readouterr().err
+    assert "sample 4 ('felt')" in err and "step 2, taxel 9" in err and len(err.splitlines()) == 1
+
+
 def test_out_equal_to_parent_is_refused(tmp_path: Path,
                                         capsys: pytest.CaptureFixture[str]) -> None:
     parent = _parent(tmp_path)
