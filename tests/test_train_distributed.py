@@ -81,3 +81,22 @@ def test_two_gloo_ranks_match_one_process_for_20_steps(tmp_path: Path) -> None:
             np.testing.assert_allclose(a[k], b[k], rtol=0, atol=0, err_msg=f"{part}.{k}")
             np.testing.assert_allclose(a[k], single[part][k], rtol=1e-4, atol=1e-6,
                                        err_msg=f"{part}.{k} vs one process")
+
+
+@pytest.mark.slow
+def test_pretraining_under_two_gloo_ranks_matches_one_process(tmp_path: Path) -> None:
+    """AE, MAE and JEPA through the real runner: 20 steps, uneven shards (30 / 31)."""
+    import dist_pretrain
+
+    data = dist_pretrain.make_corpus(tmp_path / "corpus.tds")
+    torch.multiprocessing.spawn(dist_pretrain.rank_main,
+                                args=(2, _free_port(), str(data), str(tmp_path)), nprocs=2)
+    ranks = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(2)]
+    assert (tmp_path / "enc-jepa-rank0" / "config.json").is_file()
+    assert not (tmp_path / "enc-jepa-rank1").exists()  # only rank 0 writes the ENC_DIR
+    for m in dist_pretrain.METHODS:
+        ref = np.asarray(dist_pretrain.losses(data, tmp_path / f"single-{m}", m))
+        assert ref.size == dist_pretrain.STEPS and ref[-1] < ref[0]
+        for r in ranks:
+            rel = np.abs(np.asarray(r[m]) - ref) / np.abs(ref)
+            assert rel.max() < 1e-5, f"{m}: step losses differ by {rel.max():.2e} relative"

@@ -16,10 +16,13 @@ with that global batch computes. What that takes, part by part:
   sliced with the same :meth:`~DistContext.rows`; every rank draws the same.
 * **Gradients** — :func:`wrap` puts the trained module in
   DistributedDataParallel, which averages gradients over ranks. Shards may be
-  unequal, so :meth:`DistContext.step_out` scales the local mean loss by
-  ``world × n_local / n_global``: the average of the scaled gradients is then
-  exactly the gradient of the global mean. The value it hands the loop is the
-  global mean (all-reduced), so every rank's history is the global one.
+  unequal, and a masked loss is a mean over a number of values that differs
+  from rank to rank, so :meth:`DistContext.step_out` scales the local mean loss
+  by ``world × w_local / Σ w`` (``w``: the loss's denominator, reported by the
+  method as the ``loss_weight`` metric; samples by default): the average of the
+  scaled gradients is then exactly the gradient of the global loss. The value
+  it hands the loop is the global loss (all-reduced), so every rank's history
+  is the global one.
 * **BatchNorm** — batch statistics must be those of the global batch.
   ``torch.nn.SyncBatchNorm`` refuses CPU tensors (torch 2.13 accepts only
   cuda/hpu/xpu/privateuse1), so :class:`GlobalBatchNorm` all-reduces the
@@ -98,23 +101,27 @@ class DistContext:
         return out
 
     def step_out(self, loss: Tensor, n_local: int, n_global: int,
-                 sums: dict[str, float] | None = None) -> StepOut:
-        """A :class:`StepOut` for the loop from this rank's mean ``loss`` over ``n_local``.
+                 sums: dict[str, float] | None = None, weight: float | None = None) -> StepOut:
+        """A :class:`StepOut` for the loop from this rank's mean ``loss``.
 
-        Gradient: that of ``loss × world × n_local / n_global`` (DDP's average over
-        ranks is then the gradient of the global mean). Value: the global mean, so
-        the loop's history and ``sums`` (summed over ranks) are the global ones.
+        ``weight``: the loss's denominator on this rank (samples, masked values,
+        target positions; default ``n_local``). Gradient: that of ``loss × world ×
+        weight / Σ weight`` (DDP's average over ranks is then the gradient of the
+        global loss, Σ numerators / Σ denominators). Value: that global loss, so the
+        loop's history and ``sums`` (summed over ranks) are the global ones.
         """
         if not self.active:
             return StepOut(loss, n_local, dict(sums or {}))
-        scaled = loss * (self.world * n_local / n_global)
+        w = float(n_local if weight is None else weight)
         keys = sorted(sums or {})
-        vals = torch.tensor([float(loss.detach()) * n_local] + [(sums or {})[k] for k in keys],
+        vals = torch.tensor([float(loss.detach()) * w, w] + [(sums or {})[k] for k in keys],
                             dtype=torch.float64, device=loss.device)
         tot = self.all_sum(vals).cpu().tolist()
-        value = torch.tensor(tot[0] / n_global, dtype=loss.dtype, device=loss.device)
-        shown = scaled + (value - scaled.detach())  # value of the global mean, grad of scaled
-        return StepOut(shown, n_global, dict(zip(keys, tot[1:], strict=True)))
+        w_all = tot[1] if tot[1] > 0 else 1.0
+        scaled = loss * (self.world * w / w_all)
+        value = torch.tensor(tot[0] / w_all, dtype=loss.dtype, device=loss.device)
+        shown = scaled + (value - scaled.detach())  # value of the global loss, grad of scaled
+        return StepOut(shown, n_global, dict(zip(keys, tot[2:], strict=True)))
 
 
 SINGLE = DistContext()
@@ -272,5 +279,5 @@ class ShardedReader:
 
         rows = self.ctx.rows(len(batch))
         x = normalize(self.normalizer, self.ds, self.indices[np.asarray(batch)[rows]])
-        return rows, torch.from_numpy(x)[:, None].to(self.ctx.device)
+        return rows, torch.from_numpy(x)[:, None].to(self.ctx.device, torch.get_default_dtype())
 

@@ -29,6 +29,14 @@ import torch
 from tactedge.data.prepare import fit_normalizer, normalize, supervised_labels
 from tactedge.errors import ConfigError, DatasetError
 from tactedge.train.device import resolve_device, resolve_precision
+from tactedge.train.distributed import (
+    SINGLE,
+    DistContext,
+    ShardedReader,
+    global_batchnorm,
+    init_distributed,
+    wrap,
+)
 from tactedge.train.encoder_ckpt import ENCODER_FORMAT, save_encoder
 from tactedge.train.loop import (
     Evaluation,
@@ -38,9 +46,9 @@ from tactedge.train.loop import (
     seed_everything,
     train_loop,
 )
-from tactedge.train.masks import MaskSettings, TimeBlockMasker
+from tactedge.train.masks import MaskSet, MaskSettings, TimeBlockMasker
 from tactedge.train.methods import JEPA, METHODS, Method, build_method
-from tactedge.train.methods.batch import MaskCollator
+from tactedge.train.methods.batch import MaskCollator, MethodBatch
 from tactedge.train.methods.latent import LatentSpec, latent_spec
 from tactedge.train.model import ModelConfig, build_encoder
 from tactedge.train.profiles import Profile, lr_at
@@ -132,22 +140,41 @@ def _model_config(req: PretrainRequest, length: int, taxels: int) -> ModelConfig
     return ModelConfig.from_dict({**ModelConfig().to_dict(), "pools": [], **overrides, **base})
 
 
-def _run(method: Method, x: torch.Tensor, masker: TimeBlockMasker, req: PretrainRequest,
-         device: torch.device, precision: str) -> tuple[Any, list[float]]:
+def _run(method: Method, x: torch.Tensor | None, reader: ShardedReader | None, n: int,
+         masker: TimeBlockMasker, req: PretrainRequest, device: torch.device, precision: str,
+         dctx: DistContext = SINGLE) -> tuple[Any, list[float]]:
+    """``x``: every window on the device (one process); ``reader``: this rank's shards
+    (under torchrun), with the step's masks drawn for the global batch and sliced."""
     params = [p for p in method.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=req.profile.lr, weight_decay=req.profile.weight_decay)
+    model = wrap(method, dctx)  # DistributedDataParallel under torchrun, else method itself
     spreads: list[float] = []
     epoch_spread: list[tuple[float, int]] = []
 
-    collate = MaskCollator(x, masker, method.masks, req.seed)
+    collate = MaskCollator(x, masker, method.masks, req.seed) if x is not None else None
+
+    def batch_of(idx: I64, ctx: StepContext) -> MethodBatch:
+        if collate is not None:
+            return collate(idx, ctx)
+        assert reader is not None
+        rows, xb = reader.read(idx)  # this rank's rows of the global batch
+        if method.masks is None:
+            return MethodBatch(xb)
+        draw = masker.mae if method.masks == "mae" else masker.jepa
+        m = draw(int(idx.size), req.seed, ctx.epoch, ctx.step)  # the same on every rank
+        return MethodBatch.of(xb, MaskSet(m.visible[rows], m.visible_latent[rows],
+                                          m.targets[rows]))
 
     def step(idx: I64, ctx: StepContext) -> StepOut:
-        batch = collate(idx, ctx)
+        batch = batch_of(idx, ctx)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-            loss, metrics = method(batch)
+            loss, metrics = model(batch)
+        b = int(batch.x.shape[0])
+        weight = metrics.pop("loss_weight", float(b))  # the loss's denominator (DDP weighting)
         if "target_std" in metrics:
-            epoch_spread.append((metrics["target_std"], int(idx.size)))
-        return StepOut(loss.float(), int(idx.size), {k: v * idx.size for k, v in metrics.items()})
+            epoch_spread.append((metrics["target_std"], b))
+        return dctx.step_out(loss.float(), b, int(idx.size),
+                             {k: v * b for k, v in metrics.items()}, weight=weight)
 
     def evaluate(epoch: int) -> Evaluation:
         if epoch_spread:
@@ -164,9 +191,10 @@ def _run(method: Method, x: torch.Tensor, masker: TimeBlockMasker, req: Pretrain
 
     after = getattr(method, "after_step", None)
     result = train_loop(
-        method, opt, x.shape[0], step, lambda ctx: lr_at(req.profile, ctx.epoch - 1),
+        method, opt, n, step, lambda ctx: lr_at(req.profile, ctx.epoch - 1),
         LoopConfig(req.profile.epochs, req.profile.batch_size, req.seed),
-        evaluate=evaluate, after_step=after, progress=req.progress, what=f"{method.name} epoch",
+        evaluate=evaluate, after_step=after, progress=req.progress and dctx.main,
+        what=f"{method.name} epoch",
     )
     return result, spreads
 
@@ -182,7 +210,8 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
     t_start = time.perf_counter()
     if req.threads:
         torch.set_num_threads(req.threads)
-    device = resolve_device(req.device)
+    dctx = init_distributed(req.device)  # SINGLE unless started by torchrun
+    device = dctx.device if dctx.active else resolve_device(req.device)
     precision = resolve_precision(req.precision, device)
     ds = load_dataset(Path(req.data))
     length, taxels = ds.samples.shape[1], ds.geometry.taxels
@@ -192,14 +221,21 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
     if idx.size < 2:
         raise DatasetError(f"need at least 2 pretraining samples, got {idx.size}")
     norm = fit_normalizer(ds, idx)
-    x = torch.from_numpy(normalize(norm, ds, idx)).to(device)
+    x, reader = None, None
+    if dctx.active:  # each rank reads only its shard of every global batch
+        reader = ShardedReader(ds, norm, idx, dctx)
+    else:
+        x = torch.from_numpy(normalize(norm, ds, idx)).to(device, torch.get_default_dtype())
 
     seed_everything(req.seed)
     encoder = build_encoder(cfg)
     method = build_method(req.method, encoder, spec, cfg, jepa_loss=req.jepa_loss,
                           jepa_keep=req.jepa_keep).to(device)
     t_fit = time.perf_counter()
-    result, spreads = _run(method, x, masker, req, device, precision)
+    if dctx.active:
+        global_batchnorm(method)  # batch statistics of the global batch on every rank
+    result, spreads = _run(method, x, reader, int(idx.size), masker, req, device, precision,
+                           dctx)
     fit_seconds = time.perf_counter() - t_fit
     method.load_state_dict(result.state)
     kept = method.kept_encoder().to("cpu")
@@ -241,7 +277,8 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
         },
         "history": history,
     }
-    save_encoder(out, kept, config, idx)
+    if dctx.main:
+        save_encoder(out, kept, config, idx)
     return config
 
 

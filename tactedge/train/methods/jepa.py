@@ -71,7 +71,8 @@ class JEPA(nn.Module):
         weight = where.expand_as(err)
         loss = (err * weight).sum() / weight.sum().clamp_min(1)
         spread = target.detach().transpose(0, 1).reshape(target.shape[1], -1).std(dim=1)
-        return loss, {"target_std": float(spread.mean())}
+        # loss_weight: the loss's denominator, so data-parallel ranks weigh their losses right
+        return loss, {"target_std": float(spread.mean()), "loss_weight": float(weight.sum())}
 
     def after_step(self, ctx: StepContext) -> None:
         m = cosine_schedule(ctx.global_step, ctx.max_steps, *self.momentum)

@@ -44,7 +44,8 @@ class MAE(nn.Module):
         x_hat = self.decoder(z).float()
         hidden = (1 - seen).expand_as(x)
         loss = (((x_hat - x) ** 2) * hidden).sum() / hidden.sum().clamp_min(1)
-        return loss, {"hidden": float(hidden.mean())}
+        # loss_weight: the loss's denominator, so data-parallel ranks weigh their losses right
+        return loss, {"hidden": float(hidden.mean()), "loss_weight": float(hidden.sum())}
 
     def kept_encoder(self) -> TacNetEncoder:
         return self.encoder

@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from tactedge.train.distributed import global_moments
 from tactedge.train.methods.latent import LatentSpec, fold
 from tactedge.train.model import ConvBlock, TacNetEncoder
 
@@ -37,12 +38,11 @@ def masked_batch_norm(x: Tensor, m: Tensor, bn: nn.BatchNorm2d) -> Tensor:
         out: Tensor = bn(x)
         return out
     weight = m.expand(x.shape[0], 1, x.shape[2], x.shape[3])
-    n = weight.sum()
+    # over every rank's visible positions when pretraining data-parallel (one process: local)
+    mean, var, n = global_moments(x, weight)
     if n < 2:  # nothing (or one value) visible: plain BN keeps the step finite
         plain: Tensor = bn(x)
         return plain
-    mean = (x * weight).sum(dim=(0, 2, 3)) / n
-    var = (((x - mean[None, :, None, None]) ** 2) * weight).sum(dim=(0, 2, 3)) / n
     if bn.running_mean is not None and bn.running_var is not None:
         with torch.no_grad():
             mom = bn.momentum if bn.momentum is not None else 0.1
