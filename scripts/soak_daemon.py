@@ -432,18 +432,22 @@ def soak(minutes: float, work: Path, seed: int = 7) -> dict[str, Any]:
         "corrupt reload refused": _refused(reloads, "corrupt"),
         "other geometry refused": _refused(reloads, "geometry"),
         "good reload served": _served(reloads, "good2"),
-        "SIGTERM exit 0 within 2 s": code == 0 and term_s <= 2.0,
+        "SIGTERM exit 0": code == 0,
         "socket removed": not sock.exists(),
     }
+    # Goals are measured against time or memory and so depend on the machine; the
+    # checks above hold on any machine (the test suite asserts only those).
+    goals: dict[str, bool] = {"SIGTERM to exit <= 2 s": term_s <= 2.0}
     if total >= 600:
-        checks[f"RSS growth <= {RSS_GROWTH_MB:g} MB from minute 5"] = (
+        goals[f"RSS growth <= {RSS_GROWTH_MB:g} MB from minute 5"] = (
             growth is not None and growth <= RSS_GROWTH_MB)
     return {
         "minutes": minutes,
         "source": url,
         "cpu": _cpu(),
-        "passed": all(checks.values()),
+        "passed": all(checks.values()) and all(goals.values()),
         "checks": checks,
+        "goals": goals,
         "accounting": acct,
         "final_status": final.get("status"),
         "rss_mb": {"start": round(rss[0][1] / 1024, 1) if rss else None,
@@ -549,7 +553,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(doc, indent=2))
     else:
-        for name, ok in doc["checks"].items():
+        for name, ok in (*doc["checks"].items(), *doc["goals"].items()):
             print(f"{'ok    ' if ok else 'FAILED'} {name}")
         print(json.dumps({k: doc[k] for k in ("accounting", "rss_mb", "sigterm", "clients")},
                          indent=2))
