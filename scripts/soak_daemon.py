@@ -48,6 +48,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tactedge._machine import cpu_model
+
 REPORTS_PER_S = 375  # 750 Hz, two frames per HID report
 RSS_GROWTH_MB = 5.0
 
@@ -444,7 +446,7 @@ def soak(minutes: float, work: Path, seed: int = 7) -> dict[str, Any]:
     return {
         "minutes": minutes,
         "source": url,
-        "cpu": _cpu(),
+        "cpu": cpu_model(),
         "passed": all(checks.values()) and all(goals.values()),
         "checks": checks,
         "goals": goals,
@@ -524,14 +526,6 @@ def _still_serves(sock: Path) -> bool:
         return False
     finally:
         c.close()
-
-
-def _cpu() -> str:
-    with open("/proc/cpuinfo") as f:
-        for line in f:
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return "unknown"
 
 
 def main(argv: list[str] | None = None) -> int:

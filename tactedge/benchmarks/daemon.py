@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import socket
 import subprocess
 import sys
@@ -42,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from tactedge._machine import cpu_model
 from tactedge.errors import ConfigError
 
 __all__ = ["GOALS", "measure", "run"]
@@ -274,7 +274,7 @@ def measure(seconds: float = 120.0, flat_seconds: float = 10.0, model: str | Non
         "no_torch_onnx": not real["forbidden_mapped"],
     }
     return {
-        "cpu": _cpu(),
+        "cpu": cpu_model(),
         "cores": os.cpu_count(),
         "load_avg_1m": round(os.getloadavg()[0], 2),
         "source": url,
@@ -287,17 +287,6 @@ def measure(seconds: float = 120.0, flat_seconds: float = 10.0, model: str | Non
         "goals": GOALS,
         "met": checks,
     }
-
-
-def _cpu() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _fmt(v: float | None, unit: str = " ms") -> str:

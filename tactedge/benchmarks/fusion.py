@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 import time
 from bisect import bisect_right
@@ -35,6 +34,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge._machine import cpu_model
 from tactedge.data.synth import SweepStream
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
@@ -198,7 +198,7 @@ def measure(model: str | None = None, seeds: int = 2, sweeps: int = 10, stride: 
             lengths.append(run_len)
     return {
         "model": path,
-        "cpu": _cpu(),
+        "cpu": cpu_model(),
         "seeds": seeds,
         "materials": k,
         "sweeps_per_material": sweeps,
@@ -215,17 +215,6 @@ def measure(model: str | None = None, seeds: int = 2, sweeps: int = 10, stride: 
         "sweeps": [_score_sweeps(runs, n, sim_names, names) for n in fuse],
         "wall_s": round(wall, 2),
     }
-
-
-def _cpu() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _table(doc: dict[str, Any]) -> str:

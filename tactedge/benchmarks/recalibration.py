@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge._machine import cpu_model
 from tactedge.recalibrate.core import Method
 from tactedge.recalibrate.features import Features
 
@@ -337,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     ks = tuple(int(k) for k in args.ks.split(","))
     parent_path = default_model_path()
     parent = parent_path.read_bytes()
-    result: dict[str, Any] = {"cpu": _cpu(), "ks": list(ks)}
+    result: dict[str, Any] = {"cpu": f"{cpu_model()} ({os.cpu_count()} cores)", "ks": list(ks)}
     base = synthesize(36, 100, seed=0)  # the shipped model's corpus (its provenance)
     sp = make_splits(base.labels, "full", seed=0)
     base_train, base_test = _subset(base, sp.train), _subset(base, sp.test)
@@ -387,16 +388,6 @@ def _subset(ds: Any, idx: npt.NDArray[np.int64]) -> Any:
 
     return Dataset(samples=np.asarray(ds.samples[idx]), labels=ds.labels[idx],
                    class_names=ds.class_names, geometry=ds.geometry)
-
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return f"{line.split(':', 1)[1].strip()} ({os.cpu_count()} cores)"
-    except OSError:
-        pass
-    return "unknown"
 
 
 
