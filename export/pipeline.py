@@ -21,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.errors import ConfigError, DatasetError, ExportError, VerificationError
+from tactedge.runtime.metadata import plain_json
 
 from .integrity import check as check_integrity
 from .integrity import file_sha256, seal
@@ -308,7 +309,7 @@ def export_prepared(
             precision=options.precision,
             embedding_dim=int(cfg.embedding_dim),
             provenance=_provenance(run, run_dir),
-            report=_plain({**report, "integrity": integrity}),
+            report=plain_json({**report, "integrity": integrity}),
             contact=gate,
         )
         return with_metadata(final, METADATA_KEY, meta.to_json())
@@ -351,7 +352,7 @@ def _contact_gate(run: PreparedRun) -> dict[str, Any] | None:
         log.warning("no contact gate: it needs fixed-mode normalization")
         return None
     gate = ContactGate.fit_windows(run.calib_x[:, 0], source=run.calib_source)
-    return _plain(gate.to_dict())  # type: ignore[no-any-return]
+    return plain_json(gate.to_dict())  # type: ignore[no-any-return]
 
 
 def update_metadata(
@@ -390,17 +391,3 @@ def update_metadata(
     if not check_integrity(data, loaded.metadata.report.get("integrity")):
         raise VerificationError("the updated bundle fails its own integrity check")
     return data
-
-
-def _plain(obj: Any) -> Any:
-    """numpy scalars → Python, floats rounded, so the report is compact plain JSON."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        v = float(obj)
-        return float(f"{v:.6g}") if np.isfinite(v) else None
-    return obj

@@ -93,3 +93,17 @@ def test_writer_cannot_build_what_the_reader_refuses() -> None:
             embedding_dim=4,
             provenance={"dataset": "x"},
         )
+
+
+def test_plain_json_turns_numpy_into_compact_plain_json() -> None:
+    import json
+
+    import numpy as np
+
+    from tactedge.runtime.metadata import plain_json
+
+    doc = plain_json({"a": np.float32(0.1234567891), 1: [np.int64(3), np.bool_(True)],
+                      "inf": float("inf"), "t": (np.float64(2.0),)})
+    assert doc == {"a": 0.123457, "1": [3, True], "inf": None, "t": [2.0]}
+    assert type(doc["1"][0]) is int and type(doc["1"][1]) is bool
+    json.dumps(doc)  # numpy scalars would make this raise

@@ -27,7 +27,7 @@ from tactedge.recalibrate.writer import bundle_bytes
 from tactedge.runtime import integrity
 from tactedge.runtime.bundle import Bundle
 from tactedge.runtime.head import ClassMemory
-from tactedge.runtime.metadata import BundleMetadata
+from tactedge.runtime.metadata import BundleMetadata, plain_json
 
 __all__ = ["MODES", "Options", "Result", "class_memory", "memory_of", "recalibrate"]
 
@@ -282,7 +282,7 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
             pmeta.normalization, shots.raw, shots.labels, memory, scales=options.drift == "auto")
         x = _normalized(parent, shots, normalization)
         gate = refit_gate(pmeta.contact_gate, x)
-        contact = None if gate is None else _plain(gate.to_dict())
+        contact = None if gate is None else plain_json(gate.to_dict())
         drift_report["gate_threshold"] = {
             "old": None if pmeta.contact_gate is None else pmeta.contact_gate.frame_threshold,
             "new": None if gate is None else gate.frame_threshold}
@@ -399,7 +399,7 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
         head=head.to_dict(),
         memory=None if new_memory is None else new_memory.to_dict(),
         provenance={**parent_prov, "method": f"recalibrated ({method})", "lineage": lineage},
-        report={"recalibration": _plain(report),
+        report={"recalibration": plain_json(report),
                 "parent": {k: pmeta.report[k] for k in ("accuracy", "latency_ms", "size_bytes")
                            if k in pmeta.report}},
     )
@@ -472,7 +472,7 @@ def _drift_only(parent_data: bytes, parent: Bundle, shots: Shots,
                                   "windows": len(shots)},
                         "mode": "drift", "k": {"per_class": shots.counts()},
                         "method": "normalizer refit", "regularisation": None}},
-        report={"recalibration": _plain({"drift": drift}),
+        report={"recalibration": plain_json({"drift": drift}),
                 "parent": {k: pmeta.report[k] for k in ("accuracy", "latency_ms", "size_bytes")
                            if k in pmeta.report}},
     )
@@ -489,18 +489,3 @@ def _drift_only(parent_data: bytes, parent: Bundle, shots: Shots,
               "seconds": round(time.perf_counter() - t0, 3),
               "size_bytes": {"parent": len(parent_data), "new": len(data)}}
     return Result(data=data, metadata=meta, report=report)
-
-
-def _plain(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        v = float(obj)
-        return float(f"{v:.6g}") if np.isfinite(v) else None
-    return obj

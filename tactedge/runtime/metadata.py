@@ -44,6 +44,8 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any, Literal, cast
 
+import numpy as np
+
 from tactedge.errors import BundleCorruptError, BundleVersionError, ConfigError
 from tactedge.geometry import SensorGeometry, WindowSpec
 from tactedge.runtime.contact import ContactGate
@@ -60,7 +62,25 @@ __all__ = [
     "PROVENANCE_KEYS",
     "READ_VERSIONS",
     "BundleMetadata",
+    "plain_json",
 ]
+
+def plain_json(obj: Any) -> Any:
+    """numpy scalars → Python, floats to 6 significant digits (non-finite → None), so a
+    report written into a bundle is compact plain JSON."""
+    if isinstance(obj, dict):
+        return {str(k): plain_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain_json(v) for v in obj]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        return float(f"{v:.6g}") if math.isfinite(v) else None
+    return obj
+
 
 METADATA_KEY = "tactedge"
 FORMAT = "tactedge-bundle"
