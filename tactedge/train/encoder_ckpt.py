@@ -33,7 +33,7 @@ import numpy.typing as npt
 from tactedge.errors import DatasetError, GeometryMismatchError
 from tactedge.train.files import write_json
 from tactedge.train.model import ModelConfig, TacNetEncoder, build_encoder
-from tactedge.train.run import load_state, save_checkpoint
+from tactedge.train.run import load_config_json, load_state, save_checkpoint
 
 __all__ = [
     "ENCODER_FORMAT",
@@ -70,12 +70,7 @@ def save_encoder(
 def read_encoder_config(enc_dir: str | os.PathLike[str]) -> dict[str, Any]:
     """``config.json`` of an ENC_DIR, checked for format and required keys."""
     path = Path(enc_dir) / CONFIG_FILE
-    if not path.is_file():
-        raise DatasetError(f"{enc_dir} is not an encoder checkpoint: no {CONFIG_FILE}")
-    try:
-        config: Any = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise DatasetError(f"{path}: unreadable encoder config: {exc}") from exc
+    config = load_config_json(enc_dir, "an encoder checkpoint", "encoder")
     if not isinstance(config, dict) or config.get("format") != ENCODER_FORMAT:
         found = config.get("format") if isinstance(config, dict) else None
         hint = " (a fine-tuned run, not a pretrained encoder?)" if found == "tactedge-run/1" else ""

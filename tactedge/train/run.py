@@ -71,15 +71,22 @@ def save_run(
     write_json(run_dir / CONFIG_FILE, config)
 
 
+def load_config_json(directory: str | os.PathLike[str], absent: str, noun: str) -> Any:
+    """The parsed ``config.json`` of a run or an ENC_DIR (``absent``: what the folder is
+    not when the file is missing; ``noun``: whose config it is, for the messages)."""
+    path = Path(directory) / CONFIG_FILE
+    if not path.is_file():
+        raise DatasetError(f"{directory} is not {absent}: no {CONFIG_FILE}")
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{path}: unreadable {noun} config: {exc}") from exc
+
+
 def read_config(run_dir: Path) -> dict[str, Any]:
     """``config.json`` of a run, checked for format and required keys."""
     path = Path(run_dir) / CONFIG_FILE
-    if not path.is_file():
-        raise DatasetError(f"{run_dir} is not a run directory: no {CONFIG_FILE}")
-    try:
-        config: Any = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise DatasetError(f"{path}: unreadable run config: {exc}") from exc
+    config = load_config_json(run_dir, "a run directory", "run")
     if not isinstance(config, dict):
         raise DatasetError(f"{path}: run config must be a JSON object")
     if config.get("format") != RUN_FORMAT:
