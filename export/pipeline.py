@@ -60,6 +60,7 @@ class ExportOptions:
     min_agreement: float = 0.97  # int8 vs fp32 top-1 on the test set
     max_accuracy_drop_pp: float = 2.0
     timing_repeats: int = 50
+    memory: bool = True  # class memory of the training split, for `recalibrate --add`
 
     def __post_init__(self) -> None:
         if self.precision not in ("fp32", "int8"):
@@ -80,6 +81,8 @@ class PreparedRun:
     calib_x: F32  # [m, 1, L, T], training split only
     data_path: str  # where the dataset is on this machine (never written into a bundle)
     calib_source: str  # "NAME:train" | "NAME:labelled": file names, nothing machine-specific
+    train_x: F32 | None = None  # [n, L, T], the whole labelled training split (class memory)
+    train_y: npt.NDArray[np.int64] | None = None
 
 
 @dataclass(frozen=True)
@@ -150,9 +153,12 @@ def prepare_run(
     if cidx.size > max_calib:  # evenly spaced so every class is seen
         cidx = cidx[np.linspace(0, cidx.size - 1, max_calib).round().astype(np.int64)]
     calib_x = normalize(normalizer, cds, cidx)[:, None]
+    train = np.asarray(splits.train, dtype=np.int64)
+    train = train[labels[train] >= 0]
     return PreparedRun(
         model=model, config=config, normalizer=normalizer, test_x=test_x,
         test_y=labels[test], calib_x=calib_x, data_path=str(path), calib_source=calib_source,
+        train_x=normalize(normalizer, ds, train) if train.size else None, train_y=labels[train],
     )
 
 
@@ -300,22 +306,31 @@ def export_prepared(
         report["latency_ms"][name] = summarize_ms(t)
     report["verification"] = verification
 
-    def build(integrity: dict[str, Any]) -> bytes:
-        meta = BundleMetadata(
+    provenance = _provenance(run, run_dir)
+
+    def metadata(integrity: dict[str, Any], memory: dict[str, Any] | None) -> BundleMetadata:
+        return BundleMetadata(
             class_names=tuple(run.config["class_names"]),
             geometry=geometry,
             window=WindowSpec.from_dict(run.config["window"]),
             normalization=norm,
             precision=options.precision,
             embedding_dim=int(cfg.embedding_dim),
-            provenance=_provenance(run, run_dir),
+            provenance=provenance,
             report=plain_json({**report, "integrity": integrity}),
             contact=gate,
+            memory=memory,
         )
-        return with_metadata(final, METADATA_KEY, meta.to_json())
+
+    def build(integrity: dict[str, Any]) -> bytes:
+        return with_metadata(final, METADATA_KEY, metadata(integrity, memory).to_json())
 
     say("contact gate from the training split")
     gate = _contact_gate(run)
+    memory = None
+    if options.memory:
+        say("class memory from the training split")
+        memory, report["memory"] = _class_memory(run, final, metadata({}, None))
     say("sealing, loading back through the runtime, writing")
     data, _ = seal(build)
     # The robot's own loader must accept exactly these bytes before they reach disk.
@@ -333,6 +348,33 @@ def export_prepared(
     atomic_write_bytes(out_path, data)
     log.info("wrote %s (%d bytes)", out_path, len(data))
     return ExportResult(path=out_path, metadata=meta, size_bytes=len(data))
+
+
+def _class_memory(run: PreparedRun, graph: bytes, meta: Any
+                  ) -> tuple[dict[str, Any] | None, dict[str, Any]]:
+    """The bundle's class memory (``docs/recalibration.md``): per class of the run, the
+    mean of the trained head's hidden layer (the features ``tactedge recalibrate`` fits
+    on by default) over the whole training split under the final graph, their pooled
+    within-class spread, and each class's normalized level and texture spread per taxel.
+    ``(memory, what the report says of it)``; no memory when a class has no training
+    window (said in the report)."""
+    from tactedge.recalibrate.core import class_memory
+    from tactedge.recalibrate.features import FeatureGraph
+
+    names = tuple(run.config["class_names"])
+    if run.train_x is None or run.train_y is None:
+        return None, {"written": False, "why": "no labelled training windows"}
+    counts = np.bincount(run.train_y, minlength=len(names))
+    if (counts == 0).any():
+        lacking = [names[c] for c in np.flatnonzero(counts == 0)]
+        log.warning("no class memory: no training window of %s", lacking[:3])
+        return None, {"written": False, "why": f"no training window of {lacking[:3]}"}
+    features = FeatureGraph.of(graph, meta, "hidden")
+    memory = class_memory(features(run.train_x), run.train_y, names, run.train_x,
+                          features.tensor)
+    return memory.to_dict(), {"written": True, "windows": int(run.train_y.size),
+                              "features": features.features, "tensor": features.tensor,
+                              "dim": features.dim}
 
 
 def _contact_gate(run: PreparedRun) -> dict[str, Any] | None:

@@ -190,3 +190,47 @@ def test_bundle_provenance_is_names_and_digests() -> None:
         assert prov["dataset_sha256"] == hashlib.sha256(b.data.read_bytes()).hexdigest()
         assert prov["calibration"] == f"{b.data.name}:train"
     assert bundle_document(b.int8)["contact"]["fit"]["source"] == f"{b.data.name}:train"
+
+
+def test_exported_bundle_carries_class_memory_for_recalibrate_add() -> None:
+    """`tactedge recalibrate --add` on an exported bundle needs no --memory-from: the export
+    writes the class memory of the training split on the trained head's hidden layer."""
+    from export_runs import GEOMETRY, MODEL
+
+    from tactedge.data.synth import synthesize
+    from tactedge.geometry import SensorGeometry
+    from tactedge.recalibrate import Options, Shots, recalibrate
+    from tactedge.recalibrate.features import FeatureGraph
+    from tactedge.runtime import onnx_props
+
+    b = built()
+    prep = prepare_run(b.run)
+    assert prep.train_y is not None and prep.train_x is not None
+    for path in (b.fp32, b.int8):
+        data = path.read_bytes()
+        meta = Bundle.from_bytes(data).metadata
+        mem = meta.class_memory
+        assert mem is not None, path
+        assert mem.class_names == meta.class_names
+        assert mem.tensor == onnx_props.last_layer_input(data, "logits")
+        assert mem.dim == MODEL["hidden"]
+        assert mem.count == tuple(int(c) for c in np.bincount(prep.train_y,
+                                                               minlength=len(mem.class_names)))
+        assert mem.level is not None and mem.level.shape == (len(mem.class_names), 9)
+        feat = FeatureGraph.of(data, meta, "hidden")(prep.train_x)
+        c = int(prep.train_y[0])
+        np.testing.assert_allclose(mem.mean[c], feat[prep.train_y == c].mean(axis=0),
+                                   rtol=1e-4, atol=1e-5)
+        assert meta.report["memory"]["written"] is True
+    parent = b.int8.read_bytes()
+    pmeta = Bundle.from_bytes(parent).metadata
+    new = synthesize(materials=7, per_class=3, seed=4, geometry=SensorGeometry(**GEOMETRY),
+                     length=LENGTH)
+    idx = np.flatnonzero(new.labels == 6)
+    name = new.class_names[6]
+    assert name not in pmeta.class_names
+    shots = Shots(np.asarray(new.samples[idx]).reshape(len(idx), LENGTH, -1),
+                  (name,) * len(idx), "new material")
+    r = recalibrate(parent, shots, Options(mode="add"))  # no memory given: the bundle's own
+    assert r.metadata.class_names == (*pmeta.class_names, name)
+    assert r.report["changed"]["kept_from_memory"] == list(pmeta.class_names)

@@ -173,3 +173,25 @@ def test_props_rewrite_agrees_with_the_onnx_package() -> None:
 def test_props_refuse_broken_protobuf(data: bytes) -> None:
     with pytest.raises(BundleCorruptError):
         onnx_props.read_props(data)
+
+
+def test_memory_names_the_features_it_is_of() -> None:
+    """A memory's ``tensor``: round-trips; "embedding" is checked against the embedding's
+    width; a hidden tensor must be the head's input when there is a head."""
+    m = ClassMemory(("a", "b"), np.ones((2, 3), np.float32), np.ones(3, np.float32), (3, 1),
+                    tensor="hid")
+    back = ClassMemory.from_dict(json.loads(json.dumps(m.to_dict())))
+    assert back.tensor == "hid"
+    assert ClassMemory.from_dict({k: v for k, v in m.to_dict().items()
+                                  if k != "tensor"}).tensor is None
+    with pytest.raises(ConfigError, match="tensor"):
+        ClassMemory.from_dict({**m.to_dict(), "tensor": 3})
+    base = make_metadata()  # embedding_dim 4, no head
+    # A hidden-layer memory without a head: its width is the graph's business, accepted here.
+    meta = replace(base, format_version=2, memory=m.to_dict())
+    assert BundleMetadata.from_json(meta.to_json()).class_memory.tensor == "hid"  # type: ignore[union-attr]
+    with pytest.raises(BundleCorruptError, match="dimension 3"):
+        replace(base, format_version=2, memory={**m.to_dict(), "tensor": "embedding"})
+    head = replace(_head(k=3, d=3), input="hidden", tensor="z")
+    with pytest.raises(BundleCorruptError, match="the head reads 'z'"):
+        replace(_v2(base, head, base.class_names), memory=m.to_dict())

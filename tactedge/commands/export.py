@@ -37,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="quantize the window to 8 bits instead of the 12-bit split")
     parser.add_argument("--min-agreement", type=float, default=None, metavar="F",
                         help="fail unless int8 and fp32 agree on this fraction (default 0.97)")
+    parser.add_argument("--no-memory", action="store_true",
+                        help="leave out the class memory (per-class statistics of the training "
+                             "split that `tactedge recalibrate --add` learns new classes against)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     parser.add_argument("--json", action="store_true", help="print the bundle report as JSON")
 
@@ -67,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
         opts["fp32_form" if args.precision == "fp32" else "int8_form"] = args.form
     if args.min_agreement is not None:
         opts["min_agreement"] = args.min_agreement
+    if args.no_memory:
+        opts["memory"] = False
     def progress(stage: str) -> None:
         if not args.quiet:
             print(f"tactedge export: {stage} ...", file=sys.stderr, flush=True)

@@ -98,9 +98,11 @@ def _shot_warnings(parent: Bundle, shots: Shots, x: npt.NDArray[np.float32]) -> 
 
 
 def class_memory(feat: F64, labels: I64, names: tuple[str, ...],
-                 x: npt.NDArray[np.float32] | None = None) -> ClassMemory:
+                 x: npt.NDArray[np.float32] | None = None,
+                 tensor: str | None = None) -> ClassMemory:
     """Per-class means and the pooled within-class std of ``feat`` (labels index names);
-    with the normalized windows ``x [N, L, T]``, each class's mean level per taxel too."""
+    with the normalized windows ``x [N, L, T]``, each class's mean level per taxel too.
+    ``tensor``: the graph tensor ``feat`` is of (``ClassMemory.tensor``)."""
     k = len(names)
     counts = np.bincount(labels, minlength=k)
     if (counts == 0).any():
@@ -116,7 +118,7 @@ def class_memory(feat: F64, labels: I64, names: tuple[str, ...],
         spread = np.stack([x[labels == c].std(axis=1, dtype=np.float64).mean(axis=0)
                            for c in range(k)]).astype(np.float32)
     return ClassMemory(names, mean.astype(np.float32), std.astype(np.float32),
-                       tuple(int(c) for c in counts), level, spread)
+                       tuple(int(c) for c in counts), level, spread, tensor)
 
 
 def _label_set(mode: Mode, parent: tuple[str, ...], shot_names: list[str],
@@ -247,7 +249,7 @@ def memory_of(parent_data: bytes, shots: Shots, features: Features = "hidden") -
     x = _normalized(parent, shots)
     names = tuple(dict.fromkeys(shots.labels))
     labels = np.array([names.index(s) for s in shots.labels], np.int64)
-    return class_memory(graph(x), labels, names, x)
+    return class_memory(graph(x), labels, names, x, graph.tensor)
 
 
 def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
@@ -271,7 +273,8 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
         memory = pmeta.class_memory
     if memory_from is not None:
         memory = memory_of(parent_data, memory_from, options.features)
-    if memory is not None and memory.dim != graph.dim:
+    if memory is not None and (memory.dim != graph.dim or memory.tensor not in (None,
+                                                                          graph.tensor)):
         memory = None  # fitted on other features: unusable here
 
     normalization, contact, drift_report = pmeta.normalization, pmeta.contact, None

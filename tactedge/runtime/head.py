@@ -187,6 +187,11 @@ class ClassMemory:
     What a later recalibration learns the known classes against when the
     technician records only new ones (``--add``): pseudo-embeddings drawn from
     ``N(mean_k, diag std²)`` stand in for the training windows the robot does not have.
+
+    ``tensor`` names the graph tensor the means are of: ``None`` is the bundle's head
+    input (or, without a head, the ``embedding``). The export writes it explicitly — the
+    hidden layer of the trained head, which the graph does not output — so that a
+    recalibration can tell whether the memory fits the features it fits on.
     """
 
     class_names: tuple[str, ...]
@@ -195,6 +200,7 @@ class ClassMemory:
     count: tuple[int, ...]
     level: F32 | None = None
     spread: F32 | None = None  # [K, T]: mean over windows of the std over time per taxel
+    tensor: str | None = None
 
     def __post_init__(self) -> None:
         k = len(self.class_names)
@@ -213,6 +219,8 @@ class ClassMemory:
             raise ConfigError("memory count must hold one positive integer per class")
         if not (np.isfinite(self.mean).all() and np.isfinite(self.std).all()):
             raise ConfigError("memory holds non-finite values")
+        if self.tensor is not None and not (isinstance(self.tensor, str) and self.tensor):
+            raise ConfigError("memory tensor must be a non-empty name")
 
     @property
     def dim(self) -> int:
@@ -225,13 +233,16 @@ class ClassMemory:
             d["level"] = encode_array(self.level)
         if self.spread is not None:
             d["spread"] = encode_array(self.spread)
+        if self.tensor is not None:
+            d["tensor"] = self.tensor
         return d
 
     @classmethod
     def from_dict(cls, d: Any) -> ClassMemory:
         need = {"class_names", "mean", "std", "count"}
-        if not isinstance(d, dict) or not need <= set(d) <= need | {"level", "spread"}:
-            raise ConfigError("memory must be {'class_names', 'mean', 'std', 'count'[, 'level']}")
+        if not isinstance(d, dict) or not need <= set(d) <= need | {"level", "spread", "tensor"}:
+            raise ConfigError("memory must be {'class_names', 'mean', 'std', 'count'"
+                              "[, 'level', 'spread', 'tensor']}")
         names, count = d["class_names"], d["count"]
         if not (isinstance(names, list) and all(isinstance(n, str) and n for n in names)):
             raise ConfigError("memory class_names must be a list of names")
@@ -240,4 +251,5 @@ class ClassMemory:
         level = decode_array(d["level"], "memory level") if "level" in d else None
         spread = decode_array(d["spread"], "memory spread") if "spread" in d else None
         return cls(tuple(names), decode_array(d["mean"], "memory mean"),
-                   decode_array(d["std"], "memory std"), tuple(count), level, spread)
+                   decode_array(d["std"], "memory std"), tuple(count), level, spread,
+                   d.get("tensor"))

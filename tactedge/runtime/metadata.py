@@ -182,8 +182,20 @@ class BundleMetadata:
             memory = self.class_memory
             assert memory is not None
             head = self.head_model
-            want = head.dim if head is not None else self.embedding_dim
-            if memory.dim != want:
+            # Which features the memory is of: its own ``tensor``, else the head's input,
+            # else the embedding. A hidden tensor without a head (an exported bundle's
+            # memory of the trained head's hidden layer) has no width declared here: the
+            # recalibration checks it against the graph.
+            if memory.tensor is None or memory.tensor == "embedding":
+                want: int | None = (self.embedding_dim if memory.tensor == "embedding"
+                                    or head is None else head.dim)
+            elif head is not None:
+                if memory.tensor != head.tensor:
+                    raise _bad(f"memory is of {memory.tensor!r}, the head reads {head.tensor!r}")
+                want = head.dim
+            else:
+                want = None
+            if want is not None and memory.dim != want:
                 raise _bad(f"memory has dimension {memory.dim}, the head's input has {want}")
         _check_lineage(self.provenance, self.format_version)
         for what, value in (("provenance", self.provenance), ("report", self.report)):
