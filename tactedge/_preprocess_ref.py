@@ -225,6 +225,15 @@ class Normalizer:
         x = as_input(samples, "samples", 2)
         stats = cls._stats_type()(x.shape[-1])
         stats.update(x.reshape(-1, x.shape[-1]))
+        return cls.from_stats(stats, clip=clip, adc_max=adc_max)
+
+    @classmethod
+    def from_stats(
+        cls, stats: RunningStats, clip: float = 8.0, adc_max: int | None = 255
+    ) -> Normalizer:
+        """Fixed-mode parameters from accumulated per-taxel statistics (what :meth:`fit`
+        does after its one pass; a corpus read in chunks, or in shards on several
+        processes, folds its summaries into one :class:`RunningStats` and ends here)."""
         mean = np.nan_to_num(stats.mean, nan=0.0)
         std = stats.std.astype(np.float32)
         # Below float32's smallest normal the reciprocal overflows and the

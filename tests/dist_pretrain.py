@@ -65,3 +65,23 @@ def rank_main(rank: int, world: int, port: int, data: str, out_dir: str) -> None
         if dist.is_initialized():
             dist.destroy_process_group()
     (Path(out_dir) / f"rank{rank}.json").write_text(json.dumps(res))
+
+
+def rank_normalizer(rank: int, world: int, port: int, data: str, out_dir: str) -> None:
+    """This rank's normalizer from its shards of 8-sample chunks (8 chunks over 61)."""
+    import torch.distributed as dist
+
+    from tactedge.data import load_dataset
+    from tactedge.train.distributed import init_distributed
+    from tactedge.train.pretrain import _fit_normalizer
+
+    os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
+                       "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
+    try:
+        ctx = init_distributed("cpu")
+        ds = load_dataset(Path(data))
+        norm = _fit_normalizer(ds, np.arange(N, dtype=np.int64), ctx, chunk=8)
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    (Path(out_dir) / f"norm{rank}.json").write_text(json.dumps(norm.to_dict()))

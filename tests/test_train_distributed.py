@@ -100,3 +100,31 @@ def test_pretraining_under_two_gloo_ranks_matches_one_process(tmp_path: Path) ->
         for r in ranks:
             rel = np.abs(np.asarray(r[m]) - ref) / np.abs(ref)
             assert rel.max() < 1e-5, f"{m}: step losses differ by {rel.max():.2e} relative"
+
+
+@pytest.mark.slow
+def test_sharded_normalizer_equals_the_one_process_fit_bit_for_bit(tmp_path: Path) -> None:
+    """Each of 3 ranks reads only its chunks; after the all-reduce all hold the very
+    normalizer one process fits from the same chunks (and Normalizer.fit's one pass
+    within float rounding)."""
+    import dist_pretrain
+
+    from tactedge.data import load_dataset
+    from tactedge.data.prepare import normalizer_blocks, normalizer_from_blocks
+    from tactedge.preprocess import Normalizer
+
+    data = dist_pretrain.make_corpus(tmp_path / "corpus.tds")
+    ds = load_dataset(data)
+    idx = np.arange(dist_pretrain.N, dtype=np.int64)
+    mine = normalizer_blocks(ds, idx, 1, 3, chunk=8)
+    assert np.flatnonzero(mine[0].any(axis=1)).tolist() == [1, 4, 7]  # its chunks only
+    torch.multiprocessing.spawn(dist_pretrain.rank_normalizer,
+                                args=(3, _free_port(), str(data), str(tmp_path)), nprocs=3)
+    single = normalizer_from_blocks(ds, normalizer_blocks(ds, idx, chunk=8)).to_dict()
+    raw = np.asarray(ds.samples, np.float32).reshape(idx.size, dist_pretrain.LENGTH, -1)
+    once = Normalizer.fit(raw, adc_max=ds.geometry.adc_max)
+    for r in range(3):
+        got = json.loads((tmp_path / f"norm{r}.json").read_text())
+        assert got == single, f"rank {r}"
+        np.testing.assert_allclose(got["offset"], once.offset, rtol=1e-6)
+        np.testing.assert_allclose(got["scale"], once.scale, rtol=1e-6)

@@ -39,6 +39,8 @@ __all__ = [
     "check_matches",
     "fit_normalizer",
     "normalize",
+    "normalizer_blocks",
+    "normalizer_from_blocks",
     "supervised_labels",
 ]
 
@@ -109,14 +111,63 @@ def _windows(ds: Dataset) -> npt.NDArray[Any]:
     return ds.samples.reshape(n, length, ds.geometry.taxels)
 
 
-def fit_normalizer(ds: Dataset, train_idx: I64) -> Normalizer:
-    """The fixed-mode, per-taxel :class:`Normalizer` of the training samples only."""
-    from tactedge.preprocess import Normalizer
+Blocks = tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]
+"""Per-chunk statistics ``(counts, means, m2)``, each ``float64 [chunks, T]``."""
 
+
+def normalizer_blocks(ds: Dataset, idx: I64, rank: int = 0, world: int = 1,
+                      chunk: int = _CHUNK) -> Blocks:
+    """The per-taxel statistics of samples ``idx``, one block per chunk of samples.
+
+    The chunks are fixed by ``idx`` and ``chunk`` alone (sorted, ``chunk`` samples each);
+    chunk ``c`` is read and summarised only by ``rank == c % world``, the other
+    ranks leave its rows at zero. Summing the arrays over ranks (an all-reduce)
+    therefore gives every rank the same blocks, bit for bit, whatever ``world``
+    is: a sharded fit equals the one-process fit exactly, and no process ever
+    holds more than one chunk of the corpus.
+    """
+    from tactedge.preprocess import RunningStats
+
+    if not 0 <= rank < world or chunk < 1:
+        raise DatasetError(f"rank {rank} outside a world of {world}, or chunk {chunk} < 1")
+    win = _windows(ds)
+    order = np.sort(np.asarray(idx, dtype=np.int64))
+    taxels = win.shape[2]
+    chunks = max(1, -(-order.size // chunk))
+    counts = np.zeros((chunks, taxels), np.float64)
+    means = np.zeros((chunks, taxels), np.float64)
+    m2 = np.zeros((chunks, taxels), np.float64)
+    for c in range(rank, chunks, world):
+        part = order[c * chunk : (c + 1) * chunk]
+        if part.size == 0:
+            continue
+        stats = RunningStats(taxels)
+        stats.update(np.asarray(win[part], dtype=np.float32).reshape(-1, taxels))
+        n, mean, dev = stats.summary()
+        counts[c], means[c], m2[c] = n, np.where(n > 0, mean, 0.0), dev
+    return counts, means, m2
+
+
+def normalizer_from_blocks(ds: Dataset, blocks: Blocks) -> Normalizer:
+    """The fixed-mode :class:`Normalizer` of summed :func:`normalizer_blocks`."""
+    from tactedge.preprocess import Normalizer, RunningStats
+
+    counts, means, m2 = blocks
+    stats = RunningStats(means.shape[1])
+    stats.merge_blocks(counts.astype(np.int64), means, m2)
+    return Normalizer.from_stats(stats, adc_max=ds.geometry.adc_max)
+
+
+def fit_normalizer(ds: Dataset, train_idx: I64) -> Normalizer:
+    """The fixed-mode, per-taxel :class:`Normalizer` of the training samples only.
+
+    Read chunk by chunk (bounded memory on a memory-mapped corpus); the
+    distributed pretraining builds the same normalizer from shards with
+    :func:`normalizer_blocks` and an all-reduce.
+    """
     if train_idx.size == 0:
         raise DatasetError("no training samples to fit the normalization on")
-    raw = np.asarray(_windows(ds)[np.sort(train_idx)], dtype=np.float32)
-    return Normalizer.fit(raw, adc_max=ds.geometry.adc_max)
+    return normalizer_from_blocks(ds, normalizer_blocks(ds, train_idx))
 
 
 def normalize(normalizer: Normalizer, ds: Dataset, idx: I64) -> F32:

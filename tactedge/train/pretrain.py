@@ -26,7 +26,13 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from tactedge.data.prepare import fit_normalizer, normalize, supervised_labels
+from tactedge.data.prepare import (
+    fit_normalizer,
+    normalize,
+    normalizer_blocks,
+    normalizer_from_blocks,
+    supervised_labels,
+)
 from tactedge.errors import ConfigError, DatasetError
 from tactedge.train.device import resolve_device, resolve_precision
 from tactedge.train.distributed import (
@@ -55,6 +61,7 @@ from tactedge.train.profiles import Profile, lr_at
 
 if TYPE_CHECKING:
     from tactedge.data import Dataset
+    from tactedge.preprocess import Normalizer
 
 __all__ = [
     "CollapseWarning",
@@ -199,6 +206,18 @@ def _run(method: Method, x: torch.Tensor | None, reader: ShardedReader | None, n
     return result, spreads
 
 
+def _fit_normalizer(ds: Dataset, idx: I64, dctx: DistContext, chunk: int = 256) -> Normalizer:
+    """One normalizer for all ranks: each summarises only its share of the chunks,
+    an all-reduce assembles the blocks, and every rank folds the same blocks in
+    the same order, so it is the single-process normalizer bit for bit (and no
+    rank ever reads the whole corpus)."""
+    if not dctx.active:
+        return fit_normalizer(ds, idx)
+    blocks = normalizer_blocks(ds, idx, dctx.rank, dctx.world, chunk)
+    summed = [dctx.all_sum(torch.from_numpy(b).to(dctx.device)).cpu().numpy() for b in blocks]
+    return normalizer_from_blocks(ds, (summed[0], summed[1], summed[2]))
+
+
 def pretrain(req: PretrainRequest) -> dict[str, Any]:
     """Pretrain per the module docstring; write the ENC_DIR and return its config."""
     from tactedge import __version__
@@ -220,7 +239,7 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
     idx, n_bad, split = select_samples(ds, req)
     if idx.size < 2:
         raise DatasetError(f"need at least 2 pretraining samples, got {idx.size}")
-    norm = fit_normalizer(ds, idx)
+    norm = _fit_normalizer(ds, idx, dctx)
     x, reader = None, None
     if dctx.active:  # each rank reads only its shard of every global batch
         reader = ShardedReader(ds, norm, idx, dctx)
