@@ -1,0 +1,533 @@
+"""Error against run time: head-only recalibration on the robot against full fine-tuning of
+the whole network in torch on the workstation, on the same k-shot data.
+
+``python -m tactedge.benchmarks.finetune_vs_head --run RUN_DIR --bundle BASE.onnx``
+(``docs/recalibration.md`` quotes its output). ``RUN_DIR`` is the base's torch run
+(``tactedge train``), ``BASE.onnx`` its int8 export (``tactedge export``, which writes the
+class memory). Two scenarios, k shots per class for each k:
+
+* ``new``: materials the base never saw (``synthesize(K + 6, 30, seed=1)``, the last 6),
+  the first k sweeps of each as shots, sweeps 17 on held out; accuracy on them and on
+  the base's own test split (the K old classes);
+* ``drift``: a second skin (``synthesize(K, 30, seed=2, skin=1)``), the first k windows of
+  each of 9 known materials as the recording, windows 17 on of every material held out.
+
+What each arm sees. **Head-only** (numpy, ``tactedge.recalibrate``, as ``tactedge
+recalibrate --add`` / ``--drift auto`` run it): the k shots, and for the known classes the
+base bundle's class memory — per class the mean and the pooled spread of the hidden layer
+over the base's whole training split (and, for drift, its normalized levels and texture
+spreads per taxel). **Full fine-tuning** (torch, :class:`Recipe`): the same k shots and the
+windows of that same training split themselves — so it sees at least what the memory
+summarises. Both are scored on the same held-out windows, through the exported int8
+bundle (``export_run``, the command's own pipeline) for fine-tuning.
+
+Figures per arm and k: accuracy, fit wall and CPU seconds (this process, 1 thread) and the
+1-minute load average, the bundle's batch-1 one-thread latency (``Bundle.run``,
+interleaved with the base and the other arm's bundle, so the head applied in numpy is
+counted) and size. torch is imported only by the fine-tuning arm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from tactedge._machine import cpu_model
+from tactedge.benchmarks.recalibration import _accuracy, _latency, _subset, _windows
+
+__all__ = ["KS", "Corpus", "Recipe", "balanced_order", "compare", "main", "tables"]
+
+KS = (1, 2, 4, 5, 8, 16)  # 5: the goal figure
+SHOTS_MAX = 16  # the first k ≤ 16 sweeps of a class are its shots; the rest are held out
+NEW_MATERIALS = 6
+DRIFT_CLASSES = 9
+I64 = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Full fine-tuning of the whole network, few-shot: from the base checkpoint, Adam with
+    the profiles' coupled L2, the encoder at a tenth of the head's rate, class-balanced
+    epochs (every class — for drift every class *and skin* — drawn ``per_group`` times,
+    shots repeated), BatchNorm in eval mode (the base's running statistics kept: batches
+    full of repeated shots would corrupt them; BN's scale and shift still train), dropout
+    as trained, the last epoch kept (no validation windows: they would be extra labels).
+    New classes' rows of the last layer start at their shots' mean hidden activation,
+    scaled to the old rows' norm (imprinting)."""
+
+    epochs: int = 12
+    per_group: int = 16
+    batch_size: int = 36
+    head_lr: float = 1e-3
+    encoder_lr: float = 1e-4
+    weight_decay: float = 1e-3
+    freeze_bn: bool = True
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Corpus:
+    base_train: Any  # Dataset: the base run's training split
+    base_test: Any  # its test split
+    new: Any  # Dataset holding the new materials (labels new_classes)
+    skin: Any  # a second skin, the base's classes
+    new_classes: tuple[int, ...]
+    drift_classes: tuple[int, ...]
+
+
+def _first(ds: Any, classes: tuple[int, ...] | range, start: int, stop: int | None) -> I64:
+    return np.concatenate([np.flatnonzero(ds.labels == c)[start:stop] for c in classes]
+                          ).astype(np.int64)
+
+
+def balanced_order(groups: I64, per_group: int, rng: np.random.Generator) -> I64:
+    """One epoch's sample order: ``per_group`` indices of every group (without replacement
+    where the group is large enough, its members repeated evenly where not), shuffled."""
+    out = []
+    for g in np.unique(groups):
+        members = np.flatnonzero(groups == g)
+        if members.size >= per_group:
+            out.append(rng.choice(members, per_group, replace=False))
+        else:
+            out.append(np.resize(rng.permutation(members), per_group))
+    order = np.concatenate(out).astype(np.int64)
+    return order[rng.permutation(order.size)]
+
+
+def _clock() -> tuple[float, float, float]:
+    return time.perf_counter(), time.process_time(), os.getloadavg()[0]
+
+
+def _since(t: tuple[float, float, float]) -> dict[str, float]:
+    return {"fit_wall_s": round(time.perf_counter() - t[0], 2),
+            "fit_cpu_s": round(time.process_time() - t[1], 2),
+            "load_1min": round((t[2] + os.getloadavg()[0]) / 2, 2)}
+
+
+# --- the full fine-tuning arm (torch) ------------------------------------------------------
+
+
+def finetune(run_dir: Path, x: npt.NDArray[np.float32], y: I64, groups: I64, classes: int,
+             recipe: Recipe) -> tuple[Any, dict[str, Any]]:
+    """The base run's model fine-tuned on normalized windows ``x [N, L, T]`` (labels ``y``
+    in ``0..classes-1``; classes beyond the base's are new rows of the last layer).
+    ``(model in eval mode, what it cost)``."""
+    import torch
+    import torch.nn.functional as F
+    from torch import nn
+
+    from tactedge.train.model import TacNet, build_model
+    from tactedge.train.run import load_run
+
+    torch.set_num_threads(1)
+    torch.manual_seed(recipe.seed)
+    t = _clock()
+    base, _, _ = load_run(run_dir)
+    if not isinstance(base, TacNet):
+        raise SystemExit("full fine-tuning needs a TacNet-II run")
+    old = int(base.cfg.classes)
+    model = build_model(base.cfg.with_(classes=classes))
+    assert isinstance(model, TacNet)
+    state = base.state_dict()
+    last = f"head.layers.{len(base.head.layers) - 1}"
+    new_state = model.state_dict()
+    base.eval()
+    with torch.no_grad():
+        for key, value in state.items():
+            if key.startswith(last + "."):
+                new_state[key][:old] = value
+            else:
+                new_state[key] = value
+    if classes > old:  # imprinting: new rows at their shots' mean hidden activation
+        with torch.no_grad():
+            sel = np.flatnonzero(y >= old)
+            xb = torch.from_numpy(np.ascontiguousarray(x[sel]))[:, None]
+            h = base.head.layers[:-1](torch.flatten(base.encoder(xb), 1))
+            w_old = state[last + ".weight"]
+            norm = w_old.norm(dim=1).mean()
+            for c in range(old, classes):
+                m = h[torch.from_numpy(y[sel] == c)].mean(0)
+                new_state[last + ".weight"][c] = m / m.norm().clamp_min(1e-12) * norm
+            new_state[last + ".bias"][old:] = state[last + ".bias"].mean()
+    model.load_state_dict(new_state)
+    opt = torch.optim.Adam(
+        [{"params": list(model.encoder.parameters()), "lr": recipe.encoder_lr},
+         {"params": list(model.head.parameters()), "lr": recipe.head_lr}],
+        weight_decay=recipe.weight_decay)
+    xt, yt = torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(y)
+    rng = np.random.default_rng([recipe.seed, 11])
+    losses = []
+    for _ in range(recipe.epochs):
+        model.train()
+        if recipe.freeze_bn:
+            for m in model.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
+        order = balanced_order(groups, recipe.per_group, rng)
+        total = 0.0
+        for i in range(0, order.size, recipe.batch_size):
+            idx = torch.from_numpy(order[i : i + recipe.batch_size])
+            logits, _ = model(xt[idx, None])
+            loss = F.cross_entropy(logits, yt[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()  # type: ignore[no-untyped-call]
+            opt.step()
+            total += float(loss.detach()) * idx.numel()
+        losses.append(round(total / order.size, 4))
+    model.eval()
+    per_epoch = int(np.unique(groups).size) * recipe.per_group
+    return model, {**_since(t), "train_loss": losses, "windows": int(x.shape[0]),
+                   "steps": recipe.epochs * -(-per_epoch // recipe.batch_size)}
+
+
+def _export(run_dir: Path, model: Any, names: tuple[str, ...], data_path: Path,
+            train: I64, test: I64, out: Path, note: dict[str, Any]) -> dict[str, Any]:
+    """``model`` as a run folder over ``data_path`` (split: ``train`` / ``test``), exported
+    by the export command's own pipeline to the int8 bundle ``out``."""
+    from tactedge.data.splits import Splits
+    from tactedge.errors import VerificationError
+    from tactedge.export.pipeline import ExportOptions, export_run
+    from tactedge.train.run import read_config, save_run
+
+    config = {k: v for k, v in read_config(run_dir).items()
+              if k not in ("metrics", "history", "timing", "init")}  # the base's, not these
+    empty = np.zeros(0, np.int64)
+    config.update(model=model.cfg.to_dict(), class_names=list(names),
+                  data={"path": str(data_path)}, finetuned_from=Path(run_dir).name,
+                  finetune=note, split={"name": "full", "seed": 0, "sizes": {
+                      "test": int(test.size), "pretrain": 0, "train": int(train.size),
+                      "val": 0}})
+    splits = Splits(test=np.sort(test), pretrain=empty, train=np.sort(train), val=empty,
+                    name="full", seed=0)
+    ft_dir = out.with_suffix(".run")
+    save_run(ft_dir, model, config, splits)
+    t0 = time.perf_counter()
+    extra: dict[str, Any] = {}
+    try:
+        export_run(ft_dir, out, ExportOptions())
+    except VerificationError as exc:  # said in the result, never hidden
+        extra["export_note"] = f"default export refused ({exc}); exported with min_agreement 0"
+        export_run(ft_dir, out, ExportOptions(min_agreement=0.0, max_accuracy_drop_pp=100.0))
+    return {"export_wall_s": round(time.perf_counter() - t0, 2), **extra}
+
+
+# --- the two scenarios ----------------------------------------------------------------------
+
+
+def _scenario_data(corpus: Corpus, scenario: str, work: Path
+                   ) -> tuple[Path, tuple[str, ...], dict[str, Any]]:
+    """One dataset file per scenario holding everything an arm may train or be scored on,
+    and where each part lies in it (for the fine-tuned runs' splits)."""
+    from tactedge.data import Dataset, save_dataset
+
+    tr, te = corpus.base_train, corpus.base_test
+    names = tuple(tr.class_names)
+    if scenario == "new":
+        src = corpus.new
+        pool = _first(src, corpus.new_classes, 0, SHOTS_MAX)
+        held = _first(src, corpus.new_classes, SHOTS_MAX, None)
+        names = names + tuple(src.class_names[c] for c in corpus.new_classes)
+        relabel = {c: len(tr.class_names) + j for j, c in enumerate(corpus.new_classes)}
+        parts = [(tr, np.arange(len(tr.labels)), None), (te, np.arange(len(te.labels)), None),
+                 (src, pool, relabel), (src, held, relabel)]
+    else:
+        src = corpus.skin
+        pool = _first(src, corpus.drift_classes, 0, SHOTS_MAX)
+        held = _first(src, range(len(names)), SHOTS_MAX, None)
+        parts = [(tr, np.arange(len(tr.labels)), None), (te, np.arange(len(te.labels)), None),
+                 (src, pool, None), (src, held, None)]
+    samples, labels, where, at = [], [], [], 0
+    for ds, idx, rel in parts:
+        samples.append(np.asarray(ds.samples[idx]))
+        lab = ds.labels[idx]
+        labels.append(np.array([rel[int(v)] for v in lab]) if rel else lab)
+        where.append(np.arange(at, at + idx.size, dtype=np.int64))
+        at += idx.size
+    ds = Dataset(samples=np.concatenate(samples), labels=np.concatenate(labels).astype(np.int64),
+                 class_names=names, geometry=tr.geometry)
+    path = work / f"{scenario}.tedata"
+    save_dataset(ds, path)
+    return path, names, {"train": where[0], "test": where[1], "pool": where[2],
+                         "held": where[3], "labels": ds.labels, "dataset": ds}
+
+
+def _shots_of(pool: I64, labels: I64, k: int) -> I64:
+    return np.concatenate([pool[labels[pool] == c][:k] for c in np.unique(labels[pool])])
+
+
+def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
+            recipe: Recipe, work: Path, parts: tuple[str, ...] = ("new", "drift"),
+            repeats: int = 200, log: Any = None) -> dict[str, Any]:
+    """Both arms, both scenarios, every k: the result document (see the module docstring)."""
+    from tactedge.preprocess import Normalizer
+    from tactedge.recalibrate import Options, Shots, recalibrate
+    from tactedge.runtime.bundle import Bundle
+    from tactedge.train.run import read_config
+
+    say = log or (lambda row: None)
+    parent = bundle.read_bytes()
+    pmeta = Bundle.from_bytes(parent).metadata
+    if pmeta.class_memory is None:
+        raise SystemExit(f"{bundle} carries no class memory: export it again with this "
+                         "tactedge (the head-only arm learns against it)")
+    norm = Normalizer.from_dict(read_config(run_dir)["normalization"])
+    te = corpus.base_test
+    test_raw = _windows(te, np.arange(len(te.labels)))
+    test_truth = np.array(te.class_names)[te.labels]
+    result: dict[str, Any] = {
+        "cpu": f"{cpu_model()} ({os.cpu_count()} cores)", "ks": list(ks),
+        "recipe": asdict(recipe), "base_old_accuracy": round(_accuracy(parent, test_raw,
+                                                                       test_truth), 4)}
+    for scenario in parts:
+        path, names, at = _scenario_data(corpus, scenario, work)
+        ds, labels = at["dataset"], at["labels"]
+        held_raw = _windows(ds, at["held"])
+        held_truth = np.array(names)[labels[at["held"]]]
+        rows: list[dict[str, Any]] = []
+        if scenario == "drift":
+            rows.append({"k": 0, "arm": "parent as is",
+                         "accuracy": round(_accuracy(parent, held_raw, held_truth), 4),
+                         "orig_accuracy": result["base_old_accuracy"]})
+        for k in ks:
+            shot_idx = _shots_of(at["pool"], labels, k)
+            shots = Shots(_windows(ds, shot_idx), tuple(names[i] for i in labels[shot_idx]),
+                          f"{scenario} k={k}")
+            bundles: dict[str, bytes] = {"base": parent}
+            k_rows = []
+            arms: list[tuple[str, Any]] = (
+                [("head-only logreg", Options(mode="add", method="logreg")),
+                 ("head-only prototype", Options(mode="add", method="prototype"))]
+                if scenario == "new" else
+                [("head-only offsets+scales", Options(mode="replace", drift="auto",
+                                                      fit_head=False)),
+                 ("head-only offsets+scales+head", Options(mode="replace", drift="auto"))])
+            for arm, opts in arms:
+                t = _clock()
+                r = recalibrate(parent, shots, opts)
+                bundles[arm] = r.data
+                k_rows.append({"k": k, "arm": arm, **_since(t),
+                               "converged": r.report.get("convergence", {}).get("converged")})
+            train = np.concatenate([at["train"], shot_idx])
+            groups = labels[train].copy()
+            if scenario == "drift":  # each recorded class on the new skin is its own group
+                groups[at["train"].size:] += len(names)
+            x = norm(_windows(ds, train))
+            model, cost = finetune(run_dir, x, labels[train], groups, len(names), recipe)
+            del x
+            out = work / f"{scenario}_k{k}.onnx"
+            cost.update(_export(run_dir, model, names, path, train,
+                                np.concatenate([at["test"], at["held"]]), out,
+                                {"scenario": scenario, "k": k, "recipe": asdict(recipe)}))
+            bundles["full fine-tuning"] = out.read_bytes()
+            k_rows.append({"k": k, "arm": "full fine-tuning", **cost})
+            lat = _latency(bundles, pmeta.window.length, pmeta.geometry.taxels, repeats)
+            result.setdefault("base_latency", []).append({"scenario": scenario, "k": k,
+                                                          **lat["base"]})
+            for row in k_rows:
+                data = bundles[row["arm"]]
+                row.update(bundle_size_bytes=len(data), latency_batch1=lat[row["arm"]])
+                if scenario == "new":
+                    row["new_accuracy"] = round(_accuracy(data, held_raw, held_truth), 4)
+                    row["old_accuracy"] = round(_accuracy(data, test_raw, test_truth), 4)
+                else:
+                    row["accuracy"] = round(_accuracy(data, held_raw, held_truth), 4)
+                    row["orig_accuracy"] = round(_accuracy(data, test_raw, test_truth), 4)
+                say(row)
+            rows.extend(k_rows)
+        result[scenario] = rows
+    return result
+
+
+def standard_corpus(run_dir: Path, new_per_class: int = 30) -> Corpus:
+    """The page's corpus: the run's own dataset and split, 6 new materials, a second skin."""
+    from tactedge.data import load_dataset
+    from tactedge.data.splits import Splits
+    from tactedge.data.synth import synthesize
+    from tactedge.geometry import SensorGeometry
+    from tactedge.train.run import read_config
+
+    config = read_config(run_dir)
+    base = load_dataset(config["data"]["path"])
+    sp = Splits.from_dict(json.loads((run_dir / "split.json").read_text()))
+    k = len(base.class_names)
+    geometry = SensorGeometry.from_dict(config["geometry"])
+    length = int(config["window"]["length"])
+    new = synthesize(k + NEW_MATERIALS, new_per_class, seed=1, geometry=geometry, length=length)
+    skin = synthesize(k, new_per_class, seed=2, skin=1, geometry=geometry, length=length)
+    drift = tuple(int(c) for c in np.random.default_rng(0).choice(k, min(DRIFT_CLASSES, k),
+                                                                   replace=False))
+    return Corpus(_subset(base, sp.train), _subset(base, sp.test), new, skin,
+                  tuple(range(k, k + NEW_MATERIALS)), drift)
+
+
+# --- output ---------------------------------------------------------------------------------
+
+
+def goal(result: dict[str, Any], k: int = 5) -> dict[str, Any] | None:
+    """Head-only (logistic regression) within 5 pp of full fine-tuning on the new materials?"""
+    rows = {r["arm"]: r for r in result.get("new", []) if r["k"] == k}
+    if "head-only logreg" not in rows or "full fine-tuning" not in rows:
+        return None
+    head, full = rows["head-only logreg"]["new_accuracy"], rows["full fine-tuning"]["new_accuracy"]
+    gap = 100 * (full - head)
+    return {"k": k, "head_only_new": head, "full_ft_new": full, "gap_pp": round(gap, 1),
+            "met": gap <= 5.0}
+
+
+def tables(result: dict[str, Any]) -> str:
+    """The page's tables, from a result document."""
+    out = []
+
+    def cost(r: dict[str, Any]) -> str:
+        lat = r["latency_batch1"]
+        ex = f" + {r['export_wall_s']:.0f} export" if "export_wall_s" in r else ""
+        return (f"{r['fit_wall_s']:.1f}{ex} | {r['fit_cpu_s']:.1f} | {r['load_1min']:.1f} | "
+                f"{lat['p50_ms']:.1f} / {lat['p90_ms']:.1f} | {r['bundle_size_bytes'] / 1e6:.2f}")
+
+    if "new" in result:
+        out += ["| k | arm | new 6 % | old 36 % | fit wall s | fit CPU s | load | "
+                "latency p50 / p90 ms | MB |", "|---|---|---|---|---|---|---|---|---|"]
+        for r in result["new"]:
+            out.append(f"| {r['k']} | {r['arm']} | {100 * r['new_accuracy']:.1f} | "
+                       f"{100 * r['old_accuracy']:.1f} | {cost(r)} |")
+    if "drift" in result:
+        out += ["", "| k per material (9 recorded) | arm | second skin % | original skin % | "
+                "fit wall s | fit CPU s | load | latency p50 / p90 ms | MB |",
+                "|---|---|---|---|---|---|---|---|---|"]
+        for r in result["drift"]:
+            tail = cost(r) if "fit_wall_s" in r else " | | | | "
+            out.append(f"| {r['k']} | {r['arm']} | {100 * r['accuracy']:.1f} | "
+                       f"{100 * r['orig_accuracy']:.1f} | {tail} |")
+    g = goal(result)
+    if g is not None:
+        out += ["", f"Goal, k = {g['k']}: head-only {100 * g['head_only_new']:.1f} % against "
+                f"full fine-tuning {100 * g['full_ft_new']:.1f} % on the new materials "
+                f"(gap {g['gap_pp']:+.1f} pp): {'met' if g['met'] else 'not met'}."]
+    return "\n".join(out)
+
+
+def plot(result: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tactedge._atomic import atomic_file
+
+    styles = {"head-only logreg": "o-", "head-only prototype": "s--",
+              "head-only offsets+scales": "s--", "head-only offsets+scales+head": "o-",
+              "full fine-tuning": "D-"}
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.3))
+    ax1, ax2, ax3 = axes
+    for arm in ("head-only logreg", "head-only prototype", "full fine-tuning"):
+        rows = [r for r in result.get("new", []) if r["arm"] == arm]
+        if rows:
+            ks = [r["k"] for r in rows]
+            ax1.plot(ks, [100 * r["new_accuracy"] for r in rows], styles[arm],
+                     label=f"6 new, {arm}")
+            ax1.plot(ks, [100 * r["old_accuracy"] for r in rows], styles[arm], alpha=0.35,
+                     label=f"36 old, {arm}")
+    if "base_old_accuracy" in result:
+        ax1.axhline(100 * result["base_old_accuracy"], color="k", lw=0.8, ls=":",
+                    label="36 old, base")
+    ax1.set_title("new materials added")
+    d = result.get("drift", [])
+    for arm in ("head-only offsets+scales", "head-only offsets+scales+head", "full fine-tuning"):
+        rows = [r for r in d if r["arm"] == arm]
+        if rows:
+            ax2.plot([r["k"] for r in rows], [100 * r["accuracy"] for r in rows], styles[arm],
+                     label=arm)
+    none = [r["accuracy"] for r in d if r["k"] == 0]
+    if none:
+        ax2.axhline(100 * none[0], color="r", lw=0.8, ls="--", label="second skin, base as is")
+        ax2.axhline(100 * result["base_old_accuracy"], color="k", lw=0.8, ls=":",
+                    label="original skin, base")
+    ax2.set_title(f"drift: second skin, {DRIFT_CLASSES} materials recorded")
+    for scenario, mark in (("new", "-"), ("drift", ":")):
+        for arm in sorted({r["arm"] for r in result.get(scenario, []) if "fit_wall_s" in r}):
+            rows = [r for r in result[scenario] if r["arm"] == arm]
+            ax3.plot([r["k"] for r in rows], [r["fit_cpu_s"] for r in rows],
+                     styles[arm][0] + mark, label=f"{scenario}: {arm}")
+    ax3.set_yscale("log")
+    ax3.set_ylabel("fit CPU s (1 thread)")
+    ax3.set_title("fit time")
+    for ax in axes:
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("k (shots per class)")
+        ax.legend(fontsize=6)
+    ax1.set_ylabel("accuracy % (held out)")
+    ax2.set_ylabel("accuracy % on the second skin (held out)")
+    fig.suptitle(f"head-only recalibration against full fine-tuning — {result.get('cpu', '')}",
+                 fontsize=9)
+    fig.tight_layout()
+    with atomic_file(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tactedge.benchmarks.finetune_vs_head",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", help="the base's torch run (tactedge train)")
+    ap.add_argument("--bundle", help="its int8 bundle (tactedge export; carries class memory)")
+    ap.add_argument("--ks", default=",".join(map(str, KS)))
+    ap.add_argument("--parts", default="new,drift")
+    ap.add_argument("--work", default=None, help="keep the datasets, runs and bundles here")
+    ap.add_argument("--repeats", type=int, default=200, help="latency calls per bundle")
+    ap.add_argument("--epochs", type=int, default=Recipe.epochs)
+    ap.add_argument("--per-group", type=int, default=Recipe.per_group)
+    ap.add_argument("--new-per-class", type=int, default=30)
+    ap.add_argument("--reuse", default=None, metavar="RESULT.json",
+                    help="keep this earlier result's scenarios that --parts does not run")
+    ap.add_argument("--json", default=None, metavar="PATH", help="write the result here")
+    ap.add_argument("--plot", default=None, metavar="PNG")
+    ap.add_argument("--tables", default=None, metavar="RESULT.json",
+                    help="only print the page's tables (and --plot) from an earlier result")
+    args = ap.parse_args(argv)
+    if args.tables:
+        result = json.loads(Path(args.tables).read_text())
+    else:
+        if not (args.run and args.bundle):
+            ap.error("--run and --bundle are needed (or --tables)")
+        run_dir = Path(args.run)
+        recipe = Recipe(epochs=args.epochs, per_group=args.per_group)
+        corpus = standard_corpus(run_dir, args.new_per_class)
+        ks = tuple(int(k) for k in args.ks.split(","))
+        parts = tuple(args.parts.split(","))
+
+        def log(row: dict[str, Any]) -> None:
+            print(json.dumps(row), file=sys.stderr, flush=True)
+
+        with tempfile.TemporaryDirectory() as tmp:
+            work = Path(args.work or tmp)
+            work.mkdir(parents=True, exist_ok=True)
+            result = compare(run_dir, Path(args.bundle), corpus, ks, recipe, work, parts,
+                             args.repeats, log)
+        if args.reuse:
+            old = json.loads(Path(args.reuse).read_text())
+            for scenario in ("new", "drift"):
+                if scenario not in result and scenario in old:
+                    result[scenario] = old[scenario]
+                    result.setdefault("reused", []).append(scenario)
+        result["goal_5_shots"] = goal(result)
+        if args.json:
+            from tactedge._atomic import atomic_write_text
+
+            atomic_write_text(args.json, json.dumps(result, indent=1))
+    print(tables(result))
+    if args.plot:
+        plot(result, Path(args.plot))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
