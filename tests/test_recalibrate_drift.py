@@ -57,3 +57,22 @@ def test_drift_needs_memory_with_levels() -> None:
     with pytest.raises(RecalibrationError, match="memory"):
         recalibrate(base, class_windows(["material_0", "material_1"], 2),
                     Options(mode="replace", drift="offsets", fit_head=False))
+
+
+def test_a_drift_only_bundle_carries_the_memory_for_the_next_days_refit() -> None:
+    base = model_bytes(make_metadata(dim=8, classes=3))  # no memory, no head (version 1)
+    names = list(Bundle.from_bytes(base).metadata.class_names)
+    train = class_windows(names, 4, seed=1, noise=8.0)
+    gain = np.linspace(0.85, 1.2, 16)
+    opts = Options(mode="replace", drift="auto", fit_head=False)
+    day1 = _new_skin(class_windows(names[:2], 3, seed=2, noise=8.0), gain, np.linspace(-6, 6, 16))
+    r1 = recalibrate(base, day1, opts, memory_from=train)
+    assert r1.metadata.class_memory is not None
+    day2 = _new_skin(class_windows(names[:2], 3, seed=3, noise=8.0), gain, np.linspace(5, -5, 16))
+    r2 = recalibrate(r1.data, day2, opts)  # the next day: the recording alone
+    ref = recalibrate(base, day2, opts, memory_from=train)
+    for key in ("offset", "scale"):
+        assert np.allclose(r2.metadata.normalization[key], ref.metadata.normalization[key],
+                           rtol=1e-5, atol=1e-4)
+    assert not np.allclose(r2.metadata.normalization["offset"],
+                           r1.metadata.normalization["offset"], atol=1.0)  # the day moved

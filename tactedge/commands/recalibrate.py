@@ -40,10 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "encoder output")
     parser.add_argument("--memory-from", default=None,
                         help="labelled dataset of the known classes, for a bundle that carries "
-                             "no class memory (--add / --replace)")
+                             "no class memory (--add / --replace / --drift; a --drift-only "
+                             "bundle keeps it, so the next day's refit needs only its recording)")
     parser.add_argument("--drift", choices=("none", "offsets", "auto"), default="none",
                         help="refit the normalizer to a new skin or day from the shots: offsets, "
-                             "or offsets and scales (auto); the contact gate is refitted too")
+                             "or offsets and scales (auto); the contact gate is refitted too. "
+                             "It holds for the day recorded: refit each day")
     parser.add_argument("--drift-only", action="store_true",
                         help="with --drift: change only the normalizer and gate, keep the head")
     parser.add_argument("--install", nargs="?", const="", default=None, metavar="PATH",

@@ -273,9 +273,11 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
         memory = pmeta.class_memory
     if memory_from is not None:
         memory = memory_of(parent_data, memory_from, options.features)
-    if memory is not None and (memory.dim != graph.dim or memory.tensor not in (None,
-                                                                          graph.tensor)):
-        memory = None  # fitted on other features: unusable here
+    fits = memory is not None and memory.dim == graph.dim and memory.tensor in (None,
+                                                                                graph.tensor)
+    if memory is not None and not fits and options.fit_head:
+        memory = None  # fitted on other features: unusable here (a drift refit reads only
+        # the memory's taxel levels: it uses it, and carries it only where it fits)
 
     normalization, contact, drift_report = pmeta.normalization, pmeta.contact, None
     if options.drift != "none":
@@ -298,7 +300,8 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
         raise ShotError(f"{shots.describe(i)} gives non-finite features")
     if not options.fit_head:
         return _drift_only(parent_data, parent, shots, x, normalization, contact, drift_report,
-                           warnings, t0)
+                           warnings, t0, _carried(memory if fits else None, graph.tensor,
+                                                  pmeta))
 
     shot_names = list(dict.fromkeys(shots.labels))
     names, from_memory = _label_set(options.mode, pmeta.class_names, shot_names, memory)
@@ -449,11 +452,26 @@ def _merge_memory(old: ClassMemory | None, feat: F64, y: I64, names: tuple[str, 
     return ClassMemory(names, mean, std.astype(np.float32), tuple(count), level, spread)
 
 
+def _carried(memory: ClassMemory | None, tensor: str, pmeta: BundleMetadata
+             ) -> ClassMemory | None:
+    """``memory`` (of the graph tensor ``tensor``) with its tensor named, if a bundle with
+    the parent's head can carry it; else None."""
+    if memory is None:
+        return None
+    named = replace(memory, tensor=memory.tensor or tensor)
+    head = pmeta.head_model
+    if head is not None and named.tensor != head.tensor:
+        return None
+    return named
+
+
 def _drift_only(parent_data: bytes, parent: Bundle, shots: Shots,
                 x: npt.NDArray[np.float32], normalization: dict[str, Any],
                 contact: dict[str, Any] | None, drift: dict[str, Any] | None,
-                warnings: list[str], t0: float) -> Result:
-    """A new bundle whose only change is the normalizer and gate: the parent's head kept."""
+                warnings: list[str], t0: float, memory: ClassMemory | None = None) -> Result:
+    """A new bundle whose only change is the normalizer and gate: the parent's head kept;
+    it carries ``memory`` (the one the refit used, on the features of the bundle's head)
+    or else the parent's."""
     if drift is None:
         raise RecalibrationError("nothing to do: no head fit and no drift refit asked for")
     pmeta = parent.metadata
@@ -465,7 +483,8 @@ def _drift_only(parent_data: bytes, parent: Bundle, shots: Shots,
         normalization=normalization,
         contact=contact,
         format_version=2,
-        memory=pmeta.memory,  # features unchanged: the parent's memory (if any) still holds
+        # features unchanged: the memory in the parent's normalized units still holds
+        memory=pmeta.memory if memory is None else memory.to_dict(),
         provenance={**{k: v for k, v in pmeta.provenance.items() if k != "lineage"},
                     "lineage": {
                         "parent": {"sha256": integrity.file_digest(parent_data),
