@@ -40,8 +40,15 @@ from tactedge.recalibrate.core import Method
 from tactedge.recalibrate.features import Features
 
 KS = (1, 2, 4, 5, 8, 16)  # 5: the goal figure
+GOAL_K = 5
 NEW_PER_CLASS = 30  # k ≤ 16 shots, the rest (≥ 14 per material) held out
+# Drift: k windows of each of DRIFT_CLASSES known materials recorded on the second skin.
 DRIFT_CLASSES = 9
+DRIFT_SEED, DRIFT_PER_CLASS = 2, 30  # days 0, 1, 2 (10 sweeps each); the goal's set
+DRIFT_HELD_FROM = 16  # sweeps 16-29 of every class held out: days 1 and 2
+DRIFT_CAMPAIGNS = (2, 5, 6)  # the goal figure on other campaigns of the same second skin
+SAME_DAY_SEED, SAME_DAY_PER_CLASS = 4, 40  # 4 days × 10 sweeps
+SAME_DAY_HELD_FROM = 5  # sweeps 5-9 of every class and day held out
 
 
 def _windows(ds: Any, idx: npt.NDArray[np.int64]) -> npt.NDArray[Any]:
@@ -236,37 +243,277 @@ def new_materials(parent: bytes, base_train: Any, base_test: Any, new: Any,
     return rows
 
 
-def drift(parent: bytes, base_train: Any, skin: Any, ks: tuple[int, ...]) -> list[dict[str, Any]]:
-    from tactedge.recalibrate import Options, Shots, memory_of, recalibrate
+def drift_materials() -> npt.NDArray[np.int64]:
+    """The :data:`DRIFT_CLASSES` known materials a drift recording covers (fixed draw)."""
+    return np.random.default_rng(0).choice(36, DRIFT_CLASSES, replace=False).astype(np.int64)
+
+
+def drift_split(labels: npt.NDArray[Any], k: int, held_from: int = DRIFT_HELD_FROM
+                ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """``(shots, held)`` indices into a second-skin set: the first ``k`` sweeps of each
+    drift material are the recording, sweeps ``held_from..`` of every class are held out
+    (in :func:`second_skin`'s set, the recording is day 0, the held-out windows days 1-2)."""
+    if not 1 <= k <= held_from:
+        raise ValueError(f"k must be in 1..{held_from}, got {k}")
+    shots = np.concatenate([np.flatnonzero(labels == c)[:k] for c in drift_materials()])
+    held = np.concatenate([np.flatnonzero(labels == c)[held_from:] for c in np.unique(labels)])
+    return shots.astype(np.int64), held.astype(np.int64)
+
+
+def same_day_split(labels: npt.NDArray[Any], days: npt.NDArray[Any], day: int, k: int,
+                   held_from: int = SAME_DAY_HELD_FROM
+                   ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """``(shots, held_same_day, held_other_days)``: the recording is the first ``k`` sweeps
+    of each drift material on ``day``; held out are the sweeps ``held_from..`` of every
+    class within each day, split into that day and the other days."""
+    if not 1 <= k <= held_from:
+        raise ValueError(f"k must be in 1..{held_from}, got {k}")
+    pos = np.zeros(len(labels), np.int64)  # position of each sweep within its class and day
+    for c in np.unique(labels):
+        for d in np.unique(days):
+            i = np.flatnonzero((labels == c) & (days == d))
+            pos[i] = np.arange(i.size)
+    shots = np.concatenate([np.flatnonzero((labels == c) & (days == day) & (pos < k))
+                            for c in drift_materials()])
+    held = pos >= held_from
+    return (shots.astype(np.int64), np.flatnonzero(held & (days == day)).astype(np.int64),
+            np.flatnonzero(held & (days != day)).astype(np.int64))
+
+
+def second_skin(seed: int = DRIFT_SEED, per_class: int = DRIFT_PER_CLASS, skin: int = 1) -> Any:
+    """The drift benchmark's recording campaign on skin ``skin`` (``skin=0``: the same
+    touches on the original skin, the paired reference)."""
+    from tactedge.data.synth import synthesize
+
+    return synthesize(36, per_class, seed=seed, skin=skin)
+
+
+def drift_memory(parent: bytes, base_train: Any) -> Any:
+    """The class memory (hidden layer, with taxel levels) of the base's training split."""
+    from tactedge.recalibrate import Shots, memory_of
 
     names = base_train.class_names
-    mem_shots = Shots(_windows(base_train, np.arange(len(base_train.labels))),
-                      tuple(names[i] for i in base_train.labels), "base train")
-    memory = memory_of(parent, mem_shots, "hidden")
-    rng = np.random.default_rng(0)
-    classes = rng.choice(36, DRIFT_CLASSES, replace=False)
-    held = np.concatenate([np.flatnonzero(skin.labels == c)[16:] for c in range(36)])
-    truth = np.array(names)[skin.labels[held]]
+    return memory_of(parent, Shots(_windows(base_train, np.arange(len(base_train.labels))),
+                                   tuple(names[i] for i in base_train.labels), "base train"),
+                     "hidden")
+
+
+def drift_refit(parent: bytes, skin: Any, idx: npt.NDArray[np.int64], memory: Any,
+                refit: str = "offsets+scales") -> Any:
+    """The robot-side drift recalibration on the windows ``idx`` of ``skin``: what
+    ``tactedge recalibrate --drift offsets|auto [--drift-only]`` does (a ``Result``)."""
+    from tactedge.recalibrate import Options, Shots, recalibrate
+
+    opts = {"offsets": Options(mode="replace", drift="offsets", fit_head=False),
+            "offsets+scales": Options(mode="replace", drift="auto", fit_head=False),
+            "offsets+scales+head": Options(mode="replace", drift="auto")}[refit]
+    names = skin.class_names
+    shots = Shots(_windows(skin, idx), tuple(names[i] for i in skin.labels[idx]),
+                  f"second skin, {len(idx)} windows")
+    return recalibrate(parent, shots, opts, memory=memory)
+
+
+def _accuracy_under(parent: bytes, normalization: dict[str, Any], raw: npt.NDArray[Any],
+                    truth: npt.NDArray[Any]) -> float:
+    """The parent's graph under another normalizer (the oracles: no bundle written)."""
+    from tactedge.preprocess import Normalizer
+    from tactedge.runtime.bundle import Bundle
+
+    b = Bundle.from_bytes(parent)
+    x = Normalizer.from_dict(normalization)(raw)
+    logits = np.concatenate([b.run(np.ascontiguousarray(x[i:i + 128])[:, None])[0]
+                             for i in range(0, len(x), 128)])
+    return float((np.array(b.metadata.class_names)[logits.argmax(1)] == truth).mean())
+
+
+def _with(normalization: dict[str, Any], offset: Any, scale: Any) -> dict[str, Any]:
+    out = dict(normalization)
+    out["offset"] = [float(v) for v in offset]
+    out["scale"] = [float(v) for v in scale]
+    return out
+
+
+def oracle_true_skin(normalization: dict[str, Any], taxels: int, skin: int = 1
+                     ) -> dict[str, Any]:
+    """The normalizer that maps skin ``skin`` exactly onto the original skin, from the
+    synthetic skins' true per-taxel gains and offsets (not available on a robot)."""
+    from tactedge.data.synth import skin_gain_offset
+
+    g0, o0 = skin_gain_offset(taxels, 0)
+    g1, o1 = skin_gain_offset(taxels, skin)
+    off, sc = np.asarray(normalization["offset"]), np.asarray(normalization["scale"])
+    r = g1 / g0
+    return _with(normalization, o1 - r * (o0 - off), sc * r)
+
+
+def oracle_statistics(normalization: dict[str, Any], train_raw: npt.NDArray[Any],
+                      raw: npt.NDArray[Any]) -> dict[str, Any]:
+    """The normalizer under which ``raw`` (every class, evenly) has the training windows'
+    per-taxel mean level and within-window spread: the most a per-taxel affine refit can
+    take from that data; an oracle (it needs a recording of all classes)."""
+    off, sc = np.asarray(normalization["offset"]), np.asarray(normalization["scale"])
+
+    def stats(a: npt.NDArray[Any]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        f = a.astype(np.float64)
+        return f.mean(axis=(0, 1)), f.std(axis=1).mean(axis=0)
+
+    tm, ts = stats(train_raw)
+    rm, rs = stats(raw)
+    ratio = rs / ts
+    return _with(normalization, rm - ratio * (tm - off), sc * ratio)
+
+
+def drift(parent: bytes, base_train: Any, skin: Any, ks: tuple[int, ...],
+          memory: Any = None, twin: Any = None) -> dict[str, Any]:
+    """Later days: the recording on day 0 of the second skin, the held-out windows days
+    1-2. The k table, and the references and oracles it is read against."""
+    from tactedge.runtime.bundle import Bundle
+
+    names = np.array(base_train.class_names)
+    memory = memory if memory is not None else drift_memory(parent, base_train)
+    _, held = drift_split(skin.labels, 1)
+    truth = names[skin.labels[held]]
     held_raw = _windows(skin, held)
-    rows = [{"k": 0, "method": "none (parent)", "accuracy": round(_accuracy(parent, held_raw,
-                                                                         truth), 4)}]
+    norm = Bundle.from_bytes(parent).metadata.normalization
+    train_raw = _windows(base_train, np.arange(len(base_train.labels)))
+    day0 = np.flatnonzero(np.asarray(skin.provenance["day"]) == 0)
+    refs: dict[str, Any] = {
+        "parent": round(_accuracy(parent, held_raw, truth), 4),
+        "oracle_true_skin": round(_accuracy_under(
+            parent, oracle_true_skin(norm, held_raw.shape[2]), held_raw, truth), 4),
+        "oracle_recording_day_statistics": round(_accuracy_under(
+            parent, oracle_statistics(norm, train_raw, _windows(skin, day0)), held_raw,
+            truth), 4),
+        "recording_day_windows": int(day0.size),
+    }
+    if twin is not None:
+        refs["original_skin_same_touches"] = round(_accuracy(parent, _windows(twin, held),
+                                                             truth), 4)
+    print(json.dumps(refs), file=sys.stderr, flush=True)
+    rows: list[dict[str, Any]] = [{"k": 0, "method": "none (parent)",
+                                   "accuracy": refs["parent"]}]
     for k in ks:
-        idx = np.concatenate([np.flatnonzero(skin.labels == c)[:k] for c in classes])
-        shots = Shots(_windows(skin, idx), tuple(names[i] for i in skin.labels[idx]),
-                      f"skin 1, k={k}")
-        for label, opts in (
-            ("offsets", Options(mode="replace", drift="offsets", fit_head=False)),
-            ("offsets+scales", Options(mode="replace", drift="auto", fit_head=False)),
-            ("offsets+scales+head", Options(mode="replace", drift="auto")),
-        ):
+        idx, _ = drift_split(skin.labels, k)
+        for label in ("offsets", "offsets+scales", "offsets+scales+head"):
             t0 = time.perf_counter()
-            r = recalibrate(parent, shots, opts, memory=memory)
+            r = drift_refit(parent, skin, idx, memory, label)
             rows.append({"k": k, "windows": len(idx),
                          "seconds_of_touch": round(len(idx) * 1000 / 750.0, 1),
                          "method": label, "accuracy": round(_accuracy(r.data, held_raw, truth), 4),
                          "seconds": round(time.perf_counter() - t0, 2)})
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-    return rows
+        if k == GOAL_K:
+            shift = _hidden_shift_analysis(parent, skin, idx, memory, held_raw, truth)
+            if shift is not None:
+                refs["hidden_layer_recentred_k5"] = shift
+    return {"references": refs, "rows": rows}
+
+
+def _hidden_shift_analysis(parent: bytes, skin: Any, idx: npt.NDArray[np.int64], memory: Any,
+                           held_raw: npt.NDArray[Any], truth: npt.NDArray[Any]
+                           ) -> dict[str, float] | None:
+    """Feature-level alignment, measured (needs the onnx package to read the last layer):
+    after the normalizer refit, the hidden layer re-centred by the recording's mean offset
+    from the memory's class means, ``h − δ``, fed to the trained last layer."""
+    try:
+        import onnx
+        from onnx import numpy_helper
+    except ImportError:
+        return None
+    from tactedge.preprocess import Normalizer
+    from tactedge.recalibrate.features import FeatureGraph
+    from tactedge.runtime import onnx_props
+    from tactedge.runtime.bundle import Bundle
+
+    g = onnx.load_from_string(parent).graph
+    inits = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+    node = next(n for n in g.node if "logits" in n.output)
+    wname = node.input[1]
+    if wname not in inits:  # a Cast of a float16 initializer
+        wname = next(n for n in g.node if wname in n.output).input[0]
+    w = inits[wname].astype(np.float64)
+    w = w if any(a.name == "transB" and a.i == 1 for a in node.attribute) else w.T
+    b = inits[node.input[2]].astype(np.float64)
+    r = drift_refit(parent, skin, idx, memory, "offsets+scales")
+    pm = Bundle.from_bytes(parent).metadata
+    graph = FeatureGraph.of(parent, pm, "hidden")
+    assert graph.tensor == onnx_props.last_layer_input(parent)
+    norm = Normalizer.from_dict(r.metadata.normalization)
+    h_shots = graph(norm(_windows(skin, idx)))
+    mu = np.asarray(memory.mean, np.float64)
+    names = list(memory.class_names)
+    delta = (h_shots - mu[[names.index(skin.class_names[i]) for i in skin.labels[idx]]]).mean(0)
+    h = graph(norm(held_raw))
+    cls = np.array(pm.class_names)
+    return {"without": float((cls[(h @ w.T + b).argmax(1)] == truth).mean()),
+            "recentred": float((cls[((h - delta) @ w.T + b).argmax(1)] == truth).mean())}
+
+
+def drift_same_day(parent: bytes, base_train: Any, ks: tuple[int, ...], memory: Any
+                   ) -> dict[str, Any]:
+    """The recording and the held-out windows on the same day (4 days, each in turn)."""
+    from tactedge.runtime.bundle import Bundle
+
+    skin = second_skin(SAME_DAY_SEED, SAME_DAY_PER_CLASS)
+    twin = second_skin(SAME_DAY_SEED, SAME_DAY_PER_CLASS, skin=0)
+    names = np.array(base_train.class_names)
+    days = np.asarray(skin.provenance["day"])
+    norm = Bundle.from_bytes(parent).metadata.normalization
+    train_raw = _windows(base_train, np.arange(len(base_train.labels)))
+    all_held = np.sort(np.concatenate([same_day_split(skin.labels, days, int(d), 1)[1]
+                                       for d in np.unique(days)]))
+    truth = names[skin.labels[all_held]]
+    refs: dict[str, Any] = {
+        "parent": round(_accuracy(parent, _windows(skin, all_held), truth), 4),
+        "original_skin_same_touches": round(_accuracy(parent, _windows(twin, all_held), truth),
+                                            4),
+    }
+    oracle = []
+    for d in np.unique(days):
+        _, hs, _ = same_day_split(skin.labels, days, int(d), 1)
+        rec = np.flatnonzero((days == d) & ~np.isin(np.arange(len(days)), hs))
+        oracle.append(_accuracy_under(parent, oracle_statistics(norm, train_raw,
+                                                                _windows(skin, rec)),
+                                      _windows(skin, hs), names[skin.labels[hs]]))
+    refs["oracle_day_statistics"] = round(float(np.mean(oracle)), 4)
+    print(json.dumps(refs), file=sys.stderr, flush=True)
+    rows = []
+    for k in [k for k in ks if k <= SAME_DAY_HELD_FROM]:
+        same, other = [], []
+        t0 = time.perf_counter()
+        for d in np.unique(days):
+            idx, hs, ho = same_day_split(skin.labels, days, int(d), k)
+            r = drift_refit(parent, skin, idx, memory, "offsets+scales")
+            same.append(_accuracy(r.data, _windows(skin, hs), names[skin.labels[hs]]))
+            other.append(_accuracy(r.data, _windows(skin, ho), names[skin.labels[ho]]))
+        rows.append({"k": k, "windows": k * DRIFT_CLASSES,
+                     "seconds_of_touch": round(k * DRIFT_CLASSES * 1000 / 750.0, 1),
+                     "method": "offsets+scales", "same_day": round(float(np.mean(same)), 4),
+                     "other_days": round(float(np.mean(other)), 4),
+                     "same_day_by_day": [round(a, 4) for a in same],
+                     "seconds_per_refit": round((time.perf_counter() - t0) / len(same), 2)})
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    return {"seed": SAME_DAY_SEED, "per_class": SAME_DAY_PER_CLASS, "references": refs,
+            "rows": rows}
+
+
+def drift_campaigns(parent: bytes, base_train: Any, seeds: tuple[int, ...], memory: Any
+                    ) -> list[dict[str, Any]]:
+    """The goal's figure (k = 5, later days) on other recording campaigns of the second skin."""
+    names = np.array(base_train.class_names)
+    out = []
+    for seed in seeds:
+        skin, twin = second_skin(seed), second_skin(seed, skin=0)
+        idx, held = drift_split(skin.labels, GOAL_K)
+        truth = names[skin.labels[held]]
+        r = drift_refit(parent, skin, idx, memory, "offsets+scales")
+        out.append({"seed": seed,
+                    "parent": round(_accuracy(parent, _windows(skin, held), truth), 4),
+                    "original_skin_same_touches": round(
+                        _accuracy(parent, _windows(twin, held), truth), 4),
+                    "offsets+scales": round(_accuracy(r.data, _windows(skin, held), truth), 4)})
+        print(json.dumps(out[-1]), file=sys.stderr, flush=True)
+    return out
 
 
 def plot(result: dict[str, Any], path: Path) -> None:
@@ -294,20 +541,31 @@ def plot(result: dict[str, Any], path: Path) -> None:
     ax1.set_ylabel("accuracy %")
     ax1.set_title("6 new materials added (head only, numpy)")
     ax1.legend(fontsize=7)
-    d = result["drift"]
+    d = result["drift"]["rows"]
     none = next(r["accuracy"] for r in d if r["k"] == 0)
     for method, style in (("offsets", "o-"), ("offsets+scales", "s-"),
                           ("offsets+scales+head", "^--")):
         rows = [r for r in d if r["method"] == method]
-        ax2.plot([r["k"] for r in rows], [100 * r["accuracy"] for r in rows], style, label=method)
+        ax2.plot([r["k"] for r in rows], [100 * r["accuracy"] for r in rows], style,
+                 label=f"{method}, later days")
+    same = result.get("drift_same_day", {}).get("rows", [])
+    if same:
+        ax2.plot([r["k"] for r in same], [100 * r["same_day"] for r in same], "D-",
+                 label="offsets+scales, same day (other set, 4 days)")
     ax2.axhline(100 * none, color="r", lw=0.8, ls="--", label="second skin, parent as is")
+    paired = result["drift"]["references"].get("original_skin_same_touches")
+    if paired is not None:
+        ax2.axhline(100 * paired, color="g", lw=0.8, ls=":",
+                    label="original skin, same touches")
     if base_old is not None:
-        ax2.axhline(100 * base_old, color="k", lw=0.8, ls="--", label="original skin")
+        ax2.axhline(100 * base_old, color="k", lw=0.8, ls="--", label="original skin (test split)")
+        ax2.axhline(50 * (base_old + none), color="k", lw=0.6, ls="-.",
+                    label="goal: half the loss recovered")
     ax2.set_xscale("log", base=2)
     ax2.set_xlabel(f"windows per material ({DRIFT_CLASSES} materials recorded)")
     ax2.set_ylabel("accuracy %")
     ax2.set_title("drift: a second skin, normalizer refit")
-    ax2.legend(fontsize=7)
+    ax2.legend(fontsize=6)
     fig.tight_layout()
     from tactedge._atomic import atomic_file
 
@@ -323,6 +581,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None, help="write the figures here")
     ap.add_argument("--plot", default=None, help="write the PNG here")
     ap.add_argument("--ks", default=",".join(map(str, KS)))
+    ap.add_argument("--drift-campaigns", default=",".join(map(str, DRIFT_CAMPAIGNS)),
+                    help="seeds of the second skin's recording campaigns for the goal figure")
     ap.add_argument("--tables", default=None, metavar="RESULT.json",
                     help="only print the page's tables from an earlier --json result")
     args = ap.parse_args(argv)
@@ -370,8 +630,12 @@ def main(argv: list[str] | None = None) -> int:
         new = synthesize(42, NEW_PER_CLASS, seed=1)
         result["new"] = new_materials(parent, base_train, base_test, new, ks)
     if "drift" in parts:
-        skin = synthesize(36, NEW_PER_CLASS, seed=2, skin=1)
-        result["drift"] = drift(parent, base_train, skin, ks)
+        memory = drift_memory(parent, base_train)
+        result["drift"] = drift(parent, base_train, second_skin(), ks, memory,
+                                twin=second_skin(skin=0))
+        result["drift_same_day"] = drift_same_day(parent, base_train, ks, memory)
+        seeds = tuple(int(v) for v in args.drift_campaigns.split(",") if v)
+        result["drift_campaigns"] = drift_campaigns(parent, base_train, seeds, memory)
     text = json.dumps(result, indent=1)
     if args.json:
         from tactedge._atomic import atomic_write_text
@@ -404,21 +668,80 @@ def tables(result: dict[str, Any]) -> str:
                        f"{100 * r['new_accuracy']:.1f} | {100 * r['old_accuracy']:.1f} | {d} | "
                        f"{r['seconds']:.1f} |")
     if "drift" in result:
-        out.append("")
-        out.append("| windows per material (9 recorded) | touch s | refit | accuracy % "
-                   "| share of the loss recovered | s |")
-        out.append("|---|---|---|---|---|---|")
-        none = next(r["accuracy"] for r in result["drift"] if r["k"] == 0)
-        base = result.get("base_old_accuracy")
-        for r in result["drift"]:
-            if r["k"] == 0:
-                out.append(f"| 0 | 0 | none (parent as is) | {100 * none:.1f} | 0 | |")
-                continue
-            share = "" if base is None or base == none else \
-                f"{(r['accuracy'] - none) / (base - none):.0%}"
-            out.append(f"| {r['k']} | {r['seconds_of_touch']} | {r['method']} | "
-                       f"{100 * r['accuracy']:.1f} | {share} | {r['seconds']:.1f} |")
+        out.extend(["", *drift_tables(result)])
     return "\n".join(out)
+
+
+def _share(acc: float, none: float, ref: float | None) -> str:
+    """The share of the loss ``ref − none`` that ``acc`` recovers."""
+    if ref is None or ref == none:
+        return ""
+    return f"{(acc - none) / (ref - none):.0%}"
+
+
+def drift_tables(result: dict[str, Any]) -> list[str]:
+    """The page's drift tables: references, later days by k, same day by k, campaigns."""
+    base = result.get("base_old_accuracy")
+    d = result["drift"]
+    refs = d["references"]
+    none = refs["parent"]
+    paired = refs.get("original_skin_same_touches")
+    out = ["| second skin, later days (set seed 2) | accuracy % | share of the loss, "
+           "against the original skin's test split | against the original skin, same touches |",
+           "|---|---|---|---|"]
+    lines = [("original skin, the training campaign's test split", base),
+             ("original skin, the same touches", paired),
+             ("second skin, the parent as is", none),
+             ("oracle: the true per-taxel gains and offsets", refs.get("oracle_true_skin")),
+             (f"oracle: the whole recording day's per-taxel statistics "
+              f"({refs.get('recording_day_windows')} windows, all 36 classes)",
+              refs.get("oracle_recording_day_statistics"))]
+    shift = refs.get("hidden_layer_recentred_k5")
+    if shift:
+        lines += [("k = 5 offsets+scales, the trained last layer in numpy", shift["without"]),
+                  ("… and the hidden layer re-centred on the memory", shift["recentred"])]
+    for name, acc in lines:
+        if acc is not None:
+            out.append(f"| {name} | {100 * acc:.1f} | {_share(acc, none, base)} | "
+                       f"{_share(acc, none, paired)} |")
+    out += ["", "| windows per material (9 recorded) | touch s | refit | accuracy % | share "
+            "(test split) | share (same touches) | s |", "|---|---|---|---|---|---|---|"]
+    for r in d["rows"]:
+        if r["k"] == 0:
+            continue
+        out.append(f"| {r['k']} | {r['seconds_of_touch']} | {r['method']} | "
+                   f"{100 * r['accuracy']:.1f} | {_share(r['accuracy'], none, base)} | "
+                   f"{_share(r['accuracy'], none, paired)} | {r['seconds']:.1f} |")
+    same = result.get("drift_same_day")
+    if same:
+        sr = same["references"]
+        out += ["", f"| same day (set seed {same['seed']}, 4 days) | touch s | same day % | "
+                "share (test split) | share (same touches) | other days % | "
+                "share (test split) |", "|---|---|---|---|---|---|---|",
+                f"| parent as is | 0 | {100 * sr['parent']:.1f} | | | | |",
+                f"| original skin, same touches | | {100 * sr['original_skin_same_touches']:.1f}"
+                " | | | | |",
+                f"| oracle: the day's per-taxel statistics (180 windows, 36 classes) | | "
+                f"{100 * sr['oracle_day_statistics']:.1f} | "
+                f"{_share(sr['oracle_day_statistics'], sr['parent'], base)} | | | |"]
+        for r in same["rows"]:
+            out.append(f"| k = {r['k']} | {r['seconds_of_touch']} | {100 * r['same_day']:.1f} | "
+                       f"{_share(r['same_day'], sr['parent'], base)} | "
+                       f"{_share(r['same_day'], sr['parent'], sr['original_skin_same_touches'])}"
+                       f" | {100 * r['other_days']:.1f} | "
+                       f"{_share(r['other_days'], sr['parent'], base)} |")
+    camp = result.get("drift_campaigns")
+    if camp:
+        out += ["", "| campaign (seed) | parent % | original skin, same touches % | "
+                "k = 5 offsets+scales % | share (test split) | share (same touches) |",
+                "|---|---|---|---|---|---|"]
+        for c in camp:
+            a = c["offsets+scales"]
+            out.append(f"| {c['seed']} | {100 * c['parent']:.1f} | "
+                       f"{100 * c['original_skin_same_touches']:.1f} | {100 * a:.1f} | "
+                       f"{_share(a, c['parent'], base)} | "
+                       f"{_share(a, c['parent'], c['original_skin_same_touches'])} |")
+    return out
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ from tactedge.data.materials import (
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
 
-__all__ = ["SYNTH_VERSION", "SweepStream", "synthesize"]
+__all__ = ["SYNTH_VERSION", "SweepStream", "skin_gain_offset", "synthesize"]
 
 # Bump whenever the generated data change; recorded in every dataset's meta.
 SYNTH_VERSION = 2
@@ -67,6 +67,16 @@ class _Skin:
     def make(cls, taxels: int, skin: int = 0) -> _Skin:
         rng = np.random.default_rng([WORLD_SEED, 7, taxels] + ([skin] if skin else []))
         return cls(gain=np.exp(rng.normal(0, 0.15, taxels)), offset=rng.normal(18, 5, taxels))
+
+
+def skin_gain_offset(taxels: int, skin: int = 0
+                     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """``(gain [T], offset [T] in digits at 8 bits)`` of synthetic skin ``skin``: the truth
+    a drift refit is measured against (each day adds its own changes on top)."""
+    if not (isinstance(skin, int) and skin >= 0):
+        raise ConfigError(f"skin must be a non-negative integer, got {skin!r}")
+    s = _Skin.make(taxels, skin)
+    return s.gain.copy(), s.offset.copy()
 
 
 def _days(rng: np.random.Generator, n: int, taxels: int) -> dict[str, npt.NDArray[np.float64]]:
