@@ -14,7 +14,7 @@ from tactedge.benchmarks.recalibration import (
     oracle_true_skin,
     same_day_split,
 )
-from tactedge.data.synth import skin_gain_offset, synthesize
+from tactedge.data.synth import DAY_CHANGES, skin_gain_offset, synthesize
 from tactedge.errors import ConfigError
 from tactedge.preprocess import Normalizer
 
@@ -104,3 +104,17 @@ def test_drift_tables_give_the_share_of_the_loss_against_both_references() -> No
     text = "\n".join(drift_tables(result))
     assert "| 5 | 60.0 | offsets+scales | 65.0 | 25% | 50% | 1.0 |" in text
     assert "| oracle: the true per-taxel gains and offsets | 70.0 | 50% | 100% |" in text
+
+
+def test_synthesize_without_day_changes_renders_the_same_sweeps() -> None:
+    full = synthesize(2, 12, seed=3, length=64).samples.astype(float)
+    assert np.array_equal(synthesize(2, 12, seed=3, length=64, day_changes=DAY_CHANGES).samples,
+                          full.astype(np.uint8))
+    none = synthesize(2, 12, seed=3, length=64, day_changes=()).samples.astype(float)
+    no_offsets = synthesize(2, 12, seed=3, length=64,
+                            day_changes=("gain", "hardness", "force")).samples.astype(float)
+    assert 0 < np.abs(no_offsets - none).mean() < np.abs(full - none).mean()
+    # the same sweeps: the days move levels by a few digits, never reshuffle the touches
+    assert np.abs(full - none).mean() < 6
+    with pytest.raises(ConfigError, match="unknown day changes"):
+        synthesize(2, 2, length=64, day_changes=("humidity",))

@@ -280,12 +280,24 @@ def same_day_split(labels: npt.NDArray[Any], days: npt.NDArray[Any], day: int, k
             np.flatnonzero(held & (days != day)).astype(np.int64))
 
 
-def second_skin(seed: int = DRIFT_SEED, per_class: int = DRIFT_PER_CLASS, skin: int = 1) -> Any:
+def second_skin(seed: int = DRIFT_SEED, per_class: int = DRIFT_PER_CLASS, skin: int = 1,
+                day_changes: tuple[str, ...] | None = None) -> Any:
     """The drift benchmark's recording campaign on skin ``skin`` (``skin=0``: the same
-    touches on the original skin, the paired reference)."""
-    from tactedge.data.synth import synthesize
+    touches on the original skin, the paired reference; ``day_changes``: fewer of the
+    synthetic days' changes, the same touches otherwise)."""
+    from tactedge.data.synth import DAY_CHANGES, synthesize
 
-    return synthesize(36, per_class, seed=seed, skin=skin)
+    return synthesize(36, per_class, seed=seed, skin=skin,
+                      day_changes=DAY_CHANGES if day_changes is None else day_changes)
+
+
+# The paired references of the later-days set: its touches on the original skin, with all,
+# all but the per-taxel offsets, or none of the days' changes.
+TWINS: dict[str, tuple[str, ...] | None] = {
+    "original_skin_same_touches": None,
+    "original_skin_same_touches_no_day_offsets": ("gain", "hardness", "force"),
+    "original_skin_same_touches_no_day_changes": (),
+}
 
 
 def drift_memory(parent: bytes, base_train: Any) -> Any:
@@ -364,7 +376,7 @@ def oracle_statistics(normalization: dict[str, Any], train_raw: npt.NDArray[Any]
 
 
 def drift(parent: bytes, base_train: Any, skin: Any, ks: tuple[int, ...],
-          memory: Any = None, twin: Any = None) -> dict[str, Any]:
+          memory: Any = None, twins: dict[str, Any] | None = None) -> dict[str, Any]:
     """Later days: the recording on day 0 of the second skin, the held-out windows days
     1-2. The k table, and the references and oracles it is read against."""
     from tactedge.runtime.bundle import Bundle
@@ -386,9 +398,8 @@ def drift(parent: bytes, base_train: Any, skin: Any, ks: tuple[int, ...],
             truth), 4),
         "recording_day_windows": int(day0.size),
     }
-    if twin is not None:
-        refs["original_skin_same_touches"] = round(_accuracy(parent, _windows(twin, held),
-                                                             truth), 4)
+    for name, twin in (twins or {}).items():
+        refs[name] = round(_accuracy(parent, _windows(twin, held), truth), 4)
     print(json.dumps(refs), file=sys.stderr, flush=True)
     rows: list[dict[str, Any]] = [{"k": 0, "method": "none (parent)",
                                    "accuracy": refs["parent"]}]
@@ -631,8 +642,8 @@ def main(argv: list[str] | None = None) -> int:
         result["new"] = new_materials(parent, base_train, base_test, new, ks)
     if "drift" in parts:
         memory = drift_memory(parent, base_train)
-        result["drift"] = drift(parent, base_train, second_skin(), ks, memory,
-                                twin=second_skin(skin=0))
+        result["drift"] = drift(parent, base_train, second_skin(), ks, memory, twins={
+            name: second_skin(skin=0, day_changes=dc) for name, dc in TWINS.items()})
         result["drift_same_day"] = drift_same_day(parent, base_train, ks, memory)
         seeds = tuple(int(v) for v in args.drift_campaigns.split(",") if v)
         result["drift_campaigns"] = drift_campaigns(parent, base_train, seeds, memory)
@@ -691,6 +702,10 @@ def drift_tables(result: dict[str, Any]) -> list[str]:
            "|---|---|---|---|"]
     lines = [("original skin, the training campaign's test split", base),
              ("original skin, the same touches", paired),
+             ("original skin, the same touches without the days' per-taxel offsets",
+              refs.get("original_skin_same_touches_no_day_offsets")),
+             ("original skin, the same touches without any day-to-day change",
+              refs.get("original_skin_same_touches_no_day_changes")),
              ("second skin, the parent as is", none),
              ("oracle: the true per-taxel gains and offsets", refs.get("oracle_true_skin")),
              (f"oracle: the whole recording day's per-taxel statistics "

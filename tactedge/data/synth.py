@@ -38,7 +38,7 @@ from tactedge.data.materials import (
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
 
-__all__ = ["SYNTH_VERSION", "SweepStream", "skin_gain_offset", "synthesize"]
+__all__ = ["DAY_CHANGES", "SYNTH_VERSION", "SweepStream", "skin_gain_offset", "synthesize"]
 
 # Bump whenever the generated data change; recorded in every dataset's meta.
 SYNTH_VERSION = 2
@@ -50,6 +50,9 @@ SWEEP_S = 2.0
 _DX_MM = 0.025  # texture grid resolution: finer than one step of travel at 3 cm/s
 _CHUNK = 48  # sweeps rendered at once (bounds memory; results do not depend on it)
 _N_DAYS = 4
+# What a recording day changes: per-taxel offsets and gains, the materials' hardness
+# (temperature) and the force bias.
+DAY_CHANGES = ("offset", "gain", "hardness", "force")
 _SESSION = 10  # TactMat: the material was changed every 10 sweeps
 
 
@@ -264,7 +267,8 @@ def _quantize(digits: npt.NDArray[np.float32], geometry: SensorGeometry) -> npt.
 
 def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
                geometry: SensorGeometry | None = None, length: int = 1000,
-               corpus: Literal["labelled", "unlabelled"] = "labelled", skin: int = 0) -> Dataset:
+               corpus: Literal["labelled", "unlabelled"] = "labelled", skin: int = 0,
+               day_changes: tuple[str, ...] = DAY_CHANGES) -> Dataset:
     """A synthetic dataset: ``materials × per_class`` sweeps ``[N, length, rows, cols]``.
 
     ``corpus="unlabelled"``: the pretraining corpus of another set-up — other
@@ -273,8 +277,14 @@ def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
 
     ``skin``: which physical skin (0, the default, is the one the shipped model was
     trained on; another value is a replaced skin with its own per-taxel gain and offset).
+
+    ``day_changes``: which of the day-to-day changes (:data:`DAY_CHANGES`) the days
+    apply; fewer renders the same sweeps without the others, to measure what they cost.
     """
     geometry = geometry or SensorGeometry()
+    unknown = sorted(set(day_changes) - set(DAY_CHANGES))
+    if unknown:
+        raise ConfigError(f"unknown day changes {unknown}; known: {list(DAY_CHANGES)}")
     if per_class < 1 or length < 8:
         raise ConfigError(f"need per_class >= 1 and length >= 8, got {per_class}, {length}")
     if corpus == "labelled":
@@ -301,6 +311,8 @@ def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
     duration = n_steps / geometry.rate_hz
     p = _sweep_params(rng, bank, mat_idx, motion, duration)
     days = _days(rng, _N_DAYS, geometry.taxels)
+    for what in set(DAY_CHANGES) - set(day_changes):  # drawn all the same: same sweeps
+        days[what] = np.zeros_like(days[what]) if what == "offset" else np.ones_like(days[what])
     if not (isinstance(skin, int) and skin >= 0):
         raise ConfigError(f"skin must be a non-negative integer, got {skin!r}")
     the_skin = _Skin.make(geometry.taxels, skin)
