@@ -355,6 +355,77 @@ static size_t dtype_size(int32_t dtype) {
     }
 }
 
+/* ------------------------- the contact gate's statistic ------------------------- */
+
+/* numpy's pairwise summation of float32 (pairwise_sum in its umath loops), step for
+ * step: below 8 values a plain running sum; up to 128, eight interleaved partial sums
+ * combined as a tree, then the remainder; above, halves at a multiple of 8. The
+ * reference ContactGate.frame_statistic is x.mean(axis=-1, dtype=float32), which is
+ * that sum followed by one float32 division by the count, so taxel means here are
+ * the reference's bit for bit (tests/test_preprocess_gate.py holds them to it, frame
+ * by frame and at thresholds set on the statistic's own values). */
+static float pairwise_sum_f32(const float *a, int64_t n) {
+    if (n < 8) {
+        float res = -0.0f;
+        for (int64_t i = 0; i < n; i++) res += a[i];
+        return res;
+    }
+    if (n <= 128) {
+        float r[8];
+        for (int j = 0; j < 8; j++) r[j] = a[j];
+        int64_t i = 8;
+        for (; i < n - n % 8; i += 8)
+            for (int j = 0; j < 8; j++) r[j] += a[i + j];
+        float res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++) res += a[i];
+        return res;
+    }
+    int64_t n2 = n / 2;
+    n2 -= n2 % 8;
+    return pairwise_sum_f32(a, n2) + pairwise_sum_f32(a + n2, n - n2);
+}
+
+static int64_t frames_above(const float *x, int64_t length, int64_t taxels, float threshold) {
+    const float count = (float)taxels;
+    int64_t above = 0;
+    for (int64_t i = 0; i < length; i++)
+        above += pairwise_sum_f32(x + i * taxels, taxels) / count > threshold;
+    return above;
+}
+
+int te_frames_above(const float *x, int64_t windows, int64_t length, int64_t taxels,
+                    float threshold, int64_t *out) {
+    if (windows < 0 || length < 1 || taxels < 1 || (windows > 0 && (!x || !out)))
+        return TE_EINVAL;
+    if (length > TE_MAX_WINDOW / taxels) return TE_EINVAL;
+    for (int64_t k = 0; k < windows; k++)
+        out[k] = frames_above(x + k * length * taxels, length, taxels, threshold);
+    return TE_OK;
+}
+
+/* ---------------------------------- softmax ----------------------------------- */
+
+int te_softmax(float *z, int64_t rows, int64_t k, int64_t *argmax) {
+    if (rows < 0 || k < 1 || (rows > 0 && (!z || !argmax))) return TE_EINVAL;
+    for (int64_t r = 0; r < rows; r++) {
+        float *v = z + r * k;
+        /* numpy's max propagates NaN */
+        float mx = v[0];
+        for (int64_t j = 1; j < k && mx == mx; j++) {
+            const float x = v[j];
+            mx = x != x ? x : (x > mx ? x : mx);
+        }
+        for (int64_t j = 0; j < k; j++) v[j] = expf(v[j] - mx);
+        const float s = pairwise_sum_f32(v, k);
+        for (int64_t j = 0; j < k; j++) v[j] /= s;
+        int64_t best = 0;
+        for (int64_t j = 1; j < k && v[best] == v[best]; j++)
+            if (v[j] > v[best] || v[j] != v[j]) best = j;
+        argmax[r] = best;
+    }
+    return TE_OK;
+}
+
 /* ---------------------------------- windower ---------------------------------- */
 
 int te_windower_init(te_windower *w, int64_t length, int64_t stride, int64_t taxels,
@@ -394,6 +465,14 @@ int64_t te_windower_count(const te_windower *w, int64_t n) {
 int64_t te_windower_push(te_windower *w, const void *frames, int32_t dtype, int64_t n,
                          float *out, int64_t capacity, int64_t *ends, uint8_t *spans_gap,
                          const te_norm *norm, te_counts *counts) {
+    return te_windower_push_gated(w, frames, dtype, n, out, capacity, ends, spans_gap, norm,
+                                  counts, NULL, NULL);
+}
+
+int64_t te_windower_push_gated(te_windower *w, const void *frames, int32_t dtype, int64_t n,
+                               float *out, int64_t capacity, int64_t *ends,
+                               uint8_t *spans_gap, const te_norm *norm, te_counts *counts,
+                               const float *frame_threshold, int64_t *frames_above_out) {
     if (!w || w->magic != TE_MAGIC) return TE_ESTATE;
     if (n < 0 || (n > 0 && !frames)) return TE_EINVAL;
     const size_t isz = dtype_size(dtype);
@@ -402,6 +481,7 @@ int64_t te_windower_push(te_windower *w, const void *frames, int32_t dtype, int6
     if (need > capacity) return TE_ESIZE;
     if (need > 0 && (!out || !ends || !spans_gap)) return TE_EINVAL;
     if (norm && (check_norm(norm, w->taxels) != TE_OK || !counts)) return TE_EINVAL;
+    if (need > 0 && frame_threshold && !frames_above_out) return TE_EINVAL;
 
     const int64_t L = w->length, S = w->stride, T = w->taxels;
     const size_t wbytes = (size_t)L * (size_t)T * sizeof(float);
@@ -421,6 +501,7 @@ int64_t te_windower_push(te_windower *w, const void *frames, int32_t dtype, int6
                 norm_window(norm, win, L, dst, counts);
             else
                 memcpy(dst, win, wbytes);
+            if (frame_threshold) frames_above_out[m] = frames_above(dst, L, T, *frame_threshold);
             ends[m] = e;
             spans_gap[m] = w->last_gap > e - L;
             m++;

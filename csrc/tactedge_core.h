@@ -19,7 +19,7 @@
 /* cffi:begin */
 /* Bumped whenever the C semantics or these declarations change; the wrapper
  * refuses a compiled core whose version it does not expect (a stale build). */
-#define TE_VERSION 10000
+#define TE_VERSION 10100
 
 enum te_status {
     TE_OK = 0,
@@ -79,6 +79,27 @@ int64_t te_windower_count(const te_windower *w, int64_t n);
 int64_t te_windower_push(te_windower *w, const void *frames, int32_t dtype, int64_t n,
                          float *out, int64_t capacity, int64_t *ends, uint8_t *spans_gap,
                          const te_norm *norm, te_counts *counts);
+
+/* The same push, with the contact gate's per-frame statistic fused into the emit:
+ * when frame_threshold is not NULL, frames_above[i] counts the frames of window i
+ * whose mean over taxels of the emitted (normalized) values exceeds
+ * *frame_threshold. The mean is numpy's x.mean(axis=-1, dtype=float32) operation
+ * for operation (see te_frames_above), so the count equals the reference's. */
+int64_t te_windower_push_gated(te_windower *w, const void *frames, int32_t dtype, int64_t n,
+                               float *out, int64_t capacity, int64_t *ends,
+                               uint8_t *spans_gap, const te_norm *norm, te_counts *counts,
+                               const float *frame_threshold, int64_t *frames_above);
+
+/* For windows x [windows, length, taxels] (float32): out[i] = the number of frames of
+ * window i whose taxel mean exceeds threshold. */
+int te_frames_above(const float *x, int64_t windows, int64_t length, int64_t taxels,
+                    float threshold, int64_t *out);
+
+/* Row-wise softmax in place, z [rows, k] float32, as the numpy reference computes it
+ * (z - max, exp, pairwise sum, divide; libm's expf may differ from numpy's exp in the
+ * last bit), and argmax[r] = numpy's argmax of row r's probabilities (the first
+ * maximum; the first NaN if any). */
+int te_softmax(float *z, int64_t rows, int64_t k, int64_t *argmax);
 
 int te_normalize(const te_norm *norm, const void *x, int32_t dtype, int64_t windows,
                  int64_t length, float *out, te_counts *counts);

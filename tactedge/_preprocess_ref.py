@@ -37,7 +37,16 @@ from numpy.typing import NDArray
 
 from tactedge.errors import ConfigError, PreprocessError
 
-__all__ = ["Normalizer", "RunningStats", "Windower", "Windows", "windows_in_push"]
+__all__ = [
+    "Normalizer",
+    "RunningStats",
+    "Windower",
+    "Windows",
+    "frame_means",
+    "frames_above",
+    "softmax_argmax",
+    "windows_in_push",
+]
 
 MODES = ("fixed", "zscore")
 MAX_WINDOW_VALUES = 2**31
@@ -55,14 +64,47 @@ class Windows:
     data: float32 [m, L, T], C-contiguous, numpy-owned. end: int64 [m]; window i
     covers pushed frames ``end[i]-L .. end[i]-1``. spans_gap: bool [m], True where a
     window holds frames from both sides of a ``mark_gap()`` (callers usually drop it).
+    frames_above: int64 [m] when the windower has a ``frame_threshold`` (else None):
+    per window, the frames whose :func:`frame_means` exceed it, the contact gate's
+    count (:meth:`~tactedge.runtime.contact.ContactGate.in_contact_counts`).
     """
 
     data: F32
     end: I64
     spans_gap: NDArray[np.bool_]
+    frames_above: I64 | None = None
 
     def __len__(self) -> int:
         return int(self.end.shape[0])
+
+
+def frame_means(x: F32) -> F32:
+    """``x: [..., L, T]`` float32 → ``[..., L]``: each frame's mean over taxels, in float32.
+
+    numpy's pairwise float32 sum and one division, which the C core repeats operation
+    for operation, so a threshold on it gives the same verdict in both backends."""
+    out: F32 = x.mean(axis=-1, dtype=np.float32)
+    return out
+
+
+def frames_above(x: F32, threshold: float) -> I64:
+    """``x: [m, L, T]`` float32 → int64 ``[m]``: frames per window whose mean over taxels
+    exceeds ``threshold`` (compared in float32, as numpy compares a float32 array with
+    a Python float)."""
+    with np.errstate(over="ignore"):  # a threshold beyond float32: inf, nothing above
+        above = frame_means(x) > threshold
+    out: I64 = np.count_nonzero(above, axis=1).astype(np.int64)
+    return out
+
+
+def _frame_threshold(value: object) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating) or not (
+        math.isfinite(float(value))
+    ):
+        raise ConfigError(f"frame_threshold must be a finite number or None, got {value!r}")
+    return float(value)
 
 
 def _positive_int(name: str, value: object) -> int:
@@ -360,11 +402,20 @@ class Windower:
 
     ``push(frames [n, T])`` returns every window the frames complete as
     :class:`Windows`. With ``normalizer=``, windows come out normalized (the C
-    backend fuses emit and normalize in one pass).
+    backend fuses emit and normalize in one pass). With ``frame_threshold`` set (at
+    construction or later), each push also counts per window the frames whose mean
+    over taxels of the emitted values exceeds it (``Windows.frames_above``): the
+    contact gate's statistic, fused into the same pass in the C backend.
     """
 
     def __init__(
-        self, length: int, stride: int, taxels: int, normalizer: Normalizer | None = None
+        self,
+        length: int,
+        stride: int,
+        taxels: int,
+        normalizer: Normalizer | None = None,
+        *,
+        frame_threshold: float | None = None,
     ) -> None:
         self.length = _positive_int("window length", length)
         self.stride = _positive_int("window stride", stride)
@@ -382,9 +433,19 @@ class Windower:
                     f"normalizer has {normalizer.taxels} taxels, the windower {self.taxels}"
                 )
         self.normalizer = normalizer
+        self.frame_threshold = frame_threshold
         self._count = 0
         self._last_gap = 0
         self._hist: F32 = np.empty((0, self.taxels), dtype=np.float32)
+
+    @property
+    def frame_threshold(self) -> float | None:
+        """Count, per window, the frames whose taxel mean exceeds this (None: do not)."""
+        return self._frame_threshold
+
+    @frame_threshold.setter
+    def frame_threshold(self, value: float | None) -> None:
+        self._frame_threshold = _frame_threshold(value)
 
     def __repr__(self) -> str:
         return (
@@ -445,6 +506,9 @@ class Windower:
             res.spans_gap[:] = self._last_gap > ends - L
             if self.normalizer is not None:
                 self.normalizer(res.data, out=res.data)
+        if self._frame_threshold is not None:
+            res = Windows(res.data, res.end, res.spans_gap,
+                          frames_above(res.data, self._frame_threshold))
         keep = min(L - 1, buf.shape[0])
         self._hist = buf[buf.shape[0] - keep :].copy()
         self._count += n
@@ -455,6 +519,27 @@ def _first_end(count: int, length: int, stride: int) -> int:
     """The end of the first window that frame ``count`` (0-based) can complete."""
     first = count + 1
     return length if first <= length else length + -(-(first - length) // stride) * stride
+
+
+# ------------------------------------------------------------- softmax
+
+
+def softmax_argmax(logits: object, *, inplace: bool = False) -> tuple[F32, list[int]]:
+    """Row-wise softmax of float32 ``logits [m, K]`` and each row's argmax (the first
+    maximum of its probabilities). ``inplace``: write them into ``logits`` when it is
+    a writeable C-contiguous float32 array (else a new array either way)."""
+    z = np.asarray(logits)
+    if not (inplace and z.dtype == np.float32 and z.ndim == 2 and z.flags.c_contiguous
+            and z.flags.writeable):
+        z = np.array(logits, dtype=np.float32, ndmin=2)
+    if z.shape[0] == 0:
+        return z, []
+    with np.errstate(invalid="ignore"):
+        z -= z.max(axis=-1, keepdims=True)
+        np.exp(z, out=z)
+        z /= z.sum(axis=-1, keepdims=True)
+    best: list[int] = z.argmax(axis=-1).tolist()
+    return z, best
 
 
 # ------------------------------------------------------------- running stats

@@ -31,13 +31,25 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tactedge import _preprocess_ref as _ref
-from tactedge._preprocess_ref import Windows
+from tactedge._preprocess_ref import Windows, frame_means, frames_above
 from tactedge.errors import PreprocessError
 
-__all__ = ["BACKEND", "CORE_VERSION", "Normalizer", "RunningStats", "Windower", "Windows"]
+F32 = NDArray[np.float32]
+
+__all__ = [
+    "BACKEND",
+    "CORE_VERSION",
+    "Normalizer",
+    "RunningStats",
+    "Windower",
+    "Windows",
+    "frame_means",
+    "frames_above",
+    "softmax_argmax",
+]
 
 #: The C core version this wrapper was written against (TE_VERSION in the header).
-CORE_VERSION = 10000
+CORE_VERSION = 10100
 
 
 def _load_core() -> tuple[Any, str]:
@@ -67,6 +79,7 @@ if _CORE is None:
     Normalizer = _ref.Normalizer
     Windower = _ref.Windower
     RunningStats = _ref.RunningStats
+    softmax_argmax = _ref.softmax_argmax
 else:
     ffi, lib = _CORE.ffi, _CORE.lib
     _DTYPE = {
@@ -156,8 +169,10 @@ else:
             stride: int,
             taxels: int,
             normalizer: _ref.Normalizer | None = None,
+            *,
+            frame_threshold: float | None = None,
         ) -> None:
-            super().__init__(length, stride, taxels, normalizer)
+            super().__init__(length, stride, taxels, normalizer, frame_threshold=frame_threshold)
             L, T = self.length, self.taxels
             try:
                 self._ring = np.zeros(2 * L * T, dtype=np.float32)
@@ -174,6 +189,23 @@ else:
             for a in (none.data, none.end, none.spans_gap):
                 a.setflags(write=False)
             self._none = none  # one shared, read-only answer for pushes that complete nothing
+            self._counts = ffi.new("te_counts *")
+
+        @property
+        def frame_threshold(self) -> float | None:
+            return self._frame_threshold
+
+        @frame_threshold.setter
+        def frame_threshold(self, value: float | None) -> None:
+            t = _ref._frame_threshold(value)
+            self._frame_threshold = t
+            if t is None:
+                self._thr_c = ffi.NULL
+                return
+            # numpy compares a float32 array with a Python float in float32: the same
+            # rounding of the threshold here (np.float32 saturates to inf, never UB)
+            with np.errstate(over="ignore"):
+                self._thr_c = ffi.new("float *", float(np.float32(t)))
 
         @property
         def frames_pushed(self) -> int:
@@ -208,24 +240,53 @@ else:
                     "the push",
                 )
                 return self._none
-            res = self._empty(m)
-            c = ffi.new("te_counts *")
+            data = np.empty((m, self.length, self.taxels), dtype=np.float32)
+            end = np.empty(m, dtype=np.int64)
+            spans = np.empty(m, dtype=np.bool_)
+            thr = self._thr_c
+            # with a normalizer in numpy, the count must be taken after it: below
+            fused = thr != ffi.NULL and (self.normalizer is None or self._norm_c != ffi.NULL)
+            above = np.empty(m, dtype=np.int64) if fused else None
+            c = self._counts
+            c.nonfinite = c.saturated = 0
             _check(
-                lib.te_windower_push(
+                lib.te_windower_push_gated(
                     self._c, _ptr("char[]", x), _FRAME_DTYPE[x.dtype], n,
-                    _ptr("float[]", res.data), m, _ptr("int64_t[]", res.end),
-                    _ptr("uint8_t[]", res.spans_gap.view(np.uint8)), self._norm_c, c,
+                    _ptr("float[]", data), m, _ptr("int64_t[]", end),
+                    _ptr("uint8_t[]", spans.view(np.uint8)), self._norm_c, c,
+                    thr if fused else ffi.NULL,
+                    _ptr("int64_t[]", above) if above is not None else ffi.NULL,
                 ),
                 "the push",
             )
             norm = self.normalizer
             if norm is not None:
                 if self._norm_c == ffi.NULL:
-                    norm(res.data, out=res.data)
+                    norm(data, out=data)
                 else:
                     norm.nonfinite += int(c.nonfinite)
                     norm.saturated += int(c.saturated)
-            return res
+            if thr != ffi.NULL and above is None:
+                above = frames_above(data, cast(float, self._frame_threshold))
+            return Windows(data, end, spans, above)
+
+    def softmax_argmax(logits: object, *, inplace: bool = False) -> tuple[F32, list[int]]:
+        z = np.asarray(logits)
+        if not (inplace and z.dtype == np.float32 and z.ndim == 2 and z.flags.c_contiguous
+                and z.flags.writeable):
+            z = np.array(logits, dtype=np.float32, ndmin=2)
+        rows, k = z.shape
+        if rows == 0:
+            return z, []
+        best = ffi.new("int64_t[]", rows)
+        _check(lib.te_softmax(_ptr("float[]", z), rows, k, best), "the softmax")
+        return z, ffi.unpack(best, rows)
+
+    softmax_argmax.__doc__ = (_ref.softmax_argmax.__doc__ or "") + """
+
+    C backend: one pass per row; libm's ``expf`` may differ from numpy's ``exp`` in
+    the last bit (probabilities agree to a few 1e-7 relative), the rest is numpy's
+    order of operations."""
 
     class RunningStats(_ref.RunningStats):  # type: ignore[no-redef]
         __doc__ = _ref.RunningStats.__doc__

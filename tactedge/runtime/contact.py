@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge._preprocess_ref import frame_means, frames_above
 from tactedge.errors import ConfigError
 
 __all__ = ["MARGIN", "MIN_FRACTION", "PERCENTILE", "STATISTIC", "ContactGate"]
@@ -108,16 +109,26 @@ class ContactGate:
 
     def frame_statistic(self, x: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         """``x: [..., L, T]`` normalized → ``[..., L]`` per-frame statistic."""
-        out: npt.NDArray[np.float32] = x.mean(axis=-1, dtype=np.float32)
-        return out
+        return frame_means(x)
 
     def in_contact(self, x: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
         """``x: [N, L, T]`` normalized windows → ``bool [N]``."""
         if x.ndim != 3:
             raise ConfigError(f"expected normalized windows [N, L, T], got shape {list(x.shape)}")
-        above = self.frame_statistic(x) > self.frame_threshold
-        out: npt.NDArray[np.bool_] = above.mean(axis=1) >= self.min_fraction
+        return self.in_contact_counts(frames_above(x, self.frame_threshold), x.shape[1])
+
+    def in_contact_counts(self, above: npt.ArrayLike, length: int) -> npt.NDArray[np.bool_]:
+        """The verdict from each window's count of frames above ``frame_threshold``
+        (``Windows.frames_above`` of a ``Windower(frame_threshold=...)``, which counts
+        them in the same pass that normalizes the window) out of ``length`` frames:
+        ``bool [N]``, equal to :meth:`in_contact` of those windows."""
+        out: npt.NDArray[np.bool_] = np.asarray(above) / length >= self.min_fraction
         return out
+
+    def in_contact_count(self, above: int, length: int) -> bool:
+        """:meth:`in_contact_counts` of one window (plain Python: the same float64
+        division and comparison)."""
+        return above / length >= self.min_fraction
 
     @classmethod
     def fit_windows(
