@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge._preprocess_ref import frames_above
 from tactedge.errors import BundleCorruptError, BundleGeometryError, ConfigError, PreprocessError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
@@ -316,6 +317,9 @@ class PredictionStream(Iterator[Prediction]):
         self.stats = StreamStats()
         self._serving = clf._serving
         self._refused: _Serving | None = None  # a reloaded model this source cannot feed
+        from tactedge.preprocess import softmax_argmax
+
+        self._softmax = softmax_argmax
         self._windower = self._make_windower(self._serving.bundle.metadata)
         self._gen = self._run()
 
@@ -353,7 +357,8 @@ class PredictionStream(Iterator[Prediction]):
         # normalized in their own numpy buffer, with no extra pass or copy.
         self._norm = Normalizer.from_dict(meta.normalization)
         stride = self._stride or meta.window.stride
-        return Windower(meta.window.length, stride, meta.geometry.taxels, normalizer=self._norm)
+        return Windower(meta.window.length, stride, meta.geometry.taxels, normalizer=self._norm,
+                        frame_threshold=_gate_threshold(self._serving))
 
     def _run(self) -> Generator[Prediction, None, None]:
         for batch in self._source:
@@ -381,6 +386,8 @@ class PredictionStream(Iterator[Prediction]):
             old.normalization,
         ):
             self._windower = self._make_windower(new)
+        else:
+            self._windower.frame_threshold = _gate_threshold(new_serving)
 
     def _process(self, batch: FrameBatch) -> Iterator[Prediction]:
         """Everything one batch does: split at gaps, window, gate, classify."""
@@ -390,95 +397,107 @@ class PredictionStream(Iterator[Prediction]):
         stats = self.stats
         if self._clf._serving is not self._serving and self._clf._serving is not self._refused:
             self._follow_reload()
-        serving, windower = self._serving, self._windower
         stats.batches += 1
         stats.frames += n
         lost = batch.lost_before
+        if not lost.any():  # nearly every batch: one run of frames, nothing lost before it
+            yield from self._segment(batch, 0, batch.taxels)
+            return
         cuts = np.flatnonzero(lost > 0)
-        stats.lost_frames += int(lost[cuts].sum()) if cuts.size else 0
+        stats.lost_frames += int(lost[cuts].sum())
         starts = [0, *[int(c) for c in cuts if c > 0], n]
         for a, b in zip(starts[:-1], starts[1:], strict=True):
-            if lost[a] > 0 and windower.frames_pushed > 0:
-                windower.mark_gap()
+            if lost[a] > 0 and self._windower.frames_pushed > 0:
+                self._windower.mark_gap()
                 stats.gaps += 1
-            base = windower.frames_pushed
-            win = windower.push(batch.taxels[a:b])
-            stats.nonfinite, stats.saturated = self._norm.nonfinite, self._norm.saturated
-            m = int(win.end.shape[0])
-            if m == 0:
+            yield from self._segment(batch, a, batch.taxels[a:b])
+
+    def _segment(self, batch: FrameBatch, a: int, frames: npt.NDArray[Any]) -> Iterator[Prediction]:
+        """Frames ``a ..`` of ``batch`` (no gap among them): window, gate, classify.
+
+        Kept to few operations per window on purpose: the daemon classifies ten windows
+        a second, so every one of these runs on a cold CPU (see ``docs/daemon.md``).
+        Windows come back in time order, classified and (``emit_no_contact``) idle."""
+        serving, windower, stats = self._serving, self._windower, self.stats
+        base = windower.frames_pushed
+        win = windower.push(frames)
+        stats.nonfinite, stats.saturated = self._norm.nonfinite, self._norm.saturated
+        ends: list[int] = win.end.tolist()
+        m = len(ends)
+        if m == 0:
+            return
+        stats.windows += m
+        spans: list[bool] = win.spans_gap.tolist()
+        gate = serving.gate
+        above: list[int] | None = None
+        if gate is not None:
+            counts = win.frames_above
+            if counts is None or windower.frame_threshold != gate.frame_threshold:
+                counts = frames_above(win.data, gate.frame_threshold)
+            above = counts.tolist()
+        length = windower.length
+        verdict = None if gate is None else gate.in_contact_count
+        take: list[int] = []  # windows to classify
+        timeline: list[int] = []  # with emit_no_contact: window indices in time order
+        for i in range(m):
+            if spans[i]:
+                stats.dropped_gap += 1
                 continue
-            stats.windows += m
-            keep = ~np.asarray(win.spans_gap, dtype=bool)
-            dropped = m - int(keep.sum())
-            stats.dropped_gap += dropped
-            if dropped == m:
+            if verdict is not None and above is not None and not verdict(above[i], length):
+                stats.no_contact += 1
+                if self._emit_no_contact:
+                    timeline.append(i)
                 continue
-            last = a + (np.asarray(win.end) - 1 - base)  # index into this batch
-            if serving.gate is not None:
-                touch = serving.gate.in_contact(win.data)
-                idle = keep & ~touch
-                n_idle = int(idle.sum())
-                if n_idle:
-                    stats.no_contact += n_idle
-                    keep = keep & touch
-                    if self._emit_no_contact:
-                        yield from self._gated(serving, win.data, batch, last, idle, keep)
-                        continue
-                if not keep.any():
-                    continue
-            data = win.data if keep.all() else np.ascontiguousarray(win.data[keep])
-            yield from self._classify(serving, data, batch, last[keep])
-    def _gated(
-        self,
-        serving: _Serving,
-        windows: F32,
-        batch: FrameBatch,
-        last: npt.NDArray[np.int64],
-        idle: npt.NDArray[np.bool_],
-        keep: npt.NDArray[np.bool_],
-    ) -> Iterator[Prediction]:
-        """Windows in time order: the classified ones and, between them, the idle ones."""
-        touched: Iterator[Prediction] = iter(())
-        if keep.any():
-            data = np.ascontiguousarray(windows[keep])
-            touched = self._classify(serving, data, batch, last[keep])
+            take.append(i)
+            timeline.append(i)
+        if not timeline:
+            return
+        # per window: its last frame's index in the batch, and that frame's times
+        t_device, seqs, t_host = batch.t_device, batch.seq, batch.t_host
+        last = [a + e - 1 - base for e in ends]
+        if len(take) == len(timeline):  # nothing idle to interleave
+            data = win.data if len(take) == m else np.ascontiguousarray(win.data[take])
+            for p in self._classify(serving, data, [last[i] for i in take], batch):
+                stats.predictions += 1  # as yielded: a consumer may stop in mid-batch
+                yield p
+            return
         now = time.monotonic()
-        for i in np.flatnonzero(idle | keep):
-            if keep[i]:
-                yield next(touched)
+        classified: Iterator[Prediction] = iter(())
+        if take:
+            data = np.ascontiguousarray(win.data[take])
+            classified = iter(self._classify(serving, data, [last[i] for i in take], batch))
+        kept = set(take)
+        digest = serving.bundle.digest
+        for i in timeline:
+            if i in kept:
+                stats.predictions += 1
+                yield next(classified)
                 continue
-            j = int(last[i])
-            yield Prediction(
-                label=None,
-                index=-1,
-                confidence=0.0,
-                probabilities=_NO_PROBS,
-                t_end=int(batch.t_device[j]),
-                latency_ms=(now - float(batch.t_host[j])) * 1e3,
-                inference_ms=0.0,
-                seq_end=int(batch.seq[j]),
-                model=serving.bundle.digest,
-            )
+            j = last[i]
+            yield Prediction(None, -1, 0.0, _NO_PROBS, t_device.item(j),
+                             (now - t_host.item(j)) * 1e3, 0.0, seqs.item(j), digest)
 
     def _classify(
-        self, serving: _Serving, data: F32, batch: FrameBatch, last: npt.NDArray[np.int64]
-    ) -> Iterator[Prediction]:
+        self, serving: _Serving, data: F32, last: list[int], batch: FrameBatch
+    ) -> list[Prediction]:
+        """Windows ``data`` whose last frames are ``batch[last]``: one inference, then
+        one softmax pass (C) and a Prediction each."""
+        t_device, seqs, t_host = batch.t_device, batch.seq, batch.t_host
+        times = [(t_device.item(j), seqs.item(j), t_host.item(j)) for j in last]
         t0 = time.perf_counter()
         logits, _ = _infer(serving, data)  # already normalized by the fused Windower
-        probs = softmax(logits)
-        infer_ms = (time.perf_counter() - t0) * 1e3
+        infer_ms = (time.perf_counter() - t0) * 1e3  # the model's own time, nothing else
+        probs, best = self._softmax(logits, inplace=True)
         now = time.monotonic()
         names = serving.bundle.metadata.class_names
         digest = serving.bundle.digest
-        for i, p in enumerate(probs):
-            j = int(last[i])
-            self.stats.predictions += 1
-            yield _prediction(
-                names,
-                p,
-                int(batch.t_device[j]),
-                int(batch.seq[j]),
-                (now - float(batch.t_host[j])) * 1e3,
-                infer_ms,
-                digest,
-            )
+        out = [
+            Prediction(names[k], k, probs.item(i, k), probs[i], te, (now - th) * 1e3, infer_ms,
+                       sq, digest)
+            for i, (k, (te, sq, th)) in enumerate(zip(best, times, strict=True))
+        ]
+        return out
+
+
+def _gate_threshold(serving: _Serving) -> float | None:
+    return None if serving.gate is None else serving.gate.frame_threshold
