@@ -189,3 +189,51 @@ def test_the_private_socket_folder_must_be_ours_and_closed(tmp_path: Path) -> No
     (tmp_path / "link").symlink_to(fresh)
     with pytest.raises(ConfigError, match="symlink"):
         private_dir(tmp_path / "link")
+
+
+def test_the_prediction_template_parses_to_the_json_dumps_event() -> None:
+    """The bytes template (the serving path) against json.dumps (the definition)."""
+    import math
+
+    import numpy as np
+
+    from tactedge.runtime.classifier import Prediction
+
+    rng = np.random.default_rng(11)
+    labels = [None, "felt", 'say "oak"', "back\\slash", "ünïcode ✓", "100% cotton", "tab\there"]
+    specials = [0.0, -0.0, 1.0, 0.5, 1e-7, 5e-7, 0.9999995, 123456.789012345, 1e-300,
+                2.5e-5, 0.00015, 1e15 + 0.5]
+    n = 0
+    for i in range(3000):
+        label = labels[i % len(labels)]
+        k = 3 + i % 40
+        probs = rng.dirichlet(np.ones(k)).astype(np.float32)
+        if i % 13 == 0:
+            probs[rng.integers(k)] = rng.choice(specials)
+        vals = [float(rng.choice(specials)) if rng.random() < 0.2 else float(v)
+                for v in rng.exponential(3.0, 4)]
+        conf = float(probs.max()) if label is not None else 0.0
+        p = Prediction(label, -1 if label is None else int(probs.argmax()), conf,
+                       probs if label is not None else np.zeros(0, np.float32),
+                       int(rng.integers(0, 2**40)), vals[0], vals[1], int(rng.integers(0, 2**33)),
+                       f"{int(rng.integers(0, 2**62)):032x}" + ("" if i % 5 else "é"))
+        seq, fused = int(rng.integers(1, 10**9)), int(rng.integers(0, 4))
+        t_host = vals[2] * 1e4
+        for probabilities in (False, True):
+            got = protocol.prediction_lines(p, seq, t_host, fused, probabilities)
+            want = protocol._prediction_lines_json(p, seq, t_host, fused, probabilities)
+            assert [None if g is None else json.loads(g) for g in got] == [
+                None if w is None else json.loads(w) for w in want]
+            assert all(g is None or g.endswith(b"}\n") and b"\n" not in g[:-1] for g in got)
+            n += 1
+    assert n == 6000
+    # non-finite values: the json.dumps path, as before (null, or refused)
+    bad = Prediction("felt", 0, math.nan, np.array([1.0], np.float32), 1, 2.0, math.inf, 3)
+    doc = json.loads(protocol.prediction_lines(bad, 1, 5.0, 1, False)[0])
+    assert doc["confidence"] is None and doc["inference_ms"] is None
+    nanp = Prediction("felt", 0, 0.5, np.array([np.nan], np.float32), 1, 2.0, 1.0, 3)
+    with pytest.raises(ValueError):
+        protocol.prediction_lines(nanp, 1, 5.0, 1, True)
+    # with_dropped still splices into a template line
+    line = protocol.prediction_lines(nanp, 1, 5.0, 1, False)[0]
+    assert json.loads(protocol.with_dropped(line, 4))["dropped"] == 4

@@ -70,10 +70,61 @@ def _finite(x: float, digits: int = 4) -> float | None:
     return round(x, digits) if math.isfinite(x) else None
 
 
+# The prediction event as one bytes template: the daemon sends ten a second, each on a
+# cold CPU (the inference before it evicts the caches), where json.dumps of the event
+# measured ~100 µs and one %-format of this template ~20 µs. "%.6f" gives the digits
+# that round(x, 6) keeps (both are CPython's correctly rounded dtoa), so the parsed
+# event equals the json.dumps one; non-finite values take the json.dumps path.
+_PREDICTION = (b'{"event":"prediction","seq":%d,"label":%s,"index":%d,"confidence":%.6f,'
+               b'"t_end":%d,"seq_end":%d,"t_host":%.6f,"latency_ms":%.4f,'
+               b'"inference_ms":%.4f,"fused":%d,"model":%s}\n')
+_JSON_STRINGS: dict[str | None, bytes] = {None: b"null"}  # labels and model digests
+_PROBABILITIES: dict[int, bytes] = {}  # K -> b"%.6f,...,%.6f"
+
+
+def _json_string(text: str | None) -> bytes:
+    """``text`` as a JSON string (escaped once per distinct label or model)."""
+    out = _JSON_STRINGS.get(text)
+    if out is None:
+        out = json.dumps(text).encode()
+        if len(_JSON_STRINGS) < 4096:  # class names of the models served: a few dozen
+            _JSON_STRINGS[text] = out
+    return out
+
+
+def _probabilities_json(pred: Prediction, plain: bytes) -> bytes | None:
+    values = pred.probabilities.tolist()
+    total = math.fsum(values)
+    if total - total != 0.0:  # NaN or infinity among them: the json.dumps path decides
+        return None
+    tpl = _PROBABILITIES.get(len(values))
+    if tpl is None:
+        tpl = _PROBABILITIES[len(values)] = b",".join([b"%.6f"] * len(values))
+    return plain[:-2] + b',"probabilities":[' + tpl % tuple(values) + b"]}\n"
+
+
 def prediction_lines(
     pred: Prediction, seq: int, t_host: float, fused: int, probabilities: bool
 ) -> tuple[bytes, bytes | None]:
     """The event without probabilities, and (if asked) the one with them."""
+    conf, lat, inf = pred.confidence, pred.latency_ms, pred.inference_ms
+    total = conf + lat + inf + t_host
+    if total - total == 0.0 and type(fused) is int:  # all finite (nearly always)
+        plain = _PREDICTION % (
+            seq, _json_string(pred.label), pred.index, conf, pred.t_end, pred.seq_end,
+            t_host, lat, inf, fused, _json_string(pred.model))
+        if not probabilities:
+            return plain, None
+        full = _probabilities_json(pred, plain)
+        if full is not None:
+            return plain, full
+    return _prediction_lines_json(pred, seq, t_host, fused, probabilities)
+
+
+def _prediction_lines_json(
+    pred: Prediction, seq: int, t_host: float, fused: int, probabilities: bool
+) -> tuple[bytes, bytes | None]:
+    """:func:`prediction_lines` through json.dumps: the definition of the event."""
     doc: dict[str, Any] = {
         "event": "prediction",
         "seq": seq,
