@@ -405,8 +405,9 @@ int te_frames_above(const float *x, int64_t windows, int64_t length, int64_t tax
 
 /* ---------------------------------- softmax ----------------------------------- */
 
-int te_softmax(float *z, int64_t rows, int64_t k, int64_t *argmax) {
-    if (rows < 0 || k < 1 || (rows > 0 && (!z || !argmax))) return TE_EINVAL;
+int64_t te_softmax(float *z, int64_t rows, int64_t k, int64_t *argmax) {
+    if (rows < 0 || k < 1 || (rows > 0 && !z) || (rows > 1 && !argmax)) return TE_EINVAL;
+    int64_t first = 0;
     for (int64_t r = 0; r < rows; r++) {
         float *v = z + r * k;
         /* numpy's max propagates NaN */
@@ -421,9 +422,10 @@ int te_softmax(float *z, int64_t rows, int64_t k, int64_t *argmax) {
         int64_t best = 0;
         for (int64_t j = 1; j < k && v[best] == v[best]; j++)
             if (v[j] > v[best] || v[j] != v[j]) best = j;
-        argmax[r] = best;
+        if (argmax) argmax[r] = best;
+        if (r == 0) first = best;
     }
-    return TE_OK;
+    return first;
 }
 
 /* ---------------------------------- windower ---------------------------------- */

@@ -98,8 +98,9 @@ int te_frames_above(const float *x, int64_t windows, int64_t length, int64_t tax
 /* Row-wise softmax in place, z [rows, k] float32, as the numpy reference computes it
  * (z - max, exp, pairwise sum, divide; libm's expf may differ from numpy's exp in the
  * last bit), and argmax[r] = numpy's argmax of row r's probabilities (the first
- * maximum; the first NaN if any). */
-int te_softmax(float *z, int64_t rows, int64_t k, int64_t *argmax);
+ * maximum; the first NaN if any). Returns row 0's argmax (0 for no rows) or a
+ * negative te_status; argmax may be NULL for a single row. */
+int64_t te_softmax(float *z, int64_t rows, int64_t k, int64_t *argmax);
 
 int te_normalize(const te_norm *norm, const void *x, int32_t dtype, int64_t windows,
                  int64_t length, float *out, te_counts *counts);

@@ -35,6 +35,7 @@ from tactedge._preprocess_ref import Windows, frame_means, frames_above
 from tactedge.errors import PreprocessError
 
 F32 = NDArray[np.float32]
+_F32 = np.dtype(np.float32)
 
 __all__ = [
     "BACKEND",
@@ -271,11 +272,14 @@ else:
             return Windows(data, end, spans, above)
 
     def softmax_argmax(logits: object, *, inplace: bool = False) -> tuple[F32, list[int]]:
-        z = np.asarray(logits)
-        if not (inplace and z.dtype == np.float32 and z.ndim == 2 and z.flags.c_contiguous
-                and z.flags.writeable):
+        z = logits
+        # carray: C-contiguous, aligned and writeable
+        if not (inplace and type(z) is np.ndarray and z.dtype == _F32 and z.ndim == 2
+                and z.flags.carray):
             z = np.array(logits, dtype=np.float32, ndmin=2)
         rows, k = z.shape
+        if rows == 1:  # the daemon's case: the argmax comes back as the return value
+            return z, [_check(lib.te_softmax(_ptr("float[]", z), 1, k, ffi.NULL), "the softmax")]
         if rows == 0:
             return z, []
         best = ffi.new("int64_t[]", rows)

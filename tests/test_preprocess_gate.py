@@ -134,6 +134,10 @@ def test_softmax_argmax_agrees_with_the_numpy_softmax() -> None:
             probs, best = impl(z)
             np.testing.assert_allclose(probs, want, rtol=1e-6, atol=1e-30)
             assert best == want.argmax(axis=1).tolist()
+    for row in z[:20]:  # one row, the daemon's case (the argmax is the C return value)
+        probs, best = pp.softmax_argmax(row[None].copy(), inplace=True)
+        np.testing.assert_allclose(probs[0], softmax(row[None])[0], rtol=1e-6, atol=1e-30)
+        assert best == [int(softmax(row[None])[0].argmax())]
     z = rng.standard_normal((4, 5)).astype(np.float32)
     probs, _ = pp.softmax_argmax(z)
     assert probs is not z  # a copy unless asked

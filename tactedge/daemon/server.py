@@ -221,19 +221,18 @@ class SocketServer:
         ``tactedge bench daemon --seconds 60`` on 2 shared cores measured prediction →
         client p50 7.0 ms with the hand-over (load 9.4) and 1.6 ms without (load 12);
         the send itself takes a few tens of microseconds."""
-        now = time.monotonic()
         wake = False
         with self._lock:
             for c in self._clients.values():
                 if event in c.events and not c.closed:
                     out = with_probs if with_probs and c.probabilities else line
-                    if not self._send_now(c, out, now):
-                        self._push(c, out, now, keep=False)
+                    if not self._send_now(c, out):
+                        self._push(c, out, time.monotonic(), keep=False)
                         wake = True
         if wake:
             self._wake()
 
-    def _send_now(self, c: Client, line: bytes, now: float) -> bool:
+    def _send_now(self, c: Client, line: bytes) -> bool:
         """Under ``_lock``: send ``line`` right away if nothing is queued before it.
 
         False: queue it. A partial send leaves the rest as the line being written, for
@@ -248,7 +247,7 @@ class SocketServer:
         except OSError:  # EAGAIN: its buffer is full; EPIPE & co: gone (the I/O thread sees)
             return False
         c.dropped = 0
-        c.progress_at = now
+        c.progress_at = time.monotonic()  # after the send: nothing before it on this path
         if n < len(line):
             c.current = memoryview(line)[n:]
             self._wake()
