@@ -134,6 +134,8 @@ class Decoder:
         self._t_ref = 0  # ... and its unwrapped device time in µs (s_ref None: none yet)
         self._pending_gap = False
         self._holes: deque[tuple[int, int]] = deque()  # recent [start, end) seq ranges lost
+        # (seq, CRC) of the BOOT report that started the stream: its duplicate is no reboot
+        self._boot_start: tuple[int, int] | None = None
 
     @classmethod
     def for_device(cls, info: DeviceInfo, *, reorder_window: int = 1024) -> Decoder:
@@ -363,7 +365,7 @@ class Decoder:
                 c.wrong_layout += 1
                 return True
         c.reports += 1
-        first, lost_before = self._sequence(seq32, n, boot, flags)
+        first, lost_before = self._sequence(seq32, n, boot, flags, crc)
         if first >= n:
             return True  # nothing new in this report
         if flags & _OVERRUN:
@@ -411,7 +413,8 @@ class Decoder:
         self._pending_gap = True
         return True
 
-    def _sequence(self, seq32: int, n: int, boot: int, flags: int) -> tuple[int, int]:
+    def _sequence(self, seq32: int, n: int, boot: int, flags: int, crc: int
+                  ) -> tuple[int, int]:
         """Advance the sequence state; returns (index of first new frame, lost_before it)."""
         c = self.counters
         if self._boot is None:
@@ -421,9 +424,12 @@ class Decoder:
             restart = (
                 boot != self._boot
                 or delta < -self._window
-                or (bool(flags & _BOOT) and delta < 0)
+                # §9.2: BOOT behind the stream is a reboot, unless it is the very report
+                # that started this stream sent again (a duplicate, dropped as such)
+                or (bool(flags & _BOOT) and delta < 0 and self._boot_start != (seq32, crc))
             )
         if restart:
+            self._boot_start = (seq32, crc) if flags & _BOOT else None
             # §9: a reset starts a new stream; lost counts gaps within one boot only, so
             # nothing before the new stream's first report is lost (a discontinuity of 1)
             lost = 1 if self._boot is not None or self._pending_gap else 0

@@ -218,3 +218,21 @@ def test_vectorized_path_equals_the_careful_path(fmt: SampleFormat, taxels: int,
     for field in ("seq", "t_device", "taxels", "lost_before"):
         assert np.array_equal(getattr(fa, field), getattr(fb, field)), field
     assert one.counters == many.counters
+
+
+def test_a_repeated_boot_report_is_a_duplicate_not_another_reset() -> None:
+    """§9.2: the first report of a boot (BOOT flag) sent twice is one boot, delivered once."""
+    dec = Decoder(T)
+    dec.feed_reports([rep(s) for s in range(0, 400, 2)], 0.0)
+    boot = rep(0, boot=9, flags=Flag.BOOT)
+    b = dec.feed_reports([boot, rep(2, boot=9), boot, rep(4, boot=9)], 0.0)
+    c = dec.counters
+    assert b.seq.tolist() == [0, 1, 2, 3, 4, 5] and b.lost_before.tolist() == [1, 0, 0, 0, 0, 0]
+    assert (c.resets, c.duplicates, c.gaps) == (1, 2, 1)
+    # in another call, and right after it: still the same boot
+    dec2 = Decoder(T)
+    assert len(dec2.feed_reports([boot], 0.0)) == 2
+    assert len(dec2.feed_reports([boot], 0.0)) == 0 and dec2.counters.duplicates == 2
+    # a BOOT report behind the stream that is not that report is a reboot, as before
+    other = rep(0, boot=9, flags=Flag.BOOT, t_us=5)
+    assert len(dec2.feed_reports([other], 0.0)) == 2 and dec2.counters.resets == 1

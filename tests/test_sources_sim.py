@@ -69,6 +69,18 @@ def test_each_fault_is_seen_and_counted(kind: str, check) -> None:
             assert b.lost_before.sum() >= 1
 
 
+@pytest.mark.parametrize("framing", ["hid", "bulk"])
+def test_a_duplicated_boot_report_is_one_reset_and_its_frames_come_once(framing: str) -> None:
+    with sim("reset@10,dup@10,reset@40,dup@40", framing=framing) as s:
+        b = take(s, 200)
+        c, inj = s.counters, s.injected
+        assert (inj.resets, inj.duplicated) == (2, 2)
+        assert (c.resets, c.duplicates) == (2, 4), c
+        assert c.frames == len(b) and int(b.lost_before.astype(bool).sum()) == 2
+        boots = np.split(b.seq, np.flatnonzero(b.lost_before))
+        assert all((np.diff(part) == 1).all() for part in boots)  # nothing twice
+
+
 def test_garbage_on_the_bulk_wire_is_skipped_without_loss() -> None:
     with sim("garbage:0.3,corrupt@5", framing="bulk") as s:
         b = take(s, 300)
@@ -227,11 +239,10 @@ def test_backends_are_imported_lazily_and_entry_points_add_schemes(monkeypatch) 
 def test_injected_counters_account_for_every_numbered_frame(framing: str, extra: str) -> None:
     """sim.frames = decoded + dropped + corrupted + overflow, under the soak's fault mix.
 
-    Not with ``dup``: a duplicated first report of a boot carries the BOOT flag again
-    and the decoder takes it for one more reboot (its frames are delivered twice); nor
-    with ``reorder``, whose late report the decoder may, after an overflow, take for
-    a restart."""
-    faults = "drop:0.02,corrupt:0.02,reset:0.005,unplug:0.004,saturate:0.01" + extra
+    With ``dup`` (a duplicated first report of a boot is a duplicate, not one more
+    reboot); not with ``reorder``, whose late report the decoder may, after an
+    overflow, take for a restart."""
+    faults = "drop:0.02,corrupt:0.02,dup:0.02,reset:0.005,unplug:0.004,saturate:0.01" + extra
     clock = FakeClock()
     with sim(faults, clock=clock, speed=1.0, downtime=0.2, reconnect=True, seed=3,
              framing=framing) as s:

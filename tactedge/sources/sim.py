@@ -22,9 +22,9 @@ truth a soak test holds the decoder's and the stream's counters against. Every f
 the device numbered was delivered, or sent in a dropped or corrupted report, or
 skipped in a device-buffer overflow: ``injected.frames = counters.frames +
 dropped_frames + corrupted_frames + overflow_frames``, exactly, for any mix of drop,
-corrupt, garbage, saturate, reset and unplug. (``dup`` and ``reorder`` break the
-equality on purpose: the decoder refuses duplicates and late frames, counted as
-such, except a duplicated boot report, which reads as one more reboot.)
+corrupt, dup, garbage, saturate, reset and unplug (a duplicate, a repeated boot report
+included, is refused and counted in ``duplicates``). (``reorder`` breaks the equality
+on purpose: after an overflow the decoder may take a late report for a restart.)
 """
 
 from __future__ import annotations
