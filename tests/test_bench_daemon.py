@@ -28,3 +28,5 @@ def test_bench_daemon_short_run_json() -> None:
     if rt["classified"]:
         assert rt["e2e_ms"]["p99"] >= rt["e2e_ms"]["p50"] > 0
         assert rt["inference_ms"]["p50"] > 0
+        own = rt["overhead_per_window_ms"]
+        assert own["max"] >= own["p99"] >= own["p50"]

@@ -205,11 +205,17 @@ def _phase(d: _Daemon, seconds: float) -> dict[str, Any]:
             q: round(out["e2e_ms"][q] - out["inference_ms"][q], 4) for q in ("p50", "p99")
         }
         # where it goes, per window: before the prediction is ready (decode, window, gate,
-        # softmax) and after it (JSON, the I/O thread, the socket, the client's wake-up)
+        # softmax) and after it (JSON, the socket, the client's wake-up); inference_ms is
+        # the model call alone (the softmax after it counts as overhead)
         before = [a - b for a, b in zip(internal, infer, strict=True)]
         after = [a - b for a, b in zip(e2e, internal, strict=True)]
         out["before_ready_ms"] = {"p50": _pct(before, 50), "p99": _pct(before, 99)}
         out["after_ready_ms"] = {"p50": _pct(after, 50), "p99": _pct(after, 99)}
+        # the goal's figure is a difference of two p99s (of ~140 windows a minute: each
+        # p99 is about the second largest); the overhead of each window itself is steadier
+        own = [a - b for a, b in zip(e2e, infer, strict=True)]
+        out["overhead_per_window_ms"] = {"p50": _pct(own, 50), "p99": _pct(own, 99),
+                                         "max": _pct(own, 100)}
     return out
 
 
@@ -311,9 +317,14 @@ def _table(doc: dict[str, Any]) -> str:
         f"p99 {_fmt(r['inference_ms']['p99'])}",
         f"  daemon overhead   p50 {_fmt(ov.get('p50'))}  p99 {_fmt(ov.get('p99'))}  "
         f"(goal <= {doc['goals']['overhead_p99_ms']} ms: {mark('overhead_p99_ms')})",
+        f"    per window (e2e - its own inference) p50 "
+        f"{_fmt(r.get('overhead_per_window_ms', {}).get('p50'))}  p99 "
+        f"{_fmt(r.get('overhead_per_window_ms', {}).get('p99'))}  max "
+        f"{_fmt(r.get('overhead_per_window_ms', {}).get('max'))}",
         f"  inside the daemon p50 {_fmt(r['in_daemon_ms']['p50'])}  "
         f"p99 {_fmt(r['in_daemon_ms']['p99'])}  (frame arrival → prediction ready)",
-        f"    of the overhead: before ready p50 {_fmt(r.get('before_ready_ms', {}).get('p50'))}"
+        f"    of the overhead: before ready (decode, window, gate, softmax) p50 "
+        f"{_fmt(r.get('before_ready_ms', {}).get('p50'))}"
         f" p99 {_fmt(r.get('before_ready_ms', {}).get('p99'))}; after ready (JSON, socket, "
         f"client) p50 {_fmt(r.get('after_ready_ms', {}).get('p50'))} "
         f"p99 {_fmt(r.get('after_ready_ms', {}).get('p99'))}",
