@@ -110,9 +110,11 @@ def prediction_lines(
     conf, lat, inf = pred.confidence, pred.latency_ms, pred.inference_ms
     total = conf + lat + inf + t_host
     if total - total == 0.0 and type(fused) is int:  # all finite (nearly always)
-        plain = _PREDICTION % (
-            seq, _json_string(pred.label), pred.index, conf, pred.t_end, pred.seq_end,
-            t_host, lat, inf, fused, _json_string(pred.model))
+        strings = _JSON_STRINGS
+        label = strings.get(pred.label) or _json_string(pred.label)
+        model = strings.get(pred.model) or _json_string(pred.model)
+        plain = _PREDICTION % (seq, label, pred.index, conf, pred.t_end, pred.seq_end, t_host,
+                               lat, inf, fused, model)
         if not probabilities:
             return plain, None
         full = _probabilities_json(pred, plain)
