@@ -559,19 +559,23 @@ def plot(result: dict[str, Any], path: Path) -> None:
         rows = [r for r in d if r["method"] == method]
         ax2.plot([r["k"] for r in rows], [100 * r["accuracy"] for r in rows], style,
                  label=f"{method}, later days")
-    same = result.get("drift_same_day", {}).get("rows", [])
+    sd = result.get("drift_same_day", {})
+    same = sd.get("rows", [])
     if same:
+        p0 = 100 * sd["references"]["parent"]
         ax2.plot([r["k"] for r in same], [100 * r["same_day"] for r in same], "D-",
-                 label="offsets+scales, same day (other set, 4 days)")
-    ax2.axhline(100 * none, color="r", lw=0.8, ls="--", label="second skin, parent as is")
+                 label=f"offsets+scales, same day (set seed {sd['seed']}, 4 days; "
+                       f"parent {p0:.0f} %)")
+    ax2.axhline(100 * none, color="r", lw=0.8, ls="--",
+                label="later days: second skin, parent as is")
     paired = result["drift"]["references"].get("original_skin_same_touches")
     if paired is not None:
         ax2.axhline(100 * paired, color="g", lw=0.8, ls=":",
-                    label="original skin, same touches")
+                    label="later days: original skin, same touches")
     if base_old is not None:
         ax2.axhline(100 * base_old, color="k", lw=0.8, ls="--", label="original skin (test split)")
         ax2.axhline(50 * (base_old + none), color="k", lw=0.6, ls="-.",
-                    label="goal: half the loss recovered")
+                    label="later days: half the loss recovered (goal)")
     ax2.set_xscale("log", base=2)
     ax2.set_xlabel(f"windows per material ({DRIFT_CLASSES} materials recorded)")
     ax2.set_ylabel("accuracy %")
