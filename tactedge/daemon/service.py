@@ -277,6 +277,10 @@ class Service:
         return True
 
     def _answer_requests(self) -> None:
+        # Nearly always nothing: a look at the queue's deque (atomic under the GIL) spares
+        # the lock and the Empty exception on the path right after a publish
+        if not self._requests.queue:
+            return
         while True:
             try:
                 cid, req = self._requests.get_nowait()
