@@ -376,9 +376,12 @@ def oracle_statistics(normalization: dict[str, Any], train_raw: npt.NDArray[Any]
 
 
 def drift(parent: bytes, base_train: Any, skin: Any, ks: tuple[int, ...],
-          memory: Any = None, twins: dict[str, Any] | None = None) -> dict[str, Any]:
+          memory: Any = None, twins: dict[str, Any] | None = None,
+          tracked: Any = None) -> dict[str, Any]:
     """Later days: the recording on day 0 of the second skin, the held-out windows days
-    1-2. The k table, and the references and oracles it is read against."""
+    1-2. The k table, and the references and oracles it is read against; ``tracked``:
+    the same campaign without the days' per-taxel offset changes (what a runtime that
+    followed each taxel's no-contact baseline exactly would see)."""
     from tactedge.runtime.bundle import Bundle
 
     names = np.array(base_train.class_names)
@@ -400,6 +403,11 @@ def drift(parent: bytes, base_train: Any, skin: Any, ks: tuple[int, ...],
     }
     for name, twin in (twins or {}).items():
         refs[name] = round(_accuracy(parent, _windows(twin, held), truth), 4)
+    if tracked is not None:
+        idx, _ = drift_split(tracked.labels, GOAL_K)
+        r = drift_refit(parent, tracked, idx, memory, "offsets+scales")
+        refs["oracle_k5_refit_with_baseline_tracking"] = round(
+            _accuracy(r.data, _windows(tracked, held), truth), 4)
     print(json.dumps(refs), file=sys.stderr, flush=True)
     rows: list[dict[str, Any]] = [{"k": 0, "method": "none (parent)",
                                    "accuracy": refs["parent"]}]
@@ -647,7 +655,8 @@ def main(argv: list[str] | None = None) -> int:
     if "drift" in parts:
         memory = drift_memory(parent, base_train)
         result["drift"] = drift(parent, base_train, second_skin(), ks, memory, twins={
-            name: second_skin(skin=0, day_changes=dc) for name, dc in TWINS.items()})
+            name: second_skin(skin=0, day_changes=dc) for name, dc in TWINS.items()},
+            tracked=second_skin(day_changes=("gain", "hardness", "force")))
         result["drift_same_day"] = drift_same_day(parent, base_train, ks, memory)
         seeds = tuple(int(v) for v in args.drift_campaigns.split(",") if v)
         result["drift_campaigns"] = drift_campaigns(parent, base_train, seeds, memory)
@@ -714,7 +723,10 @@ def drift_tables(result: dict[str, Any]) -> list[str]:
              ("oracle: the true per-taxel gains and offsets", refs.get("oracle_true_skin")),
              (f"oracle: the whole recording day's per-taxel statistics "
               f"({refs.get('recording_day_windows')} windows, all 36 classes)",
-              refs.get("oracle_recording_day_statistics"))]
+              refs.get("oracle_recording_day_statistics")),
+             ("oracle: the k = 5 refit, and each later day's per-taxel offset change followed "
+              "exactly (the same touches without the days' offset changes)",
+              refs.get("oracle_k5_refit_with_baseline_tracking"))]
     shift = refs.get("hidden_layer_recentred_k5")
     if shift:
         lines += [("k = 5 offsets+scales, the trained last layer in numpy", shift["without"]),
