@@ -163,3 +163,51 @@ def test_export_fits_the_gate_on_the_training_split() -> None:
     # Every training window passes its own gate; the idle level (raw 0) does not.
     clf = Classifier.load(b.int8)
     assert clf.in_contact(np.zeros((1, *clf.bundle.metadata.input_shape[2:]), np.uint8)).sum() == 0
+
+
+def test_after_a_reload_that_changes_only_the_gate_the_stream_follows_it(tmp_path: Path) -> None:
+    clf = gated(tmp_path)
+    first, second = sweeps(STREAM), sweeps(STREAM)
+    second = FrameBatch(seq=second.seq + 140, t_device=second.t_device, t_host=second.t_host,
+                        taxels=second.taxels, lost_before=second.lost_before)
+    stream = clf.stream(ListSource([first, second]), emit_no_contact=True)
+    before = [next(stream) for _ in range(len(ENDS))]
+    assert [p.label is not None for p in before] == IN_CONTACT.tolist()
+    # the same window and normalization, a gate nothing passes: the windower is kept
+    closed = {**GATE, "frame_threshold": 5.0}
+    clf.reload(write_bundle(tmp_path / "closed.onnx", make_metadata(contact=closed)))
+    after = list(stream)
+    assert after and all(p.label is None for p in after)
+    assert stream.stats.no_contact == int((~IN_CONTACT).sum()) + len(after)
+
+
+def test_stream_verdicts_equal_the_gate_on_the_same_windows_across_gaps(tmp_path: Path) -> None:
+    from tactedge.preprocess import Normalizer, Windower
+
+    clf = gated(tmp_path)
+    gate = clf.contact_gate
+    assert gate is not None
+    rng = np.random.default_rng(4)
+    # levels straddling the threshold (normalized -0.5 is raw 75), in chunks, one gap
+    levels = np.repeat(rng.choice([60, 72, 74, 75, 76, 78, 90], 60), 9)
+    taxels = np.clip(levels[:, None] + rng.normal(0, 2, (levels.size, T)), 0, 255)
+    n = levels.size
+    seq = np.arange(n, dtype=np.int64)
+    lost = np.zeros(n, np.int64)
+    lost[300] = 3
+    batch = FrameBatch(seq=seq, t_device=seq * 1333, t_host=np.full(n, time.monotonic()),
+                       taxels=taxels.astype(np.uint8), lost_before=lost)
+    chunks = [FrameBatch(seq=batch.seq[a:a + 7], t_device=batch.t_device[a:a + 7],
+                         t_host=batch.t_host[a:a + 7], taxels=batch.taxels[a:a + 7],
+                         lost_before=batch.lost_before[a:a + 7]) for a in range(0, n, 7)]
+    stream = clf.stream(ListSource(chunks), emit_no_contact=True)
+    got = [(p.seq_end, p.label is not None) for p in stream]
+    # the reference: the same windows through the numpy gate (split at the gap)
+    norm = Normalizer.from_dict(clf.metadata.normalization)
+    want = []
+    for a, b in ((0, 300), (300, n)):
+        w = Windower(L, STRIDE, T, normalizer=norm)
+        out = w.push(batch.taxels[a:b])
+        verdict = gate.in_contact(out.data)
+        want += [(a + int(e) - 1, bool(v)) for e, v in zip(out.end, verdict, strict=True)]
+    assert got == want and {v for _, v in got} == {True, False}
