@@ -348,7 +348,7 @@ class PredictionStream(Iterator[Prediction]):
         if read is None:
             raise ConfigError("poll() needs a source with read(timeout), e.g. a FrameSource")
         batch: FrameBatch = read(timeout)
-        return list(self._process(batch))
+        return self._process(batch)
 
     def _make_windower(self, meta: BundleMetadata) -> Any:
         from tactedge.preprocess import Normalizer, Windower
@@ -361,8 +361,11 @@ class PredictionStream(Iterator[Prediction]):
                         frame_threshold=_gate_threshold(self._serving))
 
     def _run(self) -> Generator[Prediction, None, None]:
+        stats = self.stats
         for batch in self._source:
-            yield from self._process(batch)
+            for p in self._process(batch, count=False):
+                stats.predictions += p.index >= 0  # as yielded: a consumer may stop early
+                yield p
 
     def _follow_reload(self) -> None:
         """Take the classifier's new model, unless this stream's source cannot feed it."""
@@ -389,11 +392,17 @@ class PredictionStream(Iterator[Prediction]):
         else:
             self._windower.frame_threshold = _gate_threshold(new_serving)
 
-    def _process(self, batch: FrameBatch) -> Iterator[Prediction]:
-        """Everything one batch does: split at gaps, window, gate, classify."""
+    def _process(self, batch: FrameBatch, count: bool = True) -> list[Prediction]:
+        """Everything one batch does: split at gaps, window, gate, classify.
+
+        Plain calls and lists, no generators: the daemon classifies ten windows a
+        second, so each of these steps runs on a cold CPU (see ``docs/daemon.md``).
+        ``count``: add the classified windows to ``stats.predictions`` (the iterator
+        counts them as it yields them instead)."""
+        out: list[Prediction] = []
         n = len(batch)
         if n == 0:
-            return  # a read timeout; nothing to do
+            return out  # a read timeout; nothing to do
         stats = self.stats
         if self._clf._serving is not self._serving and self._clf._serving is not self._refused:
             self._follow_reload()
@@ -401,23 +410,28 @@ class PredictionStream(Iterator[Prediction]):
         stats.frames += n
         lost = batch.lost_before
         if not lost.any():  # nearly every batch: one run of frames, nothing lost before it
-            yield from self._segment(batch, 0, batch.taxels)
-            return
-        cuts = np.flatnonzero(lost > 0)
-        stats.lost_frames += int(lost[cuts].sum())
-        starts = [0, *[int(c) for c in cuts if c > 0], n]
-        for a, b in zip(starts[:-1], starts[1:], strict=True):
-            if lost[a] > 0 and self._windower.frames_pushed > 0:
-                self._windower.mark_gap()
-                stats.gaps += 1
-            yield from self._segment(batch, a, batch.taxels[a:b])
+            classified = self._segment(batch, 0, batch.taxels, out)
+        else:
+            cuts = np.flatnonzero(lost > 0)
+            stats.lost_frames += int(lost[cuts].sum())
+            starts = [0, *[int(c) for c in cuts if c > 0], n]
+            classified = 0
+            for a, b in zip(starts[:-1], starts[1:], strict=True):
+                if lost[a] > 0 and self._windower.frames_pushed > 0:
+                    self._windower.mark_gap()
+                    stats.gaps += 1
+                classified += self._segment(batch, a, batch.taxels[a:b], out)
+        if count:
+            stats.predictions += classified
+        return out
 
-    def _segment(self, batch: FrameBatch, a: int, frames: npt.NDArray[Any]) -> Iterator[Prediction]:
+    def _segment(
+        self, batch: FrameBatch, a: int, frames: npt.NDArray[Any], out: list[Prediction]
+    ) -> int:
         """Frames ``a ..`` of ``batch`` (no gap among them): window, gate, classify.
 
-        Kept to few operations per window on purpose: the daemon classifies ten windows
-        a second, so every one of these runs on a cold CPU (see ``docs/daemon.md``).
-        Windows come back in time order, classified and (``emit_no_contact``) idle."""
+        Appends the windows' predictions to ``out`` in time order, classified and
+        (``emit_no_contact``) idle; returns how many were classified."""
         serving, windower, stats = self._serving, self._windower, self.stats
         base = windower.frames_pushed
         win = windower.push(frames)
@@ -425,7 +439,7 @@ class PredictionStream(Iterator[Prediction]):
         ends: list[int] = win.end.tolist()
         m = len(ends)
         if m == 0:
-            return
+            return 0
         stats.windows += m
         spans: list[bool] = win.spans_gap.tolist()
         gate = serving.gate
@@ -451,16 +465,13 @@ class PredictionStream(Iterator[Prediction]):
             take.append(i)
             timeline.append(i)
         if not timeline:
-            return
-        # per window: its last frame's index in the batch, and that frame's times
-        t_device, seqs, t_host = batch.t_device, batch.seq, batch.t_host
+            return 0
+        # per window: its last frame's index in the batch
         last = [a + e - 1 - base for e in ends]
         if len(take) == len(timeline):  # nothing idle to interleave
             data = win.data if len(take) == m else np.ascontiguousarray(win.data[take])
-            for p in self._classify(serving, data, [last[i] for i in take], batch):
-                stats.predictions += 1  # as yielded: a consumer may stop in mid-batch
-                yield p
-            return
+            out += self._classify(serving, data, [last[i] for i in take], batch)
+            return len(take)
         now = time.monotonic()
         classified: Iterator[Prediction] = iter(())
         if take:
@@ -468,14 +479,15 @@ class PredictionStream(Iterator[Prediction]):
             classified = iter(self._classify(serving, data, [last[i] for i in take], batch))
         kept = set(take)
         digest = serving.bundle.digest
+        t_device, seqs, t_host = batch.t_device, batch.seq, batch.t_host
         for i in timeline:
             if i in kept:
-                stats.predictions += 1
-                yield next(classified)
+                out.append(next(classified))
                 continue
             j = last[i]
-            yield Prediction(None, -1, 0.0, _NO_PROBS, t_device.item(j),
-                             (now - t_host.item(j)) * 1e3, 0.0, seqs.item(j), digest)
+            out.append(Prediction(None, -1, 0.0, _NO_PROBS, t_device.item(j),
+                                  (now - t_host.item(j)) * 1e3, 0.0, seqs.item(j), digest))
+        return len(take)
 
     def _classify(
         self, serving: _Serving, data: F32, last: list[int], batch: FrameBatch
