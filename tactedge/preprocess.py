@@ -106,6 +106,8 @@ else:
             raise PreprocessError(f"C core refused {what}: {_ERRORS.get(rc, f'error {rc}')}")
         return rc
 
+    from_buffer = ffi.from_buffer
+
     def _ptr(kind: str, arr: NDArray[Any]) -> Any:
         return ffi.from_buffer(kind, arr)
 
@@ -200,6 +202,7 @@ else:
         def frame_threshold(self, value: float | None) -> None:
             t = _ref._frame_threshold(value)
             self._frame_threshold = t
+            self._thr_on = t is not None
             if t is None:
                 self._thr_c = ffi.NULL
                 return
@@ -230,36 +233,35 @@ else:
                 and x.flags.c_contiguous
             ):
                 x = self._frames(frames)
+            # Every window costs each of the calls below on a cold CPU (the daemon's
+            # case): return codes are looked at inline, buffers handed over directly.
             n = x.shape[0]
-            m = _check(lib.te_windower_count(self._c, n), "the push")
-            if m == 0:
-                _check(
-                    lib.te_windower_push(
-                        self._c, _ptr("char[]", x), _FRAME_DTYPE[x.dtype], n,
-                        ffi.NULL, 0, ffi.NULL, ffi.NULL, ffi.NULL, ffi.NULL,
-                    ),
-                    "the push",
+            m = lib.te_windower_count(self._c, n)
+            if m <= 0:
+                rc = m if m < 0 else lib.te_windower_push(
+                    self._c, from_buffer("char[]", x), _FRAME_DTYPE[x.dtype], n,
+                    ffi.NULL, 0, ffi.NULL, ffi.NULL, ffi.NULL, ffi.NULL,
                 )
+                if rc < 0:
+                    _check(rc, "the push")
                 return self._none
             data = np.empty((m, self.length, self.taxels), dtype=np.float32)
             end = np.empty(m, dtype=np.int64)
             spans = np.empty(m, dtype=np.bool_)
-            thr = self._thr_c
             # with a normalizer in numpy, the count must be taken after it: below
-            fused = thr != ffi.NULL and (self.normalizer is None or self._norm_c != ffi.NULL)
+            fused = self._thr_on and (self.normalizer is None or self._norm_c != ffi.NULL)
             above = np.empty(m, dtype=np.int64) if fused else None
             c = self._counts
             c.nonfinite = c.saturated = 0
-            _check(
-                lib.te_windower_push_gated(
-                    self._c, _ptr("char[]", x), _FRAME_DTYPE[x.dtype], n,
-                    _ptr("float[]", data), m, _ptr("int64_t[]", end),
-                    _ptr("uint8_t[]", spans.view(np.uint8)), self._norm_c, c,
-                    thr if fused else ffi.NULL,
-                    _ptr("int64_t[]", above) if above is not None else ffi.NULL,
-                ),
-                "the push",
+            rc = lib.te_windower_push_gated(
+                self._c, from_buffer("char[]", x), _FRAME_DTYPE[x.dtype], n,
+                from_buffer("float[]", data), m, from_buffer("int64_t[]", end),
+                from_buffer("uint8_t[]", spans), self._norm_c, c,  # bool: one byte each
+                self._thr_c if fused else ffi.NULL,
+                from_buffer("int64_t[]", above) if above is not None else ffi.NULL,
             )
+            if rc < 0:
+                _check(rc, "the push")
             norm = self.normalizer
             if norm is not None:
                 if self._norm_c == ffi.NULL:
@@ -267,7 +269,7 @@ else:
                 else:
                     norm.nonfinite += int(c.nonfinite)
                     norm.saturated += int(c.saturated)
-            if thr != ffi.NULL and above is None:
+            if self._thr_on and above is None:
                 above = frames_above(data, cast(float, self._frame_threshold))
             return Windows(data, end, spans, above)
 
@@ -279,7 +281,8 @@ else:
             z = np.array(logits, dtype=np.float32, ndmin=2)
         rows, k = z.shape
         if rows == 1:  # the daemon's case: the argmax comes back as the return value
-            return z, [_check(lib.te_softmax(_ptr("float[]", z), 1, k, ffi.NULL), "the softmax")]
+            best1 = lib.te_softmax(from_buffer("float[]", z), 1, k, ffi.NULL)
+            return z, [best1 if best1 >= 0 else _check(best1, "the softmax")]
         if rows == 0:
             return z, []
         best = ffi.new("int64_t[]", rows)
