@@ -74,5 +74,5 @@ def test_comparison_runs_and_fine_tuning_learns(tmp_path) -> None:  # type: igno
     path = tmp_path / "result.json"
     path.write_text(json.dumps(result))
     png = tmp_path / "plot.png"
-    assert main(["--tables", str(path), "--plot", str(png)]) == 0
+    assert main(["--tables", str(path), str(path), "--plot", str(png)]) == 0
     assert png.read_bytes()[:4] == b"\x89PNG"

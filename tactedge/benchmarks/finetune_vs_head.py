@@ -83,6 +83,7 @@ class Corpus:
     skin: Any  # a second skin, the base's classes
     new_classes: tuple[int, ...]
     drift_classes: tuple[int, ...]
+    base_val: Any = None  # the run's validation split (choosing the recipe, never scoring)
 
 
 def _first(ds: Any, classes: tuple[int, ...] | range, start: int, stop: int | None) -> I64:
@@ -267,8 +268,12 @@ def _shots_of(pool: I64, labels: I64, k: int) -> I64:
 
 def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
             recipe: Recipe, work: Path, parts: tuple[str, ...] = ("new", "drift"),
-            repeats: int = 200, log: Any = None) -> dict[str, Any]:
-    """Both arms, both scenarios, every k: the result document (see the module docstring)."""
+            repeats: int = 200, log: Any = None,
+            reuse_ft: dict[tuple[str, int], dict[str, Any]] | None = None) -> dict[str, Any]:
+    """Both arms, both scenarios, every k: the result document (see the module docstring).
+    ``reuse_ft``: fine-tuning rows of an earlier run by ``(scenario, k)``, whose bundles are
+    still in ``work``: not trained again (only the head-only arm reruns; accuracy and
+    latency are measured again on the kept bundle)."""
     from tactedge.preprocess import Normalizer
     from tactedge.recalibrate import Options, Shots, recalibrate
     from tactedge.runtime.bundle import Bundle
@@ -317,17 +322,24 @@ def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
                 bundles[arm] = r.data
                 k_rows.append({"k": k, "arm": arm, **_since(t),
                                "converged": r.report.get("convergence", {}).get("converged")})
-            train = np.concatenate([at["train"], shot_idx])
-            groups = labels[train].copy()
-            if scenario == "drift":  # each recorded class on the new skin is its own group
-                groups[at["train"].size:] += len(names)
-            x = norm(_windows(ds, train))
-            model, cost = finetune(run_dir, x, labels[train], groups, len(names), recipe)
-            del x
             out = work / f"{scenario}_k{k}.onnx"
-            cost.update(_export(run_dir, model, names, path, train,
-                                np.concatenate([at["test"], at["held"]]), out,
-                                {"scenario": scenario, "k": k, "recipe": asdict(recipe)}))
+            old = (reuse_ft or {}).get((scenario, k))
+            if old is not None and out.exists():
+                keep = ("fit_wall_s", "fit_cpu_s", "load_1min", "train_loss", "windows",
+                        "steps", "export_wall_s", "export_note")
+                cost = {key: old[key] for key in keep if key in old}
+                cost["reused"] = True
+            else:
+                train = np.concatenate([at["train"], shot_idx])
+                groups = labels[train].copy()
+                if scenario == "drift":  # each recorded class on the new skin: its own group
+                    groups[at["train"].size:] += len(names)
+                x = norm(_windows(ds, train))
+                model, cost = finetune(run_dir, x, labels[train], groups, len(names), recipe)
+                del x
+                cost.update(_export(run_dir, model, names, path, train,
+                                    np.concatenate([at["test"], at["held"]]), out,
+                                    {"scenario": scenario, "k": k, "recipe": asdict(recipe)}))
             bundles["full fine-tuning"] = out.read_bytes()
             k_rows.append({"k": k, "arm": "full fine-tuning", **cost})
             lat = _latency(bundles, pmeta.window.length, pmeta.geometry.taxels, repeats)
@@ -367,7 +379,42 @@ def standard_corpus(run_dir: Path, new_per_class: int = 30) -> Corpus:
     drift = tuple(int(c) for c in np.random.default_rng(0).choice(k, min(DRIFT_CLASSES, k),
                                                                    replace=False))
     return Corpus(_subset(base, sp.train), _subset(base, sp.test), new, skin,
-                  tuple(range(k, k + NEW_MATERIALS)), drift)
+                  tuple(range(k, k + NEW_MATERIALS)), drift, _subset(base, sp.val))
+
+
+def choose_recipe(run_dir: Path, corpus: Corpus, k: int, recipes: dict[str, Recipe],
+                  log: Any = None) -> list[dict[str, Any]]:
+    """The fine-tuning recipes tried before the comparison, on windows it never scores:
+    new materials from the first k sweeps, validated on their sweeps k+1..16 (the held-out
+    ones start at 17), the old classes on the base run's validation split; fp32 in torch."""
+    import torch
+
+    from tactedge.preprocess import Normalizer
+    from tactedge.train.evaluate import predict_logits
+    from tactedge.train.run import read_config
+
+    norm = Normalizer.from_dict(read_config(run_dir)["normalization"])
+    tr, va, new = corpus.base_train, corpus.base_val, corpus.new
+    n_old = len(tr.class_names)
+    shots = _first(new, corpus.new_classes, 0, k)
+    val_new = _first(new, corpus.new_classes, k, SHOTS_MAX)
+    relabel = {c: n_old + j for j, c in enumerate(corpus.new_classes)}
+    x = norm(np.concatenate([_windows(tr, np.arange(len(tr.labels))), _windows(new, shots)]))
+    y = np.concatenate([tr.labels, [relabel[int(c)] for c in new.labels[shots]]]).astype(np.int64)
+    xv_new, yv_new = norm(_windows(new, val_new)), np.array(
+        [relabel[int(c)] for c in new.labels[val_new]])
+    xv_old, yv_old = norm(_windows(va, np.arange(len(va.labels)))), va.labels
+    rows = []
+    for name, recipe in recipes.items():
+        model, cost = finetune(run_dir, x, y, y, n_old + len(relabel), recipe)
+        torch.set_num_threads(1)
+        rows.append({"recipe": name, **asdict(recipe), "k": k,
+                     "val_new": round(float((predict_logits(model, xv_new).argmax(1) == yv_new)
+                                            .mean()), 4),
+                     "val_old": round(float((predict_logits(model, xv_old).argmax(1) == yv_old)
+                                            .mean()), 4), **cost})
+        (log or (lambda r: None))(rows[-1])
+    return rows
 
 
 # --- output ---------------------------------------------------------------------------------
@@ -488,13 +535,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--new-per-class", type=int, default=30)
     ap.add_argument("--reuse", default=None, metavar="RESULT.json",
                     help="keep this earlier result's scenarios that --parts does not run")
+    ap.add_argument("--reuse-ft", action="store_true",
+                    help="with --reuse and the same --work: keep its fine-tuned bundles and "
+                         "their fit figures, rerun only the head-only arm")
     ap.add_argument("--json", default=None, metavar="PATH", help="write the result here")
     ap.add_argument("--plot", default=None, metavar="PNG")
-    ap.add_argument("--tables", default=None, metavar="RESULT.json",
-                    help="only print the page's tables (and --plot) from an earlier result")
+    ap.add_argument("--tables", default=None, nargs="+", metavar="RESULT.json",
+                    help="only print the page's tables (and --plot, --json) from earlier "
+                         "results (one per scenario, say: the first holding it wins)")
     args = ap.parse_args(argv)
     if args.tables:
-        result = json.loads(Path(args.tables).read_text())
+        docs = [json.loads(Path(p).read_text()) for p in args.tables]
+        result = dict(docs[0])
+        for doc in docs[1:]:
+            for scenario in ("new", "drift"):
+                if scenario not in result and scenario in doc:
+                    result[scenario] = doc[scenario]
+                    result["base_latency"] = result.get("base_latency", []) + [
+                        r for r in doc.get("base_latency", []) if r["scenario"] == scenario]
+        result["goal_5_shots"] = goal(result)
     else:
         if not (args.run and args.bundle):
             ap.error("--run and --bundle are needed (or --tables)")
@@ -507,11 +566,18 @@ def main(argv: list[str] | None = None) -> int:
         def log(row: dict[str, Any]) -> None:
             print(json.dumps(row), file=sys.stderr, flush=True)
 
+        reuse_ft = None
+        if args.reuse_ft:
+            if not (args.reuse and args.work):
+                ap.error("--reuse-ft needs --reuse and --work")
+            earlier = json.loads(Path(args.reuse).read_text())
+            reuse_ft = {(sc, r["k"]): r for sc in ("new", "drift") for r in earlier.get(sc, [])
+                        if r["arm"] == "full fine-tuning"}
         with tempfile.TemporaryDirectory() as tmp:
             work = Path(args.work or tmp)
             work.mkdir(parents=True, exist_ok=True)
             result = compare(run_dir, Path(args.bundle), corpus, ks, recipe, work, parts,
-                             args.repeats, log)
+                             args.repeats, log, reuse_ft)
         if args.reuse:
             old = json.loads(Path(args.reuse).read_text())
             for scenario in ("new", "drift"):
@@ -519,10 +585,10 @@ def main(argv: list[str] | None = None) -> int:
                     result[scenario] = old[scenario]
                     result.setdefault("reused", []).append(scenario)
         result["goal_5_shots"] = goal(result)
-        if args.json:
-            from tactedge._atomic import atomic_write_text
+    if args.json:
+        from tactedge._atomic import atomic_write_text
 
-            atomic_write_text(args.json, json.dumps(result, indent=1))
+        atomic_write_text(args.json, json.dumps(result, indent=1))
     print(tables(result))
     if args.plot:
         plot(result, Path(args.plot))
