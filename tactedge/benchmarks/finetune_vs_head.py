@@ -45,7 +45,8 @@ import numpy.typing as npt
 from tactedge._machine import cpu_model
 from tactedge.benchmarks.recalibration import _accuracy, _latency, _subset, _windows
 
-__all__ = ["KS", "Corpus", "Recipe", "balanced_order", "compare", "main", "tables"]
+__all__ = ["KS", "Corpus", "Recipe", "balanced_order", "choose_recipe", "compare", "finetune",
+           "main", "merge", "standard_corpus", "tables"]
 
 KS = (1, 2, 4, 5, 8, 16)  # 5: the goal figure
 SHOTS_MAX = 16  # the first k ≤ 16 sweeps of a class are its shots; the rest are held out
@@ -63,9 +64,10 @@ class Recipe:
     full of repeated shots would corrupt them; BN's scale and shift still train), dropout
     as trained, the last epoch kept (no validation windows: they would be extra labels).
     New classes' rows of the last layer start at their shots' mean hidden activation,
-    scaled to the old rows' norm (imprinting)."""
+    scaled to the old rows' norm (imprinting). Chosen by :func:`choose_recipe` at k = 5
+    among 12 epochs / 6 epochs / 6 epochs with the head at 1e-4 (``docs/recalibration.md``)."""
 
-    epochs: int = 12
+    epochs: int = 6
     per_group: int = 16
     batch_size: int = 36
     head_lr: float = 1e-3
@@ -431,6 +433,27 @@ def goal(result: dict[str, Any], k: int = 5) -> dict[str, Any] | None:
             "met": gap <= 5.0}
 
 
+def merge(docs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One result from several (runs split by scenario or by k): every ``(k, arm)`` row of
+    each scenario, the first document holding it wins; sorted by k."""
+    result = {k: v for k, v in docs[0].items() if k not in ("new", "drift", "base_latency")}
+    result["merged_from"] = len(docs)
+    for scenario in ("new", "drift"):
+        rows: dict[tuple[int, str], dict[str, Any]] = {}
+        for doc in docs:
+            for r in doc.get(scenario, []):
+                rows.setdefault((r["k"], r["arm"]), r)
+        if rows:
+            result[scenario] = sorted(rows.values(), key=lambda r: r["k"])
+    seen = {(r["scenario"], r["k"]): r for doc in reversed(docs)
+            for r in doc.get("base_latency", [])}
+    result["base_latency"] = sorted(seen.values(), key=lambda r: (r["scenario"], r["k"]))
+    result["ks"] = sorted({r["k"] for sc in ("new", "drift") for r in result.get(sc, [])
+                           if r["k"]})
+    result["goal_5_shots"] = goal(result)
+    return result
+
+
 def tables(result: dict[str, Any]) -> str:
     """The page's tables, from a result document."""
     out = []
@@ -545,15 +568,7 @@ def main(argv: list[str] | None = None) -> int:
                          "results (one per scenario, say: the first holding it wins)")
     args = ap.parse_args(argv)
     if args.tables:
-        docs = [json.loads(Path(p).read_text()) for p in args.tables]
-        result = dict(docs[0])
-        for doc in docs[1:]:
-            for scenario in ("new", "drift"):
-                if scenario not in result and scenario in doc:
-                    result[scenario] = doc[scenario]
-                    result["base_latency"] = result.get("base_latency", []) + [
-                        r for r in doc.get("base_latency", []) if r["scenario"] == scenario]
-        result["goal_5_shots"] = goal(result)
+        result = merge([json.loads(Path(p).read_text()) for p in args.tables])
     else:
         if not (args.run and args.bundle):
             ap.error("--run and --bundle are needed (or --tables)")
