@@ -24,7 +24,8 @@ bundle (``export_run``, the command's own pipeline) for fine-tuning.
 Figures per arm and k: accuracy, fit wall and CPU seconds (this process, 1 thread) and the
 1-minute load average, the bundle's batch-1 one-thread latency (``Bundle.run``,
 interleaved with the base and the other arm's bundle, so the head applied in numpy is
-counted) and size. torch is imported only by the fine-tuning arm.
+counted) and size. torch is imported only by the fine-tuning arm. A long comparison can
+be split over processes (``--parts``, ``--ks``) and merged (``--tables A.json B.json``).
 """
 
 from __future__ import annotations
@@ -497,6 +498,9 @@ def plot(result: dict[str, Any], path: Path) -> None:
     styles = {"head-only logreg": "o-", "head-only prototype": "s--",
               "head-only offsets+scales": "s--", "head-only offsets+scales+head": "o-",
               "full fine-tuning": "D-"}
+    colors = {"head-only logreg": "C0", "head-only prototype": "C2",
+              "head-only offsets+scales": "C0", "head-only offsets+scales+head": "C2",
+              "full fine-tuning": "C3"}
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.3))
     ax1, ax2, ax3 = axes
     for arm in ("head-only logreg", "head-only prototype", "full fine-tuning"):
@@ -504,9 +508,9 @@ def plot(result: dict[str, Any], path: Path) -> None:
         if rows:
             ks = [r["k"] for r in rows]
             ax1.plot(ks, [100 * r["new_accuracy"] for r in rows], styles[arm],
-                     label=f"6 new, {arm}")
+                     color=colors[arm], label=f"6 new, {arm}")
             ax1.plot(ks, [100 * r["old_accuracy"] for r in rows], styles[arm], alpha=0.35,
-                     label=f"36 old, {arm}")
+                     color=colors[arm], label=f"36 old, {arm}")
     if "base_old_accuracy" in result:
         ax1.axhline(100 * result["base_old_accuracy"], color="k", lw=0.8, ls=":",
                     label="36 old, base")
@@ -516,7 +520,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
         rows = [r for r in d if r["arm"] == arm]
         if rows:
             ax2.plot([r["k"] for r in rows], [100 * r["accuracy"] for r in rows], styles[arm],
-                     label=arm)
+                     color=colors[arm], label=arm)
     none = [r["accuracy"] for r in d if r["k"] == 0]
     if none:
         ax2.axhline(100 * none[0], color="r", lw=0.8, ls="--", label="second skin, base as is")
@@ -527,7 +531,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
         for arm in sorted({r["arm"] for r in result.get(scenario, []) if "fit_wall_s" in r}):
             rows = [r for r in result[scenario] if r["arm"] == arm]
             ax3.plot([r["k"] for r in rows], [r["fit_cpu_s"] for r in rows],
-                     styles[arm][0] + mark, label=f"{scenario}: {arm}")
+                     styles[arm][0] + mark, color=colors[arm], label=f"{scenario}: {arm}")
     ax3.set_yscale("log")
     ax3.set_ylabel("fit CPU s (1 thread)")
     ax3.set_title("fit time")
