@@ -21,7 +21,6 @@ import json
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
@@ -33,34 +32,13 @@ URL = f"sim://?rate={bench.RATE}&seed=1&material=5"
 
 
 def _phase(d: Any, seconds: float, rec: dict[str, list[float]]) -> None:
-    s, f, _ = bench._connect(d.sock_path)
-    cpu0 = wall0 = None
-    s.settimeout(5.0)
-    try:
-        while True:
-            line = f.readline()
-            now = time.monotonic()
-            if not line:
-                raise SystemExit("the daemon closed the connection")
-            ev = json.loads(line)
-            if ev.get("event") != "prediction":
-                continue
-            if cpu0 is None or wall0 is None:
-                cpu0, wall0 = bench._cpu_seconds(d.proc.pid), now
-                continue
-            ms = (now - float(ev["t_host"])) * 1e3
-            if ev.get("label") is None:
-                rec["idle"].append(ms)
-            else:
-                rec["e2e"].append(ms)
-                rec["inf"].append(float(ev["inference_ms"]))
-                rec["int"].append(float(ev["latency_ms"]))
-            if now - wall0 >= seconds:
-                break
-        rec["cpu"].append(bench._cpu_seconds(d.proc.pid) - cpu0)
-        rec["wall"].append(time.monotonic() - wall0)
-    finally:
-        s.close()
+    got, _ = bench.read_predictions(d, seconds)
+    rec["e2e"] += got.e2e
+    rec["inf"] += got.infer
+    rec["int"] += got.internal
+    rec["idle"] += got.idle
+    rec["cpu"].append(got.cpu_s)
+    rec["wall"].append(got.wall_s)
 
 
 def _pcts(x: list[float]) -> dict[str, float | None]:

@@ -146,15 +146,24 @@ def _pct(x: list[float], q: float) -> float | None:
     return round(float(np.percentile(x, q)), 4) if x else None
 
 
-def _phase(d: _Daemon, seconds: float) -> dict[str, Any]:
-    """Read predictions for ``seconds``; CPU and wall from the first event on."""
+@dataclass
+class Samples:
+    """What one client read from a running daemon: per window, in ms (and CPU seconds)."""
+
+    e2e: list[float] = field(default_factory=list)  # classified: client receipt - t_host
+    infer: list[float] = field(default_factory=list)  # their inference_ms
+    internal: list[float] = field(default_factory=list)  # their latency_ms (ready - arrival)
+    idle: list[float] = field(default_factory=list)  # not in contact: end to end
+    events: int = 0
+    cpu_s: float = 0.0
+    wall_s: float = 0.0
+
+
+def read_predictions(d: _Daemon, seconds: float) -> tuple[Samples, dict[str, Any]]:
+    """Read prediction events for ``seconds`` (``hello`` too); CPU and wall from the first
+    event on, so the samples are of the steady state."""
     s, f, hello = _connect(d.sock_path)
-    e2e: list[float] = []
-    e2e_all: list[float] = []
-    e2e_idle: list[float] = []  # windows not in contact: no inference, the pipeline alone
-    infer: list[float] = []
-    internal: list[float] = []
-    n_events = classified = 0
+    out = Samples()
     cpu0 = wall0 = None
     s.settimeout(5.0)
     try:
@@ -166,33 +175,39 @@ def _phase(d: _Daemon, seconds: float) -> dict[str, Any]:
             ev = json.loads(line)
             if ev.get("event") != "prediction":
                 continue
-            if cpu0 is None:  # the clock starts at the first prediction: steady state
+            if cpu0 is None or wall0 is None:  # the clock starts at the first prediction
                 cpu0, wall0 = _cpu_seconds(d.proc.pid), now
                 continue
-            n_events += 1
+            out.events += 1
             ms = (now - float(ev["t_host"])) * 1e3
-            e2e_all.append(ms)
             if ev.get("label") is None:
-                e2e_idle.append(ms)
+                out.idle.append(ms)
             else:
-                classified += 1
-                e2e.append(ms)
-                infer.append(float(ev["inference_ms"]))
-                internal.append(float(ev["latency_ms"]))
-            if now - wall0 >= seconds:  # type: ignore[operator]
+                out.e2e.append(ms)
+                out.infer.append(float(ev["inference_ms"]))
+                out.internal.append(float(ev["latency_ms"]))
+            if now - wall0 >= seconds:
                 break
-        cpu1, wall1 = _cpu_seconds(d.proc.pid), time.monotonic()
+        out.cpu_s, out.wall_s = _cpu_seconds(d.proc.pid) - cpu0, time.monotonic() - wall0
     finally:
         s.close()
-    assert cpu0 is not None and wall0 is not None
-    wall = wall1 - wall0
+    return out, hello
+
+
+def _phase(d: _Daemon, seconds: float) -> dict[str, Any]:
+    """Read predictions for ``seconds``; CPU and wall from the first event on."""
+    got, hello = read_predictions(d, seconds)
+    e2e, e2e_idle, infer, internal = got.e2e, got.idle, got.infer, got.internal
+    e2e_all = e2e + e2e_idle
+    n_events, classified = got.events, len(e2e)
+    wall = got.wall_s
     out: dict[str, Any] = {
         "seconds": round(wall, 2),
         "events": n_events,
         "events_per_s": round(n_events / wall, 2),
         "classified": classified,
-        "cpu_s": round(cpu1 - cpu0, 3),
-        "cpu_share": round((cpu1 - cpu0) / wall, 4),
+        "cpu_s": round(got.cpu_s, 3),
+        "cpu_share": round(got.cpu_s / wall, 4),
         "e2e_ms": {"p50": _pct(e2e, 50), "p99": _pct(e2e, 99), "max": _pct(e2e, 100)},
         "e2e_all_windows_ms": {"p50": _pct(e2e_all, 50), "p99": _pct(e2e_all, 99)},
         "e2e_no_contact_ms": {"p50": _pct(e2e_idle, 50), "p99": _pct(e2e_idle, 99)},
