@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import os
+import signal
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -18,6 +19,15 @@ settings.register_profile(
 )
 settings.register_profile("dev", deadline=None, max_examples=60)
 settings.load_profile(os.environ.get("TACTEDGE_HYPOTHESIS", "ci"))
+
+# A suite started in the background by a non-interactive shell (`cmd &`, nohup, some CI
+# runners) inherits SIGINT ignored, and so would every command the tests start: Python
+# keeps an inherited SIG_IGN, so the Ctrl-C tests' children would never see their
+# SIGINT (the CLI rightly leaves an ignored SIGINT ignored, as a background job should).
+# Any handler here is reset to the default across exec, so the children get Python's
+# usual KeyboardInterrupt.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # Preprocessing tests run on both backends: the C core (when built) and the numpy reference.
 BACKENDS = [pytest.param(ref, id="numpy")]
