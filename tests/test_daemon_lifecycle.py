@@ -171,6 +171,7 @@ def test_reload_by_name_needs_a_models_dir(tmp_path: Path) -> None:
         assert d.stop() == 0
 
 
+@pytest.mark.slow  # a real unplug, 4 s of waiting for the skin to come back
 def test_unplug_and_replug(tmp_path: Path) -> None:
     tiny = write_bundle(tmp_path / "m.onnx")
     src = "sim://?material=1&seed=3&speed=1&faults=unplug@100&downtime=3"

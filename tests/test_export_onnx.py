@@ -60,6 +60,7 @@ def test_unknown_form_is_refused() -> None:
         build_export_module(_model(), "winograd")  # type: ignore[arg-type]
 
 
+@pytest.mark.slow  # two torch exports through the onnx checker
 @pytest.mark.parametrize("form", ["conv2d", "taxel-major"])
 def test_onnx_graph_contract(form: str) -> None:
     m = _model()
