@@ -35,6 +35,7 @@ if TYPE_CHECKING:
     from tactedge.preprocess import Normalizer
 
 __all__ = [
+    "CHUNK",
     "MAX_NONFINITE_FRACTION",
     "check_matches",
     "fit_normalizer",
@@ -44,7 +45,7 @@ __all__ = [
     "supervised_labels",
 ]
 
-_CHUNK = 256  # samples per normalization chunk: bounded memory on memmapped corpora
+CHUNK = 256  # samples per normalization chunk: bounded memory on memmapped corpora
 
 F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
@@ -116,7 +117,7 @@ Blocks = tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.
 
 
 def normalizer_blocks(ds: Dataset, idx: I64, rank: int = 0, world: int = 1,
-                      chunk: int = _CHUNK) -> Blocks:
+                      chunk: int = CHUNK) -> Blocks:
     """The per-taxel statistics of samples ``idx``, one block per chunk of samples.
 
     The chunks are fixed by ``idx`` and ``chunk`` alone (sorted, ``chunk`` samples each);
@@ -175,7 +176,7 @@ def normalize(normalizer: Normalizer, ds: Dataset, idx: I64) -> F32:
     win = _windows(ds)
     n, length, taxels = idx.size, win.shape[1], win.shape[2]
     out = np.empty((n, length, taxels), dtype=np.float32)
-    for i in range(0, n, _CHUNK):
-        part = np.ascontiguousarray(win[idx[i : i + _CHUNK]], dtype=np.float32)
+    for i in range(0, n, CHUNK):
+        part = np.ascontiguousarray(win[idx[i : i + CHUNK]], dtype=np.float32)
         out[i : i + part.shape[0]] = normalizer(part)
     return out

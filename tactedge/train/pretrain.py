@@ -27,6 +27,7 @@ import numpy.typing as npt
 import torch
 
 from tactedge.data.prepare import (
+    CHUNK,
     fit_normalizer,
     normalize,
     normalizer_blocks,
@@ -206,7 +207,7 @@ def _run(method: Method, x: torch.Tensor | None, reader: ShardedReader | None, n
     return result, spreads
 
 
-def _fit_normalizer(ds: Dataset, idx: I64, dctx: DistContext, chunk: int = 256) -> Normalizer:
+def _fit_normalizer(ds: Dataset, idx: I64, dctx: DistContext, chunk: int = CHUNK) -> Normalizer:
     """One normalizer for all ranks: each summarises only its share of the chunks,
     an all-reduce assembles the blocks, and every rank folds the same blocks in
     the same order, so it is the single-process normalizer bit for bit (and no
