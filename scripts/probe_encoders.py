@@ -1,4 +1,4 @@
-"""Linear probes of a Table II grid's pretrained encoders, beside randomly initialised ones.
+r"""Linear probes of a Table II grid's pretrained encoders, beside randomly initialised ones.
 
     OMP_NUM_THREADS=1 python scripts/probe_encoders.py --grid out/table2-cpu \
         --data out/synth.tds [--json]
