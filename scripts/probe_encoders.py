@@ -70,6 +70,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grid", required=True, type=Path, help="a table2 grid directory")
     ap.add_argument("--data", required=True, help="the grid's labelled dataset")
+    ap.add_argument("--only", nargs="+", metavar="DIGEST", help="probe only these encoders")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -78,6 +79,8 @@ def main() -> int:
     k = len(ds.class_names)
     rows = []
     for cost_file in sorted((args.grid / "encoders").glob("*/pretrain-cost.json")):
+        if args.only and cost_file.parent.name not in args.only:
+            continue
         key = json.loads(cost_file.read_text())["key"]
         if key.get("split") in (None, "unlabelled"):
             continue  # pretrained on the corpus: no split of this dataset to probe on
