@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -60,7 +61,8 @@ def _probe(encoder: torch.nn.Module, x_fit: np.ndarray, y_fit: np.ndarray,
 
 
 def _cell_accuracy(grid: Path, method: str, setting: str, seed: int) -> float | None:
-    path = grid / "cells" / f"{method}__{setting.replace('/', '-')}__s{seed}.json"
+    slug = re.sub(r"[^0-9a-z]+", "-", setting.lower()).strip("-")  # the grid's cell ids
+    path = grid / "cells" / f"{method}__{slug}__s{seed}.json"
     if not path.is_file():
         return None
     return round(float(json.loads(path.read_text())["test_accuracy"]), 4)
@@ -82,12 +84,13 @@ def main() -> int:
         if args.only and cost_file.parent.name not in args.only:
             continue
         key = json.loads(cost_file.read_text())["key"]
-        if key.get("split") in (None, "unlabelled"):
-            continue  # pretrained on the corpus: no split of this dataset to probe on
-        method, setting, seed = key["method"], key["split"], int(key["seed"])
+        method, seed = key["method"], int(key["seed"])
+        # pretrained on the unlabelled corpus: its cells fine-tune on the "full" split
+        setting = key.get("split", "unlabelled/100")
+        split = "full" if setting == "unlabelled/100" else setting
         encoder, config = load_encoder(cost_file.parent)
         norm = Normalizer.from_dict(config["normalization"])
-        splits = make_splits(labels, setting, seed, n_classes=k)
+        splits = make_splits(labels, split, seed, n_classes=k)
         fit_idx = np.sort(np.concatenate([splits.train, splits.val]))
         x_fit, x_test = normalize(norm, ds, fit_idx), normalize(norm, ds, splits.test)
         y_fit, y_test = labels[fit_idx], labels[splits.test]
