@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ from tactedge.data.splits import make_splits
 from tactedge.preprocess import Normalizer
 from tactedge.recalibrate.heads import fit_linear_head
 from tactedge.train.encoder_ckpt import load_encoder
+from tactedge.train.experiment import Cell
 from tactedge.train.model import ModelConfig, build_encoder
 
 
@@ -61,8 +61,7 @@ def _probe(encoder: torch.nn.Module, x_fit: np.ndarray, y_fit: np.ndarray,
 
 
 def _cell_accuracy(grid: Path, method: str, setting: str, seed: int) -> float | None:
-    slug = re.sub(r"[^0-9a-z]+", "-", setting.lower()).strip("-")  # the grid's cell ids
-    path = grid / "cells" / f"{method}__{slug}__s{seed}.json"
+    path = grid / "cells" / f"{Cell(method, setting, seed).id}.json"
     if not path.is_file():
         return None
     return round(float(json.loads(path.read_text())["test_accuracy"]), 4)
@@ -85,9 +84,9 @@ def main() -> int:
             continue
         key = json.loads(cost_file.read_text())["key"]
         method, seed = key["method"], int(key["seed"])
-        # pretrained on the unlabelled corpus: its cells fine-tune on the "full" split
+        # no split in the key: pretrained on the unlabelled corpus
         setting = key.get("split", "unlabelled/100")
-        split = "full" if setting == "unlabelled/100" else setting
+        split = Cell(method, setting, seed).split  # what that setting's cells fine-tune on
         encoder, config = load_encoder(cost_file.parent)
         norm = Normalizer.from_dict(config["normalization"])
         splits = make_splits(labels, split, seed, n_classes=k)
