@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -180,3 +181,37 @@ def test_a_cut_short_fine_tuning_is_not_a_finished_cell(
     old.write_text(json.dumps({"format": "tactedge-table2-cell/1",
                                "finetune": {"stopped": "interrupted"}}))
     assert _read_cell(old) is None
+
+
+def test_a_cell_of_an_older_fine_tuning_protocol_is_rerun_and_left_out(
+    data: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """Changing a profile's fine-tuning (the `cpu` grid went from 25 epochs with patience
+    to 50 without) must not mix the two protocols in one table: the old cell is not
+    finished, the report leaves it out and says so, and a rerun fine-tunes it again."""
+    from tactedge.train.experiment import GRID_PROFILES, finished_cells, report
+
+    labelled, _ = data
+    out = tmp_path / "g"
+    req = GridRequest(data=labelled, out=out, profile="smoke", seeds=1, methods=("none",),
+                      settings=("95/5",), threads=1)
+    run_grid(req)
+    path = out / "cells" / "none__95-5__s0.json"
+    rec = json.loads(path.read_text())
+    assert rec["finetune"]["profile"] == GRID_PROFILES["smoke"].finetune.to_dict()
+    assert len(finished_cells(out)) == 1
+    older = {**rec, "test_accuracy": 0.987654,
+             "finetune": {**rec["finetune"], "profile": {**rec["finetune"]["profile"],
+                                                         "epochs": 25, "patience": 8}}}
+    path.write_text(json.dumps(older))
+    stale: list[dict[str, object]] = []
+    assert finished_cells(out, stale) == [] and len(stale) == 1
+    doc = report(out, req, plan_cells(req), plots=False)
+    assert doc["cells_finished"] == 0
+    assert "older fine-tuning protocol" in doc["markdown"]
+    msgs: list[str] = []
+    run_grid(dataclasses.replace(req, progress=msgs.append))
+    assert "1 of an older fine-tuning protocol, rerun" in msgs[0]
+    again = json.loads(path.read_text())
+    assert again["finetune"]["profile"] == GRID_PROFILES["smoke"].finetune.to_dict()
+    assert again["test_accuracy"] == rec["test_accuracy"]  # the same cell, trained again

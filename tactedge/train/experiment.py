@@ -17,7 +17,9 @@ One **cell** is ``(method, setting, seed)``:
 
 Each finished cell is one JSON under ``OUT/cells/``, written atomically, with
 the wall-clock, CPU time and epochs of pretraining and fine-tuning. A rerun
-skips finished cells; a killed run loses at most the cells in progress. Cells
+skips finished cells (of the current fine-tuning protocol: one recorded under an
+older one is fine-tuned again from its cached encoder); a killed run loses at most
+the cells in progress. Cells
 run in parallel over ``jobs`` processes (torch threads per job = cores / jobs);
 CUDA is used where present (``device="auto"``).
 
@@ -84,8 +86,11 @@ class GridProfile:
 GRID_PROFILES: dict[str, GridProfile] = {
     # CI: 2 epochs of fine-tuning and of pretraining on whatever (tiny) data is given.
     "smoke": GridProfile("smoke", get_profile("smoke").with_(epochs=2), "smoke"),
-    # This machine: the reduced supervised protocol (25 epochs, warm-up + cosine, patience 8).
-    "cpu": GridProfile("cpu", get_profile("cpu"), "cpu"),
+    # This machine: the supervised `cpu` recipe (warm-up + cosine) for 50 epochs without
+    # patience, the best validation epoch kept. The first grid used it as is (25 epochs,
+    # patience 8): patience stopped cells on 36- and 108-window validation sets (noise),
+    # and every JEPA 80/20 cell still had its best epoch at the last one (docs/training.md).
+    "cpu": GridProfile("cpu", get_profile("cpu").with_(epochs=50, patience=None), "cpu"),
     # The study unchanged: 150 pretraining epochs, 400 fine-tuning epochs (Table I).
     "paper": GridProfile("paper", get_profile("paper"), "paper"),
 }
@@ -232,13 +237,30 @@ def _read_cell(path: Path) -> dict[str, Any] | None:
     return rec
 
 
-def finished_cells(out: Path) -> list[dict[str, Any]]:
-    """The records under ``out/cells/`` (unreadable or foreign files are ignored)."""
+def _current_protocol(rec: dict[str, Any]) -> bool:
+    """Was ``rec`` fine-tuned with its profile's fine-tuning protocol as it is now?
+
+    A cell of an older protocol (the `cpu` profile's 25 epochs with patience 8, say) is
+    not a finished cell of this one: it is rerun (its encoder comes from the cache, the
+    key names the pretraining only) and left out of the tables until then."""
+    grid = GRID_PROFILES.get(str(rec.get("profile")))
+    recorded = (rec.get("finetune") or {}).get("profile")
+    return grid is not None and recorded == grid.finetune.to_dict()
+
+
+def finished_cells(out: Path, stale: list[dict[str, Any]] | None = None
+                   ) -> list[dict[str, Any]]:
+    """The records under ``out/cells/`` of the current fine-tuning protocol (unreadable or
+    foreign files are ignored); records of an older protocol go to ``stale`` if given."""
     recs = []
     for p in sorted((Path(out) / "cells").glob("*.json")):
         rec = _read_cell(p)
-        if rec is not None:
+        if rec is None:
+            continue
+        if _current_protocol(rec):
             recs.append(rec)
+        elif stale is not None:
+            stale.append(rec)
     return recs
 
 
@@ -427,7 +449,8 @@ def run_grid(req: GridRequest) -> dict[str, Any]:
     _claim_out(replace(req, out=out), _grid_manifest(req, data_sha, un_sha))
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     threads = req.threads or max(1, (cores or 1) // req.jobs)
-    done = {(r["method"], r["setting"], int(r["seed"])) for r in finished_cells(out)}
+    stale: list[dict[str, Any]] = []
+    done = {(r["method"], r["setting"], int(r["seed"])) for r in finished_cells(out, stale)}
     todo = [
         replace(c, data=Path(req.data).resolve(), data_sha256=data_sha,
                 unlabelled=Path(req.unlabelled).resolve() if req.unlabelled else None,
@@ -435,10 +458,13 @@ def run_grid(req: GridRequest) -> dict[str, Any]:
                 threads=threads, out=out)
         for c in plan if c.method in available and (c.method, c.setting, c.seed) not in done
     ]
+    planned = {(c.method, c.setting, c.seed) for c in plan}
+    redo = [r for r in stale if (r["method"], r["setting"], int(r["seed"])) in planned]
     say = req.progress or (lambda _msg: None)
     say(f"{len(plan)} cells: {len(plan) - len(todo)} finished or unavailable, {len(todo)} to run"
         f" ({req.jobs} job(s) × {threads} thread(s))"
-        + (f"; not available yet: {missing}" if missing else ""))
+        + (f"; not available yet: {missing}" if missing else "")
+        + (f"; {len(redo)} of an older fine-tuning protocol, rerun" if redo else ""))
     t0 = time.perf_counter()
     n_done = 0
 
@@ -471,12 +497,14 @@ def report(out: Path, req: GridRequest | None, plan: Sequence[Cell] | None = Non
            missing: Sequence[str] = (), plots: bool = True) -> dict[str, Any]:
     """Table II (Markdown + JSON, and PNGs with ``plots``) from the cells under ``out``."""
     out = Path(out)
-    cells = finished_cells(out)
+    stale: list[dict[str, Any]] = []
+    cells = finished_cells(out, stale)
     manifest = _read_json(out / "grid.json") or {}
     profile = manifest.get("profile") or (req.profile if req else "?")
     if plan is not None:
         keys = {(c.method, c.setting, c.seed) for c in plan}
         cells = [r for r in cells if (r["method"], r["setting"], int(r["seed"])) in keys]
+        stale = [r for r in stale if (r["method"], r["setting"], int(r["seed"])) in keys]
     table = table2.aggregate(cells)
     comps = table2.compare(table)
     planned = len(plan) if plan is not None else None
@@ -486,6 +514,9 @@ def report(out: Path, req: GridRequest | None, plan: Sequence[Cell] | None = Non
              + (f" of {planned} planned" if planned is not None else "")
              + ("" if complete else " — **partial**: n per cell says how many seeds finished")
              + "."]
+    if stale:
+        notes.append(f"{len(stale)} cells of an older fine-tuning protocol are left out "
+                     "(a rerun of the grid fine-tunes them again).")
     if missing:
         notes.append(f"Methods not available in this build: {', '.join(missing)}.")
     if cpu_models:
