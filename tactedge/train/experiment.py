@@ -237,6 +237,11 @@ def _read_cell(path: Path) -> dict[str, Any] | None:
     return rec
 
 
+def _cell_key(rec: dict[str, Any]) -> tuple[str, str, int]:
+    """``(method, setting, seed)`` of a cell record, as :class:`Cell` has them."""
+    return rec["method"], rec["setting"], int(rec["seed"])
+
+
 def _current_protocol(rec: dict[str, Any]) -> bool:
     """Was ``rec`` fine-tuned with its profile's fine-tuning protocol as it is now?
 
@@ -450,7 +455,7 @@ def run_grid(req: GridRequest) -> dict[str, Any]:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     threads = req.threads or max(1, (cores or 1) // req.jobs)
     stale: list[dict[str, Any]] = []
-    done = {(r["method"], r["setting"], int(r["seed"])) for r in finished_cells(out, stale)}
+    done = {_cell_key(r) for r in finished_cells(out, stale)}
     todo = [
         replace(c, data=Path(req.data).resolve(), data_sha256=data_sha,
                 unlabelled=Path(req.unlabelled).resolve() if req.unlabelled else None,
@@ -459,7 +464,7 @@ def run_grid(req: GridRequest) -> dict[str, Any]:
         for c in plan if c.method in available and (c.method, c.setting, c.seed) not in done
     ]
     planned = {(c.method, c.setting, c.seed) for c in plan}
-    redo = [r for r in stale if (r["method"], r["setting"], int(r["seed"])) in planned]
+    redo = [r for r in stale if _cell_key(r) in planned]
     say = req.progress or (lambda _msg: None)
     say(f"{len(plan)} cells: {len(plan) - len(todo)} finished or unavailable, {len(todo)} to run"
         f" ({req.jobs} job(s) × {threads} thread(s))"
@@ -503,8 +508,8 @@ def report(out: Path, req: GridRequest | None, plan: Sequence[Cell] | None = Non
     profile = manifest.get("profile") or (req.profile if req else "?")
     if plan is not None:
         keys = {(c.method, c.setting, c.seed) for c in plan}
-        cells = [r for r in cells if (r["method"], r["setting"], int(r["seed"])) in keys]
-        stale = [r for r in stale if (r["method"], r["setting"], int(r["seed"])) in keys]
+        cells = [r for r in cells if _cell_key(r) in keys]
+        stale = [r for r in stale if _cell_key(r) in keys]
     table = table2.aggregate(cells)
     comps = table2.compare(table)
     planned = len(plan) if plan is not None else None
