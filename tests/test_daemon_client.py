@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
+from typing import Any
 
 import pytest
 from daemon_harness import HANG_S, TINY_SIM, Daemon
@@ -102,6 +103,18 @@ def test_watch_json_and_screen(tmp_path: Path, tiny: Path) -> None:
         assert d.client().hello["model"]["digest"][:12] in screen
     finally:
         assert d.stop() == 0
+
+
+def test_watch_screen_shows_the_models_warnings() -> None:
+    from tactedge.commands.watch import _screen
+
+    model: dict[str, Any] = {"digest": "ab" * 32, "class_names": ["a", "b"], "warnings": []}
+    hello: dict[str, Any] = {"daemon": "x", "pid": 1, "stride": 75, "fuse": 1, "model": model}
+    assert "MODEL WARNING" not in _screen(hello, None, None)
+    model["warnings"] = ["this CPU's int8 kernels saturate " + "x" * 200]
+    lines = _screen(hello, None, None).splitlines()
+    warning = [ln for ln in lines if ln.startswith("MODEL WARNING: this CPU's int8 kernels")]
+    assert len(warning) == 1 and len(warning[0]) <= 130 and warning[0].endswith("…")
 
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,9 @@ def _dataset(shots: Shots, path: Path) -> Path:
 
 def _parent(tmp_path: Path) -> Path:
     p = tmp_path / "parent.onnx"
-    p.write_bytes(model_bytes(make_metadata(dim=8)))
+    meta = make_metadata(dim=8)
+    meta = replace(meta, report={**meta.report, "quantization": {"portable": True}})
+    p.write_bytes(model_bytes(meta))
     return p
 
 
@@ -58,6 +61,8 @@ def test_json_report_and_the_new_bundle_loads(tmp_path: Path,
     lineage = b.metadata.provenance["lineage"]
     assert b.metadata.format_version == 2 and lineage["mode"] == "fresh"
     assert lineage["parent"]["sha256"] == __import__("hashlib").sha256(before).hexdigest()
+    # The parent's graph still runs: its quantization stays for the runtime's saturation check.
+    assert b.metadata.report["parent"]["quantization"] == {"portable": True}
     assert lineage["shots"]["sha256"] == Shots.from_dataset(
         __import__("tactedge.data", fromlist=["load_dataset"]).load_dataset(data)).digest()
 

@@ -50,11 +50,14 @@ class Variant:
     results: dict[str, Any] = field(default_factory=dict)
 
 
-def _ort_variant(name: str, precision: str, model: bytes, note: str = "") -> Variant:
+def _ort_variant(name: str, precision: str, model: bytes, note: str = "",
+                 fused_int8: bool = True) -> Variant:
+    """``fused_int8``: as the runtime would run it on this CPU
+    (:mod:`tactedge.runtime.saturation`)."""
     from tactedge.export.report import make_session
 
     def make(threads: int) -> Callable[[F32], F32]:
-        sess = make_session(model, threads)
+        sess = make_session(model, threads, fused_int8)
 
         def call(x: F32) -> F32:
             out: F32 = sess.run(["logits"], {"window": x})[0]
@@ -179,8 +182,9 @@ def _test_windows_from_bundle(bundle: Any, bundle_path: Path,
     return normalize(norm, ds, test)[:, None], labels[test]
 
 
-def _baseline_variants(run_dir: str, data: str | None, bundle_bytes: bytes,
-                       bundle_name: str) -> tuple[list[Variant], F32, npt.NDArray[np.int64]]:
+def _baseline_variants(run_dir: str, data: str | None, bundle_bytes: bytes, bundle_name: str,
+                       bundle_fused: bool = True,
+                       ) -> tuple[list[Variant], F32, npt.NDArray[np.int64]]:
     from tactedge.export.onnx_export import build_export_module, to_onnx_bytes
     from tactedge.export.pipeline import prepare_run
     from tactedge.export.quantize import CALIBRATION_METHODS, QuantConfig, export_int8
@@ -207,15 +211,23 @@ def _baseline_variants(run_dir: str, data: str | None, bundle_bytes: bytes,
          QuantConfig(split_input=False), "first layer GPTQ only"),
         ("ORT int8 taxel-major split, nearest", "taxel-major",
          QuantConfig(rounding="nearest"), f"{split} only"),
+        ("ORT int8 taxel-major --target vnni", "taxel-major",
+         QuantConfig(portable=False, input_bits=8, residual_gain=16), "saturates without VNNI"),
         ("ORT int8 taxel-major reduce_range", "taxel-major", QuantConfig(reduce_range=True), ""),
         ("ORT int8 taxel-major per-tensor", "taxel-major", QuantConfig(per_channel=False), ""),
     ]
     alternatives += [(f"ORT int8 taxel-major {m}", "taxel-major", QuantConfig(method=m), "")
                      for m in CALIBRATION_METHODS if m != QuantConfig().method]
+    from tactedge.runtime.saturation import bundle_warnings
+
     for name, form, qc, note in alternatives:
         int8, _ = export_int8(prep.model, form, prep.calib_x, qc)
-        variants.append(_ort_variant(name, "int8", int8, note or f"calibration {qc.method}"))
-    variants.append(_ort_variant(f"bundle ({bundle_name})", "bundle", bundle_bytes))
+        fused = not bundle_warnings("int8", {"quantization": qc.to_dict()})
+        note = note or f"calibration {qc.method}"
+        variants.append(_ort_variant(name, "int8", int8,
+                                     note if fused else f"{note}; run unfused here", fused))
+    variants.append(_ort_variant(f"bundle ({bundle_name})", "bundle", bundle_bytes,
+                                 fused_int8=bundle_fused))
     return variants, prep.test_x, prep.test_y
 
 
@@ -283,10 +295,12 @@ def run(args: argparse.Namespace) -> int:
     if repeats < 1:
         raise ConfigError(f"--repeats must be >= 1, got {repeats}")
     if args.baseline:
-        variants, test_x, test_y = _baseline_variants(args.baseline, args.data, data, path.name)
+        variants, test_x, test_y = _baseline_variants(args.baseline, args.data, data, path.name,
+                                                      bundle_fused=not bundle.warnings)
     else:
         test_x, test_y = _test_windows_from_bundle(bundle, path, args.data)
-        variants = [_ort_variant(f"bundle ({path.name})", bundle.metadata.precision, data)]
+        variants = [_ort_variant(f"bundle ({path.name})", bundle.metadata.precision, data,
+                                 fused_int8=not bundle.warnings)]
     measure(variants, test_x, test_y, repeats=repeats, batch_repeats=max(5, repeats // 10))
     fp32 = next((v for v in variants if v.name == "ORT fp32 conv2d"), None)
     limits = _limits(data)

@@ -24,9 +24,12 @@ def run(args: argparse.Namespace) -> int:
         doc = meta.to_dict()
         doc["path"] = str(bundle.path)
         doc["size_bytes"] = bundle.path.stat().st_size if bundle.path else None
+        doc["warnings_here"] = list(bundle.warnings)  # this machine's, not the bundle's
         print(json.dumps(doc, indent=2, sort_keys=True))
         return 0
     print(format_metadata(meta.to_dict(), str(bundle.path)))
+    for text in bundle.warnings:
+        print(f"WARNING on this machine: {text}")
     return 0
 
 

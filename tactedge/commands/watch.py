@@ -34,6 +34,9 @@ def _screen(hello: dict[str, Any], pred: dict[str, Any] | None,
     lines = [f"tactedge daemon {hello.get('daemon', '?')} (pid {hello.get('pid', '?')}), "
              f"model {str(model.get('digest', '?'))[:12]}, {len(model.get('class_names', []))} "
              f"classes, stride {hello.get('stride')}, fuse {hello.get('fuse')}"]
+    for text in model.get("warnings", []):  # e.g. int8 kernels that saturate on this CPU
+        text = str(text)
+        lines.append(f"MODEL WARNING: {text if len(text) <= 110 else text[:109] + '…'}")
     if pred is None:
         lines.append("label: (waiting for the first window)")
     elif pred.get("label") is None:

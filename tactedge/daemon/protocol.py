@@ -161,6 +161,7 @@ def model_info(bundle: Bundle) -> dict[str, Any]:
         "window": {"length": meta.window.length, "stride": meta.window.stride},
         "precision": meta.precision,
         "contact_gate": meta.contact is not None,
+        "warnings": list(bundle.warnings),
     }
 
 

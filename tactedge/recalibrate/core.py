@@ -217,6 +217,14 @@ def _loo(fit: HeadFit, feat: F64, y: I64, k: int, is_shot: npt.NDArray[np.bool_]
     return pred, "leave-one-out", refits
 
 
+def _parent_report(pmeta: BundleMetadata) -> dict[str, Any]:
+    """What a recalibrated bundle keeps of its parent's report. The quantization stays
+    because the parent's graph still runs: the runtime reads it to tell whether this
+    CPU's int8 kernels saturate on it (``tactedge.runtime.saturation``)."""
+    return {k: pmeta.report[k] for k in ("accuracy", "latency_ms", "size_bytes", "quantization")
+            if k in pmeta.report}
+
+
 def _report_accuracy(pred: I64, y: I64, names: tuple[str, ...], is_shot: npt.NDArray[np.bool_]
                      ) -> dict[str, Any]:
     held = is_shot & (pred >= 0)
@@ -406,8 +414,7 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
         memory=None if new_memory is None else new_memory.to_dict(),
         provenance={**parent_prov, "method": f"recalibrated ({method})", "lineage": lineage},
         report={"recalibration": plain_json(report),
-                "parent": {k: pmeta.report[k] for k in ("accuracy", "latency_ms", "size_bytes")
-                           if k in pmeta.report}},
+                "parent": _parent_report(pmeta)},
     )
     data = bundle_bytes(graph.data, meta)
     report["seconds"] = round(time.perf_counter() - t0, 3)
@@ -495,8 +502,7 @@ def _drift_only(parent_data: bytes, parent: Bundle, shots: Shots,
                         "mode": "drift", "k": {"per_class": shots.counts()},
                         "method": "normalizer refit", "regularisation": None}},
         report={"recalibration": plain_json({"drift": drift}),
-                "parent": {k: pmeta.report[k] for k in ("accuracy", "latency_ms", "size_bytes")
-                           if k in pmeta.report}},
+                "parent": _parent_report(pmeta)},
     )
     data = bundle_bytes(parent_data, meta)
     accuracy: dict[str, Any] = {}

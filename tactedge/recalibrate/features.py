@@ -18,6 +18,7 @@ from tactedge.errors import BundleError, RecalibrationError
 from tactedge.runtime import onnx_props
 from tactedge.runtime.bundle import session_options
 from tactedge.runtime.metadata import INPUT_NAME, BundleMetadata
+from tactedge.runtime.saturation import bundle_warnings
 
 __all__ = ["FEATURES", "FeatureGraph", "Features"]
 
@@ -58,8 +59,11 @@ class FeatureGraph:
             else:
                 data = onnx_props.with_output(parent, tensor, "H")
         x = np.zeros((1, 1, meta.window.length, meta.geometry.taxels), np.float32)
+        # The features the head is fitted on are those the robot's Bundle will compute:
+        # without fused int8 kernels where they would saturate on this bundle.
+        fused = not bundle_warnings(meta.precision, meta.report)
         try:
-            session = ort.InferenceSession(data, sess_options=session_options(1),
+            session = ort.InferenceSession(data, sess_options=session_options(1, fused),
                                            providers=["CPUExecutionProvider"])
             out = session.run([tensor], {INPUT_NAME: x})[0]
         except Exception as exc:

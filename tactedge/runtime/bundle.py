@@ -9,6 +9,7 @@ outputs are exactly the ones the metadata declares.
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +43,9 @@ _MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 DEFAULT_MODEL_NAME = "default.onnx"
 # Two clocks count as the same rate within this relative tolerance (float noise in JSON).
 _RATE_RTOL = 1e-3
+log = logging.getLogger(__name__)
+# Digests whose warnings were logged: a reload of the same bundle does not repeat them.
+_WARNED: set[str] = set()
 
 
 def default_model_path() -> Path:
@@ -69,7 +73,7 @@ SESSION_CONFIG = {
 }
 
 
-def session_options(threads: int = 1) -> onnxruntime.SessionOptions:
+def session_options(threads: int = 1, fused_int8: bool = True) -> onnxruntime.SessionOptions:
     """Options for a robot-side session: the one place they are made.
 
     One intra-op thread by default and no spinning: the robot's CPU is shared with
@@ -77,6 +81,11 @@ def session_options(threads: int = 1) -> onnxruntime.SessionOptions:
     The export's and the bench's latency figures are measured on sessions built from
     these same options (``tactedge.export.report.make_session``), so that they are the
     figures of what the robot runs.
+
+    ``fused_int8=False`` keeps onnxruntime from fusing QDQ pairs into its int8
+    kernels (basic graph optimizations only): every quantized layer then runs as
+    written, dequantize → float op → quantize, which gives the int8 model's exact
+    result where those kernels would saturate (``tactedge.runtime.saturation``).
     """
     if threads < 1:
         raise ConfigError(f"threads must be >= 1, got {threads}")
@@ -85,7 +94,8 @@ def session_options(threads: int = 1) -> onnxruntime.SessionOptions:
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if fused_int8
+                                   else ort.GraphOptimizationLevel.ORT_ENABLE_BASIC)
     for key, value in SESSION_CONFIG.items():
         so.add_session_config_entry(key, value)
     so.log_severity_level = 3
@@ -125,6 +135,9 @@ class Bundle:
     session: onnxruntime.InferenceSession
     threads: int
     digest: str = ""
+    # What a user must know before trusting the outputs on this machine
+    # (tactedge.runtime.saturation); logged once per bundle and process.
+    warnings: tuple[str, ...] = ()
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], threads: int = 1) -> Bundle:
@@ -173,7 +186,26 @@ class Bundle:
         sealed = _check_integrity(data, meta, where)
         _check_graph(session, meta, where)
         digest = sealed or hashlib.sha256(data).hexdigest()
-        return cls(path=path, metadata=meta, session=session, threads=threads, digest=digest)
+        from tactedge.runtime.saturation import bundle_warnings
+
+        warnings = bundle_warnings(meta.precision, meta.report)
+        if warnings:
+            # This CPU's fused int8 kernels would change the logits: run the graph as
+            # written instead, the exact int8 result (slower; the warning says so).
+            try:
+                session = ort.InferenceSession(
+                    data, sess_options=session_options(threads, fused_int8=False),
+                    providers=["CPUExecutionProvider"])
+            except Exception as exc:
+                raise BundleCorruptError(
+                    f"{where}: not loadable without fused int8 kernels ({_first_line(exc)})"
+                ) from exc
+            if digest not in _WARNED:
+                _WARNED.add(digest)
+                for text in warnings:
+                    log.warning("%s: %s", where, text)
+        return cls(path=path, metadata=meta, session=session, threads=threads, digest=digest,
+                   warnings=warnings)
 
     def check_geometry(self, geometry: SensorGeometry) -> None:
         check_geometry(self.metadata, geometry)

@@ -1,0 +1,95 @@
+"""Whether this CPU's int8 kernels saturate, measured on the CPU itself, and what that
+means for a bundle.
+
+onnxruntime's x86 int8 convolutions multiply uint8 activations by int8 weights. With
+VNNI (``VPDPBUSD``) the products are summed in 32 bits. Without it (AVX2, and
+AVX-512 without VNNI) the kernels use ``VPMADDUBSW``, which adds each *pair* of
+products in a saturating 16-bit lane: ``255·127 + 255·127 = 64770`` becomes 32767.
+A bundle whose uint8 inputs reach 255 against 8-bit weights then computes other
+logits than the int8 model it is (measured in ``docs/export.md``: the shipped model's
+split first layer, on an AMD EPYC with AVX2 only, 2.7 % RMS logit error and 3 of 360
+test windows classified differently).
+
+The CPU flags are not asked: which kernel runs depends on the CPU, the onnxruntime
+build and its dispatch. A 238-byte ``QLinearConv`` (two inputs of 255, two weights of
+127) is run once per process instead: exact arithmetic gives 200, a saturating kernel
+101. Bundles exported ``portable`` (the default since) cannot saturate: the first
+layer's input is on a 7-bit grid (``2·127·127 = 32258 < 2¹⁵``) and every later layer
+has 7-bit weights (``2·255·64 = 32640``); ``reduce_range`` bundles likewise.
+"""
+
+from __future__ import annotations
+
+import base64
+import functools
+import logging
+from typing import Any
+
+import numpy as np
+
+__all__ = ["PROBE_MODEL", "bundle_warnings", "probe_value", "u8s8_saturates"]
+
+log = logging.getLogger(__name__)
+
+# QLinearConv: x uint8 [1, 2, 1, 1], w int8 [1, 2, 1, 1] = 127, all scales 1 except
+# y_scale = 64770 / 200, zero points 0; made with onnx.helper. tests/test_runtime_saturation.py
+# parses it with the onnx package and checks the node and its constants.
+PROBE_MODEL = base64.b64decode(
+    "CAgSCHRhY3RlZGdlOtkBCi4KAXgKAnhzCgJ4egoBdwoCd3MKAnd6CgJ5cwoCeXoSAXkiC1FMaW5lYXJDb252"
+    "Eg91OHM4X3BhaXJfcHJvYmUqEQgBCAIIAQgBEANCAXdKAn9/KgwQAUICeHNKBAAAgD8qCRACQgJ4ekoBACoM"
+    "EAFCAndzSgQAAIA/KgkQA0ICd3pKAQAqDBABQgJ5c0oEzeyhQyoJEAJCAnl6SgEAWhsKAXgSFgoUCAISEAoC"
+    "CAEKAggCCgIIAQoCCAFiGwoBeRIWChQIAhIQCgIIAQoCCAEKAggBCgIIAUIECgAQDQ=="
+)
+EXACT, SATURATED = 200, 101  # the probe's output: 64770 / (64770/200); 32767 / (64770/200)
+
+
+def probe_value() -> int:
+    """The probe's output on this CPU: 200 exact, 101 saturating (anything else: a
+    kernel this module does not know)."""
+    from tactedge.runtime.bundle import _ort, session_options
+
+    ort = _ort()
+    session = ort.InferenceSession(PROBE_MODEL, sess_options=session_options(1),
+                                   providers=["CPUExecutionProvider"])
+    y = session.run(None, {"x": np.full((1, 2, 1, 1), 255, np.uint8)})[0]
+    return int(np.asarray(y).reshape(-1)[0])
+
+
+@functools.lru_cache(maxsize=1)
+def u8s8_saturates() -> bool | None:
+    """True where this CPU's int8 convolutions saturate pair sums at 16 bits, False where
+    they are exact, None where the probe could not tell (it never raises)."""
+    try:
+        value = probe_value()
+    except Exception as exc:  # a probe must never keep a model from loading
+        log.debug("int8 saturation probe failed: %s", exc)
+        return None
+    if value == EXACT:
+        return False
+    if value == SATURATED:
+        return True
+    log.debug("int8 saturation probe gave %d (exact %d, saturating %d)", value, EXACT, SATURATED)
+    return None
+
+
+def bundle_warnings(precision: str, report: dict[str, Any]) -> tuple[str, ...]:
+    """What a user must know before trusting this bundle's outputs on this CPU."""
+    if precision != "int8":
+        return ()
+    parent = report.get("parent")  # a recalibrated bundle runs its parent's graph
+    quant = report.get("quantization",
+                       parent.get("quantization") if isinstance(parent, dict) else None)
+    quant = quant if isinstance(quant, dict) else {}
+    if quant.get("portable") is True or quant.get("reduce_range") is True:
+        return ()  # built so that no pair can reach the limit
+    if not u8s8_saturates():
+        return ()
+    return (
+        "this CPU's int8 kernels saturate (no VNNI: each pair of uint8×int8 products is "
+        "summed in 16 bits) and this bundle was not exported for such CPUs (the shipped "
+        "model's logits moved by 2.7 % RMS there, 3 of 360 test windows changing class), "
+        "so it runs without them: exact, but slower (1.2× on the shipped model there). "
+        "Re-export the run with 'tactedge export RUN --precision int8' (portable by "
+        "default) or use an fp32 bundle, often the fastest on such CPUs (docs/export.md, "
+        "'CPUs without VNNI')",
+    )
