@@ -48,19 +48,29 @@ class InputGrid:
     to use exactly these for the split tensor), so ``xh`` lies on the grid and the
     amplified residual ``gain·r`` (at most ``scale/2`` before the gain) lands on it
     within ``±(gain/2 + 1)`` steps of the zero point.
+
+    ``qmax``: the grid's top, 127 (7 bits, the default) or 255. On CPUs without VNNI
+    onnxruntime sums each pair of uint8×int8 products in a saturating 16-bit lane;
+    inputs up to 127 against weights up to 127 keep every pair under 2¹⁵
+    (``2·127·127 = 32258``), inputs up to 255 do not (``tactedge.runtime.saturation``).
+    A 7-bit grid with twice the gain keeps the input's resolution: ``7 + log2(32)``
+    bits against ``8 + log2(16)``.
     """
 
     scale: float
     zero_point: int
     gain: int
+    qmax: int = 127
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.scale) and self.scale > 0):
             raise ConfigError(f"input grid scale must be finite and > 0, got {self.scale}")
         if self.gain < 2 or self.gain & (self.gain - 1):
             raise ConfigError(f"residual gain must be a power of two >= 2, got {self.gain}")
+        if self.qmax not in (127, _QMAX):
+            raise ConfigError(f"input grid qmax must be 127 (7 bits) or {_QMAX}, got {self.qmax}")
         m = self.margin
-        if not m <= self.zero_point <= _QMAX - m:
+        if not m <= self.zero_point <= self.qmax - m:
             raise ConfigError(f"zero point {self.zero_point} leaves no room for the residual "
                               f"(needs {m} steps either side)")
 
@@ -70,7 +80,7 @@ class InputGrid:
         return self.gain // 2 + 1
 
     @classmethod
-    def fit(cls, windows: F32, gain: int = 16) -> InputGrid:
+    def fit(cls, windows: F32, gain: int = 32, qmax: int = 127) -> InputGrid:
         """MinMax over ``windows`` (as onnxruntime's calibrator does), widened where
         needed so the residual fits around the zero point."""
         x = np.asarray(windows, dtype=np.float64)
@@ -81,14 +91,15 @@ class InputGrid:
             hi = lo + 1.0
         margin = gain // 2 + 1
         # Widen by a little more than the margin: the scale grows with the range.
-        step = (hi - lo) / (_QMAX - 2 * margin)
+        step = (hi - lo) / (qmax - 2 * margin)
         lo, hi = min(lo, -margin * step), max(hi, margin * step)
-        scale = (hi - lo) / _QMAX
-        return cls(scale=float(np.float32(scale)), zero_point=int(round(-lo / scale)), gain=gain)
+        scale = (hi - lo) / qmax
+        return cls(scale=float(np.float32(scale)), zero_point=int(round(-lo / scale)), gain=gain,
+                   qmax=qmax)
 
     def quantize(self, x: npt.NDArray[Any]) -> npt.NDArray[Any]:
-        """``x`` rounded onto the grid (uint8 range, clipped), in float."""
-        q = np.clip(np.round(x / np.float32(self.scale)) + self.zero_point, 0, _QMAX)
+        """``x`` rounded onto the grid (``0..qmax``, clipped), in float."""
+        q = np.clip(np.round(x / np.float32(self.scale)) + self.zero_point, 0, self.qmax)
         return ((q - self.zero_point) * np.float32(self.scale)).astype(np.float32)
 
     def split(self, x: npt.NDArray[Any], axis: int = 1) -> F32:

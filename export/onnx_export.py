@@ -144,7 +144,7 @@ class TaxelMajorTacNet(nn.Module):
 
 def split_input(y: Tensor, grid: InputGrid) -> Tensor:
     """``[xh, gain·(y - xh)]`` on the channel axis (1); ``xh`` is ``y`` on the grid."""
-    q = torch.clamp(torch.round(y / grid.scale) + grid.zero_point, 0.0, 255.0)
+    q = torch.clamp(torch.round(y / grid.scale) + grid.zero_point, 0.0, float(grid.qmax))
     xh = (q - grid.zero_point) * grid.scale
     return torch.cat([xh, (y - xh) * float(grid.gain)], dim=1)
 

@@ -15,8 +15,18 @@ Choices, each measured on this project's model (``docs/export.md``):
   stored float16 and cast at load, which keeps the bundle under 2 MB.
 * The first layer: a 12-bit input split and GPTQ rounding (``first_layer.py``);
   they take int8/fp32 top-1 agreement from 97.5 % to 99.7 % on the shipped model.
-* ``reduce_range`` off by default: it exists for CPUs without VNNI, where u8s8
-  products can saturate; with VNNI it only costs precision. Offered as an option.
+* ``portable`` (the default): no pair of u8×s8 products can reach 2¹⁵, so every
+  x86 CPU computes the int8 model's integers (up to requantization rounding: 0.026 %
+  RMS on logits measured against the exact result). Without VNNI onnxruntime adds such
+  pairs in saturating 16-bit lanes (``tactedge.runtime.saturation``): the first
+  layer's split input goes on a 7-bit grid (``input_bits=7``, with gain 32 it keeps
+  its 12 bits of resolution) against 8-bit weights, and every later layer, whose
+  uint8 inputs reach 255, gets 7-bit weights (a ``reduce_range`` override per weight
+  tensor, naming its channel axis so the scales stay per channel).
+  ``portable=False`` with ``input_bits=8`` is the graph of earlier bundles, for
+  robots with VNNI only.
+* ``reduce_range`` (7-bit weights everywhere, the first layer's too) off by default:
+  it costs agreement with fp32 (98.9 % against 99.7 % on the shipped model).
 """
 
 from __future__ import annotations
@@ -62,7 +72,9 @@ class QuantConfig:
     float_logits: bool = True
     fp16_logit_weights: bool = True
     split_input: bool = True  # TacNet's first layer, either graph form
-    residual_gain: int = 16  # the split input keeps 8 + log2(gain) bits
+    portable: bool = True  # no u8s8 pair can saturate, VNNI or not (see the module doc)
+    input_bits: int = 7  # the split input's grid: 7 bits cannot saturate u8s8 pairs
+    residual_gain: int = 32  # the split input keeps input_bits + log2(gain) bits
     rounding: RoundingName = "gptq"  # of the first layer's weights
 
     def __post_init__(self) -> None:
@@ -79,6 +91,11 @@ class QuantConfig:
         if self.residual_gain < 2 or self.residual_gain & (self.residual_gain - 1):
             raise ConfigError(
                 f"residual_gain must be a power of two >= 2, got {self.residual_gain}")
+        if self.input_bits not in (7, 8):
+            raise ConfigError(f"input_bits must be 7 or 8, got {self.input_bits}")
+        if self.portable and self.split_input and self.input_bits != 7:
+            raise ConfigError("portable int8 keeps the split input on a 7-bit grid: "
+                              "input_bits=8 needs portable=False")
         if self.max_windows < 1:
             raise ConfigError(f"max_windows must be >= 1, got {self.max_windows}")
 
@@ -96,6 +113,8 @@ class QuantConfig:
             "first_layer_rounding": self.rounding,
             "split_input": self.split_input,
             "residual_gain": self.residual_gain if self.split_input else None,
+            "input_bits": self.input_bits if self.split_input else None,
+            "portable": self.portable,
         }
 
 
@@ -155,7 +174,7 @@ def export_int8(model: Any, form: str, calibration: npt.NDArray[np.float32],
     grid = None
     if config.split_input and _is_tacnet(model):
         grid = InputGrid.fit(calibration_subset(np.asarray(calibration, np.float32), config),
-                             config.residual_gain)
+                             config.residual_gain, qmax=(1 << config.input_bits) - 1)
     module = build_export_module(model, form, grid)  # type: ignore[arg-type]
     band = module.band if isinstance(module, TaxelMajorTacNet) else None
     cfg = model.cfg
@@ -216,6 +235,14 @@ def quantize_int8(
             extra["TensorQuantOverrides"] = {first.input[0]: [{
                 "scale": np.array(grid.scale, dtype=np.float32),
                 "zero_point": np.array(grid.zero_point, dtype=np.uint8)}]}
+        if config.portable and not config.reduce_range:
+            overrides = extra.setdefault("TensorQuantOverrides", {})
+            for name, axis in _weights_to_reduce(pre_proto.graph, first, grid is not None,
+                                                 exclude):
+                # With per-channel weights the override must name the channel axis, or
+                # onnxruntime takes it for a per-tensor override (or refuses it).
+                overrides[name] = [{"reduce_range": True, **(
+                    {"axis": axis} if config.per_channel else {})}]
         # onnxruntime's calibrators print progress to stdout, which --json owns.
         with contextlib.redirect_stdout(io.StringIO()):
             quantize_static(
@@ -244,6 +271,26 @@ def quantize_int8(
         _fp16_logit_weights(proto)
     data: bytes = proto.SerializeToString()
     return data
+
+
+def _weights_to_reduce(graph: Any, first: Any, split: bool,
+                       exclude: list[str]) -> list[tuple[str, int]]:
+    """The weight initializers a portable bundle stores in 7 bits, each with its output
+    channel axis (as onnxruntime's quantizer picks it): those of every quantized Conv /
+    Gemm / MatMul, but the first convolution's when its input is the 7-bit split
+    (inputs up to 127 already keep its 8-bit weights under the limit)."""
+    inits = {i.name for i in graph.initializer}
+    names = []
+    for node in graph.node:
+        if node.op_type not in ("Conv", "Gemm", "MatMul") or node.name in exclude:
+            continue
+        if split and first is not None and node.name == first.name:
+            continue
+        if len(node.input) > 1 and node.input[1] in inits:
+            trans_b = any(a.name == "transB" and a.i == 1 for a in node.attribute)
+            axis = 0 if node.op_type == "Conv" or trans_b else 1
+            names.append((node.input[1], axis))
+    return names
 
 
 def _first_conv(graph: Any) -> Any:

@@ -55,10 +55,10 @@ def test_grid_fit_leaves_room_for_the_residual() -> None:
         InputGrid.fit(np.full((2, 1, 4, 4), np.nan, np.float32))
 
 
-@pytest.mark.parametrize("gain", [2, 16, 64])
-def test_split_keeps_8_plus_log2_gain_bits(gain: int) -> None:
+@pytest.mark.parametrize(("gain", "qmax"), [(2, 255), (16, 255), (32, 127), (64, 127)])
+def test_split_keeps_grid_bits_plus_log2_gain_bits(gain: int, qmax: int) -> None:
     x = _windows(4)
-    grid = InputGrid.fit(x, gain=gain)
+    grid = InputGrid.fit(x, gain=gain, qmax=qmax)
     parts = grid.split(x, axis=1)
     xh, r = parts[:, :1], parts[:, 1:]
     back = xh + r / gain
@@ -98,14 +98,92 @@ def test_int8_graph_sees_exactly_the_numpy_split(form: str) -> None:
     """The quantized graph's first-conv input equals InputGrid.split: the twin the
     GPTQ statistics are taken on is what the int8 convolution really reads."""
     m, x = _model(), _windows(32)
-    int8, _ = export_int8(m, form, x, QuantConfig(max_windows=32))
+    config = QuantConfig(max_windows=32)
+    int8, _ = export_int8(m, form, x, config)
     proto = onnx.load_from_string(int8)
-    grid = InputGrid.fit(x, gain=16)
+    grid = InputGrid.fit(x, gain=config.residual_gain, qmax=(1 << config.input_bits) - 1)
     seen = _conv_input(proto, _first_conv(proto.graph), x[:16])
     layout = x[:16, 0].transpose(0, 2, 1) if form == "taxel-major" else x[:16]
     want = grid.split(layout, axis=1)
     assert seen.shape == want.shape
     assert np.abs(seen - want).max() <= 1e-6 * max(1.0, float(np.abs(want).max()))
+
+
+def _ort_logits(model: bytes, x: np.ndarray, optimized: bool) -> np.ndarray:
+    """Logits of ``model``: with onnxruntime's int8 kernels (``optimized``), or with every
+    DequantizeLinear → float op → QuantizeLinear left as it is, which computes the int8
+    model's integers exactly in float at these sizes (no 16-bit lane anywhere)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimized
+                                   else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
+    s = ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
+    return np.asarray(s.run(["logits"], {"window": x})[0])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("bits", [7, 8])
+def test_the_first_layer_input_grid_has_the_bits_it_says(bits: int) -> None:
+    m, x = _model(), _windows(32)
+    config = QuantConfig(max_windows=32, portable=bits == 7, input_bits=bits,
+                         residual_gain=32 if bits == 7 else 16)
+    int8, _ = export_int8(m, "taxel-major", x, config)
+    proto = onnx.load_from_string(int8)
+    conv = _first_conv(proto.graph)
+    inits = {i.name: numpy_helper.to_array(i) for i in proto.graph.initializer}
+    q_node = next(n for n in proto.graph.node
+                  if n.op_type == "QuantizeLinear" and n.input[0] == "cat")
+    scale, zp = float(inits[q_node.input[1]]), int(inits[q_node.input[2]])
+    q = np.round(_conv_input(proto, conv, x) / scale) + zp
+    assert q.min() >= 0
+    if bits == 7:
+        assert q.max() <= 127  # 2·127·127 < 2^15: no u8s8 pair can saturate
+    else:
+        assert q.max() > 200  # the 8-bit grid does use its top: what saturates
+
+
+def test_a_portable_bundle_computes_its_integers_exactly_on_this_cpu() -> None:
+    """A portable int8 graph (the default) gives the exact integer model's logits on any
+    CPU; the VNNI-only graph differs exactly where this CPU's kernels saturate (the
+    runtime's probe). The small random model here saturates in every layer."""
+    from tactedge.runtime.saturation import u8s8_saturates
+
+    m, x = _model(), _windows(32)
+    rel = {}
+    for target, config in (("portable", QuantConfig(max_windows=32)),
+                           ("vnni", QuantConfig(max_windows=32, portable=False, input_bits=8,
+                                                residual_gain=16))):
+        int8, _ = export_int8(m, "taxel-major", x, config)
+        fast, exact = _ort_logits(int8, x, True), _ort_logits(int8, x, False)
+        rel[target] = float(np.sqrt(((fast - exact) ** 2).mean() / (exact ** 2).mean()))
+    assert rel["portable"] < 1e-3
+    if u8s8_saturates():
+        assert rel["vnni"] > 10 * max(rel["portable"], 1e-4)
+    else:
+        assert rel["vnni"] < 1e-3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("form", ["taxel-major", "conv2d"])
+@pytest.mark.parametrize("fmt", ["qdq", "qoperator"])
+def test_portable_weights_stay_per_channel(form: str, fmt: str) -> None:
+    """The 7-bit overrides of a portable export name the channel axis: without it
+    onnxruntime takes them for per-tensor overrides (QDQ) or refuses them (QOperator)."""
+    m, x = _model(), _windows(32)
+    int8, _ = export_int8(m, form, x, QuantConfig(max_windows=32, quant_format=fmt))  # type: ignore[arg-type]
+    graph = onnx.load_from_string(int8).graph
+    inits = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    scales = {k: v for k, v in inits.items() if k.endswith("weight_scale")}
+    assert len(scales) == 4
+    assert all(v.size > 1 for v in scales.values())  # one scale per output channel
+    first = ("conv1.", "encoder.blocks.0.")
+    later = [v for k, v in inits.items()
+             if k.endswith("weight_quantized") and not k.startswith(first)]
+    assert len(later) == 3 and all(int(np.abs(v.astype(np.int32)).max()) <= 64 for v in later)
+    fast, exact = _ort_logits(int8, x, True), _ort_logits(int8, x, False)
+    assert np.sqrt(((fast - exact) ** 2).mean() / (exact ** 2).mean()) < 1e-3
 
 
 @pytest.mark.slow

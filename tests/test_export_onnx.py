@@ -121,7 +121,9 @@ def test_report_latency_session_is_the_runtime_session(threads: int) -> None:
     from tactedge.runtime.bundle import Bundle, default_model_path
 
     data = default_model_path().read_bytes()
-    robot = _options(Bundle.from_bytes(data, threads=threads).session)
+    bundle = Bundle.from_bytes(data, threads=threads)
+    robot = _options(bundle.session)
     assert robot["session.inter_op.allow_spinning"] == "0"
     assert robot["intra_op_num_threads"] == str(threads)
-    assert _options(make_session(data, threads)) == robot
+    # Unfused where this CPU's int8 kernels would saturate on it (test_runtime_saturation).
+    assert _options(make_session(data, threads, fused_int8=not bundle.warnings)) == robot

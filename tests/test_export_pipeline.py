@@ -37,7 +37,8 @@ def test_int8_report_and_metadata_round_trip() -> None:
     assert rep["quantization"]["format"] == "qdq"
     assert rep["quantization"]["calibration_source"].endswith(":train")
     q = rep["quantization"]
-    assert q["split_input"] is True and q["residual_gain"] == 16
+    assert q["split_input"] is True and q["residual_gain"] == 32 and q["input_bits"] == 7
+    assert q["portable"] is True  # no int8 kernel can saturate on it (test_runtime_saturation)
     assert q["first_layer_rounding"] == "gptq" and q["fp16_logit_weights"] is True
     assert {"fp32", "int8"} <= set(rep["accuracy"])
     # The report's figures are those of the written bundles on the run's test windows.
@@ -146,7 +147,7 @@ def test_cli_first_layer_switches(tmp_path, capsys) -> None:  # type: ignore[no-
     assert rc == 0
     q = json.loads(capsys.readouterr().out)["report"]["quantization"]
     assert q["first_layer_rounding"] == "nearest" and q["split_input"] is False
-    assert q["residual_gain"] is None
+    assert q["residual_gain"] is None and q["input_bits"] is None
     # Without the split the first convolution reads the 9 taxels, not 18 channels.
     import onnx
 
@@ -154,6 +155,32 @@ def test_cli_first_layer_switches(tmp_path, capsys) -> None:  # type: ignore[no-
     band = next(i for i in graph.initializer if i.name.endswith("_band"))
     assert band.dims[1] == 1
     assert out.stat().st_size < b.int8.stat().st_size
+
+
+def test_cli_target_vnni_is_the_graph_of_earlier_bundles(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    import onnx
+    from onnx import numpy_helper
+
+    from tactedge.cli import main
+
+    def weight_max(path: object) -> dict[str, int]:
+        graph = onnx.load(str(path)).graph
+        return {i.name: int(np.abs(numpy_helper.to_array(i).astype(np.int32)).max())
+                for i in graph.initializer
+                if i.data_type == onnx.TensorProto.INT8 and "zero_point" not in i.name}
+
+    b = built()
+    out = tmp_path / "vnni.onnx"
+    assert main(["export", str(b.run), "--out", str(out), "--target", "vnni",
+                 "--min-agreement", "0", "--quiet", "--json"]) == 0
+    q = json.loads(capsys.readouterr().out)["report"]["quantization"]
+    assert q["portable"] is False and q["input_bits"] == 8 and q["residual_gain"] == 16
+    # Portable (the default): 8-bit weights only where the input is the 7-bit split.
+    portable, vnni = weight_max(b.int8), weight_max(out)
+    first = next(k for k in portable if k.endswith("_band"))
+    assert portable[first] == 127 and vnni[first] == 127
+    assert all(v <= 64 for k, v in portable.items() if k != first)
+    assert all(v == 127 for v in vnni.values())
 
 
 def test_missing_dataset_is_a_clear_error(tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -35,6 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="rounding of the first layer's int8 weights (default gptq)")
     parser.add_argument("--no-input-split", action="store_true",
                         help="quantize the window to 8 bits instead of the 12-bit split")
+    parser.add_argument("--target", choices=["portable", "vnni"], default=None,
+                        help="int8 for any x86 robot (default: no uint8×int8 product pair "
+                             "can saturate the kernels of CPUs without VNNI) or for robots "
+                             "with VNNI only (8-bit input grid and weights, as before)")
     parser.add_argument("--min-agreement", type=float, default=None, metavar="F",
                         help="fail unless int8 and fp32 agree on this fraction (default 0.97)")
     parser.add_argument("--no-memory", action="store_true",
@@ -64,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
         changes["rounding"] = args.rounding
     if args.no_input_split:
         changes["split_input"] = False
+    if args.target == "vnni":
+        changes.update(portable=False, input_bits=8, residual_gain=16)  # earlier bundles
     quant = replace(quant, **changes)
     opts: dict[str, Any] = {"precision": args.precision, "quant": quant}
     if args.form is not None:
