@@ -277,12 +277,12 @@ def export_prepared(
         verification["int8_source_vs_torch"] = torch_parity(
             make_session(src), run.model, run.test_x[:32], options.parity_tol)
         verification["int8_graph"] = check_graph(int8)
-        # As the runtime will run it on this CPU: unfused where its int8 kernels would
-        # saturate on this graph (a --target vnni export on a CPU without VNNI).
+        # As the runtime will run it on this CPU: with kernels that cannot saturate where
+        # the fast ones would on this graph (a --target vnni export on a CPU without VNNI).
         from tactedge.runtime.saturation import bundle_warnings
 
-        fused = not bundle_warnings("int8", {"quantization": options.quant.to_dict()})
-        sess8 = make_session(int8, fused_int8=fused)
+        exact = bool(bundle_warnings("int8", {"quantization": options.quant.to_dict()}))
+        sess8 = make_session(int8, exact_int8=exact)
         verification["int8_extremes"] = check_finite(sess8, extremes, "int8")
         logits8, _ = run_session(sess8, run.test_x)
         agree = agreement(logits32, logits8, run.test_y)

@@ -164,16 +164,17 @@ def peak_limits(macs: int, peak: CpuPeak) -> dict[str, float]:
     return out
 
 
-def make_session(model: bytes | str | Path, threads: int = 1, fused_int8: bool = True) -> Any:
+def make_session(model: bytes | str | Path, threads: int = 1, exact_int8: bool = False) -> Any:
     """An onnxruntime CPU session with exactly the robot's options
     (:func:`tactedge.runtime.bundle.session_options`): the latency the report and the
-    bench measure is the latency of the session the runtime builds. ``fused_int8=False``
-    where the runtime would not fuse either (``tactedge.runtime.saturation``)."""
+    bench measure is the latency of the session the runtime builds. ``exact_int8=True``
+    where the runtime would avoid saturating int8 kernels too
+    (``tactedge.runtime.saturation``)."""
     import onnxruntime as ort
 
     from tactedge.runtime.bundle import session_options
 
-    so = session_options(threads, fused_int8)
+    so = session_options(threads, exact_int8)
     src = str(model) if isinstance(model, Path) else model
     try:
         return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])

@@ -8,7 +8,9 @@ For each int8 bundle, on the fp32 bundle's test split (rebuilt from its provenan
 as ``tactedge eval`` does; give bundles of one run): onnxruntime's fused int8 kernels
 against the same graph run with every QuantizeLinear/DequantizeLinear as written,
 whose float arithmetic gives the int8 model's exact integers at these sizes (what a
-CPU with VNNI computes); both against the fp32 bundle. Prints the saturation probe's
+CPU with VNNI computes), and onnxruntime's precise uint8×uint8 kernels
+(``session.x64quantprecision``, what the runtime uses here for a bundle at risk)
+against the same; the first two against the fp32 bundle. Prints the saturation probe's
 verdict for this CPU.
 ``--latency N``: then every bundle given (the fp32 one too) timed at batch 1, one
 thread, N rounds interleaved round-robin so that load falls on all alike.
@@ -30,14 +32,16 @@ from tactedge.commands.eval import _test_indices_from_provenance
 from tactedge.data import load_dataset
 from tactedge.data.prepare import supervised_labels
 from tactedge.runtime.classifier import Classifier
-from tactedge.runtime.saturation import probe_value, u8s8_saturates
+from tactedge.runtime.saturation import PRECISE_KEY, probe_value, u8s8_saturates
 
 
-def _logits(path: str, x: np.ndarray, optimized: bool) -> np.ndarray:
+def _logits(path: str, x: np.ndarray, optimized: bool, precise: bool = False) -> np.ndarray:
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimized
                                    else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
+    if precise:
+        so.add_session_config_entry(PRECISE_KEY, "1")
     s = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
     return np.concatenate([s.run(["logits"], {"window": x[i:i + 64]})[0]
                            for i in range(0, len(x), 64)])
@@ -71,10 +75,13 @@ def main() -> int:
            "fp32_accuracy": float((fp32.argmax(1) == labels[test]).mean()), "bundles": {}}
     for path in args.int8:
         kernels, exact = _logits(path, x, True), _logits(path, x, False)
+        precise = _logits(path, x, True, precise=True)
         out["bundles"][path] = {
             "accuracy_kernels": float((kernels.argmax(1) == labels[test]).mean()),
             "accuracy_exact": float((exact.argmax(1) == labels[test]).mean()),
+            "accuracy_precise": float((precise.argmax(1) == labels[test]).mean()),
             "kernels_vs_exact": _compare(kernels, exact),
+            "precise_vs_exact": _compare(precise, exact),
             "kernels_vs_fp32": _compare(kernels, fp32),
             "exact_vs_fp32": _compare(exact, fp32)}
     if args.latency > 0:
@@ -87,8 +94,9 @@ def main() -> int:
     for path, r in out["bundles"].items():
         print(path)
         print(f"  accuracy: kernels {r['accuracy_kernels']:.4f}, "
-              f"exact int8 {r['accuracy_exact']:.4f}")
-        for key in ("kernels_vs_exact", "kernels_vs_fp32", "exact_vs_fp32"):
+              f"exact int8 {r['accuracy_exact']:.4f}, precise {r['accuracy_precise']:.4f}")
+        for key in ("kernels_vs_exact", "precise_vs_exact", "kernels_vs_fp32",
+                    "exact_vs_fp32"):
             c = r[key]
             print(f"  {key:17s} top-1 agreement {c['top1_agreement']:.4f}  "
                   f"RMS {100 * c['rel_rms']:.3f} %  max |Δ| {c['max_abs']:.4f}")
@@ -107,7 +115,7 @@ def _latency(paths: list[str], x: np.ndarray, rounds: int) -> dict[str, dict[str
         b = Bundle.load(p)  # the robot's session: unfused where the kernels would saturate
         calls[p] = b.session
         if b.warnings:  # and what it avoids: the fused kernels, fast and wrong here
-            calls[f"{p} (fused, saturating)"] = make_session(Path(p), 1, fused_int8=True)
+            calls[f"{p} (fused, saturating)"] = make_session(Path(p), 1)
     for s in calls.values():
         for _ in range(5):
             s.run(["logits"], {"window": x})

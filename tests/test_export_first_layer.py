@@ -144,6 +144,7 @@ def test_the_first_layer_input_grid_has_the_bits_it_says(bits: int) -> None:
         assert q.max() > 200  # the 8-bit grid does use its top: what saturates
 
 
+@pytest.mark.slow  # two int8 exports: 6.4 s, the slowest of the quick set
 def test_a_portable_bundle_computes_its_integers_exactly_on_this_cpu() -> None:
     """A portable int8 graph (the default) gives the exact integer model's logits on any
     CPU; the VNNI-only graph differs exactly where this CPU's kernels saturate (the

@@ -99,6 +99,7 @@ def test_onnx_graph_contract(form: str) -> None:
 def _options(session: object) -> dict[str, object]:
     """What decides how a session runs, read back from the live session."""
     from tactedge.runtime.bundle import SESSION_CONFIG
+    from tactedge.runtime.saturation import PRECISE_KEY
 
     so = session.get_session_options()  # type: ignore[attr-defined]
     seen: dict[str, object] = {
@@ -107,7 +108,7 @@ def _options(session: object) -> dict[str, object]:
                   "execution_order", "graph_optimization_level", "enable_cpu_mem_arena",
                   "enable_mem_pattern", "use_deterministic_compute", "log_severity_level")
     }
-    for key in SESSION_CONFIG:
+    for key in (*SESSION_CONFIG, PRECISE_KEY):
         try:
             seen[key] = so.get_session_config_entry(key)
         except RuntimeError:  # onnxruntime: "does not have configuration with key"
@@ -125,5 +126,5 @@ def test_report_latency_session_is_the_runtime_session(threads: int) -> None:
     robot = _options(bundle.session)
     assert robot["session.inter_op.allow_spinning"] == "0"
     assert robot["intra_op_num_threads"] == str(threads)
-    # Unfused where this CPU's int8 kernels would saturate on it (test_runtime_saturation).
-    assert _options(make_session(data, threads, fused_int8=not bundle.warnings)) == robot
+    # Kernels that cannot saturate where this CPU's would on it (test_runtime_saturation).
+    assert _options(make_session(data, threads, exact_int8=bool(bundle.warnings))) == robot

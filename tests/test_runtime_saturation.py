@@ -36,6 +36,13 @@ def test_the_probe_tells_exact_from_saturating_on_this_cpu() -> None:
     assert saturation.u8s8_saturates() is (value == saturation.SATURATED)
 
 
+def test_onnxruntimes_precise_mode_is_exact_on_this_cpu() -> None:
+    """Where the kernels saturate this is the remedy the runtime relies on (the probe
+    gives 101 without it on such CPUs); where they do not, the mode must not hurt."""
+    assert saturation.probe_value(precise=True) == saturation.EXACT
+    assert saturation.precise_kernels_exact() is True
+
+
 def _quant(**kw: object) -> dict[str, object]:
     return {"quantization": {"reduce_range": False, **kw}}
 
@@ -77,21 +84,33 @@ def test_a_bundle_at_risk_is_loaded_with_its_warning_logged_once(
     logged = [r for r in caplog.records if "saturate" in r.getMessage()]
     assert len(logged) == 1 and str(path) in logged[0].getMessage()
     assert model_info(first)["warnings"] == list(first.warnings)  # a daemon's hello says it
-    # It runs without fused int8 kernels: the graph as written, the exact int8 result.
-    level = first.session.get_session_options().graph_optimization_level
+    # It runs with kernels that cannot saturate: onnxruntime's uint8×uint8 ones where
+    # the probe shows them exact (on every CPU this suite has met), else the graph as
+    # written, unfused.
+    so = first.session.get_session_options()
+    assert so.graph_optimization_level == ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    assert so.get_session_config_entry(saturation.PRECISE_KEY) == "1"
+    monkeypatch.setattr(saturation, "precise_kernels_exact", lambda: False)
+    level = Bundle.load(path).session.get_session_options().graph_optimization_level
     assert level == ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    monkeypatch.undo()
+    monkeypatch.setattr(saturation, "u8s8_saturates", lambda: True)
     portable = replace(meta, report={"quantization": {"reduce_range": False, "portable": True}})
     new = Bundle.load(write_bundle(tmp_path / "new.onnx", portable))
     assert new.warnings == ()
-    level = new.session.get_session_options().graph_optimization_level
-    assert level == ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so = new.session.get_session_options()
+    assert so.graph_optimization_level == ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    with pytest.raises(RuntimeError):  # the fast uint8×int8 kernels: no precise mode
+        so.get_session_config_entry(saturation.PRECISE_KEY)
     monkeypatch.setattr(saturation, "u8s8_saturates", lambda: False)
     assert Bundle.load(path).warnings == ()
 
 
 def test_the_shipped_model_runs_exactly_where_the_kernels_saturate() -> None:
     """On a CPU whose kernels saturate, Bundle runs the shipped (pre-portable) model
-    without fused int8 kernels and gets the exact integers; elsewhere it keeps them."""
+    with kernels that cannot and gets the int8 model's logits; elsewhere it keeps the
+    fast ones. The graph as written (no fusion) is the reference: its float arithmetic
+    gives the exact integers at these sizes."""
     from tactedge.runtime.bundle import default_model_path
 
     path = default_model_path()
@@ -112,8 +131,12 @@ def test_the_shipped_model_runs_exactly_where_the_kernels_saturate() -> None:
     fused = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     if saturation.u8s8_saturates():
         assert b.warnings
-        assert rel(b.run(x)[0]) < 1e-5  # float summation order only
-        assert rel(fused.run(["logits"], {"window": x})[0]) > 1e-3  # what it avoids
+        # Fused kernels requantize in their own rounding (as on a CPU with VNNI):
+        # 2-6e-5 RMS measured on such inputs; the graph as written differs by float
+        # summation order only. The saturating kernels: 5-7e-3 measured.
+        precise = saturation.precise_kernels_exact()
+        assert rel(b.run(x)[0]) < (5e-4 if precise else 1e-5)
+        assert rel(fused.run(["logits"], {"window": x})[0]) > 2e-3  # what it avoids
     else:
         assert b.warnings == ()
         assert rel(b.run(x)[0]) < 1e-3

@@ -51,13 +51,13 @@ class Variant:
 
 
 def _ort_variant(name: str, precision: str, model: bytes, note: str = "",
-                 fused_int8: bool = True) -> Variant:
-    """``fused_int8``: as the runtime would run it on this CPU
+                 exact_int8: bool = False) -> Variant:
+    """``exact_int8``: as the runtime would run it on this CPU
     (:mod:`tactedge.runtime.saturation`)."""
     from tactedge.export.report import make_session
 
     def make(threads: int) -> Callable[[F32], F32]:
-        sess = make_session(model, threads, fused_int8)
+        sess = make_session(model, threads, exact_int8)
 
         def call(x: F32) -> F32:
             out: F32 = sess.run(["logits"], {"window": x})[0]
@@ -183,7 +183,7 @@ def _test_windows_from_bundle(bundle: Any, bundle_path: Path,
 
 
 def _baseline_variants(run_dir: str, data: str | None, bundle_bytes: bytes, bundle_name: str,
-                       bundle_fused: bool = True,
+                       bundle_exact: bool = False,
                        ) -> tuple[list[Variant], F32, npt.NDArray[np.int64]]:
     from tactedge.export.onnx_export import build_export_module, to_onnx_bytes
     from tactedge.export.pipeline import prepare_run
@@ -222,12 +222,13 @@ def _baseline_variants(run_dir: str, data: str | None, bundle_bytes: bytes, bund
 
     for name, form, qc, note in alternatives:
         int8, _ = export_int8(prep.model, form, prep.calib_x, qc)
-        fused = not bundle_warnings("int8", {"quantization": qc.to_dict()})
+        exact = bool(bundle_warnings("int8", {"quantization": qc.to_dict()}))
         note = note or f"calibration {qc.method}"
-        variants.append(_ort_variant(name, "int8", int8,
-                                     note if fused else f"{note}; run unfused here", fused))
+        if exact:
+            note = f"{note}; run without saturating kernels here"
+        variants.append(_ort_variant(name, "int8", int8, note, exact_int8=exact))
     variants.append(_ort_variant(f"bundle ({bundle_name})", "bundle", bundle_bytes,
-                                 fused_int8=bundle_fused))
+                                 exact_int8=bundle_exact))
     return variants, prep.test_x, prep.test_y
 
 
@@ -296,11 +297,11 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--repeats must be >= 1, got {repeats}")
     if args.baseline:
         variants, test_x, test_y = _baseline_variants(args.baseline, args.data, data, path.name,
-                                                      bundle_fused=not bundle.warnings)
+                                                      bundle_exact=bool(bundle.warnings))
     else:
         test_x, test_y = _test_windows_from_bundle(bundle, path, args.data)
         variants = [_ort_variant(f"bundle ({path.name})", bundle.metadata.precision, data,
-                                 fused_int8=not bundle.warnings)]
+                                 exact_int8=bool(bundle.warnings))]
     measure(variants, test_x, test_y, repeats=repeats, batch_repeats=max(5, repeats // 10))
     fp32 = next((v for v in variants if v.name == "ORT fp32 conv2d"), None)
     limits = _limits(data)

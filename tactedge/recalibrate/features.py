@@ -60,10 +60,10 @@ class FeatureGraph:
                 data = onnx_props.with_output(parent, tensor, "H")
         x = np.zeros((1, 1, meta.window.length, meta.geometry.taxels), np.float32)
         # The features the head is fitted on are those the robot's Bundle will compute:
-        # without fused int8 kernels where they would saturate on this bundle.
-        fused = not bundle_warnings(meta.precision, meta.report)
+        # with kernels that cannot saturate where the fast ones would on this bundle.
+        exact = bool(bundle_warnings(meta.precision, meta.report))
         try:
-            session = ort.InferenceSession(data, sess_options=session_options(1, fused),
+            session = ort.InferenceSession(data, sess_options=session_options(1, exact),
                                            providers=["CPUExecutionProvider"])
             out = session.run([tensor], {INPUT_NAME: x})[0]
         except Exception as exc:

@@ -73,7 +73,7 @@ SESSION_CONFIG = {
 }
 
 
-def session_options(threads: int = 1, fused_int8: bool = True) -> onnxruntime.SessionOptions:
+def session_options(threads: int = 1, exact_int8: bool = False) -> onnxruntime.SessionOptions:
     """Options for a robot-side session: the one place they are made.
 
     One intra-op thread by default and no spinning: the robot's CPU is shared with
@@ -82,11 +82,15 @@ def session_options(threads: int = 1, fused_int8: bool = True) -> onnxruntime.Se
     these same options (``tactedge.export.report.make_session``), so that they are the
     figures of what the robot runs.
 
-    ``fused_int8=False`` keeps onnxruntime from fusing QDQ pairs into its int8
-    kernels (basic graph optimizations only): every quantized layer then runs as
-    written, dequantize → float op → quantize, which gives the int8 model's exact
-    result where those kernels would saturate (``tactedge.runtime.saturation``).
+    ``exact_int8=True`` is for a bundle whose int8 kernels would saturate on this CPU
+    (``tactedge.runtime.saturation``): onnxruntime's uint8×uint8 kernels
+    (``session.x64quantprecision``) where the probe shows them exact here, else no
+    QDQ fusion at all (basic graph optimizations only), so that every quantized layer
+    runs as written, dequantize → float op → quantize. Either gives the int8 model's
+    result; the first is the faster.
     """
+    from tactedge.runtime.saturation import PRECISE_KEY, precise_kernels_exact
+
     if threads < 1:
         raise ConfigError(f"threads must be >= 1, got {threads}")
     ort = _ort()
@@ -94,10 +98,14 @@ def session_options(threads: int = 1, fused_int8: bool = True) -> onnxruntime.Se
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if fused_int8
-                                   else ort.GraphOptimizationLevel.ORT_ENABLE_BASIC)
+    precise = exact_int8 and precise_kernels_exact()
+    so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+                                   if exact_int8 and not precise
+                                   else ort.GraphOptimizationLevel.ORT_ENABLE_ALL)
     for key, value in SESSION_CONFIG.items():
         so.add_session_config_entry(key, value)
+    if precise:
+        so.add_session_config_entry(PRECISE_KEY, "1")
     so.log_severity_level = 3
     return so
 
@@ -190,16 +198,16 @@ class Bundle:
 
         warnings = bundle_warnings(meta.precision, meta.report)
         if warnings:
-            # This CPU's fused int8 kernels would change the logits: run the graph as
-            # written instead, the exact int8 result (slower; the warning says so).
+            # This CPU's uint8×int8 kernels would change the logits: kernels that cannot
+            # saturate instead, the exact int8 result (slower; the warning says so).
             try:
                 session = ort.InferenceSession(
-                    data, sess_options=session_options(threads, fused_int8=False),
+                    data, sess_options=session_options(threads, exact_int8=True),
                     providers=["CPUExecutionProvider"])
             except Exception as exc:
                 raise BundleCorruptError(
-                    f"{where}: not loadable without fused int8 kernels ({_first_line(exc)})"
-                ) from exc
+                    f"{where}: not loadable without saturating int8 kernels "
+                    f"({_first_line(exc)})") from exc
             if digest not in _WARNED:
                 _WARNED.add(digest)
                 for text in warnings:

@@ -16,6 +16,16 @@ build and its dispatch. A 238-byte ``QLinearConv`` (two inputs of 255, two weigh
 101. Bundles exported ``portable`` (the default since) cannot saturate: the first
 layer's input is on a 7-bit grid (``2·127·127 = 32258 < 2¹⁵``) and every later layer
 has 7-bit weights (``2·255·64 = 32640``); ``reduce_range`` bundles likewise.
+
+For a bundle that can saturate, onnxruntime has a remedy of its own: the session entry
+``session.x64quantprecision = 1`` turns the int8 weights into uint8 (plus 128) when the
+session is built and runs its uint8×uint8 kernels, which widen to 16 bits before they
+multiply and cannot saturate. Whether it works on this CPU and build is measured the
+same way, the probe run once more in that mode (:func:`precise_kernels_exact`); where it
+gives 200 the runtime builds such bundles' sessions in it (measured on the shipped model,
+an AMD EPYC with AVX2 only: 9.95 ms p50 against 16.75 ms unfused and 6.95 ms with the
+saturating kernels; logits within 0.011 % RMS of the exact integers, against 2.7 %).
+Where it does not, the graph runs unfused, as written.
 """
 
 from __future__ import annotations
@@ -27,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PROBE_MODEL", "bundle_warnings", "probe_value", "u8s8_saturates"]
+__all__ = ["PRECISE_KEY", "PROBE_MODEL", "bundle_warnings", "precise_kernels_exact",
+           "probe_value", "u8s8_saturates"]
 
 log = logging.getLogger(__name__)
 
@@ -41,15 +52,21 @@ PROBE_MODEL = base64.b64decode(
     "CAEKAggCCgIIAQoCCAFiGwoBeRIWChQIAhIQCgIIAQoCCAEKAggBCgIIAUIECgAQDQ=="
 )
 EXACT, SATURATED = 200, 101  # the probe's output: 64770 / (64770/200); 32767 / (64770/200)
+# onnxruntime's session entry for uint8×uint8 int8 kernels on x86 CPUs without VNNI.
+PRECISE_KEY = "session.x64quantprecision"
 
 
-def probe_value() -> int:
+def probe_value(precise: bool = False) -> int:
     """The probe's output on this CPU: 200 exact, 101 saturating (anything else: a
-    kernel this module does not know)."""
+    kernel this module does not know). ``precise``: in onnxruntime's precise mode
+    (:data:`PRECISE_KEY`)."""
     from tactedge.runtime.bundle import _ort, session_options
 
     ort = _ort()
-    session = ort.InferenceSession(PROBE_MODEL, sess_options=session_options(1),
+    so = session_options(1)
+    if precise:
+        so.add_session_config_entry(PRECISE_KEY, "1")
+    session = ort.InferenceSession(PROBE_MODEL, sess_options=so,
                                    providers=["CPUExecutionProvider"])
     y = session.run(None, {"x": np.full((1, 2, 1, 1), 255, np.uint8)})[0]
     return int(np.asarray(y).reshape(-1)[0])
@@ -72,6 +89,19 @@ def u8s8_saturates() -> bool | None:
     return None
 
 
+@functools.lru_cache(maxsize=1)
+def precise_kernels_exact() -> bool:
+    """True where onnxruntime's precise mode (:data:`PRECISE_KEY`) gives the probe's exact
+    result on this CPU, so that a bundle at risk can keep fused int8 kernels; False
+    where it does not or the probe failed (it never raises)."""
+    try:
+        value = probe_value(precise=True)
+    except Exception as exc:
+        log.debug("int8 precise-mode probe failed: %s", exc)
+        return False
+    return value == EXACT
+
+
 def bundle_warnings(precision: str, report: dict[str, Any]) -> tuple[str, ...]:
     """What a user must know before trusting this bundle's outputs on this CPU."""
     if precision != "int8":
@@ -88,7 +118,9 @@ def bundle_warnings(precision: str, report: dict[str, Any]) -> tuple[str, ...]:
         "this CPU's int8 kernels saturate (no VNNI: each pair of uint8×int8 products is "
         "summed in 16 bits) and this bundle was not exported for such CPUs (the shipped "
         "model's logits moved by 2.7 % RMS there, 3 of 360 test windows changing class), "
-        "so it runs without them: exact, but slower (1.2× on the shipped model there). "
+        "so it runs without them: exact, but slower (onnxruntime's uint8×uint8 kernels "
+        "where they prove exact here, 1.4× the time on the shipped model there; else "
+        "the graph unfused, 2.4×). "
         "Re-export the run with 'tactedge export RUN --precision int8' (portable by "
         "default) or use an fp32 bundle, often the fastest on such CPUs (docs/export.md, "
         "'CPUs without VNNI')",
