@@ -122,6 +122,6 @@ def bundle_warnings(precision: str, report: dict[str, Any]) -> tuple[str, ...]:
         "where they prove exact here, 1.4× the time on the shipped model there; else "
         "the graph unfused, 2.4×). "
         "Re-export the run with 'tactedge export RUN --precision int8' (portable by "
-        "default) or use an fp32 bundle, often the fastest on such CPUs (docs/export.md, "
-        "'CPUs without VNNI')",
+        "default), or as fp32, and time both here: which is faster on CPUs without "
+        "VNNI depends on the CPU (docs/export.md, 'CPUs without VNNI')",
     )
