@@ -58,6 +58,12 @@ def test_which_bundles_are_warned_about(monkeypatch: pytest.MonkeyPatch) -> None
     # A recalibrated bundle runs its parent's graph: the parent's quantization decides.
     assert saturation.bundle_warnings("int8", {"parent": _quant(portable=True)}) == ()
     assert saturation.bundle_warnings("int8", {"parent": _quant()})
+    # It says what the runtime does instead on this machine.
+    monkeypatch.setattr(saturation, "precise_kernels_exact", lambda: True)
+    assert "precise mode" in saturation.bundle_warnings("int8", _quant())[0]
+    monkeypatch.setattr(saturation, "precise_kernels_exact", lambda: False)
+    (text,) = saturation.bundle_warnings("int8", _quant())
+    assert "unfused" in text and "precise" not in text
     monkeypatch.setattr(saturation, "u8s8_saturates", lambda: False)
     assert saturation.bundle_warnings("int8", _quant()) == ()
     monkeypatch.setattr(saturation, "u8s8_saturates", lambda: None)  # the probe could not tell

@@ -114,13 +114,16 @@ def bundle_warnings(precision: str, report: dict[str, Any]) -> tuple[str, ...]:
         return ()  # built so that no pair can reach the limit
     if not u8s8_saturates():
         return ()
+    # What the runtime does instead (tactedge.runtime.bundle.session_options), and its
+    # cost measured on the shipped model on an AMD EPYC with AVX2 only (docs/export.md).
+    remedy = ("onnxruntime's uint8×uint8 kernels (precise mode, checked exact here): the "
+              "int8 model's result in 1.4× the time" if precise_kernels_exact() else
+              "the graph unfused, as written: the int8 model's result in 2.4× the time")
     return (
         "this CPU's int8 kernels saturate (no VNNI: each pair of uint8×int8 products is "
         "summed in 16 bits) and this bundle was not exported for such CPUs (the shipped "
         "model's logits moved by 2.7 % RMS there, 3 of 360 test windows changing class), "
-        "so it runs without them: exact, but slower (onnxruntime's uint8×uint8 kernels "
-        "where they prove exact here, 1.4× the time on the shipped model there; else "
-        "the graph unfused, 2.4×). "
+        f"so it runs with {remedy} of the saturating kernels. "
         "Re-export the run with 'tactedge export RUN --precision int8' (portable by "
         "default), or as fp32, and time both here: which is faster on CPUs without "
         "VNNI depends on the CPU (docs/export.md, 'CPUs without VNNI')",
