@@ -83,7 +83,7 @@ def measure(trees: list[Path], seconds: float, rounds: int) -> dict[str, Any]:
                     loads.append(round(os.getloadavg()[0], 2))
         finally:
             os.chdir(here)
-    return {"cpu": bench.cpu_model(), "cores": os.cpu_count(), "load_avg_1m": loads,
+    return {"cpu": bench.cpu_label(), "cores": os.cpu_count(), "load_avg_1m": loads,
             "source": URL, "seconds_per_phase": seconds, "rounds": rounds,
             "trees": {str(t): _summary(pool[str(t)]) for t in trees}}
 

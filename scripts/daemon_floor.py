@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from tactedge._machine import cpu_model
+from tactedge._machine import cpu_label
 from tactedge.benchmarks import daemon as bench
 
 URL = "sim://?rate=750&seed=1&material=5"
@@ -183,7 +183,7 @@ def main() -> int:
     f = stall_floor(min(args.seconds, 20.0))
     st = stages(args.seconds)
     c = clients(args.seconds)
-    doc = {"cpu": cpu_model(), "stall_floor": f, "stages_us": st, "client": c}
+    doc = {"cpu": cpu_label(), "stall_floor": f, "stages_us": st, "client": c}
     if args.json:
         json.dump(doc, sys.stdout, indent=2)
         print()

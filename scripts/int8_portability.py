@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from tactedge._machine import cpu_model
+from tactedge._machine import cpu_label
 from tactedge.commands.eval import _test_indices_from_provenance
 from tactedge.data import load_dataset
 from tactedge.data.prepare import supervised_labels
@@ -71,7 +71,7 @@ def main() -> int:
     raw = ds.samples.reshape(n, length, -1)[test]
     x = ref._prepare(ref._serving, raw).reshape(len(test), 1, length, -1)
     fp32 = _logits(args.fp32, x, True)
-    out = {"cpu": cpu_model(), "probe": probe_value(), "saturates": u8s8_saturates(),
+    out = {"cpu": cpu_label(), "probe": probe_value(), "saturates": u8s8_saturates(),
            "fp32_accuracy": float((fp32.argmax(1) == labels[test]).mean()), "bundles": {}}
     for path in args.int8:
         kernels, exact = _logits(path, x, True), _logits(path, x, False)

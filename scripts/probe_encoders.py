@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from tactedge._machine import cpu_model
+from tactedge._machine import cpu_label
 from tactedge.data import load_dataset
 from tactedge.data.prepare import normalize, supervised_labels
 from tactedge.data.splits import make_splits
@@ -104,7 +104,7 @@ def main() -> int:
         })
         print(f"{method} {setting} seed {seed}: probe {rows[-1]['probe_pretrained']} "
               f"random {rows[-1]['probe_random']}", file=sys.stderr)
-    doc = {"cpu": cpu_model(), "grid": str(args.grid), "data": args.data, "rows": rows}
+    doc = {"cpu": cpu_label(), "grid": str(args.grid), "data": args.data, "rows": rows}
     if args.json:
         print(json.dumps(doc, indent=2))
         return 0

@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tactedge._machine import cpu_model
+from tactedge._machine import cpu_label
 
 REPORTS_PER_S = 375  # 750 Hz, two frames per HID report
 RSS_GROWTH_MB = 5.0
@@ -446,7 +446,7 @@ def soak(minutes: float, work: Path, seed: int = 7) -> dict[str, Any]:
     return {
         "minutes": minutes,
         "source": url,
-        "cpu": cpu_model(),
+        "cpu": cpu_label(),
         "passed": all(checks.values()) and all(goals.values()),
         "checks": checks,
         "goals": goals,

@@ -215,3 +215,22 @@ def test_a_cell_of_an_older_fine_tuning_protocol_is_rerun_and_left_out(
     again = json.loads(path.read_text())
     assert again["finetune"]["profile"] == GRID_PROFILES["smoke"].finetune.to_dict()
     assert again["test_accuracy"] == rec["test_accuracy"]  # the same cell, trained again
+
+
+def test_the_report_says_which_rows_mix_machines_or_precisions() -> None:
+    from tactedge.train.experiment import _hardware_notes
+
+    xeon = {"cpu_model": "Intel(R) Xeon(R) Processor", "device": "cpu", "precision": "bf16"}
+    zen3 = {"cpu_model": "AMD EPYC", "device": "cpu", "precision": "fp32",
+            "cpu": {"model_name": "AMD EPYC", "family": "25", "model": "1", "isa": ["AVX2"]}}
+    cells = [{**xeon, "method": "none", "setting": "95/5"},
+             {**xeon, "method": "none", "setting": "50/50"},
+             {**zen3, "method": "none", "setting": "50/50"},
+             {**zen3, "method": "jepa", "setting": "50/50"}]
+    hw, mixed = _hardware_notes(cells)
+    assert "AMD EPYC (family 25 model 1; AVX2), cpu, fp32: 2 cells" in hw
+    assert "Intel(R) Xeon(R) Processor, cpu, bf16: 2 cells" in hw
+    assert mixed.endswith(": none 50/50.")  # jepa 50/50 and none 95/5 ran on one each
+    assert _hardware_notes(cells[:2]) == [
+        "Hardware (CPU, device, training precision): Intel(R) Xeon(R) Processor, cpu, bf16: "
+        "2 cells."]

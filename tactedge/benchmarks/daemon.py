@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from tactedge._machine import cpu_model
+from tactedge._machine import cpu_label
 from tactedge.errors import ConfigError
 
 __all__ = ["GOALS", "measure", "run"]
@@ -295,7 +295,7 @@ def measure(seconds: float = 120.0, flat_seconds: float = 10.0, model: str | Non
         "no_torch_onnx": not real["forbidden_mapped"],
     }
     return {
-        "cpu": cpu_model(),
+        "cpu": cpu_label(),
         "cores": os.cpu_count(),
         "load_avg_1m": round(os.getloadavg()[0], 2),
         "source": url,

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from tactedge._machine import cpu_model
+from tactedge._machine import cpu_label
 from tactedge.benchmarks.recalibration import _accuracy, _latency, _subset, _windows
 
 __all__ = ["KS", "Corpus", "Recipe", "balanced_order", "choose_recipe", "compare", "finetune",
@@ -293,7 +293,7 @@ def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
     test_raw = _windows(te, np.arange(len(te.labels)))
     test_truth = np.array(te.class_names)[te.labels]
     result: dict[str, Any] = {
-        "cpu": f"{cpu_model()} ({os.cpu_count()} cores)", "ks": list(ks),
+        "cpu": f"{cpu_label()} ({os.cpu_count()} cores)", "ks": list(ks),
         "recipe": asdict(recipe), "base_old_accuracy": round(_accuracy(parent, test_raw,
                                                                        test_truth), 4)}
     for scenario in parts:

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from tactedge._machine import cpu_model
+from tactedge._machine import cpu_label
 from tactedge.data.synth import SweepStream
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
@@ -198,7 +198,7 @@ def measure(model: str | None = None, seeds: int = 2, sweeps: int = 10, stride: 
             lengths.append(run_len)
     return {
         "model": path,
-        "cpu": cpu_model(),
+        "cpu": cpu_label(),
         "seeds": seeds,
         "materials": k,
         "sweeps_per_material": sweeps,

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from tactedge._machine import cpu_model
+from tactedge._machine import cpu_label
 from tactedge.recalibrate.core import Method
 from tactedge.recalibrate.features import Features
 
@@ -621,7 +621,7 @@ def main(argv: list[str] | None = None) -> int:
     ks = tuple(int(k) for k in args.ks.split(","))
     parent_path = default_model_path()
     parent = parent_path.read_bytes()
-    result: dict[str, Any] = {"cpu": f"{cpu_model()} ({os.cpu_count()} cores)", "ks": list(ks)}
+    result: dict[str, Any] = {"cpu": f"{cpu_label()} ({os.cpu_count()} cores)", "ks": list(ks)}
     base = synthesize(36, 100, seed=0)  # the shipped model's corpus (its provenance)
     sp = make_splits(base.labels, "full", seed=0)
     base_train, base_test = _subset(base, sp.train), _subset(base, sp.test)

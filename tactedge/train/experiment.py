@@ -37,7 +37,7 @@ import json
 import os
 import re
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from tactedge import table2
+from tactedge._machine import cpu_details, cpu_model, describe_cpu
 from tactedge.errors import ConfigError, DatasetError, GeometryMismatchError
 from tactedge.train.files import write_json
 from tactedge.train.profiles import TABLE_I, Profile, get_profile
@@ -253,6 +254,35 @@ def _current_protocol(rec: dict[str, Any]) -> bool:
     return grid is not None and recorded == grid.finetune.to_dict()
 
 
+def _machine_of(rec: Mapping[str, Any]) -> str:
+    """Where and how a cell ran: CPU (with family/model and ISA where recorded), device and
+    precision. Cells of different machines differ in time by several-fold, and bf16 against
+    fp32 training may differ in accuracy: the report says which rows mix them."""
+    cpu = rec.get("cpu")
+    name = describe_cpu(cpu) if isinstance(cpu, Mapping) else str(rec.get("cpu_model"))
+    return f"{name}, {rec.get('device')}, {rec.get('precision')}"
+
+
+def _hardware_notes(cells: Sequence[Mapping[str, Any]]) -> list[str]:
+    if not cells:
+        return []
+    machines: dict[str, int] = {}
+    rows: dict[tuple[str, str], set[str]] = {}
+    for r in cells:
+        m = _machine_of(r)
+        machines[m] = machines.get(m, 0) + 1
+        rows.setdefault((str(r["method"]), str(r["setting"])), set()).add(m)
+    notes = ["Hardware (CPU, device, training precision): "
+             + "; ".join(f"{m}: {n} cells" for m, n in sorted(machines.items())) + "."]
+    mixed = [f"{method} {setting}" for (method, setting), ms in sorted(rows.items())
+             if len(ms) > 1]
+    if mixed:
+        notes.append("Rows whose seeds ran on more than one of these (their times do not "
+                     "compare, and their spread includes the machine's): "
+                     + ", ".join(mixed) + ".")
+    return notes
+
+
 def finished_cells(out: Path, stale: list[dict[str, Any]] | None = None
                    ) -> list[dict[str, Any]]:
     """The records under ``out/cells/`` of the current fine-tuning protocol (unreadable or
@@ -267,18 +297,6 @@ def finished_cells(out: Path, stale: list[dict[str, Any]] | None = None
         elif stale is not None:
             stale.append(rec)
     return recs
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or platform.machine()
 
 
 @contextmanager
@@ -404,7 +422,7 @@ def run_cell(cell: Cell) -> dict[str, Any]:
         "total_seconds": pre_seconds + ft_seconds,
         "wall_seconds": time.perf_counter() - t0,
         "device": config["timing"]["device"], "precision": config["timing"]["precision"],
-        "threads": config["timing"]["threads"], "cpu_model": _cpu_model(),
+        "threads": config["timing"]["threads"], "cpu_model": cpu_model(), "cpu": cpu_details(),
         "code_version": __version__,
         "data": {"path": str(cell.data), "sha256": cell.data_sha256},
         "unlabelled": ({"path": str(cell.unlabelled), "sha256": cell.unlabelled_sha256}
@@ -514,7 +532,6 @@ def report(out: Path, req: GridRequest | None, plan: Sequence[Cell] | None = Non
     comps = table2.compare(table)
     planned = len(plan) if plan is not None else None
     complete = planned is not None and len(cells) == planned and not missing
-    cpu_models = sorted({str(r.get("cpu_model")) for r in cells})
     notes = [f"Profile `{profile}`; {len(cells)} finished cells"
              + (f" of {planned} planned" if planned is not None else "")
              + ("" if complete else " — **partial**: n per cell says how many seeds finished")
@@ -524,9 +541,7 @@ def report(out: Path, req: GridRequest | None, plan: Sequence[Cell] | None = Non
                      "(a rerun of the grid fine-tunes them again).")
     if missing:
         notes.append(f"Methods not available in this build: {', '.join(missing)}.")
-    if cpu_models:
-        notes.append(f"Hardware: {'; '.join(cpu_models)}; devices "
-                     f"{sorted({str(r.get('device')) for r in cells})}.")
+    notes += _hardware_notes(cells)
     title = f"Table II ({profile} profile)"
     md = table2.render_markdown(table, comps, title, notes)
     doc = {"format": "tactedge-table2/1", "profile": profile, "complete": complete,
@@ -537,7 +552,8 @@ def report(out: Path, req: GridRequest | None, plan: Sequence[Cell] | None = Non
                     | {"pretrain_seconds": (r["pretrain"] or {}).get("seconds", 0.0),
                        "pretrain_epochs": (r["pretrain"] or {}).get("epochs", 0),
                        "finetune_seconds": r["finetune"]["seconds"],
-                       "finetune_epochs": r["finetune"]["epochs_run"]} for r in cells],
+                       "finetune_epochs": r["finetune"]["epochs_run"],
+                       "machine": _machine_of(r)} for r in cells],
            "request": _req_dict(req)}
     write_json(out / "table2.json", doc)
     from tactedge._atomic import atomic_write_text
