@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -220,10 +221,11 @@ def test_a_cell_of_an_older_fine_tuning_protocol_is_rerun_and_left_out(
 def test_the_report_says_which_rows_mix_machines_or_precisions() -> None:
     from tactedge.train.experiment import _hardware_notes
 
-    xeon = {"cpu_model": "Intel(R) Xeon(R) Processor", "device": "cpu", "precision": "bf16"}
-    zen3 = {"cpu_model": "AMD EPYC", "device": "cpu", "precision": "fp32",
+    xeon: dict[str, Any] = {"cpu_model": "Intel(R) Xeon(R) Processor", "device": "cpu",
+                            "precision": "bf16"}
+    zen3: dict[str, Any] = {"cpu_model": "AMD EPYC", "device": "cpu", "precision": "fp32",
             "cpu": {"model_name": "AMD EPYC", "family": "25", "model": "1", "isa": ["AVX2"]}}
-    cells = [{**xeon, "method": "none", "setting": "95/5"},
+    cells: list[dict[str, Any]] = [{**xeon, "method": "none", "setting": "95/5"},
              {**xeon, "method": "none", "setting": "50/50"},
              {**zen3, "method": "none", "setting": "50/50"},
              {**zen3, "method": "jepa", "setting": "50/50"}]
