@@ -199,7 +199,7 @@ class Bundle:
         warnings = bundle_warnings(meta.precision, meta.report)
         if warnings:
             # This CPU's uint8×int8 kernels would change the logits: kernels that cannot
-            # saturate instead, the exact int8 result (slower; the warning says so).
+            # saturate instead: the int8 model's result (slower; the warning says so).
             try:
                 session = ort.InferenceSession(
                     data, sess_options=session_options(threads, exact_int8=True),
