@@ -236,3 +236,40 @@ def test_the_report_says_which_rows_mix_machines_or_precisions() -> None:
     assert _hardware_notes(cells[:2]) == [
         "Hardware (CPU, device, training precision): Intel(R) Xeon(R) Processor, cpu, bf16: "
         "2 cells."]
+
+
+def test_each_cell_logs_its_epochs_and_the_grid_says_where(
+    data: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tactedge.train.experiment import Cell, cell_log, last_line
+
+    labelled, _ = data
+    out = tmp_path / "g"
+    msgs: list[str] = []
+    run_grid(GridRequest(data=labelled, out=out, profile="smoke", seeds=1, methods=("none",),
+                         settings=("95/5",), threads=1, progress=msgs.append))
+    log = cell_log(out, Cell("none", "95/5", 0))
+    text = log.read_text()
+    # one line per epoch (a log is not a terminal), then the cell's result
+    assert "cell none 95/5 seed 0 (smoke profile)" in text
+    assert "epoch 1/2" in text and "epoch 2/2" in text
+    assert last_line(log).split(" ", 2)[2].startswith("done: test accuracy")
+    assert "epoch" not in capsys.readouterr().err  # the terminal gets the grid's lines only
+    assert any(str(out / "logs") in m for m in msgs)
+    assert "running none 95/5 seed 0" in msgs
+    assert last_line(tmp_path / "absent.log") == ""
+
+
+@pytest.mark.slow
+def test_a_parallel_grid_reports_its_running_cells(
+    data: tuple[Path, Path], tmp_path: Path
+) -> None:
+    labelled, _ = data
+    msgs: list[str] = []
+    run_grid(GridRequest(data=labelled, out=tmp_path / "g", profile="smoke", seeds=1,
+                         methods=("none",), settings=("95/5", "80/20"), threads=1, jobs=2,
+                         progress=msgs.append, status_seconds=0.2))
+    running = [m for m in msgs if "running none" in m]
+    assert running, msgs  # spawning two workers alone takes longer than 0.2 s
+    assert all(m.lstrip().startswith("[") for m in running)
+    assert sum("test " in m for m in msgs) == 2  # both cells finished and were said

@@ -30,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--report-only", action="store_true",
                    help="train nothing: rebuild the tables and plots from the finished cells")
     t.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    t.add_argument("--status-every", type=float, default=10.0, metavar="MINUTES",
+                   help="with --jobs > 1: how often to print each running cell's last "
+                        "log line (default 10)")
     t.add_argument("--json", action="store_true", help="print the table as JSON")
 
 
@@ -48,7 +51,10 @@ def run(args: argparse.Namespace) -> int:
         device=args.device, threads=args.threads,
         methods=tuple(args.methods or table2.METHODS),
         settings=tuple(args.settings or table2.SETTINGS), progress=say,
+        status_seconds=60.0 * args.status_every,
     )
+    if not args.status_every > 0:
+        raise ConfigError(f"--status-every must be > 0 minutes, got {args.status_every}")
     if args.report_only:
         plan = plan_cells(req)
         doc = report(req.out, req, plan)

@@ -21,7 +21,10 @@ skips finished cells (of the current fine-tuning protocol: one recorded under an
 older one is fine-tuned again from its cached encoder); a killed run loses at most
 the cells in progress. Cells
 run in parallel over ``jobs`` processes (torch threads per job = cores / jobs);
-CUDA is used where present (``device="auto"``).
+CUDA is used where present (``device="auto"``). Each cell writes its training
+progress, one line per epoch, to ``OUT/logs/<cell>.log``; a grid says when each
+cell starts and finishes and, every ``status_seconds`` while cells run, the last
+line of each running cell's log (a cell of the ``cpu`` profile takes most of an hour).
 
 Pretraining methods plug in through :data:`PRETRAINERS` (``"module:function"``
 strings, imported when used): a function taking a :class:`PretrainJob` and
@@ -39,7 +42,7 @@ import re
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from contextlib import contextmanager
+from contextlib import contextmanager, redirect_stderr
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -110,6 +113,7 @@ class PretrainJob:
     device: str
     threads: int | None
     out: Path
+    progress: bool = False  # epoch lines on stderr (the grid points stderr at the cell's log)
 
 
 @dataclass(frozen=True)
@@ -125,6 +129,7 @@ class GridRequest:
     methods: tuple[str, ...] = table2.METHODS
     settings: tuple[str, ...] = table2.SETTINGS
     progress: Callable[[str], None] | None = None
+    status_seconds: float = 600.0  # how often to report the cells in progress
 
 
 @dataclass(frozen=True)
@@ -349,7 +354,7 @@ def _pretrain(cell: Cell) -> dict[str, Any]:
                 else cell.data,
                 split=None if cell.setting == "unlabelled/100" else cell.split,
                 seed=cell.seed, profile=cell.profile, device=cell.device,
-                threads=cell.threads, out=enc_dir,
+                threads=cell.threads, out=enc_dir, progress=True,
             )
             t0, c0 = time.perf_counter(), time.process_time()
             info = fn(job) or {}
@@ -382,27 +387,58 @@ def _finetune(cell: Cell, enc_dir: Path | None) -> dict[str, Any]:
     req = TrainRequest(
         data=cell.data, out=cell.out / "runs" / cell.id,
         profile=GRID_PROFILES[cell.profile].finetune, split=cell.split, seed=cell.seed,
-        device=cell.device, threads=cell.threads, model=model, force=True, progress=False,
+        device=cell.device, threads=cell.threads, model=model, force=True, progress=True,
         init=enc_dir,
     )
     return train_supervised(req)
 
 
+def cell_log(out: Path, cell: Cell) -> Path:
+    """Where a cell's training progress goes (appended to by every attempt)."""
+    return Path(out) / "logs" / f"{cell.id}.log"
+
+
+def last_line(path: Path, tail: int = 4096) -> str:
+    """The last non-empty line of a log ('' if there is none yet)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - tail))
+            text = f.read().decode("utf-8", "replace")
+    except OSError:
+        return ""
+    lines = [ln.strip() for ln in text.replace("\r", "\n").splitlines() if ln.strip()]
+    return lines[-1] if lines else ""
+
+
 def run_cell(cell: Cell) -> dict[str, Any]:
-    """Pretrain (or reuse), fine-tune and score one cell; write and return its record."""
+    """Pretrain (or reuse), fine-tune and score one cell; write and return its record.
+    Training progress goes to the cell's log (:func:`cell_log`), not the terminal."""
     import torch
 
     from tactedge import __version__
 
     if cell.threads:
         torch.set_num_threads(cell.threads)
+    log = cell_log(cell.out, cell)
+    log.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    pre = _pretrain(cell) if cell.method != "none" else None
-    t1, c1 = time.perf_counter(), time.process_time()
-    config = _finetune(cell, Path(pre["dir"]) if pre else None)
-    ft_seconds, ft_cpu = time.perf_counter() - t1, time.process_time() - c1
-    if config["metrics"]["stopped"] == "interrupted":
-        raise KeyboardInterrupt  # a cut-short fine-tuning is not a finished cell
+    with open(log, "a", buffering=1, encoding="utf-8") as fh, redirect_stderr(fh):
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+        fh.write(f"{stamp} cell {cell.method} {cell.setting} seed {cell.seed} "
+                 f"({cell.profile} profile)\n")
+        if cell.method != "none":
+            fh.write("pretraining (or its cached encoder)\n")
+        pre = _pretrain(cell) if cell.method != "none" else None
+        fh.write("fine-tuning\n")
+        t1, c1 = time.perf_counter(), time.process_time()
+        config = _finetune(cell, Path(pre["dir"]) if pre else None)
+        ft_seconds, ft_cpu = time.perf_counter() - t1, time.process_time() - c1
+        if config["metrics"]["stopped"] == "interrupted":
+            fh.write("interrupted: not a finished cell\n")
+            raise KeyboardInterrupt  # a cut-short fine-tuning is not a finished cell
+        fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} done: test accuracy "
+                 f"{config['metrics']['test_accuracy']:.4f}, "
+                 f"{time.perf_counter() - t0:.0f} s\n")
     m, sizes = config["metrics"], config["split"]["sizes"]
     pre_seconds = float(pre["seconds"]) if pre else 0.0
     record = {
@@ -498,22 +534,37 @@ def run_grid(req: GridRequest) -> dict[str, Any]:
             f"test {rec['test_accuracy']:.1%}, {rec['total_seconds']:.0f} s")
         report(out, req, plan, missing, plots=False)
 
+    if todo:
+        say(f"progress of each cell: {out / 'logs'}/<cell>.log (one line per epoch)")
     if req.jobs == 1:
         for c in todo:
+            say(f"running {c.method} {c.setting} seed {c.seed}")
             finished(run_cell(c))
     else:
         import multiprocessing as mp
 
         with ProcessPoolExecutor(req.jobs, mp_context=mp.get_context("spawn"),
                                  initializer=_worker_init) as pool:
-            pending: set[Future[dict[str, Any]]] = {pool.submit(run_cell, c) for c in todo}
+            cells = {pool.submit(run_cell, c): c for c in todo}
+            pending: set[Future[dict[str, Any]]] = set(cells)
             while pending:
-                ready, pending = wait(pending, return_when=FIRST_COMPLETED)
+                ready, pending = wait(pending, timeout=req.status_seconds,
+                                      return_when=FIRST_COMPLETED)
                 for f in ready:
                     finished(f.result())
+                if not ready:
+                    _say_running(say, out, [cells[f] for f in pending if f.running()],
+                                 time.perf_counter() - t0)
     rep = report(out, req, plan, missing, plots=True)
     rep["grid_seconds"] = time.perf_counter() - t0
     return rep
+
+
+def _say_running(say: Callable[[str], None], out: Path, running: Sequence[Cell],
+                 elapsed: float) -> None:
+    for c in running:
+        say(f"  [{elapsed / 60:.0f} min] running {c.method} {c.setting} seed {c.seed}: "
+            f"{last_line(cell_log(out, c)) or 'starting'}")
 
 
 def report(out: Path, req: GridRequest | None, plan: Sequence[Cell] | None = None,
@@ -572,4 +623,5 @@ def _req_dict(req: GridRequest | None) -> dict[str, Any] | None:
         return None
     d = asdict(req)
     d.pop("progress", None)
+    d.pop("status_seconds", None)
     return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}

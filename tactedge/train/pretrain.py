@@ -313,7 +313,7 @@ def run_job(job: Any) -> dict[str, Any]:
         data=Path(job.data), out=Path(job.out), method=job.method,
         profile=get_pretrain_profile(job.profile), split=job.split,
         unlabelled=job.split is None, seed=int(job.seed), device=job.device,
-        threads=job.threads, force=True, progress=False,
+        threads=job.threads, force=True, progress=bool(getattr(job, "progress", False)),
     ))
     m = config["metrics"]
     return {"epochs": m["epochs_run"], "final_loss": m["final_loss"],
