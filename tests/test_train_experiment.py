@@ -185,12 +185,19 @@ def test_a_cut_short_fine_tuning_is_not_a_finished_cell(
 
 
 def test_a_cell_of_an_older_fine_tuning_protocol_is_rerun_and_left_out(
-    data: tuple[Path, Path], tmp_path: Path
+    data: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """Changing a profile's fine-tuning (the `cpu` grid went from 25 epochs with patience
     to 50 without) must not mix the two protocols in one table: the old cell is not
     finished, the report leaves it out and says so, and a rerun fine-tunes it again."""
-    from tactedge.train.experiment import GRID_PROFILES, finished_cells, report
+    from tactedge.train.experiment import (
+        GRID_PROFILES,
+        Cell,
+        cell_log,
+        finished_cells,
+        last_line,
+        report,
+    )
 
     labelled, _ = data
     out = tmp_path / "g"
@@ -213,6 +220,17 @@ def test_a_cell_of_an_older_fine_tuning_protocol_is_rerun_and_left_out(
     msgs: list[str] = []
     run_grid(dataclasses.replace(req, progress=msgs.append))
     assert "1 of an older fine-tuning protocol, rerun" in msgs[0]
+    # Progress: the cell's epochs went to its log, one line each (a log is not a
+    # terminal), each attempt appended; the grid said where and which cell ran.
+    log = cell_log(out, Cell("none", "95/5", 0))
+    text = log.read_text()
+    assert text.count("cell none 95/5 seed 0 (smoke profile)") == 2
+    assert text.count("epoch 1/2") == 2 and text.count("epoch 2/2") == 2
+    assert last_line(log).split(" ", 2)[2].startswith("done: test accuracy")
+    assert "epoch" not in capsys.readouterr().err  # the terminal gets the grid's lines only
+    assert any(str(out / "logs") in m for m in msgs)
+    assert "running none 95/5 seed 0" in msgs
+    assert last_line(tmp_path / "absent.log") == ""
     again = json.loads(path.read_text())
     assert again["finetune"]["profile"] == GRID_PROFILES["smoke"].finetune.to_dict()
     assert again["test_accuracy"] == rec["test_accuracy"]  # the same cell, trained again
@@ -236,28 +254,6 @@ def test_the_report_says_which_rows_mix_machines_or_precisions() -> None:
     assert _hardware_notes(cells[:2]) == [
         "Hardware (CPU, device, training precision): Intel(R) Xeon(R) Processor, cpu, bf16: "
         "2 cells."]
-
-
-def test_each_cell_logs_its_epochs_and_the_grid_says_where(
-    data: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    from tactedge.train.experiment import Cell, cell_log, last_line
-
-    labelled, _ = data
-    out = tmp_path / "g"
-    msgs: list[str] = []
-    run_grid(GridRequest(data=labelled, out=out, profile="smoke", seeds=1, methods=("none",),
-                         settings=("95/5",), threads=1, progress=msgs.append))
-    log = cell_log(out, Cell("none", "95/5", 0))
-    text = log.read_text()
-    # one line per epoch (a log is not a terminal), then the cell's result
-    assert "cell none 95/5 seed 0 (smoke profile)" in text
-    assert "epoch 1/2" in text and "epoch 2/2" in text
-    assert last_line(log).split(" ", 2)[2].startswith("done: test accuracy")
-    assert "epoch" not in capsys.readouterr().err  # the terminal gets the grid's lines only
-    assert any(str(out / "logs") in m for m in msgs)
-    assert "running none 95/5 seed 0" in msgs
-    assert last_line(tmp_path / "absent.log") == ""
 
 
 @pytest.mark.slow
