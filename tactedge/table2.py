@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import io
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -228,27 +228,47 @@ def plot_table(table: Mapping[str, Mapping[str, Mapping[str, Any]]], path: Path,
     atomic_write_bytes(Path(path), data)
 
 
-def plot_time(cells: Sequence[Mapping[str, Any]], path: Path, title: str) -> None:
+def _short(machine: str, width: int = 48) -> str:
+    return machine if len(machine) <= width else machine[: width - 1] + "…"
+
+
+def plot_time(cells: Sequence[Mapping[str, Any]], path: Path, title: str,
+              machine_of: Callable[[Mapping[str, Any]], str] | None = None) -> None:
     """Test accuracy against total training time (pretraining + fine-tuning), one colour
-    per method, one marker per setting."""
+    per method, one marker per setting. ``machine_of`` names the machine of a cell: where
+    the cells ran on more than one, those off the most common machine are drawn hollow
+    (their seconds are another CPU's, and do not compare)."""
+    from collections import Counter
+
     from tactedge._atomic import atomic_write_bytes
 
     plt = _pyplot()
     markers = dict(zip(SETTINGS, ("o", "s", "^", "D"), strict=True))
     methods = [m for m in METHODS if any(c["method"] == m for c in cells)]
+    where = [machine_of(c) for c in cells] if machine_of else ["" for _ in cells]
+    counts = Counter(where).most_common()
+    main = counts[0][0] if counts else ""
     fig, ax = plt.subplots(figsize=(7.0, 4.2))
     try:
         for j, m in enumerate(methods):
             for s in SETTINGS:
-                pts = [c for c in cells if c["method"] == m and c["setting"] == s]
-                if not pts:
-                    continue
-                ax.scatter([c["total_seconds"] for c in pts],
-                           [100.0 * c["test_accuracy"] for c in pts],
-                           color=f"C{j}", marker=markers[s], s=30, alpha=0.8)
+                for hollow in (False, True):
+                    pts = [c for c, w in zip(cells, where, strict=True)
+                           if c["method"] == m and c["setting"] == s and (w != main) == hollow]
+                    if not pts:
+                        continue
+                    ax.scatter([c["total_seconds"] for c in pts],
+                               [100.0 * c["test_accuracy"] for c in pts],
+                               marker=markers[s], s=30, alpha=0.8, edgecolors=f"C{j}",
+                               facecolors="none" if hollow else f"C{j}")
             ax.scatter([], [], color=f"C{j}", marker="o", label=METHOD_LABELS.get(m, m))
         for s, mk in markers.items():
             ax.scatter([], [], color="gray", marker=mk, label=s)
+        if len(counts) > 1:
+            ax.scatter([], [], color="gray", marker="o", label=f"filled: {_short(main)}")
+            others = "; ".join(_short(w) for w, _ in counts[1:])
+            ax.scatter([], [], facecolors="none", edgecolors="gray", marker="o",
+                       label=f"hollow: {others}")
         ax.set_xscale("log")
         ax.set_xlabel("total training time, s (pretraining + fine-tuning, wall-clock)")
         ax.set_ylabel("test accuracy %")

@@ -65,3 +65,10 @@ def test_plots_are_pngs(tmp_path: Path) -> None:
     table2.plot_time(cells, tmp_path / "time.png", "time")
     for name in ("t.png", "time.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # Cells of two machines: those off the most common one are drawn hollow, with a
+    # legend line for each kind; one machine draws exactly the plot without machine_of.
+    table2.plot_time(cells, tmp_path / "one.png", "time", machine_of=lambda c: "A")
+    assert (tmp_path / "one.png").read_bytes() == (tmp_path / "time.png").read_bytes()
+    table2.plot_time(cells, tmp_path / "two.png", "time",
+                     machine_of=lambda c: "B" if c["method"] == "jepa" else "A")
+    assert (tmp_path / "two.png").read_bytes() != (tmp_path / "time.png").read_bytes()

@@ -613,7 +613,8 @@ def report(out: Path, req: GridRequest | None, plan: Sequence[Cell] | None = Non
     if plots and cells:
         table2.plot_table(table, out / "table2.png", title)
         table2.plot_time(cells, out / "time.png",
-                         f"test accuracy against training time ({profile} profile)")
+                         f"test accuracy against training time ({profile} profile)",
+                         machine_of=_machine_of)
     doc["markdown"] = md
     return doc
 
