@@ -100,7 +100,8 @@ class InputGrid:
     def quantize(self, x: npt.NDArray[Any]) -> npt.NDArray[Any]:
         """``x`` rounded onto the grid (``0..qmax``, clipped), in float."""
         q = np.clip(np.round(x / np.float32(self.scale)) + self.zero_point, 0, self.qmax)
-        return ((q - self.zero_point) * np.float32(self.scale)).astype(np.float32)
+        out: npt.NDArray[Any] = ((q - self.zero_point) * np.float32(self.scale)).astype(np.float32)
+        return out
 
     def split(self, x: npt.NDArray[Any], axis: int = 1) -> F32:
         """``[xh, gain·r]`` concatenated on ``axis``, both as the int8 convolution sees

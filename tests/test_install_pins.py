@@ -58,3 +58,13 @@ def test_the_pins_resolve_here(tmp_path: Path) -> None:
     version = item["metadata"]["version"]
     assert item["metadata"]["name"].lower() == "torch"
     assert version.split("+")[0] == _pins()["torch"], version
+
+
+def test_the_checkers_that_ci_runs_are_pinned() -> None:
+    """A new ruff or mypy release must not fail unchanged code on a fresh CI machine:
+    CI installs with constraints.txt, so each checker it runs is pinned there."""
+    ci = (ROOT / ".ci" / "run").read_text()
+    pins = _pins()
+    for tool in ("ruff", "mypy"):
+        assert f".venv/bin/{tool} " in ci, f".ci/run no longer runs {tool}"
+        assert tool in pins, f".ci/run runs {tool}, but constraints.txt does not pin it"

@@ -61,10 +61,10 @@ class FitResult:
 
 
 def _softmax(z: F64) -> F64:
-    z = z - z.max(axis=1, keepdims=True)
-    np.exp(z, out=z)
-    z /= z.sum(axis=1, keepdims=True)
-    return z
+    p: F64 = z - z.max(axis=1, keepdims=True)
+    np.exp(p, out=p)
+    p /= p.sum(axis=1, keepdims=True)
+    return p
 
 
 def log_loss(z: F64, y: I64) -> float:

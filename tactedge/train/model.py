@@ -189,8 +189,10 @@ class ConvBlock(nn.Module):
         self.pool = nn.MaxPool2d((pool, 1), stride=(pool, 1), ceil_mode=True)
 
     def forward(self, x: Tensor, pool: bool = True) -> Tensor:
-        x = self.act(self.bn(self.conv(x)))
-        return self.pool(x) if pool else x
+        y: Tensor = self.act(self.bn(self.conv(x)))
+        if pool:
+            y = self.pool(y)
+        return y
 
 
 class TacNetEncoder(nn.Module):
