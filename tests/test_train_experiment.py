@@ -254,6 +254,7 @@ def test_the_report_says_which_rows_mix_machines_or_precisions() -> None:
     assert _hardware_notes(cells[:2]) == [
         "Hardware (CPU, device, training precision): Intel(R) Xeon(R) Processor, cpu, bf16: "
         "2 cells."]
+    assert _hardware_notes(cells[:1])[0].endswith("bf16: 1 cell.")
 
 
 @pytest.mark.slow

@@ -278,7 +278,8 @@ def _hardware_notes(cells: Sequence[Mapping[str, Any]]) -> list[str]:
         machines[m] = machines.get(m, 0) + 1
         rows.setdefault((str(r["method"]), str(r["setting"])), set()).add(m)
     notes = ["Hardware (CPU, device, training precision): "
-             + "; ".join(f"{m}: {n} cells" for m, n in sorted(machines.items())) + "."]
+             + "; ".join(f"{m}: {n} cell{'s' if n != 1 else ''}"
+                           for m, n in sorted(machines.items())) + "."]
     mixed = [f"{method} {setting}" for (method, setting), ms in sorted(rows.items())
              if len(ms) > 1]
     if mixed:
