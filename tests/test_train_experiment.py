@@ -270,3 +270,72 @@ def test_a_parallel_grid_reports_its_running_cells(
     assert running, msgs  # spawning two workers alone takes longer than 0.2 s
     assert all(m.lstrip().startswith("[") for m in running)
     assert sum("test " in m for m in msgs) == 2  # both cells finished and were said
+
+
+def _stop_once_in(monkeypatch: pytest.MonkeyPatch, module: Any, at: tuple[int, int]) -> None:
+    """The next training run through ``module.train_loop`` is stopped (as by SIGINT or
+    SIGTERM) at ``at = (epoch, step)``; later runs are not."""
+    real = module.train_loop
+    fired: list[Any] = []
+
+    def train_loop(*a: Any, **k: Any) -> Any:
+        step = a[3]
+
+        def stopping(idx: Any, ctx: Any) -> Any:
+            if not fired and (ctx.epoch, ctx.step) == at:
+                fired.append(ctx)
+                raise KeyboardInterrupt
+            return step(idx, ctx)
+
+        return real(*a[:3], stopping, *a[4:], **k)
+
+    monkeypatch.setattr(module, "train_loop", train_loop)
+
+
+def test_a_cell_stopped_mid_pretraining_and_mid_fine_tuning_goes_on_from_its_epochs(
+    data: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A cell killed after epoch k loses only the epoch in progress: the rerun goes on from
+    the epoch checkpoints and ends bit for bit where an uninterrupted cell ends, and its
+    cost counts every attempt."""
+    import torch
+
+    import tactedge.train.pretrain as pt
+    import tactedge.train.supervised as sup
+    from tactedge.train.experiment import Cell, finetune_checkpoint, run_cell
+
+    def cell(out: Path) -> Cell:
+        return Cell("jepa", "80/20", 0, data=data[0], data_sha256="d", profile="smoke",
+                    device="cpu", threads=1, out=out)
+
+    straight = run_cell(cell(tmp_path / "straight"))
+    assert straight["pretrain"]["resumed"] is None and straight["finetune"]["resumed"] is None
+
+    c = cell(tmp_path / "stopped")
+    _stop_once_in(monkeypatch, pt, (2, 1))  # the smoke profile pretrains for 2 epochs
+    with pytest.raises(KeyboardInterrupt):
+        run_cell(c)
+    (pre_ckpt,) = (c.out / "encoders").glob("*.resume.pt")
+    _stop_once_in(monkeypatch, sup, (2, 1))  # this attempt finishes pretraining, stops here
+    with pytest.raises(KeyboardInterrupt):
+        run_cell(c)
+    assert not pre_ckpt.exists() and finetune_checkpoint(c).exists()
+    assert not (c.out / "cells").exists()
+    resumed = run_cell(c)
+    assert not finetune_checkpoint(c).exists()
+
+    enc = [torch.load(next((o / "encoders").glob("*/encoder.pt")), weights_only=True)
+           for o in (tmp_path / "straight", c.out)]
+    assert enc[0].keys() == enc[1].keys() and all(torch.equal(enc[0][k], enc[1][k])
+                                                  for k in enc[0])
+    runs = [torch.load(o / "runs" / c.id / "model.pt", weights_only=True)
+            for o in (tmp_path / "straight", c.out)]
+    assert all(torch.equal(runs[0][k], runs[1][k]) for k in runs[0])
+    assert resumed["test_accuracy"] == straight["test_accuracy"]
+    assert resumed["val_accuracy"] == straight["val_accuracy"]
+    pre, ft = resumed["pretrain"]["resumed"], resumed["finetune"]["resumed"]
+    assert pre["epochs"] == 1 and [s["epochs"] for s in pre["segments"]] == [[1, 1], [2, 2]]
+    assert ft["epochs"] == 1 and [s["epochs"] for s in ft["segments"]] == [[1, 1], [2, 2]]
+    # the earlier attempts' time is in the cell's cost
+    assert resumed["pretrain"]["seconds"] >= pre["seconds"] > 0
+    assert resumed["finetune"]["seconds"] >= ft["seconds"] > 0

@@ -47,6 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, help="override the profile's batch size")
     parser.add_argument("--lr", type=float, help="override the profile's learning rate")
     parser.add_argument("--force", action="store_true", help="overwrite an existing encoder")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep an epoch checkpoint in OUT/resume.pt and go on from one "
+                             "left there by a killed run of the same command")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -67,6 +70,7 @@ def _settings(args: argparse.Namespace) -> Any:
 def run(args: argparse.Namespace) -> int:
     from tactedge.train.pretrain import PretrainRequest, pretrain
     from tactedge.train.profiles import get_pretrain_profile
+    from tactedge.train.resume import checkpoint_for
 
     profile = get_pretrain_profile(args.profile)
     changes = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size),
@@ -80,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         jepa_loss=args.jepa_loss, jepa_keep=args.jepa_keep, device=args.device,
         precision=args.precision, threads=args.threads, force=args.force,
         progress=not args.quiet,
+        resume=checkpoint_for(Path(args.out), args.resume),
     )
     config = pretrain(req)
     m, t = config["metrics"], config["timing"]

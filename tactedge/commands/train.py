@@ -44,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
              "learning rates for its method",
     )
     parser.add_argument("--force", action="store_true", help="overwrite an existing run")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep an epoch checkpoint in OUT/resume.pt and go on from one "
+                             "left there by a killed run of the same command")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.add_argument("--json", action="store_true", help="print the run summary as JSON")
 
@@ -87,6 +90,7 @@ def _summary(config: dict[str, Any], out: str) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     from tactedge.train.profiles import get_profile
+    from tactedge.train.resume import checkpoint_for
     from tactedge.train.supervised import TrainRequest, train_supervised
 
     profile = get_profile(args.profile)
@@ -109,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed, device=args.device, arch=args.model, threads=args.threads,
         model=model, force=args.force, progress=not args.quiet, precision=args.precision,
         init=Path(args.init) if args.init else None,
+        resume=checkpoint_for(Path(args.out), args.resume),
     )
     config = train_supervised(req)
     summary = _summary(config, args.out)

@@ -114,6 +114,7 @@ class PretrainJob:
     threads: int | None
     out: Path
     progress: bool = False  # epoch lines on stderr (the grid points stderr at the cell's log)
+    resume: Path | None = None  # an epoch checkpoint to keep (and go on from, if it exists)
 
 
 @dataclass(frozen=True)
@@ -344,6 +345,7 @@ def _pretrain(cell: Cell) -> dict[str, Any]:
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
     enc_dir = cell.out / "encoders" / digest
     record = enc_dir / "pretrain-cost.json"
+    resume = cell.out / "encoders" / f"{digest}.resume.pt"
     with _locked(cell.out / "encoders" / f"{digest}.lock"):
         cost = _read_json(record)
         cached = cost is not None
@@ -355,18 +357,22 @@ def _pretrain(cell: Cell) -> dict[str, Any]:
                 else cell.data,
                 split=None if cell.setting == "unlabelled/100" else cell.split,
                 seed=cell.seed, profile=cell.profile, device=cell.device,
-                threads=cell.threads, out=enc_dir, progress=True,
+                threads=cell.threads, out=enc_dir, progress=True, resume=resume,
             )
             t0, c0 = time.perf_counter(), time.process_time()
             info = fn(job) or {}
             enc = _read_json(enc_dir / "config.json") or {}
             if (enc.get("metrics") or {}).get("stopped") == "interrupted":
                 # Ctrl-C / SIGTERM cut pretraining short: not an encoder of this profile
+                # (its epoch checkpoint stays, and the next run goes on from it)
                 raise KeyboardInterrupt
-            cost = {"key": key, "digest": digest, "seconds": time.perf_counter() - t0,
-                    "cpu_seconds": time.process_time() - c0,
+            before = info.get("resumed") or {}  # what killed earlier attempts had spent
+            cost = {"key": key, "digest": digest,
+                    "seconds": time.perf_counter() - t0 + before.get("seconds", 0.0),
+                    "cpu_seconds": time.process_time() - c0 + before.get("cpu_seconds", 0.0),
                     "fit_seconds": info.get("seconds"), "epochs": info.get("epochs"),
-                    "final_loss": info.get("final_loss"), "samples": info.get("samples")}
+                    "final_loss": info.get("final_loss"), "samples": info.get("samples"),
+                    "resumed": info.get("resumed")}
             write_json(record, cost)  # last: marks the encoder complete
     return {**cost, "dir": str(enc_dir), "cached": cached}
 
@@ -389,9 +395,14 @@ def _finetune(cell: Cell, enc_dir: Path | None) -> dict[str, Any]:
         data=cell.data, out=cell.out / "runs" / cell.id,
         profile=GRID_PROFILES[cell.profile].finetune, split=cell.split, seed=cell.seed,
         device=cell.device, threads=cell.threads, model=model, force=True, progress=True,
-        init=enc_dir,
+        init=enc_dir, resume=finetune_checkpoint(cell),
     )
     return train_supervised(req)
+
+
+def finetune_checkpoint(cell: Cell) -> Path:
+    """The epoch checkpoint of a cell's fine-tuning (removed once the cell is written)."""
+    return cell.out / "runs" / f"{cell.id}.resume.pt"
 
 
 def cell_log(out: Path, cell: Cell) -> Path:
@@ -433,7 +444,9 @@ def run_cell(cell: Cell) -> dict[str, Any]:
         fh.write("fine-tuning\n")
         t1, c1 = time.perf_counter(), time.process_time()
         config = _finetune(cell, Path(pre["dir"]) if pre else None)
-        ft_seconds, ft_cpu = time.perf_counter() - t1, time.process_time() - c1
+        before = config["timing"].get("resumed") or {}  # killed earlier attempts' share
+        ft_seconds = time.perf_counter() - t1 + before.get("seconds", 0.0)
+        ft_cpu = time.process_time() - c1 + before.get("cpu_seconds", 0.0)
         if config["metrics"]["stopped"] == "interrupted":
             fh.write("interrupted: not a finished cell\n")
             raise KeyboardInterrupt  # a cut-short fine-tuning is not a finished cell
@@ -452,6 +465,7 @@ def run_cell(cell: Cell) -> dict[str, Any]:
         "pretrain": pre,
         "finetune": {"epochs_run": m["epochs_run"], "best_epoch": m["best_epoch"],
                      "stopped": m["stopped"], "seconds": ft_seconds, "cpu_seconds": ft_cpu,
+                     "resumed": config["timing"].get("resumed"),
                      "dropout": config["model"]["dropout"],
                      "encoder_lr_scale": (config.get("init") or {}).get("encoder_lr_scale", 1.0),
                      "profile": config["profile"]},

@@ -16,15 +16,19 @@ A method hands :func:`train_loop` three things and nothing else:
 EMA update). Determinism: the batch order comes from
 ``numpy.random.default_rng([seed, 7])``, one permutation per epoch, and the
 loop itself draws nothing else, so a seeded run repeats bit for bit on CPU.
+
+``resume`` (a :class:`~tactedge.train.resume.Resume`) keeps an epoch checkpoint:
+a run killed at any point continues from its last finished epoch, bit for bit,
+and its result says how much time the earlier processes spent.
 """
 
 from __future__ import annotations
 
-import random
 import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -33,6 +37,7 @@ from torch import Tensor, nn
 
 from tactedge.errors import ConfigError
 from tactedge.train.progress import Progress
+from tactedge.train.resume import Resume, rng_state, set_rng_state
 
 __all__ = [
     "Evaluation",
@@ -91,9 +96,15 @@ class LoopResult:
     history: list[dict[str, float]]
     best_epoch: int  # 1-based
     stopped: str  # "completed" | "early" (patience) | "interrupted" (Ctrl-C)
+    resumed_epochs: int = 0  # epochs restored from an epoch checkpoint (0: a fresh run)
+    prior_seconds: float = 0.0  # wall time of the loop in earlier processes of this run
+    prior_cpu_seconds: float = 0.0  # and their CPU time
+    segments: tuple[dict[str, Any], ...] = ()  # per process: epochs, cpu, seconds, cpu_seconds
 
 
 def seed_everything(seed: int) -> None:
+    import random
+
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
@@ -131,24 +142,67 @@ def train_loop(
     after_step: Callable[[StepContext], None] | None = None,
     progress: bool = True,
     what: str = "epoch",
+    resume: Resume | None = None,
 ) -> LoopResult:
     """Train ``model`` in place over ``n_samples`` training samples; see the module docstring.
 
     Ctrl-C after the first epoch ends training and keeps the best epoch so far
-    (``stopped == "interrupted"``), so a long run is never thrown away.
+    (``stopped == "interrupted"``), so a long run is never thrown away; with
+    ``resume``, the next call with the same checkpoint goes on from there.
     """
     if n_samples < 2:
         raise ConfigError(f"need at least 2 training samples, got {n_samples}")
     rng = np.random.default_rng([cfg.seed, ORDER_STREAM])
     steps_per_epoch = len(batches(np.arange(n_samples, dtype=np.int64), cfg.batch_size))
     max_steps = steps_per_epoch * cfg.epochs
-    bar = Progress(cfg.epochs, what=what, enabled=progress)
     history: list[dict[str, float]] = []
     best: tuple[float, ...] = ()
     best_state: dict[str, Tensor] = {}
     best_epoch, since_best, stopped, global_step = 0, 0, "completed", 0
+    done, ended = 0, ""
+    if resume is not None:  # the loop's own terms belong to the run's identity too
+        resume = Resume(resume.path, {**resume.identity, "loop": {
+            "samples": n_samples, "epochs": cfg.epochs, "batch_size": cfg.batch_size,
+            "seed": cfg.seed, "patience": cfg.patience}})
+    saved = resume.load(lambda m: print(m, file=sys.stderr)) if resume is not None else None
+    if saved is not None and resume is not None:
+        model.load_state_dict(saved["model"])
+        optimizer.load_state_dict(saved["optimizer"])
+        rng.bit_generator.state = saved["order_rng"]
+        set_rng_state(saved["rng"])
+        history, best = list(saved["history"]), tuple(saved["best"])
+        best_state, best_epoch = saved["best_state"], int(saved["best_epoch"])
+        since_best, global_step = int(saved["since_best"]), int(saved["global_step"])
+        done, ended = int(saved["epoch"]), str(saved["ended"])
+        if progress:
+            print(f"resuming after {what} {done}/{cfg.epochs} from {resume.path}"
+                  + (f" (it had ended: {ended})" if ended else ""), file=sys.stderr)
+    restored, first = done, done + 1
+    prior = list(saved["segments"]) if saved is not None else []
+    prior_s = sum(float(g["seconds"]) for g in prior)
+    prior_cpu = sum(float(g["cpu_seconds"]) for g in prior)
+    t_run, c_run = time.perf_counter(), time.process_time()
+
+    def segment(last: int) -> dict[str, Any]:
+        from tactedge._machine import cpu_label
+
+        return {"epochs": [first, last], "cpu": cpu_label(),
+                "seconds": time.perf_counter() - t_run, "cpu_seconds": time.process_time() - c_run}
+
+    def checkpoint(epoch: int, how: str) -> None:
+        if resume is None:
+            return
+        resume.save({
+            "epoch": epoch, "ended": how, "model": snapshot(model),
+            "optimizer": optimizer.state_dict(), "order_rng": rng.bit_generator.state,
+            "rng": rng_state(), "history": history, "best": list(best),
+            "best_state": best_state, "best_epoch": best_epoch, "since_best": since_best,
+            "global_step": global_step, "segments": [*prior, segment(epoch)],
+        })
+
+    bar = Progress(cfg.epochs, what=what, enabled=progress, first=first)
     try:
-        for epoch in range(1, cfg.epochs + 1):
+        for epoch in range(done + 1, cfg.epochs + 1 if not ended else done + 1):
             t0 = time.perf_counter()
             model.train()
             plan = batches(rng.permutation(n_samples).astype(np.int64), cfg.batch_size)
@@ -182,8 +236,11 @@ def train_loop(
                 best_state = snapshot(model)
             else:
                 since_best += 1
+            early = cfg.patience is not None and since_best >= cfg.patience
+            checkpoint(epoch, "early" if early else "")
+            done = epoch
             bar.end_epoch(epoch, _summary({**train, **ev.metrics}) + (" *" if improved else ""))
-            if cfg.patience is not None and since_best >= cfg.patience:
+            if early:
                 stopped = "early"
                 break
     except KeyboardInterrupt:
@@ -192,4 +249,9 @@ def train_loop(
         stopped = "interrupted"
         if progress:
             print(f"\ninterrupted: keeping the best epoch so far ({best_epoch})", file=sys.stderr)
-    return LoopResult(best_state, history, best_epoch, stopped)
+    if ended:
+        stopped = ended
+    this = [segment(done)] if done >= first else []
+    return LoopResult(best_state, history, best_epoch, stopped, resumed_epochs=restored,
+                      prior_seconds=prior_s, prior_cpu_seconds=prior_cpu,
+                      segments=(*prior, *this))

@@ -15,6 +15,7 @@ numpy generators keyed by the seed).
 
 from __future__ import annotations
 
+import hashlib
 import os
 import time
 import warnings
@@ -59,6 +60,7 @@ from tactedge.train.methods.batch import MaskCollator, MethodBatch
 from tactedge.train.methods.latent import LatentSpec, latent_spec
 from tactedge.train.model import ModelConfig, build_encoder
 from tactedge.train.profiles import Profile, lr_at
+from tactedge.train.resume import Resume, data_identity, discard, resumed_summary
 
 if TYPE_CHECKING:
     from tactedge.data import Dataset
@@ -100,6 +102,7 @@ class PretrainRequest:
     threads: int | None = None
     force: bool = False
     progress: bool = True
+    resume: Path | None = None  # keep an epoch checkpoint here; a rerun goes on from it
 
 
 def select_samples(ds: Dataset, req: PretrainRequest) -> tuple[I64, int, dict[str, Any] | None]:
@@ -150,7 +153,7 @@ def _model_config(req: PretrainRequest, length: int, taxels: int) -> ModelConfig
 
 def _run(method: Method, x: torch.Tensor | None, reader: ShardedReader | None, n: int,
          masker: TimeBlockMasker, req: PretrainRequest, device: torch.device, precision: str,
-         dctx: DistContext = SINGLE) -> tuple[Any, list[float]]:
+         dctx: DistContext = SINGLE, resume: Resume | None = None) -> tuple[Any, list[float]]:
     """``x``: every window on the device (one process); ``reader``: this rank's shards
     (under torchrun), with the step's masks drawn for the global batch and sliced."""
     params = [p for p in method.parameters() if p.requires_grad]
@@ -202,7 +205,7 @@ def _run(method: Method, x: torch.Tensor | None, reader: ShardedReader | None, n
         method, opt, n, step, lambda ctx: lr_at(req.profile, ctx.epoch - 1),
         LoopConfig(req.profile.epochs, req.profile.batch_size, req.seed),
         evaluate=evaluate, after_step=after, progress=req.progress and dctx.main,
-        what=f"{method.name} epoch",
+        what=f"{method.name} epoch", resume=resume,
     )
     return result, spreads
 
@@ -217,6 +220,20 @@ def _fit_normalizer(ds: Dataset, idx: I64, dctx: DistContext, chunk: int = CHUNK
     blocks = normalizer_blocks(ds, idx, dctx.rank, dctx.world, chunk)
     summed = [dctx.all_sum(torch.from_numpy(b).to(dctx.device)).cpu().numpy() for b in blocks]
     return normalizer_from_blocks(ds, (summed[0], summed[1], summed[2]))
+
+
+def _identity(req: PretrainRequest, ds: Dataset, idx: I64, cfg: ModelConfig,
+               device: torch.device, precision: str) -> dict[str, Any]:
+    """What a pretraining run's epoch checkpoint must match to be resumed."""
+    from tactedge import __version__
+
+    return {"kind": "pretrain", "method": req.method, "data": data_identity(Path(req.data)),
+            "samples": hashlib.sha256(idx.tobytes()).hexdigest(), "split": req.split,
+            "seed": req.seed, "profile": req.profile.to_dict(), "model": cfg.to_dict(),
+            "latent": req.latent, "reshape_positions": req.reshape_positions,
+            "masks": req.masks.to_dict(), "jepa_loss": req.jepa_loss, "jepa_keep": req.jepa_keep,
+            "device": device.type, "precision": precision, "code_version": __version__,
+            "geometry": ds.geometry.to_dict()}
 
 
 def pretrain(req: PretrainRequest) -> dict[str, Any]:
@@ -254,9 +271,15 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
     t_fit = time.perf_counter()
     if dctx.active:
         global_batchnorm(method)  # batch statistics of the global batch on every rank
+    resume = None
+    if req.resume is not None:
+        if dctx.active:
+            raise ConfigError("epoch checkpoints (resume) are not kept under torchrun; "
+                              "run without resume there")
+        resume = Resume(Path(req.resume), _identity(req, ds, idx, cfg, device, precision))
     result, spreads = _run(method, x, reader, int(idx.size), masker, req, device, precision,
-                           dctx)
-    fit_seconds = time.perf_counter() - t_fit
+                           dctx, resume)
+    fit_seconds = time.perf_counter() - t_fit + result.prior_seconds
     method.load_state_dict(result.state)
     kept = method.kept_encoder().to("cpu")
 
@@ -286,7 +309,8 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
             "final_loss": history[-1]["train_loss"],
             "epochs_run": len(history),
             "stopped": result.stopped,
-            "target_std": spreads[-1] if spreads else None,
+            # a resumed run that had already finished its last epoch reads it from the history
+            "target_std": spreads[-1] if spreads else history[-1].get("train_target_std"),
         },
         "timing": {
             "device": str(device), "precision": precision, "threads": torch.get_num_threads(),
@@ -294,19 +318,24 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
             "seconds_per_epoch": round(fit_seconds / max(1, len(history)), 3),
             "total_seconds": round(time.perf_counter() - t_start, 3),
             "cpu_count": os.cpu_count(),
+            "resumed": resumed_summary(result),
         },
         "history": history,
     }
     if dctx.main:
         save_encoder(out, kept, config, idx)
+        if result.stopped != "interrupted":
+            discard(req.resume)  # done: a rerun must not go on from this run's epochs
     return config
 
 
 def run_job(job: Any) -> dict[str, Any]:
     """Pretrain for the experiment grid: ``job`` has ``method, data, split (None: the whole
     file is an unlabelled corpus), seed, profile (a pretraining profile name), device,
-    threads, out``. Returns ``{epochs, final_loss, samples, seconds}``; an unfinished
-    ENC_DIR from a killed run is overwritten."""
+    threads, out`` and optionally ``resume`` (an epoch checkpoint path). Returns
+    ``{epochs, final_loss, samples, seconds, resumed}`` (``resumed``: what earlier
+    processes of this run spent, or None); an unfinished ENC_DIR from a killed run is
+    overwritten."""
     from tactedge.train.profiles import get_pretrain_profile
 
     config = pretrain(PretrainRequest(
@@ -314,7 +343,9 @@ def run_job(job: Any) -> dict[str, Any]:
         profile=get_pretrain_profile(job.profile), split=job.split,
         unlabelled=job.split is None, seed=int(job.seed), device=job.device,
         threads=job.threads, force=True, progress=bool(getattr(job, "progress", False)),
+        resume=getattr(job, "resume", None),
     ))
-    m = config["metrics"]
+    m, resumed = config["metrics"], config["timing"]["resumed"] or {}
     return {"epochs": m["epochs_run"], "final_loss": m["final_loss"],
-            "samples": config["data"]["used"], "seconds": config["timing"]["fit_seconds"]}
+            "samples": config["data"]["used"], "seconds": config["timing"]["fit_seconds"],
+            "resumed": resumed or None}

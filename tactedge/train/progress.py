@@ -12,8 +12,9 @@ __all__ = ["Progress"]
 
 class Progress:
     def __init__(self, total: int, what: str = "epoch", enabled: bool = True,
-                 stream: TextIO | None = None) -> None:
+                 stream: TextIO | None = None, first: int = 1) -> None:
         self.total = total
+        self.first = first  # the first epoch this process runs (a resumed run starts later)
         self.what = what
         self.enabled = enabled
         self.stream = stream if stream is not None else sys.stderr
@@ -39,7 +40,7 @@ class Progress:
         if not self.enabled:
             return
         elapsed = time.perf_counter() - self._t0
-        eta = elapsed / max(1, epoch) * (self.total - epoch)
+        eta = elapsed / max(1, epoch - self.first + 1) * (self.total - epoch)
         prefix = "\r" if self.tty else ""
         self.stream.write(
             f"{prefix}{self.what} {epoch}/{self.total} {summary} "

@@ -28,6 +28,7 @@ from tactedge.evaluate import classification_report
 from tactedge.preprocess import Normalizer
 from tactedge.train import finetune
 from tactedge.train.device import memory_layout, resolve_device, resolve_precision
+from tactedge.train.encoder_ckpt import ENCODER_FILE
 from tactedge.train.evaluate import loss_and_accuracy, predict_logits
 from tactedge.train.loop import (
     Evaluation,
@@ -40,6 +41,7 @@ from tactedge.train.loop import (
 )
 from tactedge.train.model import ModelConfig, TacNet, TactileModel, build_model
 from tactedge.train.profiles import Profile, lr_at
+from tactedge.train.resume import Resume, data_identity, discard, resumed_summary
 from tactedge.train.run import RUN_FORMAT, save_run
 
 if TYPE_CHECKING:
@@ -71,6 +73,7 @@ class TrainRequest:
     progress: bool = True
     precision: str = "auto"  # auto | fp32 | bf16 (mixed precision; weights stay fp32)
     init: Path | None = None  # an ENC_DIR to fine-tune from (tactedge.train.finetune)
+    resume: Path | None = None  # keep an epoch checkpoint here; a rerun goes on from it
 
 
 FitResult = LoopResult  # the name fit() has always returned
@@ -88,6 +91,7 @@ def fit(
     progress: bool = True,
     precision: str = "fp32",
     param_groups: list[dict[str, Any]] | None = None,
+    resume: Resume | None = None,
 ) -> FitResult:
     """Train in place; return the best state_dict, the per-epoch history and how it ended.
 
@@ -96,7 +100,8 @@ def fit(
     Ctrl-C after the first epoch ends training and keeps the best epoch so far
     (``stopped == "interrupted"``), so a long run is never thrown away.
     ``param_groups`` (optional) replaces ``model.parameters()`` for Adam, e.g. an
-    encoder group with ``lr_scale`` below the classifier's (fine-tuning).
+    encoder group with ``lr_scale`` below the classifier's (fine-tuning). ``resume``
+    keeps an epoch checkpoint (:mod:`tactedge.train.resume`).
     """
     if x_train.shape[0] < 2:
         raise ConfigError(f"need at least 2 training samples, got {x_train.shape[0]}")
@@ -127,7 +132,7 @@ def fit(
     cfg = LoopConfig(profile.epochs, profile.batch_size, seed, profile.patience)
     return train_loop(
         model, opt, xt.shape[0], step, lambda ctx: lr_at(profile, ctx.epoch - 1), cfg,
-        evaluate=evaluate, progress=progress,
+        evaluate=evaluate, progress=progress, resume=resume,
     )
 
 
@@ -212,13 +217,20 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
     else:
         cfg = _model_config(req, length, taxels, k)
         model = build_model(cfg)
+    resume = None
+    if req.resume is not None:
+        resume = Resume(Path(req.resume), {
+            "kind": "train", "data": data_identity(Path(req.data)), "split": splits.name,
+            "seed": req.seed, "profile": req.profile.to_dict(), "model": cfg.to_dict(),
+            "init": data_identity(Path(req.init) / ENCODER_FILE) if req.init else None,
+            "device": device.type, "precision": precision, "code_version": __version__})
     t_fit = time.perf_counter()
     result = fit(
         model, x_tr, y_tr, x_va, y_va, req.profile, device, req.seed, req.progress, precision,
-        param_groups=groups,
+        param_groups=groups, resume=resume,
     )
     best_state, history, best_epoch = result.state, result.history, result.best_epoch
-    fit_seconds = time.perf_counter() - t_fit
+    fit_seconds = time.perf_counter() - t_fit + result.prior_seconds
     model.load_state_dict(best_state)
     logits = predict_logits(model, x_te, str(device))
     test = classification_report(y_te, logits.argmax(1), ds.class_names)
@@ -266,8 +278,11 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
             "seconds_per_epoch": round(fit_seconds / max(1, len(history)), 3),
             "total_seconds": round(time.perf_counter() - t_start, 3),
             "cpu_count": os.cpu_count(),
+            "resumed": resumed_summary(result),
         },
         "history": history,
     }
     save_run(out, model, config, splits)
+    if result.stopped != "interrupted":
+        discard(req.resume)  # done: a rerun must not go on from this run's epochs
     return config
