@@ -339,3 +339,26 @@ def test_a_cell_stopped_mid_pretraining_and_mid_fine_tuning_goes_on_from_its_epo
     # the earlier attempts' time is in the cell's cost
     assert resumed["pretrain"]["seconds"] >= pre["seconds"] > 0
     assert resumed["finetune"]["seconds"] >= ft["seconds"] > 0
+
+
+def test_cells_left_half_done_run_first_and_the_grid_says_so(
+    data: tuple[Path, Path], tmp_path: Path
+) -> None:
+    from tactedge.train.experiment import Cell, finetune_checkpoint
+
+    out = tmp_path / "g"
+    # what a killed run leaves of seed 1's fine-tuning: its epoch checkpoint (here an
+    # unreadable one, which the cell sets aside before training from epoch 1)
+    half = Cell("none", "95/5", 1, out=out)
+    finetune_checkpoint(half).parent.mkdir(parents=True)
+    finetune_checkpoint(half).write_bytes(b"cut off")
+    said: list[str] = []
+    run_grid(GridRequest(data=data[0], out=out, profile="smoke", seeds=2, methods=("none",),
+                         settings=("95/5",), threads=1, device="cpu", progress=said.append))
+    assert "; 1 go on from epoch checkpoints" in said[0]
+    runs = [m for m in said if m.startswith("running ")]
+    assert runs == ["running none 95/5 seed 1", "running none 95/5 seed 0"]
+    assert (out / "runs" / "none__95-5__s1.resume.pt.refused").read_bytes() == b"cut off"
+    assert not finetune_checkpoint(half).exists()
+    log = (out / "logs" / "none__95-5__s1.log").read_text()
+    assert "not resuming from" in log and "cannot be read" in log

@@ -62,6 +62,8 @@ __all__ = [
     "GridRequest",
     "PretrainJob",
     "available_methods",
+    "finetune_checkpoint",
+    "has_checkpoint",
     "plan_cells",
     "report",
     "run_cell",
@@ -337,12 +339,25 @@ def encoder_key(cell: Cell) -> dict[str, Any]:
             "profile": cell.profile, "code_version": __version__}
 
 
+def _digest(key: Mapping[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+
+
+def has_checkpoint(cell: Cell) -> bool:
+    """Whether a killed run left epoch checkpoints of this cell (its rerun goes on from them)."""
+    if finetune_checkpoint(cell).exists():
+        return True
+    pending = cell.out / "encoders"
+    return (cell.method != "none" and any(pending.glob("*.resume.pt"))
+            and (pending / f"{_digest(encoder_key(cell))}.resume.pt").exists())
+
+
 def _pretrain(cell: Cell) -> dict[str, Any]:
     """The cell's encoder (from the cache or freshly pretrained) and what it cost."""
     if cell.method not in PRETRAINERS:
         raise ConfigError(f"pretraining method {cell.method!r} is not available")
     key = encoder_key(cell)
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+    digest = _digest(key)
     enc_dir = cell.out / "encoders" / digest
     record = enc_dir / "pretrain-cost.json"
     resume = cell.out / "encoders" / f"{digest}.resume.pt"
@@ -532,11 +547,15 @@ def run_grid(req: GridRequest) -> dict[str, Any]:
                 threads=threads, out=out)
         for c in plan if c.method in available and (c.method, c.setting, c.seed) not in done
     ]
+    # cells a killed run left half done go first, so their epochs are not left waiting
+    started = {c.id for c in todo if has_checkpoint(c)}
+    todo.sort(key=lambda c: c.id not in started)
     planned = {(c.method, c.setting, c.seed) for c in plan}
     redo = [r for r in stale if _cell_key(r) in planned]
     say = req.progress or (lambda _msg: None)
     say(f"{len(plan)} cells: {len(plan) - len(todo)} finished or unavailable, {len(todo)} to run"
         f" ({req.jobs} job(s) × {threads} thread(s))"
+        + (f"; {len(started)} go on from epoch checkpoints" if started else "")
         + (f"; not available yet: {missing}" if missing else "")
         + (f"; {len(redo)} of an older fine-tuning protocol, rerun" if redo else ""))
     t0 = time.perf_counter()
