@@ -355,7 +355,7 @@ def test_cells_left_half_done_run_first_and_the_grid_says_so(
     said: list[str] = []
     run_grid(GridRequest(data=data[0], out=out, profile="smoke", seeds=2, methods=("none",),
                          settings=("95/5",), threads=1, device="cpu", progress=said.append))
-    assert "; 1 go on from epoch checkpoints" in said[0]
+    assert "; 1 goes on from epoch checkpoints" in said[0]
     runs = [m for m in said if m.startswith("running ")]
     assert runs == ["running none 95/5 seed 1", "running none 95/5 seed 0"]
     assert (out / "runs" / "none__95-5__s1.resume.pt.refused").read_bytes() == b"cut off"

@@ -555,7 +555,8 @@ def run_grid(req: GridRequest) -> dict[str, Any]:
     say = req.progress or (lambda _msg: None)
     say(f"{len(plan)} cells: {len(plan) - len(todo)} finished or unavailable, {len(todo)} to run"
         f" ({req.jobs} job(s) × {threads} thread(s))"
-        + (f"; {len(started)} go on from epoch checkpoints" if started else "")
+        + (f"; {len(started)} {'goes' if len(started) == 1 else 'go'} on from epoch checkpoints"
+           if started else "")
         + (f"; not available yet: {missing}" if missing else "")
         + (f"; {len(redo)} of an older fine-tuning protocol, rerun" if redo else ""))
     t0 = time.perf_counter()
