@@ -147,9 +147,12 @@ def test_an_unreadable_checkpoint_is_set_aside_not_fatal(tmp_path: Path, damage:
 
 
 @pytest.mark.slow
-def test_train_resume_after_sigkill_ends_where_an_unbroken_run_ends(tmp_path: Path) -> None:
-    """The command a user runs: ``tactedge train --resume``, SIGKILLed once its first
-    epoch checkpoint is on disk, then the same command again."""
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGINT"])
+def test_train_resume_after_a_kill_ends_where_an_unbroken_run_ends(tmp_path: Path,
+                                                                   how: str) -> None:
+    """The command a user runs: ``tactedge train --resume``, killed once its first epoch
+    checkpoint is on disk (SIGKILL: nothing written; SIGINT: Ctrl-C writes the run cut
+    short, which the rerun may replace without --force), then the same command again."""
     import os
     import shutil
     import signal
@@ -170,24 +173,33 @@ def test_train_resume_after_sigkill_ends_where_an_unbroken_run_ends(tmp_path: Pa
 
     subprocess.run(cmd(tmp_path / "straight", "--quiet"), check=True, capture_output=True)
     out = tmp_path / "killed"
-    proc = subprocess.Popen(cmd(out, "--resume", "--quiet"), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(cmd(out, "--resume"), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 300
         while not (out / "resume.pt").exists() and proc.poll() is None:
             assert time.monotonic() < deadline, "no epoch checkpoint appeared"
             time.sleep(0.01)
-        os.kill(proc.pid, signal.SIGKILL)
+        os.kill(proc.pid, getattr(signal, how))
     finally:
-        proc.wait()
-    assert not (out / "config.json").exists(), "the kill must land mid-run"
+        _, err = proc.communicate()
+    if how == "SIGKILL":
+        assert not (out / "config.json").exists(), "the kill must land mid-run"
+    else:
+        cut = json.loads((out / "config.json").read_text())
+        assert cut["metrics"]["stopped"] == "interrupted", "the kill must land mid-run"
+        assert f"the same command with --resume goes on from {out / 'resume.pt'}" in err
     # without --resume the command says what it leaves unused (here on a copy)
     forgot = tmp_path / "forgot"
     shutil.copytree(out, forgot)
-    note = subprocess.run(cmd(forgot, "--epochs", "1"), capture_output=True, text=True,
-                          check=True)
+    note = subprocess.run(cmd(forgot, "--epochs", "1"), capture_output=True, text=True)
     assert f"{forgot / 'resume.pt'} is the epoch checkpoint of an unfinished run" in note.stderr
-    assert "add --resume" in note.stderr
+    if how == "SIGINT":  # the cut-short run is not overwritten without --force
+        assert note.returncode == 1
+        assert (f"{forgot} holds a run cut short, with its epoch checkpoint resume.pt: add "
+                "--resume to go on from it, or --force to start over") in note.stderr
+    else:
+        assert note.returncode == 0 and "add --resume" in note.stderr
     again = subprocess.run(cmd(out, "--resume"), capture_output=True, text=True, check=True)
     assert "resuming after epoch" in again.stderr
     assert not (out / "resume.pt").exists()  # done: the checkpoint is gone

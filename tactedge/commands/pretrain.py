@@ -70,7 +70,7 @@ def _settings(args: argparse.Namespace) -> Any:
 def run(args: argparse.Namespace) -> int:
     from tactedge.train.pretrain import PretrainRequest, pretrain
     from tactedge.train.profiles import get_pretrain_profile
-    from tactedge.train.resume import checkpoint_for
+    from tactedge.train.resume import checkpoint_for, tell_how_to_go_on
 
     profile = get_pretrain_profile(args.profile)
     changes = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size),
@@ -87,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
         resume=checkpoint_for(Path(args.out), args.resume),
     )
     config = pretrain(req)
+    tell_how_to_go_on(config, req.resume)
     m, t = config["metrics"], config["timing"]
     summary = {
         "enc_dir": args.out, "method": config["method"], "latent": config["pretrain"]["latent"],

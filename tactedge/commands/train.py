@@ -90,7 +90,7 @@ def _summary(config: dict[str, Any], out: str) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     from tactedge.train.profiles import get_profile
-    from tactedge.train.resume import checkpoint_for
+    from tactedge.train.resume import checkpoint_for, tell_how_to_go_on
     from tactedge.train.supervised import TrainRequest, train_supervised
 
     profile = get_profile(args.profile)
@@ -116,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
         resume=checkpoint_for(Path(args.out), args.resume),
     )
     config = train_supervised(req)
+    tell_how_to_go_on(config, req.resume)
     summary = _summary(config, args.out)
     if args.json:
         print(json.dumps(summary, indent=2))

@@ -60,7 +60,14 @@ from tactedge.train.methods.batch import MaskCollator, MethodBatch
 from tactedge.train.methods.latent import LatentSpec, latent_spec
 from tactedge.train.model import ModelConfig, build_encoder
 from tactedge.train.profiles import Profile, lr_at
-from tactedge.train.resume import Resume, data_identity, discard, resumed_summary
+from tactedge.train.resume import (
+    Resume,
+    data_identity,
+    discard,
+    goes_on,
+    refuse_existing,
+    resumed_summary,
+)
 
 if TYPE_CHECKING:
     from tactedge.data import Dataset
@@ -242,12 +249,15 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
     from tactedge.data import load_dataset
 
     out = Path(req.out)
-    if (out / "config.json").exists() and not req.force:
-        raise ConfigError(f"{out} already holds an encoder; choose another --out (or --force)")
+    if (out / "config.json").exists() and not req.force and not goes_on(req.resume):
+        refuse_existing(out, "an encoder")
     t_start = time.perf_counter()
     if req.threads:
         torch.set_num_threads(req.threads)
     dctx = init_distributed(req.device)  # SINGLE unless started by torchrun
+    if req.resume is not None and dctx.active:
+        raise ConfigError("epoch checkpoints (--resume) are not kept under torchrun; "
+                          "run without --resume there")
     device = dctx.device if dctx.active else resolve_device(req.device)
     precision = resolve_precision(req.precision, device)
     ds = load_dataset(Path(req.data))
@@ -273,9 +283,6 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
         global_batchnorm(method)  # batch statistics of the global batch on every rank
     resume = None
     if req.resume is not None:
-        if dctx.active:
-            raise ConfigError("epoch checkpoints (resume) are not kept under torchrun; "
-                              "run without resume there")
         resume = Resume(Path(req.resume), _identity(req, ds, idx, cfg, device, precision))
     result, spreads = _run(method, x, reader, int(idx.size), masker, req, device, precision,
                            dctx, resume)

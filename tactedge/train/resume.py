@@ -46,7 +46,7 @@ if TYPE_CHECKING:
     from tactedge.train.loop import LoopResult
 
 __all__ = ["CHECKPOINT_NAME", "RESUME_FORMAT", "Resume", "checkpoint_for", "data_identity",
-           "discard", "resumed_summary"]
+           "discard", "goes_on", "refuse_existing", "resumed_summary", "tell_how_to_go_on"]
 
 RESUME_FORMAT = "tactedge-resume/1"
 CHECKPOINT_NAME = "resume.pt"  # inside the run's OUT (``tactedge train|pretrain --resume``)
@@ -114,6 +114,30 @@ def checkpoint_for(out: Path, wanted: bool) -> Path | None:
         print(f"note: {path} is the epoch checkpoint of an unfinished run; add --resume to "
               "go on from it (this run starts from epoch 1)", file=sys.stderr)
     return None
+
+
+def tell_how_to_go_on(config: Mapping[str, Any], resume: Path | None) -> None:
+    """After a Ctrl-C'd run of a command with ``--resume``: where its epochs wait."""
+    if resume is not None and config["metrics"]["stopped"] == "interrupted":
+        print(f"stopped after epoch {config['metrics']['epochs_run']}: the same command with "
+              f"--resume goes on from {resume}", file=sys.stderr)
+
+
+def refuse_existing(out: Path, what: str) -> None:
+    """``OUT`` holds a finished ``what`` (a run, an encoder) and no --force: say how to go on."""
+    from tactedge.errors import ConfigError
+
+    if (Path(out) / CHECKPOINT_NAME).exists():
+        raise ConfigError(f"{out} holds {what} cut short, with its epoch checkpoint "
+                          f"{CHECKPOINT_NAME}: add --resume to go on from it, or --force to "
+                          "start over")
+    raise ConfigError(f"{out} already holds {what}; choose another --out (or --force)")
+
+
+def goes_on(resume: Path | None) -> bool:
+    """Whether a run asked to resume has a checkpoint to go on from: then whatever its OUT
+    holds is that run's own cut-short result (Ctrl-C writes one), not a run to protect."""
+    return resume is not None and Path(resume).exists()
 
 
 def discard(path: Path | None) -> None:

@@ -41,7 +41,14 @@ from tactedge.train.loop import (
 )
 from tactedge.train.model import ModelConfig, TacNet, TactileModel, build_model
 from tactedge.train.profiles import Profile, lr_at
-from tactedge.train.resume import Resume, data_identity, discard, resumed_summary
+from tactedge.train.resume import (
+    Resume,
+    data_identity,
+    discard,
+    goes_on,
+    refuse_existing,
+    resumed_summary,
+)
 from tactedge.train.run import RUN_FORMAT, save_run
 
 if TYPE_CHECKING:
@@ -180,8 +187,8 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
     from tactedge.data.splits import make_splits
 
     out = Path(req.out)
-    if (out / "config.json").exists() and not req.force:
-        raise ConfigError(f"{out} already holds a run; choose another --out (or --force)")
+    if (out / "config.json").exists() and not req.force and not goes_on(req.resume):
+        refuse_existing(out, "a run")
     if req.init is not None and req.arch != "tacnet":
         raise ConfigError(
             f"--init fine-tunes a pretrained TacNet-II encoder; --model {req.arch} has no encoder"
