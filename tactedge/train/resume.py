@@ -78,11 +78,11 @@ class Resume:
             state: Any = torch.load(self.path, map_location="cpu", weights_only=True)
             if not isinstance(state, dict) or state.get("format") != RESUME_FORMAT:
                 raise ValueError(f"not a {RESUME_FORMAT} checkpoint")
+            saved = json.loads(state["identity"])
         except Exception as e:  # any unreadable file: set aside, start over
             self._refuse(say, f"it cannot be read ({type(e).__name__}: {e})")
             return None
-        differs = _difference(json.loads(state["identity"]), dict(json.loads(
-            _canonical(self.identity))))
+        differs = _difference(saved, json.loads(_canonical(self.identity)))
         if differs:
             self._refuse(say, f"it belongs to another run ({differs})")
             return None
@@ -124,7 +124,8 @@ def tell_how_to_go_on(config: Mapping[str, Any], resume: Path | None) -> None:
 
 
 def refuse_existing(out: Path, what: str) -> None:
-    """``OUT`` holds a finished ``what`` (a run, an encoder) and no --force: say how to go on."""
+    """Refuse to replace the ``what`` (a run, an encoder) in ``OUT`` without --force, saying
+    how to go on when it is a run cut short whose epoch checkpoint is there."""
     from tactedge.errors import ConfigError
 
     if (Path(out) / CHECKPOINT_NAME).exists():
