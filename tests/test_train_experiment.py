@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -269,7 +270,9 @@ def test_a_parallel_grid_reports_its_running_cells(
     running = [m for m in msgs if "running none" in m]
     assert running, msgs  # spawning two workers alone takes longer than 0.2 s
     assert all(m.lstrip().startswith("[") for m in running)
-    assert sum("test " in m for m in msgs) == 2  # both cells finished and were said
+    # both cells finished and were said ("[k/2] none ...: test x %"; a status line may quote
+    # a log's last line, "done: test accuracy ...", so it is not counted)
+    assert sum(bool(re.match(r"\[\d/2\] none .*: test ", m)) for m in msgs) == 2, msgs
 
 
 def _stop_once_in(monkeypatch: pytest.MonkeyPatch, module: Any, at: tuple[int, int]) -> None:
