@@ -64,8 +64,7 @@ from tactedge.train.resume import (
     Resume,
     data_identity,
     discard,
-    goes_on,
-    refuse_existing,
+    refuse_to_replace,
     resumed_summary,
 )
 
@@ -249,8 +248,7 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
     from tactedge.data import load_dataset
 
     out = Path(req.out)
-    if (out / "config.json").exists() and not req.force and not goes_on(req.resume):
-        refuse_existing(out, "an encoder")
+    refuse_to_replace(out, "an encoder", req.force, req.resume)
     t_start = time.perf_counter()
     if req.threads:
         torch.set_num_threads(req.threads)

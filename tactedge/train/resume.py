@@ -27,7 +27,6 @@ removes the checkpoint once the run's result is safely written
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
@@ -46,7 +45,7 @@ if TYPE_CHECKING:
     from tactedge.train.loop import LoopResult
 
 __all__ = ["CHECKPOINT_NAME", "RESUME_FORMAT", "Resume", "checkpoint_for", "data_identity",
-           "discard", "goes_on", "refuse_existing", "resumed_summary", "tell_how_to_go_on"]
+           "discard", "refuse_to_replace", "resumed_summary", "tell_how_to_go_on"]
 
 RESUME_FORMAT = "tactedge-resume/1"
 CHECKPOINT_NAME = "resume.pt"  # inside the run's OUT (``tactedge train|pretrain --resume``)
@@ -123,22 +122,21 @@ def tell_how_to_go_on(config: Mapping[str, Any], resume: Path | None) -> None:
               f"--resume goes on from {resume}", file=sys.stderr)
 
 
-def refuse_existing(out: Path, what: str) -> None:
-    """Refuse to replace the ``what`` (a run, an encoder) in ``OUT`` without --force, saying
-    how to go on when it is a run cut short whose epoch checkpoint is there."""
+def refuse_to_replace(out: Path, what: str, force: bool, resume: Path | None) -> None:
+    """Refuse to replace the ``what`` (a run, an encoder) that ``OUT`` holds without --force.
+    A run asked to resume that has its checkpoint may: what OUT holds is then its own
+    cut-short result (Ctrl-C writes one). A refusal says how to go on when it can."""
     from tactedge.errors import ConfigError
 
+    if not (Path(out) / "config.json").exists() or force:
+        return
+    if resume is not None and Path(resume).exists():
+        return
     if (Path(out) / CHECKPOINT_NAME).exists():
         raise ConfigError(f"{out} holds {what} cut short, with its epoch checkpoint "
                           f"{CHECKPOINT_NAME}: add --resume to go on from it, or --force to "
                           "start over")
     raise ConfigError(f"{out} already holds {what}; choose another --out (or --force)")
-
-
-def goes_on(resume: Path | None) -> bool:
-    """Whether a run asked to resume has a checkpoint to go on from: then whatever its OUT
-    holds is that run's own cut-short result (Ctrl-C writes one), not a run to protect."""
-    return resume is not None and Path(resume).exists()
 
 
 def discard(path: Path | None) -> None:
@@ -165,11 +163,9 @@ def set_rng_state(state: Mapping[str, Any]) -> None:
 
 def data_identity(path: Path) -> dict[str, Any]:
     """A data file by content (a regenerated identical file still matches)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return {"sha256": h.hexdigest(), "bytes": Path(path).stat().st_size}
+    from tactedge.runtime.integrity import file_sha256
+
+    return {"sha256": file_sha256(path), "bytes": Path(path).stat().st_size}
 
 
 def resumed_summary(result: LoopResult) -> dict[str, Any] | None:

@@ -45,8 +45,7 @@ from tactedge.train.resume import (
     Resume,
     data_identity,
     discard,
-    goes_on,
-    refuse_existing,
+    refuse_to_replace,
     resumed_summary,
 )
 from tactedge.train.run import RUN_FORMAT, save_run
@@ -187,8 +186,7 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
     from tactedge.data.splits import make_splits
 
     out = Path(req.out)
-    if (out / "config.json").exists() and not req.force and not goes_on(req.resume):
-        refuse_existing(out, "a run")
+    refuse_to_replace(out, "a run", req.force, req.resume)
     if req.init is not None and req.arch != "tacnet":
         raise ConfigError(
             f"--init fine-tunes a pretrained TacNet-II encoder; --model {req.arch} has no encoder"
