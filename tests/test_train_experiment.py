@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import platform
 import re
 import signal
 import subprocess
@@ -256,6 +257,23 @@ def test_the_report_says_which_rows_mix_machines_or_precisions() -> None:
         "Hardware (CPU, device, training precision): Intel(R) Xeon(R) Processor, cpu, bf16: "
         "2 cells."]
     assert _hardware_notes(cells[:1])[0].endswith("bf16: 1 cell.")
+    # a cell that kept freed memory (tactedge._heap) spends less CPU: its row is named too
+    kept = [*cells[:1], {**cells[0], "setting": "80/20"}, {**cells[0], "freed_memory": "kept"}]
+    hw, mixed = _hardware_notes(kept)
+    assert "Xeon(R) Processor, cpu, bf16: 2 cells; Intel(R) Xeon(R) Processor, cpu, bf16, " \
+        "freed memory kept: 1 cell." in hw
+    assert mixed.endswith(": none 95/5.")
+
+
+def test_freed_memory_is_summed_over_a_cells_processes() -> None:
+    from tactedge.train.experiment import freed_memory_of
+
+    assert freed_memory_of({"freed_memory": "kept"}) == "kept"
+    assert freed_memory_of({"threads": 1}) == "returned"  # a record from before the field
+    across = {"freed_memory": "kept", "resumed": {"segments": [
+        {"epochs": [1, 2]}, {"epochs": [3, 5], "freed_memory": "kept"}]}}
+    assert freed_memory_of(across) == "kept and returned"
+    assert freed_memory_of({"freed_memory": "kept"}, None) == "kept and returned"
 
 
 @pytest.mark.slow
@@ -313,6 +331,9 @@ def test_a_cell_stopped_mid_pretraining_and_mid_fine_tuning_goes_on_from_its_epo
 
     straight = run_cell(cell(tmp_path / "straight"))
     assert straight["pretrain"]["resumed"] is None and straight["finetune"]["resumed"] is None
+    if os.environ.get("TACTEDGE_KEEP_FREED_MEMORY") != "0":  # tactedge._heap, on glibc
+        assert straight["pretrain"]["freed_memory"] == straight["freed_memory"] == (
+            "kept" if platform.libc_ver()[0] == "glibc" else "returned")
 
     c = cell(tmp_path / "stopped")
     _stop_once_in(monkeypatch, pt, (2, 1))  # the smoke profile pretrains for 2 epochs

@@ -9,7 +9,6 @@ I/O runs in its own thread (:mod:`tactedge.daemon.server`).
 
 from __future__ import annotations
 
-import ctypes
 import gc
 import logging
 import os
@@ -24,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from tactedge._heap import trim
 from tactedge._version import __version__
 from tactedge.daemon import protocol
 from tactedge.daemon.config import DaemonConfig, default_socket_path
@@ -82,11 +82,7 @@ def release_memory() -> None:
     reloads of the shipped model, measured. Trimming after each reload keeps RSS
     where it was (``scripts/soak_daemon.py`` reloads four times in a soak)."""
     gc.collect()
-    try:
-        trim = ctypes.CDLL(None).malloc_trim
-    except (OSError, AttributeError):  # not glibc
-        return
-    trim(0)
+    trim()
 
 
 class Service:

@@ -263,12 +263,16 @@ def _current_protocol(rec: dict[str, Any]) -> bool:
 
 
 def _machine_of(rec: Mapping[str, Any]) -> str:
-    """Where and how a cell ran: CPU (with family/model and ISA where recorded), device and
-    precision. Cells of different machines differ in time by several-fold, and bf16 against
-    fp32 training may differ in accuracy: the report says which rows mix them."""
+    """Where and how a cell ran: CPU (with family/model and ISA where recorded), device,
+    precision, and whether freed memory was kept. Cells of different machines differ in
+    time by several-fold, keeping freed memory cuts a pretraining's CPU time by up to
+    half, and bf16 against fp32 training may differ in accuracy: the report says which
+    rows mix them."""
     cpu = rec.get("cpu")
     name = describe_cpu(cpu) if isinstance(cpu, Mapping) else str(rec.get("cpu_model"))
-    return f"{name}, {rec.get('device')}, {rec.get('precision')}"
+    heap = rec.get("freed_memory") or "returned"  # tactedge._heap; older cells: returned
+    return (f"{name}, {rec.get('device')}, {rec.get('precision')}"
+            + ("" if heap == "returned" else f", freed memory {heap}"))
 
 
 def _hardware_notes(cells: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -387,9 +391,23 @@ def _pretrain(cell: Cell) -> dict[str, Any]:
                     "cpu_seconds": time.process_time() - c0 + before.get("cpu_seconds", 0.0),
                     "fit_seconds": info.get("seconds"), "epochs": info.get("epochs"),
                     "final_loss": info.get("final_loss"), "samples": info.get("samples"),
-                    "resumed": info.get("resumed")}
+                    "resumed": info.get("resumed"),
+                    "freed_memory": freed_memory_of(enc.get("timing"))}
             write_json(record, cost)  # last: marks the encoder complete
     return {**cost, "dir": str(enc_dir), "cached": cached}
+
+
+def freed_memory_of(*timings: Mapping[str, Any] | None) -> str:
+    """Whether the processes of runs (their ``timing`` records) kept freed memory
+    (:mod:`tactedge._heap`): ``"kept"``, ``"returned"``, or ``"kept and returned"`` for
+    work that ran both ways (resumed across the change). Records from before the
+    field are glibc's defaults: ``"returned"``. It changes CPU time, never results."""
+    seen: set[str] = set()
+    for timing in timings:
+        timing = timing or {}
+        segments = (timing.get("resumed") or {}).get("segments") or [timing]
+        seen |= {str(s.get("freed_memory") or "returned") for s in segments}
+    return " and ".join(sorted(seen)) or "returned"
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -489,6 +507,10 @@ def run_cell(cell: Cell) -> dict[str, Any]:
         "wall_seconds": time.perf_counter() - t0,
         "device": config["timing"]["device"], "precision": config["timing"]["precision"],
         "threads": config["timing"]["threads"], "cpu_model": cpu_model(), "cpu": cpu_details(),
+        # an encoder record keeps the summary, the fine-tuned run its timing
+        "freed_memory": freed_memory_of(config["timing"], *(
+            [{"freed_memory": part} for part in (pre.get("freed_memory") or "").split(" and ")]
+            if pre else [])),
         "code_version": __version__,
         "data": {"path": str(cell.data), "sha256": cell.data_sha256},
         "unlabelled": ({"path": str(cell.unlabelled), "sha256": cell.unlabelled_sha256}

@@ -35,6 +35,7 @@ import numpy.typing as npt
 import torch
 from torch import Tensor, nn
 
+from tactedge._heap import freed_memory, keep_freed_memory
 from tactedge.errors import ConfigError
 from tactedge.train.progress import Progress
 from tactedge.train.resume import Resume, rng_state, set_rng_state
@@ -99,7 +100,8 @@ class LoopResult:
     resumed_epochs: int = 0  # epochs restored from an epoch checkpoint (0: a fresh run)
     prior_seconds: float = 0.0  # wall time of the loop in earlier processes of this run
     prior_cpu_seconds: float = 0.0  # and their CPU time
-    segments: tuple[dict[str, Any], ...] = ()  # per process: epochs, cpu, seconds, cpu_seconds
+    # per process: epochs, cpu, freed_memory (tactedge._heap), seconds, cpu_seconds
+    segments: tuple[dict[str, Any], ...] = ()
 
 
 def seed_everything(seed: int) -> None:
@@ -152,6 +154,7 @@ def train_loop(
     """
     if n_samples < 2:
         raise ConfigError(f"need at least 2 training samples, got {n_samples}")
+    keep_freed_memory()  # every step frees and reallocates the same large blocks: reuse them
     rng = np.random.default_rng([cfg.seed, ORDER_STREAM])
     steps_per_epoch = len(batches(np.arange(n_samples, dtype=np.int64), cfg.batch_size))
     max_steps = steps_per_epoch * cfg.epochs
@@ -186,7 +189,7 @@ def train_loop(
     def segment(last: int) -> dict[str, Any]:
         from tactedge._machine import cpu_label
 
-        return {"epochs": [first, last], "cpu": cpu_label(),
+        return {"epochs": [first, last], "cpu": cpu_label(), "freed_memory": freed_memory(),
                 "seconds": time.perf_counter() - t_run, "cpu_seconds": time.process_time() - c_run}
 
     def checkpoint(epoch: int, how: str) -> None:

@@ -27,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from tactedge._heap import freed_memory
 from tactedge.data.prepare import (
     CHUNK,
     fit_normalizer,
@@ -319,6 +320,7 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
         },
         "timing": {
             "device": str(device), "precision": precision, "threads": torch.get_num_threads(),
+            "freed_memory": freed_memory(),  # tactedge._heap: kept (reused) or returned
             "fit_seconds": round(fit_seconds, 3),
             "seconds_per_epoch": round(fit_seconds / max(1, len(history)), 3),
             "total_seconds": round(time.perf_counter() - t_start, 3),

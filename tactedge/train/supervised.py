@@ -22,6 +22,7 @@ import numpy.typing as npt
 import torch
 import torch.nn.functional as F
 
+from tactedge._heap import freed_memory
 from tactedge.data.prepare import fit_normalizer, normalize, supervised_labels
 from tactedge.errors import ConfigError
 from tactedge.evaluate import classification_report
@@ -279,6 +280,7 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
             "device": str(device),
             "precision": precision,
             "threads": torch.get_num_threads(),
+            "freed_memory": freed_memory(),  # tactedge._heap: kept (reused) or returned
             "fit_seconds": round(fit_seconds, 3),
             "seconds_per_epoch": round(fit_seconds / max(1, len(history)), 3),
             "total_seconds": round(time.perf_counter() - t_start, 3),
