@@ -17,7 +17,6 @@ Other work on the machine slows both settings alike; the ratio is the figure.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import statistics
@@ -29,6 +28,7 @@ from typing import Any
 
 from tactedge._heap import KEEP_ENV
 from tactedge._machine import cpu_label
+from tactedge.runtime.integrity import file_sha256
 
 METHODS = ("none", "ae", "mae", "jepa")
 
@@ -42,22 +42,24 @@ def _command(method: str, data: Path, out: Path, epochs: int) -> list[str]:
     return [*exe, "pretrain", "--method", method, "--unlabelled", *common]
 
 
-def _run(cmd: list[str], keep: bool, log: Path) -> dict[str, Any]:
+def _run(method: str, data: Path, out: Path, epochs: int, keep: bool, log: Path
+         ) -> dict[str, Any]:
+    cmd = _command(method, data, out, epochs)
     env = {**os.environ, KEEP_ENV: "1" if keep else "0"}
-    with open(log, "wb") as out:  # a file, not a pipe: wait4 reaps the child itself
-        proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT)
+    with open(log, "wb") as f:  # a file, not a pipe: wait4 reaps the child itself
+        proc = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT)
         _, status, ru = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode != 0:
-        raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}):\n{log.read_text()[-2000:]}")
-    timing = json.loads((Path(cmd[cmd.index("--out") + 1]) / "config.json").read_text())["timing"]
+    code = os.waitstatus_to_exitcode(status)
+    if code != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed ({code}):\n{log.read_text()[-2000:]}")
+    timing = json.loads((out / "config.json").read_text())["timing"]
     return {"fit_s": float(timing["fit_seconds"]), "freed_memory": timing["freed_memory"],
             "ru": ru}
 
 
 def _weights(out: Path) -> str:
     name = "model.pt" if (out / "model.pt").exists() else "encoder.pt"
-    return hashlib.sha256((out / name).read_bytes()).hexdigest()
+    return file_sha256(out / name)
 
 
 def main() -> None:
@@ -80,7 +82,7 @@ def main() -> None:
             for r in range(args.rounds):
                 for keep in ((False, True) if r % 2 == 0 else (True, False)):
                     out = Path(tmp) / f"{method}-{int(keep)}"
-                    res = _run(_command(method, data, out, args.epochs), keep, Path(tmp) / "log")
+                    res = _run(method, data, out, args.epochs, keep, Path(tmp) / "log")
                     runs[keep].append(res)
                     digests[keep].add(_weights(out))
             rows[method] = {("kept" if keep else "returned"): _summary(rs)

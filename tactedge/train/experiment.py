@@ -402,12 +402,19 @@ def freed_memory_of(*timings: Mapping[str, Any] | None) -> str:
     (:mod:`tactedge._heap`): ``"kept"``, ``"returned"``, or ``"kept and returned"`` for
     work that ran both ways (resumed across the change). Records from before the
     field are glibc's defaults: ``"returned"``. It changes CPU time, never results."""
-    seen: set[str] = set()
+    seen = []
     for timing in timings:
         timing = timing or {}
         segments = (timing.get("resumed") or {}).get("segments") or [timing]
-        seen |= {str(s.get("freed_memory") or "returned") for s in segments}
-    return " and ".join(sorted(seen)) or "returned"
+        seen += [str(s.get("freed_memory") or "returned") for s in segments]
+    return _merged_heap(*seen)
+
+
+def _merged_heap(*summaries: str) -> str:
+    """One summary of :func:`freed_memory_of`'s kind for several (a cell: its encoder's
+    and its fine-tuning's)."""
+    parts = {p for s in summaries for p in s.split(" and ")}
+    return " and ".join(sorted(parts)) or "returned"
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -507,10 +514,8 @@ def run_cell(cell: Cell) -> dict[str, Any]:
         "wall_seconds": time.perf_counter() - t0,
         "device": config["timing"]["device"], "precision": config["timing"]["precision"],
         "threads": config["timing"]["threads"], "cpu_model": cpu_model(), "cpu": cpu_details(),
-        # an encoder record keeps the summary, the fine-tuned run its timing
-        "freed_memory": freed_memory_of(config["timing"], *(
-            [{"freed_memory": part} for part in (pre.get("freed_memory") or "").split(" and ")]
-            if pre else [])),
+        "freed_memory": _merged_heap(freed_memory_of(config["timing"]),
+                                     *([pre.get("freed_memory") or "returned"] if pre else [])),
         "code_version": __version__,
         "data": {"path": str(cell.data), "sha256": cell.data_sha256},
         "unlabelled": ({"path": str(cell.unlabelled), "sha256": cell.unlabelled_sha256}
