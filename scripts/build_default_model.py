@@ -130,7 +130,11 @@ def main() -> int:
         train_args += ["--threads", str(args.threads)]
     if args.epochs:
         train_args += ["--epochs", str(args.epochs)]
-    export_args = ["export", str(run_dir), "--out", str(bundle), "--precision", "int8", "--json"]
+    # No class memory: the shipped model's (36 classes × the 512 hidden features, 108 KB
+    # of metadata) takes the bundle to 2,093,151 bytes, over the 2 MB cap. Recalibrating
+    # it takes --memory-from with its corpus (docs/recalibration.md), as it always has.
+    export_args = ["export", str(run_dir), "--out", str(bundle), "--precision", "int8", "--json",
+                   "--no-memory"]
     if args.form:
         export_args += ["--form", args.form]
     export_args += ["--min-agreement", str(args.min_agreement)]

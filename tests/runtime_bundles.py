@@ -19,6 +19,12 @@ from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry, WindowSpec
 from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
 
+# The model shipped until 2026-12-23 (integrity 156201e0…): a real format version 1 bundle
+# whose int8 first layer is on an 8-bit grid (not portable), so it saturates on CPUs without
+# VNNI. The shipped model was rebuilt portable then (docs/export.md); this one stays the
+# tests' real-world old bundle.
+LEGACY_SHIPPED = Path(__file__).parent / "bundles" / "shipped-v1-2026-12-15.onnx"
+
 
 def norm_dict(taxels: int, offset: float = 0.0, scale: float = 1.0) -> dict[str, Any]:
     return {

@@ -1,5 +1,6 @@
 """Metadata version 2: a head carried beside the graph, read back by the runtime; version 1
-bundles (the shipped model, a hand-built fixture) still load and run as before."""
+bundles (the model shipped until 2026-12-23, a hand-built fixture) still load and run as
+before."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from runtime_bundles import make_metadata, model_bytes
+from runtime_bundles import LEGACY_SHIPPED, make_metadata, model_bytes
 
 from tactedge.errors import BundleCorruptError, ConfigError
 from tactedge.runtime import onnx_props
@@ -127,10 +128,17 @@ def test_a_version_1_fixture_loads_and_keeps_its_version(tmp_path: Path) -> None
     assert logits.shape == (1, 3)
 
 
-def test_the_shipped_version_1_model_still_loads() -> None:
-    b = Bundle.load(default_model_path())
+def test_the_formerly_shipped_version_1_model_still_loads() -> None:
+    b = Bundle.load(LEGACY_SHIPPED)
     assert b.metadata.format_version == 1 and b.metadata.head_model is None
     assert b.metadata.report.get("integrity") is not None  # sealed, and the seal checks
+    assert b.digest.startswith("156201e0")
+
+
+def test_the_shipped_model_is_a_sealed_version_2_bundle_without_a_head() -> None:
+    b = Bundle.load(default_model_path())
+    assert b.metadata.format_version == 2 and b.metadata.head_model is None
+    assert b.metadata.report.get("integrity") is not None
 
 
 def test_memory_round_trip_and_refusals() -> None:

@@ -10,6 +10,7 @@ import numpy as np
 import numpy.typing as npt
 import onnxruntime as ort
 import pytest
+from runtime_bundles import LEGACY_SHIPPED
 
 from tactedge.runtime import saturation
 from tactedge.runtime.bundle import Bundle
@@ -112,14 +113,13 @@ def test_a_bundle_at_risk_is_loaded_with_its_warning_logged_once(
     assert Bundle.load(path).warnings == ()
 
 
-def test_the_shipped_model_runs_exactly_where_the_kernels_saturate() -> None:
-    """On a CPU whose kernels saturate, Bundle runs the shipped (pre-portable) model
+def test_the_formerly_shipped_model_runs_exactly_where_the_kernels_saturate() -> None:
+    """On a CPU whose kernels saturate, Bundle runs the model shipped until 2026-12-23
+    (pre-portable)
     with kernels that cannot and gets the int8 model's logits; elsewhere it keeps the
     fast ones. The graph as written (no fusion) is the reference: its float arithmetic
     gives the exact integers at these sizes."""
-    from tactedge.runtime.bundle import default_model_path
-
-    path = default_model_path()
+    path = LEGACY_SHIPPED
     b = Bundle.load(path)
     rng = np.random.default_rng(0)
     shape = (8, 1, b.metadata.window.length, b.metadata.geometry.taxels)
@@ -146,3 +146,39 @@ def test_the_shipped_model_runs_exactly_where_the_kernels_saturate() -> None:
     else:
         assert b.warnings == ()
         assert rel(b.run(x)[0]) < 1e-3
+
+
+def _window_batch(b: Bundle, seed: int = 0) -> npt.NDArray[np.float32]:
+    rng = np.random.default_rng(seed)
+    shape = (8, 1, b.metadata.window.length, b.metadata.geometry.taxels)
+    return np.clip(rng.standard_normal(shape), -3, 3).astype(np.float32)
+
+
+def test_the_shipped_model_is_portable_and_exact_with_fused_kernels(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The shipped model is exported portable: no warning even where the probe says the
+    kernels saturate, sessions keep the fused kernels, and on this CPU (whichever it is)
+    they give the int8 graph's own logits. The formerly shipped model, run the same way,
+    is 2.7 % RMS off on a CPU without VNNI (docs/export.md)."""
+    from tactedge.runtime.bundle import default_model_path
+
+    path = default_model_path()
+    b = Bundle.load(path)
+    assert b.metadata.report["quantization"]["portable"] is True
+    assert b.warnings == ()
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    exact = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    x = _window_batch(b)
+    want = exact.run(["logits"], {"window": x})[0]
+    got = b.run(x)[0]
+    # measured on an AVX2-only Zen 3 (saturating kernels): 9e-5 RMS on the test windows
+    assert float(np.sqrt(((got - want) ** 2).mean() / (want ** 2).mean())) < 1e-3
+    monkeypatch.setattr(saturation, "u8s8_saturates", lambda: True)
+    again = Bundle.load(path)
+    assert again.warnings == ()
+    so = again.session.get_session_options()
+    assert so.graph_optimization_level == ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    with pytest.raises(RuntimeError):  # the fast uint8×int8 kernels: no precise mode
+        so.get_session_config_entry(saturation.PRECISE_KEY)

@@ -6,9 +6,9 @@ VNNI (``VPDPBUSD``) the products are summed in 32 bits. Without it (AVX2, and
 AVX-512 without VNNI) the kernels use ``VPMADDUBSW``, which adds each *pair* of
 products in a saturating 16-bit lane: ``255·127 + 255·127 = 64770`` becomes 32767.
 A bundle whose uint8 inputs reach 255 against 8-bit weights then computes other
-logits than the int8 model it is (measured in ``docs/export.md``: the shipped model's
-split first layer, on an AMD EPYC with AVX2 only, 2.7 % RMS logit error and 3 of 360
-test windows classified differently).
+logits than the int8 model it is (measured in ``docs/export.md``: the split first
+layer of the model shipped until 2026-12-23, on an AMD EPYC with AVX2 only, 2.7 % RMS
+logit error and 3 of 360 test windows classified differently).
 
 The CPU flags are not asked: which kernel runs depends on the CPU, the onnxruntime
 build and its dispatch. A 238-byte ``QLinearConv`` (two inputs of 255, two weights of
@@ -22,7 +22,7 @@ For a bundle that can saturate, onnxruntime has a remedy of its own: the session
 session is built and runs its uint8×uint8 kernels, which widen to 16 bits before they
 multiply and cannot saturate. Whether it works on this CPU and build is measured the
 same way, the probe run once more in that mode (:func:`precise_kernels_exact`); where it
-gives 200 the runtime builds such bundles' sessions in it (measured on the shipped model,
+gives 200 the runtime builds such bundles' sessions in it (measured on that model, on
 an AMD EPYC with AVX2 only: 9.95 ms p50 against 16.75 ms unfused and 6.95 ms with the
 saturating kernels; logits within 0.011 % RMS of the exact integers, against 2.7 %).
 Where it does not, the graph runs unfused, as written.
@@ -115,14 +115,16 @@ def bundle_warnings(precision: str, report: dict[str, Any]) -> tuple[str, ...]:
     if not u8s8_saturates():
         return ()
     # What the runtime does instead (tactedge.runtime.bundle.session_options), and its
-    # cost measured on the shipped model on an AMD EPYC with AVX2 only (docs/export.md).
+    # cost measured on the model shipped until 2026-12-23, on an AMD EPYC with AVX2 only
+    # (docs/export.md).
     remedy = ("onnxruntime's uint8×uint8 kernels (precise mode, checked exact here): the "
               "int8 model's result in 1.4× the time" if precise_kernels_exact() else
               "the graph unfused, as written: the int8 model's result in 2.4× the time")
     return (
         "this CPU's int8 kernels saturate (no VNNI: each pair of uint8×int8 products is "
-        "summed in 16 bits) and this bundle was not exported for such CPUs (the shipped "
-        "model's logits moved by 2.7 % RMS there, 3 of 360 test windows changing class), "
+        "summed in 16 bits) and this bundle was not exported for such CPUs (the logits of "
+        "a bundle like it, tactedge's model until 2026-12-23, moved by 2.7 % RMS there, "
+        "3 of 360 test windows changing class), "
         f"so it runs with {remedy} of the saturating kernels. "
         "Re-export the run with 'tactedge export RUN --precision int8' (portable by "
         "default), or as fp32, and time both here: which is faster on CPUs without "
