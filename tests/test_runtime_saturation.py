@@ -113,17 +113,20 @@ def test_a_bundle_at_risk_is_loaded_with_its_warning_logged_once(
     assert Bundle.load(path).warnings == ()
 
 
+def _window_batch(b: Bundle, seed: int = 0) -> npt.NDArray[np.float32]:
+    rng = np.random.default_rng(seed)
+    shape = (8, 1, b.metadata.window.length, b.metadata.geometry.taxels)
+    return np.clip(rng.standard_normal(shape), -3, 3).astype(np.float32)
+
+
 def test_the_formerly_shipped_model_runs_exactly_where_the_kernels_saturate() -> None:
     """On a CPU whose kernels saturate, Bundle runs the model shipped until 2026-12-23
-    (pre-portable)
-    with kernels that cannot and gets the int8 model's logits; elsewhere it keeps the
-    fast ones. The graph as written (no fusion) is the reference: its float arithmetic
-    gives the exact integers at these sizes."""
+    (pre-portable) with kernels that cannot and gets the int8 model's logits; elsewhere
+    it keeps the fast ones. The graph as written (no fusion) is the reference: its float
+    arithmetic gives the exact integers at these sizes."""
     path = LEGACY_SHIPPED
     b = Bundle.load(path)
-    rng = np.random.default_rng(0)
-    shape = (8, 1, b.metadata.window.length, b.metadata.geometry.taxels)
-    x: npt.NDArray[np.float32] = np.clip(rng.standard_normal(shape), -3, 3).astype(np.float32)
+    x = _window_batch(b)
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     exact = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
@@ -148,12 +151,6 @@ def test_the_formerly_shipped_model_runs_exactly_where_the_kernels_saturate() ->
         assert rel(b.run(x)[0]) < 1e-3
 
 
-def _window_batch(b: Bundle, seed: int = 0) -> npt.NDArray[np.float32]:
-    rng = np.random.default_rng(seed)
-    shape = (8, 1, b.metadata.window.length, b.metadata.geometry.taxels)
-    return np.clip(rng.standard_normal(shape), -3, 3).astype(np.float32)
-
-
 def test_the_shipped_model_is_portable_and_exact_with_fused_kernels(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -173,7 +170,8 @@ def test_the_shipped_model_is_portable_and_exact_with_fused_kernels(
     x = _window_batch(b)
     want = exact.run(["logits"], {"window": x})[0]
     got = b.run(x)[0]
-    # measured on an AVX2-only Zen 3 (saturating kernels): 9e-5 RMS on the test windows
+    # Measured on a Zen 3 with AVX2 only (saturating kernels): 2e-7 on these inputs and
+    # 9e-5 on the test windows; the formerly shipped model's fused kernels: 5e-3 here.
     assert float(np.sqrt(((got - want) ** 2).mean() / (want ** 2).mean())) < 1e-3
     monkeypatch.setattr(saturation, "u8s8_saturates", lambda: True)
     again = Bundle.load(path)
