@@ -35,6 +35,7 @@ __all__ = [
     "STUDY",
     "aggregate",
     "compare",
+    "hollow_label",
     "plot_table",
     "plot_time",
     "render_markdown",
@@ -232,6 +233,14 @@ def _short(machine: str, width: int = 48) -> str:
     return machine if len(machine) <= width else machine[: width - 1] + "…"
 
 
+def hollow_label(others: Sequence[str]) -> str:
+    """The legend line of the cells off the most common machine: one short line whatever
+    their number (the report's hardware line lists them all)."""
+    if len(others) == 1:
+        return f"hollow: {_short(others[0])}"
+    return f"hollow: {len(others)} other machines or settings (see the report)"
+
+
 def plot_time(cells: Sequence[Mapping[str, Any]], path: Path, title: str,
               machine_of: Callable[[Mapping[str, Any]], str] | None = None) -> None:
     """Test accuracy against total training time (pretraining + fine-tuning), one colour
@@ -248,7 +257,7 @@ def plot_time(cells: Sequence[Mapping[str, Any]], path: Path, title: str,
     where = [machine_of(c) for c in cells] if machine_of else ["" for _ in cells]
     counts = Counter(where).most_common()
     main = counts[0][0] if counts else ""
-    fig, ax = plt.subplots(figsize=(7.0, 4.2))
+    fig, ax = plt.subplots(figsize=(9.0, 4.2))
     try:
         for j, m in enumerate(methods):
             for s in SETTINGS:
@@ -266,14 +275,14 @@ def plot_time(cells: Sequence[Mapping[str, Any]], path: Path, title: str,
             ax.scatter([], [], color="gray", marker=mk, label=s)
         if len(counts) > 1:
             ax.scatter([], [], color="gray", marker="o", label=f"filled: {_short(main)}")
-            others = "; ".join(_short(w) for w, _ in counts[1:])
             ax.scatter([], [], facecolors="none", edgecolors="gray", marker="o",
-                       label=f"hollow: {others}")
+                       label=hollow_label([w for w, _ in counts[1:]]))
         ax.set_xscale("log")
         ax.set_xlabel("total training time, s (pretraining + fine-tuning, wall-clock)")
         ax.set_ylabel("test accuracy %")
         ax.set_title(title)
-        ax.legend(fontsize=7, ncols=2)
+        # beside the axes: inside, a long machine label covered the points
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
         ax.grid(alpha=0.3)
         fig.tight_layout()
         data = _figure_bytes(fig)

@@ -72,3 +72,9 @@ def test_plots_are_pngs(tmp_path: Path) -> None:
     table2.plot_time(cells, tmp_path / "two.png", "time",
                      machine_of=lambda c: "B" if c["method"] == "jepa" else "A")
     assert (tmp_path / "two.png").read_bytes() != (tmp_path / "time.png").read_bytes()
+    # However many other machines there are, their legend entry stays one short line
+    # (inside the axes, a list of five once covered the points).
+    assert table2.hollow_label(["B"]) == "hollow: B"
+    machines = [f"AMD EPYC (family 25 model {k}; AVX2), cpu, fp32" for k in range(5)]
+    many = table2.hollow_label(machines)
+    assert many == "hollow: 5 other machines or settings (see the report)"
