@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -113,10 +114,24 @@ def test_a_bundle_at_risk_is_loaded_with_its_warning_logged_once(
     assert Bundle.load(path).warnings == ()
 
 
-def _window_batch(b: Bundle, seed: int = 0) -> npt.NDArray[np.float32]:
-    rng = np.random.default_rng(seed)
+def _window_batch(b: Bundle) -> npt.NDArray[np.float32]:
+    rng = np.random.default_rng(0)
     shape = (8, 1, b.metadata.window.length, b.metadata.geometry.taxels)
     return np.clip(rng.standard_normal(shape), -3, 3).astype(np.float32)
+
+
+def _against_exact(path: Path, x: npt.NDArray[np.float32]) -> Callable[[np.ndarray], float]:
+    """RMS error relative to the graph run as written (no fusion: its float arithmetic
+    gives the int8 model's exact integers at these sizes)."""
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    exact = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    want = exact.run(["logits"], {"window": x})[0]
+
+    def rel(a: np.ndarray) -> float:
+        return float(np.sqrt(((a - want) ** 2).mean() / (want ** 2).mean()))
+
+    return rel
 
 
 def test_the_formerly_shipped_model_runs_exactly_where_the_kernels_saturate() -> None:
@@ -127,14 +142,7 @@ def test_the_formerly_shipped_model_runs_exactly_where_the_kernels_saturate() ->
     path = LEGACY_SHIPPED
     b = Bundle.load(path)
     x = _window_batch(b)
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-    exact = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    want = exact.run(["logits"], {"window": x})[0]
-
-    def rel(a: np.ndarray) -> float:
-        return float(np.sqrt(((a - want) ** 2).mean() / (want ** 2).mean()))
-
+    rel = _against_exact(path, x)
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     fused = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
@@ -164,15 +172,10 @@ def test_the_shipped_model_is_portable_and_exact_with_fused_kernels(
     b = Bundle.load(path)
     assert b.metadata.report["quantization"]["portable"] is True
     assert b.warnings == ()
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-    exact = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     x = _window_batch(b)
-    want = exact.run(["logits"], {"window": x})[0]
-    got = b.run(x)[0]
     # Measured on a Zen 3 with AVX2 only (saturating kernels): 2e-7 on these inputs and
     # 9e-5 on the test windows; the formerly shipped model's fused kernels: 5e-3 here.
-    assert float(np.sqrt(((got - want) ** 2).mean() / (want ** 2).mean())) < 1e-3
+    assert _against_exact(path, x)(b.run(x)[0]) < 1e-3
     monkeypatch.setattr(saturation, "u8s8_saturates", lambda: True)
     again = Bundle.load(path)
     assert again.warnings == ()
