@@ -30,3 +30,19 @@ def test_bench_daemon_short_run_json() -> None:
         assert rt["inference_ms"]["p50"] > 0
         own = rt["overhead_per_window_ms"]
         assert own["max"] >= own["p99"] >= own["p50"]
+
+
+def _cpu_doc(total: float, skin: float) -> dict[str, object]:
+    return {"real_time": {"cpu_share": total}, "sim_alone": {"cpu_share": skin},
+            "daemon_minus_sim_cpu_share": round(total - skin, 4),
+            "goals": {"cpu_share": 0.08}}
+
+
+def test_the_cpu_line_never_prints_a_negative_share() -> None:
+    from tactedge.benchmarks.daemon import _cpu_line
+
+    # measured on a Zen 5 EPYC: the skin alone (its own process) above the whole daemon
+    line = _cpu_line(_cpu_doc(0.0389, 0.0477), "ok")
+    assert "-0.88" not in line and "not resolved" in line and "3.89 %" in line
+    line = _cpu_line(_cpu_doc(0.0690, 0.0460), "ok")
+    assert "the daemon without it 2.30 %" in line and "not resolved" not in line

@@ -289,7 +289,8 @@ def measure(seconds: float = 120.0, flat_seconds: float = 10.0, model: str | Non
     overhead = real.get("overhead_ms", {}).get("p99")
     checks = {
         "overhead_p99_ms": overhead is not None and overhead <= GOALS["overhead_p99_ms"],
-        "cpu_share": net <= GOALS["cpu_share"],
+        # a negative difference is below the skin figure's noise: judge the total instead
+        "cpu_share": (net if net >= 0 else real["cpu_share"]) <= GOALS["cpu_share"],
         "peak_rss_mb": real["peak_rss_mb"] <= GOALS["peak_rss_mb"],
         "ready_s": 0 <= real["ready_s"] <= GOALS["ready_s"],
         "no_torch_onnx": not real["forbidden_mapped"],
@@ -314,8 +315,26 @@ def _fmt(v: float | None, unit: str = " ms") -> str:
     return "n/a" if v is None else f"{v:.3f}{unit}"
 
 
+def _cpu_line(doc: dict[str, Any], verdict: str) -> str:
+    """The CPU figure for the goal: the daemon's share less the simulated skin's.
+
+    The skin is measured in a process of its own, so the difference is only as good as
+    that figure's run-to-run spread (about 2 points of one core): where the skin alone
+    came out above the whole daemon, the line says so instead of printing a negative
+    share, and the goal is judged on the total, which includes the skin."""
+    r, a = doc["real_time"], doc["sim_alone"]
+    net = doc["daemon_minus_sim_cpu_share"]
+    head = (f"  CPU {100 * r['cpu_share']:.2f} % of one core in all; the simulated skin alone "
+            f"{100 * a['cpu_share']:.2f} %; ")
+    goal = f"goal <= {100 * doc['goals']['cpu_share']:g} %: {verdict}"
+    if net < 0:
+        return (head + "the daemon without it: not resolved (the skin alone, measured in "
+                f"its own process, came out above the total; the total {goal})")
+    return head + f"the daemon without it {100 * net:.2f} % ({goal})"
+
+
 def _table(doc: dict[str, Any]) -> str:
-    r, a, f = doc["real_time"], doc["sim_alone"], doc["flat_out"]
+    r, f = doc["real_time"], doc["flat_out"]
     met = doc["met"]
 
     def mark(k: str) -> str:
@@ -345,10 +364,7 @@ def _table(doc: dict[str, Any]) -> str:
         f"p99 {_fmt(r.get('after_ready_ms', {}).get('p99'))}",
         f"  windows not in contact (no inference: the pipeline alone) end to end p50 "
         f"{_fmt(r['e2e_no_contact_ms']['p50'])} p99 {_fmt(r['e2e_no_contact_ms']['p99'])}",
-        f"  CPU {100 * r['cpu_share']:.2f} % of one core in all; the simulated skin alone "
-        f"{100 * a['cpu_share']:.2f} %; the daemon without it "
-        f"{100 * doc['daemon_minus_sim_cpu_share']:.2f} % (goal <= "
-        f"{100 * doc['goals']['cpu_share']:g} %: {mark('cpu_share')})",
+        _cpu_line(doc, mark("cpu_share")),
         f"  peak RSS {r['peak_rss_mb']:.1f} MB ({mark('peak_rss_mb')}), READY after "
         f"{r['ready_s']:.3f} s ({mark('ready_s')}), torch/onnx mapped: "
         f"{r['forbidden_mapped'] or 'none'} ({mark('no_torch_onnx')})",
