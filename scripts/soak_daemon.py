@@ -46,6 +46,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 from tactedge._machine import cpu_label
@@ -395,7 +396,7 @@ def soak(minutes: float, work: Path, seed: int = 7) -> dict[str, Any]:
             rss.append((now, _rss_kb(proc.pid)))
             while plan and now >= plan[0][0] * total:
                 _, what = plan.pop(0)
-                reloads.append(_reload(sock, proc, what, bundles, tally))
+                reloads.append({**_reload(sock, proc, what, bundles, tally), "at_s": round(now)})
             time.sleep(min(1.0, max(0.05, total - now)))
         while plan:  # a very short soak still does every reload
             reloads.append(_reload(sock, proc, plan.pop(0)[1], bundles, tally))
@@ -457,7 +458,10 @@ def soak(minutes: float, work: Path, seed: int = 7) -> dict[str, Any]:
                        round(base[0] / 1024, 1) if base else None,
                    "end": round(rss[-1][1] / 1024, 1) if rss else None,
                    "growth": None if growth is None else round(growth, 2),
-                   "peak": round(peak / 1024, 1)},
+                   "peak": round(peak / 1024, 1),
+                   # a sample a minute (the last one each minute), to tell a steady climb
+                   # from steps at the reloads (their times: "reloads", "at_s")
+                   "per_minute": _per_minute(rss)},
         "reloads": reloads,
         "clients": dict(sorted(tally.counts.items())),
         "client_errors": tally.errors[:20],
@@ -474,17 +478,38 @@ def _reload(sock: Path, proc: subprocess.Popen[bytes], what: str, bundles: dict[
         c.send('{"request":"subscribe","events":["model"]}')
         # the subscription must be in force before the reload publishes its event
         c.until(lambda e: e.get("event") == "reply" and e.get("request") == "subscribe", 10.0)
+        # Every subscriber gets every model event, and the churning clients keep asking
+        # for refused reloads ("../../etc/passwd"): wait for this reload's own event, or
+        # another client's refusal is taken for this one's verdict.
         if what == "SIGHUP":
             proc.send_signal(signal.SIGHUP)
+            ours = _model_event(origin="SIGHUP")
         else:
-            c.send(json.dumps({"request": "reload", "model": bundles[what].name, "id": what}))
-        ev = c.until(lambda e: e.get("event") == "model", 30.0)
+            name = bundles[what].name
+            c.send(json.dumps({"request": "reload", "model": name, "id": what}))
+            ours = _model_event(origin="request", requested=name)
+        ev = c.until(ours, 30.0)
         return {"what": what, "event": ev}
     except (OSError, ValueError) as exc:
         tally.error(f"reload {what}: {type(exc).__name__}: {exc}")
         return {"what": what, "event": None}
     finally:
         c.close()
+
+
+def _per_minute(rss: list[tuple[float, int]]) -> list[list[float]]:
+    last: dict[int, int] = {}
+    for t, kb in rss:
+        last[int(t // 60)] = kb
+    return [[m, round(kb / 1024, 1)] for m, kb in sorted(last.items())]
+
+
+def _model_event(origin: str, requested: str | None = None) -> Callable[[dict[str, Any]], bool]:
+    """The model event of one reload: its origin and, for a request, the file asked for."""
+    def match(e: dict[str, Any]) -> bool:
+        return (e.get("event") == "model" and e.get("origin") == origin
+                and e.get("requested") == requested)
+    return match
 
 
 def _ok(ev: dict[str, Any] | None) -> bool | None:
@@ -549,8 +574,11 @@ def main(argv: list[str] | None = None) -> int:
     else:
         for name, ok in (*doc["checks"].items(), *doc["goals"].items()):
             print(f"{'ok    ' if ok else 'FAILED'} {name}")
-        print(json.dumps({k: doc[k] for k in ("accounting", "rss_mb", "sigterm", "clients")},
-                         indent=2))
+        brief = {k: doc[k] for k in ("accounting", "rss_mb", "sigterm", "clients")}
+        brief["reloads"] = [{"what": r["what"], "at_s": r.get("at_s"), "ok": _ok(r["event"]),
+                             "reason": (r["event"] or {}).get("reason")}
+                            for r in doc["reloads"]]
+        print(json.dumps(brief, indent=2))
     return 0 if doc["passed"] else 1
 
 

@@ -75,3 +75,22 @@ def test_status_carries_the_emulators_ground_truth(tmp_path: Path) -> None:
         assert s["stream"]["frames"] == got["frames"]
     finally:
         d.stop()
+
+
+def test_a_reload_is_judged_on_its_own_model_event_not_another_clients() -> None:
+    soak = _load()
+    ours = soak._model_event(origin="request", requested="good2.onnx")
+    churn = {"event": "model", "ok": False, "origin": "request",
+             "requested": "../../etc/passwd", "reason": "must be a plain file name"}
+    good = {"event": "model", "ok": True, "origin": "request", "requested": "good2.onnx"}
+    hup = {"event": "model", "ok": True, "origin": "SIGHUP", "requested": None}
+    # the refusal a churning client caused arrives first on a fast machine: not ours
+    assert not ours(churn) and not ours(hup) and ours(good)
+    sighup = soak._model_event(origin="SIGHUP")
+    assert sighup(hup) and not sighup(good) and not sighup(churn)
+
+
+def test_the_rss_trace_keeps_the_last_sample_of_each_minute() -> None:
+    soak = _load()
+    rss = [(0.5, 1024), (59.0, 2048), (61.0, 3072), (130.0, 4096)]
+    assert soak._per_minute(rss) == [[0, 2.0], [1, 3.0], [2, 4.0]]
