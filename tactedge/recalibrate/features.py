@@ -16,7 +16,7 @@ import numpy.typing as npt
 
 from tactedge.errors import BundleError, RecalibrationError
 from tactedge.runtime import onnx_props
-from tactedge.runtime.bundle import session_options
+from tactedge.runtime.bundle import MAX_BATCH, session_options
 from tactedge.runtime.metadata import INPUT_NAME, BundleMetadata
 from tactedge.runtime.saturation import bundle_warnings
 
@@ -24,7 +24,7 @@ __all__ = ["FEATURES", "FeatureGraph", "Features"]
 
 Features = Literal["hidden", "embedding"]
 FEATURES: tuple[Features, ...] = ("hidden", "embedding")
-_CHUNK = 128
+_CHUNK = MAX_BATCH  # windows per session call: bounds memory (tactedge/runtime/bundle.py)
 
 
 @dataclass(frozen=True, eq=False)

@@ -33,7 +33,7 @@ from tactedge._preprocess_ref import frames_above
 from tactedge.errors import BundleCorruptError, BundleGeometryError, ConfigError, PreprocessError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
-from tactedge.runtime.bundle import Bundle
+from tactedge.runtime.bundle import MAX_BATCH, Bundle
 from tactedge.runtime.contact import ContactGate
 from tactedge.runtime.metadata import BundleMetadata
 
@@ -44,8 +44,8 @@ __all__ = ["Classifier", "Prediction", "PredictionStream", "StreamStats", "softm
 
 log = logging.getLogger(__name__)
 
-# Largest batch handed to onnxruntime at once by predict(): bounds memory on the robot.
-_CHUNK = 256
+# Largest batch handed to onnxruntime at once: bounds memory on the robot (bundle.py).
+_CHUNK = MAX_BATCH
 
 F32 = npt.NDArray[np.float32]
 # The probabilities of a window not in contact: none (shared, read-only).
@@ -131,8 +131,13 @@ def _serving(bundle: Bundle) -> _Serving:
     serving = _Serving(bundle, normalizer, fixed, meta.contact_gate)
     # Run once on a neutral window: a bundle that loads but cannot run is refused here,
     # before it replaces anything (and the first live window does not pay the warm-up).
-    zeros = np.zeros((1, meta.window.length, meta.geometry.taxels), np.float32)
-    _infer(serving, zeros)
+    # Then once on the largest batch a call takes, so that the session's memory is at
+    # its ceiling before it serves: a backlog of windows later (a read after a stall)
+    # does not raise the process's RSS for good.
+    zeros = np.zeros((fixed or _CHUNK, meta.window.length, meta.geometry.taxels), np.float32)
+    _infer(serving, zeros[:1] if fixed is None else zeros)
+    if fixed is None:
+        _infer(serving, zeros)
     return serving
 
 
