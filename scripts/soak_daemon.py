@@ -25,7 +25,12 @@ in the output; the exit code is 1 unless all pass):
 * zero unhandled exceptions in the daemon's log (no ``Traceback``, no
   ``Exception in thread``);
 * RSS growth <= 5 MB from minute 5 to the end (from half-time in soaks shorter
-  than 10 minutes: a short soak reports it, it does not judge it);
+  than 10 minutes: a short soak reports it, it does not judge it), judged on the
+  peaks: the highest RSS of the last two minutes less the highest of minutes 5-7
+  (:func:`rss_growth`). The stalled client's bounded queue fills and is dropped
+  over and over, so RSS saws up and down by about 4 MB all through a soak; the
+  difference of two single samples (also reported) measures that phase as much as
+  any leak;
 * the daemon still serves: a new client gets ``hello`` and predictions;
 * SIGTERM: exit 0 within 2 s, the socket file gone.
 """
@@ -425,7 +430,8 @@ def soak(minutes: float, work: Path, seed: int = 7) -> dict[str, Any]:
     tracebacks = text.count("Traceback") + text.count("Exception in thread")
     rss_from = 300.0 if total >= 600 else total / 2
     base = [kb for t, kb in rss if t >= rss_from]
-    growth = (rss[-1][1] - base[0]) / 1024 if base and rss else None
+    point = (rss[-1][1] - base[0]) / 1024 if base and rss else None
+    growth = rss_growth(rss, rss_from, total)
     acct = account(final["status"]) if final.get("status") else None
     checks: dict[str, bool] = {
         "frame accounting": bool(acct and all(acct["checks"].values())),
@@ -458,6 +464,7 @@ def soak(minutes: float, work: Path, seed: int = 7) -> dict[str, Any]:
                        round(base[0] / 1024, 1) if base else None,
                    "end": round(rss[-1][1] / 1024, 1) if rss else None,
                    "growth": None if growth is None else round(growth, 2),
+                   "end_minus_first_sample": None if point is None else round(point, 2),
                    "peak": round(peak / 1024, 1),
                    # a sample a minute (the last one each minute), to tell a steady climb
                    # from steps at the reloads (their times: "reloads", "at_s")
@@ -495,6 +502,19 @@ def _reload(sock: Path, proc: subprocess.Popen[bytes], what: str, bundles: dict[
         return {"what": what, "event": None}
     finally:
         c.close()
+
+
+def rss_growth(rss: list[tuple[float, int]], start: float, total: float) -> float | None:
+    """MB: the peak RSS of the last span less the peak of the first span from ``start``
+    (span: two minutes, several periods of the stalled client's fill-and-drop, or a
+    quarter of a short soak). A leak raises every peak; a bounded queue that fills
+    and drains raises none of them."""
+    span = 120.0 if total >= 600 else total / 4
+    early = [kb for t, kb in rss if start <= t < start + span]
+    late = [kb for t, kb in rss if t >= total - span]
+    if not early or not late:
+        return None
+    return (max(late) - max(early)) / 1024
 
 
 def _per_minute(rss: list[tuple[float, int]]) -> list[list[float]]:
