@@ -27,10 +27,10 @@ in the output; the exit code is 1 unless all pass):
 * RSS growth <= 5 MB from minute 5 to the end (from half-time in soaks shorter
   than 10 minutes: a short soak reports it, it does not judge it), judged on the
   peaks: the highest RSS of the last two minutes less the highest of minutes 5-7
-  (:func:`rss_growth`). The stalled client's bounded queue fills and is dropped
-  over and over, so RSS saws up and down by about 4 MB all through a soak; the
-  difference of two single samples (also reported) measures that phase as much as
-  any leak;
+  (:func:`rss_growth`). RSS saws between two levels about 4 MB apart all through a
+  soak (seen on a Zen 5, 2026-12-24; which allocation does it is not pinned down),
+  so the difference of two single samples (also reported) measures that phase as
+  much as any leak;
 * the daemon still serves: a new client gets ``hello`` and predictions;
 * SIGTERM: exit 0 within 2 s, the socket file gone.
 """
@@ -506,9 +506,9 @@ def _reload(sock: Path, proc: subprocess.Popen[bytes], what: str, bundles: dict[
 
 def rss_growth(rss: list[tuple[float, int]], start: float, total: float) -> float | None:
     """MB: the peak RSS of the last span less the peak of the first span from ``start``
-    (span: two minutes, several periods of the stalled client's fill-and-drop, or a
-    quarter of a short soak). A leak raises every peak; a bounded queue that fills
-    and drains raises none of them."""
+    (span: two minutes, longer than the up-and-down RSS shows in a soak, or a quarter
+    of a short soak). A leak raises every peak; memory that is taken and handed back
+    over and over raises none of them."""
     span = 120.0 if total >= 600 else total / 4
     early = [kb for t, kb in rss if start <= t < start + span]
     late = [kb for t, kb in rss if t >= total - span]

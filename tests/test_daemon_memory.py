@@ -34,8 +34,9 @@ def test_reloads_with_release_keep_rss_flat() -> None:
 def test_a_backlog_of_windows_does_not_raise_rss_after_load() -> None:
     """The classifier's memory is at its ceiling when it is loaded: a read that
     completes several windows at once (after a stall) must not add to it for good.
-    Before the cap and the warm-up, these batches raised RSS by 27 MB (16 windows in
-    one call) and by another 7 MB each time a batch size came round again."""
+    Before the cap and the warm-up, these batches raised RSS by 42 MB (measured on
+    the shipped model: a new block for each larger batch, and another each time a
+    batch size came round again)."""
     import numpy as np
 
     from tactedge.runtime.bundle import MAX_BATCH, session_options

@@ -99,7 +99,7 @@ def test_the_rss_trace_keeps_the_last_sample_of_each_minute() -> None:
 def test_rss_growth_is_judged_on_peaks_so_a_sawtooth_is_not_a_leak() -> None:
     soak = _load()
     mb = 1024
-    # a bounded queue filling and draining: 81 <-> 85 MB, sampled at either phase
+    # memory taken and handed back over and over: 81 <-> 85 MB, sampled at either phase
     saw = [(float(t), (85 if (t // 30) % 2 else 81) * mb) for t in range(0, 1800, 10)]
     assert abs(soak.rss_growth(saw, 300.0, 1800.0)) < 0.01
     # the same with a leak of 6 MB from minute 5 to the end: every peak rises
