@@ -27,10 +27,11 @@ in the output; the exit code is 1 unless all pass):
 * RSS growth <= 5 MB from minute 5 to the end (from half-time in soaks shorter
   than 10 minutes: a short soak reports it, it does not judge it), judged on the
   peaks: the highest RSS of the last two minutes less the highest of minutes 5-7
-  (:func:`rss_growth`). RSS saws between two levels about 4 MB apart all through a
-  soak (seen on a Zen 5, 2026-12-24; which allocation does it is not pinned down),
-  so the difference of two single samples (also reported) measures that phase as
-  much as any leak;
+  (:func:`rss_growth`). RSS sawed between two levels about 4 MB apart all through a
+  soak (a Zen 5, 2026-12-24: every refused reload request trimmed the heap, which
+  the serving loop re-touched at once; fixed, ``docs/daemon.md``), and a process's
+  heap may still move that way, so the difference of two single samples (also
+  reported) measures such a phase as much as any leak;
 * the daemon still serves: a new client gets ``hello`` and predictions;
 * SIGTERM: exit 0 within 2 s, the socket file gone.
 """

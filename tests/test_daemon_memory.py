@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+from pathlib import Path
 
 import pytest
 
@@ -52,3 +53,90 @@ def test_a_backlog_of_windows_does_not_raise_rss_after_load() -> None:
         logits, _ = _infer(serving, x[:m])
         assert logits.shape == (m, len(meta.class_names))
     assert _rss_mb() - before < 2.0
+
+
+def test_only_a_reload_that_read_a_file_trims_the_heap(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A name refused before any file is opened must not run the collection and trim
+    (about 5 ms of the serving loop each; a client asking four times a second kept the
+    soak's RSS sawing by 3.5 MB). A file that was read, served or refused, still does."""
+    from daemon_harness import TINY_SIM
+    from runtime_bundles import write_bundle
+
+    from tactedge.daemon import service as service_mod
+    from tactedge.daemon.config import DaemonConfig
+
+    models = tmp_path / "models"
+    models.mkdir()
+    live = write_bundle(models / "live.onnx")
+    write_bundle(models / "other.onnx", seed=7)
+    (models / "torn.onnx").write_bytes(live.read_bytes()[:200])
+    trims: list[int] = []
+    monkeypatch.setattr(service_mod, "release_memory", lambda: trims.append(1))
+    svc = service_mod.Service(DaemonConfig(source=TINY_SIM, model=str(live),
+                                           models_dir=str(models)))
+    svc.clf, svc.source, svc.stream = svc._open()
+    svc.fusion = None
+
+    class _Server:
+        events: list[bytes] = []
+        clients = 0
+
+        def publish(self, event: str, line: bytes, with_probs: bytes | None = None) -> None:
+            self.events.append(line)
+
+    svc.server = _Server()  # type: ignore[assignment]
+    try:
+        for name in ("../../etc/passwd", ".hidden", "missing.onnx"):
+            ok, why = svc._reload(name, "request")
+            assert not ok and why
+        assert trims == []
+        ok, why = svc._reload("torn.onnx", "request")
+        assert not ok and "ONNX" in (why or "")
+        assert len(trims) == 1
+        ok, _ = svc._reload("other.onnx", "request")
+        assert ok and len(trims) == 2
+        assert len(_Server.events) == 5  # every attempt is still told to the clients
+    finally:
+        svc.source.close()
+
+
+@pytest.mark.skipif(not hasattr(ctypes.CDLL(None), "malloc_trim"), reason="glibc only")
+def test_reloads_while_serving_leave_no_resident_heap_behind(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The service itself, serving a real-time skin in a thread, reloaded three times.
+    Freeing the old session raises glibc's mmap threshold, so the first seconds of
+    serving on the new one leave freed heap resident: without the settled trim these
+    three reloads of the shipped model added about 20 MB (measured), with it ~0."""
+    import threading
+    import time
+
+    from tactedge.daemon import service as service_mod
+    from tactedge.daemon.config import DaemonConfig
+
+    monkeypatch.setattr(service_mod, "TRIM_AFTER_RELOAD_S", 0.5)
+    svc = service_mod.Service(DaemonConfig(
+        source="sim://?material=3&seed=7", model=str(default_model_path()),
+        socket=str(tmp_path / "d.sock"), stride=75))
+    runner = threading.Thread(target=svc._run)
+    runner.start()
+    try:
+        deadline = time.monotonic() + 30
+        while not (tmp_path / "d.sock").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(2.0)  # serving, settled
+        before = _rss_mb()
+        for n in range(1, 4):
+            svc._hup = True
+            while svc._reloads["ok"] < n and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(1.5)  # past the settled trim
+        assert svc._reloads == {"ok": 3, "failed": 0}
+        grown = _rss_mb() - before
+    finally:
+        svc.request_stop()
+        runner.join(10)
+    assert not runner.is_alive()
+    assert grown < 8.0, f"RSS grew {grown:.1f} MB over three reloads"

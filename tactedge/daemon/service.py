@@ -43,6 +43,12 @@ log = logging.getLogger(__name__)
 POLL_S = 0.1  # longest the loop waits for frames before it looks after everything else
 FLUSH_S = 0.5  # on shutdown, how long clients get to take what is queued for them
 _LATENCY_SAMPLES = 20_000  # per status period, at most (memory bound at any frame rate)
+# After a reload that read a file, the heap is trimmed at once and again this long after,
+# once serving has settled on the new session: the trim at once misses what the first
+# seconds of serving free (glibc's mmap threshold has risen with the old session's blocks,
+# so the new one's fall into the heap). Without the second trim every reload of the shipped
+# model left ~7 MB resident, 20 MB over three, in a serving process (docs/daemon.md).
+TRIM_AFTER_RELOAD_S = 5.0
 
 
 def resolve_model_name(models_dir: str | None, name: str) -> Path:
@@ -102,6 +108,7 @@ class Service:
         self._hello = b""
         self._connected = True
         self._down_since: float | None = None
+        self._trim_at: float | None = None  # the settled trim after a reload is due then
         self.started = time.monotonic()
 
     # -- setup -------------------------------------------------------------------------
@@ -222,6 +229,8 @@ class Service:
             preds = self.stream.poll(POLL_S)
             if preds:
                 self._publish(preds, time.monotonic())
+            if self._trim_at is not None:
+                self._trim_due(bool(preds))
             self._answer_requests()
             if self._hup:
                 self._hup = False
@@ -234,6 +243,14 @@ class Service:
             if now >= next_status:
                 self._publish_status(now)
                 next_status = max(next_status + period, now)
+
+    def _trim_due(self, published: bool) -> None:
+        """The settled trim after a reload: right after a publish, when the next window
+        is furthest away (or a second late, with a silent skin)."""
+        late = time.monotonic() - self._trim_at  # type: ignore[operator]
+        if late >= 0 and (published or late >= 1.0):
+            self._trim_at = None
+            trim()
 
     def _shutdown(self) -> None:
         self.notifier.stopping()
@@ -304,6 +321,7 @@ class Service:
         self.notifier.reloading()
         before = self.clf.bundle.digest
         why: str | None = None
+        path: Path | None = None
         try:
             path = self._model_path() if name is None else resolve_model_name(
                 self.cfg.models_dir, name)
@@ -325,7 +343,13 @@ class Service:
                                "requested": name, "model": protocol.model_info(self.clf.bundle)}
         if why is not None:
             doc["reason"] = why
-        release_memory()
+        if path is not None:
+            # A file was read (served or refused): hand its memory back. Not for a name
+            # refused before any file is opened: the trim and the full collection take
+            # about 5 ms of this loop and return heap the loop re-touches at once (a
+            # client asking four times a second kept RSS sawing by 3.5 MB in the soak).
+            release_memory()
+            self._trim_at = time.monotonic() + TRIM_AFTER_RELOAD_S
         self._hello = self._make_hello()
         self.server.publish("model", protocol.encode(doc))
         self.notifier.ready(self._status_text())
