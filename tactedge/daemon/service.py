@@ -46,8 +46,8 @@ _LATENCY_SAMPLES = 20_000  # per status period, at most (memory bound at any fra
 # After a reload that read a file, the heap is trimmed at once and again this long after,
 # once serving has settled on the new session: the trim at once misses what the first
 # seconds of serving free (glibc's mmap threshold has risen with the old session's blocks,
-# so the new one's fall into the heap). Without the second trim every reload of the shipped
-# model left ~7 MB resident, 20 MB over three, in a serving process (docs/daemon.md).
+# so the new one's fall into the heap). Without the second trim the first three reloads of
+# the shipped model left 19 MB resident in a serving process (docs/daemon.md).
 TRIM_AFTER_RELOAD_S = 5.0
 
 
@@ -230,7 +230,7 @@ class Service:
             if preds:
                 self._publish(preds, time.monotonic())
             if self._trim_at is not None:
-                self._trim_due(bool(preds))
+                self._trim_due(self._trim_at, bool(preds))
             self._answer_requests()
             if self._hup:
                 self._hup = False
@@ -244,10 +244,10 @@ class Service:
                 self._publish_status(now)
                 next_status = max(next_status + period, now)
 
-    def _trim_due(self, published: bool) -> None:
+    def _trim_due(self, due: float, published: bool) -> None:
         """The settled trim after a reload: right after a publish, when the next window
         is furthest away (or a second late, with a silent skin)."""
-        late = time.monotonic() - self._trim_at  # type: ignore[operator]
+        late = time.monotonic() - due
         if late >= 0 and (published or late >= 1.0):
             self._trim_at = None
             trim()
