@@ -59,7 +59,7 @@ def test_only_a_reload_that_read_a_file_trims_the_heap(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A name refused before any file is opened must not run the collection and trim
-    (about 5 ms of the serving loop each; a client asking four times a second kept the
+    (about 6 ms of the serving loop each; a client asking four times a second kept the
     soak's RSS sawing by 3.5 MB). A file that was read, served or refused, still does."""
     from daemon_harness import TINY_SIM
     from runtime_bundles import write_bundle
@@ -109,7 +109,7 @@ def test_reloads_while_serving_leave_no_resident_heap_behind(
     """The service itself, serving a real-time skin in a thread, reloaded three times.
     Freeing the old session raises glibc's mmap threshold, so the first seconds of
     serving on the new one leave freed heap resident: without the settled trim these
-    three reloads of the shipped model added about 20 MB (measured), with it ~0."""
+    three reloads of the shipped model added 14.4 MB here (measured), with it -2.5 MB."""
     import threading
     import time
 

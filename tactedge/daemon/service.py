@@ -345,8 +345,8 @@ class Service:
             doc["reason"] = why
         if path is not None:
             # A file was read (served or refused): hand its memory back. Not for a name
-            # refused before any file is opened: the trim and the full collection take
-            # about 5 ms of this loop and return heap the loop re-touches at once (a
+            # refused before any file is opened: the trim and the full collection took
+            # 6 ms of this loop (p50) and return heap the loop re-touches at once (a
             # client asking four times a second kept RSS sawing by 3.5 MB in the soak).
             release_memory()
             self._trim_at = time.monotonic() + TRIM_AFTER_RELOAD_S
