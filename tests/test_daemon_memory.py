@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import ctypes
+import threading
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+from daemon_harness import TINY_SIM
+from runtime_bundles import write_bundle
 
+from tactedge.daemon import service as service_mod
+from tactedge.daemon.config import DaemonConfig
 from tactedge.daemon.service import release_memory
-from tactedge.runtime.bundle import default_model_path
-from tactedge.runtime.classifier import Classifier
+from tactedge.runtime.bundle import MAX_BATCH, default_model_path, session_options
+from tactedge.runtime.classifier import Classifier, _infer
 
 
 def _rss_mb() -> float:
@@ -38,11 +45,6 @@ def test_a_backlog_of_windows_does_not_raise_rss_after_load() -> None:
     Before the cap and the warm-up, these batches raised RSS by 42 MB (measured on
     the shipped model: a new block for each larger batch, and another each time a
     batch size came round again)."""
-    import numpy as np
-
-    from tactedge.runtime.bundle import MAX_BATCH, session_options
-    from tactedge.runtime.classifier import _infer
-
     assert session_options().enable_mem_pattern is False
     clf = Classifier.load(default_model_path())
     serving = clf._serving
@@ -61,12 +63,6 @@ def test_only_a_reload_that_read_a_file_trims_the_heap(
     """A name refused before any file is opened must not run the collection and trim
     (about 6 ms of the serving loop each; a client asking four times a second kept the
     soak's RSS sawing by 3.5 MB). A file that was read, served or refused, still does."""
-    from daemon_harness import TINY_SIM
-    from runtime_bundles import write_bundle
-
-    from tactedge.daemon import service as service_mod
-    from tactedge.daemon.config import DaemonConfig
-
     models = tmp_path / "models"
     models.mkdir()
     live = write_bundle(models / "live.onnx")
@@ -110,12 +106,6 @@ def test_reloads_while_serving_leave_no_resident_heap_behind(
     Freeing the old session raises glibc's mmap threshold, so the first seconds of
     serving on the new one leave freed heap resident: without the settled trim these
     three reloads of the shipped model added 14.4 MB here (measured), with it -2.5 MB."""
-    import threading
-    import time
-
-    from tactedge.daemon import service as service_mod
-    from tactedge.daemon.config import DaemonConfig
-
     monkeypatch.setattr(service_mod, "TRIM_AFTER_RELOAD_S", 0.5)
     svc = service_mod.Service(DaemonConfig(
         source="sim://?material=3&seed=7", model=str(default_model_path()),
