@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import json
 import threading
 import time
 from pathlib import Path
@@ -62,7 +63,8 @@ def test_only_a_reload_that_read_a_file_trims_the_heap(
 ) -> None:
     """A name refused before any file is opened must not run the collection and trim
     (about 6 ms of the serving loop each; a client asking four times a second kept the
-    soak's RSS sawing by 3.5 MB). A file that was read, served or refused, still does."""
+    soak's RSS sawing by 3.5 MB). A file that was read, served or refused, still does,
+    right after the next publish."""
     models = tmp_path / "models"
     models.mkdir()
     live = write_bundle(models / "live.onnx")
@@ -72,27 +74,44 @@ def test_only_a_reload_that_read_a_file_trims_the_heap(
     monkeypatch.setattr(service_mod, "release_memory", lambda: trims.append(1))
     svc = service_mod.Service(DaemonConfig(source=TINY_SIM, model=str(live),
                                            models_dir=str(models)))
+    svc._reloader.min_interval = 0.0
     svc.clf, svc.source, svc.stream = svc._open()
     svc.fusion = None
 
     class _Server:
         events: list[bytes] = []
+        replies: list[bytes] = []
         clients = 0
 
         def publish(self, event: str, line: bytes, with_probs: bytes | None = None) -> None:
             self.events.append(line)
 
+        def send_to(self, cid: int, line: bytes) -> None:
+            self.replies.append(line)
+
+    def reload(name: str) -> dict:  # type: ignore[type-arg]
+        svc._reload(name, "request", [(1, name)])
+        deadline = time.monotonic() + 30
+        while svc._reloader.active and time.monotonic() < deadline:
+            done = svc._reloader.step(time.monotonic())
+            if done is not None:
+                svc._reload_done(done)
+            time.sleep(0.005)
+        reply: dict = json.loads(_Server.replies[-1])  # type: ignore[type-arg]
+        assert reply["id"] == name
+        svc._trims_due(published=True)  # what the loop does right after a publish
+        return reply
+
     svc.server = _Server()  # type: ignore[assignment]
     try:
         for name in ("../../etc/passwd", ".hidden", "missing.onnx"):
-            ok, why = svc._reload(name, "request")
-            assert not ok and why
-        assert trims == []
-        ok, why = svc._reload("torn.onnx", "request")
-        assert not ok and "ONNX" in (why or "")
+            r = reload(name)
+            assert not r["ok"] and r["error"]
+        assert trims == [] and svc._release_at is None
+        r = reload("torn.onnx")
+        assert not r["ok"] and "ONNX" in r["error"]
         assert len(trims) == 1
-        ok, _ = svc._reload("other.onnx", "request")
-        assert ok and len(trims) == 2
+        assert reload("other.onnx")["ok"] and len(trims) == 2
         assert len(_Server.events) == 5  # every attempt is still told to the clients
     finally:
         svc.source.close()
@@ -123,7 +142,7 @@ def test_reloads_while_serving_leave_no_resident_heap_behind(
             while svc._reloads["ok"] < n and time.monotonic() < deadline:
                 time.sleep(0.05)
             time.sleep(1.5)  # past the settled trim
-        assert svc._reloads == {"ok": 3, "failed": 0}
+        assert svc._reloads == {"ok": 3, "failed": 0, "superseded": 0}
         grown = _rss_mb() - before
     finally:
         svc.request_stop()

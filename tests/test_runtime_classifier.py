@@ -283,3 +283,22 @@ def test_a_sealed_bundle_is_named_by_its_integrity_digest() -> None:
     sealed = bundle.metadata.report.get("integrity")
     assert isinstance(sealed, dict)
     assert bundle.digest == sealed["sha256"] and len(bundle.digest) == 64
+
+
+def test_prepare_changes_nothing_until_the_swap(tmp_path: Path, bundle_path: Path) -> None:
+    clf = Classifier.load(bundle_path)
+    raw = np.random.default_rng(4).integers(0, 256, (2, L, T), dtype=np.uint8)
+    before, _ = clf.predict(raw)
+    good = write_bundle(tmp_path / "good.onnx", seed=5)
+    prepared = clf.prepare(good, geometry=SensorGeometry())
+    assert clf.bundle.path == bundle_path  # prepared, not served
+    np.testing.assert_array_equal(clf.predict(raw)[0], before)
+    wide = make_metadata(geometry=SensorGeometry(rows=2, cols=8))
+    other = write_bundle(tmp_path / "g.onnx", wide)
+    with pytest.raises(BundleGeometryError, match="2×8"):
+        clf.prepare(other, geometry=SensorGeometry())
+    with pytest.raises(ConfigError, match="prepare"):
+        clf.swap(good)  # type: ignore[arg-type]
+    assert clf.swap(prepared).class_names == clf.class_names
+    assert clf.bundle.path == good
+    assert not np.allclose(clf.predict(raw)[0], before)

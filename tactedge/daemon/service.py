@@ -4,7 +4,9 @@ One thread (the main one: it also receives the signals) reads and classifies
 with :meth:`PredictionStream.poll`, so it gets control back at least every
 :data:`POLL_S` seconds even when the skin is silent or unplugged: that is where
 the watchdog ticks, status is published and requests are answered. The socket
-I/O runs in its own thread (:mod:`tactedge.daemon.server`).
+I/O runs in its own thread (:mod:`tactedge.daemon.server`), and each reload's
+preparation in a short-lived one (:mod:`tactedge.daemon.reloader`): the loop only
+swaps the prepared model in.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import queue
 import signal
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 from types import FrameType
@@ -28,6 +31,7 @@ from tactedge._version import __version__
 from tactedge.daemon import protocol
 from tactedge.daemon.config import DaemonConfig, default_socket_path
 from tactedge.daemon.notify import Notifier
+from tactedge.daemon.reloader import Reloader, ReloadJob
 from tactedge.daemon.server import SocketServer, bind_socket
 from tactedge.errors import DaemonError, TactedgeError
 
@@ -49,6 +53,9 @@ _LATENCY_SAMPLES = 20_000  # per status period, at most (memory bound at any fra
 # so the new one's fall into the heap). Without the second trim the first three reloads of
 # the shipped model left 19 MB resident in a serving process (docs/daemon.md).
 TRIM_AFTER_RELOAD_S = 5.0
+# Requests a client sends while its reload is prepared wait for its reply (replies come in
+# request order); beyond this many, they are refused as from a backed-up daemon.
+_HELD_MAX = 64
 
 
 def resolve_model_name(models_dir: str | None, name: str) -> Path:
@@ -104,7 +111,12 @@ class Service:
         self._inf: deque[float] = deque(maxlen=_LATENCY_SAMPLES)
         self._e2e: deque[float] = deque(maxlen=_LATENCY_SAMPLES)
         self._last_period: dict[str, Any] = {}
-        self._reloads = {"ok": 0, "failed": 0}
+        self._reloads = {"ok": 0, "failed": 0, "superseded": 0}
+        self._reloader = Reloader(self._prepare_model, lambda job: self.notifier.reloading())
+        # clients awaiting a reload's reply: their later requests, with arrival numbers
+        self._held: dict[int, list[tuple[int, protocol.Request | bytes]]] = {}
+        self._asked = 0  # arrival number of the last request (and SIGHUP) taken
+        self._release_at: float | None = None  # the collection and trim after a reload
         self._hello = b""
         self._connected = True
         self._down_since: float | None = None
@@ -229,12 +241,17 @@ class Service:
             preds = self.stream.poll(POLL_S)
             if preds:
                 self._publish(preds, time.monotonic())
-            if self._trim_at is not None:
-                self._trim_due(self._trim_at, bool(preds))
+            if self._release_at is not None or self._trim_at is not None:
+                self._trims_due(bool(preds))
             self._answer_requests()
             if self._hup:
                 self._hup = False
-                self._reload(None, "SIGHUP")
+                self._asked += 1
+                self._reload(None, "SIGHUP", asked=self._asked)
+            if self._reloader.active:
+                done = self._reloader.step(time.monotonic())
+                if done is not None:
+                    self._reload_done(done)
             now = time.monotonic()
             if wd is not None and now >= next_wd:
                 self.notifier.watchdog()  # only from here: proof that this loop runs
@@ -244,10 +261,18 @@ class Service:
                 self._publish_status(now)
                 next_status = max(next_status + period, now)
 
-    def _trim_due(self, due: float, published: bool) -> None:
-        """The settled trim after a reload: right after a publish, when the next window
-        is furthest away (or a second late, with a silent skin)."""
-        late = time.monotonic() - due
+    def _trims_due(self, published: bool) -> None:
+        """After a reload that read a file: the collection and trim, then the settled
+        trim, each right after a publish, when the next window is furthest away (or a
+        second late, with a silent skin), so that neither delays a prediction."""
+        now = time.monotonic()
+        if self._release_at is not None:
+            late = now - self._release_at
+            if late >= 0 and (published or late >= 1.0):
+                self._release_at = None
+                release_memory()
+            return
+        late = now - self._trim_at if self._trim_at is not None else -1.0
         if late >= 0 and (published or late >= 1.0):
             self._trim_at = None
             trim()
@@ -258,6 +283,7 @@ class Service:
         server = getattr(self, "server", None)
         if server is not None:
             server.stop(protocol.encode({"event": "bye", "reason": "stopping"}), FLUSH_S)
+        self._reloader.close(1.0)  # a preparation in progress: ~30 ms for the shipped model
         self.notifier.close()
 
     # -- predictions -------------------------------------------------------------------
@@ -299,61 +325,137 @@ class Service:
                 cid, req = self._requests.get_nowait()
             except queue.Empty:
                 return
-            if isinstance(req, bytes):  # a refusal, kept in order with the other replies
-                self.server.send_to(cid, req)
-            elif req.kind == "subscribe":
-                sub = self.server.subscribe(cid, req.args.get("events"),
-                                            req.args.get("probabilities"))
-                if sub is not None:
-                    self.server.send_to(cid, protocol.reply("subscribe", req.id, True,
-                                                            subscription=sub))
-            elif req.kind == "status":
-                body = self._status_body(time.monotonic())
-                self.server.send_to(cid, protocol.reply("status", req.id, True, status=body))
-            elif req.kind == "reload":
-                ok, why = self._reload(req.args.get("model"), "request")
-                self.server.send_to(cid, protocol.reply(
-                    "reload", req.id, ok, None if ok else why,
-                    model=protocol.model_info(self.clf.bundle)))
+            self._asked += 1
+            held = self._held.get(cid)
+            if held is None:
+                self._answer(cid, req, self._asked)
+            elif len(held) < _HELD_MAX:
+                held.append((self._asked, req))  # answered after its reload's reply
+            elif not isinstance(req, bytes):
+                self.server.send_to(cid, protocol.reply(req.kind, req.id, False,
+                                                        "the daemon is busy; try again"))
 
-    def _reload(self, name: str | None, origin: str) -> tuple[bool, str | None]:
-        """Load, geometry-check, test-run, swap; on any failure the old model keeps serving."""
-        self.notifier.reloading()
-        before = self.clf.bundle.digest
-        why: str | None = None
-        path: Path | None = None
+    def _answer(self, cid: int, req: protocol.Request | bytes, asked: int) -> None:
+        if isinstance(req, bytes):  # a refusal, kept in order with the other replies
+            self.server.send_to(cid, req)
+        elif req.kind == "subscribe":
+            sub = self.server.subscribe(cid, req.args.get("events"),
+                                        req.args.get("probabilities"))
+            if sub is not None:
+                self.server.send_to(cid, protocol.reply("subscribe", req.id, True,
+                                                        subscription=sub))
+        elif req.kind == "status":
+            body = self._status_body(time.monotonic())
+            self.server.send_to(cid, protocol.reply("status", req.id, True, status=body))
+        elif req.kind == "reload":
+            self._held[cid] = []  # its later requests wait for this reply
+            self._reload(req.args.get("model"), "request", [(cid, req.id)], asked)
+
+    def _reply_reloads(self, waiters: Sequence[tuple[int, Any]], ok: bool,
+                       why: str | None) -> None:
+        """Answer reload requests, then the requests their clients sent meanwhile."""
+        for cid, rid in waiters:
+            line = protocol.reply("reload", rid, ok, None if ok else why,
+                                  model=protocol.model_info(self.clf.bundle))
+            self.server.send_to(cid, line)
+        for cid in dict.fromkeys(cid for cid, _ in waiters):  # each client once, in order
+            self._release(cid)
+
+    def _release(self, cid: int) -> None:
+        """Answer what ``cid`` sent while its reload was prepared, up to its next reload."""
+        held = self._held.pop(cid, None) or []
+        i = 0
+        while i < len(held):
+            if cid in self._held:  # one of them was a reload: the rest wait for it
+                self._held[cid].extend(held[i:])
+                return
+            asked, req = held[i]
+            i += 1
+            if isinstance(req, bytes) or req.kind != "reload":
+                self._answer(cid, req, asked)
+                continue
+            # A run of reloads of one model: one preparation answers them all (it starts
+            # after every one of them was sent), so a client's burst costs one, not N.
+            name, run = req.args.get("model"), [(cid, req.id)]
+            while i < len(held):
+                asked_next, nxt = held[i]
+                if (isinstance(nxt, bytes) or nxt.kind != "reload"
+                        or nxt.args.get("model") != name):
+                    break
+                run.append((cid, nxt.id))
+                asked = asked_next
+                i += 1
+            self._held[cid] = []
+            self._reload(name, "request", run, asked)
+
+    def _prepare_model(self, path: Path) -> Any:
+        """In the reload thread: load, check against the skin, run once; no swap."""
+        return self.clf.prepare(path, geometry=self.source.geometry)
+
+    def _reload(self, name: str | None, origin: str,
+                waiters: Sequence[tuple[int, Any]] = (), asked: int = 0) -> None:
+        """Ask for a reload (SIGHUP: ``name`` None, the configured model; a request: a
+        name in --models-dir or None). A name refused before any file is read is
+        answered at once; otherwise the bundle is prepared off this loop
+        (:mod:`tactedge.daemon.reloader`) and :meth:`_reload_done` swaps it in."""
         try:
             path = self._model_path() if name is None else resolve_model_name(
                 self.cfg.models_dir, name)
-            self.clf.reload(path, geometry=self.source.geometry)
         except TactedgeError as exc:
-            why = str(exc)
-        ok = why is None
-        self._reloads["ok" if ok else "failed"] += 1
-        if ok:
-            log.info("reloaded (%s): model %s -> %s", origin, before[:12],
-                     self.clf.bundle.digest[:12])
+            self.notifier.reloading()
+            job = ReloadJob(name, origin, Path(), list(waiters))
+            self._finish_reload(job, str(exc), read=False)
+            return
+        lost, winner = self._reloader.request(name, origin, path, waiters, asked)
+        if lost is not None:
+            self._reloads["superseded"] += 1
+
+            def what(job: ReloadJob) -> str:
+                return "the configured model" if job.name is None else repr(job.name)
+
+            log.info("reload of %s (%s) superseded by a later one of %s", what(lost),
+                     lost.origin, what(winner))
+            self._reply_reloads(lost.waiters, False,
+                                f"superseded by a later reload request of {what(winner)}")
+
+    def _reload_done(self, job: ReloadJob) -> None:
+        """On the loop: swap in what the reload thread prepared, or keep the old model."""
+        if job.prepared is not None:
+            self.clf.swap(job.prepared)
+            job.prepared = None
             if self.fusion is not None:
                 self.fusion.stride = self._stride()
                 self.fusion.set_classes(self.clf.class_names)
+        self._finish_reload(job, job.error, read=True)
+
+    def _finish_reload(self, job: ReloadJob, why: str | None, read: bool) -> None:
+        """Count, log and tell everyone: the model event, then each requester's reply."""
+        ok = why is None
+        self._reloads["ok" if ok else "failed"] += 1
+        digest = self.clf.bundle.digest[:12]
+        if ok:
+            log.info("reloaded (%s): model now %s", job.origin, digest)
         else:
-            log.warning("reload (%s) refused, model %s keeps serving: %s", origin,
-                        before[:12], why)
-        doc: dict[str, Any] = {"event": "model", "ok": ok, "origin": origin,
-                               "requested": name, "model": protocol.model_info(self.clf.bundle)}
+            log.warning("reload (%s) refused, model %s keeps serving: %s", job.origin,
+                        digest, why)
+        doc: dict[str, Any] = {"event": "model", "ok": ok, "origin": job.origin,
+                               "requested": job.name,
+                               "model": protocol.model_info(self.clf.bundle)}
         if why is not None:
             doc["reason"] = why
-        if path is not None:
-            # A file was read (served or refused): hand its memory back. Not for a name
-            # refused before any file is opened: the trim and the full collection took
-            # 6 ms of this loop (p50) and return heap the loop re-touches at once (a
-            # client asking four times a second kept RSS sawing by 3.5 MB in the soak).
-            release_memory()
-            self._trim_at = time.monotonic() + TRIM_AFTER_RELOAD_S
+        if read:
+            # A file was read (served or refused): hand its memory back, right after
+            # the next publish. Not for a name refused before any file is opened: the
+            # collection and trim take 6 ms of this loop (p50) and return heap the loop
+            # re-touches at once (a client asking four times a second kept RSS sawing by
+            # 3.5 MB in the soak).
+            now = time.monotonic()
+            self._release_at = now
+            self._trim_at = now + TRIM_AFTER_RELOAD_S
         self._hello = self._make_hello()
         self.server.publish("model", protocol.encode(doc))
         self.notifier.ready(self._status_text())
-        return ok, why
+        self._reply_reloads(job.waiters, ok, why)
 
     # -- status ------------------------------------------------------------------------
 

@@ -118,6 +118,10 @@ class _Serving:
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
+PreparedModel = _Serving
+"""A bundle loaded, checked and run once, not yet served (:meth:`Classifier.prepare`)."""
+
+
 def _serving(bundle: Bundle) -> _Serving:
     from tactedge.preprocess import Normalizer
 
@@ -197,14 +201,30 @@ class Classifier:
         Streams pick the new model up at their next batch; a stream whose source
         cannot feed it keeps the model it had (``stats.reloads_refused``).
         """
+        return self.swap(self.prepare(path, geometry=geometry))
+
+    def prepare(
+        self, path: str | os.PathLike[str], *, geometry: SensorGeometry | None = None
+    ) -> PreparedModel:
+        """The first half of :meth:`reload`, which changes nothing: load, validate,
+        check against ``geometry`` and run once the bundle at ``path``, for
+        :meth:`swap`. Raises like :meth:`reload`. Safe to call from another thread
+        while this classifier serves (the daemon prepares off its serving loop, which
+        then only swaps)."""
         bundle = Bundle.load(path, threads=self.bundle.threads)
         if geometry is not None:
             bundle.check_geometry(geometry)
-        new = _serving(bundle)
+        return _serving(bundle)
+
+    def swap(self, prepared: PreparedModel) -> BundleMetadata:
+        """Serve ``prepared`` (from :meth:`prepare`) from now on; streams take it at
+        their next batch, as after :meth:`reload`."""
+        if not isinstance(prepared, _Serving):
+            raise ConfigError(f"swap() takes what prepare() returns, not {type(prepared).__name__}")
         with self._lock:
-            self._serving = new
+            self._serving = prepared
             self._version += 1
-        return new.bundle.metadata
+        return prepared.bundle.metadata
 
     def check_geometry(self, geometry: SensorGeometry) -> None:
         """:class:`BundleGeometryError` unless a source of ``geometry`` can feed this model."""
