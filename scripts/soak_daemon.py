@@ -14,7 +14,10 @@ once a minute, device resets) and, while it runs:
   must drop their oldest events and then disconnect them);
 * malformed, oversized and unknown requests;
 * reloads in the middle: a corrupt bundle, a bundle of another geometry (both
-  must be refused while the old model keeps serving), a good one, and SIGHUP.
+  must be refused while the old model keeps serving), a good one, and SIGHUP;
+* a flood: one client sends 20 reloads of a good bundle in one write; all must be
+  answered, by at most 3 preparations, and (a goal) no frame may be lost to the
+  skin's buffer overflowing meanwhile.
 
 At the end, with a stalled client still connected, it checks (every check is
 in the output; the exit code is 1 unless all pass):
@@ -58,6 +61,7 @@ from typing import Any
 from tactedge._machine import cpu_label
 
 REPORTS_PER_S = 375  # 750 Hz, two frames per HID report
+FLOOD = 20  # reload requests in the flood
 RSS_GROWTH_MB = 5.0
 
 
@@ -315,6 +319,44 @@ def stalling_client(path: Path, stop: threading.Event, tally: Tally) -> None:
 # -- accounting ---------------------------------------------------------------------------
 
 
+def _flood(sock: Path, bundles: dict[str, Path], tally: Tally) -> dict[str, Any]:
+    """FLOOD reloads of a good bundle in one write; what it cost, from two status replies."""
+    c = Conn(sock)
+    try:
+        c.line()  # hello
+        c.send('{"request":"subscribe","events":[]}')
+        c.until(lambda e: e.get("event") == "reply" and e.get("request") == "subscribe", 10.0)
+
+        def status(rid: str) -> dict[str, Any]:
+            c.send(json.dumps({"request": "status", "id": rid}))
+            ev = c.until(lambda e: e.get("event") == "reply" and e.get("id") == rid, 10.0)
+            return (ev or {}).get("status") or {}
+
+        def counts(st: dict[str, Any]) -> tuple[int, int]:
+            inj = st.get("source", {}).get("injected") or {}
+            r = st.get("reloads") or {}
+            # served reloads only: the churning clients' refused names count as failed
+            return int(inj.get("overflow_frames", 0)), int(r.get("ok", 0))
+
+        before = counts(status("flood-before"))
+        t0 = time.monotonic()
+        name = bundles["good"].name
+        c.send(b"\n".join(json.dumps({"request": "reload", "model": name, "id": i}).encode()
+                          for i in range(FLOOD)))
+        got = [c.until(lambda e, i=i: e.get("event") == "reply" and e.get("id") == i, 30.0)
+               for i in range(FLOOD)]
+        seconds = time.monotonic() - t0
+        after = counts(status("flood-after"))
+        return {"answered": sum(bool(g and g.get("ok")) for g in got),
+                "seconds": round(seconds, 3), "preparations": after[1] - before[1],
+                "overflow_frames": after[0] - before[0]}
+    except (OSError, ValueError) as exc:
+        tally.error(f"reload flood: {type(exc).__name__}: {exc}")
+        return {}
+    finally:
+        c.close()
+
+
 def account(status: dict[str, Any]) -> dict[str, Any]:
     """The frame and window accounting, from one ``status`` event.
 
@@ -392,8 +434,10 @@ def soak(minutes: float, work: Path, seed: int = 7) -> dict[str, Any]:
     for t in threads:
         t.start()
     rss: list[tuple[float, int]] = []
-    plan = [(0.30, "corrupt"), (0.45, "geometry"), (0.60, "good2"), (0.75, "SIGHUP")]
+    plan = [(0.30, "corrupt"), (0.45, "geometry"), (0.52, "flood"), (0.60, "good2"),
+            (0.75, "SIGHUP")]
     reloads: list[dict[str, Any]] = []
+    flood: dict[str, Any] = {}
     try:
         while (now := time.monotonic() - t0) < total:
             if proc.poll() is not None:
@@ -402,10 +446,17 @@ def soak(minutes: float, work: Path, seed: int = 7) -> dict[str, Any]:
             rss.append((now, _rss_kb(proc.pid)))
             while plan and now >= plan[0][0] * total:
                 _, what = plan.pop(0)
+                if what == "flood":
+                    flood = {**_flood(sock, bundles, tally), "at_s": round(now)}
+                    continue
                 reloads.append({**_reload(sock, proc, what, bundles, tally), "at_s": round(now)})
             time.sleep(min(1.0, max(0.05, total - now)))
         while plan:  # a very short soak still does every reload
-            reloads.append(_reload(sock, proc, plan.pop(0)[1], bundles, tally))
+            what = plan.pop(0)[1]
+            if what == "flood":
+                flood = _flood(sock, bundles, tally)
+            else:
+                reloads.append(_reload(sock, proc, what, bundles, tally))
         final = _final_status(sock)
         serves = _still_serves(sock)
         stalled = Conn(sock)  # a stalled client connected at SIGTERM time
@@ -442,12 +493,16 @@ def soak(minutes: float, work: Path, seed: int = 7) -> dict[str, Any]:
         "corrupt reload refused": _refused(reloads, "corrupt"),
         "other geometry refused": _refused(reloads, "geometry"),
         "good reload served": _served(reloads, "good2"),
+        f"reload flood: {FLOOD} answered by <= 3 preparations": bool(
+            flood.get("answered") == FLOOD and 1 <= flood.get("preparations", 0) <= 3),
         "SIGTERM exit 0": code == 0,
         "socket removed": not sock.exists(),
     }
     # Goals are measured against time or memory and so depend on the machine; the
     # checks above hold on any machine (the test suite asserts only those).
-    goals: dict[str, bool] = {"SIGTERM to exit <= 2 s": term_s <= 2.0}
+    goals: dict[str, bool] = {"SIGTERM to exit <= 2 s": term_s <= 2.0,
+                              "no frame lost to overflow during the reload flood":
+                                  flood.get("overflow_frames") == 0}
     if total >= 600:
         goals[f"RSS growth <= {RSS_GROWTH_MB:g} MB from minute 5"] = (
             growth is not None and growth <= RSS_GROWTH_MB)
@@ -471,6 +526,7 @@ def soak(minutes: float, work: Path, seed: int = 7) -> dict[str, Any]:
                    # from steps at the reloads (their times: "reloads", "at_s")
                    "per_minute": _per_minute(rss)},
         "reloads": reloads,
+        "reload_flood": flood,
         "clients": dict(sorted(tally.counts.items())),
         "client_errors": tally.errors[:20],
         "daemon_log": {"lines": text.count("\n"), "tracebacks": tracebacks},
@@ -595,7 +651,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         for name, ok in (*doc["checks"].items(), *doc["goals"].items()):
             print(f"{'ok    ' if ok else 'FAILED'} {name}")
-        brief = {k: doc[k] for k in ("accounting", "rss_mb", "sigterm", "clients")}
+        brief = {k: doc[k] for k in ("accounting", "rss_mb", "sigterm", "clients",
+                                     "reload_flood")}
         brief["reloads"] = [{"what": r["what"], "at_s": r.get("at_s"), "ok": _ok(r["event"]),
                              "reason": (r["event"] or {}).get("reason")}
                             for r in doc["reloads"]]
