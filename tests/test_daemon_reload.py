@@ -7,6 +7,7 @@ seen without relying on how long a preparation takes.
 
 from __future__ import annotations
 
+import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -89,10 +90,13 @@ def until_true(pred: Any) -> None:
 
 
 def nothing_for(c: LineClient, seconds: float) -> bool:
-    """True if no line comes within ``seconds`` (a slow daemon only makes it truer)."""
+    """True if nothing comes within ``seconds`` (a slow daemon only makes it truer)."""
+    if c.buf:
+        return False  # part of a line is here already
     c.sock.settimeout(seconds)
     try:
-        return c.sock.recv(1, 2) == b"" and False  # MSG_PEEK: a line is waiting
+        c.sock.recv(1, socket.MSG_PEEK)  # data (or the end of the connection) came
+        return False
     except TimeoutError:
         return True
     finally:
@@ -214,3 +218,25 @@ def test_a_preparation_that_raises_anything_is_a_refusal() -> None:
         assert done.prepared is None and done.error
     assert started == ["corrupt.onnx", "odd.onnx"]
     assert not r.active
+
+
+def test_what_a_client_sends_behind_its_reload_gets_one_reply_each(held: Held) -> None:
+    a = held.client()
+    a.reply('subscribe {"events": []}')
+    a.send('reload {"model": "other.onnx", "id": "r"}')
+    held.wait_calls(1)
+    lines = [f'{{"request": "status", "id": {i}}}' if i % 2 else "{not json" for i in range(80)]
+    a.send("\n".join(lines))
+    # 64 wait behind the reload's reply; the 16 beyond are answered at once, as busy
+    early = [a.read() for _ in range(16)]
+    assert all(not e["ok"] for e in early)
+    assert [e["id"] for e in early if "id" in e] == list(range(65, 80, 2))
+    assert all("busy" in e["error"] for e in early if "id" in e)
+    assert nothing_for(a, 0.3)
+    held.gate.set()
+    r = a.read()
+    assert (r["request"], r["id"], r["ok"]) == ("reload", "r", True)
+    late = [a.read() for _ in range(64)]
+    assert [e.get("id") for e in late] == [i if i % 2 else None for i in range(64)]
+    assert all(e["ok"] == bool(i % 2) for i, e in enumerate(late))
+    assert nothing_for(a, 0.3)  # one reply per request, no more

@@ -331,9 +331,9 @@ class Service:
                 self._answer(cid, req, self._asked)
             elif len(held) < _HELD_MAX:
                 held.append((self._asked, req))  # answered after its reload's reply
-            elif not isinstance(req, bytes):
-                self.server.send_to(cid, protocol.reply(req.kind, req.id, False,
-                                                        "the daemon is busy; try again"))
+            else:  # one reply per request still, out of order as from a backed-up daemon
+                self.server.send_to(cid, req if isinstance(req, bytes) else protocol.reply(
+                    req.kind, req.id, False, "the daemon is busy; try again"))
 
     def _answer(self, cid: int, req: protocol.Request | bytes, asked: int) -> None:
         if isinstance(req, bytes):  # a refusal, kept in order with the other replies
