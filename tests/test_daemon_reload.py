@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from daemon_harness import HANG_S, TINY_SIM, LineClient
+from daemon_harness import HANG_S, LineClient
 from runtime_bundles import write_bundle
 
 from tactedge.daemon.config import DaemonConfig
@@ -34,7 +34,9 @@ class Held:
         write_bundle(self.models / "other.onnx", seed=7)
         write_bundle(self.models / "third.onnx", seed=9)
         self.socket = tmp / "d.sock"
-        self.svc = Service(DaemonConfig(source=TINY_SIM, model=str(live),
+        # real time (the tiny model: a window every 5 frames, 150 a second): clients that
+        # read now and then are never disconnected for stalling
+        self.svc = Service(DaemonConfig(source="sim://?material=1&seed=3", model=str(live),
                                         models_dir=str(self.models), socket=str(self.socket)))
         self.gate = threading.Event()
         self.calls: list[tuple[str, float]] = []
@@ -53,8 +55,11 @@ class Held:
             assert time.monotonic() < end and self.runner.is_alive(), "service did not start"
             time.sleep(0.02)
 
-    def client(self) -> LineClient:
-        return LineClient(self.socket)
+    def client(self, events: str = "[]") -> LineClient:
+        """A client subscribed to ``events`` (default: replies only)."""
+        c = LineClient(self.socket)
+        assert c.reply(f'subscribe {{"events": {events}}}')["ok"]
+        return c
 
     def wait_calls(self, n: int) -> None:
         end = time.monotonic() + HANG_S
@@ -104,15 +109,14 @@ def nothing_for(c: LineClient, seconds: float) -> bool:
 
 
 def test_predictions_and_other_clients_go_on_while_a_reload_is_prepared(held: Held) -> None:
-    watcher = held.client()
-    watcher.reply('subscribe {"events": ["prediction", "model"]}')
+    watcher = held.client('["model"]')
+    predictions = held.client('["prediction"]')
     first = watcher.hello["model"]["digest"]
     asker = held.client()
-    asker.reply('subscribe {"events": []}')
     asker.send('reload {"model": "other.onnx", "id": "r"}\nstatus {"id": "s"}')
     held.wait_calls(1)
     # the preparation is held: the loop must still classify and answer everyone else
-    seqs = [watcher.until(lambda e: e["event"] == "prediction")["seq"] for _ in range(20)]
+    seqs = [predictions.until(lambda e: e["event"] == "prediction")["seq"] for _ in range(20)]
     assert seqs == sorted(seqs) and len(set(seqs)) == 20
     assert not held.gate.is_set()
     other = held.client()
@@ -127,7 +131,7 @@ def test_predictions_and_other_clients_go_on_while_a_reload_is_prepared(held: He
     assert r["model"]["digest"] == ev["model"]["digest"]
     s = asker.read()
     assert (s["request"], s["id"]) == ("status", "s")
-    p = watcher.until(lambda e: e["event"] == "prediction" and e["model"] != first)
+    p = predictions.until(lambda e: e["event"] == "prediction" and e["model"] != first)
     assert p["model"] == ev["model"]["digest"]
 
 
@@ -173,7 +177,6 @@ def test_reload_requests_that_pile_up_cost_two_preparations(held: Held) -> None:
 
 def test_a_client_burst_of_one_model_costs_one_preparation(held: Held) -> None:
     a = held.client()
-    a.reply('subscribe {"events": []}')
     a.send('reload {"model": "other.onnx", "id": "first"}')
     held.wait_calls(1)
     a.send("\n".join([f'reload {{"model": "third.onnx", "id": {i}}}' for i in range(10)]
@@ -187,8 +190,7 @@ def test_a_client_burst_of_one_model_costs_one_preparation(held: Held) -> None:
 
 
 def test_sighup_during_a_preparation_rereads_the_file_after_it(held: Held) -> None:
-    c = held.client()
-    c.reply('subscribe {"events": ["model"]}')
+    c = held.client('["model"]')
     held.svc._hup = True
     held.wait_calls(1)
     held.svc._hup = True  # the file may have changed after the running one read it
@@ -222,7 +224,6 @@ def test_a_preparation_that_raises_anything_is_a_refusal() -> None:
 
 def test_what_a_client_sends_behind_its_reload_gets_one_reply_each(held: Held) -> None:
     a = held.client()
-    a.reply('subscribe {"events": []}')
     a.send('reload {"model": "other.onnx", "id": "r"}')
     held.wait_calls(1)
     lines = [f'{{"request": "status", "id": {i}}}' if i % 2 else "{not json" for i in range(80)]
