@@ -44,7 +44,10 @@ def test_notify_messages_in_order(tmp_path: Path) -> None:
     seq = kinds(n.messages)
     assert seq[0] == "READY" and seq[-1] == "STOPPING" and seq.count("STOPPING") == 1
     r = seq.index("RELOADING")
-    assert seq[r + 1] == "READY" and "WATCHDOG" in seq[1:r] and "STATUS" in seq[1:r]
+    # the bundle is prepared off the serving loop, which goes on feeding the watchdog
+    # meanwhile: only WATCHDOG may come between RELOADING and its READY
+    back = r + 1 + next(i for i, k in enumerate(seq[r + 1:]) if k != "WATCHDOG")
+    assert seq[back] == "READY" and "WATCHDOG" in seq[1:r] and "STATUS" in seq[1:r]
 
 
 def test_without_notify_socket_everything_is_silent(tmp_path: Path) -> None:
