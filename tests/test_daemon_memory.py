@@ -93,9 +93,7 @@ def test_only_a_reload_that_read_a_file_trims_the_heap(
         svc._reload(name, "request", [(1, name)])
         deadline = time.monotonic() + 30
         while svc._reloader.active and time.monotonic() < deadline:
-            done = svc._reloader.step(time.monotonic())
-            if done is not None:
-                svc._reload_done(done)
+            svc._step_reloads()  # what the loop does each turn
             time.sleep(0.005)
         reply: dict = json.loads(_Server.replies[-1])  # type: ignore[type-arg]
         assert reply["id"] == name

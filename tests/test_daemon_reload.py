@@ -62,10 +62,7 @@ class Held:
         return c
 
     def wait_calls(self, n: int) -> None:
-        end = time.monotonic() + HANG_S
-        while len(self.calls) < n:
-            assert time.monotonic() < end, f"{len(self.calls)} preparations, not {n}"
-            time.sleep(0.005)
+        until_true(lambda: len(self.calls) >= n)
 
     def stop(self) -> None:
         self.gate.set()

@@ -106,7 +106,7 @@ class Reloader:
                 self._thread.join()
                 self._thread = None
             self.running = None
-            self._next_start = time.monotonic() + self.min_interval
+            self._next_start = now + self.min_interval
             finished = job
         self._start_due(now)
         return finished

@@ -249,9 +249,7 @@ class Service:
                 self._asked += 1
                 self._reload(None, "SIGHUP", asked=self._asked)
             if self._reloader.active:
-                done = self._reloader.step(time.monotonic())
-                if done is not None:
-                    self._reload_done(done)
+                self._step_reloads()
             now = time.monotonic()
             if wd is not None and now >= next_wd:
                 self.notifier.watchdog()  # only from here: proof that this loop runs
@@ -266,14 +264,15 @@ class Service:
         trim, each right after a publish, when the next window is furthest away (or a
         second late, with a silent skin), so that neither delays a prediction."""
         now = time.monotonic()
+
+        def due(at: float | None) -> bool:
+            return at is not None and now >= at and (published or now - at >= 1.0)
+
         if self._release_at is not None:
-            late = now - self._release_at
-            if late >= 0 and (published or late >= 1.0):
+            if due(self._release_at):
                 self._release_at = None
                 release_memory()
-            return
-        late = now - self._trim_at if self._trim_at is not None else -1.0
-        if late >= 0 and (published or late >= 1.0):
+        elif due(self._trim_at):
             self._trim_at = None
             trim()
 
@@ -354,10 +353,10 @@ class Service:
     def _reply_reloads(self, waiters: Sequence[tuple[int, Any]], ok: bool,
                        why: str | None) -> None:
         """Answer reload requests, then the requests their clients sent meanwhile."""
+        model = protocol.model_info(self.clf.bundle)
         for cid, rid in waiters:
-            line = protocol.reply("reload", rid, ok, None if ok else why,
-                                  model=protocol.model_info(self.clf.bundle))
-            self.server.send_to(cid, line)
+            self.server.send_to(cid, protocol.reply("reload", rid, ok, None if ok else why,
+                                                    model=model))
         for cid in dict.fromkeys(cid for cid, _ in waiters):  # each client once, in order
             self._release(cid)
 
@@ -417,6 +416,12 @@ class Service:
                      lost.origin, what(winner))
             self._reply_reloads(lost.waiters, False,
                                 f"superseded by a later reload request of {what(winner)}")
+
+    def _step_reloads(self) -> None:
+        """Collect a finished preparation (and start a waiting one when it is due)."""
+        done = self._reloader.step(time.monotonic())
+        if done is not None:
+            self._reload_done(done)
 
     def _reload_done(self, job: ReloadJob) -> None:
         """On the loop: swap in what the reload thread prepared, or keep the old model."""
