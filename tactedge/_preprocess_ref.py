@@ -405,7 +405,10 @@ class Windower:
     backend fuses emit and normalize in one pass). With ``frame_threshold`` set (at
     construction or later), each push also counts per window the frames whose mean
     over taxels of the emitted values exceeds it (``Windows.frames_above``): the
-    contact gate's statistic, fused into the same pass in the C backend.
+    contact gate's statistic, fused into the same pass in the C backend. With
+    ``tracker=`` (a :class:`~tactedge.preprocess.BaselineTracker`), every frame
+    enters the ring minus its drift: windows are of the tracked frames (the C
+    backend fuses the tracker into the ring write).
     """
 
     def __init__(
@@ -416,6 +419,7 @@ class Windower:
         normalizer: Normalizer | None = None,
         *,
         frame_threshold: float | None = None,
+        tracker: Any = None,
     ) -> None:
         self.length = _positive_int("window length", length)
         self.stride = _positive_int("window stride", stride)
@@ -434,6 +438,10 @@ class Windower:
                 )
         self.normalizer = normalizer
         self.frame_threshold = frame_threshold
+        if tracker is not None and getattr(tracker, "taxels", None) != self.taxels:
+            raise ConfigError(f"tracker must be a BaselineTracker of {self.taxels} taxels")
+        # Frames go through the tracker before the ring (tactedge._baseline_ref).
+        self.tracker = tracker
         self._count = 0
         self._last_gap = 0
         self._hist: F32 = np.empty((0, self.taxels), dtype=np.float32)
@@ -489,6 +497,8 @@ class Windower:
 
     def push(self, frames: object) -> Windows:
         x = self._frames(frames)
+        if self.tracker is not None:
+            x = self.tracker.push(x)
         n, L = x.shape[0], self.length
         m = self.windows_for(n)
         res = self._empty(m)

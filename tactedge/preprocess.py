@@ -30,6 +30,7 @@ from typing import Any, cast
 import numpy as np
 from numpy.typing import NDArray
 
+from tactedge import _baseline_ref
 from tactedge import _preprocess_ref as _ref
 from tactedge._preprocess_ref import Windows, frame_means, frames_above
 from tactedge.errors import PreprocessError
@@ -39,6 +40,7 @@ _F32 = np.dtype(np.float32)
 
 __all__ = [
     "BACKEND",
+    "BaselineTracker",
     "CORE_VERSION",
     "Normalizer",
     "RunningStats",
@@ -75,6 +77,8 @@ if _CORE is None and _WHY:
         RuntimeWarning,
         stacklevel=2,
     )
+
+BaselineTracker = _baseline_ref.BaselineTracker
 
 if _CORE is None:
     Normalizer = _ref.Normalizer
@@ -174,8 +178,10 @@ else:
             normalizer: _ref.Normalizer | None = None,
             *,
             frame_threshold: float | None = None,
+            tracker: Any = None,
         ) -> None:
-            super().__init__(length, stride, taxels, normalizer, frame_threshold=frame_threshold)
+            super().__init__(length, stride, taxels, normalizer, frame_threshold=frame_threshold,
+                             tracker=tracker)
             L, T = self.length, self.taxels
             try:
                 self._ring = np.zeros(2 * L * T, dtype=np.float32)
@@ -223,6 +229,8 @@ else:
 
         def push(self, frames: object) -> Windows:
             x = frames
+            if self.tracker is not None:
+                x = self.tracker.push(x)
             # The daemon pushes small chunks many times a second: skip the general
             # checks when the chunk is already exactly what the core takes.
             if not (

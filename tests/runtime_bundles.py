@@ -43,6 +43,7 @@ def make_metadata(
     dim: int = 4,
     geometry: SensorGeometry | None = None,
     contact: dict[str, Any] | None = None,
+    baseline: dict[str, Any] | None = None,
 ) -> BundleMetadata:
     g = geometry or SensorGeometry()
     return BundleMetadata(
@@ -61,6 +62,7 @@ def make_metadata(
         },
         report={"accuracy": None},
         contact=contact,
+        baseline=baseline,
     )
 
 

@@ -33,12 +33,13 @@ from tactedge._preprocess_ref import frames_above
 from tactedge.errors import BundleCorruptError, BundleGeometryError, ConfigError, PreprocessError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
+from tactedge.runtime.baseline import make_tracker
 from tactedge.runtime.bundle import MAX_BATCH, Bundle
 from tactedge.runtime.contact import ContactGate
 from tactedge.runtime.metadata import BundleMetadata
 
 if TYPE_CHECKING:
-    from tactedge.preprocess import Normalizer
+    from tactedge.preprocess import BaselineTracker, Normalizer
 
 __all__ = ["Classifier", "Prediction", "PredictionStream", "StreamStats", "softmax"]
 
@@ -342,6 +343,8 @@ class PredictionStream(Iterator[Prediction]):
         self.stats = StreamStats()
         self._serving = clf._serving
         self._refused: _Serving | None = None  # a reloaded model this source cannot feed
+        self._tracker = self._make_tracker(self._serving.bundle.metadata)
+        self._resets_seen = self._source_resets() if self._tracker is not None else 0
         from tactedge.preprocess import softmax_argmax
 
         self._softmax = softmax_argmax
@@ -375,6 +378,18 @@ class PredictionStream(Iterator[Prediction]):
         batch: FrameBatch = read(timeout)
         return self._process(batch)
 
+    @property
+    def tracker(self) -> BaselineTracker | None:
+        """The baseline tracker this stream applies (None: the bundle asks for none)."""
+        return self._tracker
+
+    def _make_tracker(self, meta: BundleMetadata) -> BaselineTracker | None:
+        tracking, gate = meta.baseline_tracking, meta.contact_gate
+        if tracking is None or gate is None:
+            return None
+        return make_tracker(tracking, meta.normalization, gate.frame_threshold,
+                            meta.geometry.rate_hz)
+
     def _make_windower(self, meta: BundleMetadata) -> Any:
         from tactedge.preprocess import Normalizer, Windower
 
@@ -383,7 +398,15 @@ class PredictionStream(Iterator[Prediction]):
         self._norm = Normalizer.from_dict(meta.normalization)
         stride = self._stride or meta.window.stride
         return Windower(meta.window.length, stride, meta.geometry.taxels, normalizer=self._norm,
-                        frame_threshold=_gate_threshold(self._serving))
+                        frame_threshold=_gate_threshold(self._serving), tracker=self._tracker)
+
+    def _source_resets(self) -> int:
+        """Device resets and reconnects the source has counted (a new boot of the skin,
+        or maybe another skin: the tracked baseline no longer holds)."""
+        counters = getattr(self._source, "counters", None)
+        if counters is None:
+            return 0
+        return int(getattr(counters, "resets", 0)) + int(getattr(counters, "reconnects", 0))
 
     def _run(self) -> Generator[Prediction, None, None]:
         stats = self.stats
@@ -407,6 +430,13 @@ class PredictionStream(Iterator[Prediction]):
                     log.warning("stream keeps its model: the reloaded one is refused: %s", exc)
                 return
         self._serving = new_serving
+        # Another tracking (or gate, or normalization, which its contact test reads)
+        # starts a new tracker at the new reference; the same one keeps following.
+        tracked = ("baseline", "contact", "normalization", "geometry")
+        if any(getattr(new, k) != getattr(old, k) for k in tracked):
+            self._tracker = self._make_tracker(new)
+            self._resets_seen = self._source_resets()
+            self._windower.tracker = self._tracker
         # A new window shape needs a new Windower; the same shape keeps the history.
         if (new.window, new.geometry, new.normalization) != (
             old.window,
@@ -434,6 +464,13 @@ class PredictionStream(Iterator[Prediction]):
         stats.batches += 1
         stats.frames += n
         lost = batch.lost_before
+        if self._tracker is not None:
+            resets = self._source_resets()
+            if resets != self._resets_seen:
+                # The skin restarted within this batch (its first discontinuity, or
+                # before it): its old no-contact level no longer holds.
+                self._resets_seen = resets
+                self._tracker.reset()
         if not lost.any():  # nearly every batch: one run of frames, nothing lost before it
             classified = self._segment(batch, 0, batch.taxels, out)
         else:

@@ -19,12 +19,19 @@ The document (``FORMAT_VERSION`` 2; version 1 bundles are still read)::
      "provenance": {"dataset", "method", "split", "seed", "code_version", ...},
      "report": {...measured accuracy / latency...},
      "contact": {"frame_threshold", "min_fraction", "statistic", "fit"},   # OPTIONAL
+     "baseline": {"mode": "track", "reference", "rate_digits_per_s", ...}, # OPTIONAL
      "head": {...},      # OPTIONAL, version 2: runtime.head.Head.to_dict()
      "memory": {...}}    # OPTIONAL, version 2: runtime.head.ClassMemory.to_dict()
 
 ``contact`` (:class:`~tactedge.runtime.contact.ContactGate`) is optional: a bundle
 without it is served ungated, exactly as before the gate existed, and its JSON
 is unchanged (the key is written only when there is a gate).
+
+``baseline`` (:class:`~tactedge.runtime.baseline.BaselineTracking`) is optional too,
+in either version: a bundle that carries it expects its frames tracked (the runtime
+removes each taxel's drift from the recorded no-contact ``reference`` before
+windowing); it needs a contact gate. A runtime older than the key refuses such a
+bundle (an unknown field) rather than serve it untracked.
 
 Version 2 adds what a bundle written on the robot needs (``docs/recalibration.md``):
 ``head``, a classification head applied in numpy to the graph's ``embedding``
@@ -48,6 +55,7 @@ import numpy as np
 
 from tactedge.errors import BundleCorruptError, BundleVersionError, ConfigError
 from tactedge.geometry import SensorGeometry, WindowSpec
+from tactedge.runtime.baseline import BaselineTracking
 from tactedge.runtime.contact import ContactGate
 from tactedge.runtime.head import ClassMemory, Head
 
@@ -100,7 +108,7 @@ _TOP_KEYS = frozenset(
         "precision", "inputs", "outputs", "provenance", "report",
     }
 )
-_OPTIONAL_KEYS = frozenset({"contact", "head", "memory"})
+_OPTIONAL_KEYS = frozenset({"contact", "baseline", "head", "memory"})
 _V2_KEYS = frozenset({"head", "memory"})
 # provenance["lineage"] of a recalibrated bundle (version 2).
 LINEAGE_KEYS = ("parent", "shots", "mode", "k", "method", "regularisation")
@@ -134,6 +142,7 @@ class BundleMetadata:
     contact: dict[str, Any] | None = None  # ContactGate.to_dict(); None: no gate
     head: dict[str, Any] | None = None  # Head.to_dict() (version 2); None: the graph's logits
     memory: dict[str, Any] | None = None  # ClassMemory.to_dict() (version 2)
+    baseline: dict[str, Any] | None = None  # BaselineTracking.to_dict(); None: untracked
 
     def __post_init__(self) -> None:
         # Validate on construction so that the writer cannot produce what the reader refuses.
@@ -169,6 +178,8 @@ class BundleMetadata:
             raise _bad("report must be an object")
         if self.contact is not None:
             _ = self.contact_gate  # parses, so a bad gate is refused here
+        if self.baseline is not None:
+            _ = self.baseline_tracking  # parses and checks against geometry and gate
         if self.head is not None:
             head = self.head_model
             assert head is not None
@@ -218,6 +229,22 @@ class BundleMetadata:
             return ContactGate.from_dict(self.contact)
         except ConfigError as exc:
             raise _bad(str(exc)) from exc
+
+    @cached_property
+    def baseline_tracking(self) -> BaselineTracking | None:
+        """The baseline tracking the model expects, or None: frames are served untracked."""
+        if self.baseline is None:
+            return None
+        try:
+            tracking = BaselineTracking.from_dict(self.baseline)
+            g = self.geometry
+            tracking.check(g.taxels, g.rate_hz, g.adc_max)
+        except ConfigError as exc:
+            raise _bad(str(exc)) from exc
+        if self.contact is None:
+            raise _bad("baseline tracking needs a contact gate (it moves only while the gate "
+                       "says no contact)")
+        return tracking
 
     @cached_property
     def head_model(self) -> Head | None:
@@ -278,6 +305,8 @@ class BundleMetadata:
         }
         if self.contact is not None:
             doc["contact"] = self.contact
+        if self.baseline is not None:
+            doc["baseline"] = self.baseline
         if self.head is not None:
             doc["head"] = self.head
         if self.memory is not None:
@@ -339,6 +368,7 @@ class BundleMetadata:
             provenance=doc["provenance"],
             report=doc["report"],
             contact=doc.get("contact"),
+            baseline=doc.get("baseline"),
             head=doc.get("head"),
             memory=doc.get("memory"),
             format_version=version,

@@ -1,0 +1,278 @@
+"""Baseline tracking: the bundle key, the goals of the tracker, and the stream applying it."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+from runtime_bundles import ListSource, make_metadata, write_bundle
+
+from tactedge import _baseline_ref
+from tactedge.errors import BundleCorruptError, ConfigError
+from tactedge.frame import FrameBatch
+from tactedge.preprocess import Normalizer, Windower
+from tactedge.runtime.baseline import BaselineTracking, make_tracker, track_frames
+from tactedge.runtime.classifier import Classifier
+from tactedge.runtime.metadata import BundleMetadata
+
+RATE = 750
+T = 16
+REF = 20.0  # the no-contact level the model was "trained" at (raw digits)
+# The test bundles normalize (x - 100) / 50; the gate's threshold -1.0 is 50 digits raw:
+# idle (20) is far below it, a press (80) far above.
+NORM = Normalizer([100.0] * T, [50.0] * T).to_dict()
+GATE = {"frame_threshold": -1.0, "min_fraction": 0.95, "statistic": "mean_normalized"}
+THRESHOLD = -1.0
+
+
+def frames(rng: np.random.Generator, seconds: float, level: float | npt.ArrayLike
+           ) -> npt.NDArray[np.uint8]:
+    """Skin frames at ``level`` digits per taxel with 0.7 digits of noise, 8 bits."""
+    n = int(round(seconds * RATE))
+    x = np.asarray(level, np.float64) + 0.7 * rng.standard_normal((n, T))
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
+def tracking(**kw: Any) -> BaselineTracking:
+    return BaselineTracking.from_levels([REF] * T, **kw)
+
+
+def drift_of(x: npt.NDArray[Any], **kw: Any) -> npt.NDArray[np.float32]:
+    """Per-frame drift the tracker removed: raw minus tracked."""
+    y = track_frames(x, tracking(**kw), NORM, THRESHOLD, RATE)
+    out: npt.NDArray[np.float32] = x.astype(np.float32) - y
+    return out
+
+
+# -- the goals -------------------------------------------------------------------------------
+
+
+def test_a_long_press_moves_the_baseline_by_less_than_one_digit() -> None:
+    rng = np.random.default_rng(1)
+    # idle, a 60 s press of +60 digits on every taxel, idle again
+    x = np.concatenate([frames(rng, 5, REF), frames(rng, 60, REF + 60), frames(rng, 5, REF)])
+    d = drift_of(x)
+    assert np.abs(d).max() < 1.0
+    # ... and the gate is what holds it: with a gate that never sees contact the same
+    # press is absorbed (the assertion above can fail)
+    loose = track_frames(x, tracking(band_digits=1e6), NORM, 1e9, RATE)
+    assert np.abs(x.astype(np.float32) - loose).max() > 5.0
+
+
+def test_a_light_press_below_the_gate_is_held_by_the_band() -> None:
+    rng = np.random.default_rng(2)
+    level = np.full(T, REF)
+    level[:4] += 25.0  # four taxels pressed; the frame mean stays far below the gate
+    x = np.concatenate([frames(rng, 5, REF), frames(rng, 60, level)])
+    assert np.abs(drift_of(x)).max() < 1.0
+    assert np.abs(drift_of(x, band_digits=30.0)[-1, :4]).min() > 5.0  # without it: absorbed
+
+
+def test_a_five_digit_step_is_absorbed_within_30_s_of_no_contact() -> None:
+    rng = np.random.default_rng(3)
+    x = np.concatenate([frames(rng, 5, REF), frames(rng, 30, REF + 5)])
+    y = track_frames(x, tracking(), NORM, THRESHOLD, RATE)
+    last = y[-RATE:]  # the last second: what the windower receives now
+    assert np.abs(last.mean(axis=0) - REF).max() < 0.5
+    # the step is bounded: after 2 s the baseline has moved at most 2 × rate
+    d = x.astype(np.float32) - y
+    moved = d[5 * RATE + 2 * RATE] - d[5 * RATE]
+    assert moved.max() <= 2 * 0.5 + 1e-4  # float32 rounding of the frames
+
+
+def test_the_hold_keeps_the_baseline_after_contact() -> None:
+    rng = np.random.default_rng(4)
+    # a press, then the skin reads 5 digits lower than before (released slowly): with
+    # hold_s=1 nothing moves during the first second after the release
+    x = np.concatenate([frames(rng, 2, REF), frames(rng, 2, REF + 60), frames(rng, 3, REF - 5)])
+    d = drift_of(x, hold_s=1.0)
+    release = 4 * RATE
+    assert np.abs(d[release : release + int(0.95 * RATE)]).max() < 0.1
+    assert d[-1].mean() < -0.5  # and it tracks once the hold is over
+
+
+def test_reset_returns_to_the_reference() -> None:
+    rng = np.random.default_rng(5)
+    x = np.concatenate([frames(rng, 20, REF + 5), frames(rng, 1, REF + 5)])
+    y = track_frames(x, tracking(), NORM, THRESHOLD, RATE, resets=[20 * RATE])
+    d = x.astype(np.float32) - y
+    assert d[20 * RATE - 1].mean() > 3.0
+    assert np.abs(d[20 * RATE]).max() == 0.0  # the first frame after the reset
+
+
+def test_non_finite_frames_never_poison_the_baseline() -> None:
+    rng = np.random.default_rng(6)
+    x = frames(rng, 10, REF + 3).astype(np.float32)
+    x[100:5000:7, 3] = np.nan
+    x[200:300, 5] = np.inf
+    tr = make_tracker(tracking(), NORM, THRESHOLD, RATE)
+    y = tr.push(x)
+    assert np.all(np.isfinite(tr.drift))
+    assert tr.contact_blocks > 0  # blocks with NaN/Inf count as contact: frozen
+    assert np.isnan(y[100, 3])  # the value itself passes on, for the normalizer's policy
+
+
+# -- the bundle key --------------------------------------------------------------------------
+
+
+def meta_with(baseline: dict[str, Any] | None, contact: dict[str, Any] | None = GATE
+              ) -> BundleMetadata:
+    return make_metadata(contact=contact, baseline=baseline)
+
+
+def test_absent_key_leaves_the_document_unchanged() -> None:
+    meta = meta_with(None)
+    assert "baseline" not in meta.to_dict()
+    assert meta.baseline_tracking is None
+
+
+def test_round_trip_and_defaults() -> None:
+    meta = meta_with(tracking(hold_s=2.0, fit={"source": "idle.tds"}).to_dict())
+    again = BundleMetadata.from_json(meta.to_json())
+    assert again == meta
+    assert again.baseline_tracking == tracking(hold_s=2.0, fit={"source": "idle.tds"})
+    short = BundleMetadata.from_dict({**meta.to_dict(), "baseline": {
+        "mode": "track", "reference": [REF] * T}})
+    assert short.baseline_tracking == tracking()
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        ({"mode": "off"}, "mode"),
+        ({"reference": [REF] * (T - 1)}, "15 values, the skin 16"),
+        ({"reference": [REF] * (T - 1) + [300.0]}, "within 0..255"),
+        ({"reference": "20"}, "reference must be a list"),
+        ({"rate_digits_per_s": 0}, "rate_digits_per_s must be > 0"),
+        ({"tau_s": float("inf")}, "tau_s must be a finite"),
+        ({"hold_s": -1}, "hold_s must be >= 0"),
+        ({"band_digits": True}, "band_digits must be a finite number"),
+        ({"update_hz": 1000.0}, "exceeds the frame rate"),
+        ({"spare": 1}, "unknown fields ['spare']"),
+        ({"fit": []}, "fit must be an object"),
+    ],
+)
+def test_refusals_name_the_reason(change: dict[str, Any], reason: str) -> None:
+    doc = {**meta_with(None).to_dict(), "baseline": {**tracking().to_dict(), **change}}
+    with pytest.raises(BundleCorruptError, match="baseline") as info:
+        BundleMetadata.from_dict(doc)
+    assert reason in str(info.value)
+
+
+def test_missing_fields_and_missing_gate_are_refused() -> None:
+    doc = {**meta_with(None).to_dict(), "baseline": {"mode": "track"}}
+    with pytest.raises(BundleCorruptError, match=r"baseline lacks \['reference'\]"):
+        BundleMetadata.from_dict(doc)
+    with pytest.raises(BundleCorruptError, match="needs a contact gate"):
+        meta_with(tracking().to_dict(), contact=None)
+
+
+# -- the stream applies it -------------------------------------------------------------------
+
+
+class CountingSource(ListSource):
+    """A ListSource whose counters report a device reset before batch ``reset_at``."""
+
+    def __init__(self, batches: list[FrameBatch], reset_at: int | None = None) -> None:
+        super().__init__(batches)
+        self.reset_at = reset_at
+        self.served = 0
+
+    def __iter__(self) -> Iterator[FrameBatch]:
+        for b in self.batches:
+            self.served += 1
+            yield b
+
+    @property
+    def counters(self) -> Any:
+        class C:
+            resets = int(self.reset_at is not None and self.served > self.reset_at)
+            reconnects = 0
+
+        return C()
+
+
+def batches_of(x: npt.NDArray[Any], size: int) -> list[FrameBatch]:
+    out = []
+    for a in range(0, x.shape[0], size):
+        part = x[a : a + size]
+        n = part.shape[0]
+        seq = np.arange(a, a + n, dtype=np.int64)
+        out.append(FrameBatch(seq, seq * 1333, seq / RATE, part, np.zeros(n, np.int64)))
+    return out
+
+
+def windows_offline(x: npt.NDArray[Any], meta: BundleMetadata,
+                    resets: list[int] | None = None) -> npt.NDArray[np.float32]:
+    tr = meta.baseline_tracking
+    assert tr is not None
+    y = track_frames(x, tr, meta.normalization, THRESHOLD, RATE, resets=resets)
+    w = Windower(meta.window.length, meta.window.stride, T,
+                 normalizer=Normalizer.from_dict(meta.normalization))
+    out: npt.NDArray[np.float32] = w.push(y).data
+    return out
+
+
+def test_the_stream_hands_the_model_what_track_frames_gives(tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch
+                                                            ) -> None:
+    meta = meta_with(tracking().to_dict())
+    clf = Classifier.load(write_bundle(tmp_path / "m.onnx", meta))
+    rng = np.random.default_rng(7)
+    x = np.concatenate([frames(rng, 12, REF + 4), frames(rng, 2, REF + 60), frames(rng, 4, REF)])
+    seen: list[npt.NDArray[np.float32]] = []
+    real = Windower.push
+
+    def spy(self: Any, f: object) -> Any:
+        out = real(self, f)
+        seen.append(out.data.copy())
+        return out
+
+    monkeypatch.setattr(Windower, "push", spy)
+    stream = clf.stream(CountingSource(batches_of(x, 97)), emit_no_contact=True)
+    list(stream)
+    got = np.concatenate([s for s in seen if len(s)])
+    want = windows_offline(x, meta)
+    assert got.shape == want.shape
+    assert np.array_equal(got, want)
+    assert stream.tracker is not None and stream.tracker.updates > 0
+    # untracked, the windows differ (the assertion above can fail)
+    plain = Windower(meta.window.length, meta.window.stride, T,
+                     normalizer=Normalizer.from_dict(meta.normalization)).push(x).data
+    assert not np.array_equal(plain, want)
+
+
+def test_a_device_reset_resets_the_stream_tracker(tmp_path: Path) -> None:
+    meta = meta_with(tracking().to_dict())
+    clf = Classifier.load(write_bundle(tmp_path / "m.onnx", meta))
+    rng = np.random.default_rng(8)
+    x = frames(rng, 20, REF + 5)
+    src = CountingSource(batches_of(x, 750), reset_at=15)
+    stream = clf.stream(src)
+    list(stream)
+    tr = stream.tracker
+    assert tr is not None and tr.resets == 1
+    # reset at batch 15 (frame 11250): the drift is what 5 s of tracking make of +5
+    fresh = make_tracker(tracking(), NORM, THRESHOLD, RATE)
+    fresh.push(x[15 * 750 :])
+    assert np.array_equal(tr.drift, fresh.drift)
+
+
+def test_an_untracked_bundle_streams_as_before(tmp_path: Path) -> None:
+    clf = Classifier.load(write_bundle(tmp_path / "m.onnx", meta_with(None)))
+    stream = clf.stream(ListSource(batches_of(frames(np.random.default_rng(9), 1, REF), 100)))
+    list(stream)
+    assert stream.tracker is None
+
+
+def test_constants_follow_the_parameters() -> None:
+    k, hold, alpha, step = _baseline_ref.tracker_constants(750.0, 0.5, 4.0, 1.0, 50.0)
+    assert (k, hold) == (15, 50)
+    assert step == pytest.approx(0.5 * 15 / 750)
+    assert alpha == pytest.approx(1 - np.exp(-15 / 3000))
+    with pytest.raises(ConfigError, match="tau_s"):
+        _baseline_ref.tracker_constants(750.0, 0.5, 0.0, 1.0, 50.0)
