@@ -428,6 +428,146 @@ int64_t te_softmax(float *z, int64_t rows, int64_t k, int64_t *argmax) {
     return first;
 }
 
+/* ------------------------------- baseline tracker ------------------------------ */
+
+/* Frames in: their raw values join the block's sums (exact integer sums for u8/u16, a
+ * float64 running sum for f32), and dst gets each frame in float32 minus the drift;
+ * a completed block updates the baseline. tracker_run takes r <= block - filled
+ * frames (one drift for all of them), so the dtype is switched on once per run and
+ * the loops vectorize across taxels with no per-frame overhead; the windower calls
+ * it one frame at a time, fused with the conversion it does anyway. The order of
+ * every float operation is tactedge/_baseline_ref.py's. */
+static void tracker_block(te_tracker *tr);
+
+#define TE_TRACK_RUN(T_, ACC_, CAST_)                                                  \
+    do {                                                                            \
+        const T_ *restrict s = (const T_ *)src;                                     \
+        for (int64_t i = 0; i < r; i++) {                                           \
+            const T_ *restrict si = s + i * T;                                      \
+            float *restrict di = dst + i * T;                                       \
+            for (int64_t t = 0; t < T; t++) {                                       \
+                ACC_[t] += (CAST_)si[t];                                            \
+                di[t] = (float)si[t] - drift[t];                                    \
+            }                                                                       \
+        }                                                                           \
+    } while (0)
+
+static inline void tracker_run_n(te_tracker *restrict tr, const void *restrict src,
+                                 int32_t dtype, int64_t r, float *restrict dst,
+                                 const int64_t T) {
+    const float *restrict drift = tr->drift;
+    int32_t *restrict ia = tr->iacc;
+    double *restrict acc = tr->acc;
+    switch (dtype) {
+    case TE_U8: TE_TRACK_RUN(uint8_t, ia, int32_t); break;
+    case TE_U16: TE_TRACK_RUN(uint16_t, ia, int32_t); break;
+    default: TE_TRACK_RUN(float, acc, double); /* TE_F32, checked by the callers */
+    }
+    tr->filled += r;
+    if (tr->filled == tr->block) tracker_block(tr);
+}
+
+/* The default skin's 16 taxels get loops of known length (the sums stay in registers
+ * across the frames of a run); any other count, the same code with a run-time length. */
+static void tracker_run(te_tracker *restrict tr, const void *restrict src, int32_t dtype,
+                        int64_t r, float *restrict dst) {
+    if (tr->taxels == 16)
+        tracker_run_n(tr, src, dtype, r, dst, 16);
+    else
+        tracker_run_n(tr, src, dtype, r, dst, tr->taxels);
+}
+
+static void tracker_block(te_tracker *tr) {
+    const int64_t T = tr->taxels;
+    const double K = (double)tr->block;
+    double *restrict b = tr->baseline, *restrict acc = tr->acc;
+    int32_t *restrict ia = tr->iacc;
+    const double *restrict ref = tr->reference;
+    double s = 0.0;
+    for (int64_t t = 0; t < T; t++) {
+        const double m = ((double)ia[t] + acc[t]) / K;
+        acc[t] = m; /* the block's mean from here on */
+        s += ((m - (b[t] - ref[t])) - tr->offset[t]) * tr->inv_scale[t];
+    }
+    s = s / (double)T;
+    tr->blocks++;
+    const int contact = !(s <= tr->threshold); /* NaN: contact */
+    tr->last_contact = contact;
+    if (contact) {
+        tr->hold = tr->hold_max;
+        tr->contact_blocks++;
+    } else if (tr->hold > 0) {
+        tr->hold--;
+        tr->hold_blocks++;
+    } else {
+        const double step = tr->step, alpha = tr->alpha, band = tr->band;
+        int64_t skips = 0;
+        for (int64_t t = 0; t < T; t++) { /* branch-free: it vectorizes */
+            const double d = acc[t] - b[t];
+            const int fin = TE_FINITE(d), ok = fin & (d <= band);
+            skips += fin & !ok;
+            double u = d * alpha;
+            u = u < -step ? -step : u;
+            u = u > step ? step : u;
+            b[t] = ok ? b[t] + u : b[t];
+        }
+        tr->band_skips += skips;
+        tr->updates++;
+    }
+    for (int64_t t = 0; t < T; t++) {
+        tr->drift[t] = (float)(b[t] - ref[t]);
+        acc[t] = 0.0;
+        ia[t] = 0;
+    }
+    tr->filled = 0;
+}
+
+static int tracker_ok(const te_tracker *tr) { return tr && tr->magic == TE_MAGIC; }
+
+int te_tracker_init(te_tracker *tr) {
+    if (!tr || tr->taxels < 1 || tr->block < 1 || tr->block > TE_TRACKER_MAX_BLOCK ||
+        tr->hold_max < 0)
+        return TE_EINVAL;
+    if (!tr->reference || !tr->offset || !tr->inv_scale || !tr->baseline || !tr->iacc ||
+        !tr->acc || !tr->drift)
+        return TE_EINVAL;
+    if (!(tr->alpha > 0.0 && tr->alpha <= 1.0) || !(tr->step > 0.0) || !TE_FINITE(tr->step) ||
+        !(tr->band > 0.0) || !TE_FINITE(tr->band) || !TE_FINITE(tr->threshold))
+        return TE_EINVAL;
+    tr->magic = TE_MAGIC;
+    te_tracker_reset(tr);
+    tr->blocks = tr->updates = tr->contact_blocks = tr->hold_blocks = tr->band_skips = 0;
+    return TE_OK;
+}
+
+void te_tracker_reset(te_tracker *tr) {
+    if (!tracker_ok(tr)) return;
+    for (int64_t t = 0; t < tr->taxels; t++) {
+        tr->baseline[t] = tr->reference[t];
+        tr->iacc[t] = 0;
+        tr->acc[t] = 0.0;
+        tr->drift[t] = 0.0f;
+    }
+    tr->filled = 0;
+    tr->hold = 0;
+    tr->last_contact = 0;
+}
+
+int te_tracker_push(te_tracker *tr, const void *frames, int32_t dtype, int64_t n, float *out) {
+    if (!tracker_ok(tr)) return TE_ESTATE;
+    if (n < 0 || (n > 0 && (!frames || !out))) return TE_EINVAL;
+    const size_t isz = dtype_size(dtype);
+    if (!isz) return TE_EDTYPE;
+    const int64_t T = tr->taxels;
+    const char *src = (const char *)frames;
+    for (int64_t i = 0; i < n;) {
+        const int64_t r = n - i < tr->block - tr->filled ? n - i : tr->block - tr->filled;
+        tracker_run(tr, src + (size_t)i * (size_t)T * isz, dtype, r, out + i * T);
+        i += r;
+    }
+    return TE_OK;
+}
+
 /* ---------------------------------- windower ---------------------------------- */
 
 int te_windower_init(te_windower *w, int64_t length, int64_t stride, int64_t taxels,
@@ -475,7 +615,17 @@ int64_t te_windower_push_gated(te_windower *w, const void *frames, int32_t dtype
                                float *out, int64_t capacity, int64_t *ends,
                                uint8_t *spans_gap, const te_norm *norm, te_counts *counts,
                                const float *frame_threshold, int64_t *frames_above_out) {
+    return te_windower_push_tracked(w, frames, dtype, n, out, capacity, ends, spans_gap, norm,
+                                    counts, frame_threshold, frames_above_out, NULL);
+}
+
+int64_t te_windower_push_tracked(te_windower *w, const void *frames, int32_t dtype, int64_t n,
+                                 float *out, int64_t capacity, int64_t *ends,
+                                 uint8_t *spans_gap, const te_norm *norm, te_counts *counts,
+                                 const float *frame_threshold, int64_t *frames_above_out,
+                                 te_tracker *tracker) {
     if (!w || w->magic != TE_MAGIC) return TE_ESTATE;
+    if (tracker && (!tracker_ok(tracker) || tracker->taxels != w->taxels)) return TE_EINVAL;
     if (n < 0 || (n > 0 && !frames)) return TE_EINVAL;
     const size_t isz = dtype_size(dtype);
     if (!isz) return TE_EDTYPE;
@@ -489,14 +639,28 @@ int64_t te_windower_push_gated(te_windower *w, const void *frames, int32_t dtype
     const size_t wbytes = (size_t)L * (size_t)T * sizeof(float);
     const char *src = (const char *)frames;
     int64_t m = 0;
-    for (int64_t i = 0; i < n; i++) {
+    /* Frames go in runs that end at the ring's wrap, at the next window and (tracked)
+     * at the tracker's next block: one conversion and one copy into the ring's second
+     * half per run instead of per frame. */
+    for (int64_t i = 0; i < n;) {
+        const int64_t c = w->count;
+        const int64_t next = c < L ? L : L + ((c - L) / S + 1) * S; /* next window end */
+        int64_t r = n - i;
+        r = r < L - w->head ? r : L - w->head;
+        r = r < next - c ? r : next - c;
+        if (tracker) r = r < tracker->block - tracker->filled ? r : tracker->block - tracker->filled;
         float *slot = w->ring + w->head * T;
-        to_float(src + (size_t)i * (size_t)T * isz, dtype, T, slot);
-        memcpy(slot + L * T, slot, (size_t)T * sizeof(float));
-        w->head = w->head + 1 == L ? 0 : w->head + 1;
-        w->count++;
+        const char *s = src + (size_t)i * (size_t)T * isz;
+        if (tracker)
+            tracker_run(tracker, s, dtype, r, slot);
+        else
+            to_float(s, dtype, r * T, slot);
+        memcpy(slot + L * T, slot, (size_t)(r * T) * sizeof(float));
+        w->head = w->head + r == L ? 0 : w->head + r;
+        w->count += r;
+        i += r;
         const int64_t e = w->count;
-        if (e >= L && (e - L) % S == 0) {
+        if (e == next) {
             const float *win = w->ring + w->head * T; /* oldest first, contiguous */
             float *dst = out + m * L * T;
             if (norm)

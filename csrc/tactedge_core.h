@@ -1,5 +1,6 @@
 /*
- * tactedge C preprocessing core: windowing, normalization, running statistics.
+ * tactedge C preprocessing core: windowing, normalization, baseline tracking, running
+ * statistics.
  *
  * C99, libc/libm only. The core never allocates: every buffer (ring, output,
  * scratch, accumulators) is owned by the Python wrapper (tactedge/preprocess.py)
@@ -19,7 +20,7 @@
 /* cffi:begin */
 /* Bumped whenever the C semantics or these declarations change; the wrapper
  * refuses a compiled core whose version it does not expect (a stale build). */
-#define TE_VERSION 10100
+#define TE_VERSION 10200
 
 enum te_status {
     TE_OK = 0,
@@ -30,6 +31,8 @@ enum te_status {
 };
 
 enum te_dtype { TE_U8 = 1, TE_U16 = 2, TE_F32 = 3, TE_F64 = 4 };
+
+#define TE_TRACKER_MAX_BLOCK 32768
 
 enum te_mode { TE_FIXED = 1, TE_ZSCORE = 2 };
 
@@ -69,6 +72,33 @@ typedef struct {
     int32_t magic;
 } te_windower;
 
+/* Per-taxel no-contact baseline tracker (semantics: tactedge/_baseline_ref.py).
+ * Every array is [taxels], owned by the wrapper: reference, offset and inv_scale are
+ * read; baseline, iacc / acc (the block's running sums of integer and of float32
+ * frames) and drift (float32(baseline - reference), what each frame has removed) are
+ * the state. A block holds at most TE_TRACKER_MAX_BLOCK frames (iacc cannot wrap). */
+typedef struct {
+    int64_t taxels;
+    int64_t block;          /* frames per update */
+    int64_t hold_max;       /* blocks frozen after a contact block */
+    double alpha;           /* slow average: b += clamp((m - b) * alpha, +-step) */
+    double step;
+    double band;            /* m - b above it: the taxel is pressed, not updated */
+    double threshold;       /* the contact gate's frame_threshold (normalized units) */
+    const double *reference;
+    const double *offset;
+    const double *inv_scale;
+    double *baseline;
+    int32_t *iacc;
+    double *acc;
+    float *drift;
+    int64_t filled;         /* frames in the current block */
+    int64_t hold;           /* blocks of hold left */
+    int32_t last_contact;   /* the last completed block was in contact */
+    int32_t magic;
+    int64_t blocks, updates, contact_blocks, hold_blocks, band_skips;
+} te_tracker;
+
 int te_version(void);
 const char *te_version_string(void);
 
@@ -89,6 +119,19 @@ int64_t te_windower_push_gated(te_windower *w, const void *frames, int32_t dtype
                                float *out, int64_t capacity, int64_t *ends,
                                uint8_t *spans_gap, const te_norm *norm, te_counts *counts,
                                const float *frame_threshold, int64_t *frames_above);
+
+int te_tracker_init(te_tracker *tr);  /* fields set by the caller; state reset */
+void te_tracker_reset(te_tracker *tr);
+/* frames [n, taxels] (u8/u16/f32) -> out [n, taxels] float32, the frames minus their drift */
+int te_tracker_push(te_tracker *tr, const void *frames, int32_t dtype, int64_t n, float *out);
+
+/* te_windower_push_gated with every frame passed through tracker (NULL: none) on its way
+ * into the ring: the windows are of the tracked frames. */
+int64_t te_windower_push_tracked(te_windower *w, const void *frames, int32_t dtype, int64_t n,
+                                 float *out, int64_t capacity, int64_t *ends,
+                                 uint8_t *spans_gap, const te_norm *norm, te_counts *counts,
+                                 const float *frame_threshold, int64_t *frames_above,
+                                 te_tracker *tracker);
 
 /* For windows x [windows, length, taxels] (float32): out[i] = the number of frames of
  * window i whose taxel mean exceeds threshold. */

@@ -7,6 +7,8 @@ Frames are taken in blocks of ``K`` (``rate_hz / update_hz``); at the end of eac
 block, with ``m`` the block's per-taxel mean of the raw values (float64, summed
 frame after frame in order):
 
+* (integer frames are summed exactly, float32 frames in float64 in frame order; a
+  block holds at most 32768 frames)
 * the block's contact statistic is the contact gate's, on the block mean and
   without the clip: ``s = sum_t((m_t - drift_t) - offset_t) * inv_scale_t) / T``
   (float64, summed over taxels in order). ``not (s <= frame_threshold)`` (NaN
@@ -39,6 +41,8 @@ __all__ = ["BaselineTracker", "tracker_constants"]
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
+COUNTERS = ("blocks", "updates", "contact_blocks", "hold_blocks", "band_skips")
+MAX_BLOCK = 32768  # TE_TRACKER_MAX_BLOCK: the C core's int32 block sums of uint16 cannot wrap
 
 
 def _finite(name: str, value: object, minimum: float, strict: bool) -> float:
@@ -61,6 +65,9 @@ def tracker_constants(rate_hz: float, rate_digits_per_s: float, tau_s: float, ho
     hold = _finite("hold_s", hold_s, 0.0, False)
     upd = _finite("update_hz", update_hz, 0.0, True)
     k = max(1, round(rate / upd))
+    if k > MAX_BLOCK:
+        raise ConfigError(f"update_hz {upd:g} at {rate:g} Hz makes blocks of {k} frames "
+                          f"(at most {MAX_BLOCK})")
     hold_blocks = math.ceil(hold * rate / k - 1e-9)
     alpha = -math.expm1(-k / (tau * rate))
     step = per_s * k / rate
@@ -112,13 +119,41 @@ class BaselineTracker:
         self.reference: F64 = ref
         self._off, self._inv = off, inv
         self._b: F64 = ref.copy()
-        self._acc: F64 = np.zeros_like(ref)
+        self._acc: F64 = np.zeros_like(ref)  # block sums of float32 frames
+        self._iacc: NDArray[np.int64] = np.zeros(ref.shape, np.int64)  # ... of integer frames
         self._drift32: F32 = np.zeros(ref.shape, np.float32)
         self._filled = 0
         self._hold = 0
         self._last_contact = False
-        self.blocks = self.updates = self.contact_blocks = self.hold_blocks = 0
-        self.band_skips = self.resets = 0
+        self.resets = 0
+        self._n = dict.fromkeys(COUNTERS, 0)
+
+    def _count(self, name: str) -> int:
+        return self._n[name]
+
+    @property
+    def blocks(self) -> int:
+        """Update blocks completed."""
+        return self._count("blocks")
+
+    @property
+    def updates(self) -> int:
+        """Blocks that moved the baseline (no contact, no hold)."""
+        return self._count("updates")
+
+    @property
+    def contact_blocks(self) -> int:
+        return self._count("contact_blocks")
+
+    @property
+    def hold_blocks(self) -> int:
+        """Blocks frozen by the hold after a contact."""
+        return self._count("hold_blocks")
+
+    @property
+    def band_skips(self) -> int:
+        """Taxel-blocks left alone for being more than the band above the baseline."""
+        return self._count("band_skips")
 
     @property
     def taxels(self) -> int:
@@ -142,9 +177,7 @@ class BaselineTracker:
         return "hold" if self._hold > 0 else "tracking"
 
     def counters(self) -> dict[str, int]:
-        return {"blocks": self.blocks, "updates": self.updates,
-                "contact_blocks": self.contact_blocks, "hold_blocks": self.hold_blocks,
-                "band_skips": self.band_skips, "resets": self.resets}
+        return {**{k: self._count(k) for k in COUNTERS}, "resets": self.resets}
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(taxels={self.taxels}, block={self.block}, "
@@ -158,6 +191,7 @@ class BaselineTracker:
     def _reset_state(self) -> None:
         self._b[:] = self.reference
         self._acc[:] = 0.0
+        self._iacc[:] = 0
         self._drift32[:] = 0.0
         self._filled = 0
         self._hold = 0
@@ -176,13 +210,18 @@ class BaselineTracker:
         n, k = x.shape[0], self.block
         out = np.empty(x.shape, np.float32)
         i = 0
+        integer = x.dtype.kind == "u"
         while i < n:
             take = min(k - self._filled, n - i)
-            xf = x[i : i + take].astype(np.float32)
-            np.subtract(xf, self._drift32, out=out[i : i + take])
-            # frame after frame, in order (cumsum is sequential): the C core's sum
-            rows = np.concatenate([self._acc[None, :], xf.astype(np.float64)])
-            self._acc = np.cumsum(rows, axis=0)[-1]
+            part = x[i : i + take]
+            np.subtract(part.astype(np.float32), self._drift32, out=out[i : i + take])
+            if integer:  # exact, in any order
+                self._iacc += part.sum(axis=0, dtype=np.int64)
+            else:
+                # float32 frames: frame after frame in float64 (cumsum is sequential),
+                # the C core's running sum
+                rows = np.concatenate([self._acc[None, :], part.astype(np.float64)])
+                self._acc = np.cumsum(rows, axis=0)[-1]
             self._filled += take
             i += take
             if self._filled == k:
@@ -190,29 +229,31 @@ class BaselineTracker:
         return out
 
     def _block(self) -> None:
-        m = self._acc / float(self.block)
+        m = (self._iacc.astype(np.float64) + self._acc) / float(self.block)
         dr = self._b - self.reference
         terms = ((m - dr) - self._off) * self._inv
         with np.errstate(invalid="ignore"):
             s = float(np.cumsum(terms)[-1]) / float(self.taxels)
-        self.blocks += 1
+        n = self._n
+        n["blocks"] += 1
         contact = not (s <= self.frame_threshold)
         self._last_contact = contact
         if contact:
             self._hold = self.hold_blocks_max
-            self.contact_blocks += 1
+            n["contact_blocks"] += 1
         elif self._hold > 0:
             self._hold -= 1
-            self.hold_blocks += 1
+            n["hold_blocks"] += 1
         else:
             with np.errstate(invalid="ignore", over="ignore"):
                 d = m - self._b
                 fin = np.isfinite(d)
                 ok = fin & (d <= self.band_digits)
                 u = np.minimum(np.maximum(d * self.alpha, -self.step), self.step)
-            self.band_skips += int(np.count_nonzero(fin & ~ok))
+            n["band_skips"] += int(np.count_nonzero(fin & ~ok))
             self._b = np.where(ok, self._b + u, self._b)
-            self.updates += 1
+            n["updates"] += 1
         self._drift32 = (self._b - self.reference).astype(np.float32)
         self._acc = np.zeros_like(self._acc)
+        self._iacc = np.zeros_like(self._iacc)
         self._filled = 0

@@ -52,7 +52,7 @@ __all__ = [
 ]
 
 #: The C core version this wrapper was written against (TE_VERSION in the header).
-CORE_VERSION = 10100
+CORE_VERSION = 10200
 
 
 def _load_core() -> tuple[Any, str]:
@@ -78,9 +78,8 @@ if _CORE is None and _WHY:
         stacklevel=2,
     )
 
-BaselineTracker = _baseline_ref.BaselineTracker
-
 if _CORE is None:
+    BaselineTracker = _baseline_ref.BaselineTracker
     Normalizer = _ref.Normalizer
     Windower = _ref.Windower
     RunningStats = _ref.RunningStats
@@ -167,6 +166,49 @@ else:
             _check(rc, "to normalize")
             return int(c.nonfinite), int(c.saturated)
 
+    class BaselineTracker(_baseline_ref.BaselineTracker):  # type: ignore[no-redef]
+        __doc__ = _baseline_ref.BaselineTracker.__doc__
+
+        def __init__(self, reference: object, **kw: Any) -> None:
+            super().__init__(reference, **kw)
+            self._acc = np.zeros(self.taxels, np.float64)
+            self._iacc32 = np.zeros(self.taxels, np.int32)
+            self._b = self.reference.copy()
+            self._drift32 = np.zeros(self.taxels, np.float32)
+            c = ffi.new("te_tracker *")
+            c.taxels, c.block, c.hold_max = self.taxels, self.block, self.hold_blocks_max
+            c.alpha, c.step = self.alpha, self.step
+            c.band, c.threshold = self.band_digits, self.frame_threshold
+            # The struct points into these numpy buffers, which live as long as self.
+            c.reference = _ptr("double[]", self.reference)
+            c.offset, c.inv_scale = _ptr("double[]", self._off), _ptr("double[]", self._inv)
+            c.baseline, c.acc = _ptr("double[]", self._b), _ptr("double[]", self._acc)
+            c.iacc = _ptr("int32_t[]", self._iacc32)
+            c.drift = _ptr("float[]", self._drift32)
+            _check(lib.te_tracker_init(c), "the baseline tracker")
+            self._c = c
+
+        def _count(self, name: str) -> int:
+            return int(getattr(self._c, name))  # the state lives in the C struct
+
+        @property
+        def state(self) -> str:
+            if self._c.last_contact:
+                return "contact"
+            return "hold" if self._c.hold > 0 else "tracking"
+
+        def _reset_state(self) -> None:
+            if hasattr(self, "_c"):
+                lib.te_tracker_reset(self._c)
+
+        def push(self, frames: object) -> F32:
+            x = self._frames(frames)
+            out = np.empty(x.shape, np.float32)
+            _check(lib.te_tracker_push(self._c, from_buffer("char[]", x), _FRAME_DTYPE[x.dtype],
+                                       x.shape[0], from_buffer("float[]", out)),
+                   "the tracker push")
+            return out
+
     class Windower(_ref.Windower):  # type: ignore[no-redef]
         __doc__ = _ref.Windower.__doc__
 
@@ -227,10 +269,22 @@ else:
         def reset(self) -> None:
             lib.te_windower_reset(self._c)
 
+        @property
+        def tracker(self) -> Any:
+            return self._tracker
+
+        @tracker.setter
+        def tracker(self, value: Any) -> None:
+            self._tracker = value
+            # fused into the ring write when both are C; a numpy tracker runs first
+            fused = isinstance(value, BaselineTracker)
+            self._tr_c = value._c if fused else ffi.NULL
+            self._tr_front = value is not None and not fused
+
         def push(self, frames: object) -> Windows:
             x = frames
-            if self.tracker is not None:
-                x = self.tracker.push(x)
+            if self._tr_front:
+                x = self._tracker.push(x)
             # The daemon pushes small chunks many times a second: skip the general
             # checks when the chunk is already exactly what the core takes.
             if not (
@@ -246,9 +300,10 @@ else:
             n = x.shape[0]
             m = lib.te_windower_count(self._c, n)
             if m <= 0:
-                rc = m if m < 0 else lib.te_windower_push(
+                rc = m if m < 0 else lib.te_windower_push_tracked(
                     self._c, from_buffer("char[]", x), _FRAME_DTYPE[x.dtype], n,
-                    ffi.NULL, 0, ffi.NULL, ffi.NULL, ffi.NULL, ffi.NULL,
+                    ffi.NULL, 0, ffi.NULL, ffi.NULL, ffi.NULL, ffi.NULL, ffi.NULL, ffi.NULL,
+                    self._tr_c,
                 )
                 if rc < 0:
                     _check(rc, "the push")
@@ -261,12 +316,13 @@ else:
             above = np.empty(m, dtype=np.int64) if fused else None
             c = self._counts
             c.nonfinite = c.saturated = 0
-            rc = lib.te_windower_push_gated(
+            rc = lib.te_windower_push_tracked(
                 self._c, from_buffer("char[]", x), _FRAME_DTYPE[x.dtype], n,
                 from_buffer("float[]", data), m, from_buffer("int64_t[]", end),
                 from_buffer("uint8_t[]", spans), self._norm_c, c,  # bool: one byte each
                 self._thr_c if fused else ffi.NULL,
                 from_buffer("int64_t[]", above) if above is not None else ffi.NULL,
+                self._tr_c,
             )
             if rc < 0:
                 _check(rc, "the push")

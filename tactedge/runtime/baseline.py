@@ -11,7 +11,7 @@ so under ``"baseline"``::
                  "tau_s": 4.0,               # time constant of the slow average
                  "hold_s": 1.0,              # frozen this long after the last contact
                  "band_digits": 12.0,        # a taxel this far above its baseline stays
-                 "update_hz": 50.0,          # baseline updates per second (block means)
+                 "update_hz": 25.0,          # baseline updates per second (block means)
                  "fit": {...}}               # free JSON: how the reference was measured
 
 The runtime (:class:`~tactedge.preprocess.BaselineTracker`, C core and numpy twin)
@@ -51,7 +51,7 @@ DEFAULTS: dict[str, float] = {
     "tau_s": 4.0,
     "hold_s": 1.0,
     "band_digits": 12.0,
-    "update_hz": 50.0,
+    "update_hz": 25.0,
 }
 _KEYS = frozenset({"mode", "reference", *DEFAULTS, "fit"})
 
