@@ -61,6 +61,13 @@ class ExportOptions:
     max_accuracy_drop_pp: float = 2.0
     timing_repeats: int = 50
     memory: bool = True  # class memory of the training split, for `recalibrate --add`
+    # Baseline tracking the bundle asks the runtime for (tactedge.runtime.baseline): a
+    # partial BaselineTracking dict ({} = the defaults); None: the training run's config
+    # "baseline" if it has one. "reference" may be left out where it can be measured:
+    # "reference_from" (a dataset whose frames the gate calls no contact), else the
+    # synthetic skin's no-contact level of the training recording.
+    baseline: dict[str, Any] | None = None
+    no_baseline: bool = False  # write no "baseline" key, whatever the run's config says
 
     def __post_init__(self) -> None:
         if self.precision not in ("fp32", "int8"):
@@ -324,6 +331,7 @@ def export_prepared(
             provenance=provenance,
             report=plain_json({**report, "integrity": integrity}),
             contact=gate,
+            baseline=baseline,
             memory=memory,
         )
 
@@ -332,6 +340,7 @@ def export_prepared(
 
     say("contact gate from the training split")
     gate = _contact_gate(run)
+    baseline = _baseline(run, options, gate, geometry)
     memory = None
     if options.memory:
         say("class memory from the training split")
@@ -400,6 +409,69 @@ def _contact_gate(run: PreparedRun) -> dict[str, Any] | None:
         return None
     gate = ContactGate.fit_windows(run.calib_x[:, 0], source=run.calib_source)
     return plain_json(gate.to_dict())  # type: ignore[no-any-return]
+
+
+def _baseline(run: PreparedRun, options: ExportOptions, gate: dict[str, Any] | None,
+              geometry: Any) -> dict[str, Any] | None:
+    """The bundle's ``"baseline"`` key (:class:`~tactedge.runtime.baseline.BaselineTracking`)
+    from ``options.baseline`` or the run's config, with its reference measured where the
+    spec leaves it out; None when neither asks for tracking."""
+    from tactedge.runtime.baseline import BaselineTracking
+
+    spec = options.baseline if options.baseline is not None else run.config.get("baseline")
+    if options.no_baseline or spec is None:
+        return None
+    if not isinstance(spec, dict):
+        raise ExportError(f"baseline must be an object of tracking parameters, got {spec!r}")
+    if gate is None:
+        raise ExportError("baseline tracking needs the contact gate (it moves only while the "
+                          "gate says no contact), and this export has none")
+    spec = {"mode": "track", **spec}
+    source = spec.pop("reference_from", None)
+    if "reference" not in spec:
+        level, fit = _no_contact_level(run, geometry, gate, source)
+        spec["reference"] = [round(float(v), 3) for v in level]
+        spec["fit"] = {**fit, **spec.get("fit", {})}
+    try:
+        tracking = BaselineTracking.from_dict(spec)
+        tracking.check(geometry.taxels, geometry.rate_hz, geometry.adc_max)
+    except ConfigError as exc:
+        raise ExportError(f"baseline: {exc}") from exc
+    return plain_json(tracking.to_dict())  # type: ignore[no-any-return]
+
+
+def _no_contact_level(run: PreparedRun, geometry: Any, gate: dict[str, Any], source: Any
+                      ) -> tuple[npt.NDArray[np.float64], dict[str, Any]]:
+    """Per-taxel no-contact level (raw units) and how it was measured: the median of the
+    frames of ``source`` (a dataset) that the gate calls no contact, or, with no source,
+    the synthetic skin's level over the training recording (its generator's draws)."""
+    from tactedge.data import load_dataset
+    from tactedge.data.synth import no_contact_level
+
+    if source is not None:
+        ds = load_dataset(source)
+        frames = np.asarray(ds.samples).reshape(-1, geometry.taxels)
+        x = np.asarray(run.normalizer(frames[:, None, :]))[:, 0]  # [n, T] normalized
+        idle = frames[x.mean(axis=-1, dtype=np.float32) <= float(gate["frame_threshold"])]
+        if idle.shape[0] < geometry.rate_hz:
+            raise ExportError(
+                f"baseline reference: {Path(str(source)).name} has {idle.shape[0]} frames "
+                f"without contact; at least one second ({geometry.rate_hz:g}) is needed")
+        level = np.median(idle.astype(np.float64), axis=0)
+        return level, {"source": Path(str(source)).name, "frames": int(idle.shape[0]),
+                       "statistic": "median of the frames the gate calls no contact"}
+    meta = load_dataset(run.data_path).meta  # memory-mapped: the header is what is read
+    if meta.get("generator") != "tactedge.data.synth":
+        raise ExportError(
+            "baseline tracking needs the skin's no-contact level the model was trained at: "
+            "give a reference (baseline.reference) or a recording with frames out of "
+            "contact (baseline.reference_from / --baseline-reference)")
+    level = no_contact_level(
+        materials=int(meta["materials"]), per_class=int(meta["per_class"]),
+        seed=int(meta["seed"]), geometry=geometry, length=int(meta["length"]),
+        corpus=meta.get("corpus", "labelled"), skin=int(meta.get("skin", 0)))
+    return level, {"source": f"{Path(run.data_path).name}: the synthetic skin's no-contact "
+                             "level over the recording's days"}
 
 
 def update_metadata(

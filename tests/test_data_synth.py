@@ -175,3 +175,18 @@ def test_output_matches_the_synth_version_fingerprint() -> None:
     # tolerant of last-bit float differences between platforms, not of model changes
     assert np.allclose(means, want_means, atol=0.02), means
     assert np.allclose(stds, want_stds, atol=0.02), stds
+
+
+def test_no_contact_level_is_what_the_skin_reads_between_touches() -> None:
+    from tactedge.data import synth
+
+    g = SensorGeometry()
+    c = synth._campaign(3, 12, 4, g, 200, "labelled", 0, synth.DAY_CHANGES)
+    digits = synth._render(c.params, c.bank, g, c.n_steps, c.skin, c.days, c.day_idx)
+    onset = int(np.floor(float(c.params["t_on"].min()) * g.rate_hz))
+    assert onset >= 5
+    idle = digits[:, :onset].mean(axis=1)  # [sweeps, T]: before the contact starts
+    level = synth.no_contact_level(3, 12, 4, g, 200)
+    assert np.abs(idle.mean(axis=0) - level).max() < 0.5
+    # the level follows the recording's days: another seed, other days, another level
+    assert np.abs(synth.no_contact_level(3, 12, 5, g, 200) - level).max() > 0.5

@@ -261,3 +261,42 @@ def test_exported_bundle_carries_class_memory_for_recalibrate_add() -> None:
     r = recalibrate(parent, shots, Options(mode="add"))  # no memory given: the bundle's own
     assert r.metadata.class_names == (*pmeta.class_names, name)
     assert r.report["changed"]["kept_from_memory"] == list(pmeta.class_names)
+
+
+def test_cli_export_writes_the_baseline_key(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    from dataclasses import replace
+
+    from tactedge.cli import main
+    from tactedge.data import load_dataset, save_dataset
+    from tactedge.data.synth import no_contact_level
+    from tactedge.geometry import SensorGeometry
+
+    b = built()
+    assert "baseline" not in Bundle.load(b.fp32).metadata.to_dict()  # not asked: not written
+    out = tmp_path / "tracked.onnx"
+    assert main(["export", str(b.run), "--out", str(out), "--precision", "fp32", "--quiet",
+                 "--baseline", "track", "--baseline-hold", "2"]) == 0
+    tracking = Bundle.load(out).metadata.baseline_tracking
+    assert tracking is not None and tracking.hold_s == 2.0
+    # the smoke run trains on synthesize(5, 16, seed=3, 3×3, 150 steps): its skin's level
+    want = no_contact_level(5, 16, 3, SensorGeometry(rows=3, cols=3), 150)
+    assert np.allclose(tracking.reference, want, atol=1e-3)
+    assert "synthetic skin" in tracking.fit["source"]
+    # a recording with frames out of contact gives the reference instead
+    idle = load_dataset(b.data)
+    level = np.asarray(want).reshape(1, 1, 3, 3)
+    samples = np.broadcast_to(np.rint(level), idle.samples.shape).astype(idle.samples.dtype)
+    rec = tmp_path / "idle.tedata"
+    save_dataset(replace(idle, samples=np.ascontiguousarray(samples)), rec)
+    out2 = tmp_path / "tracked2.onnx"
+    assert main(["export", str(b.run), "--out", str(out2), "--precision", "fp32", "--quiet",
+                 "--baseline-reference", str(rec)]) == 0
+    t2 = Bundle.load(out2).metadata.baseline_tracking
+    assert t2 is not None and t2.reference == tuple(float(v) for v in np.rint(want))
+    assert t2.fit["source"] == "idle.tedata"
+    # a recording of (nearly) nothing but contact is refused with the reason
+    capsys.readouterr()
+    assert main(["export", str(b.run), "--out", str(tmp_path / "x.onnx"), "--precision", "fp32",
+                 "--quiet", "--baseline-reference", str(b.data)]) != 0
+    assert "frames without contact; at least one second" in capsys.readouterr().err
+    assert not (tmp_path / "x.onnx").exists()

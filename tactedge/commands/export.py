@@ -44,6 +44,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-memory", action="store_true",
                         help="leave out the class memory (per-class statistics of the training "
                              "split that `tactedge recalibrate --add` learns new classes against)")
+    parser.add_argument("--baseline", choices=["track", "off"], default=None,
+                        help="ask the runtime to track the skin's no-contact baseline (track) "
+                             "or not (off); default: as the training run's config says")
+    parser.add_argument("--baseline-reference", metavar="DATA",
+                        help="dataset recorded on the training skin with frames out of contact: "
+                             "their median is the tracker's reference (default for synthetic "
+                             "training data: the synthetic skin's level)")
+    parser.add_argument("--baseline-rate", type=float, default=None, metavar="DIGITS_PER_S",
+                        help="most the baseline may move per second (default 0.5)")
+    parser.add_argument("--baseline-hold", type=float, default=None, metavar="S",
+                        help="seconds the baseline stays frozen after a contact (default 1)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     parser.add_argument("--json", action="store_true", help="print the bundle report as JSON")
 
@@ -78,6 +89,18 @@ def run(args: argparse.Namespace) -> int:
         opts["min_agreement"] = args.min_agreement
     if args.no_memory:
         opts["memory"] = False
+    if args.baseline == "off":
+        opts["no_baseline"] = True
+    elif args.baseline == "track" or args.baseline_reference or args.baseline_rate is not None \
+            or args.baseline_hold is not None:
+        spec: dict[str, Any] = {}
+        if args.baseline_reference:
+            spec["reference_from"] = args.baseline_reference
+        if args.baseline_rate is not None:
+            spec["rate_digits_per_s"] = args.baseline_rate
+        if args.baseline_hold is not None:
+            spec["hold_s"] = args.baseline_hold
+        opts["baseline"] = spec
     def progress(stage: str) -> None:
         if not args.quiet:
             print(f"tactedge export: {stage} ...", file=sys.stderr, flush=True)

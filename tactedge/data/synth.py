@@ -38,7 +38,8 @@ from tactedge.data.materials import (
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
 
-__all__ = ["DAY_CHANGES", "SYNTH_VERSION", "SweepStream", "skin_gain_offset", "synthesize"]
+__all__ = ["DAY_CHANGES", "SYNTH_VERSION", "SweepStream", "no_contact_level", "skin_gain_offset",
+           "synthesize"]
 
 # Bump whenever the generated data change; recorded in every dataset's meta.
 SYNTH_VERSION = 2
@@ -265,23 +266,24 @@ def _quantize(digits: npt.NDArray[np.float32], geometry: SensorGeometry) -> npt.
     return np.clip(np.rint(digits), 0, geometry.adc_max).astype(dtype)
 
 
-def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
-               geometry: SensorGeometry | None = None, length: int = 1000,
-               corpus: Literal["labelled", "unlabelled"] = "labelled", skin: int = 0,
-               day_changes: tuple[str, ...] = DAY_CHANGES) -> Dataset:
-    """A synthetic dataset: ``materials × per_class`` sweeps ``[N, length, rows, cols]``.
+@dataclass(frozen=True, eq=False)
+class _Campaign:
+    """Every random draw of one :func:`synthesize` call, before rendering."""
 
-    ``corpus="unlabelled"``: the pretraining corpus of another set-up — other
-    materials (62 of them, ``per_class`` each; 100 gives ~6200 samples) and other
-    motions (pressing, rotating, other speeds), all labels -1.
+    bank: list[Material]
+    mat_idx: npt.NDArray[np.int64]
+    session: npt.NDArray[np.int64]
+    n_sessions: int
+    day_idx: npt.NDArray[np.int64]
+    motion: npt.NDArray[np.int64]
+    n_steps: int
+    params: dict[str, Any]
+    days: dict[str, npt.NDArray[np.float64]]
+    skin: _Skin
 
-    ``skin``: which physical skin (0, the default, is the one the shipped model was
-    trained on; another value is a replaced skin with its own per-taxel gain and offset).
 
-    ``day_changes``: which of the day-to-day changes (:data:`DAY_CHANGES`) the days
-    apply; fewer renders the same sweeps without the others, to measure what they cost.
-    """
-    geometry = geometry or SensorGeometry()
+def _campaign(materials: int, per_class: int, seed: int, geometry: SensorGeometry,
+              length: int, corpus: str, skin: int, day_changes: tuple[str, ...]) -> _Campaign:
     unknown = sorted(set(day_changes) - set(DAY_CHANGES))
     if unknown:
         raise ConfigError(f"unknown day changes {unknown}; known: {list(DAY_CHANGES)}")
@@ -315,7 +317,47 @@ def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
         days[what] = np.zeros_like(days[what]) if what == "offset" else np.ones_like(days[what])
     if not (isinstance(skin, int) and skin >= 0):
         raise ConfigError(f"skin must be a non-negative integer, got {skin!r}")
-    the_skin = _Skin.make(geometry.taxels, skin)
+    return _Campaign(bank, mat_idx, session, n_sessions, day_idx, motion, n_steps, p, days,
+                     _Skin.make(geometry.taxels, skin))
+
+
+def no_contact_level(materials: int = 36, per_class: int = 100, seed: int = 0,
+                     geometry: SensorGeometry | None = None, length: int = 1000,
+                     corpus: Literal["labelled", "unlabelled"] = "labelled", skin: int = 0,
+                     day_changes: tuple[str, ...] = DAY_CHANGES) -> npt.NDArray[np.float64]:
+    """``[T]``: the skin's no-contact level (raw units) averaged over the samples of
+    ``synthesize`` with the same arguments: its per-taxel offset plus each sample's
+    day offset. What a recording of that campaign reads between touches, and so the
+    reference of baseline tracking (``tactedge.runtime.baseline``) for a model trained
+    on it. Nothing is rendered: only the draws are repeated."""
+    geometry = geometry or SensorGeometry()
+    c = _campaign(materials, per_class, seed, geometry, length, corpus, skin, day_changes)
+    level = c.skin.offset[None, :] + c.days["offset"][c.day_idx]
+    out: npt.NDArray[np.float64] = level.mean(axis=0) * (geometry.adc_max / 255.0)
+    return out
+
+
+def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
+               geometry: SensorGeometry | None = None, length: int = 1000,
+               corpus: Literal["labelled", "unlabelled"] = "labelled", skin: int = 0,
+               day_changes: tuple[str, ...] = DAY_CHANGES) -> Dataset:
+    """A synthetic dataset: ``materials × per_class`` sweeps ``[N, length, rows, cols]``.
+
+    ``corpus="unlabelled"``: the pretraining corpus of another set-up — other
+    materials (62 of them, ``per_class`` each; 100 gives ~6200 samples) and other
+    motions (pressing, rotating, other speeds), all labels -1.
+
+    ``skin``: which physical skin (0, the default, is the one the shipped model was
+    trained on; another value is a replaced skin with its own per-taxel gain and offset).
+
+    ``day_changes``: which of the day-to-day changes (:data:`DAY_CHANGES`) the days
+    apply; fewer renders the same sweeps without the others, to measure what they cost.
+    """
+    geometry = geometry or SensorGeometry()
+    c = _campaign(materials, per_class, seed, geometry, length, corpus, skin, day_changes)
+    bank, mat_idx, session, day_idx, motion = c.bank, c.mat_idx, c.session, c.day_idx, c.motion
+    n_steps, p, days, the_skin = c.n_steps, c.params, c.days, c.skin
+    n_mat, n_sessions = len(bank), c.n_sessions
     start = (n_steps - length) // 2
     out = np.empty((mat_idx.size, length, geometry.taxels),
                    np.uint8 if geometry.adc_bits <= 8 else np.uint16)
