@@ -14,7 +14,9 @@ from pathlib import Path
 
 import pytest
 from daemon_harness import TINY_SIM, Daemon, LineClient
-from runtime_bundles import write_bundle
+from runtime_bundles import make_metadata, write_bundle
+
+from tactedge.runtime.baseline import BaselineTracking
 
 
 @pytest.fixture
@@ -280,3 +282,31 @@ def test_default_socket_paths_and_a_missing_folder(tmp_path: Path, tiny: Path) -
                      socket_path=tmp_path / "no" / "such" / "d.sock")
     assert missing.wait() == 1 and "does not exist" in missing.log()
     assert not (tmp_path / "no").exists()
+
+
+def test_status_shows_the_tracked_drift_of_each_taxel(tmp_path: Path, tiny: Path) -> None:
+    # the simulated skin reads ~18 digits between touches; a reference of 10 digits makes
+    # the tracker move up at its bounded rate while the gate (50 digits) says no contact
+    gate = {"frame_threshold": -1.0, "min_fraction": 0.95, "statistic": "mean_normalized"}
+    meta = make_metadata(contact=gate, baseline=BaselineTracking.from_levels([10.0] * 16)
+                         .to_dict())
+    tracked = write_bundle(tmp_path / "tracked.onnx", meta)
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tracked), "--status-period", "0.2")
+    try:
+        c = d.client()
+        s = c.until(lambda e: e["event"] == "status" and e["baseline"]["updates"] >= 25)
+        b = s["baseline"]
+        assert len(b["drift"]) == 16 and b["state"] in ("tracking", "contact", "hold")
+        assert b["resets"] == 0 and b["blocks"] >= b["updates"]
+        assert max(b["drift"]) > 0.2  # 25 updates at 0.5 digits/s: up to 0.5 digits
+        assert max(b["drift"]) <= 0.5 * b["updates"] / 25 + 1e-3  # never faster than the bound
+        assert c.reply("status")["status"]["baseline"]["blocks"] >= b["blocks"]
+    finally:
+        d.stop()
+    (tmp_path / "u").mkdir()
+    untracked = Daemon(tmp_path / "u", "--source", TINY_SIM, "--model", str(tiny),
+                       "--status-period", "0.2")
+    try:
+        assert untracked.client().reply("status")["status"]["baseline"] is None
+    finally:
+        untracked.stop()

@@ -524,4 +524,14 @@ class Service:
             "reloads": dict(self._reloads),
             "fuse": self.cfg.fuse,
             "predictions": self._pred_seq,
+            "baseline": _baseline_status(self.stream.tracker),
         }
+
+
+def _baseline_status(tracker: Any) -> dict[str, Any] | None:
+    """The stream's baseline tracker as the status shows it (None: the model asks for none):
+    each taxel's drift from the bundle's reference in raw digits, its state and counters."""
+    if tracker is None:
+        return None
+    return {"drift": [round(float(v), 3) for v in tracker.drift], "state": tracker.state,
+            **tracker.counters()}
