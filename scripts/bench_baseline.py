@@ -31,7 +31,7 @@ L, S, T, RATE = 1000, 250, 16, 750
 CHUNKS = (1, 8, 64, 750)
 PARAMS: dict[str, Any] = {"offset": np.full(T, 40.0), "inv_scale": np.full(T, 1 / 15),
                           "frame_threshold": 0.0, "rate_hz": float(RATE),
-                          "rate_digits_per_s": 0.5, "tau_s": 4.0, "hold_s": 1.0,
+                          "rate_digits_per_s": 0.5, "tau_s": 4.0, "hold_s": 0.5,
                           "band_digits": 12.0, "update_hz": 25.0}
 
 

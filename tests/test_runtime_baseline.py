@@ -276,3 +276,30 @@ def test_constants_follow_the_parameters() -> None:
     assert alpha == pytest.approx(1 - np.exp(-15 / 3000))
     with pytest.raises(ConfigError, match="tau_s"):
         _baseline_ref.tracker_constants(750.0, 0.5, 0.0, 1.0, 50.0)
+
+
+def test_a_reload_keeps_the_tracker_of_the_same_tracking(tmp_path: Path) -> None:
+    meta = meta_with(tracking().to_dict())
+    a = write_bundle(tmp_path / "a.onnx", meta)
+    b = write_bundle(tmp_path / "b.onnx", meta, seed=1)  # other weights, same tracking
+    c = write_bundle(tmp_path / "c.onnx", meta_with(tracking(hold_s=2.0).to_dict()))
+    plain = write_bundle(tmp_path / "p.onnx", meta_with(None))
+    clf = Classifier.load(a)
+    rng = np.random.default_rng(10)
+    stream = clf.stream(ListSource(batches_of(frames(rng, 30, REF + 4), 750)),
+                        emit_no_contact=True)
+    first = stream.tracker
+    seen = []
+    for i, _ in enumerate(stream):
+        if i == 1000:  # 150 windows a batch: each reload is taken at a later batch
+            clf.reload(b)
+        elif i == 2000:
+            clf.reload(c)
+        elif i == 3000:
+            clf.reload(plain)
+        seen.append(stream.tracker)
+    assert first is not None and first.updates > 0
+    assert seen[1500] is first  # the same tracking: it keeps following
+    assert seen[2500] is not first and seen[2500] is not None
+    assert seen[2500].hold_blocks_max == 50  # hold_s 2 at 25 Hz
+    assert seen[-1] is None  # a bundle without tracking: untracked from then on

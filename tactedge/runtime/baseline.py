@@ -9,7 +9,7 @@ so under ``"baseline"``::
                  "reference": [T numbers],   # raw units: the no-contact level of training
                  "rate_digits_per_s": 0.5,   # the most the baseline may move in a second
                  "tau_s": 4.0,               # time constant of the slow average
-                 "hold_s": 1.0,              # frozen this long after the last contact
+                 "hold_s": 0.5,              # frozen this long after the last contact
                  "band_digits": 12.0,        # a taxel this far above its baseline stays
                  "update_hz": 25.0,          # baseline updates per second (block means)
                  "fit": {...}}               # free JSON: how the reference was measured
@@ -49,7 +49,7 @@ MODES = ("track",)
 DEFAULTS: dict[str, float] = {
     "rate_digits_per_s": 0.5,
     "tau_s": 4.0,
-    "hold_s": 1.0,
+    "hold_s": 0.5,
     "band_digits": 12.0,
     "update_hz": 25.0,
 }

@@ -14,6 +14,12 @@ not in steady contact are counted (``stats.no_contact``) and never reach the
 model: the model only knows materials, so "nothing touched" must be decided
 before it is asked. ``stream(..., emit_no_contact=True)`` also yields them, as a
 :class:`Prediction` with ``label None`` and ``index -1``.
+
+When the bundle asks for baseline tracking (:mod:`tactedge.runtime.baseline`), the
+stream's frames go through the per-taxel no-contact tracker on their way into the
+windower (fused into the C ring write): the model sees every frame minus its taxels'
+drift from the bundle's reference. ``PredictionStream.tracker`` is that tracker; a
+device reset or reconnect of the source puts it back at the reference.
 """
 
 from __future__ import annotations
