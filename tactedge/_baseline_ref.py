@@ -34,8 +34,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tactedge._preprocess_ref import as_input
-from tactedge.errors import ConfigError, PreprocessError
+from tactedge._preprocess_ref import as_frames
+from tactedge.errors import ConfigError
 
 __all__ = ["BaselineTracker", "tracker_constants"]
 
@@ -198,12 +198,7 @@ class BaselineTracker:
         self._last_contact = False
 
     def _frames(self, frames: object) -> NDArray[Any]:
-        x = as_input(frames, "frames", 1)
-        if x.ndim == 1:
-            x = x.reshape(1, -1)
-        if x.ndim != 2 or x.shape[1] != self.taxels:
-            raise PreprocessError(f"frames must be [n, {self.taxels}], got {x.shape}")
-        return x
+        return as_frames(frames, self.taxels)
 
     def push(self, frames: object) -> F32:
         x = self._frames(frames)

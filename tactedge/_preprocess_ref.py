@@ -146,6 +146,16 @@ def as_input(x: object, what: str, min_ndim: int, narrow: bool = True) -> NDArra
     return np.ascontiguousarray(arr)
 
 
+def as_frames(frames: object, taxels: int) -> NDArray[Any]:
+    """Frames ``[n, taxels]`` (or one ``[taxels]``) as :func:`as_input` gives them."""
+    x = as_input(frames, "frames", 1)
+    if x.ndim == 1:
+        x = x.reshape(1, -1)
+    if x.ndim != 2 or x.shape[1] != taxels:
+        raise PreprocessError(f"frames must be [n, {taxels}], got {x.shape}")
+    return x
+
+
 def _too_few(arr: NDArray[Any], what: str, min_ndim: int) -> NoReturn:
     raise PreprocessError(f"{what} needs at least {min_ndim} dimensions, got {arr.shape}")
 
@@ -470,12 +480,7 @@ class Windower:
         return windows_in_push(self.frames_pushed, n, self.length, self.stride)
 
     def _frames(self, frames: object) -> NDArray[Any]:
-        x = as_input(frames, "frames", 1)
-        if x.ndim == 1:
-            x = x.reshape(1, -1)
-        if x.ndim != 2 or x.shape[1] != self.taxels:
-            raise PreprocessError(f"frames must be [n, {self.taxels}], got {x.shape}")
-        return x
+        return as_frames(frames, self.taxels)
 
     def _empty(self, m: int) -> Windows:
         return Windows(

@@ -28,7 +28,6 @@ training and evaluation can see what the runtime hands the model.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -37,6 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.errors import ConfigError
+from tactedge.runtime.contact import check_fit
 
 if TYPE_CHECKING:
     from tactedge._baseline_ref import BaselineTracker
@@ -93,12 +93,7 @@ class BaselineTracking:
         _number("hold_s", self.hold_s, strict=False)
         _number("band_digits", self.band_digits)
         _number("update_hz", self.update_hz)
-        if not isinstance(self.fit, dict):
-            raise ConfigError("baseline fit must be an object")
-        try:
-            json.dumps(self.fit, allow_nan=False)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"baseline fit is not plain JSON: {exc}") from exc
+        check_fit("baseline", self.fit)
 
     @property
     def taxels(self) -> int:

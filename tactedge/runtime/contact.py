@@ -31,7 +31,7 @@ import numpy.typing as npt
 from tactedge._preprocess_ref import frame_means, frames_above
 from tactedge.errors import ConfigError
 
-__all__ = ["MARGIN", "MIN_FRACTION", "PERCENTILE", "STATISTIC", "ContactGate"]
+__all__ = ["MARGIN", "MIN_FRACTION", "PERCENTILE", "STATISTIC", "ContactGate", "check_fit"]
 
 STATISTIC = "mean_normalized"
 PERCENTILE = 0.5  # of the training frames' statistic: the lightest steady contact seen
@@ -42,6 +42,17 @@ _KEYS = frozenset({"frame_threshold", "min_fraction", "statistic", "fit"})
 
 def _is_number(x: object) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def check_fit(owner: str, fit: object) -> None:
+    """:class:`ConfigError` unless ``fit`` (how ``owner``'s parameters were derived) is a
+    plain JSON object."""
+    if not isinstance(fit, dict):
+        raise ConfigError(f"{owner} fit must be an object")
+    try:
+        json.dumps(fit, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{owner} fit is not plain JSON: {exc}") from exc
 
 
 @dataclass(frozen=True)
@@ -70,12 +81,7 @@ class ContactGate:
             raise ConfigError(
                 f"contact statistic must be {STATISTIC!r}, got {self.statistic!r}"
             )
-        if not isinstance(self.fit, dict):
-            raise ConfigError("contact fit must be an object")
-        try:
-            json.dumps(self.fit, allow_nan=False)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"contact fit is not plain JSON: {exc}") from exc
+        check_fit("contact", self.fit)
 
     # -- JSON ------------------------------------------------------------------------------
 
