@@ -479,16 +479,18 @@ static void tracker_run(te_tracker *restrict tr, const void *restrict src, int32
 
 static void tracker_block(te_tracker *tr) {
     const int64_t T = tr->taxels;
-    const double K = (double)tr->block;
-    double *restrict b = tr->baseline, *restrict acc = tr->acc;
+    const double ik = tr->inv_block;
+    double *restrict b = tr->baseline, *restrict acc = tr->acc, *restrict w = tr->work;
     int32_t *restrict ia = tr->iacc;
-    const double *restrict ref = tr->reference;
-    double s = 0.0;
-    for (int64_t t = 0; t < T; t++) {
-        const double m = ((double)ia[t] + acc[t]) / K;
+    const double *restrict ref = tr->reference, *restrict off = tr->offset;
+    const double *restrict inv = tr->inv_scale;
+    for (int64_t t = 0; t < T; t++) { /* vectorizes; the in-order sum below cannot */
+        const double m = ((double)ia[t] + acc[t]) * ik;
         acc[t] = m; /* the block's mean from here on */
-        s += ((m - (b[t] - ref[t])) - tr->offset[t]) * tr->inv_scale[t];
+        w[t] = ((m - (b[t] - ref[t])) - off[t]) * inv[t];
     }
+    double s = 0.0;
+    for (int64_t t = 0; t < T; t++) s += w[t];
     s = s / (double)T;
     tr->blocks++;
     const int contact = !(s <= tr->threshold); /* NaN: contact */
@@ -529,8 +531,9 @@ int te_tracker_init(te_tracker *tr) {
         tr->hold_max < 0)
         return TE_EINVAL;
     if (!tr->reference || !tr->offset || !tr->inv_scale || !tr->baseline || !tr->iacc ||
-        !tr->acc || !tr->drift)
+        !tr->acc || !tr->work || !tr->drift)
         return TE_EINVAL;
+    if (!(tr->inv_block > 0.0) || !TE_FINITE(tr->inv_block)) return TE_EINVAL;
     if (!(tr->alpha > 0.0 && tr->alpha <= 1.0) || !(tr->step > 0.0) || !TE_FINITE(tr->step) ||
         !(tr->band > 0.0) || !TE_FINITE(tr->band) || !TE_FINITE(tr->threshold))
         return TE_EINVAL;

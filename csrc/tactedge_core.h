@@ -81,6 +81,7 @@ typedef struct {
     int64_t taxels;
     int64_t block;          /* frames per update */
     int64_t hold_max;       /* blocks frozen after a contact block */
+    double inv_block;       /* 1 / block: m = block sum * inv_block */
     double alpha;           /* slow average: b += clamp((m - b) * alpha, +-step) */
     double step;
     double band;            /* m - b above it: the taxel is pressed, not updated */
@@ -91,6 +92,7 @@ typedef struct {
     double *baseline;
     int32_t *iacc;
     double *acc;
+    double *work;           /* [taxels] scratch of the block update */
     float *drift;
     int64_t filled;         /* frames in the current block */
     int64_t hold;           /* blocks of hold left */

@@ -8,8 +8,9 @@ the stream's windower (1000 frames, stride 250, fixed normalization fused, the g
 per-frame count) twice per round, with and without the C baseline tracker fused into
 its ring write. The two take turns within every round, so a neighbour slows both
 alike. Printed per chunk size: milliseconds of CPU per second of skin data for each,
-and the tracker's share, ``(tracked - plain) / plain`` (best of the rounds, timeit's
-convention on a shared machine; medians in the JSON). The numpy twin is timed once
+and the tracker's share, ``(tracked - plain) / plain``: of the best runs (timeit's
+convention on a shared machine), of the medians, and the median of each round's own
+ratio (its two runs adjacent in time, the estimate least moved by neighbours). The numpy twin is timed once
 for scale.
 """
 
@@ -90,7 +91,11 @@ def main() -> int:
         rows.append({"chunk": chunk, "plain_ms_per_s": best["plain"],
                      "tracked_ms_per_s": best["tracked"],
                      "tracker_share": (best["tracked"] - best["plain"]) / best["plain"],
-                     "median_share": (med["tracked"] - med["plain"]) / med["plain"]})
+                     "median_share": (med["tracked"] - med["plain"]) / med["plain"],
+                     # each round's two runs are adjacent in time: their ratio cancels
+                     # the neighbours' slow changes; the median over the rounds
+                     "paired_share": statistics.median(
+                         a / b - 1 for a, b in zip(t["tracked"], t["plain"], strict=True))})
     t0 = time.process_time()
     _baseline_ref.BaselineTracker(np.full(T, 20.0), **PARAMS).push(x)
     numpy_ms = (time.process_time() - t0) * per_s
@@ -101,10 +106,12 @@ def main() -> int:
         return 0
     print(f"CPU: {doc['cpu']}; {args.seconds:g} s of 4x4 @ 750 Hz per run, best of "
           f"{args.repeats} (ms of CPU per second of skin data)")
-    print(f"{'chunk':>6} {'windower':>10} {'+tracker':>10} {'tracker share':>14} {'(median)':>9}")
+    print(f"{'chunk':>6} {'windower':>10} {'+tracker':>10} {'share (best)':>13} "
+          f"{'(medians)':>10} {'(paired)':>9}")
     for r in rows:
         print(f"{r['chunk']:>6} {r['plain_ms_per_s']:>10.3f} {r['tracked_ms_per_s']:>10.3f} "
-              f"{r['tracker_share']:>13.1%} {r['median_share']:>9.1%}")
+              f"{r['tracker_share']:>13.1%} {r['median_share']:>10.1%} "
+              f"{r['paired_share']:>9.1%}")
     print(f"numpy twin alone, 750-frame pushes: {numpy_ms:.2f} ms per second of skin data")
     return 0
 

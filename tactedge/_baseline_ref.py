@@ -17,7 +17,8 @@ frame after frame in order):
 * otherwise each taxel with ``d = m_t - b_t`` finite and ``d <= band_digits``
   moves by ``clip(d * alpha, -step, +step)``, ``alpha = 1 - exp(-K / (tau_s *
   rate_hz))`` (a slow average with time constant ``tau_s``), ``step =
-  rate_digits_per_s * K / rate_hz`` (the bounded rate). A taxel more than the band
+  rate_digits_per_s * K / rate_hz`` (the bounded rate). ``m`` is the block's sum
+  times ``1 / K`` (float64). A taxel more than the band
   above its baseline is pressed, whatever the whole frame says, and stays put.
 
 The new drift applies from the next frame on. ``reset()`` (a skin reset) puts the
@@ -114,6 +115,7 @@ class BaselineTracker:
         self.block, self.hold_blocks_max, self.alpha, self.step = tracker_constants(
             rate_hz, rate_digits_per_s, tau_s, hold_s, update_hz)
         self.rate_hz = float(rate_hz)
+        self.inv_block = 1.0 / self.block  # the block mean is the sum times this
         for a in (ref, off, inv):
             a.setflags(write=False)
         self.reference: F64 = ref
@@ -224,7 +226,7 @@ class BaselineTracker:
         return out
 
     def _block(self) -> None:
-        m = (self._iacc.astype(np.float64) + self._acc) / float(self.block)
+        m = (self._iacc.astype(np.float64) + self._acc) * self.inv_block
         dr = self._b - self.reference
         terms = ((m - dr) - self._off) * self._inv
         with np.errstate(invalid="ignore"):

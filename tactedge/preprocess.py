@@ -177,7 +177,9 @@ else:
             self._drift32 = np.zeros(self.taxels, np.float32)
             c = ffi.new("te_tracker *")
             c.taxels, c.block, c.hold_max = self.taxels, self.block, self.hold_blocks_max
-            c.alpha, c.step = self.alpha, self.step
+            c.alpha, c.step, c.inv_block = self.alpha, self.step, self.inv_block
+            self._work = np.zeros(self.taxels, np.float64)
+            c.work = _ptr("double[]", self._work)
             c.band, c.threshold = self.band_digits, self.frame_threshold
             # The struct points into these numpy buffers, which live as long as self.
             c.reference = _ptr("double[]", self.reference)
