@@ -188,5 +188,8 @@ def test_no_contact_level_is_what_the_skin_reads_between_touches() -> None:
     idle = digits[:, :onset].mean(axis=1)  # [sweeps, T]: before the contact starts
     level = synth.no_contact_level(3, 12, 4, g, 200)
     assert np.abs(idle.mean(axis=0) - level).max() < 0.5
+    per_sample = synth.no_contact_levels(3, 12, 4, g, 200)
+    assert per_sample.shape == (36, 16)
+    assert np.abs(idle - per_sample).max() < 1.5  # ~5 frames of 0.7-digit noise, per sample
     # the level follows the recording's days: another seed, other days, another level
     assert np.abs(synth.no_contact_level(3, 12, 5, g, 200) - level).max() > 0.5

@@ -38,8 +38,8 @@ from tactedge.data.materials import (
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
 
-__all__ = ["DAY_CHANGES", "SYNTH_VERSION", "SweepStream", "no_contact_level", "skin_gain_offset",
-           "synthesize"]
+__all__ = ["DAY_CHANGES", "SYNTH_VERSION", "SweepStream", "no_contact_level", "no_contact_levels",
+           "skin_gain_offset", "synthesize"]
 
 # Bump whenever the generated data change; recorded in every dataset's meta.
 SYNTH_VERSION = 2
@@ -321,19 +321,31 @@ def _campaign(materials: int, per_class: int, seed: int, geometry: SensorGeometr
                      _Skin.make(geometry.taxels, skin))
 
 
+def no_contact_levels(materials: int = 36, per_class: int = 100, seed: int = 0,
+                      geometry: SensorGeometry | None = None, length: int = 1000,
+                      corpus: Literal["labelled", "unlabelled"] = "labelled", skin: int = 0,
+                      day_changes: tuple[str, ...] = DAY_CHANGES) -> npt.NDArray[np.float64]:
+    """``[N, T]``: per sample of ``synthesize`` with the same arguments, the level (raw
+    units) its skin reads out of contact on its day: the per-taxel offset plus the day's.
+    A converged baseline tracker removes ``levels - reference`` from each sample
+    (``tactedge.runtime.baseline``; the reference of a model trained on a recording is
+    :func:`no_contact_level` of it). Nothing is rendered: only the draws are repeated."""
+    geometry = geometry or SensorGeometry()
+    c = _campaign(materials, per_class, seed, geometry, length, corpus, skin, day_changes)
+    level = c.skin.offset[None, :] + c.days["offset"][c.day_idx]
+    out: npt.NDArray[np.float64] = level * (geometry.adc_max / 255.0)
+    return out
+
+
 def no_contact_level(materials: int = 36, per_class: int = 100, seed: int = 0,
                      geometry: SensorGeometry | None = None, length: int = 1000,
                      corpus: Literal["labelled", "unlabelled"] = "labelled", skin: int = 0,
                      day_changes: tuple[str, ...] = DAY_CHANGES) -> npt.NDArray[np.float64]:
-    """``[T]``: the skin's no-contact level (raw units) averaged over the samples of
-    ``synthesize`` with the same arguments: its per-taxel offset plus each sample's
-    day offset. What a recording of that campaign reads between touches, and so the
-    reference of baseline tracking (``tactedge.runtime.baseline``) for a model trained
-    on it. Nothing is rendered: only the draws are repeated."""
-    geometry = geometry or SensorGeometry()
-    c = _campaign(materials, per_class, seed, geometry, length, corpus, skin, day_changes)
-    level = c.skin.offset[None, :] + c.days["offset"][c.day_idx]
-    out: npt.NDArray[np.float64] = level.mean(axis=0) * (geometry.adc_max / 255.0)
+    """``[T]``: :func:`no_contact_levels` averaged over the samples: what a recording of
+    that campaign reads between touches, and so the reference of baseline tracking for
+    a model trained on it."""
+    out: npt.NDArray[np.float64] = no_contact_levels(
+        materials, per_class, seed, geometry, length, corpus, skin, day_changes).mean(axis=0)
     return out
 
 
