@@ -10,8 +10,8 @@ its ring write. The two take turns within every round, so a neighbour slows both
 alike. Printed per chunk size: milliseconds of CPU per second of skin data for each,
 and the tracker's share, ``(tracked - plain) / plain``: of the best runs (timeit's
 convention on a shared machine), of the medians, and the median of each round's own
-ratio (its two runs adjacent in time, the estimate least moved by neighbours). The numpy twin is timed once
-for scale.
+ratio (its two runs adjacent in time, the estimate least moved by neighbours). The
+numpy twin is timed once for scale.
 """
 
 from __future__ import annotations
