@@ -175,25 +175,27 @@ def test_missing_fields_and_missing_gate_are_refused() -> None:
 
 
 class CountingSource(ListSource):
-    """A ListSource whose counters report a device reset before batch ``reset_at``."""
+    """A ListSource that reports a device reset (``restarts``, as FrameSource counts it)
+    with batch ``reset_at``, whose frame ``gap_at`` is the first of the new boot."""
 
-    def __init__(self, batches: list[FrameBatch], reset_at: int | None = None) -> None:
+    def __init__(self, batches: list[FrameBatch], reset_at: int | None = None,
+                 gap_at: int = 0) -> None:
         super().__init__(batches)
-        self.reset_at = reset_at
+        self.reset_at, self.gap_at = reset_at, gap_at
         self.served = 0
 
     def __iter__(self) -> Iterator[FrameBatch]:
-        for b in self.batches:
+        for i, b in enumerate(self.batches):
             self.served += 1
+            if i == self.reset_at:
+                lost = b.lost_before.copy()
+                lost[self.gap_at] = 1
+                b = FrameBatch(b.seq, b.t_device, b.t_host, b.taxels, lost)
             yield b
 
     @property
-    def counters(self) -> Any:
-        class C:
-            resets = int(self.reset_at is not None and self.served > self.reset_at)
-            reconnects = 0
-
-        return C()
+    def restarts(self) -> int:
+        return int(self.reset_at is not None and self.served > self.reset_at)
 
 
 def batches_of(x: npt.NDArray[Any], size: int) -> list[FrameBatch]:
@@ -251,15 +253,17 @@ def test_a_device_reset_resets_the_stream_tracker(tmp_path: Path) -> None:
     clf = Classifier.load(write_bundle(tmp_path / "m.onnx", meta))
     rng = np.random.default_rng(8)
     x = frames(rng, 20, REF + 5)
-    src = CountingSource(batches_of(x, 750), reset_at=15)
+    src = CountingSource(batches_of(x, 750), reset_at=15, gap_at=300)
     stream = clf.stream(src)
     list(stream)
     tr = stream.tracker
     assert tr is not None and tr.resets == 1
-    # reset at batch 15 (frame 11250): the drift is what 5 s of tracking make of +5
+    # the reset comes with batch 15, at its discontinuity (frame 15 * 750 + 300): the
+    # drift is what the rest of the recording makes of +5 from the reference
     fresh = make_tracker(tracking(), NORM, THRESHOLD, RATE)
-    fresh.push(x[15 * 750 :])
+    fresh.push(x[15 * 750 + 300 :])
     assert np.array_equal(tr.drift, fresh.drift)
+    assert stream.stats.gaps == 1
 
 
 def test_an_untracked_bundle_streams_as_before(tmp_path: Path) -> None:
@@ -303,3 +307,19 @@ def test_a_reload_keeps_the_tracker_of_the_same_tracking(tmp_path: Path) -> None
     assert seen[2500] is not first and seen[2500] is not None
     assert seen[2500].hold_blocks_max == 50  # hold_s 2 at 25 Hz
     assert seen[-1] is None  # a bundle without tracking: untracked from then on
+
+
+def test_a_simulated_skin_reboot_resets_the_tracker(tmp_path: Path) -> None:
+    from tactedge.sources import open_sensor
+
+    meta = meta_with(tracking().to_dict())
+    clf = Classifier.load(write_bundle(tmp_path / "m.onnx", meta))
+    with open_sensor("sim://?material=1&seed=3&speed=max&faults=reset@3000") as src:
+        stream = clf.stream(src)
+        tracker = stream.tracker
+        assert tracker is not None
+        while src.restarts == 0 or stream.stats.frames < 6000:
+            stream.poll(0.5)
+        c = src.counters
+        assert src.restarts == c.resets + c.reconnects == 1
+        assert tracker.resets == 1 and stream.stats.gaps == 1

@@ -351,6 +351,7 @@ class PredictionStream(Iterator[Prediction]):
         self._refused: _Serving | None = None  # a reloaded model this source cannot feed
         self._tracker = self._make_tracker(self._serving.bundle.metadata)
         self._resets_seen = self._source_resets() if self._tracker is not None else 0
+        self._reset_pending = False
         from tactedge.preprocess import softmax_argmax
 
         self._softmax = softmax_argmax
@@ -389,6 +390,11 @@ class PredictionStream(Iterator[Prediction]):
         """The baseline tracker this stream applies (None: the bundle asks for none)."""
         return self._tracker
 
+    def _take_reset(self) -> None:
+        self._reset_pending = False
+        if self._tracker is not None:
+            self._tracker.reset()
+
     def _make_tracker(self, meta: BundleMetadata) -> BaselineTracker | None:
         tracking, gate = meta.baseline_tracking, meta.contact_gate
         if tracking is None or gate is None:
@@ -408,11 +414,10 @@ class PredictionStream(Iterator[Prediction]):
 
     def _source_resets(self) -> int:
         """Device resets and reconnects the source has counted (a new boot of the skin,
-        or maybe another skin: the tracked baseline no longer holds)."""
-        counters = getattr(self._source, "counters", None)
-        if counters is None:
-            return 0
-        return int(getattr(counters, "resets", 0)) + int(getattr(counters, "reconnects", 0))
+        or maybe another skin: the tracked baseline no longer holds): ``FrameSource.
+        restarts``, read every batch; 0 for a source that counts neither."""
+        restarts = getattr(self._source, "restarts", None)
+        return restarts if isinstance(restarts, int) else 0
 
     def _run(self) -> Generator[Prediction, None, None]:
         stats = self.stats
@@ -473,10 +478,13 @@ class PredictionStream(Iterator[Prediction]):
         if self._tracker is not None:
             resets = self._source_resets()
             if resets != self._resets_seen:
-                # The skin restarted within this batch (its first discontinuity, or
-                # before it): its old no-contact level no longer holds.
+                # The skin restarted within this batch, at its first discontinuity (the
+                # decoder marks one at every reset and reconnect): from there on its
+                # old no-contact level no longer holds.
                 self._resets_seen = resets
-                self._tracker.reset()
+                self._reset_pending = True
+                if not lost.any():
+                    self._take_reset()
         if not lost.any():  # nearly every batch: one run of frames, nothing lost before it
             classified = self._segment(batch, 0, batch.taxels, out)
         else:
@@ -485,6 +493,8 @@ class PredictionStream(Iterator[Prediction]):
             starts = [0, *[int(c) for c in cuts if c > 0], n]
             classified = 0
             for a, b in zip(starts[:-1], starts[1:], strict=True):
+                if lost[a] > 0 and self._reset_pending:
+                    self._take_reset()
                 if lost[a] > 0 and self._windower.frames_pushed > 0:
                     self._windower.mark_gap()
                     stats.gaps += 1

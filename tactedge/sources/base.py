@@ -122,6 +122,13 @@ class FrameSource:
         return SourceCounters(**self._decoder.counters.as_dict(), **self._extra)
 
     @property
+    def restarts(self) -> int:
+        """Device resets plus reconnects so far: a consumer that keeps state about the
+        skin itself (the baseline tracker) starts over when this grows. Cheap enough to
+        read every batch, unlike :attr:`counters` (a snapshot of every counter)."""
+        return self._decoder.counters.resets + self._extra["reconnects"]
+
+    @property
     def closed(self) -> bool:
         return self._closed
 
