@@ -1,8 +1,10 @@
 """Run ``tactedge daemon`` as a real process, with a fake systemd notify socket.
 
 Waiting is done on events, never on sleeps: the daemon's ``READY=1`` on the
-notify socket says it listens; lines on the socket say what it does. Every wait
-has a generous deadline that only guards against a hang.
+notify socket says it listens (:func:`wait_ready`, the one readiness signal every
+daemon fixture waits on, for a process and for a :class:`ServiceThread` alike);
+lines on the socket say what it does. Every wait has a generous deadline that only
+guards against a hang.
 """
 
 from __future__ import annotations
@@ -17,7 +19,10 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from tactedge.daemon.service import Service
 
 HANG_S = 60.0  # a hang guard, not a timing assertion
 
@@ -32,6 +37,7 @@ class NotifyListener:
         self.path = path
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(str(path))
+        os.chmod(path, 0o666)  # a daemon run as another uid (setpriv) can send to it too
         self.sock.settimeout(0.2)
         self.messages: list[str] = []
         self._cond = threading.Condition()
@@ -71,12 +77,80 @@ class NotifyListener:
         self.sock.close()
 
 
+def until(pred: Callable[[], bool]) -> None:
+    """Wait for ``pred()`` (state another thread changes; checked every 5 ms)."""
+    end = time.monotonic() + HANG_S
+    while not pred():
+        assert time.monotonic() < end, "never happened"
+        time.sleep(0.005)
+
+
+def wait_ready(notify: NotifyListener, alive: Callable[[], bool],
+               log: Callable[[], str] = lambda: "", start: int = 0) -> int:
+    """Wait for ``READY=1`` from a daemon that is ``alive()``: the daemon sends it once
+    its socket listens (the socket file appears only then), so a client may connect
+    at once. Returns the message's index; fails at once if the daemon died first."""
+    end = time.monotonic() + HANG_S
+    while True:
+        try:
+            return notify.wait_for(lambda m: m.startswith("READY=1"), 0.5, start=start)
+        except AssertionError:
+            pass
+        if not alive():
+            raise AssertionError(f"daemon ended before READY=1: {log()}")
+        if time.monotonic() > end:
+            raise AssertionError(f"daemon not ready: {log()}")
+
+
+class ServiceThread:
+    """A :class:`~tactedge.daemon.service.Service` run in a thread of this process (its
+    real loop, socket and skin), started and waited for like a daemon process."""
+
+    def __init__(self, svc: Service, tmp: Path) -> None:
+        from tactedge.daemon.notify import Notifier
+
+        self.svc = svc
+        self.notify = NotifyListener(tmp / f"notify-{time.monotonic_ns()}.sock")
+        svc.notifier = Notifier(str(self.notify.path))
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, name="service-under-test")
+        self.thread.start()
+        wait_ready(self.notify, self.thread.is_alive, lambda: repr(self.error))
+
+    def _run(self) -> None:
+        try:
+            self.svc._run()
+        except BaseException as exc:  # noqa: BLE001 - reported by wait_ready / stop
+            self.error = exc
+
+    def stop(self) -> None:
+        self.svc.request_stop()
+        self.thread.join(HANG_S)
+        self.notify.close()
+        assert not self.thread.is_alive(), "the service did not stop"
+        assert self.error is None, self.error
+
+
+def connect_when_serving(path: Path, alive: Callable[[], bool], log: Callable[[], str]
+                         = lambda: "") -> LineClient:
+    """For a daemon without a notify socket: its ``hello`` line is the readiness signal.
+    The socket file appears only once it listens, so this polls for the file alone."""
+    end = time.monotonic() + HANG_S
+    while not path.exists():
+        assert alive(), f"daemon ended before it served: {log()}"
+        assert time.monotonic() < end, f"daemon never served: {log()}"
+        time.sleep(0.02)
+    return LineClient(path)
+
+
 class Daemon:
     """One ``tactedge daemon`` process."""
 
     def __init__(self, tmp: Path, *args: str, env: dict[str, str] | None = None,
                  wait_ready: bool = True, socket_path: Path | None = None,
-                 watchdog_usec: int | None = 100_000, explicit_socket: bool = True) -> None:
+                 watchdog_usec: int | None = 100_000, explicit_socket: bool = True,
+                 prefix: tuple[str, ...] = (), preexec: Callable[[], None] | None = None
+                 ) -> None:
         self.socket = socket_path or tmp / "d.sock"
         self.notify = NotifyListener(tmp / f"notify-{time.monotonic_ns()}.sock")
         e = dict(os.environ)
@@ -88,24 +162,17 @@ class Daemon:
         self.stderr_path = tmp / f"daemon-{time.monotonic_ns()}.log"
         self._stderr = open(self.stderr_path, "wb")  # noqa: SIM115 - closed in wait()
         where = ["--socket", str(self.socket)] if explicit_socket else []
-        argv = [sys.executable, "-m", "tactedge", "daemon", *where, *args]
-        self.proc = subprocess.Popen(argv, env=e, stdout=subprocess.DEVNULL, stderr=self._stderr)
+        # prefix: a wrapper the daemon is exec'd through (a syscall filter, another uid)
+        argv = [*prefix, sys.executable, "-m", "tactedge", "daemon", *where, *args]
+        self.proc = subprocess.Popen(argv, env=e, stdout=subprocess.DEVNULL, stderr=self._stderr,
+                                     preexec_fn=preexec)
         self.t_start = time.monotonic()
         if wait_ready:
             self.wait_ready()
 
     def wait_ready(self) -> None:
-        end = time.monotonic() + HANG_S
-        while True:
-            try:
-                self.notify.wait_for(lambda m: m.startswith("READY=1"), 0.5)
-                return
-            except AssertionError:
-                pass
-            if self.proc.poll() is not None:
-                raise AssertionError(f"daemon exited {self.proc.returncode}: {self.log()}")
-            if time.monotonic() > end:
-                raise AssertionError(f"daemon not ready: {self.log()}")
+        wait_ready(self.notify, lambda: self.proc.poll() is None,
+                   lambda: f"exit {self.proc.returncode}: {self.log()}")
 
     def log(self) -> str:
         return self.stderr_path.read_text(errors="replace")[-3000:]

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
-from daemon_harness import HANG_S, TINY_SIM, Daemon
+from daemon_harness import TINY_SIM, Daemon, connect_when_serving
 from runtime_bundles import make_metadata, model_bytes, write_bundle
 
 from tactedge.geometry import SensorGeometry
@@ -54,14 +54,7 @@ def test_without_notify_socket_everything_is_silent(tmp_path: Path) -> None:
     tiny = write_bundle(tmp_path / "m.onnx")
     d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny),
                env={"NOTIFY_SOCKET": ""}, wait_ready=False)
-    c = None
-    end = time.monotonic() + HANG_S
-    while c is None:
-        try:
-            c = d.client()
-        except OSError:
-            assert time.monotonic() < end and d.proc.poll() is None, d.log()
-            time.sleep(0.05)
+    c = connect_when_serving(d.socket, lambda: d.proc.poll() is None, d.log)
     assert c.hello["event"] == "hello"
     assert d.stop() == 0
     assert d.notify.messages == [] and "cannot notify" not in d.log()

@@ -8,8 +8,6 @@ import os
 import socket
 import stat
 import struct
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -221,24 +219,19 @@ def test_a_killed_daemon_leaves_a_socket_the_next_one_takes(tmp_path: Path, tiny
 
 
 def test_the_daemon_never_imports_torch_or_onnx(tmp_path: Path, tiny: Path) -> None:
-    sock = tmp_path / "d.sock"
-    code = f"""
-import os, signal, sys, threading, time
-from tactedge.cli import main
-def check():
-    while not os.path.exists({str(sock)!r}):
-        time.sleep(0.05)
-    bad = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'onnx'))
-    print('LOADED=' + ','.join(bad) + ';RUNTIME=' + str('onnxruntime' in sys.modules), flush=True)
-    os.kill(os.getpid(), signal.SIGTERM)
-threading.Thread(target=check, daemon=True).start()
-sys.exit(main(['daemon', '--source', {TINY_SIM!r}, '--model', {str(tiny)!r},
-               '--socket', {str(sock)!r}]))
-"""
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120)
-    assert out.returncode == 0, out.stderr
-    assert "LOADED=;RUNTIME=True" in out.stdout
+    """Seen from outside, once it is READY and has classified: the extension modules a
+    process has imported are mapped in it (torch's libtorch, onnx's onnx_cpp2py_export;
+    onnxruntime's pybind module proves the check sees imports at all)."""
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
+    try:
+        d.client().until(lambda e: e["event"] == "prediction")
+        maps = Path(f"/proc/{d.proc.pid}/maps").read_text()
+    finally:
+        assert d.stop() == 0
+    libs = {Path(line.split()[-1]).name for line in maps.splitlines() if ".so" in line}
+    assert any(n.startswith("onnxruntime_pybind11_state") for n in libs)
+    bad = sorted(n for n in libs if n.startswith(("libtorch", "onnx_cpp2py_export", "_C.")))
+    assert bad == []
 
 
 def test_fuse_publishes_fused_decisions(tmp_path: Path, tiny: Path) -> None:
