@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import ctypes
 import json
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from daemon_harness import TINY_SIM
+from daemon_harness import TINY_SIM, ServiceThread, until
 from runtime_bundles import write_bundle
 
 from tactedge.daemon import service as service_mod
@@ -110,7 +109,8 @@ def test_only_a_reload_that_read_a_file_trims_the_heap(
         assert not r["ok"] and "ONNX" in r["error"]
         assert len(trims) == 1
         assert reload("other.onnx")["ok"] and len(trims) == 2
-        assert len(_Server.events) == 5  # every attempt is still told to the clients
+        # every file read is told to the clients; names refused unread only to their sender
+        assert len(_Server.events) == 2
     finally:
         svc.source.close()
 
@@ -127,23 +127,20 @@ def test_reloads_while_serving_leave_no_resident_heap_behind(
     svc = service_mod.Service(DaemonConfig(
         source="sim://?material=3&seed=7", model=str(default_model_path()),
         socket=str(tmp_path / "d.sock"), stride=75))
-    runner = threading.Thread(target=svc._run)
-    runner.start()
+    runner = ServiceThread(svc, tmp_path)  # returns once READY=1 came
     try:
-        deadline = time.monotonic() + 30
-        while not (tmp_path / "d.sock").exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(2.0)  # serving, settled
+        # settled: serving for a while (a count of windows, whatever the machine's speed)
+        until(lambda: svc._pred_seq >= 40)
         before = _rss_mb()
         for n in range(1, 4):
             svc._hup = True
-            while svc._reloads["ok"] < n and time.monotonic() < deadline:
-                time.sleep(0.05)
-            time.sleep(1.5)  # past the settled trim
+            until(lambda: svc._reloads["ok"] >= n)  # noqa: B023 - called at once
+            # past the settled trim: both trims of this reload done, then a few windows
+            until(lambda: svc._release_at is None and svc._trim_at is None)
+            at = svc._pred_seq
+            until(lambda: svc._pred_seq >= at + 10)  # noqa: B023
         assert svc._reloads == {"ok": 3, "failed": 0, "superseded": 0}
         grown = _rss_mb() - before
     finally:
-        svc.request_stop()
-        runner.join(10)
-    assert not runner.is_alive()
+        runner.stop()
     assert grown < 8.0, f"RSS grew {grown:.1f} MB over three reloads"

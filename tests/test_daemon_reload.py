@@ -15,7 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from daemon_harness import HANG_S, LineClient
+from daemon_harness import HANG_S, LineClient, ServiceThread
+from daemon_harness import until as until_true
 from runtime_bundles import write_bundle
 
 from tactedge.daemon.config import DaemonConfig
@@ -48,12 +49,7 @@ class Held:
             return real(path)
 
         self.svc._reloader._prepare = held
-        self.runner = threading.Thread(target=self.svc._run)
-        self.runner.start()
-        end = time.monotonic() + HANG_S
-        while not self.socket.exists():
-            assert time.monotonic() < end and self.runner.is_alive(), "service did not start"
-            time.sleep(0.02)
+        self.runner = ServiceThread(self.svc, tmp)  # returns once READY=1 came
 
     def client(self, events: str = "[]") -> LineClient:
         """A client subscribed to ``events`` (default: replies only)."""
@@ -66,9 +62,7 @@ class Held:
 
     def stop(self) -> None:
         self.gate.set()
-        self.svc.request_stop()
-        self.runner.join(HANG_S)
-        assert not self.runner.is_alive()
+        self.runner.stop()
 
 
 @pytest.fixture
@@ -82,13 +76,6 @@ def held(tmp_path: Path) -> Iterator[Held]:
 
 def reply_of(c: LineClient) -> dict[str, Any]:
     return c.until(lambda e: e["event"] == "reply")
-
-
-def until_true(pred: Any) -> None:
-    end = time.monotonic() + HANG_S
-    while not pred():
-        assert time.monotonic() < end, "never happened"
-        time.sleep(0.005)
 
 
 def nothing_for(c: LineClient, seconds: float) -> bool:
@@ -225,16 +212,13 @@ def test_what_a_client_sends_behind_its_reload_gets_one_reply_each(held: Held) -
     held.wait_calls(1)
     lines = [f'{{"request": "status", "id": {i}}}' if i % 2 else "{not json" for i in range(80)]
     a.send("\n".join(lines))
-    # 64 wait behind the reload's reply; the 16 beyond are answered at once, as busy
-    early = [a.read() for _ in range(16)]
-    assert all(not e["ok"] for e in early)
-    assert [e["id"] for e in early if "id" in e] == list(range(65, 80, 2))
-    assert all("busy" in e["error"] for e in early if "id" in e)
+    # all of them wait behind the reload's reply (what is beyond MAX_IN_FLIGHT waits
+    # unread in the socket): nothing comes before it, not even a refusal
     assert nothing_for(a, 0.3)
     held.gate.set()
     r = a.read()
     assert (r["request"], r["id"], r["ok"]) == ("reload", "r", True)
-    late = [a.read() for _ in range(64)]
-    assert [e.get("id") for e in late] == [i if i % 2 else None for i in range(64)]
+    late = [a.read() for _ in range(80)]
+    assert [e.get("id") for e in late] == [i if i % 2 else None for i in range(80)]
     assert all(e["ok"] == bool(i % 2) for i, e in enumerate(late))
     assert nothing_for(a, 0.3)  # one reply per request, no more

@@ -19,6 +19,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "EVENTS",
+    "MAX_IN_FLIGHT",
     "MAX_REQUEST_BYTES",
     "PROTOCOL_VERSION",
     "REQUESTS",
@@ -34,6 +35,9 @@ __all__ = [
 PROTOCOL_VERSION = 1
 # A request line longer than this (without its newline) is refused, never buffered.
 MAX_REQUEST_BYTES = 4096
+# A client's requests awaiting replies, at most: beyond, the daemon reads no more of them
+# until it has taken its replies (flow control on the socket, never a refusal).
+MAX_IN_FLIGHT = 64
 EVENTS = ("prediction", "status", "model")  # what a client can subscribe to
 REQUESTS = ("status", "reload", "subscribe")
 _ARGS = {"status": frozenset(), "reload": frozenset({"model"}),
@@ -187,22 +191,30 @@ def parse_request(line: bytes) -> Request:
         raise RequestError("request is not UTF-8") from exc
     if not text:
         raise RequestError("empty request")
+    # The reply names the kind whenever it could be read: the word, or a known "request"
+    # in an object that parsed (docs/daemon-protocol.md §4.5).
     if text[0] in "{[":
-        doc = _json_object(text)
+        doc = _json_object(text, None)
         kind = doc.pop("request", None)
     else:
         kind, _, rest = text.partition(" ")
         if kind not in REQUESTS:
             raise RequestError(f"unknown request {kind[:40]!r} (known: {', '.join(REQUESTS)})")
-        doc = _json_object(rest) if rest.strip() else {}
-        if "request" in doc:
-            raise RequestError("give the request kind once (as the word or as 'request')")
+        doc = _json_object(rest, kind) if rest.strip() else {}
+    known = kind if isinstance(kind, str) and kind in REQUESTS else None
     rid = doc.pop("id", None)
     if rid is not None and (isinstance(rid, bool) or not isinstance(rid, (str, int))):
-        raise RequestError("'id' must be a string or an integer")
-    if not isinstance(kind, str) or kind not in REQUESTS:
-        raise RequestError(f"unknown request {kind!r} (known: {', '.join(REQUESTS)})",
+        raise RequestError("'id' must be a string or an integer", known)
+    if text[0] not in "{[" and "request" in doc:
+        raise RequestError("give the request kind once (as the word or as 'request')", known,
+                           rid)
+    if known is None:
+        shown = kind[:40] if isinstance(kind, str) else kind
+        if not isinstance(shown, (str, int, float, bool, type(None))):
+            shown = type(kind).__name__  # a list or an object: not echoed whole
+        raise RequestError(f"unknown request {shown!r} (known: {', '.join(REQUESTS)})",
                            None, rid)
+    kind = known
     unknown = sorted(set(doc) - _ARGS[kind])
     if unknown:
         raise RequestError(f"{kind}: unknown argument(s) {', '.join(unknown)}", kind, rid)
@@ -217,15 +229,16 @@ def parse_request(line: bytes) -> Request:
     return Request(kind, doc, rid)
 
 
-def _json_object(text: str) -> dict[str, Any]:
+def _json_object(text: str, kind: str | None) -> dict[str, Any]:
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise RequestError(f"malformed JSON: {exc.msg} at column {exc.colno}") from exc
+        raise RequestError(f"malformed JSON: {exc.msg} at column {exc.colno}", kind) from exc
     except (ValueError, RecursionError) as exc:  # e.g. nesting deeper than the parser goes
-        raise RequestError("malformed JSON") from exc
+        raise RequestError("malformed JSON", kind) from exc
     if not isinstance(doc, dict):
-        raise RequestError("a request must be a JSON object")
+        what = "its arguments" if kind else "a request"
+        raise RequestError(f"{what} must be a JSON object", kind)
     return doc
 
 

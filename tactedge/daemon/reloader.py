@@ -18,11 +18,16 @@ The rules, which bound what any number of requests can cost:
 - a request of the model being prepared waits for the next preparation too (the
   file may have changed after the running one began to read it);
 - a pending reload starts no sooner than ``min_interval`` seconds after the last one
-  finished: a flood of requests costs at most one preparation per interval.
+  finished: a flood of requests costs at most one preparation per interval;
+- a preparation that takes longer than ``timeout`` seconds (a file on a hung mount,
+  a bundle that makes onnxruntime spin) is refused and left behind: its thread's
+  result is dropped, and at most :data:`MAX_ABANDONED` such threads may still run
+  before further reloads are refused at once.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -32,9 +37,11 @@ from typing import Any
 
 from tactedge.errors import TactedgeError
 
-__all__ = ["MIN_INTERVAL_S", "ReloadJob", "Reloader"]
+__all__ = ["MAX_ABANDONED", "MIN_INTERVAL_S", "PREPARE_TIMEOUT_S", "ReloadJob", "Reloader"]
 
 MIN_INTERVAL_S = 0.5  # from the end of one preparation to the start of the next
+PREPARE_TIMEOUT_S = 30.0  # a preparation still running then is refused (the shipped model: ms)
+MAX_ABANDONED = 2  # preparations given up on whose threads still run
 
 
 @dataclass
@@ -59,10 +66,14 @@ class Reloader:
     ``on_start(job)`` is called on the loop when a preparation starts."""
 
     def __init__(self, prepare: Callable[[Path], Any], on_start: Callable[[ReloadJob], None],
-                 min_interval: float = MIN_INTERVAL_S) -> None:
+                 min_interval: float = MIN_INTERVAL_S,
+                 timeout: float = PREPARE_TIMEOUT_S) -> None:
         self._prepare = prepare
         self._on_start = on_start
         self.min_interval = min_interval
+        self.timeout = timeout
+        self._started_at = 0.0
+        self._abandoned: list[threading.Thread] = []
         self.running: ReloadJob | None = None
         self.pending: ReloadJob | None = None
         self._thread: threading.Thread | None = None
@@ -105,9 +116,18 @@ class Reloader:
             if self._thread is not None:
                 self._thread.join()
                 self._thread = None
+            finished = job
+        elif job is not None and now - self._started_at > self.timeout:
+            if self._thread is not None:
+                self._abandoned.append(self._thread)  # it writes to `job`, nobody reads it
+                self._thread = None
+            finished = dataclasses.replace(
+                job, prepared=None, done=True,
+                error=f"preparing the bundle took longer than {self.timeout:g} s; refused "
+                      "(the file may sit on a hung mount)")
+        if finished is not None:
             self.running = None
             self._next_start = now + self.min_interval
-            finished = job
         self._start_due(now)
         return finished
 
@@ -116,6 +136,13 @@ class Reloader:
             job, self.pending = self.pending, None
             self.running = job
             self._on_start(job)
+            self._started_at = now
+            self._abandoned = [t for t in self._abandoned if t.is_alive()]
+            if len(self._abandoned) >= MAX_ABANDONED:
+                job.error = (f"{len(self._abandoned)} earlier preparations still hang; "
+                             "refused without reading (restart the daemon)")
+                job.done = True  # collected by the next step, like any finished job
+                return
             self._thread = threading.Thread(target=self._run, args=(job,), daemon=True,
                                             name="tactedge-reload")
             self._thread.start()

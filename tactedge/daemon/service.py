@@ -16,6 +16,7 @@ import logging
 import os
 import queue
 import signal
+import stat
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -26,21 +27,29 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+# Everything the serving path uses is imported here, before the first client: an import
+# opens files, and a lazy one under descriptor exhaustion (EMFILE) once stopped the daemon.
+import tactedge.preprocess  # noqa: F401 - the classifier's per-window imports, done now
+import tactedge.runtime.saturation  # noqa: F401 - imported by every bundle load
 from tactedge._heap import trim
 from tactedge._version import __version__
 from tactedge.daemon import protocol
 from tactedge.daemon.config import DaemonConfig, default_socket_path
+from tactedge.daemon.limits import LogBudget
 from tactedge.daemon.notify import Notifier
 from tactedge.daemon.reloader import Reloader, ReloadJob
-from tactedge.daemon.server import SocketServer, bind_socket
-from tactedge.errors import DaemonError, TactedgeError
+from tactedge.daemon.server import SocketServer, bind_socket, check_descriptors
+from tactedge.errors import BundleError, DaemonError, TactedgeError
+from tactedge.runtime.bundle import Bundle, default_model_path
+from tactedge.runtime.classifier import Classifier
+from tactedge.runtime.fusion import DecisionFusion
+from tactedge.sources import open_sensor
 
 if TYPE_CHECKING:
-    from tactedge.runtime.classifier import Classifier, Prediction, PredictionStream
-    from tactedge.runtime.fusion import DecisionFusion
+    from tactedge.runtime.classifier import Prediction, PredictionStream
     from tactedge.sources.base import FrameSource
 
-__all__ = ["POLL_S", "Service", "release_memory", "resolve_model_name"]
+__all__ = ["POLL_S", "Service", "read_bundle_file", "release_memory", "resolve_model_name"]
 
 log = logging.getLogger(__name__)
 
@@ -53,9 +62,7 @@ _LATENCY_SAMPLES = 20_000  # per status period, at most (memory bound at any fra
 # so the new one's fall into the heap). Without the second trim the first three reloads of
 # the shipped model left 19 MB resident in a serving process (docs/daemon.md).
 TRIM_AFTER_RELOAD_S = 5.0
-# Requests a client sends while its reload is prepared wait for its reply (replies come in
-# request order); beyond this many, they are refused as from a backed-up daemon.
-_HELD_MAX = 64
+_NAME_MAX = 255  # bytes in one file name (Linux NAME_MAX)
 
 
 def resolve_model_name(models_dir: str | None, name: str) -> Path:
@@ -66,16 +73,51 @@ def resolve_model_name(models_dir: str | None, name: str) -> Path:
     """
     if models_dir is None:
         raise DaemonError("reload by name needs --models-dir (none is configured)")
+    shown = repr(name) if len(name) <= 80 else repr(name[:60]) + f"... ({len(name)} characters)"
     if (not name or "/" in name or "\\" in name or "\0" in name or name in (".", "..")
             or name.startswith(".")):
-        raise DaemonError(f"model name {name!r} must be a plain file name inside --models-dir")
-    root = Path(models_dir).resolve()
-    path = (root / name).resolve()
-    if path.parent != root:
-        raise DaemonError(f"model {name!r} leads outside --models-dir; refused")
-    if not path.is_file():
-        raise DaemonError(f"no model {name!r} in {root}")
+        raise DaemonError(f"model name {shown} must be a plain file name inside --models-dir")
+    try:
+        size = len(name.encode("utf-8"))
+    except UnicodeEncodeError:  # a lone surrogate ("\ud800"): no file can have that name
+        raise DaemonError(f"model name {shown} is not valid Unicode text") from None
+    if size > _NAME_MAX:
+        raise DaemonError(f"model name {shown} is longer than a file name can be "
+                          f"({_NAME_MAX} bytes)")
+    try:
+        root = Path(models_dir).resolve()
+        path = (root / name).resolve()
+        if path.parent != root:
+            raise DaemonError(f"model {shown} leads outside --models-dir; refused")
+        if not path.is_file():
+            raise DaemonError(f"no model {shown} in {root}")
+    except OSError as exc:  # an unsearchable folder (EACCES), a symlink loop, ...
+        raise DaemonError(f"cannot look for model {shown} in {models_dir}: "
+                          f"{exc.strerror or exc}") from exc
     return path
+
+
+def read_bundle_file(path: Path) -> bytes:
+    """The bytes of the bundle at ``path``, which must be a regular file.
+
+    Opened without blocking and checked before reading: a FIFO (or a device) at the
+    model path once made a reload wait for a writer for ever, and every later reload
+    with it."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+    except FileNotFoundError:
+        raise BundleError(f"no bundle at {path}") from None
+    except OSError as exc:
+        raise BundleError(f"cannot open bundle {path}: {exc.strerror or exc}") from None
+    with open(fd, "rb", closefd=True) as f:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise BundleError(f"{path} is not a regular file (a FIFO, device, socket or "
+                              "folder); refused")
+        try:
+            return f.read()
+        except OSError as exc:
+            raise BundleError(f"cannot read bundle {path}: {exc.strerror or exc}") from None
 
 
 def _pct(values: deque[float]) -> dict[str, float | None]:
@@ -104,7 +146,8 @@ class Service:
     def __init__(self, cfg: DaemonConfig, notifier: Notifier | None = None) -> None:
         self.cfg = cfg
         self.notifier = notifier or Notifier.from_env()
-        self._requests: queue.Queue[tuple[int, protocol.Request | bytes]] = queue.Queue(256)
+        # Unbounded by its type, bounded by the server: MAX_IN_FLIGHT per client at most
+        self._requests: queue.Queue[tuple[int, protocol.Request | bytes]] = queue.Queue()
         self._stop = False
         self._hup = False
         self._pred_seq = 0
@@ -121,6 +164,7 @@ class Service:
         self._connected = True
         self._down_since: float | None = None
         self._trim_at: float | None = None  # the settled trim after a reload is due then
+        self._logs = LogBudget()  # what one client's requests may write to the log
         self.started = time.monotonic()
 
     # -- setup -------------------------------------------------------------------------
@@ -128,15 +172,12 @@ class Service:
     def _model_path(self) -> Path:
         if self.cfg.model is not None:
             return Path(self.cfg.model)
-        from tactedge.runtime.bundle import default_model_path
-
         return default_model_path()
 
     def _open(self) -> tuple[Classifier, FrameSource, PredictionStream]:
-        from tactedge.runtime.classifier import Classifier
-        from tactedge.sources import open_sensor
-
-        clf = Classifier.load(self._model_path(), threads=self.cfg.threads)
+        path = self._model_path()
+        clf = Classifier(Bundle.from_bytes(read_bundle_file(path), threads=self.cfg.threads,
+                                           path=path))
         source = open_sensor(self.cfg.source, reconnect=True)
         try:
             stream = clf.stream(source, self.cfg.stride, emit_no_contact=True)
@@ -151,8 +192,6 @@ class Service:
     def _fusion(self) -> DecisionFusion | None:
         if self.cfg.fuse <= 1:
             return None
-        from tactedge.runtime.fusion import DecisionFusion
-
         return DecisionFusion(self.cfg.fuse, self._stride(), self.clf.class_names)
 
     def _make_hello(self) -> bytes:
@@ -197,6 +236,7 @@ class Service:
                 signal.signal(s, h)
 
     def _run(self) -> int:
+        check_descriptors(self.cfg.max_clients)
         self.clf, self.source, self.stream = self._open()
         self.fusion = self._fusion()
         self._hello = self._make_hello()
@@ -207,7 +247,8 @@ class Service:
                 "XDG_RUNTIME_DIR")
             folder = "create" if under_manager else "private"
         try:
-            sock = bind_socket(path, self.cfg.group, folder=folder)
+            sock = bind_socket(path, self.cfg.group, folder=folder,
+                               backlog=self.cfg.max_clients)
         except BaseException:
             self.source.close()
             raise
@@ -306,13 +347,9 @@ class Service:
 
     # -- requests, reload --------------------------------------------------------------
 
-    def _enqueue(self, cid: int, req: protocol.Request | bytes) -> bool:
-        """From the I/O thread: hand a request to this loop (False when it is backed up)."""
-        try:
-            self._requests.put_nowait((cid, req))
-        except queue.Full:
-            return False
-        return True
+    def _enqueue(self, cid: int, req: protocol.Request | bytes) -> None:
+        """From the I/O thread: hand a request to this loop."""
+        self._requests.put_nowait((cid, req))
 
     def _answer_requests(self) -> None:
         # Nearly always nothing: a look at the queue's deque (atomic under the GIL) spares
@@ -328,13 +365,37 @@ class Service:
             held = self._held.get(cid)
             if held is None:
                 self._answer(cid, req, self._asked)
-            elif len(held) < _HELD_MAX:
-                held.append((self._asked, req))  # answered after its reload's reply
-            else:  # one reply per request still, out of order as from a backed-up daemon
-                self.server.send_to(cid, req if isinstance(req, bytes) else protocol.reply(
-                    req.kind, req.id, False, "the daemon is busy; try again"))
+            else:  # answered after its reload's reply (at most MAX_IN_FLIGHT wait)
+                held.append((self._asked, req))
 
     def _answer(self, cid: int, req: protocol.Request | bytes, asked: int) -> None:
+        """One reply to ``req``, whatever happens: a handler's unexpected exception is
+        this request's failure (answered, logged), never the daemon's."""
+        try:
+            self._answer_one(cid, req, asked)
+        except Exception as exc:  # noqa: BLE001 - a request must never stop the daemon
+            assert isinstance(req, protocol.Request)  # a refusal's answer cannot raise
+            self._request_failed(cid, req, exc)
+
+    def _request_failed(self, cid: int, req: protocol.Request, exc: Exception) -> None:
+        ok, held_back = self._logs.take(("failed", cid))
+        if ok:
+            log.error("request %r of client %d failed%s", req.kind, cid,
+                      f" ({held_back} more not logged)" if held_back else "",
+                      exc_info=(type(exc), exc, exc.__traceback__))
+        if req.kind == "reload" and self._awaits_reload(cid, req.id):
+            return  # its reply comes with its preparation's end
+        self.server.send_to(cid, protocol.reply(
+            req.kind, req.id, False, f"the daemon could not answer this request "
+            f"({type(exc).__name__}: {str(exc)[:200]})"))
+        if req.kind == "reload" and cid in self._held:
+            self._release(cid)
+
+    def _awaits_reload(self, cid: int, rid: Any) -> bool:
+        jobs = (self._reloader.running, self._reloader.pending)
+        return any((cid, rid) in job.waiters for job in jobs if job is not None)
+
+    def _answer_one(self, cid: int, req: protocol.Request | bytes, asked: int) -> None:
         if isinstance(req, bytes):  # a refusal, kept in order with the other replies
             self.server.send_to(cid, req)
         elif req.kind == "subscribe":
@@ -389,7 +450,8 @@ class Service:
 
     def _prepare_model(self, path: Path) -> Any:
         """In the reload thread: load, check against the skin, run once; no swap."""
-        return self.clf.prepare(path, geometry=self.source.geometry)
+        return self.clf.prepare(path, geometry=self.source.geometry,
+                                data=read_bundle_file(path))
 
     def _reload(self, name: str | None, origin: str,
                 waiters: Sequence[tuple[int, Any]] = (), asked: int = 0) -> None:
@@ -401,9 +463,7 @@ class Service:
             path = self._model_path() if name is None else resolve_model_name(
                 self.cfg.models_dir, name)
         except TactedgeError as exc:
-            self.notifier.reloading()
-            job = ReloadJob(name, origin, Path(), list(waiters))
-            self._finish_reload(job, str(exc), read=False)
+            self._refuse_name(name, waiters, str(exc))
             return
         lost, winner = self._reloader.request(name, origin, path, waiters, asked)
         if lost is not None:
@@ -416,6 +476,22 @@ class Service:
                      lost.origin, what(winner))
             self._reply_reloads(lost.waiters, False,
                                 f"superseded by a later reload request of {what(winner)}")
+
+    def _refuse_name(self, name: str | None, waiters: Sequence[tuple[int, Any]],
+                     why: str) -> None:
+        """A name refused before any file is read: its reply alone. Nothing is announced
+        (no RELOADING=1 / READY=1, no model event: nothing changed for anyone else), and
+        what it logs is bounded per client: a loop of refused names costs its sender
+        only its replies."""
+        self._reloads["failed"] += 1
+        cid = waiters[0][0] if waiters else None
+        ok, held_back = self._logs.take(("refused", cid))
+        if ok:
+            log.warning("reload of %s refused%s: %s",
+                        "the configured model" if name is None else "a name",
+                        f" ({held_back} more from this client not logged)" if held_back
+                        else "", why)
+        self._reply_reloads(waiters, False, why)
 
     def _step_reloads(self) -> None:
         """Collect a finished preparation (and start a waiting one when it is due)."""
@@ -431,32 +507,34 @@ class Service:
             if self.fusion is not None:
                 self.fusion.stride = self._stride()
                 self.fusion.set_classes(self.clf.class_names)
-        self._finish_reload(job, job.error, read=True)
+        self._finish_reload(job, job.error)
 
-    def _finish_reload(self, job: ReloadJob, why: str | None, read: bool) -> None:
+    def _finish_reload(self, job: ReloadJob, why: str | None) -> None:
         """Count, log and tell everyone: the model event, then each requester's reply."""
         ok = why is None
         self._reloads["ok" if ok else "failed"] += 1
         digest = self.clf.bundle.digest[:12]
-        if ok:
-            log.info("reloaded (%s): model now %s", job.origin, digest)
-        else:
-            log.warning("reload (%s) refused, model %s keeps serving: %s", job.origin,
-                        digest, why)
+        key = ("prepared", job.waiters[0][0] if job.waiters else None)
+        logged, held_back = (True, 0) if job.origin != "request" else self._logs.take(key)
+        more = f" ({held_back} more reloads of this client not logged)" if held_back else ""
+        if logged and ok:
+            log.info("reloaded (%s): model now %s%s", job.origin, digest, more)
+        elif logged:
+            log.warning("reload (%s) refused, model %s keeps serving%s: %s", job.origin,
+                        digest, more, why)
         doc: dict[str, Any] = {"event": "model", "ok": ok, "origin": job.origin,
                                "requested": job.name,
                                "model": protocol.model_info(self.clf.bundle)}
         if why is not None:
             doc["reason"] = why
-        if read:
-            # A file was read (served or refused): hand its memory back, right after
-            # the next publish. Not for a name refused before any file is opened: the
-            # collection and trim take 6 ms of this loop (p50) and return heap the loop
-            # re-touches at once (a client asking four times a second kept RSS sawing by
-            # 3.5 MB in the soak).
-            now = time.monotonic()
-            self._release_at = now
-            self._trim_at = now + TRIM_AFTER_RELOAD_S
+        # A file was read (served or refused): hand its memory back, right after
+        # the next publish. Never for a name refused before any file is opened: the
+        # collection and trim take 6 ms of this loop (p50) and return heap the loop
+        # re-touches at once (a client asking four times a second kept RSS sawing by
+        # 3.5 MB in the soak).
+        now = time.monotonic()
+        self._release_at = now
+        self._trim_at = now + TRIM_AFTER_RELOAD_S
         self._hello = self._make_hello()
         self.server.publish("model", protocol.encode(doc))
         self.notifier.ready(self._status_text())

@@ -30,6 +30,7 @@ import threading
 import time
 from collections.abc import Generator, Iterable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -211,14 +212,17 @@ class Classifier:
         return self.swap(self.prepare(path, geometry=geometry))
 
     def prepare(
-        self, path: str | os.PathLike[str], *, geometry: SensorGeometry | None = None
+        self, path: str | os.PathLike[str], *, geometry: SensorGeometry | None = None,
+        data: bytes | None = None,
     ) -> PreparedModel:
         """The first half of :meth:`reload`, which changes nothing: load, validate,
         check against ``geometry`` and run once the bundle at ``path``, for
         :meth:`swap`. Raises like :meth:`reload`. Safe to call from another thread
         while this classifier serves (the daemon prepares off its serving loop, which
-        then only swaps)."""
-        bundle = Bundle.load(path, threads=self.bundle.threads)
+        then only swaps). ``data``: the file's bytes, when the caller has read them."""
+        threads = self.bundle.threads
+        bundle = (Bundle.load(path, threads=threads) if data is None
+                  else Bundle.from_bytes(data, threads=threads, path=Path(path)))
         if geometry is not None:
             bundle.check_geometry(geometry)
         return _serving(bundle)
