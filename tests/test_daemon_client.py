@@ -150,3 +150,128 @@ def test_the_shell_example(tmp_path: Path, tiny: Path) -> None:
         proc.wait(HANG_S)
     finally:
         assert d.stop() == 0
+
+
+# -- issue: the client trusts only a socket folder that is its user's -----------------------
+
+
+FAKE_UID = 4_242_424  # a uid nobody has: its /tmp fallback folder is this test's alone
+
+
+class FakeDaemon:
+    """What another local user could put at the fallback path: it says hello."""
+
+    def __init__(self, path: Path) -> None:
+        import socket as so
+
+        self.sock = so.socket(so.AF_UNIX, so.SOCK_STREAM)
+        self.sock.bind(str(path))
+        self.sock.listen(4)
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                c, _ = self.sock.accept()
+            except OSError:
+                return
+            c.sendall(b'{"event":"hello","protocol":1,"pid":1,"model":{}}\n')
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.fixture
+def fallback(monkeypatch: pytest.MonkeyPatch) -> Any:
+    import os
+
+    if Path("/run/tactedge/tactedge.sock").exists():
+        pytest.skip("a system daemon's socket exists: the client would use it first")
+    for var in ("TACTEDGE_SOCKET", "XDG_RUNTIME_DIR", "RUNTIME_DIRECTORY"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setattr(os, "getuid", lambda: FAKE_UID)
+    folder = Path(f"/tmp/tactedge-{FAKE_UID}")
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(mode=0o700)
+    fake = FakeDaemon(folder / "tactedge.sock")
+    try:
+        yield folder
+    finally:
+        fake.close()
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def test_the_client_refuses_a_fallback_folder_someone_else_made(fallback: Path) -> None:
+    import os
+
+    assert os.stat(fallback).st_uid != FAKE_UID  # made by "another user"
+    with pytest.raises(DaemonError, match=f"belongs to uid {os.stat(fallback).st_uid}"):
+        tactedge.DaemonClient(reconnect=False)
+    with pytest.raises(DaemonError, match="belongs to uid"):  # waiting would not help
+        tactedge.DaemonClient(reconnect=True, reconnect_timeout=HANG_S)
+
+
+def test_the_client_refuses_a_fallback_folder_open_to_others(fallback: Path) -> None:
+    import os
+
+    if os.geteuid() != 0:
+        pytest.skip("giving the folder to the test's fake uid needs root")
+    os.chown(fallback, FAKE_UID, -1)
+    fallback.chmod(0o755)
+    with pytest.raises(DaemonError, match="open to others"):
+        tactedge.DaemonClient(reconnect=False)
+    fallback.chmod(0o700)  # now it is "ours" and closed: the client connects
+    with tactedge.DaemonClient(reconnect=False) as client:
+        assert client.hello["pid"] == 1
+
+
+# -- requests reconnect too; a refusal over the limit says why ------------------------------
+
+
+def test_a_request_after_a_daemon_restart_reconnects(tmp_path: Path, tiny: Path) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
+    client = tactedge.DaemonClient(d.socket, backoff=0.05, backoff_max=0.2, timeout=HANG_S,
+                                   reconnect_timeout=HANG_S)
+    try:
+        assert client.status()["clients"]["connected"] == 1
+        assert d.stop() == 0
+        again = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
+        try:
+            body = client.status()  # no events() iterated: the request itself reconnects
+            assert client.hello["pid"] == again.proc.pid and client.connects == 2
+            assert body["clients"]["accepted"] == 1
+        finally:
+            assert again.stop() == 0
+    finally:
+        client.close()
+
+
+def test_a_client_over_the_limit_is_told_the_daemons_reason(tmp_path: Path,
+                                                            tiny: Path) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--max-clients", "1")
+    try:
+        first = d.client()
+        with pytest.raises(DaemonError, match=r"refused the connection: too many clients \(1\)"):
+            tactedge.DaemonClient(d.socket, reconnect=False)
+        first.close()
+    finally:
+        assert d.stop() == 0
+
+
+def test_watch_says_what_it_waits_for(tmp_path: Path) -> None:
+    import select
+
+    absent = tmp_path / "absent.sock"
+    proc = subprocess.Popen([sys.executable, "-m", "tactedge", "watch", str(absent)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        ready, _, _ = select.select([proc.stderr], [], [], HANG_S)
+        assert ready, "watch said nothing while it waited"
+        line = proc.stderr.readline()
+        assert f"waiting for the daemon at {absent}" in line, line
+        assert proc.poll() is None  # and goes on waiting
+    finally:
+        proc.terminate()
+        proc.wait(HANG_S)

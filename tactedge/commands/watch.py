@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 __all__ = ["add_arguments", "run"]
@@ -75,8 +76,12 @@ def run(args: argparse.Namespace) -> int:
     seen = 0
     pred: dict[str, Any] | None = None
     status: dict[str, Any] | None = None
+    def waiting(path: Path, why: str) -> None:  # on stderr: stdout stays the view / events
+        print(f"tactedge watch: waiting for the daemon at {path} ({why})", file=sys.stderr,
+              flush=True)
+
     with DaemonClient(args.socket, reconnect=not args.no_reconnect,
-                      probabilities=args.probabilities) as client:
+                      probabilities=args.probabilities, on_wait=waiting) as client:
         if args.json:
             print(json.dumps(client.hello), flush=True)
         try:

@@ -10,7 +10,8 @@
             print(pred["label"], pred["confidence"])
 
 It reconnects (with backoff) when the daemon restarts, and re-sends the
-subscription; ``hello`` then describes the new daemon.
+subscription; ``hello`` then describes the new daemon. A request whose reply the
+old daemon never sent is sent again to the new one.
 """
 
 from __future__ import annotations
@@ -21,12 +22,12 @@ import os
 import socket
 import time
 from collections import deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
 
-from tactedge.daemon.config import default_socket_path
+from tactedge.daemon.config import check_private_dir, default_socket_path, fallback_socket_path
 from tactedge.errors import DaemonError
 
 __all__ = ["DaemonClient"]
@@ -47,6 +48,12 @@ class DaemonClient:
     ``events`` / ``probabilities``: the subscription (sent on every connect).
     ``timeout``: how long one read may wait for the daemon before DaemonError
     (None: forever; the daemon sends status at least once a period).
+    ``on_wait(path, reason)``: called when a connect fails and the client starts waiting
+    for the daemon (once per wait), e.g. to tell a user what it waits for.
+
+    The per-user fallback socket in /tmp (no ``$TACTEDGE_SOCKET``, no
+    ``$XDG_RUNTIME_DIR``) is used only in a folder that is this user's and closed to
+    others, as the daemon requires: anyone can create that folder first.
     """
 
     def __init__(
@@ -60,8 +67,11 @@ class DaemonClient:
         events: Sequence[str] | None = None,
         probabilities: bool = False,
         timeout: float | None = None,
+        on_wait: Callable[[Path, str], None] | None = None,
     ) -> None:
         self.path = Path(path) if path is not None else default_socket_path(for_client=True)
+        self._private = path is None and self.path == fallback_socket_path()
+        self._on_wait = on_wait
         self.reconnect = reconnect
         self.reconnect_timeout = reconnect_timeout
         self._backoff = (backoff, backoff_max)
@@ -85,9 +95,20 @@ class DaemonClient:
         except (OSError, DaemonError) as exc:
             if not self.reconnect:
                 raise DaemonError(f"cannot reach the daemon at {self.path}: {exc}") from exc
-            self._reconnect()
+            self._reconnect(exc)
+
+    def _trusted(self) -> None:
+        """Refuse the /tmp fallback folder unless it is ours and closed (never retried:
+        a folder someone else made does not become ours by waiting)."""
+        if self._private:
+            why = check_private_dir(self.path.parent)
+            if why is not None:
+                raise DaemonError(f"not connecting to {self.path}: {why}; another user could "
+                                  "serve fake predictions there (set TACTEDGE_SOCKET or "
+                                  "XDG_RUNTIME_DIR)")
 
     def _connect(self) -> None:
+        self._trusted()
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
         try:
             sock.settimeout(self.timeout if self.timeout is not None else 10.0)
@@ -99,6 +120,10 @@ class DaemonClient:
         self._sock, self._buf = sock, bytearray()
         self._pending.clear()
         hello = self._read_event()
+        if hello.get("event") == "error":  # e.g. over its --max-clients
+            self.close()
+            raise DaemonError(f"the daemon at {self.path} refused the connection: "
+                              f"{hello.get('error')}")
         if hello.get("event") != "hello":
             self.close()
             raise DaemonError(f"{self.path}: expected hello, got {hello.get('event')!r}")
@@ -110,7 +135,7 @@ class DaemonClient:
         self.connects += 1
         if self._events is not None or self._probabilities:
             # what came before the subscription applied is not what was asked for: dropped
-            self._request("subscribe", self._subscription(), keep=False)
+            self._request("subscribe", self._subscription(), keep=False, resend=False)
 
     def _subscription(self) -> dict[str, Any]:
         args: dict[str, Any] = {"probabilities": self._probabilities}
@@ -118,20 +143,30 @@ class DaemonClient:
             args["events"] = self._events
         return args
 
-    def _reconnect(self) -> None:
+    def _reconnect(self, why: BaseException | None = None) -> None:
         self.close()
         delay, start = self._backoff[0], time.monotonic()
+        told = False
         while True:
+            if why is not None and not told:
+                told = True
+                reason = str(why) or type(why).__name__
+                log.info("waiting for the daemon at %s: %s", self.path, reason)
+                if self._on_wait is not None:
+                    self._on_wait(self.path, reason)
             if (self.reconnect_timeout is not None
                     and time.monotonic() - start > self.reconnect_timeout):
                 raise DaemonError(f"the daemon at {self.path} did not come back within "
-                                  f"{self.reconnect_timeout:g} s")
+                                  f"{self.reconnect_timeout:g} s"
+                                  + (f" (last: {why})" if why is not None else ""))
+            self._trusted()
             try:
                 self._connect()
                 log.info("connected to the daemon at %s", self.path)
                 return
             except (OSError, DaemonError) as exc:
                 log.debug("daemon not reachable yet: %s", exc)
+                why = exc
                 self.close()
             time.sleep(delay)
             delay = min(delay * 2, self._backoff[1])
@@ -189,7 +224,7 @@ class DaemonClient:
                 if not self.reconnect:
                     self.close()
                     raise DaemonError(f"lost the daemon at {self.path}") from None
-                self._reconnect()
+                self._reconnect(ConnectionResetError("the daemon went away"))
                 continue
             if ev.get("event") == "bye":
                 self.close()  # the daemon is stopping; the next read waits for the next one
@@ -214,14 +249,33 @@ class DaemonClient:
 
     # -- requests ----------------------------------------------------------------------
 
-    def _request(self, kind: str, args: dict[str, Any] | None = None, keep: bool = True
-                 ) -> Event:
+    def _request(self, kind: str, args: dict[str, Any] | None = None, keep: bool = True,
+                 resend: bool = True) -> Event:
+        """Send one request and wait for its reply. With reconnect on (and ``resend``), a
+        daemon that goes away first (restart, ``bye``) is waited for as :meth:`events`
+        does, and the request sent again to the next one."""
+        while True:
+            if self._sock is None:
+                if not (self.reconnect and resend):
+                    raise ConnectionResetError("not connected to the daemon")
+                self._reconnect(ConnectionResetError("not connected"))
+            try:
+                ev = self._exchange(kind, args, keep)
+            except OSError:
+                self.close()
+                if not (self.reconnect and resend):
+                    raise
+                continue
+            if ev is not None:
+                return ev
+
+    def _exchange(self, kind: str, args: dict[str, Any] | None, keep: bool) -> Event | None:
+        """One request on the current connection: its reply, or None if the daemon said
+        ``bye`` first (it is stopping; the reply will not come)."""
+        assert self._sock is not None
         rid = self._next_id
         self._next_id += 1
         doc = {"request": kind, "id": rid, **(args or {})}
-        if self._sock is None:
-            self._reconnect()
-        assert self._sock is not None
         self._sock.sendall(json.dumps(doc).encode() + b"\n")
         held: list[Event] = []
         while True:
@@ -230,6 +284,12 @@ class DaemonClient:
                 if keep:
                     self._pending.extend(held)  # events that came meanwhile, for iteration
                 return ev
+            if ev.get("event") == "bye":
+                self.close()
+                if keep:
+                    self._pending.extend(held)
+                    self._pending.append(ev)
+                return None
             held.append(ev)
             if len(held) > 10_000:
                 raise DaemonError(f"no reply to {kind!r} from the daemon")

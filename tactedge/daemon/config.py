@@ -20,7 +20,8 @@ from typing import Any, cast
 
 from tactedge.errors import ConfigError
 
-__all__ = ["SOCKET_NAME", "DaemonConfig", "default_socket_path", "load_toml"]
+__all__ = ["SOCKET_NAME", "DaemonConfig", "check_private_dir", "default_socket_path",
+           "fallback_socket_path", "load_toml"]
 
 SOCKET_NAME = "tactedge.sock"
 # The AF_UNIX sun_path limit on Linux (108 bytes with the trailing NUL).
@@ -124,6 +125,13 @@ def default_socket_path(*, for_client: bool = False) -> Path:
     xdg = os.environ.get("XDG_RUNTIME_DIR")
     if xdg:
         return Path(xdg) / "tactedge" / SOCKET_NAME
+    return fallback_socket_path()
+
+
+def fallback_socket_path() -> Path:
+    """The per-user socket in /tmp, used when neither systemd nor a session gives a folder.
+    Anyone can create a folder there first: daemon and client both check it
+    (:func:`private_dir`, :func:`check_private_dir`)."""
     return Path(f"/tmp/tactedge-{os.getuid()}") / SOCKET_NAME
 
 
@@ -131,13 +139,27 @@ def private_dir(folder: Path) -> None:
     """Create ``folder`` (0700) if missing; refuse one that is not ours or open to others."""
     try:
         folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-        st = os.lstat(folder)
     except OSError as exc:
         raise ConfigError(f"cannot create the socket folder {folder}: {exc.strerror}") from exc
+    why = check_private_dir(folder)
+    if why is not None:
+        raise ConfigError(f"{why}; not putting the socket there (set XDG_RUNTIME_DIR or "
+                          "--socket)")
+
+
+def check_private_dir(folder: Path) -> str | None:
+    """Why ``folder`` cannot be trusted with the socket (it is not a real folder, not this
+    user's, or open to others), or None when it can, or does not exist yet."""
+    try:
+        st = os.lstat(folder)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        return f"cannot inspect {folder}: {exc.strerror}"
     if not stat.S_ISDIR(st.st_mode):
-        raise ConfigError(f"{folder} is not a folder (a symlink?); not putting the socket there")
-    if st.st_uid != os.getuid() or st.st_mode & 0o077:
-        raise ConfigError(
-            f"{folder} belongs to someone else or is open to others; refusing it "
-            "(set XDG_RUNTIME_DIR or --socket)"
-        )
+        return f"{folder} is not a folder (a symlink?)"
+    if st.st_uid != os.getuid():
+        return f"{folder} belongs to uid {st.st_uid}, not to this user ({os.getuid()})"
+    if st.st_mode & 0o077:
+        return f"{folder} is open to others (mode {stat.S_IMODE(st.st_mode):04o}, not 0700)"
+    return None
