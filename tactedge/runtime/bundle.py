@@ -63,7 +63,17 @@ def _ort() -> Any:
     # A core dependency, imported on first use so that `import tactedge` stays light.
     import onnxruntime
 
+    global _TELEMETRY_OFF
+    if not _TELEMETRY_OFF:
+        # No telemetry from a robot: onnxruntime's (on by default on some builds) also
+        # tries to store a device ID under $HOME, and warns on every start of a service
+        # whose home is read-only or hidden (systemd's ProtectHome=yes).
+        onnxruntime.disable_telemetry_events()
+        _TELEMETRY_OFF = True
     return onnxruntime
+
+
+_TELEMETRY_OFF = False
 
 
 # The most windows one session call takes (callers split larger batches). onnxruntime
