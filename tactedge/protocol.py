@@ -264,6 +264,9 @@ class Decoder:
         buf += data
         fast = self._fast_stream(buf, t_host)
         acc = _Accumulator()
+        # frames of this call already taken by the vectorized path: the call's batch holds
+        # them, so a relearn waits for the next call (PROTOCOL.md §9.6)
+        acc.held = fast is not None and len(fast) > 0
         c = self.counters
         pos = 0
         end = len(buf)
@@ -361,7 +364,7 @@ class Decoder:
         _, _, flags, fmt_i, n, _, t, boot, period, seq32, t32 = HEADER.unpack_from(r)
         fmt = _FORMATS[fmt_i]
         if t != self._taxels or fmt is not self._fmt:
-            if not self._relayout(t, fmt, not acc.rows):
+            if not self._relayout(t, fmt, not acc.rows and not acc.held):
                 c.wrong_layout += 1
                 return True
         c.reports += 1
@@ -486,9 +489,10 @@ class Decoder:
 class _Accumulator:
     """Collects accepted reports of one call and builds the batch with a few numpy ops."""
 
-    __slots__ = ("payloads", "rows", "aligned")
+    __slots__ = ("payloads", "rows", "aligned", "held")
 
     def __init__(self) -> None:
+        self.held = False  # the call's batch already holds frames from elsewhere
         self.payloads: list[bytes] = []
         # per report: n, first, seq of first delivered, t0, period, lost_before, t_host
         self.rows: list[tuple[int, int, int, int, int, int, float]] = []

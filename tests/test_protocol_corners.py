@@ -309,3 +309,25 @@ def test_replaying_a_dataset_no_report_could_carry_is_refused_at_open(tmp_path: 
     save_dataset(ds, tmp_path / "slow.tds")
     with pytest.raises(SourceError, match="cannot carry this dataset's frames: .*period"):
         ReplaySource(tmp_path / "slow.tds", speed=None)
+
+
+def test_an_unpinned_bulk_decoder_never_mixes_layouts_in_one_call() -> None:
+    """§9.6 on a bulk stream: frames of the current layout (the vectorized run at the start
+    of the call), a garbage byte, then RELEARN_AFTER valid frames of another layout, all in
+    one feed_stream call. The call's batch holds the old layout; the relearn waits for the
+    next call, whose first report of the new layout starts the new stream."""
+    from tactedge.protocol import _FAST_MIN
+
+    dec = Decoder()
+    dec.feed_stream(b"".join(_bulk(s) for s in range(0, 4, 2)), 0.0)  # the layout is learnt
+    old = [_bulk(s) for s in range(4, 4 + 2 * (_FAST_MIN + 2), 2)]
+    new = [frame_bulk(rep(100 + i, n=1, taxels=6, pad=False)) for i in range(RELEARN_AFTER)]
+    b = dec.feed_stream(b"".join(old) + b"\x00" + b"".join(new), 0.0)
+    c = dec.counters
+    assert b.taxels.shape[1] == T and len(b) == 2 * len(old)
+    assert (c.relearns, c.wrong_layout, c.garbage_bytes) == (0, RELEARN_AFTER, 1)
+    after = dec.feed_stream(frame_bulk(rep(100 + RELEARN_AFTER, n=1, taxels=6, pad=False)),
+                            0.0)
+    assert after.taxels.shape == (1, 6) and after.lost_before[0] == 1
+    assert (c.relearns, c.wrong_layout) == (1, RELEARN_AFTER)
+    assert c.frames == 4 + 2 * len(old) + 1  # delivered frames, each counted once

@@ -63,3 +63,38 @@ def test_any_sequence_of_mutations(ops: list[tuple[str, int]]) -> None:
 def test_benchmark_runs_and_reports_ratios() -> None:
     out = fuzz.bench(200)
     assert out["frames"] == 400 and out["hid_x_sensor_rate"] > 0 and out["bulk_x_sensor_rate"] > 0
+
+
+@given(st.lists(st.tuples(st.sampled_from(("a", "b", "garbage", "sync")), st.integers(0, 12)),
+                min_size=1, max_size=12),
+       st.lists(st.integers(1, 4000), max_size=6))
+def test_an_unpinned_bulk_decoder_takes_any_mix_of_layouts_without_raising(
+        runs: list[tuple[str, int]], cuts: list[int]) -> None:
+    """Runs of frames of two layouts, garbage bytes and false syncs, cut anywhere: the
+    decoder never raises, each call's batch holds one layout (PROTOCOL.md §9.6), and
+    every frame it delivers is counted once."""
+    from tactedge.protocol import encode_report, frame_bulk
+
+    seq = {"a": 0, "b": 1000}
+    stream = bytearray()
+    for kind, n in runs:
+        if kind == "garbage":
+            stream += bytes(range(7, 7 + n))
+        elif kind == "sync":
+            stream += b"\xa5\x5a" * max(n, 1)
+        else:
+            taxels = 16 if kind == "a" else 6
+            for _ in range(n):
+                x = np.full((2, taxels), seq[kind] % 200, np.uint8)
+                stream += frame_bulk(encode_report(seq[kind], seq[kind] * 1333, x, boot_id=7,
+                                                   period_us=1333))
+                seq[kind] += 2
+    dec = Decoder()
+    delivered = 0
+    at = 0
+    for cut in [*sorted(cuts), len(stream)]:
+        b = dec.feed_stream(bytes(stream[at:max(at, cut)]), 0.0)
+        at = max(at, cut)
+        assert b.taxels.ndim == 2 and b.taxels.shape[0] == len(b)
+        delivered += len(b)
+    assert dec.counters.frames == delivered

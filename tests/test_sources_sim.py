@@ -260,3 +260,27 @@ def test_injected_counters_account_for_every_numbered_frame(framing: str, extra:
         assert inj.frames == (c.frames + inj.dropped_frames + inj.corrupted_frames
                               + inj.overflow_frames)
         assert inj.reports * s.firmware.fpr + inj.overflow_frames == inj.frames
+
+
+def test_a_corrupted_report_always_differs_from_what_was_sent() -> None:
+    """Two flips of one byte can cancel; the report then arrived intact though counted
+    corrupt, and `injected` no longer matched the decoder's counts. Every corruption
+    changes the report (a few in 10,000 did not, with 1-3 independent flips)."""
+    src = sim("corrupt:1.0")
+    try:
+        report = src.firmware.next_report()
+        same = sum(src._corrupt(report) == report for _ in range(30_000))
+    finally:
+        src.close()
+    assert same == 0
+
+
+@pytest.mark.slow
+def test_the_books_balance_exactly_under_heavy_corruption() -> None:
+    with sim("corrupt:0.3", seed=11) as src:
+        while src.injected.reports < 40_000:
+            src.read(1.0)
+        c, inj = src.counters, src.injected
+        assert c.crc_errors + c.malformed == inj.corrupted  # each one refused, none intact
+        assert inj.frames == (c.frames + inj.dropped_frames + inj.corrupted_frames
+                              + inj.overflow_frames)

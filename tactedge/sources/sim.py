@@ -289,8 +289,15 @@ class SimSource(FrameSource):
         buf = bytearray(report)
         # only the meaningful bytes: HID padding after the CRC is ignored by any reader
         size = len(buf) if self.firmware.framing == "bulk" else min(len(buf), self._used_bytes())
+        flips: dict[int, int] = {}
+        last = 0
         for _ in range(int(self._rng.integers(1, 4))):
-            buf[int(self._rng.integers(size))] ^= int(self._rng.integers(1, 256))
+            at, last = int(self._rng.integers(size)), int(self._rng.integers(1, 256))
+            flips[at] = flips.get(at, 0) ^ last
+        # Two flips of one byte can cancel: the report would be counted corrupt yet arrive
+        # intact, and the books (injected.frames against what was decoded) would not add up.
+        for at, mask in flips.items():
+            buf[at] ^= mask or last
         return bytes(buf)
 
     def _used_bytes(self) -> int:
