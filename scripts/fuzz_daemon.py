@@ -171,6 +171,11 @@ class Figures:
     rss_ready_mb: float | None = None  # at READY=1
     rss_start_mb: float | None = None  # after the first round (warm: sessions, buffers)
     rss_end_mb: float | None = None
+    # RSS after each round; a sample may fall inside a reload, while a second session is
+    # alive: the lowest of the first and of the last ten rounds compare like with like
+    rss_rounds_mb: list[float] = field(default_factory=list)
+    rss_floor_first_mb: float | None = None
+    rss_floor_last_mb: float | None = None
     seconds: float = 0.0
     failures: list[str] = field(default_factory=list)
 
@@ -374,8 +379,11 @@ def run(work: Path, *, seconds: float | None = None, rounds: int | None = None,
             for t in threads:
                 t.join(HANG_S * 5)
             fig.rounds += 1
+            rss = d.rss_mb()
+            if rss is not None:
+                fig.rss_rounds_mb.append(round(rss, 1))
             if fig.rounds == 1:
-                fig.rss_start_mb = d.rss_mb()
+                fig.rss_start_mb = rss
             for r in results:
                 for k in ("requests", "replies", "lost", "misordered"):
                     setattr(fig, k, getattr(fig, k) + int(r.get(k, 0)))
@@ -408,6 +416,9 @@ def run(work: Path, *, seconds: float | None = None, rounds: int | None = None,
             time.sleep(0.05)  # a closed connection is seen within the server's period
         s.close()
         fig.rss_end_mb = d.rss_mb()
+        if fig.rss_rounds_mb:
+            fig.rss_floor_first_mb = min(fig.rss_rounds_mb[:10])
+            fig.rss_floor_last_mb = min(fig.rss_rounds_mb[-10:])
         if sub.error is not None:
             fig.failures.append(f"subscriber: {sub.error}")
     finally:

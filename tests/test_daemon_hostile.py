@@ -45,6 +45,12 @@ def models(tmp_path: Path) -> Path:
     return m
 
 
+def with_models(tmp: Path, models: Path) -> Daemon:
+    """A real-time daemon serving live.onnx, reloads by name from ``models``."""
+    return Daemon(tmp, "--source", REAL_TIME, "--model", str(models / "live.onnx"),
+                  "--models-dir", str(models))
+
+
 def replies(c: LineClient, n: int) -> list[dict[str, Any]]:
     return [c.until(lambda e: e["event"] == "reply") for _ in range(n)]
 
@@ -55,8 +61,7 @@ def replies(c: LineClient, n: int) -> list[dict[str, Any]]:
 @pytest.mark.parametrize("name", ["a" * 256, "\ud800", "é" * 200, "x\udfffy"])
 def test_a_reload_name_no_file_can_have_is_refused_and_the_daemon_serves_on(
         tmp_path: Path, models: Path, name: str) -> None:
-    d = Daemon(tmp_path, "--source", REAL_TIME, "--model", str(models / "live.onnx"),
-               "--models-dir", str(models))
+    d = with_models(tmp_path, models)
     try:
         watcher = d.client()
         asker = d.client()
@@ -378,8 +383,7 @@ def test_the_listen_backlog_carries_max_clients_connects_at_once(tmp_path: Path,
 
 def test_requests_behind_a_reload_are_answered_after_it_in_order(
         tmp_path: Path, models: Path) -> None:
-    d = Daemon(tmp_path, "--source", REAL_TIME, "--model", str(models / "live.onnx"),
-               "--models-dir", str(models))
+    d = with_models(tmp_path, models)
     try:
         c = d.client()
         assert c.reply('subscribe {"events": []}')["ok"]
@@ -438,8 +442,7 @@ def test_a_readable_id_is_echoed_in_every_refusal() -> None:
 
 def test_a_flood_of_refused_names_announces_nothing_and_logs_a_bounded_few(
         tmp_path: Path, models: Path) -> None:
-    d = Daemon(tmp_path, "--source", REAL_TIME, "--model", str(models / "live.onnx"),
-               "--models-dir", str(models))
+    d = with_models(tmp_path, models)
     try:
         watcher = d.client()
         assert watcher.reply('subscribe {"events": ["model"]}')["ok"]

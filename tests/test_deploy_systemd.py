@@ -120,7 +120,7 @@ def test_the_daemon_reaches_ready_under_the_units_own_sandbox(tmp_path: Path) ->
     d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--group", group,
                "--models-dir", str(models),
                prefix=(sys.executable, str(SANDBOX), str(UNIT), "--"),
-               env={"HOME": "/nonexistent"})
+               env={"HOME": unwritable_home(tmp_path), "XDG_CACHE_HOME": ""})
     try:
         c = d.client()
         assert c.until(lambda e: e["event"] == "prediction")["model"] == \
@@ -136,10 +136,18 @@ def test_the_daemon_reaches_ready_under_the_units_own_sandbox(tmp_path: Path) ->
     assert "persist telemetry" not in d.log() and "[W:onnxruntime" not in d.log()
 
 
+def unwritable_home(tmp: Path) -> str:
+    """A home nothing can be made in, even by root (ProtectHome=yes hides the real one):
+    a regular file."""
+    home = tmp / "home-is-a-file"
+    home.write_text("")
+    return str(home)
+
+
 def test_no_runtime_warning_on_start_with_a_home_it_cannot_write(tmp_path: Path) -> None:
     tiny = write_bundle(tmp_path / "m.onnx")
     d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny),
-               env={"HOME": "/nonexistent"})
+               env={"HOME": unwritable_home(tmp_path), "XDG_CACHE_HOME": ""})
     d.client().until(lambda e: e["event"] == "prediction")
     assert d.stop() == 0
     # onnxruntime's warnings start "[W:onnxruntime"; its telemetry one, on every start

@@ -374,8 +374,10 @@ class Service:
         try:
             self._answer_one(cid, req, asked)
         except Exception as exc:  # noqa: BLE001 - a request must never stop the daemon
-            assert isinstance(req, protocol.Request)  # a refusal's answer cannot raise
-            self._request_failed(cid, req, exc)
+            if isinstance(req, bytes):  # passing a refusal on failed: nothing to answer with
+                log.exception("cannot send a refusal to client %d", cid)
+            else:
+                self._request_failed(cid, req, exc)
 
     def _request_failed(self, cid: int, req: protocol.Request, exc: Exception) -> None:
         ok, held_back = self._logs.take(("failed", cid))

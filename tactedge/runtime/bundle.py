@@ -61,19 +61,15 @@ def default_model_path() -> Path:
 
 def _ort() -> Any:
     # A core dependency, imported on first use so that `import tactedge` stays light.
+    # No telemetry from a robot. onnxruntime's starts when the module is imported (so no
+    # session option can stop it) and stores a device ID under $HOME: every start of a
+    # service whose home is hidden or read-only (systemd's ProtectHome=yes) warned
+    # "Failed to persist telemetry device ID". Its own switch, read at import; a value
+    # the user set is kept.
+    os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
     import onnxruntime
 
-    global _TELEMETRY_OFF
-    if not _TELEMETRY_OFF:
-        # No telemetry from a robot: onnxruntime's (on by default on some builds) also
-        # tries to store a device ID under $HOME, and warns on every start of a service
-        # whose home is read-only or hidden (systemd's ProtectHome=yes).
-        onnxruntime.disable_telemetry_events()
-        _TELEMETRY_OFF = True
     return onnxruntime
-
-
-_TELEMETRY_OFF = False
 
 
 # The most windows one session call takes (callers split larger batches). onnxruntime
