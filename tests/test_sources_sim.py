@@ -263,16 +263,26 @@ def test_injected_counters_account_for_every_numbered_frame(framing: str, extra:
 
 
 def test_a_corrupted_report_always_differs_from_what_was_sent() -> None:
-    """Two flips of one byte can cancel; the report then arrived intact though counted
-    corrupt, and `injected` no longer matched the decoder's counts. Every corruption
-    changes the report (a few in 10,000 did not, with 1-3 independent flips)."""
-    src = sim("corrupt:1.0")
-    try:
+    """Two flips of one byte can cancel (about 1 report in 40,000 with 1-3 independent
+    flips); the report then arrived intact though counted corrupt, and `injected` no
+    longer matched the decoder's counts. The draws of that case, forced: two flips, both
+    of byte 5 with 0x41."""
+
+    class Draws:
+        def __init__(self, values: list[int]) -> None:
+            self.values = values
+
+        def integers(self, *args: int) -> int:
+            return self.values.pop(0)
+
+    with sim("corrupt:1.0") as src:
         report = src.firmware.next_report()
-        same = sum(src._corrupt(report) == report for _ in range(30_000))
-    finally:
-        src.close()
-    assert same == 0
+        src._rng = Draws([2, 5, 0x41, 5, 0x41])  # type: ignore[assignment]
+        assert src._corrupt(report) != report
+        src._rng = Draws([3, 5, 0x41, 5, 0x41, 5, 0x00 + 1])  # type: ignore[assignment]
+        assert src._corrupt(report) != report
+        src._rng = np.random.default_rng(4)  # and any draws at all
+        assert all(src._corrupt(report) != report for _ in range(5000))
 
 
 @pytest.mark.slow
