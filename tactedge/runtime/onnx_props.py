@@ -12,12 +12,16 @@ package on the robot).
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterator, Mapping
+
+import numpy as np
+import numpy.typing as npt
 
 from tactedge.errors import BundleCorruptError
 
-__all__ = ["graph_outputs", "last_layer_input", "producer", "read_props", "with_output",
-           "with_props"]
+__all__ = ["dense_layer", "graph_outputs", "last_layer_input", "producer", "read_props",
+           "with_output", "with_props"]
 
 _METADATA_PROPS = 14  # ModelProto.metadata_props
 _WIRE_VARINT, _WIRE_I64, _WIRE_LEN, _WIRE_I32 = 0, 1, 2, 5
@@ -189,3 +193,108 @@ def with_output(data: bytes, tensor: str, dim: int | str, batch: str = "N") -> b
     start, p, e = _graph(data)
     graph = data[p:e] + _len_field(_GRAPH_OUTPUT, _value_info(tensor, batch, dim))
     return data[:start] + _len_field(_GRAPH, graph) + data[e:]
+
+
+
+_GRAPH_INITIALIZER = 5  # GraphProto.initializer
+_NODE_ATTRIBUTE = 5  # NodeProto.attribute
+_TENSOR_DIMS, _TENSOR_TYPE, _TENSOR_FLOATS, _TENSOR_NAME, _TENSOR_RAW = 1, 2, 4, 8, 9
+_ATTR_NAME, _ATTR_F, _ATTR_I = 1, 2, 3
+_DTYPES = {1: "<f4", 10: "<f2"}  # TensorProto.FLOAT, FLOAT16
+
+
+def _values(data: bytes) -> Iterator[tuple[int, int, int | bytes]]:
+    """``(field, wire, value)``: a varint's integer, else the field's payload bytes."""
+    for field, wire, start, payload, end in _fields(data):
+        if wire == _WIRE_VARINT:
+            i = start
+            while data[i] >= 0x80:  # skip the tag
+                i += 1
+            yield field, wire, _varint(data, i + 1)[0]
+        else:
+            yield field, wire, data[payload:end]
+
+
+def _float_initializer(g: bytes, name: str) -> npt.NDArray[np.float32] | None:
+    for f, _, t in _values(g):
+        if f != _GRAPH_INITIALIZER or not isinstance(t, bytes):
+            continue
+        if _strings(t, _TENSOR_NAME) != [name]:
+            continue
+        dims: list[int] = []
+        dtype, raw = 0, b""
+        for tf, tw, v in _values(t):
+            if tf == _TENSOR_DIMS and isinstance(v, int):
+                dims.append(v)
+            elif tf == _TENSOR_DIMS and isinstance(v, bytes):  # packed
+                i = 0
+                while i < len(v):
+                    d, i = _varint(v, i)
+                    dims.append(d)
+            elif tf == _TENSOR_TYPE and isinstance(v, int):
+                dtype = v
+            elif tf in (_TENSOR_RAW, _TENSOR_FLOATS) and isinstance(v, bytes) and tw == _WIRE_LEN:
+                raw = v
+        if dtype not in _DTYPES:
+            raise BundleCorruptError(f"initializer {name!r} is not float (type {dtype})")
+        arr = np.frombuffer(raw, _DTYPES[dtype])
+        if arr.size != int(np.prod(dims)):
+            raise BundleCorruptError(f"initializer {name!r} holds {arr.size} values, not {dims}")
+        return arr.reshape(dims).astype(np.float32)
+    return None
+
+
+def _float_weight(g: bytes, name: str) -> npt.NDArray[np.float32] | None:
+    """An initializer, or a Cast of one (a float16-stored weight the graph widens)."""
+    direct = _float_initializer(g, name)
+    if direct is not None:
+        return direct
+    for f, _, node in _values(g):
+        if f == _NODE and isinstance(node, bytes) and name in _strings(node, _NODE_OUTPUT):
+            inputs = _strings(node, _NODE_INPUT)
+            if _strings(node, _NODE_OP_TYPE) == ["Cast"] and len(inputs) == 1:
+                return _float_initializer(g, inputs[0])
+            return None
+    return None
+
+
+def _attributes(node: bytes) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for f, _, a in _values(node):
+        if f != _NODE_ATTRIBUTE or not isinstance(a, bytes):
+            continue
+        names = _strings(a, _ATTR_NAME)
+        for af, _, v in _values(a):
+            if names and af == _ATTR_I and isinstance(v, int):
+                out[names[0]] = float(v)
+            elif names and af == _ATTR_F and isinstance(v, bytes):
+                out[names[0]] = float(struct.unpack("<f", v)[0])
+    return out
+
+
+def dense_layer(data: bytes, tensor: str = "logits"
+                ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """``(weight [K, D], bias [K])`` of the float dense layer (a Gemm) that produces
+    ``tensor = input · weightᵀ + bias``: what a recalibration anchors a new head to
+    (``tactedge.recalibrate``). Any other form (quantized weights, no bias, a scaled
+    Gemm) is refused with the reason."""
+    _, p, e = _graph(data)
+    g = data[p:e]
+    for f, _, node in _values(g):
+        if f != _NODE or not isinstance(node, bytes) or tensor not in _strings(node, _NODE_OUTPUT):
+            continue
+        inputs = _strings(node, _NODE_INPUT)
+        if _strings(node, _NODE_OP_TYPE) != ["Gemm"] or len(inputs) != 3:
+            raise BundleCorruptError(f"{tensor!r} is not produced by a Gemm with a bias")
+        at = _attributes(node)
+        if at.get("transA", 0.0) or at.get("alpha", 1.0) != 1.0 or at.get("beta", 1.0) != 1.0:
+            raise BundleCorruptError(f"the Gemm producing {tensor!r} is not a plain x·Wᵀ + b")
+        weight, bias = _float_weight(g, inputs[1]), _float_weight(g, inputs[2])
+        if weight is None or bias is None or weight.ndim != 2:
+            raise BundleCorruptError(f"the Gemm producing {tensor!r} has no float weights")
+        if not at.get("transB", 0.0):
+            weight = np.ascontiguousarray(weight.T)
+        if bias.shape != (weight.shape[0],):
+            raise BundleCorruptError(f"the Gemm producing {tensor!r}: bias does not fit")
+        return weight, bias
+    raise BundleCorruptError(f"no node of the graph produces {tensor!r}")
