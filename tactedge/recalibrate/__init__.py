@@ -19,9 +19,11 @@ from tactedge.recalibrate.core import (
     Options,
     Result,
     class_memory,
+    memory_from_dataset,
     memory_of,
     recalibrate,
 )
 from tactedge.recalibrate.shots import Shots
 
-__all__ = ["MODES", "Options", "Result", "Shots", "class_memory", "memory_of", "recalibrate"]
+__all__ = ["MODES", "Options", "Result", "Shots", "class_memory", "memory_from_dataset",
+           "memory_of", "recalibrate"]

@@ -17,19 +17,32 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from tactedge.errors import ConfigError, PreprocessError, RecalibrationError, ShotError
+from tactedge.errors import (
+    BundleError,
+    ConfigError,
+    PreprocessError,
+    RecalibrationError,
+    ShotError,
+)
+from tactedge.recalibrate.blas import single_threaded
 from tactedge.recalibrate.drift import refit_gate, refit_normalization
 from tactedge.recalibrate.features import FeatureGraph, Features
-from tactedge.recalibrate.heads import HeadFit, fit_linear_head, fit_prototype_head
+from tactedge.recalibrate.heads import (
+    Anchor,
+    HeadFit,
+    fit_linear_head,
+    fit_prototype_head,
+)
 from tactedge.recalibrate.logreg import Projection, fit_logreg
-from tactedge.recalibrate.shots import Shots, problems
+from tactedge.recalibrate.shots import WHOLE_WINDOW, Shots, problems
 from tactedge.recalibrate.writer import bundle_bytes
-from tactedge.runtime import integrity
+from tactedge.runtime import integrity, onnx_props
 from tactedge.runtime.bundle import Bundle
 from tactedge.runtime.head import ClassMemory
 from tactedge.runtime.metadata import BundleMetadata, plain_json
 
-__all__ = ["MODES", "Options", "Result", "class_memory", "memory_of", "recalibrate"]
+__all__ = ["MODES", "Options", "Result", "class_memory", "memory_from_dataset", "memory_of",
+           "recalibrate"]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -55,10 +68,15 @@ class Options:
     method: Method = "auto"
     features: Features = "hidden"
     memory_per_class: int = 10  # pseudo-samples per known class drawn from the memory
+    memory_per_shot_class: int = 3  # ... and per class that has shots (beside them)
     seed: int = 0
     drift: Drift = "none"  # refit the normalizer: offsets, or "auto" (scales too, given data)
     fit_head: bool = True  # False: only the normalizer and gate (drift) change
+    drift_today: bool = False  # drift refit exact for the recording's day (not other days)
     balance: bool = True  # logistic regression weighs every class alike, whatever its shots
+    toward_parent: bool = True  # L2-SP: known classes' rows pulled toward the parent's head
+    memory_share: float = 0.5  # of a class with shots, the weight its memory draws carry
+    accept_worse: bool = False  # write a candidate that scores below the parent (--force)
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,10 +117,12 @@ def _shot_warnings(parent: Bundle, shots: Shots, x: npt.NDArray[np.float32]) -> 
 
 def class_memory(feat: F64, labels: I64, names: tuple[str, ...],
                  x: npt.NDArray[np.float32] | None = None,
-                 tensor: str | None = None) -> ClassMemory:
+                 tensor: str | None = None, days: npt.ArrayLike | None = None) -> ClassMemory:
     """Per-class means and the pooled within-class std of ``feat`` (labels index names);
-    with the normalized windows ``x [N, L, T]``, each class's mean level per taxel too.
-    ``tensor``: the graph tensor ``feat`` is of (``ClassMemory.tensor``)."""
+    with the normalized windows ``x [N, L, T]``, each class's mean level per taxel too,
+    and with each window's recording day or session ``days [N]`` (any labels), how far
+    a day moves those levels (``day_spread``). ``tensor``: the graph tensor ``feat`` is
+    of (``ClassMemory.tensor``)."""
     k = len(names)
     counts = np.bincount(labels, minlength=k)
     if (counts == 0).any():
@@ -117,8 +137,32 @@ def class_memory(feat: F64, labels: I64, names: tuple[str, ...],
                           for c in range(k)]).astype(np.float32)
         spread = np.stack([x[labels == c].std(axis=1, dtype=np.float64).mean(axis=0)
                            for c in range(k)]).astype(np.float32)
+    day_spread = None
+    if x is not None and level is not None and days is not None:
+        day_spread = _day_spread(x, labels, np.asarray(days), level)
     return ClassMemory(names, mean.astype(np.float32), std.astype(np.float32),
-                       tuple(int(c) for c in counts), level, spread, tensor)
+                       tuple(int(c) for c in counts), level, spread, tensor, day_spread)
+
+
+def _day_spread(x: npt.NDArray[np.float32], labels: I64, days: npt.NDArray[Any],
+                level: npt.NDArray[np.float32]) -> npt.NDArray[np.float32] | None:
+    """Pooled std over (class, day) groups of the group's mean level about its class's."""
+    if days.shape != labels.shape:
+        raise RecalibrationError(f"days must give one value per window ({len(labels)}), "
+                                 f"got {list(days.shape)}")
+    per_window = x.mean(axis=1, dtype=np.float64)  # [N, T]
+    resid, groups = [], 0
+    for c in np.unique(labels):
+        for d in np.unique(days[labels == c]):
+            sel = (labels == c) & (days == d)
+            resid.append(per_window[sel].mean(axis=0) - level[c])
+            groups += 1
+    dof = groups - len(np.unique(labels))
+    if dof < 1:
+        return None  # one day per class: nothing says how a day moves the levels
+    out: npt.NDArray[np.float32] = np.sqrt((np.stack(resid) ** 2).sum(axis=0) / dof
+                                           ).astype(np.float32)
+    return out
 
 
 def _label_set(mode: Mode, parent: tuple[str, ...], shot_names: list[str],
@@ -195,14 +239,24 @@ def _loo(fit: HeadFit, feat: F64, y: I64, k: int, is_shot: npt.NDArray[np.bool_]
         pred[idx] = fit.cv_pred[idx]
         n_folds = fit.cv[0]["folds"] if fit.cv else 0
         return pred, f"{n_folds}-fold cross-validation (more than {_LOO_MAX} shots)", {}
-    lam = float(fit.regularisation["l2"])
     head = fit.head
     u = (feat - head.mean) / head.scale
+    offset = None
+    w0 = head.weight.astype(np.float64)
+    b0 = head.bias.astype(np.float64)
+    if fit.anchor is not None:
+        a0, c0 = fit.anchor
+        offset = u @ a0.T + c0
+        if fit.regularisation.get("parent_kept"):
+            pred[idx] = offset[idx].argmax(1)  # the parent's head: nothing fitted to hold out
+            return pred, "leave-one-out", {}
+        w0, b0 = w0 - a0, b0 - c0
+    lam = float(fit.regularisation["l2" if fit.anchor is None else "l2_sp"])
     # The row space of all samples contains every leave-one-out problem's: the refits are
     # exact in those r ≤ N coordinates, warm-started from the full fit.
     proj = Projection.of(u)
     z = proj(u)
-    init = (head.weight.astype(np.float64) @ proj.basis, head.bias.astype(np.float64))
+    init = (w0 @ proj.basis, b0)
     refits = {"refits": 0, "converged": 0}
     for i in idx:
         if counts[y[i]] < 2:
@@ -210,11 +264,164 @@ def _loo(fit: HeadFit, feat: F64, y: I64, k: int, is_shot: npt.NDArray[np.bool_]
         keep = np.arange(len(y)) != i
         w = None if weight is None else weight[keep]
         r = fit_logreg(z[keep], y[keep], k, lam, sample_weight=w, init=init,
-                       tol=_LOO_TOL, max_iter=_LOO_ITER)
-        pred[i] = int((z[i] @ r.weight.T + r.bias).argmax())
+                       tol=_LOO_TOL, max_iter=_LOO_ITER,
+                       offset=None if offset is None else offset[keep])
+        pred[i] = int((z[i] @ r.weight.T + r.bias + (0 if offset is None else offset[i])
+                       ).argmax())
         refits["refits"] += 1
         refits["converged"] += int(r.converged)
     return pred, "leave-one-out", refits
+
+
+# A new head may cost the known classes this much on the memory's draws (--add must
+# make room for the new ones); more is refused like a worse head on the shots.
+KNOWN_LOSS_MAX = 0.02
+_KNOWN_DRAWS = 50  # fresh memory draws per known class for the known classes' estimate
+
+
+# More than this share of the shots out of contact (as the parent sees them): a drift
+# refit would match idle frames to touches, and is refused.
+IDLE_SHARE_MAX = 0.5
+
+
+# A sliding touch's texture: a shot whose temporal spread is under this share of its
+# class's in the memory is no touch (idle frames are the sensor's noise only).
+TEXTURE_SHARE_MIN = 0.25
+
+
+def _refuse_idle(parent: Bundle, shots: Shots, x: npt.NDArray[np.float32],
+                 memory: ClassMemory | None) -> None:
+    """Refuse a drift refit on a recording mostly out of contact. The texture's spread
+    is the test where the memory has it: unlike the gate's level it does not move with
+    the offsets the refit is there to find (a replaced skin's touches pass)."""
+    if memory is not None and memory.spread is not None:
+        ref = np.array([float(np.median(memory.spread[memory.class_names.index(c)]))
+                        if c in memory.class_names else np.nan for c in shots.labels])
+        seen = np.median(x.std(axis=1), axis=1)
+        in_contact = ~(seen < TEXTURE_SHARE_MIN * ref)  # a class the memory lacks passes
+    else:
+        gate = parent.metadata.contact_gate
+        if gate is None:
+            return
+        stat = gate.frame_statistic(x)  # [N, L]
+        in_contact = (stat > gate.frame_threshold).mean(axis=1) >= WHOLE_WINDOW
+    idle = 1.0 - float(in_contact.mean())
+    if idle > IDLE_SHARE_MAX:
+        raise ShotError(
+            f"{idle:.0%} of the {len(shots)} shots are not in contact for the whole window "
+            "(the bundle's contact gate): a drift refit needs touches, not idle frames — "
+            "record with `tactedge record --touches` (docs/recording.md)")
+
+
+def _weights(y: I64, is_shot: npt.NDArray[np.bool_], k: int, options: Options) -> F64 | None:
+    """Per-sample weights (sum 1). Balanced: every class the same total, whatever its
+    shots; within a class with shots and memory draws, the draws carry ``memory_share``."""
+    if not options.balance:
+        return None
+    w = np.zeros(len(y))
+    for c in range(k):
+        shot, mem = (y == c) & is_shot, (y == c) & ~is_shot
+        share = options.memory_share if shot.any() and mem.any() else (0.0 if shot.any()
+                                                                       else 1.0)
+        if shot.any():
+            w[shot] = (1 - share) / shot.sum()
+        if mem.any():
+            w[mem] = share / mem.sum()
+    out: F64 = w / w.sum()
+    return out
+
+
+def _anchor(parent_data: bytes, pmeta: BundleMetadata, graph: FeatureGraph,
+            names: tuple[str, ...]) -> Anchor | None:
+    """The parent's head as a linear map of the features fitted on, rows in ``names``'
+    order (zero for classes it does not know); None where the parent's head is no linear
+    map of them (a prototype head, or features below a non-linear layer)."""
+    head = pmeta.head_model
+    if head is not None:
+        if head.kind != "linear" or head.tensor != graph.tensor:
+            return None
+        w = head.weight.astype(np.float64) / head.scale.astype(np.float64)
+        b = head.bias.astype(np.float64) - w @ head.mean.astype(np.float64)
+    else:
+        try:
+            if onnx_props.last_layer_input(parent_data, "logits") != graph.tensor:
+                return None
+            w32, b32 = onnx_props.dense_layer(parent_data, "logits")
+        except BundleError:
+            return None
+        w, b = w32.astype(np.float64), b32.astype(np.float64)
+    if w.shape != (len(pmeta.class_names), graph.dim):
+        return None
+    weight = np.zeros((len(names), graph.dim))
+    bias = np.zeros(len(names))
+    known = np.array([c in pmeta.class_names for c in names])
+    for i, c in enumerate(names):
+        if known[i]:
+            j = pmeta.class_names.index(c)
+            weight[i], bias[i] = w[j], b[j]
+    return Anchor(weight, bias, known)
+
+
+def _parent_logits(parent: Bundle, x: npt.NDArray[np.float32]) -> F64:
+    """The parent bundle's own logits of the normalized shots ``x`` (its classes)."""
+    out = [parent.run(x[i:i + 64][:, None])[0] for i in range(0, len(x), 64)]
+    return np.concatenate(out).astype(np.float64)
+
+
+def _against_parent(pred: I64, y: I64, parent_logits: F64, names: tuple[str, ...],
+                    parent_names: tuple[str, ...]) -> dict[str, Any]:
+    """The candidate's held-out predictions of the shots against the parent's, on the
+    shots of classes the parent knows (the parent never saw any shot: its predictions
+    are held out by construction)."""
+    known = np.array([names[c] in parent_names for c in y])
+    pnames = [c for c in parent_names]
+    ppred = np.array([names.index(pnames[j]) if pnames[j] in names else -1
+                      for j in parent_logits.argmax(1)], np.int64)
+    sel = known & (pred >= 0)
+    out: dict[str, Any] = {"shots": int(sel.sum())}
+    if sel.any():
+        out["parent"] = round(float((ppred[sel] == y[sel]).mean()), 4)
+        out["candidate"] = round(float((pred[sel] == y[sel]).mean()), 4)
+    return out
+
+
+def _known_estimate(head: Any, memory: ClassMemory, from_memory: list[str],
+                    names: tuple[str, ...], anchor: Anchor | None, seed: int) -> dict[str, Any]:
+    """What the new head costs the known classes without shots, on fresh draws from the
+    memory (not those it was fitted on): accuracy of the candidate and of the parent,
+    and the share of the known classes' draws taken by a class the parent did not know."""
+    rng = np.random.default_rng(seed)
+    feats, ys = [], []
+    for c in from_memory:
+        j = memory.class_names.index(c)
+        feats.append(memory.mean[j] + memory.std * rng.standard_normal((_KNOWN_DRAWS,
+                                                                         memory.dim)))
+        ys.append(np.full(_KNOWN_DRAWS, names.index(c)))
+    e, y = np.concatenate(feats), np.concatenate(ys)
+    cand = head.logits(e.astype(np.float32)).argmax(1)
+    out: dict[str, Any] = {"classes": len(from_memory), "draws": int(len(y)),
+                           "candidate": round(float((cand == y).mean()), 4)}
+    if anchor is not None:
+        pl = anchor.logits(e)
+        pl[:, ~anchor.known] = -np.inf
+        out["parent"] = round(float((pl.argmax(1) == y).mean()), 4)
+        out["taken_by_new"] = round(float((~anchor.known[cand]).mean()), 4)
+    out["caveat"] = ("draws from the memory's diagonal Gaussians: an optimistic stand-in "
+                     "for the known classes' real windows")
+    return out
+
+
+def _worse(against: dict[str, Any]) -> str:
+    """Why the candidate is worse than the parent ('' when it is not)."""
+    why = []
+    if "parent" in against and against["candidate"] < against["parent"]:
+        why.append(f"{against['candidate']:.1%} of {against['shots']} held-out shots against "
+                   f"the parent's {against['parent']:.1%}")
+    kn = against.get("known_classes", {})
+    if "parent" in kn and kn["candidate"] < kn["parent"] - KNOWN_LOSS_MAX:
+        why.append(f"the known classes' estimate {kn['candidate']:.1%} against the parent's "
+                   f"{kn['parent']:.1%}")
+    return "; ".join(why)
 
 
 def _parent_report(pmeta: BundleMetadata) -> dict[str, Any]:
@@ -248,16 +455,31 @@ def _report_accuracy(pred: I64, y: I64, names: tuple[str, ...], is_shot: npt.NDA
     }
 
 
-def memory_of(parent_data: bytes, shots: Shots, features: Features = "hidden") -> ClassMemory:
+def memory_of(parent_data: bytes, shots: Shots, features: Features = "hidden",
+              days: npt.ArrayLike | None = None) -> ClassMemory:
     """The class memory of labelled windows ``shots`` under the parent's graph and
-    normalizer (e.g. from its training split, for a bundle that carries none)."""
+    normalizer (e.g. from its training split, for a bundle that carries none); ``days``:
+    each window's recording day or session, for the memory's ``day_spread``."""
     parent = Bundle.from_bytes(parent_data)
     graph = FeatureGraph.of(parent_data, parent.metadata, features)
     shots.refuse_nonfinite()
     x = _normalized(parent, shots)
     names = tuple(dict.fromkeys(shots.labels))
     labels = np.array([names.index(s) for s in shots.labels], np.int64)
-    return class_memory(graph(x), labels, names, x, graph.tensor)
+    return class_memory(graph(x), labels, names, x, graph.tensor, days)
+
+
+def memory_from_dataset(parent_data: bytes, dataset: Any, features: Features = "hidden"
+                        ) -> ClassMemory:
+    """:func:`memory_of` a labelled :class:`tactedge.data.Dataset` (the parent's training
+    split), its days from the dataset's provenance (``day``, else ``session``) when it
+    has them. The one-time step a bundle without memory needs; the result is kept in
+    every bundle recalibration writes."""
+    prov = getattr(dataset, "provenance", None) or {}
+    days = prov.get("day", prov.get("session"))
+    shots = Shots.from_dataset(dataset, source="class memory")
+    return memory_of(parent_data, shots, features,
+                     None if days is None else np.asarray(days))
 
 
 def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
@@ -268,6 +490,12 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
     from which a class memory is computed when the parent carries none; ``memory``: one
     computed before (:func:`memory_of`). Either replaces the parent's own.
     """
+    with single_threaded():  # small products: one BLAS thread is the fast way (blas.py)
+        return _recalibrate(parent_data, shots, options, memory_from, memory)
+
+
+def _recalibrate(parent_data: bytes, shots: Shots, options: Options,
+                 memory_from: Shots | None, memory: ClassMemory | None) -> Result:
     t0 = time.perf_counter()
     if options.mode not in MODES:
         raise ConfigError(f"mode must be one of {MODES}, got {options.mode!r}")
@@ -288,11 +516,17 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
         # the memory's taxel levels: it uses it, and carries it only where it fits)
 
     normalization, contact, drift_report = pmeta.normalization, pmeta.contact, None
+    x_parent = _normalized(parent, shots)
+    # The shots are checked as the parent sees them, whatever the refit makes of them: a
+    # normalizer refitted on a recording out of contact would call that recording contact.
+    warnings = _shot_warnings(parent, shots, x_parent)
     if options.drift != "none":
+        _refuse_idle(parent, shots, x_parent, memory)
         if memory is None:
             raise RecalibrationError("a drift refit needs class memory (--memory-from)")
         normalization, drift_report = refit_normalization(
-            pmeta.normalization, shots.raw, shots.labels, memory, scales=options.drift == "auto")
+            pmeta.normalization, shots.raw, shots.labels, memory, scales=options.drift == "auto",
+            carry_over=not options.drift_today)
         x = _normalized(parent, shots, normalization)
         gate = refit_gate(pmeta.contact_gate, x)
         contact = None if gate is None else plain_json(gate.to_dict())
@@ -300,8 +534,7 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
             "old": None if pmeta.contact_gate is None else pmeta.contact_gate.frame_threshold,
             "new": None if gate is None else gate.frame_threshold}
     else:
-        x = _normalized(parent, shots)
-    warnings = _shot_warnings(parent, shots, x)
+        x = x_parent
     feat = graph(x)
     if not np.isfinite(feat).all():
         i = int(np.flatnonzero(~np.isfinite(feat).all(axis=1))[0])
@@ -309,7 +542,7 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
     if not options.fit_head:
         return _drift_only(parent_data, parent, shots, x, normalization, contact, drift_report,
                            warnings, t0, _carried(memory if fits else None, graph.tensor,
-                                                  pmeta))
+                                                  pmeta), options.accept_worse)
 
     shot_names = list(dict.fromkeys(shots.labels))
     names, from_memory = _label_set(options.mode, pmeta.class_names, shot_names, memory)
@@ -319,12 +552,18 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
         )
     y_shot = np.array([names.index(s) for s in shots.labels], np.int64)
     feats, ys = [feat], [y_shot]
-    if from_memory:
-        assert memory is not None
+    # The memory stands in for the training windows of every known class it holds — those
+    # with shots too: a class's few shots of one day then refine what training knew of it
+    # instead of replacing it.
+    drawn: list[str] = []
+    if memory is not None:
         rng = np.random.default_rng(options.seed)
-        m = options.memory_per_class
-        for c in from_memory:
+        drawn = [c for c in names if c in memory.class_names
+                 and (c in from_memory or options.memory_share > 0)]
+        for c in drawn:
             j = memory.class_names.index(c)
+            m = (options.memory_per_class if c in from_memory
+                 else options.memory_per_shot_class)
             draw = memory.mean[j] + memory.std * rng.standard_normal((m, memory.dim))
             feats.append(draw.astype(np.float64))
             ys.append(np.full(m, names.index(c), np.int64))
@@ -343,15 +582,12 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
     counts = np.bincount(y_shot, minlength=len(names))
     shot_min = int(counts[counts > 0].min())
     method = options.method
-    if method == "auto":
-        method = "logreg" if shot_min >= 2 or from_memory else "prototype"
-    weight = None
-    if method == "logreg" and options.balance:
-        # One shot of a new material against 10 memory samples of each known one would
-        # otherwise count a tenth as much: each class gets the same total weight.
-        per = np.bincount(y, minlength=len(names)).astype(np.float64)
-        weight = 1.0 / (len(names) * per[y])
-    fit = (fit_linear_head(all_feat, y, len(names), pmeta.graph_classes, weight=weight)
+    if method == "auto":  # what --help and the docs promise
+        method = "logreg" if shot_min >= 2 else "prototype"
+    weight = _weights(y, is_shot, len(names), options) if method == "logreg" else None
+    anchor = _anchor(parent_data, pmeta, graph, names) if options.toward_parent else None
+    fit = (fit_linear_head(all_feat, y, len(names), pmeta.graph_classes, weight=weight,
+                           anchor=anchor, holdable=is_shot)
            if method == "logreg" else fit_prototype_head(all_feat, y, len(names),
                                                          pmeta.graph_classes))
     if not fit.convergence["converged"]:
@@ -365,6 +601,19 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
         warnings.append(f"{refits['refits'] - refits['converged']} of {refits['refits']} "
                         "leave-one-out refits stopped before converging")
     acc = _report_accuracy(pred, y, names, is_shot)
+    parent_logits = (anchor.logits(feat)[:, anchor.known]
+                     if anchor is not None and options.drift == "none"
+                     else _parent_logits(parent, x_parent))
+    against = _against_parent(pred[is_shot], y_shot, parent_logits, names, pmeta.class_names)
+    if memory is not None and from_memory:
+        against["known_classes"] = _known_estimate(head, memory, from_memory, names, anchor,
+                                                   options.seed + 1)
+    refusal = _worse(against)
+    if refusal and not options.accept_worse:
+        raise RecalibrationError(f"the new head would be worse than the parent: {refusal}; "
+                                 "nothing written (--force writes it anyway)")
+    if refusal:
+        warnings.append(f"written although worse than the parent (--force): {refusal}")
 
     new_memory = _merge_memory(memory, all_feat[is_shot], y_shot, names, from_memory, x)
     lineage = {
@@ -403,6 +652,7 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
         "warnings": warnings,
         "fit_seconds": round(fit.seconds, 3),
         "drift": drift_report,
+        "against_parent": against,
     }
     meta = replace(
         pmeta,
@@ -424,8 +674,10 @@ def recalibrate(parent_data: bytes, shots: Shots, options: Options = Options(),
 
 def _merge_memory(old: ClassMemory | None, feat: F64, y: I64, names: tuple[str, ...],
                   from_memory: list[str], x: npt.NDArray[np.float32]) -> ClassMemory | None:
-    """The new bundle's memory: shot means for classes with shots, the old memory's
-    entries for the others; the old pooled std when there was one."""
+    """The new bundle's memory: for a class with shots, their means pooled with the old
+    memory's (weighted by the windows behind each: a few touches of one day refine what
+    training knew, they do not replace it); the old entries for the others; the old
+    pooled std and day spread when there were."""
     k = len(names)
     counts = np.bincount(y, minlength=k)
     mean = np.zeros((k, feat.shape[1]), np.float32)
@@ -439,6 +691,16 @@ def _merge_memory(old: ClassMemory | None, feat: F64, y: I64, names: tuple[str, 
             if level is not None and spread is not None:
                 level[c] = x[y == c].mean(axis=(0, 1), dtype=np.float64)
                 spread[c] = x[y == c].std(axis=1, dtype=np.float64).mean(axis=0)
+            if old is not None and name in old.class_names:
+                j = old.class_names.index(name)
+                n_old, n_new = old.count[j], int(counts[c])
+                a, b = n_old / (n_old + n_new), n_new / (n_old + n_new)
+                mean[c] = a * old.mean[j] + b * mean[c]
+                count[-1] = n_old + n_new
+                if level is not None and spread is not None and old.level is not None \
+                        and old.spread is not None:
+                    level[c] = a * old.level[j] + b * level[c]
+                    spread[c] = a * old.spread[j] + b * spread[c]
         elif old is not None and name in old.class_names:
             j = old.class_names.index(name)
             mean[c] = old.mean[j]
@@ -456,7 +718,9 @@ def _merge_memory(old: ClassMemory | None, feat: F64, y: I64, names: tuple[str, 
         resid = feat - mean[y]
         dof = len(y) - int((counts > 0).sum())
         std = (np.sqrt((resid**2).sum(axis=0) / dof) if dof > 0 else feat.std(axis=0))
-    return ClassMemory(names, mean, std.astype(np.float32), tuple(count), level, spread)
+    day = old.day_spread if old is not None and level is not None else None
+    return ClassMemory(names, mean, std.astype(np.float32), tuple(count), level, spread,
+                       None, day)
 
 
 def _carried(memory: ClassMemory | None, tensor: str, pmeta: BundleMetadata
@@ -475,7 +739,8 @@ def _carried(memory: ClassMemory | None, tensor: str, pmeta: BundleMetadata
 def _drift_only(parent_data: bytes, parent: Bundle, shots: Shots,
                 x: npt.NDArray[np.float32], normalization: dict[str, Any],
                 contact: dict[str, Any] | None, drift: dict[str, Any] | None,
-                warnings: list[str], t0: float, memory: ClassMemory | None = None) -> Result:
+                warnings: list[str], t0: float, memory: ClassMemory | None = None,
+                accept_worse: bool = False) -> Result:
     """A new bundle whose only change is the normalizer and gate: the parent's head kept;
     it carries ``memory`` (the one the refit used, on the features of the bundle's head)
     or else the parent's."""
@@ -512,6 +777,14 @@ def _drift_only(parent_data: bytes, parent: Bundle, shots: Shots,
         after = Bundle.from_bytes(data).run(x[known][:, None])[0]
         accuracy = {"shots_accuracy_before": round(float((before.argmax(1) == idx).mean()), 4),
                     "shots_accuracy_after": round(float((after.argmax(1) == idx).mean()), 4)}
+        if accuracy["shots_accuracy_after"] < accuracy["shots_accuracy_before"]:
+            why = (f"the refitted normalizer scores {accuracy['shots_accuracy_after']:.1%} of "
+                   f"{int(known.sum())} shots against the parent's "
+                   f"{accuracy['shots_accuracy_before']:.1%}")
+            if not accept_worse:
+                raise RecalibrationError(f"the drift refit would be worse than the parent: "
+                                         f"{why}; nothing written (--force writes it anyway)")
+            warnings = [*warnings, f"written although worse than the parent (--force): {why}"]
     report = {"mode": "drift", "method": "normalizer refit", "drift": drift, **accuracy,
               "classes": len(names), "shots": len(shots), "warnings": warnings,
               "seconds": round(time.perf_counter() - t0, 3),

@@ -42,8 +42,13 @@ def refit_normalization(
     labels: tuple[str, ...],
     memory: ClassMemory,
     scales: bool = True,
+    carry_over: bool = True,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """``(new Normalizer.to_dict(), report)`` from recorded windows ``raw [N, L, T]``."""
+    """``(new Normalizer.to_dict(), report)`` from recorded windows ``raw [N, L, T]``.
+
+    ``carry_over``: keep of the offsets' change only what exceeds a recording day's own
+    (the memory's ``day_spread``), so that the refit holds on other days too; False
+    fits the recording's day exactly (for use that day only)."""
     if normalization.get("mode") != "fixed":
         raise RecalibrationError("a drift refit needs fixed-mode normalization")
     if memory.level is None:
@@ -74,6 +79,17 @@ def refit_normalization(
         fitted_scale = ok
     for t in range(off.shape[0]):
         new_off[t] = float(np.mean(r[:, t] - new_sc[t] * lv[:, t]))
+    shrink = None
+    if carry_over and memory.day_spread is not None:
+        # The recording's day moves every taxel by its own day offset, which the next day
+        # does not share. Empirical Bayes over the taxels: of the change seen, the share
+        # that exceeds a day's own (the memory's day spread) is a lasting one (a replaced
+        # or settled skin); the rest is that day's and is shrunk away.
+        change = new_off - off  # raw units
+        day_var = (memory.day_spread.astype(np.float64) * new_sc) ** 2
+        lasting = max(0.0, float(np.mean(change**2 - day_var)))
+        shrink = lasting / (lasting + day_var)
+        new_off = off + shrink * change
     out = dict(normalization)
     out["offset"] = [float(v) for v in new_off]
     out["scale"] = [float(v) for v in new_sc]
@@ -83,6 +99,9 @@ def refit_normalization(
         "scales_fitted": int(fitted_scale.sum()),
         "offset_change_mean_abs": float(np.abs(new_off - off).mean()),
         "scale_change_mean_rel": float(np.abs(new_sc / sc - 1).mean()),
+        "offset_kept_share": None if shrink is None else round(float(np.mean(shrink)), 4),
+        "estimated_for": ("other days (day-to-day spread from the memory)" if shrink is not None
+                          else "the recording's day"),
     }
     return out, report
 

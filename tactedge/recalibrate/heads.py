@@ -20,7 +20,10 @@ from tactedge.recalibrate.logreg import FitResult, Projection, fit_logreg, log_l
 from tactedge.runtime.head import Head
 
 __all__ = [
+    "ANCHORED_LAMBDAS",
     "LAMBDAS",
+    "PARENT",
+    "Anchor",
     "HeadFit",
     "Standardizer",
     "choose_lambda",
@@ -33,6 +36,12 @@ F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 # λ grid (per-sample objective), searched by k-fold on the shots; warm-started from the largest.
 LAMBDAS = (1.0, 0.1, 0.03, 0.01, 0.003, 0.001)
+# λ grid of a fit toward the parent's head (L2-SP): from "the parent, barely moved" down to
+# the plain grid's range; the parent itself (λ = ∞) is scored by the same folds.
+ANCHORED_LAMBDAS = (10.0, 1.0, 0.1, 0.01)
+PARENT = float("inf")
+# One-sided 95 %: a refit must beat the parent's held-out predictions by this sign-test z.
+GAIN_Z = 1.645
 _MAX_FOLDS = 5
 # A dimension whose spread is below this fraction of the typical one is constant: kept at 0.
 _CONST_RTOL = 1e-6
@@ -71,6 +80,26 @@ class Standardizer:
 
 
 @dataclass(frozen=True)
+class Anchor:
+    """A linear head ``logits = h · weightᵀ + bias`` on the raw features (the parent's last
+    layer, or its recalibrated head, mapped to the new label set): the point an L2-SP fit
+    is pulled toward. Rows of classes the parent does not know are zero and ``known`` False."""
+
+    weight: F64  # [K, D]
+    bias: F64  # [K]
+    known: npt.NDArray[np.bool_]  # [K]
+
+    def standardised(self, std: Standardizer) -> tuple[F64, F64]:
+        """The same head on ``u = (h − mean) / scale``:
+        ``(weight · scale, bias + weight · mean)``."""
+        return self.weight * std.scale, self.bias + self.weight @ std.mean
+
+    def logits(self, e: F64) -> F64:
+        out: F64 = e @ self.weight.T + self.bias
+        return out
+
+
+@dataclass(frozen=True)
 class HeadFit:
     head: Head
     method: str  # "logreg" | "prototype"
@@ -79,15 +108,20 @@ class HeadFit:
     cv: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
     cv_pred: I64 | None = None  # held-out prediction of each sample at the chosen λ
+    anchor: tuple[F64, F64] | None = None  # the L2-SP anchor on the head's standardised input
 
 
-def folds(y: I64, k: int, seed: int = 0) -> list[I64]:
+def folds(y: I64, k: int, seed: int = 0, holdable: npt.NDArray[np.bool_] | None = None
+          ) -> list[I64]:
     """Stratified fold index of each sample: ``min(5, fewest shots of a class)`` folds.
 
     Classes with a single sample are never held out (no fold without them would
     know the class); an empty list means no cross-validation is possible.
+    ``holdable``: only these samples are ever held out (the shots; memory draws always train).
     """
-    counts = np.bincount(y, minlength=k)
+    if holdable is not None:
+        y = np.where(holdable, y, -1)
+    counts = np.bincount(y[y >= 0], minlength=k)
     n_folds = min(_MAX_FOLDS, int(counts[counts > 1].min()) if (counts > 1).any() else 0)
     if n_folds < 2:
         return []
@@ -101,39 +135,81 @@ def folds(y: I64, k: int, seed: int = 0) -> list[I64]:
     return [np.flatnonzero(fold == f) for f in range(n_folds)]
 
 
+def _sign_test(parent: I64, candidate: I64, y: I64) -> float:
+    """z of the paired sign test that ``candidate`` predicts the held-out samples better
+    than ``parent`` (samples never held out, -1, are left out)."""
+    held = candidate >= 0
+    wins = int(((candidate == y) & (parent != y) & held).sum())
+    losses = int(((candidate != y) & (parent == y) & held).sum())
+    return 0.0 if wins + losses == 0 else (wins - losses) / float(np.sqrt(wins + losses))
+
+
 def choose_lambda(
-    z: F64, y: I64, k: int, weight: F64 | None = None, lambdas: tuple[float, ...] = LAMBDAS
+    z: F64, y: I64, k: int, weight: F64 | None = None, lambdas: tuple[float, ...] = LAMBDAS,
+    offset: F64 | None = None, holdable: npt.NDArray[np.bool_] | None = None,
+    known: npt.NDArray[np.bool_] | None = None,
 ) -> tuple[float, list[dict[str, Any]], I64 | None]:
     """λ with the lowest held-out log-loss over :func:`folds` (ties: the larger λ), the
-    table, and the held-out predictions at that λ (-1 where a sample was never held out)."""
-    parts = folds(y, k)
+    table, and the held-out predictions at that λ (-1 where a sample was never held out).
+
+    With ``offset`` (the parent's logits, L2-SP), :data:`PARENT` — the parent's head
+    unchanged — is scored first on the same folds, and a refit competes only where the
+    paired sign test on those held-out shots says it predicts better (z ≥ :data:`GAIN_Z`):
+    shots of one day cannot show what a refit costs on other days, so a departure from
+    the parent must be earned, not merely not lost."""
+    parts = folds(y, k, holdable=holdable)
     if not parts:
-        return lambdas[len(lambdas) // 2], [], None
+        return (PARENT if offset is not None else lambdas[len(lambdas) // 2]), [], None
     table = []
-    best = (np.inf, lambdas[0])
+    best = (np.inf, PARENT if offset is not None else lambdas[0])
     preds: dict[float, I64] = {}
     inits: dict[int, tuple[F64, F64]] = {}
-    for lam in lambdas:
+    grid = ((PARENT,) if offset is not None else ()) + tuple(lambdas)
+    for lam in grid:
         losses, correct = [], 0
         pred = np.full(len(y), -1, np.int64)
         for f, held in enumerate(parts):
-            train = np.setdiff1d(np.arange(len(y)), held)
-            w = None if weight is None else weight[train]
-            init = inits.get(f) or prototype_init(z[train], y[train], k)
-            fit = fit_logreg(z[train], y[train], k, lam, sample_weight=w, init=init,
-                             tol=1e-4, max_iter=200)
-            inits[f] = (fit.weight, fit.bias)
-            logits = z[held] @ fit.weight.T + fit.bias
+            if lam == PARENT:
+                assert offset is not None
+                logits = offset[held].copy()
+                if known is not None:
+                    logits[:, ~known] = -np.inf  # the parent cannot name a new class
+            else:
+                train = np.setdiff1d(np.arange(len(y)), held)
+                w = None if weight is None else weight[train]
+                init = inits.get(f) or (
+                    (np.zeros((k, z.shape[1])), np.zeros(k)) if offset is not None
+                    else prototype_init(z[train], y[train], k))
+                fit = fit_logreg(z[train], y[train], k, lam, sample_weight=w, init=init,
+                                 tol=1e-4, max_iter=200,
+                                 offset=None if offset is None else offset[train])
+                inits[f] = (fit.weight, fit.bias)
+                logits = z[held] @ fit.weight.T + fit.bias
+                if offset is not None:
+                    logits = logits + offset[held]
             losses.append(log_loss(logits, y[held]) * len(held))
             correct += int((logits.argmax(1) == y[held]).sum())
             pred[held] = logits.argmax(1)
         n_held = sum(len(h) for h in parts)
         loss = float(sum(losses) / n_held)
-        table.append({"lambda": lam, "cv_log_loss": round(loss, 5),
-                      "cv_accuracy": round(correct / n_held, 4), "folds": len(parts)})
+        row: dict[str, Any] = {"lambda": "parent" if lam == PARENT else lam,
+                               "cv_log_loss": round(loss, 5) if np.isfinite(loss) else None,
+                               "cv_accuracy": round(correct / n_held, 4), "folds": len(parts)}
         preds[lam] = pred
+        if lam == PARENT:
+            table.append(row)
+            continue  # the fallback, not a competitor: chosen when no refit earns its place
+        if offset is not None:
+            z_gain = _sign_test(preds[PARENT], pred, y)
+            row["gain_z"] = round(z_gain, 2)
+            if z_gain < GAIN_Z:
+                table.append(row)
+                continue  # not shown better than the parent on the same held-out shots
+        table.append(row)
         if loss < best[0] - 1e-9:
             best = (loss, lam)
+    if offset is not None and best[1] not in preds:
+        best = (np.inf, PARENT)
     return best[1], table, preds[best[1]]
 
 
@@ -153,47 +229,74 @@ def _check(e: F64, y: I64, k: int) -> None:
 def fit_linear_head(
     e: F64, y: I64, k: int, graph_classes: int, *, weight: F64 | None = None,
     lam: float | None = None, tol: float = 1e-5, max_iter: int = 1000,
+    anchor: Anchor | None = None, holdable: npt.NDArray[np.bool_] | None = None,
 ) -> HeadFit:
     """Multinomial logistic regression on standardised ``e [N, D]``; λ from
-    :func:`choose_lambda` unless given. ``weight`` (sums to 1): per-sample weights."""
+    :func:`choose_lambda` unless given. ``weight`` (sums to 1): per-sample weights.
+
+    ``anchor``: L2-SP (Li, Grandvalet & Davoine 2018) — the penalty is on the distance to
+    the parent's head, ``λ/2 ‖W − W₀‖²``, not on ``‖W‖``; rows of new classes have
+    ``W₀ = 0`` (plain L2, as L2-SP treats a new layer). In the row space of the
+    samples this is a logistic regression on ``Δ = W − W₀`` with the parent's logits as
+    a fixed offset, so it is solved exactly like the plain fit. ``holdable``: the samples
+    the λ search may hold out (the shots)."""
     t0 = time.perf_counter()
     _check(e, y, k)
     std = Standardizer.fit(e)
     u = std(e)
     proj = Projection.of(u)
     z = proj(u)
+    a0 = b0 = offset = None
+    if anchor is not None:
+        a0, b0 = anchor.standardised(std)
+        offset = u @ a0.T + b0
     table: list[dict[str, Any]] = []
     how = "given"
     cv_pred = None
     if lam is None:
-        lam, table, cv_pred = choose_lambda(z, y, k, weight)
+        lam, table, cv_pred = choose_lambda(
+            z, y, k, weight, ANCHORED_LAMBDAS if anchor is not None else LAMBDAS,
+            offset=offset, holdable=holdable, known=None if anchor is None else anchor.known)
         how = f"{table[0]['folds']}-fold cross-validation on the shots" if table else (
             "default (too few shots per class to cross-validate)")
-    fit: FitResult = fit_logreg(z, y, k, lam, sample_weight=weight, tol=tol, max_iter=max_iter)
+    if lam == PARENT:
+        assert a0 is not None and b0 is not None
+        fit = FitResult(np.zeros((k, z.shape[1])), np.zeros(k), float("nan"), 0.0, 0, True)
+    else:
+        fit = fit_logreg(z, y, k, lam, sample_weight=weight, tol=tol, max_iter=max_iter,
+                         offset=offset)
     w_full = fit.weight @ proj.basis.T  # [K, D] in standardised coordinates
-    # A dimension constant on the shots carries no evidence: exactly no weight (live data
+    # A dimension constant on the shots carries no evidence: exactly no change (live data
     # may vary there; rounding in the basis must not make it count).
     w_full[:, std.constant_mask] = 0.0
+    bias = fit.bias
+    if a0 is not None and b0 is not None:
+        w_full += a0
+        bias = bias + b0
     head = Head(
         kind="linear",
         mean=std.mean.astype(np.float32),
         scale=std.scale.astype(np.float32),
         weight=w_full.astype(np.float32),
-        bias=fit.bias.astype(np.float32),
+        bias=bias.astype(np.float32),
         graph_classes=graph_classes,
-        fit={"method": "logreg", "lambda": lam},
+        fit={"method": "logreg", "lambda": None if lam == PARENT else lam,
+             **({"toward": "parent"} if anchor is not None else {})},
     )
     return HeadFit(
         head=head,
         method="logreg",
-        regularisation={"l2": lam, "chosen_by": how, "rank": int(z.shape[1]),
-                        "constant_dims": std.constant},
+        regularisation={"l2" if anchor is None else "l2_sp": None if lam == PARENT else lam,
+                        "chosen_by": how, "rank": int(z.shape[1]),
+                        "constant_dims": std.constant,
+                        **({"parent_kept": lam == PARENT} if anchor is not None else {})},
         convergence={"solver": "L-BFGS", "converged": fit.converged,
                      "iterations": fit.iterations, "grad_max": fit.grad_max,
                      "tol": tol, "loss": fit.loss},
         cv=table,
         seconds=time.perf_counter() - t0,
         cv_pred=cv_pred,
+        anchor=None if a0 is None or b0 is None else (a0, b0),
     )
 
 

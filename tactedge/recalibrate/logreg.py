@@ -74,12 +74,15 @@ def log_loss(z: F64, y: I64) -> float:
     return float(np.mean(lse - zm[np.arange(len(y)), y]))
 
 
-def _objective(theta: F64, x: F64, onehot: F64, lam: float, w: F64) -> tuple[float, F64]:
+def _objective(theta: F64, x: F64, onehot: F64, lam: float, w: F64,
+               offset: F64 | None = None) -> tuple[float, F64]:
     n, r = x.shape
     k = onehot.shape[1]
     a = theta[: k * r].reshape(k, r)
     b = theta[k * r:]
     z = x @ a.T + b
+    if offset is not None:
+        z += offset
     zm = z - z.max(axis=1, keepdims=True)
     lse = np.log(np.exp(zm).sum(axis=1))
     nll = lse - (zm * onehot).sum(axis=1)
@@ -115,11 +118,15 @@ def fit_logreg(
     init: tuple[F64, F64] | None = None,
     tol: float = 1e-5,
     max_iter: int = 500,
+    offset: F64 | None = None,
 ) -> FitResult:
-    """L-BFGS (two-loop recursion, Armijo backtracking) from ``init`` (default: prototypes).
+    """L-BFGS (two-loop recursion, Armijo backtracking) from ``init`` (default: prototypes;
+    zero with an ``offset``).
 
     ``x: [N, r]`` (already projected), ``y`` in ``0..k-1``. ``sample_weight`` sums to 1
     (default uniform). ``tol`` bounds the gradient's max-norm at convergence.
+    ``offset [N, K]``: fixed logits the fit adds to (the parent head's, L2-SP): the
+    penalty then pulls the solution toward that head instead of toward zero.
     """
     if lam <= 0 or not np.isfinite(lam):
         raise ValueError(f"λ must be a positive number, got {lam}")
@@ -127,7 +134,12 @@ def fit_logreg(
     onehot = np.zeros((n, k))
     onehot[np.arange(n), y] = 1.0
     w = np.full(n, 1.0 / n) if sample_weight is None else sample_weight / sample_weight.sum()
-    a0, b0 = init if init is not None else prototype_init(x, y, k)
+    if init is not None:
+        a0, b0 = init
+    elif offset is not None:
+        a0, b0 = np.zeros((k, r)), np.zeros(k)
+    else:
+        a0, b0 = prototype_init(x, y, k)
     theta = np.concatenate([a0.ravel(), b0])
     # Diagonal preconditioner: the data term's curvature per coordinate is at most
     # ~¼·mean(x_j²) (softmax), plus λ. In the projected coordinates xᵀx is diagonal, so
@@ -135,7 +147,7 @@ def fit_logreg(
     col = (w[:, None] * x * x).sum(axis=0)
     diag = np.concatenate([np.tile(1.0 / (0.25 * col + lam), k),
                            np.full(k, 1.0 / (0.25 + lam * _BIAS_L2))])
-    f, g = _objective(theta, x, onehot, lam, w)
+    f, g = _objective(theta, x, onehot, lam, w, offset)
     s_hist: list[F64] = []
     y_hist: list[F64] = []
     it = 0
@@ -166,7 +178,7 @@ def fit_logreg(
         step = 1.0
         while True:
             theta_new = theta + step * d
-            f_new, g_new = _objective(theta_new, x, onehot, lam, w)
+            f_new, g_new = _objective(theta_new, x, onehot, lam, w, offset)
             if f_new <= f + 1e-4 * step * slope or step < 1e-12:
                 break
             step *= 0.5

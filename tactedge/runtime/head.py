@@ -182,7 +182,9 @@ class ClassMemory:
     """Per-class statistics of the embedding: ``mean [K, D]``, pooled within-class
     ``std [D]``, ``count [K]`` windows behind each mean; optionally ``level [K, T]``,
     each class's mean normalized value per taxel (what a drift refit of the
-    normalizer matches a new skin's recording against).
+    normalizer matches a new skin's recording against), and ``day_spread [T]``, how
+    far a recording day moves those levels (what a refit's change must exceed to be
+    more than that day's own).
 
     What a later recalibration learns the known classes against when the
     technician records only new ones (``--add``): pseudo-embeddings drawn from
@@ -201,6 +203,9 @@ class ClassMemory:
     level: F32 | None = None
     spread: F32 | None = None  # [K, T]: mean over windows of the std over time per taxel
     tensor: str | None = None
+    # [T]: how far one recording day moves each taxel's mean normalized level (the pooled
+    # std of the (class, day) means about their class's); None without two days
+    day_spread: F32 | None = None
 
     def __post_init__(self) -> None:
         k = len(self.class_names)
@@ -221,6 +226,10 @@ class ClassMemory:
             raise ConfigError("memory holds non-finite values")
         if self.tensor is not None and not (isinstance(self.tensor, str) and self.tensor):
             raise ConfigError("memory tensor must be a non-empty name")
+        if self.day_spread is not None and (
+                self.level is None or self.day_spread.shape != self.level.shape[1:]
+                or not (np.isfinite(self.day_spread).all() and (self.day_spread >= 0).all())):
+            raise ConfigError("memory day_spread must be [T], finite, non-negative, with level")
 
     @property
     def dim(self) -> int:
@@ -235,14 +244,17 @@ class ClassMemory:
             d["spread"] = encode_array(self.spread)
         if self.tensor is not None:
             d["tensor"] = self.tensor
+        if self.day_spread is not None:
+            d["day_spread"] = encode_array(self.day_spread)
         return d
 
     @classmethod
     def from_dict(cls, d: Any) -> ClassMemory:
         need = {"class_names", "mean", "std", "count"}
-        if not isinstance(d, dict) or not need <= set(d) <= need | {"level", "spread", "tensor"}:
+        optional = {"level", "spread", "tensor", "day_spread"}
+        if not isinstance(d, dict) or not need <= set(d) <= need | optional:
             raise ConfigError("memory must be {'class_names', 'mean', 'std', 'count'"
-                              "[, 'level', 'spread', 'tensor']}")
+                              "[, 'level', 'spread', 'tensor', 'day_spread']}")
         names, count = d["class_names"], d["count"]
         if not (isinstance(names, list) and all(isinstance(n, str) and n for n in names)):
             raise ConfigError("memory class_names must be a list of names")
@@ -250,6 +262,7 @@ class ClassMemory:
             raise ConfigError("memory count must be a list")
         level = decode_array(d["level"], "memory level") if "level" in d else None
         spread = decode_array(d["spread"], "memory spread") if "spread" in d else None
+        day = decode_array(d["day_spread"], "memory day_spread") if "day_spread" in d else None
         return cls(tuple(names), decode_array(d["mean"], "memory mean"),
                    decode_array(d["std"], "memory std"), tuple(count), level, spread,
-                   d.get("tensor"))
+                   d.get("tensor"), day)
