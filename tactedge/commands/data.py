@@ -16,6 +16,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     s.add_argument("--materials", type=int, default=36, help="classes (labelled corpus)")
     s.add_argument("--per-class", type=int, default=100, help="sweeps per material")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--skin", type=int, default=0,
+                   help="which physical skin: 0 (default) the one the shipped model was trained "
+                        "on, another number a replaced skin (its own per-taxel gains, offsets)")
     s.add_argument("--corpus", choices=("labelled", "unlabelled"), default="labelled",
                    help="'unlabelled': the ~6200-sample pretraining corpus of another set-up")
     s.add_argument("--rows", type=int, default=4)
@@ -137,6 +140,7 @@ def _synth(args: argparse.Namespace) -> int:
     import time
 
     from tactedge.data import save_dataset
+    from tactedge.data.materials import WORLD_MATERIALS
     from tactedge.data.synth import synthesize
     from tactedge.geometry import SensorGeometry
 
@@ -144,10 +148,18 @@ def _synth(args: argparse.Namespace) -> int:
                               adc_bits=args.bits)
     t0 = time.perf_counter()
     ds = synthesize(materials=args.materials, per_class=args.per_class, seed=args.seed,
-                    geometry=geometry, length=args.length, corpus=args.corpus)
+                    geometry=geometry, length=args.length, corpus=args.corpus, skin=args.skin)
     t1 = time.perf_counter()
     save_dataset(ds, args.out)
     summary = _summary(ds, args.out)
+    invented = [c for c in ds.class_names[WORLD_MATERIALS:]]
+    if invented:
+        # Past the world's 36 named materials the generator invents numbered ones: say so,
+        # they are materials no shipped model knows (what --add teaches it).
+        summary["new_materials"] = invented
+        print(f"note: {invented[0]}..{invented[-1]} are {len(invented)} invented materials "
+              f"beyond the world's {WORLD_MATERIALS} named ones (no shipped model knows them)",
+              file=sys.stderr)
     summary["seconds"] = {"synthesize": round(t1 - t0, 2),
                           "write": round(time.perf_counter() - t1, 2)}
     if args.json:

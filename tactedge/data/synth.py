@@ -38,8 +38,8 @@ from tactedge.data.materials import (
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
 
-__all__ = ["DAY_CHANGES", "SYNTH_VERSION", "SweepStream", "no_contact_level", "no_contact_levels",
-           "skin_gain_offset", "synthesize"]
+__all__ = ["DAY_CHANGES", "NEW_MATERIALS", "SYNTH_VERSION", "SweepStream", "no_contact_level",
+           "no_contact_levels", "skin_gain_offset", "synthesize"]
 
 # Bump whenever the generated data change; recorded in every dataset's meta.
 SYNTH_VERSION = 2
@@ -55,6 +55,8 @@ _N_DAYS = 4
 # (temperature) and the force bias.
 DAY_CHANGES = ("offset", "gain", "hardness", "force")
 _SESSION = 10  # TactMat: the material was changed every 10 sweeps
+# Numbered materials past the world's named ones a live skin may sweep (sim://).
+NEW_MATERIALS = 64
 
 
 @dataclass(frozen=True)
@@ -407,18 +409,27 @@ class SweepStream:
     Each sweep is rendered by the same model as :func:`synthesize` (contact,
     sliding, release), followed by an idle gap of 0.2–0.8 s without contact, so
     windows cut from the sliding phase are distributed like dataset samples.
-    The stream is a new day of the same skin; ``read(n)`` returns ``[n, T]``.
+    The stream is a new day of skin ``skin`` (0: the one the shipped model knows; another
+    number, a replaced skin); ``read(n)`` returns ``[n, T]``. ``material`` 0..35 is one of
+    the world's named materials; up to :data:`NEW_MATERIALS` more are the numbered ones
+    ``synthesize(materials=n)`` invents (``material-37`` ...): materials the shipped model
+    never saw, to teach it one without hardware.
     """
 
     def __init__(self, material: int, seed: int = 0, geometry: SensorGeometry | None = None,
-                 length: int = 1000) -> None:
+                 length: int = 1000, skin: int = 0) -> None:
         self.geometry = geometry or SensorGeometry()
-        self.material_info = check_world_material(material)
+        if WORLD_MATERIALS <= material < WORLD_MATERIALS + NEW_MATERIALS:
+            self._bank = labelled_bank(material + 1)
+            self.material_info = self._bank[material]
+        else:
+            self.material_info = check_world_material(material)
+            self._bank = labelled_bank(WORLD_MATERIALS)
         self.material = material
-        self._bank = labelled_bank(WORLD_MATERIALS)
         self._rng = np.random.default_rng([seed, SYNTH_VERSION, 2, material])
         self._day = _days(self._rng, 1, self.geometry.taxels)
-        self._skin = _Skin.make(self.geometry.taxels)
+        skin_gain_offset(self.geometry.taxels, skin)  # refuses a bad skin number
+        self._skin = _Skin.make(self.geometry.taxels, skin)
         self._sweep_steps = int(round(length * 1.5))
         self._buf = np.empty((0, self.geometry.taxels), self._dtype)
         self._drift = np.zeros((1, self.geometry.taxels))

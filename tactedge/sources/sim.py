@@ -1,11 +1,15 @@
 """``sim://`` — a virtual skin: the firmware emulator behind a fault-injecting wire.
 
-``sim://?material=3&seed=1&rate=750&rows=4&cols=4&bits=8&speed=1.0|max
+``sim://?material=3&seed=1&skin=0&rate=750&rows=4&cols=4&bits=8&speed=1.0|max
 &framing=hid|bulk&faults=drop:0.01,corrupt:0.01,unplug@2000&downtime=0.5``
 
 ``material`` is one of the simulated world's 36 named materials, 0..35 in the
-labelled bank's order (0 cotton ... 35 corduroy, ``docs/synthetic-skin.md``);
-any other index is refused with that range.
+labelled bank's order (0 cotton ... 35 corduroy, ``docs/synthetic-skin.md``), or
+36..99, the numbered materials the shipped model never saw (``material-37`` ...,
+the same ones ``tactedge data synth --materials N`` adds): any other index is
+refused with that range. ``skin=N`` sweeps with another physical skin (0, the
+default, is the one the shipped model was trained on; any other number a replaced
+skin with its own per-taxel gains and offsets, as ``data synth --skin N``).
 
 The whole decode path runs on its bytes. Faults, each ``kind:probability``
 (per report) or ``kind@N`` (at the N-th report, 0-based; may repeat):
@@ -125,6 +129,7 @@ class SimSource(FrameSource):
         material: int = 0,
         seed: int = 0,
         *,
+        skin: int = 0,
         geometry: SensorGeometry | None = None,
         speed: float | None = 1.0,
         faults: str | FaultPlan = "",
@@ -149,7 +154,7 @@ class SimSource(FrameSource):
         if generator is None:
             from tactedge.data.synth import SweepStream
 
-            stream = SweepStream(material, seed, geometry)
+            stream = SweepStream(material, seed, geometry, skin=skin)
             self.material, self.material_name = material, stream.material_info.name
             generator = stream.read
         self.plan = faults if isinstance(faults, FaultPlan) else FaultPlan.parse(faults)
@@ -172,14 +177,15 @@ class SimSource(FrameSource):
 
     @classmethod
     def from_url(cls, url: SourceURL, **options: Any) -> SimSource:
-        url.check_keys({"material", "seed", "rate", "rows", "cols", "bits", "speed", "faults",
-                        "framing", "downtime", "reconnect"})
+        url.check_keys({"material", "seed", "skin", "rate", "rows", "cols", "bits", "speed",
+                        "faults", "framing", "downtime", "reconnect"})
         geometry = SensorGeometry(
             rows=url.get_int("rows", 4), cols=url.get_int("cols", 4),
             rate_hz=url.get_float("rate", 750.0), adc_bits=url.get_int("bits", 8),
         )
         kwargs: dict[str, Any] = {
             "material": url.get_int("material", 0), "seed": url.get_int("seed", 0),
+            "skin": url.get_int("skin", 0),
             "geometry": geometry, "speed": url.get_speed(1.0), "faults": url.get("faults", ""),
             "framing": url.get("framing", "hid"), "downtime": url.get_float("downtime", 0.5),
             "reconnect": url.get_bool("reconnect", False),
