@@ -19,12 +19,17 @@ from typing import Any
 
 from tactedge.errors import ConfigError, RecalibrationError
 
+# Bump when what memory_from_dataset computes changes: older cache entries are not read.
+MEMORY_CACHE_VERSION = 2
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default=None, help="parent bundle (default: the shipped one)")
     parser.add_argument("--out", required=True, help="the new bundle to write")
     src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--data", help="recorded, labelled dataset of the shots")
+    src.add_argument("--data", nargs="+", metavar="PATH",
+                     help="recorded, labelled datasets of the shots (several recordings, e.g. "
+                          "one `tactedge record --touches` per material, are merged)")
     src.add_argument("--source", help="live skin URL (sim://, hid://, usb://, replay://)")
     parser.add_argument("--labels", default=None, help="with --source: comma-separated labels")
     parser.add_argument("--shots", type=int, default=5, help="with --source: touches per label")
@@ -34,18 +39,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="refit the named known classes from the shots")
     parser.add_argument("--method", choices=("auto", "logreg", "prototype"), default="auto",
                         help="head: logistic regression, nearest prototype, or auto "
-                             "(prototype when a class has a single shot)")
+                             "(prototype when a class has a single shot, else logistic "
+                             "regression)")
     parser.add_argument("--features", choices=("hidden", "embedding"), default="hidden",
                         help="fit on the hidden layer of the trained head (default) or the "
                              "encoder output")
     parser.add_argument("--memory-from", default=None,
-                        help="labelled dataset of the known classes, for a bundle that carries "
-                             "no class memory (--add / --replace / --drift; a --drift-only "
-                             "bundle keeps it, so the next day's refit needs only its recording)")
+                        help="labelled dataset of the known classes (the parent's training "
+                             "split), for a bundle that carries no class memory: computed once "
+                             "and kept (a cache keyed by both files' digests; every bundle "
+                             "recalibrate writes carries it too)")
     parser.add_argument("--drift", choices=("none", "offsets", "auto"), default="none",
                         help="refit the normalizer to a new skin or day from the shots: offsets, "
                              "or offsets and scales (auto); the contact gate is refitted too. "
-                             "It holds for the day recorded: refit each day")
+                             "Estimated to hold on other days too: of the offsets' change, "
+                             "only what exceeds a day's own is kept (see --drift-today)")
+    parser.add_argument("--drift-today", action="store_true",
+                        help="with --drift: fit the recording's day exactly (best that day, "
+                             "worse on others: refit each day)")
     parser.add_argument("--drift-only", action="store_true",
                         help="with --drift: change only the normalizer and gate, keep the head")
     parser.add_argument("--install", nargs="?", const="", default=None, metavar="PATH",
@@ -58,15 +69,73 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "else the daemon's default)")
     parser.add_argument("--timeout", type=float, default=30.0,
                         help="with --source: seconds to wait for each touch")
-    parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    parser.add_argument("--force", action="store_true",
+                        help="overwrite --out if it exists, and write a new bundle even when "
+                             "it scores below the parent on the held-out shots")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
 
 
-def _shots_from_data(path: str) -> Any:
+def _shots_from_data(paths: list[str]) -> Any:
+    """The shots of one or several recordings, merged (same window length and taxels)."""
+    import numpy as np
+
     from tactedge.data import load_dataset
+    from tactedge.errors import ShotError
     from tactedge.recalibrate import Shots
 
-    return Shots.from_dataset(load_dataset(path), source=str(path))
+    parts = [Shots.from_dataset(load_dataset(p), source=str(p)) for p in paths]
+    first = parts[0]
+    for p, s in zip(paths[1:], parts[1:], strict=True):
+        if s.raw.shape[1:] != first.raw.shape[1:]:
+            raise ShotError(f"{p} holds windows {list(s.raw.shape[1:])}, {paths[0]} "
+                            f"{list(first.raw.shape[1:])}: recordings to merge need the same "
+                            "window length and taxels")
+    if len(parts) == 1:
+        return first
+    dtype = np.result_type(*[s.raw.dtype for s in parts])
+    return Shots(np.concatenate([s.raw.astype(dtype) for s in parts]),
+                 tuple(label for s in parts for label in s.labels),
+                 source=" + ".join(str(p) for p in paths))
+
+
+def _memory(path: str, parent: bytes, features: str) -> tuple[Any, dict[str, Any]]:
+    """The class memory of the labelled dataset ``path`` under ``parent``: computed once
+    (every window through the graph), then read back from a cache keyed by the digests
+    of both files and the features (``$TACTEDGE_CACHE``, else ``~/.cache/tactedge``)."""
+    import hashlib
+    import os
+    import time
+
+    from tactedge._atomic import atomic_write_bytes
+    from tactedge.data import load_dataset
+    from tactedge.recalibrate import memory_from_dataset
+    from tactedge.runtime.head import ClassMemory
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    key = (f"{hashlib.sha256(parent).hexdigest()[:16]}-{h.hexdigest()[:16]}-{features}"
+           f"-v{MEMORY_CACHE_VERSION}")
+    root = Path(os.environ.get("TACTEDGE_CACHE") or Path.home() / ".cache" / "tactedge")
+    cached = root / "memory" / f"{key}.json"
+    if cached.is_file():
+        try:
+            memory = ClassMemory.from_dict(json.loads(cached.read_text()))
+            return memory, {"from": str(path), "cache": str(cached), "computed": False}
+        except (ValueError, ConfigError):
+            pass  # a damaged cache entry is computed again and replaced
+    t0 = time.perf_counter()
+    memory = memory_from_dataset(parent, load_dataset(path), features)
+    seconds = round(time.perf_counter() - t0, 2)
+    info: dict[str, Any] = {"from": str(path), "cache": str(cached), "computed": True,
+                            "seconds": seconds}
+    try:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(cached, json.dumps(memory.to_dict()).encode())
+    except OSError as exc:  # the recalibration goes on; the next one computes it again
+        info["cache_error"] = str(exc)
+    return memory, info
 
 
 def _capture(args: argparse.Namespace, parent: bytes) -> Any:
@@ -140,15 +209,21 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise RecalibrationError(f"cannot read the parent bundle {parent_path}: {exc}") from exc
     shots = _shots_from_data(args.data) if args.data else _capture(args, parent)
-    memory = _shots_from_data(args.memory_from) if args.memory_from else None
     mode: Mode = "add" if args.add else "replace" if args.replace else "fresh"
     if args.drift_only and args.drift == "none":
         raise ConfigError("--drift-only needs --drift offsets|auto")
+    if args.drift_today and args.drift == "none":
+        raise ConfigError("--drift-today needs --drift offsets|auto")
+    memory, memory_info = (_memory(args.memory_from, parent, args.features)
+                           if args.memory_from else (None, None))
     options = Options(mode=mode, method=args.method, features=args.features, drift=args.drift,
-                      fit_head=not args.drift_only)
-    result = recalibrate(parent, shots, options, memory_from=memory)
+                      fit_head=not args.drift_only, drift_today=args.drift_today,
+                      accept_worse=args.force)
+    result = recalibrate(parent, shots, options, memory=memory)
     write_bundle(out, result.data, parent=parent_path)
     report = dict(result.report)
+    if memory_info is not None:
+        report["memory"] = memory_info
     report["out"] = str(out)
     report["parent_path"] = str(parent_path)
     if install is not None:
@@ -178,7 +253,7 @@ def format_report(r: dict[str, Any]) -> str:
             f"{r['seconds']:.1f} s; head kept)",
             f"offsets moved {d['offset_change_mean_abs']:.2f} units on average, "
             f"{d['scales_fitted']} scales refitted; gate threshold {d['gate_threshold']}",
-            f"accuracy on the shots: {r.get('shots_accuracy_before')} before, "
+            f"accuracy on the shots: {r.get('shots_accuracy_before')} before (the parent), "
             f"{r.get('shots_accuracy_after')} after",
             *[f"warning: {w}" for w in r["warnings"]],
         ])
@@ -189,6 +264,18 @@ def format_report(r: dict[str, Any]) -> str:
         + (f"{r['held_out_accuracy']:.1%} of {r['held_out_samples']}"
            if r["held_out_accuracy"] is not None else "n/a (a single shot per class)"),
     ]
+    ag = r.get("against_parent") or {}
+    if "parent" in ag:
+        lines.append(f"against the parent on the same {ag['shots']} held-out shots: "
+                     f"{ag['candidate']:.1%} (new) vs {ag['parent']:.1%} (parent)"
+                     + ("; the parent's head kept (no refit shown better)"
+                        if r["regularisation"].get("parent_kept") else ""))
+    kn = ag.get("known_classes")
+    if kn:
+        lines.append(f"known classes without shots (estimate on {kn['draws']} memory draws): "
+                     f"{kn['candidate']:.1%} (new)"
+                     + (f" vs {kn['parent']:.1%} (parent), {kn['taken_by_new']:.1%} taken by a "
+                        "new class" if "parent" in kn else ""))
     conv = r["convergence"]
     lines.append(f"solver: {conv['solver']}, converged {conv['converged']} after "
                  f"{conv['iterations']} iterations; regularisation {r['regularisation']}")

@@ -60,13 +60,52 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--recover", metavar="PARTIAL",
                         help="turn the .partial file of a killed recording into its dataset "
                              "(and capture); no URL needed")
+    parser.add_argument("--touches", action="store_true",
+                        help="keep only windows in contact from their first frame to their last "
+                             "(the shots a recalibration needs), none overlapping; the stream "
+                             "is searched every --stride frames (default: a tenth of --length)")
+    parser.add_argument("--model", default=None,
+                        help="with --touches: the bundle whose normalizer and contact gate say "
+                             "what contact is (default: the shipped model)")
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 
 
-class _Cutter:
-    """Cuts windows from a frame stream, restarting at every gap."""
+class _Touches:
+    """Says whether a raw window is one touch: the bundle's contact gate on every frame
+    (at least ``WHOLE_WINDOW`` of them), as ``tactedge recalibrate`` checks its shots."""
 
-    def __init__(self, length: int, stride: int, taxels: int, dtype: Any) -> None:
+    def __init__(self, model: str | None) -> None:
+        from tactedge.preprocess import Normalizer
+        from tactedge.recalibrate.shots import WHOLE_WINDOW
+        from tactedge.runtime.bundle import Bundle, default_model_path
+
+        path = Path(model) if model else default_model_path()
+        meta = Bundle.load(path).metadata
+        if meta.contact_gate is None:
+            from tactedge.errors import ConfigError
+
+            raise ConfigError(f"{path} has no contact gate: --touches cannot tell contact")
+        self.gate = meta.contact_gate
+        self.norm = Normalizer.from_dict(meta.normalization)
+        self.whole = WHOLE_WINDOW
+        self.model = str(path)
+        self.length = meta.window.length
+        self.taxels = meta.geometry.taxels
+
+    def __call__(self, window: npt.NDArray[Any]) -> bool:
+        x = self.norm(window[None].astype(np.float32))
+        above = self.gate.frame_statistic(x)[0] > self.gate.frame_threshold
+        return bool(above.mean() >= self.whole)
+
+
+class _Cutter:
+    """Cuts windows from a frame stream, restarting at every gap. With ``touch``, only
+    windows it accepts are kept, and the next starts after the kept one ends."""
+
+    def __init__(self, length: int, stride: int, taxels: int, dtype: Any,
+                 touch: _Touches | None = None) -> None:
+        self.touch = touch
+        self.rejected = 0  # windows searched and not kept (--touches)
         self.length, self.stride = length, stride
         self.buf = np.empty((0, taxels), dtype)
         self.windows: list[npt.NDArray[Any]] = []
@@ -89,10 +128,17 @@ class _Cutter:
             self.buf = np.concatenate([self.buf, taxels[a:b]])
             self._t = np.concatenate([self._t, t_device[a:b]])
             while len(self.buf) >= self.length:
-                self.windows.append(self.buf[: self.length].copy())
-                self.t_start.append(int(self._t[0]))
-                self.buf = self.buf[self.stride :]
-                self._t = self._t[self.stride :]
+                window = self.buf[: self.length]
+                step = self.stride
+                if self.touch is None or self.touch(window):
+                    self.windows.append(window.copy())
+                    self.t_start.append(int(self._t[0]))
+                    if self.touch is not None:
+                        step = self.length  # touches never overlap
+                else:
+                    self.rejected += 1
+                self.buf = self.buf[step:]
+                self._t = self._t[step:]
 
 
 @dataclass(frozen=True)
@@ -205,7 +251,17 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"record needs {', '.join(missing)} (or --recover PARTIAL)")
     if not args.seconds > 0:
         raise ConfigError(f"--seconds must be positive, got {args.seconds:g}")
-    length, stride = _window_args(args.length, args.stride)
+    touch = _Touches(args.model) if args.touches else None
+    if args.model and not args.touches:
+        raise ConfigError("--model goes with --touches")
+    length, stride = _window_args(
+        args.length if args.length is not None or touch is None else touch.length,
+        args.stride if args.stride is not None or touch is None
+        else max(1, (args.length or touch.length) // 10))
+    if touch is not None and length != touch.length:
+        raise ConfigError(f"--touches: {touch.model} reads windows of {touch.length} frames, "
+                          f"not --length {length}")
+    args.touch = touch
     started = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     plan = _Plan(args.url, args.label, Path(args.out),
                  None if args.capture is None else Path(args.capture), length, stride,
@@ -234,7 +290,14 @@ def _record(plan: _Plan, args: argparse.Namespace) -> int:
         except BaseException:
             journal.abort()
             raise
-        cutter = _Cutter(plan.length, plan.stride, g.taxels, first.taxels.dtype)
+        touch = getattr(args, "touch", None)
+        if touch is not None and touch.taxels != g.taxels:
+            from tactedge.errors import ConfigError
+
+            journal.abort()
+            raise ConfigError(f"--touches: {touch.model} reads {touch.taxels} taxels, the "
+                              f"skin has {g.taxels}")
+        cutter = _Cutter(plan.length, plan.stride, g.taxels, first.taxels.dtype, touch)
         try:
             status, failure = _loop(src, cutter, first, args)
         except BaseException:
@@ -247,8 +310,10 @@ def _record(plan: _Plan, args: argparse.Namespace) -> int:
     n = len(cutter.windows)
     try:
         if n:
-            save_dataset(_dataset(plan, cutter, g, first.taxels.dtype,
-                                  {"counters": counters, "interrupted": interrupted}), plan.out)
+            extra: dict[str, Any] = {"counters": counters, "interrupted": interrupted}
+            if touch is not None:
+                extra["touches"] = {"model": touch.model, "searched_not_kept": cutter.rejected}
+            save_dataset(_dataset(plan, cutter, g, first.taxels.dtype, extra), plan.out)
     except BaseException:
         _keep(journal)
         raise
@@ -258,6 +323,8 @@ def _record(plan: _Plan, args: argparse.Namespace) -> int:
         journal.abort()  # the dataset is safely written; the raw bytes were only insurance
     summary = {"out": str(plan.out) if n else None, "windows": n, "frames": cutter.frames,
                "interrupted": interrupted, "capture": args.capture,
+               **({"touches": True, "searched_not_kept": cutter.rejected}
+                  if touch is not None else {}),
                **{k: counters[k] for k in ("lost", "crc_errors")}}
     if args.json:
         print(json.dumps(summary))
@@ -267,7 +334,10 @@ def _record(plan: _Plan, args: argparse.Namespace) -> int:
     if failure is not None:
         print(f"tactedge record: stopped early: {failure}", file=sys.stderr)
     if not n:
-        print(f"tactedge record: error: {_no_window(plan, cutter)}", file=sys.stderr)
+        print(f"tactedge record: error: {_no_window(plan, cutter)}"
+              + ("; --touches kept none: no window was in contact throughout (touch and "
+                 "slide for longer than one window)" if touch is not None else ""),
+              file=sys.stderr)
     if status:
         return status
     return 1 if failure is not None or not n else 0
