@@ -98,7 +98,7 @@ def _shots_from_data(paths: list[str]) -> Any:
                  source=" + ".join(str(p) for p in paths))
 
 
-def _memory(path: str, parent: bytes, features: str) -> tuple[Any, dict[str, Any]]:
+def _memory(path: str, parent: bytes, features: Any) -> tuple[Any, dict[str, Any]]:
     """The class memory of the labelled dataset ``path`` under ``parent``: computed once
     (every window through the graph), then read back from a cache keyed by the digests
     of both files and the features (``$TACTEDGE_CACHE``, else ``~/.cache/tactedge``)."""

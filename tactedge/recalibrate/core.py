@@ -331,11 +331,11 @@ def _weights(y: I64, is_shot: npt.NDArray[np.bool_], k: int, options: Options) -
     return out
 
 
-def _anchor(parent_data: bytes, pmeta: BundleMetadata, graph: FeatureGraph,
-            names: tuple[str, ...]) -> Anchor | None:
-    """The parent's head as a linear map of the features fitted on, rows in ``names``'
-    order (zero for classes it does not know); None where the parent's head is no linear
-    map of them (a prototype head, or features below a non-linear layer)."""
+def _parent_head(parent_data: bytes, pmeta: BundleMetadata, graph: FeatureGraph
+                 ) -> tuple[F64, F64] | None:
+    """The parent's head as a linear map ``(weight [K_parent, D], bias)`` of the features
+    fitted on; None where it is none (a prototype head, or features below a non-linear
+    layer)."""
     head = pmeta.head_model
     if head is not None:
         if head.kind != "linear" or head.tensor != graph.tensor:
@@ -352,7 +352,17 @@ def _anchor(parent_data: bytes, pmeta: BundleMetadata, graph: FeatureGraph,
         w, b = w32.astype(np.float64), b32.astype(np.float64)
     if w.shape != (len(pmeta.class_names), graph.dim):
         return None
-    weight = np.zeros((len(names), graph.dim))
+    return w, b
+
+
+def _anchor(parent_head: tuple[F64, F64] | None, pmeta: BundleMetadata,
+            names: tuple[str, ...]) -> Anchor | None:
+    """The parent's head with rows in ``names``' order (zero for classes it does not
+    know); None without a linear parent head or a class in common."""
+    if parent_head is None or not any(c in pmeta.class_names for c in names):
+        return None
+    w, b = parent_head
+    weight = np.zeros((len(names), w.shape[1]))
     bias = np.zeros(len(names))
     known = np.array([c in pmeta.class_names for c in names])
     for i, c in enumerate(names):
@@ -585,7 +595,8 @@ def _recalibrate(parent_data: bytes, shots: Shots, options: Options,
     if method == "auto":  # what --help and the docs promise
         method = "logreg" if shot_min >= 2 else "prototype"
     weight = _weights(y, is_shot, len(names), options) if method == "logreg" else None
-    anchor = _anchor(parent_data, pmeta, graph, names) if options.toward_parent else None
+    parent_head = _parent_head(parent_data, pmeta, graph)
+    anchor = _anchor(parent_head, pmeta, names) if options.toward_parent else None
     fit = (fit_linear_head(all_feat, y, len(names), pmeta.graph_classes, weight=weight,
                            anchor=anchor, holdable=is_shot)
            if method == "logreg" else fit_prototype_head(all_feat, y, len(names),
@@ -601,8 +612,8 @@ def _recalibrate(parent_data: bytes, shots: Shots, options: Options,
         warnings.append(f"{refits['refits'] - refits['converged']} of {refits['refits']} "
                         "leave-one-out refits stopped before converging")
     acc = _report_accuracy(pred, y, names, is_shot)
-    parent_logits = (anchor.logits(feat)[:, anchor.known]
-                     if anchor is not None and options.drift == "none"
+    parent_logits = (feat @ parent_head[0].T + parent_head[1]
+                     if parent_head is not None and options.drift == "none"
                      else _parent_logits(parent, x_parent))
     against = _against_parent(pred[is_shot], y_shot, parent_logits, names, pmeta.class_names)
     if memory is not None and from_memory:

@@ -272,29 +272,46 @@ def _attributes(node: bytes) -> dict[str, float]:
     return out
 
 
+def _node_of(g: bytes, tensor: str) -> bytes | None:
+    for f, _, node in _values(g):
+        if f == _NODE and isinstance(node, bytes) and tensor in _strings(node, _NODE_OUTPUT):
+            return node
+    return None
+
+
 def dense_layer(data: bytes, tensor: str = "logits"
                 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-    """``(weight [K, D], bias [K])`` of the float dense layer (a Gemm) that produces
-    ``tensor = input · weightᵀ + bias``: what a recalibration anchors a new head to
-    (``tactedge.recalibrate``). Any other form (quantized weights, no bias, a scaled
-    Gemm) is refused with the reason."""
+    """``(weight [K, D], bias [K])`` of the float dense layer that produces
+    ``tensor = input · weightᵀ + bias`` — a Gemm, or a MatMul followed by an Add of the
+    bias: what a recalibration anchors a new head to (``tactedge.recalibrate``). Any
+    other form (quantized weights, no bias, a scaled Gemm) is refused with the reason."""
     _, p, e = _graph(data)
     g = data[p:e]
-    for f, _, node in _values(g):
-        if f != _NODE or not isinstance(node, bytes) or tensor not in _strings(node, _NODE_OUTPUT):
-            continue
-        inputs = _strings(node, _NODE_INPUT)
-        if _strings(node, _NODE_OP_TYPE) != ["Gemm"] or len(inputs) != 3:
-            raise BundleCorruptError(f"{tensor!r} is not produced by a Gemm with a bias")
-        at = _attributes(node)
-        if at.get("transA", 0.0) or at.get("alpha", 1.0) != 1.0 or at.get("beta", 1.0) != 1.0:
-            raise BundleCorruptError(f"the Gemm producing {tensor!r} is not a plain x·Wᵀ + b")
-        weight, bias = _float_weight(g, inputs[1]), _float_weight(g, inputs[2])
-        if weight is None or bias is None or weight.ndim != 2:
-            raise BundleCorruptError(f"the Gemm producing {tensor!r} has no float weights")
-        if not at.get("transB", 0.0):
-            weight = np.ascontiguousarray(weight.T)
-        if bias.shape != (weight.shape[0],):
-            raise BundleCorruptError(f"the Gemm producing {tensor!r}: bias does not fit")
-        return weight, bias
-    raise BundleCorruptError(f"no node of the graph produces {tensor!r}")
+    node = _node_of(g, tensor)
+    if node is None:
+        raise BundleCorruptError(f"no node of the graph produces {tensor!r}")
+    op, inputs = _strings(node, _NODE_OP_TYPE), _strings(node, _NODE_INPUT)
+    if op == ["Add"] and len(inputs) == 2:
+        for z_name, b_name in (inputs, inputs[::-1]):
+            inner = _node_of(g, z_name)
+            bias = _float_weight(g, b_name)
+            if (inner is not None and bias is not None
+                    and _strings(inner, _NODE_OP_TYPE) == ["MatMul"]):
+                mm = _strings(inner, _NODE_INPUT)
+                weight = _float_weight(g, mm[1]) if len(mm) == 2 else None
+                if weight is not None and weight.ndim == 2 and bias.shape == weight.shape[1:]:
+                    return np.ascontiguousarray(weight.T), bias
+        raise BundleCorruptError(f"{tensor!r} is an Add, not of a float MatMul and a bias")
+    if op != ["Gemm"] or len(inputs) != 3:
+        raise BundleCorruptError(f"{tensor!r} is not produced by a Gemm with a bias")
+    at = _attributes(node)
+    if at.get("transA", 0.0) or at.get("alpha", 1.0) != 1.0 or at.get("beta", 1.0) != 1.0:
+        raise BundleCorruptError(f"the Gemm producing {tensor!r} is not a plain x·Wᵀ + b")
+    weight, bias = _float_weight(g, inputs[1]), _float_weight(g, inputs[2])
+    if weight is None or bias is None or weight.ndim != 2:
+        raise BundleCorruptError(f"the Gemm producing {tensor!r} has no float weights")
+    if not at.get("transB", 0.0):
+        weight = np.ascontiguousarray(weight.T)
+    if bias.shape != (weight.shape[0],):
+        raise BundleCorruptError(f"the Gemm producing {tensor!r}: bias does not fit")
+    return weight, bias

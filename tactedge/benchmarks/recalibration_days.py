@@ -1,0 +1,252 @@
+"""Recalibration on days the model never saw: ``python -m tactedge.benchmarks.recalibration_days``.
+
+The protocol of issue 26's goals, on the synthetic skin and the shipped model, in one run:
+
+* ``other-day``: the 36 known materials, 5 shots each recorded on other days
+  (``synthesize(per_class=5, seed=11)``), scored on a third recording (seed 12, 10
+  each) in every mode — fresh, ``--replace``, ``--drift auto``, ``--drift auto
+  --drift-only`` — against the parent on the same windows;
+* ``same-day``: the shots recorded on the day of use (seed 12: 5 shots of each
+  material, the other 5 scored), the same modes (the drift refits ``--drift-today``);
+* ``add``: 5 materials the parent never saw (``material-37..41``), 5 shots each
+  from a recording of other days than the parent's training (seed 21); the new ones
+  scored on yet another recording (seed 22, 10 each), the known 36 on seed 12;
+  the report's own estimate of the known classes' loss beside what was measured;
+* ``timing``: 36 × 5 through the CLI in a fresh interpreter (robot-side install:
+  torch and onnx are reported if imported), without and with class memory (the
+  memory read back from the cache ``--memory-from`` keeps).
+
+The class memory is that of the parent's training corpus (``synthesize(per_class=100,
+seed=0)``), computed once with :func:`tactedge.recalibrate.memory_from_dataset` and
+kept in ``--work``. Prints one JSON document (``--json``) or tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from tactedge._machine import cpu_label
+
+MODES: dict[str, dict[str, Any]] = {
+    "fresh": {},
+    "--replace": {"mode": "replace"},
+    "--drift auto": {"mode": "replace", "drift": "auto"},
+    "--drift auto --drift-only": {"mode": "replace", "drift": "auto", "fit_head": False},
+}
+NEW = tuple(range(36, 41))  # material-37..41: no shipped model knows them
+
+
+def _dataset(work: Path, name: str, **kw: Any) -> Any:
+    from tactedge.data import load_dataset, save_dataset
+    from tactedge.data.synth import synthesize
+
+    path = work / f"{name}.tds"
+    if not path.exists():
+        save_dataset(synthesize(**kw), path)
+    return load_dataset(path)
+
+
+def _shots(ds: Any, idx: npt.NDArray[np.int64] | None = None, source: str = "") -> Any:
+    from tactedge.recalibrate import Shots
+
+    idx = np.arange(len(ds.labels)) if idx is None else idx
+    raw = np.asarray(ds.samples[idx])
+    return Shots(raw.reshape(len(idx), raw.shape[1], -1),
+                 tuple(ds.class_names[int(k)] for k in ds.labels[idx]), source)
+
+
+def _accuracy(data: bytes, shots: Any) -> float:
+    from tactedge.runtime.bundle import Bundle
+    from tactedge.runtime.classifier import Classifier
+
+    clf = Classifier(Bundle.from_bytes(data))
+    logits, _ = clf.predict(shots.raw)
+    return float((np.array(clf.class_names)[logits.argmax(1)] == np.array(shots.labels)).mean())
+
+
+def _memory(work: Path, parent: bytes) -> Any:
+    from tactedge.recalibrate import memory_from_dataset
+    from tactedge.runtime.head import ClassMemory
+
+    path = work / "memory.json"
+    if path.exists():
+        return ClassMemory.from_dict(json.loads(path.read_text()))
+    memory = memory_from_dataset(parent, _dataset(work, "train", per_class=100, seed=0))
+    path.write_text(json.dumps(memory.to_dict()))
+    return memory
+
+
+def _run_modes(parent: bytes, shots: Any, test: Any, memory: Any, today: bool
+               ) -> list[dict[str, Any]]:
+    from tactedge.errors import RecalibrationError, ShotError
+    from tactedge.recalibrate import Options, recalibrate
+
+    base = _accuracy(parent, test)
+    rows = []
+    for name, opts in MODES.items():
+        o = Options(**opts, drift_today=today and "drift" in opts)
+        t0 = time.perf_counter()
+        row: dict[str, Any] = {"mode": name + (" --drift-today" if o.drift_today else ""),
+                               "parent": round(base, 4)}
+        try:
+            r = recalibrate(parent, shots, o, memory=memory)
+        except (RecalibrationError, ShotError) as exc:
+            # Refused: the hand keeps the parent. What the refused bundle would have scored:
+            forced = recalibrate(parent, shots, replace(o, accept_worse=True), memory=memory) \
+                if isinstance(exc, RecalibrationError) else None
+            row.update({"refused": str(exc), "accuracy": round(base, 4), "vs_parent": 0.0,
+                        "forced_accuracy": None if forced is None
+                        else round(_accuracy(forced.data, test), 4)})
+        else:
+            acc = _accuracy(r.data, test)
+            rep = r.report
+            row.update({"accuracy": round(acc, 4), "vs_parent": round(acc - base, 4),
+                        "parent_kept": (rep.get("regularisation") or {}).get("parent_kept"),
+                        "against_parent": rep.get("against_parent"),
+                        "shots_before_after": [rep.get("shots_accuracy_before"),
+                                               rep.get("shots_accuracy_after")],
+                        "offset_kept_share": (rep.get("drift") or {}).get("offset_kept_share")})
+        row["seconds"] = round(time.perf_counter() - t0, 2)
+        rows.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    return rows
+
+
+def other_day(work: Path, parent: bytes, memory: Any) -> list[dict[str, Any]]:
+    shots = _shots(_dataset(work, "s11", per_class=5, seed=11), source="seed 11")
+    test = _shots(_dataset(work, "s12", per_class=10, seed=12), source="seed 12")
+    return _run_modes(parent, shots, test, memory, today=False)
+
+
+def same_day(work: Path, parent: bytes, memory: Any) -> list[dict[str, Any]]:
+    ds = _dataset(work, "s12", per_class=10, seed=12)
+    first = np.concatenate([np.flatnonzero(ds.labels == c)[:5] for c in range(36)])
+    rest = np.setdiff1d(np.arange(len(ds.labels)), first)
+    return _run_modes(parent, _shots(ds, first, "seed 12, day of use"), _shots(ds, rest),
+                      memory, today=True)
+
+
+def add(work: Path, parent: bytes, memory: Any) -> dict[str, Any]:
+    from tactedge.recalibrate import Options, recalibrate
+
+    rec = _dataset(work, "new21", materials=41, per_class=5, seed=21)
+    later = _dataset(work, "new22", materials=41, per_class=10, seed=22)
+    known_test = _shots(_dataset(work, "s12", per_class=10, seed=12))
+    pick = np.flatnonzero(np.isin(rec.labels, NEW))
+    held = np.flatnonzero(np.isin(later.labels, NEW))
+    shots, new_test = _shots(rec, pick, "seed 21"), _shots(later, held)
+    t0 = time.perf_counter()
+    r = recalibrate(parent, shots, Options(mode="add"), memory=memory)
+    dt = time.perf_counter() - t0
+    before = _accuracy(parent, known_test)
+    after = _accuracy(r.data, known_test)
+    out = {"new_materials": list(shots.counts()), "shots_per_material": 5,
+           "new_accuracy": round(_accuracy(r.data, new_test), 4),
+           "known_parent": round(before, 4), "known_after": round(after, 4),
+           "known_lost_pp": round(100 * (before - after), 2),
+           "report_known_estimate": r.report["against_parent"].get("known_classes"),
+           "report_held_out": r.report["held_out_accuracy"],
+           "method": r.report["method"], "seconds": round(dt, 2)}
+    print(json.dumps(out), file=sys.stderr, flush=True)
+    return out
+
+
+def timing(work: Path, parent_path: Path) -> list[dict[str, Any]]:
+    """36 × 5 through the CLI in a fresh interpreter, without and with class memory."""
+    _dataset(work, "s11", per_class=5, seed=11)
+    _dataset(work, "train", per_class=100, seed=0)
+    env = {**os.environ, "TACTEDGE_CACHE": str(work / "cache")}
+    rows = []
+    for label, extra in (("no memory", []),
+                         ("memory, first (computed)", ["--replace", "--memory-from",
+                                                       str(work / "train.tds")]),
+                         ("memory, kept", ["--replace", "--memory-from",
+                                           str(work / "train.tds")])):
+        code = (
+            "import sys, time, json, os\n"
+            "t0 = time.perf_counter()\n"
+            "from tactedge.cli import main\n"
+            f"rc = main(['recalibrate', '--model', {str(parent_path)!r}, '--out', "
+            f"{str(work / 'timing.onnx')!r}, '--data', {str(work / 's11.tds')!r}, "
+            f"'--force', '--json', *{extra!r}])\n"
+            "print(json.dumps({'rc': rc, 'wall_s': time.perf_counter() - t0,"
+            " 'load_1min': os.getloadavg()[0], 'torch': 'torch' in sys.modules,"
+            " 'onnx': 'onnx' in sys.modules}), file=sys.stderr)\n")
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              env=env, check=False)
+        row = {"run": label, **json.loads(proc.stderr.strip().splitlines()[-1])}
+        row["wall_s"] = round(row["wall_s"], 2)
+        rows.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    return rows
+
+
+def tables(result: dict[str, Any]) -> str:
+    lines = [f"CPU: {result['cpu']}"]
+    for key, title in (("other_day", "36 known, 5 shots of other days, scored on seed 12"),
+                       ("same_day", "36 known, 5 shots of the day of use, scored that day")):
+        if key not in result:
+            continue
+        lines += ["", title, "| mode | accuracy | parent | vs parent | s |",
+                  "|---|---|---|---|---|"]
+        for r in result[key]:
+            note = (f" (refused; forced: {r['forced_accuracy']:.1%})"
+                    if r.get("forced_accuracy") is not None else " (refused)"
+                    if "refused" in r else " (parent's head kept)" if r.get("parent_kept")
+                    else "")
+            lines.append(f"| {r['mode']}{note} | {r['accuracy']:.1%} | {r['parent']:.1%} | "
+                         f"{100 * r['vs_parent']:+.1f} pp | {r['seconds']} |")
+    if "add" in result:
+        a = result["add"]
+        lines += ["", f"--add of {len(a['new_materials'])} materials x 5 shots: new "
+                  f"{a['new_accuracy']:.1%}, known {a['known_after']:.1%} (parent "
+                  f"{a['known_parent']:.1%}, {a['known_lost_pp']:+.1f} pp lost); report's "
+                  f"estimate {a['report_known_estimate']}"]
+    for r in result.get("timing", []):
+        lines.append(f"timing {r['run']}: {r['wall_s']} s wall (load {r['load_1min']:.1f}; "
+                     f"torch {r['torch']}, onnx {r['onnx']})")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from tactedge.runtime.bundle import default_model_path
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", default="recal-days-work", help="datasets and memory kept here")
+    ap.add_argument("--model", default=None, help="parent bundle (default: the shipped one)")
+    ap.add_argument("--only", nargs="+", choices=("other-day", "same-day", "add", "timing"),
+                    default=["other-day", "same-day", "add", "timing"])
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    parent_path = Path(args.model) if args.model else default_model_path()
+    parent = parent_path.read_bytes()
+    result: dict[str, Any] = {"cpu": cpu_label(), "parent": str(parent_path)}
+    if {"other-day", "same-day", "add"} & set(args.only):
+        memory = _memory(work, parent)
+    if "other-day" in args.only:
+        result["other_day"] = other_day(work, parent, memory)
+    if "same-day" in args.only:
+        result["same_day"] = same_day(work, parent, memory)
+    if "add" in args.only:
+        result["add"] = add(work, parent, memory)
+    if "timing" in args.only:
+        result["timing"] = timing(work, parent_path)
+    print(json.dumps(result, indent=2) if args.json else tables(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
