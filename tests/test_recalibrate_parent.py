@@ -264,7 +264,8 @@ def test_the_class_memory_from_a_training_file_is_computed_once(
     assert a == b
 
 
-def test_record_touches_keeps_only_windows_in_contact(tmp_path: Path) -> None:
+def test_record_touches_keeps_only_windows_in_contact(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from tactedge.preprocess import Normalizer
 
     url = "sim://?material=3&seed=1&speed=max"
@@ -287,6 +288,15 @@ def test_record_touches_keeps_only_windows_in_contact(tmp_path: Path) -> None:
     kept = in_contact(touches)
     assert len(kept) >= 3 and kept.all()
     assert load_dataset(touches).meta["touches"]["searched_not_kept"] > 0
+    # ... and they are shots: a second material, both recordings to one --data
+    other = tmp_path / "new.tds"
+    assert main(["record", "sim://?material=36&seed=2&speed=max", "--seconds", "12",
+                 "--label", "cork", "--out", str(other), "--touches", "--json"]) == 0
+    capsys.readouterr()
+    assert main(["recalibrate", "--out", str(tmp_path / "hand.onnx"), "--data", str(touches),
+                 str(other), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["classes"] == 2 and rep["warnings"] == []
 
 
 def test_the_simulated_skin_takes_a_skin_and_new_materials() -> None:
