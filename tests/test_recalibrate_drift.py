@@ -64,7 +64,9 @@ def test_a_drift_only_bundle_carries_the_memory_for_the_next_days_refit() -> Non
     names = list(Bundle.from_bytes(base).metadata.class_names)
     train = class_windows(names, 4, seed=1, noise=8.0)
     gain = np.linspace(0.85, 1.2, 16)
-    opts = Options(mode="replace", drift="auto", fit_head=False)
+    # accept_worse: the tiny graph's random head scores nothing on these shots either way;
+    # what is checked is the normalizer each day's refit finds
+    opts = Options(mode="replace", drift="auto", fit_head=False, accept_worse=True)
     day1 = _new_skin(class_windows(names[:2], 3, seed=2, noise=8.0), gain, np.linspace(-6, 6, 16))
     r1 = recalibrate(base, day1, opts, memory_from=train)
     assert r1.metadata.class_memory is not None

@@ -1,4 +1,5 @@
-"""``sim://?material=`` is one of the world's 36 named materials; anything else is refused."""
+"""``sim://?material=`` is one of the world's 36 named materials or one of the numbered
+ones past them (36..99); anything else is refused."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from tactedge.sources import open_sensor
 from tactedge.sources.sim import SimSource
 
 
-@pytest.mark.parametrize("material", [-1, 36, 999])
+@pytest.mark.parametrize("material", [-1, 100, 999])
 def test_an_index_outside_the_world_is_refused_with_the_range(
     material: int, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -20,6 +21,7 @@ def test_an_index_outside_the_world_is_refused_with_the_range(
     assert main(["view", f"sim://?material={material}&speed=max", "--once"]) == 1
     err = capsys.readouterr().err
     assert f"material {material} is not one of the simulated world's 36 materials" in err
+    assert "or 36..99" in err
     assert len(err.strip().splitlines()) == 1
 
 

@@ -137,8 +137,11 @@ def same_day(work: Path, parent: bytes, memory: Any) -> list[dict[str, Any]]:
                       memory, today=True)
 
 
-def add(work: Path, parent: bytes, memory: Any) -> dict[str, Any]:
-    from tactedge.recalibrate import Options, recalibrate
+def add(work: Path, parent: bytes, memory: Any) -> list[dict[str, Any]]:
+    """--add of the 5 new materials; beside the memory's diagonal Gaussians (what the
+    bundle carries), stored exemplars: 5 real training windows of each known class (their
+    features are what a bundle would store), given as that class's shots."""
+    from tactedge.recalibrate import Options, Shots, recalibrate
 
     rec = _dataset(work, "new21", materials=41, per_class=5, seed=21)
     later = _dataset(work, "new22", materials=41, per_class=10, seed=22)
@@ -146,20 +149,31 @@ def add(work: Path, parent: bytes, memory: Any) -> dict[str, Any]:
     pick = np.flatnonzero(np.isin(rec.labels, NEW))
     held = np.flatnonzero(np.isin(later.labels, NEW))
     shots, new_test = _shots(rec, pick, "seed 21"), _shots(later, held)
-    t0 = time.perf_counter()
-    r = recalibrate(parent, shots, Options(mode="add"), memory=memory)
-    dt = time.perf_counter() - t0
+    train = _dataset(work, "train", per_class=100, seed=0)
+    ex_idx = np.concatenate([np.flatnonzero(train.labels == c)[::20] for c in range(36)])
+    ex = _shots(train, ex_idx, "exemplars")
+    with_ex = Shots(np.concatenate([shots.raw, ex.raw]), shots.labels + ex.labels, "+ex")
     before = _accuracy(parent, known_test)
-    after = _accuracy(r.data, known_test)
-    out = {"new_materials": list(shots.counts()), "shots_per_material": 5,
-           "new_accuracy": round(_accuracy(r.data, new_test), 4),
-           "known_parent": round(before, 4), "known_after": round(after, 4),
-           "known_lost_pp": round(100 * (before - after), 2),
-           "report_known_estimate": r.report["against_parent"].get("known_classes"),
-           "report_held_out": r.report["held_out_accuracy"],
-           "method": r.report["method"], "seconds": round(dt, 2)}
-    print(json.dumps(out), file=sys.stderr, flush=True)
-    return out
+    rows = []
+    for memory_kind, s in (("diagonal Gaussians (bundle memory)", shots),
+                           ("+ 5 stored exemplars per known class", with_ex)):
+        t0 = time.perf_counter()
+        r = recalibrate(parent, s, Options(mode="add"), memory=memory)
+        dt = time.perf_counter() - t0
+        after = _accuracy(r.data, known_test)
+        out = {"memory": memory_kind, "new_materials": list(shots.counts()),
+               "shots_per_material": 5,
+               "new_accuracy": round(_accuracy(r.data, new_test), 4),
+               "known_parent": round(before, 4), "known_after": round(after, 4),
+               "known_lost_pp": round(100 * (before - after), 2),
+               "report_known_estimate": r.report["against_parent"].get("known_classes"),
+               "report_against_parent": {k: v for k, v in r.report["against_parent"].items()
+                                         if k != "known_classes"},
+               "report_held_out": r.report["held_out_accuracy"],
+               "method": r.report["method"], "seconds": round(dt, 2)}
+        rows.append(out)
+        print(json.dumps(out), file=sys.stderr, flush=True)
+    return rows
 
 
 def timing(work: Path, parent_path: Path) -> list[dict[str, Any]]:
@@ -174,19 +188,20 @@ def timing(work: Path, parent_path: Path) -> list[dict[str, Any]]:
                          ("memory, kept", ["--replace", "--memory-from",
                                            str(work / "train.tds")])):
         code = (
-            "import sys, time, json, os\n"
+            "import sys, time, json, os, resource\n"
             "t0 = time.perf_counter()\n"
             "from tactedge.cli import main\n"
             f"rc = main(['recalibrate', '--model', {str(parent_path)!r}, '--out', "
             f"{str(work / 'timing.onnx')!r}, '--data', {str(work / 's11.tds')!r}, "
             f"'--force', '--json', *{extra!r}])\n"
             "print(json.dumps({'rc': rc, 'wall_s': time.perf_counter() - t0,"
+            " 'cpu_s': sum(resource.getrusage(resource.RUSAGE_SELF)[:2]),"
             " 'load_1min': os.getloadavg()[0], 'torch': 'torch' in sys.modules,"
             " 'onnx': 'onnx' in sys.modules}), file=sys.stderr)\n")
         proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                               env=env, check=False)
         row = {"run": label, **json.loads(proc.stderr.strip().splitlines()[-1])}
-        row["wall_s"] = round(row["wall_s"], 2)
+        row["wall_s"], row["cpu_s"] = round(row["wall_s"], 2), round(row["cpu_s"], 2)
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     return rows
@@ -207,14 +222,16 @@ def tables(result: dict[str, Any]) -> str:
                     else "")
             lines.append(f"| {r['mode']}{note} | {r['accuracy']:.1%} | {r['parent']:.1%} | "
                          f"{100 * r['vs_parent']:+.1f} pp | {r['seconds']} |")
-    if "add" in result:
-        a = result["add"]
-        lines += ["", f"--add of {len(a['new_materials'])} materials x 5 shots: new "
-                  f"{a['new_accuracy']:.1%}, known {a['known_after']:.1%} (parent "
-                  f"{a['known_parent']:.1%}, {a['known_lost_pp']:+.1f} pp lost); report's "
-                  f"estimate {a['report_known_estimate']}"]
+    for a in result.get("add", []):
+        est = a["report_known_estimate"] or {}
+        lines += ["", f"--add of {len(a['new_materials'])} materials x 5 shots, {a['memory']}: "
+                  f"new {a['new_accuracy']:.1%}, known {a['known_after']:.1%} (parent "
+                  f"{a['known_parent']:.1%}, {a['known_lost_pp']:+.1f} pp lost); the report's "
+                  f"estimate for known classes without shots: {est.get('candidate')} "
+                  f"(parent {est.get('parent')})"]
     for r in result.get("timing", []):
-        lines.append(f"timing {r['run']}: {r['wall_s']} s wall (load {r['load_1min']:.1f}; "
+        lines.append(f"timing {r['run']}: {r['wall_s']} s wall, {r['cpu_s']} s CPU "
+                     f"(load {r['load_1min']:.1f}; "
                      f"torch {r['torch']}, onnx {r['onnx']})")
     return "\n".join(lines)
 

@@ -423,7 +423,12 @@ class SweepStream:
             self._bank = labelled_bank(material + 1)
             self.material_info = self._bank[material]
         else:
-            self.material_info = check_world_material(material)
+            try:
+                self.material_info = check_world_material(material)
+            except ConfigError as exc:
+                raise ConfigError(
+                    f"{exc}; or {WORLD_MATERIALS}..{WORLD_MATERIALS + NEW_MATERIALS - 1} for "
+                    "the numbered materials no shipped model knows (material-37 ...)") from None
             self._bank = labelled_bank(WORLD_MATERIALS)
         self.material = material
         self._rng = np.random.default_rng([seed, SYNTH_VERSION, 2, material])
