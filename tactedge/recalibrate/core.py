@@ -69,6 +69,7 @@ class Options:
     features: Features = "hidden"
     memory_per_class: int = 10  # pseudo-samples per known class drawn from the memory
     memory_per_shot_class: int = 3  # ... and per class that has shots (beside them)
+    memory_spread: float = 1.0  # the draws' spread × the memory's std
     seed: int = 0
     drift: Drift = "none"  # refit the normalizer: offsets, or "auto" (scales too, given data)
     fit_head: bool = True  # False: only the normalizer and gate (drift) change
@@ -265,7 +266,8 @@ def _loo(fit: HeadFit, feat: F64, y: I64, k: int, is_shot: npt.NDArray[np.bool_]
         w = None if weight is None else weight[keep]
         r = fit_logreg(z[keep], y[keep], k, lam, sample_weight=w, init=init,
                        tol=_LOO_TOL, max_iter=_LOO_ITER,
-                       offset=None if offset is None else offset[keep])
+                       offset=None if offset is None else offset[keep],
+                       row_scale=fit.row_scale)
         pred[i] = int((z[i] @ r.weight.T + r.bias + (0 if offset is None else offset[i])
                        ).argmax())
         refits["refits"] += 1
@@ -574,7 +576,8 @@ def _recalibrate(parent_data: bytes, shots: Shots, options: Options,
             j = memory.class_names.index(c)
             m = (options.memory_per_class if c in from_memory
                  else options.memory_per_shot_class)
-            draw = memory.mean[j] + memory.std * rng.standard_normal((m, memory.dim))
+            draw = memory.mean[j] + (options.memory_spread * memory.std
+                                     * rng.standard_normal((m, memory.dim)))
             feats.append(draw.astype(np.float64))
             ys.append(np.full(m, names.index(c), np.int64))
     all_feat = np.concatenate(feats)

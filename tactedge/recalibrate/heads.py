@@ -40,6 +40,10 @@ LAMBDAS = (1.0, 0.1, 0.03, 0.01, 0.003, 0.001)
 # the plain grid's range; the parent itself (λ = ∞) is scored by the same folds.
 ANCHORED_LAMBDAS = (10.0, 1.0, 0.1, 0.01)
 PARENT = float("inf")
+# L2-SP with new classes: the rows of classes the parent knows take λ × this, the new
+# rows λ (L2-SP's α and β: the known decision regions move less than the new ones grow;
+# 1, 10 and 100 were compared on the --add benchmark, docs/results/recalibration-days.md).
+KNOWN_ROW_SCALE = 10.0
 # One-sided 95 %: a refit must beat the parent's held-out predictions by this sign-test z.
 GAIN_Z = 1.645
 _MAX_FOLDS = 5
@@ -109,6 +113,7 @@ class HeadFit:
     seconds: float = 0.0
     cv_pred: I64 | None = None  # held-out prediction of each sample at the chosen λ
     anchor: tuple[F64, F64] | None = None  # the L2-SP anchor on the head's standardised input
+    row_scale: F64 | None = None  # per-row λ factor of the fit (L2-SP with new classes)
 
 
 def folds(y: I64, k: int, seed: int = 0, holdable: npt.NDArray[np.bool_] | None = None
@@ -147,7 +152,7 @@ def _sign_test(parent: I64, candidate: I64, y: I64) -> float:
 def choose_lambda(
     z: F64, y: I64, k: int, weight: F64 | None = None, lambdas: tuple[float, ...] = LAMBDAS,
     offset: F64 | None = None, holdable: npt.NDArray[np.bool_] | None = None,
-    known: npt.NDArray[np.bool_] | None = None,
+    known: npt.NDArray[np.bool_] | None = None, row_scale: F64 | None = None,
 ) -> tuple[float, list[dict[str, Any]], I64 | None]:
     """λ with the lowest held-out log-loss over :func:`folds` (ties: the larger λ), the
     table, and the held-out predictions at that λ (-1 where a sample was never held out).
@@ -182,7 +187,8 @@ def choose_lambda(
                     else prototype_init(z[train], y[train], k))
                 fit = fit_logreg(z[train], y[train], k, lam, sample_weight=w, init=init,
                                  tol=1e-4, max_iter=200,
-                                 offset=None if offset is None else offset[train])
+                                 offset=None if offset is None else offset[train],
+                                 row_scale=row_scale)
                 inits[f] = (fit.weight, fit.bias)
                 logits = z[held] @ fit.weight.T + fit.bias
                 if offset is not None:
@@ -246,17 +252,20 @@ def fit_linear_head(
     u = std(e)
     proj = Projection.of(u)
     z = proj(u)
-    a0 = b0 = offset = None
+    a0 = b0 = offset = row_scale = None
     if anchor is not None:
         a0, b0 = anchor.standardised(std)
         offset = u @ a0.T + b0
+        if not anchor.known.all():
+            row_scale = np.where(anchor.known, KNOWN_ROW_SCALE, 1.0)
     table: list[dict[str, Any]] = []
     how = "given"
     cv_pred = None
     if lam is None:
         lam, table, cv_pred = choose_lambda(
             z, y, k, weight, ANCHORED_LAMBDAS if anchor is not None else LAMBDAS,
-            offset=offset, holdable=holdable, known=None if anchor is None else anchor.known)
+            offset=offset, holdable=holdable, known=None if anchor is None else anchor.known,
+            row_scale=row_scale)
         how = f"{table[0]['folds']}-fold cross-validation on the shots" if table else (
             "default (too few shots per class to cross-validate)")
     if lam == PARENT:
@@ -264,7 +273,7 @@ def fit_linear_head(
         fit = FitResult(np.zeros((k, z.shape[1])), np.zeros(k), float("nan"), 0.0, 0, True)
     else:
         fit = fit_logreg(z, y, k, lam, sample_weight=weight, tol=tol, max_iter=max_iter,
-                         offset=offset)
+                         offset=offset, row_scale=row_scale)
     w_full = fit.weight @ proj.basis.T  # [K, D] in standardised coordinates
     # A dimension constant on the shots carries no evidence: exactly no change (live data
     # may vary there; rounding in the basis must not make it count).
@@ -297,6 +306,7 @@ def fit_linear_head(
         seconds=time.perf_counter() - t0,
         cv_pred=cv_pred,
         anchor=None if a0 is None or b0 is None else (a0, b0),
+        row_scale=row_scale,
     )
 
 

@@ -74,7 +74,7 @@ def log_loss(z: F64, y: I64) -> float:
     return float(np.mean(lse - zm[np.arange(len(y)), y]))
 
 
-def _objective(theta: F64, x: F64, onehot: F64, lam: float, w: F64,
+def _objective(theta: F64, x: F64, onehot: F64, lam: float | F64, w: F64,
                offset: F64 | None = None) -> tuple[float, F64]:
     n, r = x.shape
     k = onehot.shape[1]
@@ -86,10 +86,13 @@ def _objective(theta: F64, x: F64, onehot: F64, lam: float, w: F64,
     zm = z - z.max(axis=1, keepdims=True)
     lse = np.log(np.exp(zm).sum(axis=1))
     nll = lse - (zm * onehot).sum(axis=1)
-    f = float(w @ nll) + 0.5 * lam * float((a * a).sum()) + 0.5 * lam * _BIAS_L2 * float(b @ b)
+    # lam: one λ, or one per class row [K, 1] (the rows the parent knows held closer)
+    lam_b = float(np.mean(lam))
+    f = (float(w @ nll) + 0.5 * float((lam * a * a).sum())
+         + 0.5 * lam_b * _BIAS_L2 * float(b @ b))
     g = (_softmax(z) - onehot) * w[:, None]  # [N, K]
     ga = g.T @ x + lam * a
-    gb = g.sum(axis=0) + lam * _BIAS_L2 * b
+    gb = g.sum(axis=0) + lam_b * _BIAS_L2 * b
     return f, np.concatenate([ga.ravel(), gb])
 
 
@@ -119,6 +122,7 @@ def fit_logreg(
     tol: float = 1e-5,
     max_iter: int = 500,
     offset: F64 | None = None,
+    row_scale: F64 | None = None,
 ) -> FitResult:
     """L-BFGS (two-loop recursion, Armijo backtracking) from ``init`` (default: prototypes;
     zero with an ``offset``).
@@ -127,6 +131,7 @@ def fit_logreg(
     (default uniform). ``tol`` bounds the gradient's max-norm at convergence.
     ``offset [N, K]``: fixed logits the fit adds to (the parent head's, L2-SP): the
     penalty then pulls the solution toward that head instead of toward zero.
+    ``row_scale [K]``: each class row's λ is ``λ · row_scale[k]``.
     """
     if lam <= 0 or not np.isfinite(lam):
         raise ValueError(f"λ must be a positive number, got {lam}")
@@ -145,9 +150,11 @@ def fit_logreg(
     # ~¼·mean(x_j²) (softmax), plus λ. In the projected coordinates xᵀx is diagonal, so
     # this is most of the Hessian's conditioning; L-BFGS corrects the rest.
     col = (w[:, None] * x * x).sum(axis=0)
-    diag = np.concatenate([np.tile(1.0 / (0.25 * col + lam), k),
-                           np.full(k, 1.0 / (0.25 + lam * _BIAS_L2))])
-    f, g = _objective(theta, x, onehot, lam, w, offset)
+    lam_rows = np.full(k, lam) if row_scale is None else lam * np.asarray(row_scale, float)
+    diag = np.concatenate([(1.0 / (0.25 * col[None, :] + lam_rows[:, None])).ravel(),
+                           np.full(k, 1.0 / (0.25 + float(np.mean(lam_rows)) * _BIAS_L2))])
+    lam_arg: float | F64 = lam if row_scale is None else lam_rows[:, None]
+    f, g = _objective(theta, x, onehot, lam_arg, w, offset)
     s_hist: list[F64] = []
     y_hist: list[F64] = []
     it = 0
@@ -178,7 +185,7 @@ def fit_logreg(
         step = 1.0
         while True:
             theta_new = theta + step * d
-            f_new, g_new = _objective(theta_new, x, onehot, lam, w, offset)
+            f_new, g_new = _objective(theta_new, x, onehot, lam_arg, w, offset)
             if f_new <= f + 1e-4 * step * slope or step < 1e-12:
                 break
             step *= 0.5
