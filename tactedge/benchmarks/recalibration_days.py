@@ -141,6 +141,7 @@ def add(work: Path, parent: bytes, memory: Any) -> list[dict[str, Any]]:
     """--add of the 5 new materials; beside the memory's diagonal Gaussians (what the
     bundle carries), stored exemplars: 5 real training windows of each known class (their
     features are what a bundle would store), given as that class's shots."""
+    from tactedge.errors import RecalibrationError
     from tactedge.recalibrate import Options, Shots, recalibrate
 
     rec = _dataset(work, "new21", materials=41, per_class=5, seed=21)
@@ -158,10 +159,15 @@ def add(work: Path, parent: bytes, memory: Any) -> list[dict[str, Any]]:
     for memory_kind, s in (("diagonal Gaussians (bundle memory)", shots),
                            ("+ 5 stored exemplars per known class", with_ex)):
         t0 = time.perf_counter()
-        r = recalibrate(parent, s, Options(mode="add"), memory=memory)
+        refused = None
+        try:
+            r = recalibrate(parent, s, Options(mode="add"), memory=memory)
+        except RecalibrationError as exc:  # what it would have been, --force
+            refused = str(exc)
+            r = recalibrate(parent, s, Options(mode="add", accept_worse=True), memory=memory)
         dt = time.perf_counter() - t0
         after = _accuracy(r.data, known_test)
-        out = {"memory": memory_kind, "new_materials": list(shots.counts()),
+        out = {"memory": memory_kind, "refused": refused, "new_materials": list(shots.counts()),
                "shots_per_material": 5,
                "new_accuracy": round(_accuracy(r.data, new_test), 4),
                "known_parent": round(before, 4), "known_after": round(after, 4),
@@ -224,7 +230,8 @@ def tables(result: dict[str, Any]) -> str:
                          f"{100 * r['vs_parent']:+.1f} pp | {r['seconds']} |")
     for a in result.get("add", []):
         est = a["report_known_estimate"] or {}
-        lines += ["", f"--add of {len(a['new_materials'])} materials x 5 shots, {a['memory']}: "
+        lines += ["", f"--add of {len(a['new_materials'])} materials x 5 shots, {a['memory']}"
+                  + (" (refused; as forced)" if a.get("refused") else "") + ": "
                   f"new {a['new_accuracy']:.1%}, known {a['known_after']:.1%} (parent "
                   f"{a['known_parent']:.1%}, {a['known_lost_pp']:+.1f} pp lost); the report's "
                   f"estimate for known classes without shots: {est.get('candidate')} "
