@@ -227,8 +227,11 @@ def new_materials(parent: bytes, base_train: Any, base_test: Any, new: Any,
                           tuple(new.class_names[i] for i in new.labels[shot_idx]), f"new k={k}")
             for method in ("logreg", "prototype"):
                 t0 = time.perf_counter()
+                # accept_worse: this table measures the fit; the comparison with the
+                # parent (which may refuse it) is recalibration_days.py's
                 r = recalibrate(parent, shots, Options(mode="add", method=method,
-                                                       features=features), memory=memory)
+                                                       features=features, accept_worse=True),
+                                memory=memory)
                 dt = time.perf_counter() - t0
                 rows.append({
                     "k": k, "features": features, "method": method,
@@ -316,9 +319,12 @@ def drift_refit(parent: bytes, skin: Any, idx: npt.NDArray[np.int64], memory: An
     ``tactedge recalibrate --drift offsets|auto [--drift-only]`` does (a ``Result``)."""
     from tactedge.recalibrate import Options, Shots, recalibrate
 
-    opts = {"offsets": Options(mode="replace", drift="offsets", fit_head=False),
-            "offsets+scales": Options(mode="replace", drift="auto", fit_head=False),
-            "offsets+scales+head": Options(mode="replace", drift="auto")}[refit]
+    # As this page's drift tables measured it: the recording's day fitted exactly, and
+    # measured even where the comparison with the parent would refuse it.
+    same = {"drift_today": True, "accept_worse": True}
+    opts = {"offsets": Options(mode="replace", drift="offsets", fit_head=False, **same),
+            "offsets+scales": Options(mode="replace", drift="auto", fit_head=False, **same),
+            "offsets+scales+head": Options(mode="replace", drift="auto", **same)}[refit]
     names = skin.class_names
     shots = Shots(_windows(skin, idx), tuple(names[i] for i in skin.labels[idx]),
                   f"second skin, {len(idx)} windows")
@@ -645,8 +651,8 @@ def main(argv: list[str] | None = None) -> int:
                 raw = rng.integers(30, 200, (4 * pm.num_classes, pm.window.length,
                                              pm.geometry.taxels)).astype(np.uint8)
                 labs = tuple(pm.class_names[i % pm.num_classes] for i in range(len(raw)))
-                fresh = recalibrate(pdata, Shots(raw, labs), Options(mode="fresh",
-                                                                     method="logreg")).data
+                fresh = recalibrate(pdata, Shots(raw, labs), Options(  # random shots: the
+                    mode="fresh", method="logreg", accept_worse=True)).data  # size, not the fit
                 result["design"].append(design(pdata, fresh, args.repeats))
                 print(json.dumps(result["design"][-1]), file=sys.stderr, flush=True)
     if "new" in parts:
