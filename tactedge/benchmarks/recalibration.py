@@ -29,6 +29,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -321,10 +322,10 @@ def drift_refit(parent: bytes, skin: Any, idx: npt.NDArray[np.int64], memory: An
 
     # As this page's drift tables measured it: the recording's day fitted exactly, and
     # measured even where the comparison with the parent would refuse it.
-    same = {"drift_today": True, "accept_worse": True}
-    opts = {"offsets": Options(mode="replace", drift="offsets", fit_head=False, **same),
-            "offsets+scales": Options(mode="replace", drift="auto", fit_head=False, **same),
-            "offsets+scales+head": Options(mode="replace", drift="auto", **same)}[refit]
+    opts = replace({"offsets": Options(mode="replace", drift="offsets", fit_head=False),
+                    "offsets+scales": Options(mode="replace", drift="auto", fit_head=False),
+                    "offsets+scales+head": Options(mode="replace", drift="auto")}[refit],
+                   drift_today=True, accept_worse=True)
     names = skin.class_names
     shots = Shots(_windows(skin, idx), tuple(names[i] for i in skin.labels[idx]),
                   f"second skin, {len(idx)} windows")
