@@ -45,8 +45,9 @@ def test_notify_messages_in_order(tmp_path: Path) -> None:
     assert seq[0] == "READY" and seq[-1] == "STOPPING" and seq.count("STOPPING") == 1
     r = seq.index("RELOADING")
     # the bundle is prepared off the serving loop, which goes on feeding the watchdog
-    # meanwhile: only WATCHDOG may come between RELOADING and its READY
-    back = r + 1 + next(i for i, k in enumerate(seq[r + 1:]) if k != "WATCHDOG")
+    # meanwhile, and the status period may end during the preparation: only WATCHDOG and
+    # STATUS may come between RELOADING and its READY
+    back = r + 1 + next(i for i, k in enumerate(seq[r + 1:]) if k not in ("WATCHDOG", "STATUS"))
     assert seq[back] == "READY" and "WATCHDOG" in seq[1:r] and "STATUS" in seq[1:r]
 
 
