@@ -40,6 +40,8 @@ MIN_SIM_ACCURACY_VS_CHANCE = 4.0
 # Tried in order until the export's int8-vs-fp32 verification passes (it refuses, never ships
 # a worse int8 model); minmax first, the export's measured default.
 CALIBRATIONS = ("minmax", "entropy", "percentile")
+# What the provenance completion adds to the exported bundle, at most.
+PROVENANCE_ROOM = 8_000
 
 
 def _tactedge(*args: str, may_fail: bool = False) -> dict[str, Any] | None:
@@ -55,6 +57,35 @@ def _tactedge(*args: str, may_fail: bool = False) -> dict[str, Any] | None:
     print(f"  done in {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
     out: dict[str, Any] = json.loads(proc.stdout) if proc.stdout.strip() else {}
     return out
+
+
+def _export(export_args: list[str], only: str | None) -> dict[str, Any]:
+    """``tactedge export`` with the first calibration whose int8 verification passes."""
+    for method in (only,) if only else CALIBRATIONS:
+        exported = _tactedge(*export_args, "--calibration", method, may_fail=True)
+        if exported is not None:
+            return {**exported, "calibration_used": method}
+    sys.exit("build_default_model: no calibration method passes the int8 verification")
+
+
+def _new_day_accuracy(bundle: Path, seeds: list[int], per_class: int,
+                      work: Path) -> dict[str, Any]:
+    """The bundle (through the runtime, every window) on fresh synthetic recordings: seeds
+    the corpus never used, so other days of the same skin; mean and per recording."""
+    if not seeds:
+        return {"accuracy": None, "recordings": []}
+    per: list[dict[str, Any]] = []
+    for s in seeds:
+        path = work / f"new-day-{s}.tedata"
+        _tactedge("data", "synth", "--out", str(path), "--per-class", str(per_class),
+                  "--seed", str(s), "--json")
+        rep = _tactedge("eval", str(bundle), "--data", str(path), "--json") or {}
+        per.append({"seed": s, "accuracy": rep.get("accuracy"), "n": rep.get("n"),
+                    "command": f"tactedge data synth --per-class {per_class} --seed {s}"})
+    accs = [float(r["accuracy"]) for r in per]
+    return {"accuracy": round(sum(accs) / len(accs), 4),
+            "spread": round(max(accs) - min(accs), 4), "recordings": per,
+            "what": "int8 bundle, every window of each recording (tactedge eval --data)"}
 
 
 def _complete_provenance(bundle: Path, extra: dict[str, Any], report: dict[str, Any]) -> bytes:
@@ -113,6 +144,13 @@ def main() -> int:
     parser.add_argument("--min-agreement", type=float, default=MIN_AGREEMENT,
                         help=f"int8/fp32 top-1 agreement the export must verify "
                              f"(default {MIN_AGREEMENT})")
+    parser.add_argument("--augment", default="day",
+                        help="sensor augmentation passed to tactedge train (default: day)")
+    parser.add_argument("--new-day-seeds", default="12,13,14",
+                        help="synthetic recordings (seeds the corpus never used) the bundle is "
+                             "scored on: its new-day accuracy (default 12,13,14)")
+    parser.add_argument("--new-day-per-class", type=int, default=10,
+                        help="sweeps per material in each new-day recording (default 10)")
     parser.add_argument("--resume", action="store_true",
                         help="reuse the corpus and run already in --work (after a failed step)")
     args = parser.parse_args()
@@ -125,16 +163,16 @@ def main() -> int:
     synth_args = ["data", "synth", "--out", str(data), "--per-class", str(args.per_class),
                   "--seed", seed, "--json"]
     train_args = ["train", "--data", str(data), "--out", str(run_dir), "--profile", args.profile,
-                  "--split", "full", "--seed", seed, "--force", "--json"]
+                  "--split", "full", "--seed", seed, "--augment", args.augment,
+                  "--force", "--json"]
     if args.threads:
         train_args += ["--threads", str(args.threads)]
     if args.epochs:
         train_args += ["--epochs", str(args.epochs)]
-    # No class memory: the shipped model's (36 classes × the 512 hidden features, 108 KB
-    # of metadata) takes the bundle to 2,093,151 bytes, over the 2 MB cap. Recalibrating
-    # it takes --memory-from with its corpus (docs/recalibration.md), as it always has.
-    export_args = ["export", str(run_dir), "--out", str(bundle), "--precision", "int8", "--json",
-                   "--no-memory"]
+    # With its class memory when the bundle stays under the 2 MB cap (the memory is
+    # 36 classes x the head's hidden features); else without, said in the provenance
+    # (recalibrating then takes --memory-from with the corpus, docs/recalibration.md).
+    export_args = ["export", str(run_dir), "--out", str(bundle), "--precision", "int8", "--json"]
     if args.form:
         export_args += ["--form", args.form]
     export_args += ["--min-agreement", str(args.min_agreement)]
@@ -147,14 +185,16 @@ def main() -> int:
     else:
         corpus = _tactedge(*synth_args) or {}
         trained = _tactedge(*train_args) or {}
-    exported = None
-    for method in (args.calibration,) if args.calibration else CALIBRATIONS:
-        exported = _tactedge(*export_args, "--calibration", method, may_fail=True)
-        if exported is not None:
-            export_args += ["--calibration", method]
-            break
-    if exported is None:
-        sys.exit("build_default_model: no calibration method passes the int8 verification")
+    exported = _export(export_args, args.calibration)
+    memory_note = "class memory of the training split (metadata class_memory)"
+    if bundle.stat().st_size > MAX_BYTES - PROVENANCE_ROOM:
+        memory_note = (f"no class memory: with it the bundle is {bundle.stat().st_size} bytes, "
+                       f"over the {MAX_BYTES}-byte cap")
+        print(f"  {memory_note}; exporting without", file=sys.stderr, flush=True)
+        export_args = [a for a in export_args if not a.startswith("--calibration")]
+        export_args.append("--no-memory")
+        exported = _export(export_args, args.calibration)
+    export_args += ["--calibration", exported["calibration_used"]]
 
     from tactedge._atomic import atomic_write_bytes
     from tactedge.data.synth import SYNTH_VERSION
@@ -169,6 +209,9 @@ def main() -> int:
     chance = 1.0 / meta.num_classes
     if demo["accuracy"] is None or demo["accuracy"] < MIN_SIM_ACCURACY_VS_CHANCE * chance:
         sys.exit(f"build_default_model: sim accuracy {demo['accuracy']} is too close to chance")
+    new_day = _new_day_accuracy(bundle, [int(v) for v in args.new_day_seeds.split(",") if v],
+                                args.new_day_per_class, work)
+    same_day = (meta.report.get("accuracy") or {}).get("int8")
     extra = {
         "dataset": (f"synthetic skin v{SYNTH_VERSION}: tactedge data synth --per-class "
                     f"{args.per_class} --seed {seed} ({corpus.get('n', '?')} sweeps, "
@@ -185,7 +228,15 @@ def main() -> int:
             "fit_seconds": trained.get("fit_seconds"),
             "threads": trained.get("threads"),
         },
-        "sim_check": {k: demo[k] for k in ("predictions", "accuracy", "materials")},
+        # New-day first: what the robot sees on a day the model never saw.
+        "accuracy": {
+            "new_day": new_day,
+            "same_day": {"accuracy": same_day, "what": "int8 on the corpus's fixed test split "
+                         "(the training days)"},
+        },
+        "class_memory": memory_note,
+        "sim_check": {"kind": "new-day (the simulated skin streams a day of its own)",
+                      **{k: demo[k] for k in ("predictions", "accuracy", "materials")}},
         "built_by": "python scripts/build_default_model.py "
                     + shlex.join(_portable(sys.argv[1:], work)),
         "commands": ["tactedge " + shlex.join(_portable(a, work))
@@ -201,7 +252,8 @@ def main() -> int:
     acc = meta.report.get("accuracy", {})
     print(json.dumps({
         "out": str(args.out), "size_bytes": len(final), "profile": args.profile,
-        "test_accuracy": acc, "sim_accuracy": demo["accuracy"],
+        "new_day_accuracy": new_day, "same_day_test_accuracy": acc,
+        "sim_accuracy": demo["accuracy"], "class_memory": memory_note,
         "export": {k: exported.get(k) for k in ("size_bytes", "latency_ms") if k in exported},
         "minutes": round((time.monotonic() - t0) / 60, 1),
     }, indent=2))

@@ -1,12 +1,22 @@
-"""``tactedge eval RUN_DIR|BUNDLE --data PATH``: scores on the fixed test set.
+"""``tactedge eval RUN_DIR|BUNDLE --data PATH``: scores on the fixed test set, or on another file.
 
-A RUN_DIR is scored with its torch checkpoint on the test indices recorded in
-its ``split.json``; a BUNDLE (an ``.onnx`` file) through the robot's own
-runtime, ``Classifier.load(path).predict(raw)``, on the test set named by its
-provenance (the recorded test indices when present, else the split name and
-seed redrawn with the same rule the training used). Both apply the same
-non-finite-sample rule as training, so the same file gives the same test set.
-A bundle needs no torch.
+What is scored depends on whether ``--data`` is the file the model was trained on
+(the bundle's ``provenance.dataset_sha256``, a run's ``data.sha256``; a run written
+before digests were recorded falls back to the path):
+
+* the same file: its test set — a RUN_DIR's ``split.json`` indices; a BUNDLE's
+  recorded test indices, else its split name and seed redrawn with the same rule the
+  training used (a ``held-out:KEY`` split is redrawn by whole groups). Its kind is
+  the split's: ``new-day`` for held-out days or sessions, ``same-day`` for the
+  study's splits, which share the training days;
+* another file: every labelled sample of it (``cross-recording``) — a split drawn on
+  one file means nothing on another, so none is redrawn there.
+
+``--scope test`` insists on the test set (and refuses another file), ``--scope all``
+scores the whole file either way. A RUN_DIR is scored with its torch checkpoint; a
+BUNDLE through the robot's own runtime, ``Classifier.load(path).predict(raw)`` (no
+torch). Both apply training's non-finite-sample rule. A dataset whose classes differ
+from the model's is refused with the difference named.
 """
 
 from __future__ import annotations
@@ -19,18 +29,27 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge.runtime.integrity import file_sha256
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("target", metavar="RUN_DIR|BUNDLE", help="run directory or .onnx bundle")
-    parser.add_argument("--data", required=True, metavar="PATH", help="the dataset trained on")
+    parser.add_argument("--data", required=True, metavar="PATH",
+                        help="the dataset trained on, or another recording (scored whole)")
+    parser.add_argument(
+        "--scope", choices=["auto", "test", "all"], default="auto",
+        help="auto (default): the test set when --data is the training file, else the whole "
+             "file; test: the test set only (refuses another file); all: every labelled sample",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON document")
     parser.add_argument("--plot", metavar="PNG", help="write the normalized confusion matrix")
     parser.add_argument("--device", default="cpu", help="torch device for a RUN_DIR (default cpu)")
 
 
 def _test_indices_from_provenance(prov: dict[str, Any], labels: npt.NDArray[np.int64],
-                                  k: int) -> tuple[npt.NDArray[np.int64], str, int]:
-    from tactedge.data.splits import make_splits
+                                  k: int, groups: dict[str, npt.NDArray[Any]]
+                                  ) -> tuple[npt.NDArray[np.int64], str, int]:
+    from tactedge.data.splits import GROUP_PREFIX, make_group_splits, make_splits
     from tactedge.errors import DatasetError
 
     split = prov.get("split")
@@ -49,8 +68,55 @@ def _test_indices_from_provenance(prov: dict[str, Any], labels: npt.NDArray[np.i
         name = split
     if not isinstance(name, str) or not isinstance(seed, int):
         raise DatasetError(f"the bundle's provenance names no usable split: {split!r}")
+    if name.startswith(GROUP_PREFIX):
+        key = name[len(GROUP_PREFIX):]
+        if key not in groups:
+            raise DatasetError(f"the bundle's split holds out {key!r}, which the dataset lacks")
+        return make_group_splits(labels, groups[key], key, seed, n_classes=k).test, name, seed
     splits = make_splits(labels, name, seed, n_classes=k)
     return splits.test, name, seed
+
+
+def _scope(asked: str, trained_on: str | None, data: Path, same: bool | None) -> dict[str, Any]:
+    """``{"scope": "test" | "all", "same_file", "note"}`` for ``--scope asked``."""
+    from tactedge.errors import ConfigError
+
+    if asked == "test" and not same:
+        why = ("is another file than" if same is False
+               else "cannot be matched (no digest recorded) with")
+        raise ConfigError(f"--scope test: {data.name} {why} the training file {trained_on!r}; "
+                          "its test split means nothing on another file (--scope all scores "
+                          "the whole file)")
+    scope = "test" if asked == "test" or (asked == "auto" and same) else "all"
+    note = None
+    if same is None:
+        note = "the model records no digest of its training file: scored as another recording"
+    elif scope == "all" and same:
+        note = "the whole training file, training samples included (--scope all)"
+    return {"scope": scope, "same_file": same, "note": note}
+
+
+def _score_indices(scope: dict[str, Any], labels: npt.NDArray[np.int64],
+                   test: npt.NDArray[np.int64] | None) -> npt.NDArray[np.int64]:
+    if scope["scope"] == "test":
+        assert test is not None
+        return test
+    return np.flatnonzero(labels >= 0).astype(np.int64)
+
+
+def _what(scope: dict[str, Any], split: str, data: Path) -> dict[str, Any]:
+    """The result's description of what was scored, its kind first."""
+    from tactedge.data.splits import split_kind
+
+    if scope["scope"] == "test":
+        kind = split_kind(split)
+        scored = (f"the test set of split {split} of the training file"
+                  + (" (the test shares the training days)" if kind == "same-day" else ""))
+    else:
+        kind = "cross-recording" if not scope["same_file"] else "training-file"
+        scored = f"every labelled sample of {data.name}"
+    return {"test_kind": kind, "scored": scored, "same_file": scope["same_file"],
+            **({"note": scope["note"]} if scope["note"] else {})}
 
 
 def _eval_run(run_dir: Path, args: argparse.Namespace) -> dict[str, Any]:
@@ -62,18 +128,29 @@ def _eval_run(run_dir: Path, args: argparse.Namespace) -> dict[str, Any]:
     from tactedge.train.run import load_run
 
     model, config, splits = load_run(run_dir)
-    ds = load_dataset(args.data)
+    data = Path(args.data)
+    ds = load_dataset(data)
     check_matches(ds, config)
-    splits.check_fits(ds.samples.shape[0])
+    trained = config.get("data") or {}
+    if trained.get("sha256"):
+        same: bool | None = file_sha256(data) == trained["sha256"]
+    elif trained.get("path"):
+        same = Path(trained["path"]).resolve() == data.resolve()
+    else:
+        same = None
+    scope = _scope(args.scope, Path(str(trained.get("path", "?"))).name, data, same)
     labels, _ = supervised_labels(ds)
-    test = splits.test
+    if scope["scope"] == "test":
+        splits.check_fits(ds.samples.shape[0])
+    test = _score_indices(scope, labels, splits.test)
     norm = Normalizer.from_dict(config["normalization"])
     x = normalize(norm, ds, test)
     model.to(args.device)
     logits = predict_logits(model, x, args.device)
     report = classification_report(labels[test], logits.argmax(1), ds.class_names)
     return {"target": str(run_dir), "kind": "run", "method": config["method"],
-            "split": splits.name, "seed": splits.seed, **report}
+            "split": splits.name, "seed": splits.seed, **_what(scope, splits.name, data),
+            **report}
 
 
 def _eval_bundle(path: Path, args: argparse.Namespace) -> dict[str, Any]:
@@ -85,7 +162,8 @@ def _eval_bundle(path: Path, args: argparse.Namespace) -> dict[str, Any]:
 
     clf = Classifier.load(path)
     meta = clf.metadata
-    ds = load_dataset(args.data)
+    data = Path(args.data)
+    ds = load_dataset(data)
     config = {
         "geometry": meta.geometry.to_dict(),
         "window": meta.window.to_dict(),
@@ -93,10 +171,19 @@ def _eval_bundle(path: Path, args: argparse.Namespace) -> dict[str, Any]:
     }
     check_matches(ds, config)
     labels, _ = supervised_labels(ds)
-    test, name, seed = _test_indices_from_provenance(meta.provenance, labels, len(ds.class_names))
-    if test.size and test.max() >= ds.samples.shape[0]:
-        raise GeometryMismatchError(f"the bundle's test set indexes sample {test.max()} of "
-                                    f"only {ds.samples.shape[0]}: another dataset?")
+    prov = meta.provenance
+    digest = prov.get("dataset_sha256")
+    same = None if not isinstance(digest, str) else file_sha256(data) == digest
+    scope = _scope(args.scope, prov.get("dataset"), data, same)
+    name, seed = str(prov.get("split", "?")), prov.get("split_seed", prov.get("seed"))
+    test = None
+    if scope["scope"] == "test":
+        test, name, seed = _test_indices_from_provenance(prov, labels, len(ds.class_names),
+                                                         ds.provenance)
+        if test.size and test.max() >= ds.samples.shape[0]:
+            raise GeometryMismatchError(f"the bundle's test set indexes sample {test.max()} of "
+                                        f"only {ds.samples.shape[0]}: another dataset?")
+    test = _score_indices(scope, labels, test)
     n, length = ds.samples.shape[:2]
     raw = ds.samples.reshape(n, length, ds.geometry.taxels)
     preds: list[npt.NDArray[np.int64]] = []
@@ -106,14 +193,17 @@ def _eval_bundle(path: Path, args: argparse.Namespace) -> dict[str, Any]:
     pred = np.concatenate(preds) if preds else np.zeros(0, dtype=np.int64)
     report = classification_report(labels[test], pred, ds.class_names)
     return {"target": str(path), "kind": "bundle", "precision": meta.precision,
-            "method": meta.provenance.get("method"), "split": name, "seed": seed, **report}
+            "method": prov.get("method"), "split": name, "seed": seed,
+            **_what(scope, name, data), **report}
 
 
 def _table(result: dict[str, Any]) -> str:
     lines = [
-        f"{result['target']} ({result['kind']}, {result.get('method')}): split "
+        f"{result['target']} ({result['kind']}, {result.get('method')}): trained with split "
         f"{result['split']}, seed {result['seed']}",
-        f"test accuracy {result['accuracy']:.1%} on {result['n']} samples",
+        f"{result['test_kind']} accuracy {result['accuracy']:.1%} on {result['n']} samples: "
+        f"{result['scored']}",
+        *([f"note: {result['note']}"] if result.get("note") else []),
         "per-class accuracy:",
     ]
     items = list(result["per_class_accuracy"].items())

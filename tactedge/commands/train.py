@@ -22,6 +22,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--model", default="tacnet", choices=["tacnet", "linear"],
                         help="TacNet-II CNN or the linear baseline on normalized windows")
+    parser.add_argument(
+        "--hold-out", metavar="KEY",
+        help="test and validate on whole held-out values of provenance KEY (day, session, or "
+             "a key of your own files): the new-day accuracy a robot sees. Default: the study's "
+             "split, whose test shares the training days (same-day accuracy)",
+    )
+    parser.add_argument(
+        "--augment", metavar="SPEC", default="none",
+        help="sensor augmentation of every training batch: 'day' (a recording day's scale: "
+             "per-taxel offset and gain, force, speed, taxel dropout), 'none' (default), "
+             "'day,-speed' (one ingredient off) or offset=5,gain=0.08,force=0.08,speed=0.05,"
+             "dropout=0.01 (docs/training.md)",
+    )
     parser.add_argument("--head", choices=["tacnet", "mlp3"], help="classifier head (TacNet only)")
     parser.add_argument("--dropout", type=float, help="override the model's dropout")
     parser.add_argument("--seed", type=int, default=0, help="seeds split, init and order")
@@ -71,6 +84,8 @@ def _summary(config: dict[str, Any], out: str) -> dict[str, Any]:
         "method": config["method"],
         "split": config["split"]["name"],
         "split_sizes": config["split"]["sizes"],
+        "test_kind": config["split"].get("kind", "same-day"),
+        "augment": config.get("augment"),
         "seed": config["seed"],
         "profile": config["profile"]["name"],
         "test_accuracy": m["test_accuracy"],
@@ -89,6 +104,7 @@ def _summary(config: dict[str, Any], out: str) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tactedge.train.augment import Augmentation
     from tactedge.train.profiles import get_profile
     from tactedge.train.resume import checkpoint_for, tell_how_to_go_on
     from tactedge.train.supervised import TrainRequest, train_supervised
@@ -114,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
         model=model, force=args.force, progress=not args.quiet, precision=args.precision,
         init=Path(args.init) if args.init else None,
         resume=checkpoint_for(Path(args.out), args.resume),
+        augment=Augmentation.parse(args.augment), hold_out=args.hold_out,
     )
     config = train_supervised(req)
     tell_how_to_go_on(config, req.resume)
@@ -122,10 +139,15 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
     else:
         sizes = summary["split_sizes"]
+        kind = ("new-day (held-out " + str(config["split"].get("hold_out")) + "s)"
+                if summary["test_kind"] == "new-day" else "same-day (test shares the "
+                "training days; --hold-out day measures new days)")
+        val = ("no validation set: the last epoch is kept" if summary["val_accuracy"] is None
+               else f"val accuracy {summary['val_accuracy']:.1%}")
         print(
             f"{summary['method']} ({summary['profile']} profile, split {summary['split']}, "
-            f"seed {summary['seed']}): test accuracy {summary['test_accuracy']:.1%} "
-            f"on {sizes['test']} samples (train {sizes['train']}, val {sizes['val']})"
+            f"seed {summary['seed']}): {kind} test accuracy {summary['test_accuracy']:.1%} "
+            f"on {sizes['test']} samples (train {sizes['train']}, val {sizes['val']}; {val})"
         )
         print(
             f"best epoch {summary['best_epoch']}/{summary['epochs_run']}, "

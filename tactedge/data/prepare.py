@@ -38,6 +38,7 @@ __all__ = [
     "CHUNK",
     "MAX_NONFINITE_FRACTION",
     "check_matches",
+    "class_difference",
     "fit_normalizer",
     "normalize",
     "normalizer_blocks",
@@ -101,10 +102,30 @@ def check_matches(ds: Dataset, config: dict[str, Any]) -> None:
         )
     names = tuple(config["class_names"])
     if tuple(ds.class_names) != names:
-        raise DatasetError(
-            f"the dataset's classes {list(ds.class_names)[:4]}... differ from the model's "
-            f"{list(names)[:4]}..."
-        )
+        raise DatasetError(class_difference(tuple(ds.class_names), names))
+
+
+def class_difference(data: tuple[str, ...], model: tuple[str, ...], limit: int = 6) -> str:
+    """What differs between a dataset's classes and a model's, named: the classes only
+    one side has, or (same set) the first index where the orders part."""
+
+    def names(xs: list[str]) -> str:
+        more = f" and {len(xs) - limit} more" if len(xs) > limit else ""
+        return ", ".join(xs[:limit]) + more
+
+    only_data = [c for c in data if c not in set(model)]
+    only_model = [c for c in model if c not in set(data)]
+    head = (f"the dataset's {len(data)} classes differ from the model's {len(model)}")
+    parts = []
+    if only_data:
+        parts.append(f"only in the dataset: {names(only_data)}")
+    if only_model:
+        parts.append(f"only in the model: {names(only_model)}")
+    if not parts:
+        i = next(i for i, (a, b) in enumerate(zip(data, model, strict=True)) if a != b)
+        parts.append(f"same classes in another order: index {i} is {data[i]!r} in the "
+                     f"dataset, {model[i]!r} in the model")
+    return f"{head}: " + "; ".join(parts)
 
 
 def _windows(ds: Dataset) -> npt.NDArray[Any]:

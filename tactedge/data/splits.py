@@ -13,6 +13,17 @@ Counts are rounded per class (half away from zero) with at least one training
 sample per class; on TactMat (90 left per class) 95/5 gives 5 downstream
 samples per class, 4 of them for training. Unlabelled samples (label -1)
 cannot be tested or fine-tuned on: they all go to ``pretrain``.
+
+Those splits mix recording days between train and test: their test accuracy is a
+*same-day* figure. :func:`make_group_splits` holds out whole groups instead — the
+values of one provenance key (the synthetic skin's ``day``, TactMat's ``session``, a
+user's own recording key) — so its test accuracy is what a robot sees on a day (or
+session) the model never saw. A key shared by several classes (a day holds every
+material) is held out for all classes at once; a key private to one class (a TactMat
+session holds one material) is held out class by class. About ``GROUP_TEST`` of the
+groups are tested, ``GROUP_VAL`` validate (both at least one where there are three
+groups or more; with two, there is no validation set and the split says so), the rest
+train.
 """
 
 from __future__ import annotations
@@ -26,13 +37,16 @@ import numpy.typing as npt
 
 from tactedge.errors import ConfigError, DatasetError
 
-__all__ = ["SPLITS", "Splits", "make_splits"]
+__all__ = ["GROUP_PREFIX", "SPLITS", "Splits", "make_group_splits", "make_splits", "split_kind"]
 
 # split name -> fraction of the non-test samples that is downstream (labelled)
 SPLITS: dict[str, float] = {"50/50": 0.5, "80/20": 0.2, "95/5": 0.05, "full": 1.0}
 VAL_FRACTION = 0.15
 TEST_PER_CLASS = 10
 FORMAT = "tactedge-split/1"
+GROUP_PREFIX = "held-out:"  # a group split's name: "held-out:day"
+GROUP_TEST = 0.2
+GROUP_VAL = 0.15
 
 
 def _round(x: float) -> int:
@@ -136,3 +150,64 @@ def make_splits(labels: npt.ArrayLike, split: str = "full", seed: int = 0, *,
     parts["pretrain"].append(np.flatnonzero(lab == -1))
     out = {p: np.sort(np.concatenate(v)).astype(np.int64) for p, v in parts.items()}
     return Splits(name=split, seed=int(seed), **out)
+
+
+def split_kind(name: str) -> str:
+    """What a split's test accuracy measures: ``"new-day"`` for a held-out-groups split
+    (``held-out:KEY``), ``"same-day"`` for the study's splits (days mixed)."""
+    return "new-day" if name.startswith(GROUP_PREFIX) else "same-day"
+
+
+def _group_counts(n: int) -> tuple[int, int]:
+    """(test, val) groups out of ``n``: at least one train and one test group."""
+    if n < 2:
+        return 0, 0
+    n_test = max(1, _round(n * GROUP_TEST))
+    n_val = max(1 if n >= 3 else 0, _round(n * GROUP_VAL))
+    n_val = min(n_val, n - n_test - 1)
+    return n_test, n_val
+
+
+def make_group_splits(labels: npt.ArrayLike, groups: npt.ArrayLike, key: str, seed: int = 0, *,
+                      n_classes: int | None = None) -> Splits:
+    """Whole groups (``groups[i]``: sample ``i``'s value of provenance key ``key``) held
+    out for test and validation (see the module docstring); seeded, deterministic."""
+    lab = np.asarray(labels)
+    if lab.ndim != 1 or lab.dtype.kind not in "iu":
+        raise DatasetError(f"labels must be a 1-D integer array, got {lab.dtype} {lab.shape}")
+    lab = lab.astype(np.int64)
+    grp = np.asarray(groups)
+    if grp.shape != lab.shape:
+        raise DatasetError(f"provenance {key!r} has {grp.shape[0] if grp.ndim else 0} values "
+                           f"for {lab.size} samples")
+    k = int(lab.max()) + 1 if n_classes is None and lab.size else int(n_classes or 0)
+    if k == 0 or not (lab >= 0).any():
+        raise DatasetError("no labelled samples: nothing to split (pretraining corpus?)")
+    _, gid = np.unique(grp.astype(str), return_inverse=True)
+    gid = gid.astype(np.int64).reshape(-1)
+    labelled = lab >= 0
+    shared = any(np.unique(lab[labelled & (gid == g)]).size > 1 for g in np.unique(gid[labelled]))
+    rng = np.random.default_rng([seed, 2])
+    role = np.full(lab.size, -1, np.int64)  # 0 test, 1 val, 2 train
+    units = [np.flatnonzero(labelled)] if shared else [
+        np.flatnonzero(lab == c) for c in range(k)]
+    for idx in units:
+        g = np.unique(gid[idx])
+        n_test, n_val = _group_counts(g.size)
+        if n_test == 0:
+            what = "the dataset" if shared else f"class {int(lab[idx[0]]) if idx.size else '?'}"
+            raise DatasetError(f"{what} has {g.size} value(s) of provenance {key!r}: holding "
+                               f"out whole {key}s needs at least 2")
+        order = rng.permutation(g)
+        r = np.full(int(gid.max()) + 1, 2, np.int64)
+        r[order[:n_test]], r[order[n_test:n_test + n_val]] = 0, 1
+        role[idx] = r[gid[idx]]
+    parts = {"test": np.flatnonzero(role == 0), "val": np.flatnonzero(role == 1),
+             "train": np.flatnonzero(role == 2), "pretrain": np.flatnonzero(lab == -1)}
+    for part in ("test", "train"):
+        missing = sorted(set(range(k)) - set(lab[parts[part]].tolist()))
+        if missing:
+            raise DatasetError(f"holding out whole {key}s leaves {len(missing)} class(es) with "
+                               f"no {part} sample (e.g. class {missing[0]}): another key?")
+    return Splits(name=GROUP_PREFIX + key, seed=int(seed),
+                  **{p: v.astype(np.int64) for p, v in parts.items()})

@@ -24,10 +24,12 @@ import torch.nn.functional as F
 
 from tactedge._heap import freed_memory
 from tactedge.data.prepare import fit_normalizer, normalize, supervised_labels
-from tactedge.errors import ConfigError
+from tactedge.data.splits import Splits, make_group_splits, make_splits, split_kind
+from tactedge.errors import ConfigError, DatasetError
 from tactedge.evaluate import classification_report
 from tactedge.preprocess import Normalizer
 from tactedge.train import finetune
+from tactedge.train.augment import Augmentation, SensorAugment, augment_rng
 from tactedge.train.device import memory_layout, resolve_device, resolve_precision
 from tactedge.train.encoder_ckpt import ENCODER_FILE
 from tactedge.train.evaluate import loss_and_accuracy, predict_logits
@@ -81,6 +83,8 @@ class TrainRequest:
     precision: str = "auto"  # auto | fp32 | bf16 (mixed precision; weights stay fp32)
     init: Path | None = None  # an ENC_DIR to fine-tune from (tactedge.train.finetune)
     resume: Path | None = None  # keep an epoch checkpoint here; a rerun goes on from it
+    augment: Augmentation = field(default_factory=Augmentation)  # off unless asked for
+    hold_out: str | None = None  # a provenance key: test (and val) on whole held-out groups
 
 
 FitResult = LoopResult  # the name fit() has always returned
@@ -99,6 +103,7 @@ def fit(
     precision: str = "fp32",
     param_groups: list[dict[str, Any]] | None = None,
     resume: Resume | None = None,
+    augment: SensorAugment | None = None,
 ) -> FitResult:
     """Train in place; return the best state_dict, the per-epoch history and how it ended.
 
@@ -108,7 +113,9 @@ def fit(
     (``stopped == "interrupted"``), so a long run is never thrown away.
     ``param_groups`` (optional) replaces ``model.parameters()`` for Adam, e.g. an
     encoder group with ``lr_scale`` below the classifier's (fine-tuning). ``resume``
-    keeps an epoch checkpoint (:mod:`tactedge.train.resume`).
+    keeps an epoch checkpoint (:mod:`tactedge.train.resume`). ``augment`` redraws each
+    training batch through a random sensor (:mod:`tactedge.train.augment`), seeded by
+    (seed, epoch, step); validation never is.
     """
     if x_train.shape[0] < 2:
         raise ConfigError(f"need at least 2 training samples, got {x_train.shape[0]}")
@@ -124,6 +131,8 @@ def fit(
     def step(idx: npt.NDArray[np.int64], ctx: StepContext) -> StepOut:
         it = torch.from_numpy(idx).to(device)
         xb, yb = xt[it, None].contiguous(memory_format=layout), yt[it]
+        if augment is not None:
+            xb = augment(xb, augment_rng(seed, ctx.epoch, ctx.step))
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
             logits, _ = model(xb)
         loss = F.cross_entropy(logits.float(), yb)
@@ -132,7 +141,8 @@ def fit(
 
     def evaluate(epoch: int) -> Evaluation:
         if xv.shape[0] == 0:  # nothing to select on: the last epoch wins
-            return Evaluation((float(epoch), 0.0), {"val_loss": 0.0, "val_accuracy": 0.0})
+            # (no val_* metrics: the run says it had no validation set, not "0.000")
+            return Evaluation((float(epoch), 0.0), {})
         val_loss, val_acc = loss_and_accuracy(model, xv, yv, max(64, profile.batch_size))
         return Evaluation((val_acc, -val_loss), {"val_loss": val_loss, "val_accuracy": val_acc})
 
@@ -181,11 +191,25 @@ def _load(path: Path) -> Dataset:
     return load_dataset(path)
 
 
+def _draw_splits(req: TrainRequest, ds: Dataset, labels: npt.NDArray[np.int64],
+                 k: int) -> Splits:
+    """The study's split (``req.split``), or whole provenance groups held out
+    (``req.hold_out``, e.g. ``"day"``): :mod:`tactedge.data.splits`."""
+    if req.hold_out is None:
+        return make_splits(labels, req.split, req.seed, n_classes=k)
+    if req.split != "full":
+        raise ConfigError(f"--hold-out {req.hold_out} draws its own test/val/train parts; it "
+                          f"cannot be combined with --split {req.split}")
+    col = ds.provenance.get(req.hold_out)
+    if col is None:
+        raise DatasetError(f"the dataset has no provenance {req.hold_out!r} to hold out by "
+                           f"(it has: {', '.join(sorted(ds.provenance)) or 'none'})")
+    return make_group_splits(labels, col, req.hold_out, req.seed, n_classes=k)
+
+
 def train_supervised(req: TrainRequest) -> dict[str, Any]:
     """Run the whole protocol of the module docstring; return the run's config."""
     from tactedge import __version__
-    from tactedge.data.splits import make_splits
-
     out = Path(req.out)
     refuse_to_replace(out, "a run", req.force, req.resume)
     if req.init is not None and req.arch != "tacnet":
@@ -200,7 +224,7 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
     ds = _load(Path(req.data))
     labels, n_nonfinite = supervised_labels(ds)
     k = len(ds.class_names)
-    splits = make_splits(labels, req.split, req.seed, n_classes=k)
+    splits = _draw_splits(req, ds, labels, k)
     length, taxels = ds.samples.shape[1], ds.geometry.taxels
     enc = None
     if req.init is not None:
@@ -211,6 +235,11 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
         norm = fit_normalizer(ds, splits.train)
     x_tr, x_va, x_te = (normalize(norm, ds, idx) for idx in (splits.train, splits.val, splits.test))
     y_tr, y_va, y_te = (labels[idx] for idx in (splits.train, splits.val, splits.test))
+
+    augment = None
+    if req.augment.active:
+        augment = SensorAugment(req.augment, norm.offset, norm.inv_scale,
+                                SensorAugment.fit_base(x_tr), norm.clip, norm.adc_max)
 
     seed_everything(req.seed)
     groups = None
@@ -227,13 +256,14 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
     if req.resume is not None:
         resume = Resume(Path(req.resume), {
             "kind": "train", "data": data_identity(Path(req.data)), "split": splits.name,
+            "augment": req.augment.to_dict(),
             "seed": req.seed, "profile": req.profile.to_dict(), "model": cfg.to_dict(),
             "init": data_identity(Path(req.init) / ENCODER_FILE) if req.init else None,
             "device": device.type, "precision": precision, "code_version": __version__})
     t_fit = time.perf_counter()
     result = fit(
         model, x_tr, y_tr, x_va, y_va, req.profile, device, req.seed, req.progress, precision,
-        param_groups=groups, resume=resume,
+        param_groups=groups, resume=resume, augment=augment,
     )
     best_state, history, best_epoch = result.state, result.history, result.best_epoch
     fit_seconds = time.perf_counter() - t_fit + result.prior_seconds
@@ -253,6 +283,7 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
         "class_names": list(ds.class_names),
         "data": {
             "path": str(Path(req.data).resolve()),
+            "sha256": data_identity(Path(req.data))["sha256"],  # what eval matches files by
             "samples": int(ds.samples.shape[0]),
             "labelled": int((labels >= 0).sum()),
             "nonfinite_samples": n_nonfinite,
@@ -262,7 +293,10 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
             "name": splits.name,
             "seed": splits.seed,
             "sizes": {p: int(v.size) for p, v in splits.parts().items()},
+            "kind": split_kind(splits.name),
+            "hold_out": req.hold_out,
         },
+        "augment": req.augment.to_dict(),
         "method": _method(cfg, enc),
         "init": _init_summary(req, enc, groups),
         "profile": req.profile.to_dict(),
@@ -270,7 +304,7 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
         "code_version": __version__,
         "metrics": {
             "test_accuracy": test["accuracy"],
-            "val_accuracy": best["val_accuracy"],
+            "val_accuracy": best.get("val_accuracy"),  # None: no validation set
             "best_epoch": best_epoch,
             "epochs_run": len(history),
             "stopped": result.stopped,
