@@ -211,6 +211,8 @@ def measure(model: str | None = None, seeds: int = 2, sweeps: int = 10, stride: 
         "episodes": len(lengths),
         "windows_per_episode_mean": float(np.mean(lengths)) if lengths else 0.0,
         "adjacent_agreement": _agreement(runs),
+        # every seed streams a day of the skin of its own, none the model trained on
+        "accuracy_kind": "new-day",
         "episode": episodes,
         "sweeps": [_score_sweeps(runs, n, sim_names, names) for n in fuse],
         "wall_s": round(wall, 2),
@@ -224,6 +226,7 @@ def _table(doc: dict[str, Any]) -> str:
         f"{doc['classified']} classified windows in {doc['episodes']} contact episodes "
         f"(mean {doc['windows_per_episode_mean']:.1f} windows each); consecutive windows "
         f"agree {100 * doc['adjacent_agreement']:.1f} % of the time; {doc['cpu']}",
+        "new-day accuracy (each seed streams a day of the skin the model never saw):",
         "   N  episode fusion: accuracy (decisions)  all-N only (decisions)  |  "
         "N sweeps of one material: accuracy (decisions)",
     ]

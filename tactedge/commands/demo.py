@@ -256,6 +256,8 @@ def _summary(
         "correct": correct,
         "scored": len(scored),
         "accuracy": correct / len(scored) if scored else None,
+        # The simulated skin streams a day of its own (SweepStream): the model never saw it.
+        "accuracy_kind": "new-day",
         "latency_ms_p50": _percentile(lat, 50),
         "latency_ms_p99": _percentile(lat, 99),
         "inference_ms_p50": _percentile(inf, 50),
@@ -290,11 +292,11 @@ def _format_summary(s: dict[str, Any]) -> str:
     else:
         acc = (
             f"{100 * s['accuracy']:.1f} % ({s['correct']}/{s['scored']}) "
-            "against the simulated materials"
+            "against the simulated materials, on a day of the skin the model never saw"
         )
     return "\n".join(
         [
-            f"summary: {s['predictions']} predictions, accuracy {acc}"
+            f"summary: {s['predictions']} predictions, new-day accuracy {acc}"
             + (" (windows in contact)" if s.get("no_contact") else ""),
             f"  latency p50 {ms(s['latency_ms_p50'])}, p99 {ms(s['latency_ms_p99'])}"
             f"  (inference p50 {ms(s['inference_ms_p50'])}, p99 {ms(s['inference_ms_p99'])})",
