@@ -151,6 +151,10 @@ def main() -> int:
                              "scored on: its new-day accuracy (default 12,13,14)")
     parser.add_argument("--new-day-per-class", type=int, default=10,
                         help="sweeps per material in each new-day recording (default 10)")
+    parser.add_argument("--memory", choices=("auto", "no"), default="auto",
+                        help="auto (default): export with the class memory, again without it "
+                             "when the bundle would pass the 2 MB cap; no: without it at once "
+                             "(one export instead of two where the cap is known to be passed)")
     parser.add_argument("--resume", action="store_true",
                         help="reuse the corpus and run already in --work (after a failed step)")
     args = parser.parse_args()
@@ -185,13 +189,17 @@ def main() -> int:
     else:
         corpus = _tactedge(*synth_args) or {}
         trained = _tactedge(*train_args) or {}
+    if args.memory == "no":
+        export_args.append("--no-memory")
     exported = _export(export_args, args.calibration)
     memory_note = "class memory of the training split (metadata class_memory)"
-    if bundle.stat().st_size > MAX_BYTES - PROVENANCE_ROOM:
+    if args.memory == "no":
+        memory_note = ("no class memory (--memory no: with it the bundle passes the "
+                       f"{MAX_BYTES}-byte cap)")
+    elif bundle.stat().st_size > MAX_BYTES - PROVENANCE_ROOM:
         memory_note = (f"no class memory: with it the bundle is {bundle.stat().st_size} bytes, "
                        f"over the {MAX_BYTES}-byte cap")
         print(f"  {memory_note}; exporting without", file=sys.stderr, flush=True)
-        export_args = [a for a in export_args if not a.startswith("--calibration")]
         export_args.append("--no-memory")
         exported = _export(export_args, args.calibration)
     export_args += ["--calibration", exported["calibration_used"]]
