@@ -76,9 +76,10 @@ def _new_day_accuracy(bundle: Path, seeds: list[int], per_class: int,
         return {"accuracy": None, "recordings": []}
     per: list[dict[str, Any]] = []
     for s in seeds:
-        path = work / f"new-day-{s}.tedata"
-        _tactedge("data", "synth", "--out", str(path), "--per-class", str(per_class),
-                  "--seed", str(s), "--json")
+        path = work / f"new-day-s{s}-{per_class}.tedata"
+        if not path.is_file():  # (a synthetic recording is a pure function of its seed)
+            _tactedge("data", "synth", "--out", str(path), "--per-class", str(per_class),
+                      "--seed", str(s), "--json")
         rep = _tactedge("eval", str(bundle), "--data", str(path), "--json") or {}
         per.append({"seed": s, "accuracy": rep.get("accuracy"), "n": rep.get("n"),
                     "command": f"tactedge data synth --per-class {per_class} --seed {s}"})
