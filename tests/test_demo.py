@@ -104,3 +104,15 @@ def test_shipped_model_metadata_names_no_path_of_the_build_machine() -> None:
     assert machine_specific({"built_by": "x --work /tmp/lead/build --resume"})
     assert machine_specific({"source": "/home/u/synth.tedata:train"})
     assert machine_specific({"c": ["tactedge train --data $WORK/s.tds", "50/50", "a/b"]}) == []
+
+
+def test_shipped_model_states_its_new_day_accuracy_first() -> None:
+    """What the robot sees on a day the model never saw, measured on >= 3 recordings."""
+    prov = Bundle.load(default_model_path()).metadata.provenance
+    acc = prov["accuracy"]
+    assert list(acc)[0] == "new_day" and "same_day" in acc
+    recs = acc["new_day"]["recordings"]
+    assert len(recs) >= 3 and len({r["seed"] for r in recs}) == len(recs)
+    mean = sum(r["accuracy"] for r in recs) / len(recs)
+    assert acc["new_day"]["accuracy"] == pytest.approx(mean, abs=1e-4)
+    assert prov["sim_check"]["kind"].startswith("new-day")
