@@ -1,4 +1,5 @@
-"""Build hook: compiles the C preprocessing core (csrc/) through cffi.
+"""Build hook: compiles the C preprocessing core and the peak microbenchmark (csrc/)
+through cffi.
 
 All metadata lives in pyproject.toml; cffi_modules is a setup() keyword,
 which is the only reason this file exists.
@@ -12,4 +13,5 @@ from setuptools import setup
 # and runs on its numpy reference. Anything else builds the core or fails loudly.
 BUILD_C = os.environ.get("TACTEDGE_BUILD_C", "1") != "0"
 
-setup(cffi_modules=["csrc/build_core.py:ffibuilder"] if BUILD_C else [])
+setup(cffi_modules=["csrc/build_core.py:ffibuilder", "csrc/build_core.py:peak_builder"]
+      if BUILD_C else [])

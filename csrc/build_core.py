@@ -1,4 +1,6 @@
-"""cffi build script for the C preprocessing core, ``tactedge._core``.
+"""cffi build scripts for the C preprocessing core, ``tactedge._core``, and the peak
+microbenchmark, ``tactedge._peak`` (``csrc/tactedge_peak.c``: the MAC throughput one
+core sustains, which ``tactedge bench`` turns into latency floors).
 
 The cdef is the marked block of ``csrc/tactedge_core.h`` (one header holds
 every declaration). Flags are portable (no ``-march``) so a wheel built here
@@ -27,13 +29,13 @@ HEADER = HERE / "tactedge_core.h"
 SOURCE = HERE / "tactedge_core.c"
 
 
-def _cdef() -> str:
-    text = HEADER.read_text(encoding="utf-8")
+def _cdef(header: Path = HEADER) -> str:
+    text = header.read_text(encoding="utf-8")
     try:
         start = text.index("/* cffi:begin */") + len("/* cffi:begin */")
         end = text.index("/* cffi:end */")
     except ValueError as exc:  # a broken header must not produce an empty module
-        raise SystemExit(f"{HEADER}: cffi markers missing") from exc
+        raise SystemExit(f"{header}: cffi markers missing") from exc
     return text[start:end]
 
 
@@ -59,20 +61,37 @@ def _require_compiler() -> None:
         )
 
 
+def _peak_compile_args() -> list[str]:
+    # No -march either: each kernel names its instruction set in a target attribute and
+    # runs only where CPUID says it can, so the module stays portable.
+    if sys.platform == "win32":
+        return ["/O2"]
+    return ["-std=c99", "-O2", "-Wall", "-Wextra",
+            "-Werror=implicit-function-declaration", "-Werror=incompatible-pointer-types"]
+
+
+def _builder(module: str, header: Path, source: Path, args: list[str]) -> FFI:
+    ffi = FFI()
+    ffi.cdef(_cdef(header))
+    ffi.set_source(
+        module,
+        f'#include "{header.name}"',
+        # Relative paths: setuptools refuses absolute source paths in editable builds.
+        sources=[str(source.relative_to(Path.cwd()))] if source.is_relative_to(Path.cwd())
+        else [str(source)],
+        include_dirs=[str(HERE)],
+        extra_compile_args=args,
+        libraries=[] if sys.platform == "win32" else ["m"],
+        py_limited_api=True,
+    )
+    return ffi
+
+
 _require_compiler()
-ffibuilder = FFI()
-ffibuilder.cdef(_cdef())
-ffibuilder.set_source(
-    "tactedge._core",
-    '#include "tactedge_core.h"',
-    # Relative paths: setuptools refuses absolute source paths in editable builds.
-    sources=[str(SOURCE.relative_to(Path.cwd()))] if SOURCE.is_relative_to(Path.cwd())
-    else [str(SOURCE)],
-    include_dirs=[str(HERE)],
-    extra_compile_args=_compile_args(),
-    libraries=[] if sys.platform == "win32" else ["m"],
-    py_limited_api=True,
-)
+ffibuilder = _builder("tactedge._core", HEADER, SOURCE, _compile_args())
+peak_builder = _builder("tactedge._peak", HERE / "tactedge_peak.h", HERE / "tactedge_peak.c",
+                        _peak_compile_args())
 
 if __name__ == "__main__":
     ffibuilder.compile(verbose=True)
+    peak_builder.compile(verbose=True)

@@ -1,31 +1,32 @@
 """Measured figures for the bundle report and the bench: MACs, the CPU's peak, latency.
 
 :func:`count_macs` reads the multiply-accumulate count off an ONNX graph's
-shapes (Conv, ConvInteger/QLinearConv, Gemm, MatMul), so the number printed is
-the one of the graph that runs, not of a formula that may drift from it.
-:func:`peak_limits` turns MACs into the latency floor a CPU's vector units allow;
-``docs/export.md`` carries the arithmetic.
+shapes and attributes (Conv, ConvInteger/QLinearConv, Gemm, MatMul), so the number
+printed is the one of the graph that runs, not of a formula that may drift from it.
+A convolution's kernel taps that fall on its zero padding are not counted: they
+multiply nothing the input holds, so a floor that included them would be one a
+kernel skipping them could beat. :func:`peak_limits` turns MACs into the latency
+floor the measured peak (:mod:`tactedge.benchmarks.peak`) allows; ``docs/export.md``
+carries the arithmetic.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from tactedge.benchmarks.peak import MeasuredPeak
 from tactedge.errors import BundleCorruptError, ConfigError
 
 __all__ = [
-    "CpuPeak",
+    "conv_taps",
     "count_macs",
-    "cpu_peak",
     "interleaved_ms",
     "latency_ms",
     "make_session",
@@ -33,11 +34,6 @@ __all__ = [
     "stable_softmax",
     "summarize_ms",
 ]
-
-# Per-core multiply-accumulates per cycle the vector units sustain (two 512-bit ports):
-# fp32 FMA: 2 × 16 lanes; int8 AVX-512 VNNI VPDPBUSD: 2 × 64 (u8×s8 → s32).
-FP32_MACS_PER_CYCLE = 32
-INT8_VNNI_MACS_PER_CYCLE = 128
 
 
 def stable_softmax(logits: npt.NDArray[np.floating[Any]]) -> npt.NDArray[np.float64]:
@@ -49,8 +45,57 @@ def stable_softmax(logits: npt.NDArray[np.floating[Any]]) -> npt.NDArray[np.floa
     return out
 
 
+def conv_taps(size: int, out: int, kernel: int, stride: int = 1, dilation: int = 1,
+              pad_begin: int = 0) -> int:
+    """Of the ``out × kernel`` (output position, kernel tap) pairs of one convolution
+    axis, how many read the input (``0 <= o·stride − pad_begin + k·dilation < size``)
+    rather than its zero padding."""
+    o = np.arange(out, dtype=np.int64)[:, None]
+    k = np.arange(kernel, dtype=np.int64)[None, :]
+    pos = o * stride - pad_begin + k * dilation
+    return int(((pos >= 0) & (pos < size)).sum())
+
+
+def _ints(node: Any, name: str, default: Sequence[int]) -> list[int]:
+    for a in node.attribute:
+        if a.name == name:
+            return list(a.ints)
+    return list(default)
+
+
+def _pad_begins(node: Any, size: Sequence[int], out: Sequence[int], kernel: Sequence[int],
+                strides: Sequence[int], dilations: Sequence[int]) -> list[int]:
+    auto = next((a.s.decode() for a in node.attribute if a.name == "auto_pad"), "NOTSET")
+    if auto in ("NOTSET", ""):
+        return _ints(node, "pads", [0] * (2 * len(size)))[: len(size)]
+    if auto == "VALID":
+        return [0] * len(size)
+    begins = []
+    for n, o, k, st, d in zip(size, out, kernel, strides, dilations, strict=True):
+        total = max(0, (o - 1) * st + (k - 1) * d + 1 - n)
+        begins.append(total // 2 if auto == "SAME_UPPER" else total - total // 2)
+    return begins
+
+
+def _conv_macs(node: Any, x: tuple[int, ...], w: tuple[int, ...],
+               y: tuple[int, ...]) -> tuple[int, int]:
+    """(MACs on the input, MACs including the taps on zero padding) of one Conv node."""
+    size, out, kernel = x[2:], y[2:], w[2:]
+    nd = len(kernel)
+    strides = _ints(node, "strides", [1] * nd)
+    dilations = _ints(node, "dilations", [1] * nd)
+    begins = _pad_begins(node, size, out, kernel, strides, dilations)
+    real = math.prod(conv_taps(n, o, k, st, d, b) for n, o, k, st, d, b
+                     in zip(size, out, kernel, strides, dilations, begins, strict=True))
+    per_tap = y[0] * y[1] * w[1]  # batch × C_out × C_in / group
+    return per_tap * real, math.prod(y) * math.prod(w[1:])
+
+
 def count_macs(model: Any, batch: int = 1) -> dict[str, int]:
-    """Multiply-accumulates of one forward pass at ``batch``, per op type and ``"total"``.
+    """Multiply-accumulates of one forward pass at ``batch``: per op type (``"Conv"``,
+    ``"Gemm"``) and ``"total"``, counting only the kernel taps that read the input;
+    ``"padded_total"`` counts the taps on zero padding too (what a dense im2col
+    multiplies).
 
     ``model``: an ``onnx.ModelProto`` or its serialized bytes. Shapes come from ONNX
     shape inference with the batch dimension fixed, so every form is counted the same way.
@@ -79,6 +124,7 @@ def count_macs(model: Any, batch: int = 1) -> dict[str, int]:
             shapes.setdefault(node.output[0], shapes[node.input[0]])
 
     out: dict[str, int] = {}
+    padded = 0
 
     def add(op: str, n: int) -> None:
         out[op] = out.get(op, 0) + n
@@ -87,11 +133,13 @@ def count_macs(model: Any, batch: int = 1) -> dict[str, int]:
         op = node.op_type
         if op in ("Conv", "ConvInteger", "QLinearConv"):
             w_name = node.input[3] if op == "QLinearConv" else node.input[1]
-            y = shapes.get(node.output[0])
-            w = shapes.get(w_name)
-            if y is None or w is None:
+            x, w, y = (shapes.get(node.input[0]), shapes.get(w_name),
+                       shapes.get(node.output[0]))
+            if x is None or y is None or w is None:
                 raise ConfigError(f"count_macs: no shape for {node.name or op}")
-            add("Conv", math.prod(y) * math.prod(w[1:]))
+            real, dense = _conv_macs(node, x, w, y)
+            add("Conv", real)
+            padded += dense - real
         elif op in ("Gemm", "MatMul", "QGemm", "MatMulInteger", "QLinearMatMul"):
             a = shapes.get(node.input[0])
             y = shapes.get(node.output[0])
@@ -102,65 +150,17 @@ def count_macs(model: Any, batch: int = 1) -> dict[str, int]:
                 k = a[-2]
             add("Gemm", math.prod(y) * k)
     out["total"] = sum(out.values())
+    out["padded_total"] = out["total"] + padded
     return out
 
 
-@dataclass(frozen=True)
-class CpuPeak:
-    """What this CPU's vector units allow: assumed clock, cores, MACs per cycle per core."""
-
-    model_name: str
-    clock_ghz: float
-    cores: int
-    fp32_macs_per_cycle: int
-    int8_macs_per_cycle: int
-    vnni: bool
-    amx: bool
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-
-def cpu_peak(cpuinfo: Path = Path("/proc/cpuinfo")) -> CpuPeak:
-    """The clock (``cpu MHz`` of /proc/cpuinfo: the nominal clock; turbo may go higher),
-    cores available to this process, and the per-cycle MACs assumed for each precision."""
-    name, mhz = "unknown", 0.0
-    flags: set[str] = set()
-    try:
-        for line in cpuinfo.read_text().splitlines():
-            key, _, value = line.partition(":")
-            key, value = key.strip(), value.strip()
-            if key == "model name" and name == "unknown":
-                name = value
-            elif key == "cpu MHz" and not mhz:
-                mhz = float(value)
-            elif key == "flags" and not flags:
-                flags = set(value.split())
-    except (OSError, ValueError):
-        pass
-    vnni = "avx512_vnni" in flags
-    int8 = INT8_VNNI_MACS_PER_CYCLE if vnni else INT8_VNNI_MACS_PER_CYCLE // 2
-    return CpuPeak(
-        model_name=name,
-        clock_ghz=round(mhz / 1000.0, 3),
-        cores=len(os.sched_getaffinity(0)),
-        fp32_macs_per_cycle=FP32_MACS_PER_CYCLE if "avx512f" in flags else FP32_MACS_PER_CYCLE // 2,
-        int8_macs_per_cycle=int8,
-        vnni=vnni,
-        amx="amx_int8" in flags,
-    )
-
-
-def peak_limits(macs: int, peak: CpuPeak) -> dict[str, float]:
-    """The latency floor (ms) of ``macs`` at peak, per precision, on 1 core and on all cores."""
-    hz = peak.clock_ghz * 1e9
-    if hz <= 0:
-        return {}
+def peak_limits(macs: int, peak: MeasuredPeak) -> dict[str, float]:
+    """The latency floor (ms) of ``macs`` at the measured peak, per precision, on 1 core
+    and on all cores (perfect scaling assumed: a bound, not a forecast)."""
     out: dict[str, float] = {}
-    for prec, per_cycle in (("fp32", peak.fp32_macs_per_cycle), ("int8", peak.int8_macs_per_cycle)):
-        one = macs / (hz * per_cycle) * 1e3
-        out[f"{prec}_1core_ms"] = round(one, 4)
-        out[f"{prec}_{peak.cores}core_ms"] = round(one / peak.cores, 4)
+    for prec in ("fp32", "int8"):
+        out[f"{prec}_1core_ms"] = round(peak.floor_ms(macs, prec, 1), 4)
+        out[f"{prec}_{peak.cores}core_ms"] = round(peak.floor_ms(macs, prec, peak.cores), 4)
     return out
 
 

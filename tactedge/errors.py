@@ -25,13 +25,16 @@ translated at the boundary into these classes, with the original kept as
     │   └── VerificationError              the exported graph failed a check; nothing written
     ├── RecalibrationError                 a new head cannot be fitted or written; nothing written
     │   └── ShotError                      a recorded sample is unusable (names the sample)
-    └── DaemonError                        the daemon cannot serve (socket in use) or a client
-                                           cannot reach it or was refused
+    ├── DaemonError                        the daemon cannot serve (socket in use) or a client
+    │                                      cannot reach it or was refused
+    └── BenchmarkError                     a measurement cannot be taken (its C module is
+                                           not built, or stale)
 """
 
 from __future__ import annotations
 
 __all__ = [
+    "BenchmarkError",
     "BundleCorruptError",
     "BundleError",
     "BundleGeometryError",
@@ -78,6 +81,10 @@ class MissingDependencyError(TactedgeError, ImportError):
             f"the optional module {module!r} is needed{what}; "
             f"install it with: pip install 'tactedge[{extra}]'"
         )
+
+
+class BenchmarkError(TactedgeError):
+    """A measurement cannot be taken: its C module is not built, or is stale."""
 
 
 class PreprocessError(TactedgeError):

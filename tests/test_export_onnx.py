@@ -85,14 +85,19 @@ def test_onnx_graph_contract(form: str) -> None:
         assert np.abs(logits - ref_l.numpy()).max() <= 1e-4
         assert np.abs(emb - ref_e.numpy()).max() <= 1e-4
     # MACs read off the graph against the formula: L_out · T · C_out · C_in · kt · kx
-    # per conv (taxel kernel capped at 3 for 3 taxels; pools 4/4/4: 60 → 15 → 4 → 1).
+    # per conv (taxel kernel capped at 3 for 3 taxels; pools 4/4/4: 60 → 15 → 4 → 1),
+    # counting only the taps on the input: time kernel 15, 7 padded steps each side,
+    # over 60 steps reads 60·15 − 2·(7+6+…+1) = 844 taps, over 15 steps 225 − 56 = 169,
+    # over 4 steps all 4·4 = 16; the taxel kernel 3 over 3 taxels, 1 padded each side, 7.
     macs = count_macs(data)
-    conv1 = 60 * 3 * 4 * 1 * 15 * 3
+    conv1, dense1 = 4 * 1 * 844 * 7, 60 * 3 * 4 * 1 * 15 * 3
     if form == "taxel-major":  # the banded Conv1d: T inputs, C·T outputs, kernel 15
-        conv1 = 60 * (4 * 3) * 3 * 15
-    conv = conv1 + (15 * 3 * 8 * 4 + 4 * 3 * 8 * 8) * 15 * 3
+        conv1, dense1 = (4 * 3) * 3 * 844, 60 * (4 * 3) * 3 * 15
+    conv = conv1 + 8 * 4 * 169 * 7 + 8 * 8 * 16 * 7
+    dense = dense1 + (15 * 3 * 8 * 4 + 4 * 3 * 8 * 8) * 15 * 3
     gemm = 8 * 3 * 16 + 16 * 4
-    assert macs == {"Conv": conv, "Gemm": gemm, "total": conv + gemm}
+    assert macs == {"Conv": conv, "Gemm": gemm, "total": conv + gemm,
+                    "padded_total": dense + gemm}
     assert count_macs(data, batch=4)["total"] == 4 * (conv + gemm)
 
 

@@ -21,7 +21,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -29,7 +29,10 @@ import numpy.typing as npt
 from tactedge._atomic import atomic_file
 from tactedge.errors import ConfigError, DatasetError
 
-__all__ = ["Variant", "measure", "run"]
+if TYPE_CHECKING:
+    from tactedge.benchmarks.peak import MeasuredPeak
+
+__all__ = ["Variant", "check_floors", "measure", "run"]
 
 F32 = npt.NDArray[np.float32]
 THREADS = (1, 2)
@@ -232,15 +235,58 @@ def _baseline_variants(run_dir: str, data: str | None, bundle_bytes: bytes, bund
     return variants, prep.test_x, prep.test_y
 
 
-def _limits(model: bytes) -> dict[str, Any]:
-    from tactedge.export.report import count_macs, cpu_peak, peak_limits
+def _limits(model: bytes, peak: MeasuredPeak | None) -> dict[str, Any]:
+    from tactedge.export.report import count_macs, peak_limits
 
     try:
         macs = count_macs(model)
     except ImportError:
         return {"note": "MAC count needs the onnx package: pip install 'tactedge[train]'"}
-    peak = cpu_peak()
-    return {"macs": macs, "cpu": peak.to_dict(), "floor_ms": peak_limits(macs["total"], peak)}
+    if peak is None:
+        return {"macs": macs, "note": "no measured peak: tactedge._peak is not built"}
+    return {"macs": macs, "peak": peak.to_dict(), "floor_ms": peak_limits(macs["total"], peak)}
+
+
+def _measured_peak() -> MeasuredPeak | None:
+    from tactedge.benchmarks.peak import measure_peak
+    from tactedge.errors import BenchmarkError
+
+    try:
+        return measure_peak()
+    except BenchmarkError as exc:
+        print(f"warning: {exc}; no latency floors", file=sys.stderr)
+        return None
+
+
+def check_floors(variants: list[Variant], peak: MeasuredPeak, bundle_precision: str,
+                 ) -> list[dict[str, Any]]:
+    """Each variant's latency floor from its own graph's MACs (torch eager: those of the
+    fp32 conv2d graph, the same network) at the measured peak
+    (:meth:`MeasuredPeak.floor_ms`), per thread count, and its p50 against it. Returns
+    the variants that came out faster than their floor: each one means the floor is
+    wrong (a peak measured low, or MACs miscounted)."""
+    from tactedge.export.report import count_macs
+
+    ref = next((v for v in variants if v.model is not None and v.precision == "fp32"), None)
+    ref_macs = count_macs(ref.model)["total"] if ref is not None and ref.model else None
+    below: list[dict[str, Any]] = []
+    for v in variants:
+        macs = count_macs(v.model)["total"] if v.model is not None else ref_macs
+        if macs is None:
+            continue
+        prec = bundle_precision if v.precision == "bundle" else v.precision
+        v.results["macs"] = macs
+        floors, ratios = {}, {}
+        for threads in THREADS:
+            key = f"{threads}t"
+            floor = peak.floor_ms(macs, prec, threads)
+            p50 = float(v.results["latency_ms"][key]["p50"])
+            floors[key], ratios[key] = round(floor, 4), round(p50 / floor, 2)
+            if p50 < floor:
+                below.append({"variant": v.name, "threads": threads, "p50_ms": p50,
+                              "floor_ms": round(floor, 4)})
+        v.results["floor_ms"], v.results["vs_floor"] = floors, ratios
+    return below
 
 
 def _plot(variants: list[Variant], path: Path) -> None:
@@ -304,7 +350,10 @@ def run(args: argparse.Namespace) -> int:
                                  exact_int8=bool(bundle.warnings))]
     measure(variants, test_x, test_y, repeats=repeats, batch_repeats=max(5, repeats // 10))
     fp32 = next((v for v in variants if v.name == "ORT fp32 conv2d"), None)
-    limits = _limits(data)
+    peak = _measured_peak()  # after the timings: the same load falls on both, minutes apart
+    limits = _limits(data, peak)
+    below = check_floors(variants, peak, bundle.metadata.precision) \
+        if peak is not None and "macs" in limits else []
     doc: dict[str, Any] = {
         "bundle": str(path),
         "precision": bundle.metadata.precision,
@@ -315,16 +364,12 @@ def run(args: argparse.Namespace) -> int:
         "speedup_bundle_vs_ort_fp32": _ratio(variants, "bundle", "ORT fp32 conv2d"),
         "speedup_bundle_vs_torch": _ratio(variants, "bundle", "torch eager"),
         "limits": limits,
+        "below_floor": below,
     }
     if fp32 is not None and fp32.model is not None and "macs" in limits:
         # The network's own count (the conv2d graph), next to the bundle graph's.
-        limits["macs_conv2d_graph"] = _limits(fp32.model)["macs"]
-    bundle_v = variants[-1]
-    floor = limits.get("floor_ms", {})
-    if floor:
-        key = "int8_1core_ms" if bundle.metadata.precision == "int8" else "fp32_1core_ms"
-        doc["bundle_vs_floor_1t"] = round(bundle_v.results["latency_ms"]["1t"]["p50"]
-                                          / floor[key], 2)
+        limits["macs_conv2d_graph"] = _limits(fp32.model, None)["macs"]
+    doc["bundle_vs_floor_1t"] = variants[-1].results.get("vs_floor", {}).get("1t")
     if args.plot:
         _plot(variants, Path(args.plot))
         doc["plot"] = args.plot
@@ -333,6 +378,10 @@ def run(args: argparse.Namespace) -> int:
         print()
     else:
         _print_table(doc)
+    for b in below:  # on stderr too, so that --json output cannot hide it
+        print(f"warning: {b['variant']} at {b['threads']} thread(s) ran in {b['p50_ms']:.3f} ms, "
+              f"under its floor of {b['floor_ms']:.3f} ms: the floor is wrong (peak measured "
+              "low under load, or MACs miscounted)", file=sys.stderr)
     return 0
 
 
@@ -340,7 +389,7 @@ def _print_table(doc: dict[str, Any]) -> None:
     print(f"bundle {doc['bundle']} ({doc['precision']}), {doc['test_windows']} test windows, "
           f"{doc['repeats']} timed calls per cell")
     head = (f"{'variant':<36} {'acc%':>6} {'agree%':>7} {'p50 1t':>8} {'p99 1t':>8} "
-            f"{'p50 2t':>8} {'p99 2t':>8} {'win/s b32':>10} {'MB':>6}")
+            f"{'p50 2t':>8} {'p99 2t':>8} {'win/s b32':>10} {'MB':>6} {'xfloor':>7}")
     print(head)
     print("-" * len(head))
     for v in doc["variants"]:
@@ -351,22 +400,29 @@ def _print_table(doc: dict[str, Any]) -> None:
               f"{100 * agr if agr is not None else float('nan'):>7.2f} "
               f"{lat['1t']['p50']:>8.3f} {lat['1t']['p99']:>8.3f} "
               f"{lat['2t']['p50']:>8.3f} {lat['2t']['p99']:>8.3f} "
-              f"{v['throughput_wps']:>10.1f} {v['size_bytes'] / 1e6:>6.2f}")
-    print("latency in ms at batch 1; throughput at batch 32 with 2 threads")
+              f"{v['throughput_wps']:>10.1f} {v['size_bytes'] / 1e6:>6.2f} "
+              f"{v.get('vs_floor', {}).get('1t', float('nan')):>7.2f}")
+    print("latency in ms at batch 1; throughput at batch 32 with 2 threads; xfloor: p50 at "
+          "1 thread over the variant's own floor (below 1: the floor is wrong)")
     for key in ("speedup_bundle_vs_ort_fp32", "speedup_bundle_vs_torch", "bundle_vs_floor_1t"):
         if doc.get(key) is not None:
             print(f"{key:<28} {doc[key]:.2f}x")
     lim = doc["limits"]
     if "macs" in lim:
-        cpu, floor = lim["cpu"], lim["floor_ms"]
-        print(f"MACs per window (bundle graph): {lim['macs']['total'] / 1e6:.1f} M; "
-              f"CPU {cpu['model_name']}, {cpu['cores']} cores at {cpu['clock_ghz']} GHz "
-              f"(cpuinfo), fp32 {cpu['fp32_macs_per_cycle']} / int8 "
-              f"{cpu['int8_macs_per_cycle']} MAC/cycle/core")
+        print(f"MACs per window (bundle graph): {lim['macs']['total'] / 1e6:.1f} M on the input "
+              f"({lim['macs']['padded_total'] / 1e6:.1f} M with the taps on zero padding)")
         if "macs_conv2d_graph" in lim:
             print(f"MACs per window (TacNet-II conv2d graph): "
                   f"{lim['macs_conv2d_graph']['total'] / 1e6:.1f} M")
+    if "peak" in lim:
+        pk, floor = lim["peak"], lim["floor_ms"]
+        print(f"measured peak on one core, {pk['cpu']}: fp32 {pk['fp32_gmacs']:.1f} GMAC/s "
+              f"({pk['fp32_kernel']}), int8 {pk['int8_gmacs']:.1f} GMAC/s ({pk['int8_kernel']}); "
+              "load average {}".format("/".join(f"{x:.2f}" for x in pk["loadavg_before"])))
         print("latency floor at peak (bundle graph, ms): "
               + ", ".join(f"{k} {v:.3f}" for k, v in floor.items()))
-    elif "note" in lim:
+    if "note" in lim:
         print(lim["note"])
+    if doc.get("below_floor"):
+        print(f"BELOW FLOOR: {len(doc['below_floor'])} measurement(s) faster than their floor "
+              "(see the warnings): the floor is wrong")

@@ -1,6 +1,7 @@
 """``tactedge bench preprocess`` (the C core against its numpy twin), ``bench fusion``
 (single windows against fused decisions on the simulated skin), ``bench daemon`` (the
-daemon process on the simulated skin: latency, CPU, memory, start-up) or ``bench BUNDLE``."""
+daemon process on the simulated skin: latency, CPU, memory, start-up), ``bench peak``
+(the MAC throughput one core sustains, measured) or ``bench BUNDLE``."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import importlib
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "target",
-        help="'preprocess', 'fusion', 'daemon', or the path of a model bundle (.onnx)",
+        help="'preprocess', 'fusion', 'daemon', 'peak', or the path of a model bundle (.onnx)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON document")
     parser.add_argument("--baseline", metavar="RUN_DIR", help="torch eager baseline (bundle only)")
@@ -36,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.target in ("preprocess", "fusion", "daemon"):
+    if args.target in ("preprocess", "fusion", "daemon", "peak"):
         module = importlib.import_module(f"tactedge.benchmarks.{args.target}")
     else:
         module = importlib.import_module("tactedge.benchmarks.model")
