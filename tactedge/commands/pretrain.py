@@ -12,7 +12,8 @@ from typing import Any
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", required=True, choices=["ae", "mae", "jepa"],
                         help="autoencoder, masked autoencoder or CNN-JEPA")
-    parser.add_argument("--data", required=True, metavar="PATH", help="dataset file")
+    parser.add_argument("--data", required=True, metavar="PATH",
+                        help="dataset file, or a sharded corpus folder (--unlabelled)")
     parser.add_argument("--out", required=True, metavar="ENC_DIR", help="encoder directory")
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--split", choices=["50/50", "80/20", "95/5"],
@@ -46,6 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epochs", type=int, help="override the profile's epoch count")
     parser.add_argument("--batch-size", type=int, help="override the profile's batch size")
     parser.add_argument("--lr", type=float, help="override the profile's learning rate")
+    parser.add_argument("--shard-groups", type=int, metavar="N",
+                        help="a sharded corpus (a folder with corpus.json): split its shards "
+                             "into N groups, one per rank (default: the number of ranks); one "
+                             "process with --shard-groups N trains what N ranks train")
     parser.add_argument("--force", action="store_true", help="overwrite an existing encoder")
     parser.add_argument("--resume", action="store_true",
                         help="keep an epoch checkpoint in OUT/resume.pt and go on from one "
@@ -84,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
         jepa_loss=args.jepa_loss, jepa_keep=args.jepa_keep, device=args.device,
         precision=args.precision, threads=args.threads, force=args.force,
         progress=not args.quiet,
-        resume=checkpoint_for(Path(args.out), args.resume),
+        resume=checkpoint_for(Path(args.out), args.resume), shard_groups=args.shard_groups,
     )
     config = pretrain(req)
     tell_how_to_go_on(config, req.resume)

@@ -36,7 +36,9 @@ from tactedge.data.prepare import (
     normalizer_from_blocks,
     supervised_labels,
 )
+from tactedge.data.shards import ShardedCorpus, is_corpus
 from tactedge.errors import ConfigError, DatasetError
+from tactedge.train.corpus import ShardGroupReader, corpus_normalizer
 from tactedge.train.device import resolve_device, resolve_precision
 from tactedge.train.distributed import (
     SINGLE,
@@ -110,14 +112,20 @@ class PretrainRequest:
     force: bool = False
     progress: bool = True
     resume: Path | None = None  # keep an epoch checkpoint here; a rerun goes on from it
+    shard_groups: int | None = None  # a sharded corpus: groups of shards (default: one a rank)
 
 
-def select_samples(ds: Dataset, req: PretrainRequest) -> tuple[I64, int, dict[str, Any] | None]:
+def select_samples(ds: Dataset | ShardedCorpus, req: PretrainRequest,
+                   ) -> tuple[I64, int, dict[str, Any] | None]:
     """``(indices pretrained on, non-finite dropped, split summary or None)``."""
     from tactedge.data.splits import make_splits
 
     if (req.split is None) == (not req.unlabelled):
         raise ConfigError("pretraining needs exactly one of --split NAME or --unlabelled")
+    if isinstance(ds, ShardedCorpus):
+        if not req.unlabelled:
+            raise ConfigError("a sharded corpus is pretrained on whole: use --unlabelled")
+        return (*ds.usable(), None)
     if req.unlabelled:
         bad = ds.nonfinite_mask()
         from tactedge.data.format import check_nonfinite
@@ -158,7 +166,8 @@ def _model_config(req: PretrainRequest, length: int, taxels: int) -> ModelConfig
     return ModelConfig.from_dict({**ModelConfig().to_dict(), "pools": [], **overrides, **base})
 
 
-def _run(method: Method, x: torch.Tensor | None, reader: ShardedReader | None, n: int,
+def _run(method: Method, x: torch.Tensor | None,
+         reader: ShardedReader | ShardGroupReader | None, n: int,
          masker: TimeBlockMasker, req: PretrainRequest, device: torch.device, precision: str,
          dctx: DistContext = SINGLE, resume: Resume | None = None) -> tuple[Any, list[float]]:
     """``x``: every window on the device (one process); ``reader``: this rank's shards
@@ -171,27 +180,31 @@ def _run(method: Method, x: torch.Tensor | None, reader: ShardedReader | None, n
 
     collate = MaskCollator(x, masker, method.masks, req.seed) if x is not None else None
 
-    def batch_of(idx: I64, ctx: StepContext) -> MethodBatch:
+    def batch_of(idx: I64, ctx: StepContext) -> tuple[MethodBatch, int]:
+        """The batch this process trains on, and the global batch's size."""
         if collate is not None:
-            return collate(idx, ctx)
+            return collate(idx, ctx), int(idx.size)
         assert reader is not None
-        rows, xb = reader.read(idx)  # this rank's rows of the global batch
+        if isinstance(reader, ShardGroupReader):  # a sharded corpus: its own shards' rows
+            rows, xb, n_global = reader.read(ctx)
+        else:
+            (rows, xb), n_global = reader.read(idx), int(idx.size)  # its rows of the batch
         if method.masks is None:
-            return MethodBatch(xb)
+            return MethodBatch(xb), n_global
         draw = masker.mae if method.masks == "mae" else masker.jepa
-        m = draw(int(idx.size), req.seed, ctx.epoch, ctx.step)  # the same on every rank
+        m = draw(n_global, req.seed, ctx.epoch, ctx.step)  # the same on every rank
         return MethodBatch.of(xb, MaskSet(m.visible[rows], m.visible_latent[rows],
-                                          m.targets[rows]))
+                                          m.targets[rows])), n_global
 
     def step(idx: I64, ctx: StepContext) -> StepOut:
-        batch = batch_of(idx, ctx)
+        batch, n_global = batch_of(idx, ctx)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
             loss, metrics = model(batch)
         b = int(batch.x.shape[0])
         weight = metrics.pop("loss_weight", float(b))  # the loss's denominator (DDP weighting)
         if "target_std" in metrics:
             epoch_spread.append((metrics["target_std"], b))
-        return dctx.step_out(loss.float(), b, int(idx.size),
+        return dctx.step_out(loss.float(), b, n_global,
                              {k: v * b for k, v in metrics.items()}, weight=weight)
 
     def evaluate(epoch: int) -> Evaluation:
@@ -229,16 +242,18 @@ def _fit_normalizer(ds: Dataset, idx: I64, dctx: DistContext, chunk: int = CHUNK
     return normalizer_from_blocks(ds, (summed[0], summed[1], summed[2]))
 
 
-def _identity(req: PretrainRequest, ds: Dataset, idx: I64, cfg: ModelConfig,
+def _identity(req: PretrainRequest, ds: Dataset | ShardedCorpus, idx: I64, cfg: ModelConfig,
                device: torch.device, precision: str) -> dict[str, Any]:
     """What a pretraining run's epoch checkpoint must match to be resumed."""
     from tactedge import __version__
 
-    return {"kind": "pretrain", "method": req.method, "data": data_identity(Path(req.data)),
+    data = ds.identity() if isinstance(ds, ShardedCorpus) else data_identity(Path(req.data))
+    return {"kind": "pretrain", "method": req.method, "data": data,
             "samples": hashlib.sha256(idx.tobytes()).hexdigest(), "split": req.split,
             "seed": req.seed, "profile": req.profile.to_dict(), "model": cfg.to_dict(),
             "latent": req.latent, "reshape_positions": req.reshape_positions,
             "masks": req.masks.to_dict(), "jepa_loss": req.jepa_loss, "jepa_keep": req.jepa_keep,
+            "shard_groups": req.shard_groups,
             "device": device.type, "precision": precision, "code_version": __version__,
             "geometry": ds.geometry.to_dict()}
 
@@ -259,18 +274,28 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
                           "run without --resume there")
     device = dctx.device if dctx.active else resolve_device(req.device)
     precision = resolve_precision(req.precision, device)
-    ds = load_dataset(Path(req.data))
-    length, taxels = ds.samples.shape[1], ds.geometry.taxels
+    ds: Dataset | ShardedCorpus = (ShardedCorpus(req.data) if is_corpus(req.data)
+                                   else load_dataset(Path(req.data)))
+    if req.shard_groups is not None and not isinstance(ds, ShardedCorpus):
+        raise ConfigError("--shard-groups applies to a sharded corpus (a folder with "
+                          f"corpus.json); {req.data} is one dataset file")
+    length, taxels = ds.length, ds.geometry.taxels
     cfg = _model_config(req, length, taxels)
     spec, masker = check_request(req, cfg)
     idx, n_bad, split = select_samples(ds, req)
     if idx.size < 2:
         raise DatasetError(f"need at least 2 pretraining samples, got {idx.size}")
-    norm = _fit_normalizer(ds, idx, dctx)
-    x, reader = None, None
-    if dctx.active:  # each rank reads only its shard of every global batch
+    x: torch.Tensor | None = None
+    reader: ShardedReader | ShardGroupReader | None = None
+    if isinstance(ds, ShardedCorpus):  # each process reads only its own shards
+        groups = req.shard_groups or dctx.world
+        norm = corpus_normalizer(ds, idx, groups, dctx)
+        reader = ShardGroupReader(ds, norm, idx, req.seed, groups, dctx)
+    elif dctx.active:  # each rank reads only its shard of every global batch
+        norm = _fit_normalizer(ds, idx, dctx)
         reader = ShardedReader(ds, norm, idx, dctx)
     else:
+        norm = _fit_normalizer(ds, idx, dctx)
         x = torch.from_numpy(normalize(norm, ds, idx)).to(device, torch.get_default_dtype())
 
     seed_everything(req.seed)
