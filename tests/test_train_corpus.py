@@ -78,7 +78,8 @@ def test_a_corpus_is_pretrained_whole(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_two_ranks_under_a_memory_limit_train_what_one_process_trains(tmp_path: Path) -> None:
+def test_two_ranks_under_a_memory_limit_train_what_one_process_trains(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """16 shards of 1000 float32 sweeps (256 MB); each rank may grow by 160 MB after
     start-up (torch and its process group), so neither can hold the corpus (checked:
     allocating it fails), and each reads only its 8 shards. The losses are those of one
@@ -87,6 +88,9 @@ def test_two_ranks_under_a_memory_limit_train_what_one_process_trains(tmp_path: 
     data = dist_corpus.make_corpus(tmp_path / "c", shards, per, length, dtype="float32")
     size = sum(f.stat().st_size for f in data.iterdir())
     assert size > 256e6 and size > headroom
+    # Each new thread's malloc arena reserves 64 MB of address space (not memory): two
+    # arenas a process keep what the limit measures the rank's data, not its threads.
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "2")
     torch.multiprocessing.spawn(
         dist_corpus.rank_main, nprocs=2,
         args=(2, _free_port(), str(data), str(tmp_path), "ae", 1, 160, headroom, MODEL))

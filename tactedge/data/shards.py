@@ -175,11 +175,11 @@ class ShardedCorpus:
         if ds is not None:
             self._maps.move_to_end(s)
             return ds
+        while len(self._maps) >= self.max_open:  # make room first: never max_open + 1 maps
+            self._maps.popitem(last=False)  # its map goes with its last reference
         ds = read_tactedge(self.files[s], mmap=True)
         self.opened.add(s)
         self._maps[s] = ds
-        while len(self._maps) > self.max_open:
-            self._maps.popitem(last=False)  # its map goes with its last reference
         return ds
 
     @property
