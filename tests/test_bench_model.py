@@ -60,6 +60,16 @@ def test_bench_with_baseline_side_by_side_and_plot(tmp_path) -> None:  # type: i
     assert by_name["torch eager fp32"]["agreement_vs_ort_fp32"] >= 0.95
     assert doc["speedup_bundle_vs_ort_fp32"] > 0 and doc["speedup_bundle_vs_torch"] > 0
     assert doc["limits"]["macs_conv2d_graph"]["total"] > 0
+    # every variant has its own floor from its own graph; the int8 forms count more MACs
+    # than the fp32 graph they come from (the split first layer), never fewer
+    fp32_macs = by_name["ORT fp32 conv2d"]["macs"]
+    assert by_name["torch eager fp32"]["macs"] == fp32_macs
+    for v in doc["variants"]:
+        assert set(v["floor_ms"]) == set(v["vs_floor"]) == {"1t", "2t"}
+        assert v["floor_ms"]["2t"] <= v["floor_ms"]["1t"]
+    assert bundle["macs"] == doc["limits"]["macs"]["total"] >= fp32_macs
+    assert isinstance(doc["below_floor"], list)  # listed, and warned about, when any
+    assert doc["limits"]["peak"]["int8_gmacs"] > 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
