@@ -119,7 +119,7 @@ class MeasuredPeak:
 def _loadavg() -> tuple[float, float, float]:
     try:
         a, b, c = os.getloadavg()
-    except OSError:  # not available on this platform
+    except (AttributeError, OSError):  # no load average on this platform (Windows)
         return (float("nan"),) * 3
     return (round(a, 2), round(b, 2), round(c, 2))
 
