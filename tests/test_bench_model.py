@@ -65,6 +65,9 @@ def test_bench_with_baseline_side_by_side_and_plot(tmp_path) -> None:  # type: i
     fp32_macs = by_name["ORT fp32 conv2d"]["macs"]
     assert by_name["torch eager fp32"]["macs"] == fp32_macs
     for v in doc["variants"]:
+        if "floor_note" in v:  # QOperator graphs: QGemm's shapes are not inferred
+            assert "QOperator" in v["name"], v["name"]
+            continue
         assert set(v["floor_ms"]) == set(v["vs_floor"]) == {"1t", "2t"}
         assert v["floor_ms"]["2t"] <= v["floor_ms"]["1t"]
     assert bundle["macs"] == doc["limits"]["macs"]["total"] >= fp32_macs

@@ -267,12 +267,19 @@ def check_floors(variants: list[Variant], peak: MeasuredPeak, bundle_precision: 
     wrong (a peak measured low, or MACs miscounted)."""
     from tactedge.export.report import count_macs
 
+    def total(model: bytes) -> int | None:
+        try:
+            return int(count_macs(model)["total"])
+        except ConfigError:  # a form whose shapes ONNX cannot infer (QOperator's QGemm)
+            return None
+
     ref = next((v for v in variants if v.model is not None and v.precision == "fp32"), None)
-    ref_macs = count_macs(ref.model)["total"] if ref is not None and ref.model else None
+    ref_macs = total(ref.model) if ref is not None and ref.model else None
     below: list[dict[str, Any]] = []
     for v in variants:
-        macs = count_macs(v.model)["total"] if v.model is not None else ref_macs
+        macs = total(v.model) if v.model is not None else ref_macs
         if macs is None:
+            v.results["floor_note"] = "no MAC count: ONNX shape inference left a node unshaped"
             continue
         prec = bundle_precision if v.precision == "bundle" else v.precision
         v.results["macs"] = macs
