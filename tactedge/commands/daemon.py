@@ -36,10 +36,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--stall-timeout", type=float, help="disconnect a client that reads nothing this long (5 s)")
     a("--max-clients", type=int, help="connections served at once (default 32)")
     a("--threads", type=int, help="inference threads (default 1)")
+    a("--metrics-file", metavar="PATH.prom", help="write Prometheus metrics here every status "
+                                                  "period (node_exporter's textfile collector)")
 
 
 _FLAGS = ("source", "model", "socket", "stride", "fuse", "group", "models_dir", "log_format",
-          "status_period", "client_queue", "stall_timeout", "max_clients", "threads")
+          "status_period", "client_queue", "stall_timeout", "max_clients", "threads",
+          "metrics_file")
 
 
 class _JsonFormatter(logging.Formatter):

@@ -45,6 +45,7 @@ class DaemonConfig:
     stall_timeout: float = 5.0
     max_clients: int = 32
     threads: int = 1
+    metrics_file: str | None = None  # None: no Prometheus textfile
 
     def __post_init__(self) -> None:
         if self.stride is not None and self.stride < 1:

@@ -36,6 +36,7 @@ from tactedge._version import __version__
 from tactedge.daemon import protocol
 from tactedge.daemon.config import DaemonConfig, default_socket_path
 from tactedge.daemon.limits import LogBudget
+from tactedge.daemon.metrics import MetricsFile
 from tactedge.daemon.notify import Notifier
 from tactedge.daemon.reloader import Reloader, ReloadJob
 from tactedge.daemon.server import SocketServer, bind_socket, check_descriptors
@@ -166,6 +167,7 @@ class Service:
         self._trim_at: float | None = None  # the settled trim after a reload is due then
         self._logs = LogBudget()  # what one client's requests may write to the log
         self.started = time.monotonic()
+        self.metrics = MetricsFile(cfg.metrics_file, time.time())  # off without the option
 
     # -- setup -------------------------------------------------------------------------
 
@@ -577,11 +579,13 @@ class Service:
             "latency_ms": {"inference": _pct(self._inf), "end_to_end": _pct(self._e2e),
                            "windows": len(self._inf)},
         }
+        self.metrics.observe_ms(self._inf, self._e2e)
         self._inf.clear()
         self._e2e.clear()
         self._period_start, self._period_frames, self._period_preds = now, frames, 0
         body = self._status_body(now)
         self.server.publish("status", protocol.encode({"event": "status", **body}))
+        self.metrics.write(body)
         self.notifier.status(self._status_text())
 
     def _status_body(self, now: float) -> dict[str, Any]:
