@@ -50,6 +50,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
                     "fit a new head from a few labelled touches; write a new bundle"),
     "daemon": ("tactedge.commands.daemon", "the service on the hand: predictions on a Unix socket"),
     "watch": ("tactedge.commands.watch", "live view of a running daemon: label, rates, health"),
+    "ros": ("tactedge.commands.ros", "ROS 2 node: a daemon's predictions, /diagnostics, reload"),
+    "metrics": ("tactedge.commands.metrics", "serve the daemon's Prometheus metrics file over "
+                "HTTP"),
 }
 
 

@@ -149,6 +149,8 @@ EXTRAS: dict[str, str] = {
     "torch": "train", "onnx": "train", "onnxscript": "train",
     "hid": "hid", "usb": "usb", "libusb_package": "usb",
     "h5py": "tactmat", "matplotlib": "plot",
+    "rclpy": "ros", "std_msgs": "ros", "std_srvs": "ros", "diagnostic_msgs": "ros",
+    "builtin_interfaces": "ros",
 }
 
 
