@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 
 __all__ = ["add_arguments", "run"]
 
@@ -35,6 +36,10 @@ def run(args: argparse.Namespace) -> int:
 
     from tactedge.ros.node import BridgeConfig, TactileBridge
 
+    # Fast DDS's default hands each message to a sending thread of its own: one more thread
+    # to be scheduled between the daemon's line and the subscriber, which a loaded robot
+    # computer pays for in latency (docs/results/ros-bridge.md). The user's setting wins.
+    os.environ.setdefault("RMW_FASTRTPS_PUBLICATION_MODE", "SYNCHRONOUS")
     cfg = BridgeConfig(socket=args.socket, namespace=args.namespace, node_name=args.node_name,
                        frame_id=args.frame_id)
     # The CLI's handlers stay: SIGINT and SIGTERM raise KeyboardInterrupt in this thread,

@@ -1,0 +1,274 @@
+"""``tactedge ros`` measured against the daemon's own socket, side by side in one run.
+
+    python scripts/bench_ros_bridge.py latency --seconds 120   # overhead and CPU
+    python scripts/bench_ros_bridge.py soak --seconds 600 --restarts 10
+    python scripts/bench_ros_bridge.py unplug --unplugs 5
+
+One daemon on a real-time ``sim://`` skin (750 Hz, stride 75 by default) and one bridge,
+as processes; a socket client (``DaemonClient``, its own process) and, in this one, a
+ROS 2 subscriber of the bridge's predictions both time every prediction from the same
+origin, the daemon's ``t_host`` (CLOCK_MONOTONIC when the window's last frame arrived),
+so the difference is what the bridge adds. ROS traffic stays on the loopback
+(:func:`tactedge.ros.localhost.localhost_env`).
+
+- ``latency``: p50/p99 of both paths, the paired per-window difference, the bridge's
+  CPU (% of one core, from /proc), predictions lost on each path (by ``seq``).
+- ``soak``: the daemon restarted ``--restarts`` times; per daemon, every ``seq`` from
+  the first the bridge delivered to the last the daemon sent must reach the subscriber
+  (what a daemon publishes before the bridge has reconnected is the restart's gap,
+  counted apart).
+- ``unplug``: the skin unplugged (sim faults) ``--unplugs`` times; seconds from each
+  unplug to ERROR on /diagnostics, and from its return to OK.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from std_msgs.msg import String
+
+from tactedge.errors import DaemonError
+from tactedge.ros.localhost import localhost_env
+from tactedge.ros.node import DIAGNOSTICS_QOS, PREDICTIONS_QOS
+
+NS = "/bench"
+
+
+def start_daemon(tmp: Path, sock: Path, source: str, stride: int, period: float
+                 ) -> subprocess.Popen[bytes]:
+    argv = [sys.executable, "-m", "tactedge", "daemon", "--socket", str(sock), "--source",
+            source, "--stride", str(stride), "--status-period", str(period)]
+    log = open(tmp / "daemon.log", "ab")  # noqa: SIM115 - lives as long as the process
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=log)
+    end = time.monotonic() + 60
+    while not sock.exists():  # a start guard only; the clients below reconnect anyway
+        if proc.poll() is not None or time.monotonic() > end:
+            raise SystemExit(f"daemon did not start: {(tmp / 'daemon.log').read_text()[-2000:]}")
+        time.sleep(0.05)
+    return proc
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class Sink:
+    """Both paths' predictions: (pid, seq) -> latency (ms), per path."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.t_host: list[float] = []  # every prediction's t_host, socket path
+        self.socket: dict[tuple[int, int], float] = {}
+        self.socket_t: dict[tuple[int, int], float] = {}
+        self.ros: dict[tuple[int, int], float] = {}
+        self.diagnostics: list[tuple[float, int, str]] = []  # (monotonic, level, message)
+        self.t0 = 0.0  # windows that ended before this are the warm-up
+
+
+# The socket path runs in its own process: in this one it would share the GIL with the
+# ROS executor, and each would wait for the other's switch interval (5 ms).
+SOCKET_CLIENT = """
+import sys, time
+from tactedge.daemon.client import DaemonClient
+out = open(sys.argv[2], "w", buffering=1)
+with DaemonClient(sys.argv[1], events=["prediction"]) as client:
+    pid = client.hello["pid"]
+    for ev in client.events():
+        now = time.monotonic()
+        if ev.get("event") == "hello":
+            pid = ev["pid"]
+        elif ev.get("event") == "prediction":
+            out.write(f"{pid} {ev['seq']} {(now - ev['t_host']) * 1e3:.6f} {ev['t_host']}\\n")
+"""
+
+
+def read_socket_log(path: Path, sink: Sink) -> None:
+    for line in path.read_text().splitlines():
+        pid, seq, ms, t_host = line.split()
+        sink.socket[(int(pid), int(seq))] = float(ms)
+        sink.socket_t[(int(pid), int(seq))] = float(t_host)
+        sink.t_host.append(float(t_host))
+
+
+def ros_node(sink: Sink) -> tuple[Node, rclpy.Context]:
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = Node("bench_listener", context=ctx)
+
+    def pred(msg: String) -> None:
+        now = time.monotonic()
+        p = json.loads(msg.data)
+        with sink.lock:
+            if p["t_host"] >= sink.t0:
+                sink.ros[(p["daemon_pid"], p["seq"])] = (now - p["t_host"]) * 1e3
+
+    def diag(msg: DiagnosticArray) -> None:
+        for s in msg.status:
+            if s.name.startswith(NS + "/"):
+                sink.diagnostics.append((time.monotonic(), s.level[0], s.message))
+
+    node.create_subscription(String, f"{NS}/predictions", pred, PREDICTIONS_QOS)
+    node.create_subscription(DiagnosticArray, "/diagnostics", diag, DIAGNOSTICS_QOS)
+    return node, ctx
+
+
+def pct(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q)) if values else float("nan")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("mode", choices=("latency", "soak", "unplug"))
+    ap.add_argument("--seconds", type=float, default=120.0)
+    ap.add_argument("--restarts", type=int, default=10)
+    ap.add_argument("--unplugs", type=int, default=5)
+    ap.add_argument("--spacing", type=int, default=4000, help="reports between unplugs")
+    ap.add_argument("--stride", type=int, default=75)
+    ap.add_argument("--rate", type=float, default=750.0)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-ros-"))
+    os.environ.update(localhost_env(tmp))
+    sock = tmp / "d.sock"
+    source = f"sim://?material=3&seed=1&rate={args.rate:g}"
+    downtime = 1.5
+    if args.mode == "unplug":  # unplugs spaced by --spacing reports; the gaps are found below
+        at = ",".join(f"unplug@{args.spacing * (k + 1)}" for k in range(args.unplugs))
+        source += f"&faults={at}&downtime={downtime}"
+    period = 1.0
+    daemon = start_daemon(tmp, sock, source, args.stride, period)
+    bridge_log = open(tmp / "bridge.log", "wb")  # noqa: SIM115
+    bridge = subprocess.Popen([sys.executable, "-m", "tactedge", "ros", str(sock),
+                               "--namespace", NS], stdout=subprocess.DEVNULL, stderr=bridge_log)
+    sink = Sink()
+    socket_log = tmp / "socket.txt"
+    reader = subprocess.Popen([sys.executable, "-c", SOCKET_CLIENT, str(sock), str(socket_log)])
+    node, ctx = ros_node(sink)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    spinning = threading.Thread(target=lambda: [ex.spin_once(0.05) for _ in iter(ctx.ok, False)],
+                                daemon=True)
+    spinning.start()
+
+    # warm-up: both paths deliver before the clock starts
+    end = time.monotonic() + 60
+    while not (sink.ros and socket_log.exists() and socket_log.stat().st_size) \
+            and time.monotonic() < end:
+        time.sleep(0.1)
+    t0, c0 = time.monotonic(), cpu_seconds(bridge.pid)
+    sink.t0 = t0
+    pids = [daemon.pid]
+    restart_at = [t0 + args.seconds * (k + 1) / (args.restarts + 1)
+                  for k in range(args.restarts)] if args.mode == "soak" else []
+    while time.monotonic() - t0 < args.seconds:
+        if restart_at and time.monotonic() >= restart_at[0]:
+            restart_at.pop(0)
+            daemon.send_signal(signal.SIGTERM)
+            daemon.wait(30)
+            daemon = start_daemon(tmp, sock, source, args.stride, period)
+            pids.append(daemon.pid)
+        time.sleep(0.05)
+    wall, cpu = time.monotonic() - t0, cpu_seconds(bridge.pid) - c0
+    daemon.send_signal(signal.SIGTERM)
+    daemon.wait(30)
+    time.sleep(1.0)  # the last lines in flight, then both paths are read out
+    reader.terminate()
+    reader.wait(30)
+    read_socket_log(socket_log, sink)
+    # the same span on both paths: windows that ended after the warm-up
+    sink.socket = {k: v for k, v in sink.socket.items() if sink.socket_t[k] >= t0}
+    bridge.send_signal(signal.SIGTERM)
+    bridge_rc = bridge.wait(30)
+    ctx.try_shutdown()
+
+    with sink.lock:
+        sock_lat, ros_lat = dict(sink.socket), dict(sink.ros)
+    out: dict[str, Any] = {"mode": args.mode, "seconds": round(wall, 1), "stride": args.stride,
+                           "rate_hz": args.rate, "bridge_exit": bridge_rc,
+                           "bridge_cpu_percent_of_core": round(100 * cpu / wall, 2)}
+    both = sorted(set(sock_lat) & set(ros_lat))
+    diff = [ros_lat[k] - sock_lat[k] for k in both]
+    out["socket_ms"] = {"n": len(sock_lat), "p50": pct(list(sock_lat.values()), 50),
+                        "p99": pct(list(sock_lat.values()), 99)}
+    out["ros_ms"] = {"n": len(ros_lat), "p50": pct(list(ros_lat.values()), 50),
+                     "p99": pct(list(ros_lat.values()), 99)}
+    out["p99_beyond_socket_ms"] = out["ros_ms"]["p99"] - out["socket_ms"]["p99"]
+    out["paired_diff_ms"] = {"n": len(diff), "p50": pct(diff, 50), "p99": pct(diff, 99)}
+    per_daemon = []
+    for pid in pids:
+        ros_seqs = sorted(s for p, s in ros_lat if p == pid)
+        sock_seqs = sorted(s for p, s in sock_lat if p == pid)
+        if not ros_seqs:
+            per_daemon.append({"pid": pid, "ros": 0})
+            continue
+        last = max(ros_seqs[-1], sock_seqs[-1] if sock_seqs else 0)
+        expected = set(range(ros_seqs[0], last + 1))
+        per_daemon.append({"pid": pid, "first_seq": ros_seqs[0], "last_seq": last,
+                           "received": len(ros_seqs), "lost": len(expected - set(ros_seqs)),
+                           "before_reconnect": ros_seqs[0] - 1})
+    out["daemons"] = per_daemon
+    out["lost_total"] = sum(d.get("lost", 0) for d in per_daemon)
+    if args.mode == "unplug":
+        out["diagnostics"] = unplug_delays(sink.t_host, sink.diagnostics, downtime)
+    if args.json:
+        print(json.dumps(out, indent=1))
+    else:
+        print(f"{args.mode}: {out['seconds']} s, {args.rate:g} Hz, stride {args.stride}; "
+              f"bridge CPU {out['bridge_cpu_percent_of_core']} % of a core; exit {bridge_rc}")
+        for name in ("socket_ms", "ros_ms", "paired_diff_ms"):
+            d = out[name]
+            print(f"  {name:<15} n={d['n']:<6} p50={d['p50']:.3f}  p99={d['p99']:.3f}")
+        print(f"  ROS p99 beyond the socket client's: {out['p99_beyond_socket_ms']:.3f} ms")
+        print(f"  lost by seq (bridge path): {out['lost_total']} over {len(pids)} daemons; "
+              f"before the bridge reconnected: "
+              f"{[d.get('before_reconnect') for d in per_daemon]}")
+        if "diagnostics" in out:
+            print(f"  unplug -> ERROR (s): {out['diagnostics']['to_error_s']}")
+            print(f"  return -> OK (s):    {out['diagnostics']['to_ok_s']}")
+    return 0
+
+
+def unplug_delays(t_host: list[float], diags: list[tuple[float, int, str]],
+                  downtime: float) -> dict[str, Any]:
+    """Seconds from each unplug to ERROR, and from the skin's return to OK.
+
+    The unplug is taken at the last window before the gap in predictions (it is at
+    most one stride later), its return ``downtime`` after that: both delays are upper
+    bounds, by up to one stride."""
+    to_error, to_ok = [], []
+    ts = sorted(t_host)
+    for a, b in zip(ts, ts[1:], strict=False):
+        if b - a < downtime:
+            continue
+        err = next((t for t, lvl, _ in diags if t > a and lvl == 2), None)
+        if err is None:
+            continue
+        ok = next((t for t, lvl, _ in diags if t > err and lvl == 0), None)
+        to_error.append(round(err - a, 3))
+        if ok is not None:
+            to_ok.append(round(ok - (a + downtime), 3))
+    return {"to_error_s": to_error, "to_ok_s": to_ok}
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except DaemonError as exc:
+        sys.exit(f"error: {exc}")
