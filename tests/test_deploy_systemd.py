@@ -166,3 +166,32 @@ def test_every_document_the_unit_names_is_installed_by_its_readme() -> None:
         assert (ROOT / "docs" / name).is_file(), name
         assert any(f"docs/{name}" in line and "/usr/share/doc/tactedge" in line
                    for line in installs), f"no install step puts {name} there"
+
+
+ROS_UNIT = ROOT / "deploy" / "systemd" / "tactedge-ros.service"
+
+
+def test_the_ros_unit_starts_after_the_daemon_and_can_reach_its_socket() -> None:
+    text = ROS_UNIT.read_text()
+    assert re.search(r"^After=.*\btactedge\.service\b", text, re.M)
+    assert re.search(r"^ExecStart=/usr/bin/tactedge ros /run/tactedge/tactedge\.sock", text,
+                     re.M)
+    assert "SupplementaryGroups=tactedge" in text  # /run/tactedge is 0750 tactedge
+    assert "SuccessExitStatus=143" in text  # its SIGTERM exit is a clean stop
+    assert not re.search(r"^(IPAddressDeny|PrivateDevices)=", text, re.M)  # DDS needs both
+
+
+def test_systemd_analyze_verify_the_ros_unit(tmp_path: Path) -> None:
+    exe = Path(sys.executable).parent / "tactedge"
+    if not exe.exists():
+        pytest.skip(f"no tactedge entry point at {exe}")
+    if shutil.which("systemd-analyze") is None:
+        pytest.skip("systemd-analyze is not installed")
+    for unit in (UNIT, ROS_UNIT):  # After=/Wants= name the daemon's unit: verify both
+        (tmp_path / unit.name).write_text(unit.read_text().replace("/usr/bin/tactedge",
+                                                                   str(exe)))
+    out = subprocess.run(["systemd-analyze", "verify", str(tmp_path / ROS_UNIT.name)],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    problems = [line for line in (out.stdout + out.stderr).splitlines()
+                if "tactedge-ros.service" in line]
+    assert out.returncode == 0 and not problems, out.stdout + out.stderr

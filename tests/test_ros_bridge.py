@@ -9,6 +9,8 @@ from __future__ import annotations
 import os
 import random
 import signal
+import subprocess
+import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -27,6 +29,7 @@ from runtime_bundles import write_bundle  # noqa: E402
 from tactedge.ros.localhost import localhost_env  # noqa: E402
 
 REAL_TIME_SIM = "sim://?material=1&seed=3"  # 750 frames/s, as a skin sends them
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -110,6 +113,32 @@ def test_predictions_diagnostics_and_reload_through_ros(tmp_path: Path,
         assert "Traceback" not in bridge.log()
     finally:
         bridge.stop()
+        d.stop()
+
+
+def test_the_ros_listener_example_reacts_to_a_material(tmp_path: Path) -> None:
+    tiny = write_bundle(tmp_path / "m.onnx")
+    d = Daemon(tmp_path, "--source", REAL_TIME_SIM, "--model", str(tiny), "--stride", "25")
+    listener = Listener("/tactedge")  # the example's topics
+    bridge = Bridge(tmp_path, d.socket, "/tactedge")
+    example = None
+    try:
+        first = listener.wait(lambda: [p for p in listener.predictions if p["label"]])
+        example = subprocess.Popen(
+            [sys.executable, str(EXAMPLES / "ros_listener.py"), first[0]["label"], "0"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert example.stdout is not None
+        line = example.stdout.readline()  # blocks until it reacts (the hang guard: finally)
+        assert line.startswith(f"touching {first[0]['label']} (") and "window #" in line
+        example.send_signal(signal.SIGINT)
+        assert example.wait(60) == 0
+        assert example.stderr is not None and "Traceback" not in example.stderr.read()
+    finally:
+        if example is not None and example.poll() is None:
+            example.kill()
+            example.wait()
+        bridge.stop()
+        listener.close()
         d.stop()
 
 
