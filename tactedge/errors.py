@@ -150,7 +150,7 @@ EXTRAS: dict[str, str] = {
     "hid": "hid", "usb": "usb", "libusb_package": "usb",
     "h5py": "tactmat", "matplotlib": "plot",
     "rclpy": "ros", "std_msgs": "ros", "std_srvs": "ros", "diagnostic_msgs": "ros",
-    "builtin_interfaces": "ros",
+    "builtin_interfaces": "ros", "sensor_msgs": "ros",
 }
 
 

@@ -23,10 +23,11 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from sensor_msgs.msg import Image
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from tactedge.ros.node import DIAGNOSTICS_QOS, MODEL_QOS, PREDICTIONS_QOS
+from tactedge.ros.node import DIAGNOSTICS_QOS, FRAMES_QOS, MODEL_QOS, PREDICTIONS_QOS
 
 HANG_S = 60.0
 
@@ -42,6 +43,7 @@ class Listener:
         self.predictions: list[dict[str, Any]] = []
         self.models: list[dict[str, Any]] = []
         self.diagnostics: list[Any] = []  # DiagnosticStatus of this bridge, with arrival time
+        self.frames: list[Any] = []  # sensor_msgs/Image
         self._cond = threading.Condition()
         n = self.node
         n.create_subscription(String, f"{namespace}/predictions",
@@ -50,6 +52,8 @@ class Listener:
         n.create_subscription(String, f"{namespace}/model",
                               lambda m: self._add(self.models, json.loads(m.data)), MODEL_QOS)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._diag, DIAGNOSTICS_QOS)
+        n.create_subscription(Image, f"{namespace}/frames",
+                              lambda m: self._add(self.frames, m), FRAMES_QOS)
         self.reload_client = n.create_client(Trigger, f"{namespace}/reload")
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(n)

@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 pytest.importorskip("rclpy", reason="ROS 2 is not installed: pip install 'tactedge[ros]' "
@@ -89,6 +90,8 @@ def test_predictions_diagnostics_and_reload_through_ros(tmp_path: Path,
         assert ok.message == "serving" and ok.hardware_id == REAL_TIME_SIM
         assert values["skin connected"] == "True" and values["model"] == digest
         assert int(values["frames"]) > 0 and values["daemon"].endswith(f"pid {d.proc.pid}")
+        assert listener.node.count_publishers(f"{listener.ns}/frames") == 0  # off by default
+        assert not listener.frames
 
         # the reload service: the daemon re-reads its configured model, now another one
         write_bundle(live, seed=7)
@@ -139,6 +142,27 @@ def test_the_ros_listener_example_reacts_to_a_material(tmp_path: Path) -> None:
             example.wait()
         bridge.stop()
         listener.close()
+        d.stop()
+
+
+def test_raw_frames_on_request(tmp_path: Path, listener: Listener) -> None:
+    tiny = write_bundle(tmp_path / "m.onnx")
+    d = Daemon(tmp_path, "--source", REAL_TIME_SIM, "--model", str(tiny))
+    bridge = Bridge(tmp_path, d.socket, listener.ns, "--frames")
+    try:
+        frames = listener.wait(lambda: len(listener.frames) >= 100 and listener.frames)
+        for f in frames:
+            assert (f.height, f.width, f.encoding, f.step, len(f.data)) == (4, 4, "mono8", 4, 16)
+            assert f.header.frame_id == "tactile_skin"
+        stamps = [f.header.stamp.sec * 10**9 + f.header.stamp.nanosec for f in frames]
+        # the skin's clock (whole µs) at 750 Hz: steps of k frames; best effort may lose some
+        period = 1e9 / 750
+        steps = np.diff(stamps)
+        k = np.round(steps / period)
+        assert len(steps) and (k >= 1).all() and (np.abs(steps - k * period) <= 1000).all()
+        assert any(sum(f.data) > 0 for f in frames)
+    finally:
+        bridge.stop()
         d.stop()
 
 

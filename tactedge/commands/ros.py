@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--node-name", default="tactedge_bridge", help="ROS node name")
     parser.add_argument("--frame-id", default="tactile_skin",
                         help="frame_id of the skin in the messages (default tactile_skin)")
+    parser.add_argument("--frames", action="store_true",
+                        help="also publish every raw taxel frame on <ns>/frames "
+                             "(sensor_msgs/Image, best effort; off by default)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     # computer pays for in latency (docs/results/ros-bridge.md). The user's setting wins.
     os.environ.setdefault("RMW_FASTRTPS_PUBLICATION_MODE", "SYNCHRONOUS")
     cfg = BridgeConfig(socket=args.socket, namespace=args.namespace, node_name=args.node_name,
-                       frame_id=args.frame_id)
+                       frame_id=args.frame_id, frames=args.frames)
     # The CLI's handlers stay: SIGINT and SIGTERM raise KeyboardInterrupt in this thread,
     # which the spin below gives control back to every 0.1 s.
     context = rclpy.Context()

@@ -14,10 +14,12 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from tactedge.frame import FrameBatch
     from tactedge.runtime.bundle import Bundle
     from tactedge.runtime.classifier import Prediction
 
 __all__ = [
+    "DEFAULT_EVENTS",
     "EVENTS",
     "MAX_IN_FLIGHT",
     "MAX_REQUEST_BYTES",
@@ -28,6 +30,7 @@ __all__ = [
     "encode",
     "model_info",
     "parse_request",
+    "frames_line",
     "prediction_lines",
     "with_dropped",
 ]
@@ -38,7 +41,8 @@ MAX_REQUEST_BYTES = 4096
 # A client's requests awaiting replies, at most: beyond, the daemon reads no more of them
 # until it has taken its replies (flow control on the socket, never a refusal).
 MAX_IN_FLIGHT = 64
-EVENTS = ("prediction", "status", "model")  # what a client can subscribe to
+DEFAULT_EVENTS = ("prediction", "status", "model")  # a new client's subscription
+EVENTS = (*DEFAULT_EVENTS, "frames")  # what a client can subscribe to ("frames": on request)
 REQUESTS = ("status", "reload", "subscribe")
 _ARGS = {"status": frozenset(), "reload": frozenset({"model"}),
          "subscribe": frozenset({"events", "probabilities"})}
@@ -105,6 +109,20 @@ def _probabilities_json(pred: Prediction, plain: bytes) -> bytes | None:
     if tpl is None:
         tpl = _PROBABILITIES[len(values)] = b",".join([b"%.6f"] * len(values))
     return plain[:-2] + b',"probabilities":[' + tpl % tuple(values) + b"]}\n"
+
+
+def frames_line(batch: FrameBatch) -> bytes:
+    """The ``frames`` event of one batch the skin delivered (§4.8): raw taxel values."""
+    return encode({"event": "frames", "seq": batch.seq.tolist(),
+                   "t_device": batch.t_device.tolist(),
+                   "t_host": [round(t, 6) for t in batch.t_host.tolist()],
+                   "lost_before": batch.lost_before.tolist(), "taxels": _values(batch.taxels)})
+
+
+def _values(taxels: Any) -> list[Any]:
+    if taxels.dtype.kind != "f":
+        return list(taxels.tolist())
+    return [[v if math.isfinite(v) else None for v in row] for row in taxels.tolist()]
 
 
 def prediction_lines(

@@ -67,7 +67,7 @@ class Client:
         self.dropped = 0  # events lost after the last queued line (told by the next one)
         self.dropped_total = 0
         self.progress_at = now  # last successful write, or when output became pending
-        self.events: set[str] = set(protocol.EVENTS)
+        self.events: set[str] = set(protocol.DEFAULT_EVENTS)
         self.probabilities = False
         self.want_write = False
         self.eof = False
@@ -271,6 +271,7 @@ class SocketServer:
         self._accept_paused_at: float | None = None  # out of descriptors since then
         self._hup_check_at = 0.0  # when half-closed clients were last looked at
         self._retry_accept_at = 0.0
+        self.any_frames = False  # does some client want the raw frames (so the loop encodes them)?
         self._thread = threading.Thread(target=self._loop, name="tactedge-io", daemon=True)
 
     # -- serving thread side -----------------------------------------------------------
@@ -554,6 +555,7 @@ class SocketServer:
             if probabilities is not None:
                 c.probabilities = probabilities
             self._any_probs = any(x.probabilities for x in self._clients.values())
+            self.any_frames = any("frames" in x.events for x in self._clients.values())
             return {"events": protocol.subscribed(c.events), "probabilities": c.probabilities}
 
     def _write(self, c: Client) -> None:
@@ -667,6 +669,7 @@ class SocketServer:
             c.sock.close()
             self._clients.pop(c.id, None)
             self._any_probs = any(x.probabilities for x in self._clients.values())
+            self.any_frames = any("frames" in x.events for x in self._clients.values())
         if self._accept_paused_at is not None:
             self._resume_accepting()  # a descriptor just freed
 

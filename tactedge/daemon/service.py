@@ -210,7 +210,7 @@ class Service:
             "stride": self._stride(),
             "fuse": self.cfg.fuse,
             "status_period_s": self.cfg.status_period,
-            "events": list(protocol.EVENTS),
+            "events": list(protocol.DEFAULT_EVENTS),
             "probabilities": False,
         })
 
@@ -282,6 +282,8 @@ class Service:
         self._period_preds = 0
         while not self._stop:
             preds = self.stream.poll(POLL_S)
+            if self.server.any_frames and len(self.stream.last_batch):
+                self.server.publish("frames", protocol.frames_line(self.stream.last_batch))
             if preds:
                 self._publish(preds, time.monotonic())
             if self._release_at is not None or self._trim_at is not None:

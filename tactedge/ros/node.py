@@ -17,11 +17,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 # The ROS 2 client library and message packages: the 'ros' extra.
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
@@ -29,7 +32,8 @@ from tactedge.daemon.client import DaemonClient
 from tactedge.errors import DaemonError
 from tactedge.ros.diagnostics import STALE_PERIODS, Assessment, assess, unreachable
 
-__all__ = ["DIAGNOSTICS_QOS", "MODEL_QOS", "PREDICTIONS_QOS", "BridgeConfig", "TactileBridge"]
+__all__ = ["DIAGNOSTICS_QOS", "FRAMES_QOS", "MODEL_QOS", "PREDICTIONS_QOS", "BridgeConfig",
+           "TactileBridge"]
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +46,10 @@ PREDICTIONS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
 MODEL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                        reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Raw frames: many a second, the newest is what a viewer wants; a late one is worthless.
+FRAMES_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
+                        reliability=ReliabilityPolicy.BEST_EFFORT,
+                        durability=DurabilityPolicy.VOLATILE)
 # What diagnostic_aggregator and rqt_robot_monitor subscribe with.
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                              reliability=ReliabilityPolicy.RELIABLE)
@@ -53,13 +61,16 @@ _LEVELS = {0: DiagnosticStatus.OK, 1: DiagnosticStatus.WARN, 2: DiagnosticStatus
 @dataclass(frozen=True)
 class BridgeConfig:
     """``socket``: the daemon's (None: the SDK's default). ``namespace``: where the
-    topics and the service live. ``frame_id``: the headers' frame. ``read_timeout``:
-    silence (s) after which the daemon counts as wedged and is reconnected."""
+    topics and the service live. ``frame_id``: the headers' frame. ``frames``: also
+    publish every raw taxel frame (off by default: 750 messages a second on the
+    default skin). ``read_timeout``: silence (s) after which the daemon counts as
+    wedged and is reconnected."""
 
     socket: str | None = None
     namespace: str = "tactedge"
     node_name: str = "tactedge_bridge"
     frame_id: str = "tactile_skin"
+    frames: bool = False
     reload_timeout: float = 30.0
     read_timeout: float = 5.0
 
@@ -75,6 +86,8 @@ class TactileBridge:
         self._model = node.create_publisher(String, "model", MODEL_QOS)
         self._diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics",
                                                   DIAGNOSTICS_QOS)
+        self._frames = (node.create_publisher(Image, "frames", FRAMES_QOS) if cfg.frames
+                        else None)
         node.declare_parameter("reload_model", "")
         self._service = node.create_service(Trigger, "reload", self._reload)
         self.status_name = f"{node.get_fully_qualified_name()}: tactile skin"
@@ -89,6 +102,7 @@ class TactileBridge:
         self._last_unreachable = 0.0
         self.published = 0  # predictions published
         self.connects = 0
+        self._events = ["prediction", "status", "model", *(["frames"] if cfg.frames else [])]
         self._timer = node.create_timer(0.25, self._watch)
         self._reader = threading.Thread(target=self._read, name="tactedge-daemon", daemon=True)
         self._reader.start()
@@ -100,7 +114,8 @@ class TactileBridge:
             try:
                 # reconnect_timeout: a bounded wait, so a stop is seen while no daemon runs
                 with DaemonClient(self.cfg.socket, probabilities=True, reconnect_timeout=1.0,
-                                  timeout=self.cfg.read_timeout) as client:
+                                  timeout=self.cfg.read_timeout, events=self._events
+                                  ) as client:
                     self._serve(client)
             except DaemonError as exc:
                 self._down(str(exc))
@@ -117,6 +132,8 @@ class TactileBridge:
             kind = ev.get("event")
             if kind == "prediction":
                 self._publish_prediction(ev)
+            elif kind == "frames":
+                self._publish_frames(ev)
             elif kind == "status":
                 self._publish_status(ev)
             elif kind == "hello":  # a new daemon behind the same socket
@@ -152,6 +169,29 @@ class TactileBridge:
             if not self._stop.is_set():
                 self._predictions.publish(msg)
                 self.published += 1
+
+    def _publish_frames(self, ev: dict[str, Any]) -> None:
+        """Each frame as a ``sensor_msgs/Image`` (rows x cols, mono8 or mono16), stamped
+        with its device time."""
+        g = self._hello.get("source", {}).get("geometry", {})
+        rows, cols = int(g.get("rows", 1)), int(g.get("cols", 1))
+        wide = int(g.get("adc_bits", 8)) > 8
+        dtype, encoding = (np.dtype("<u2"), "mono16") if wide else (np.dtype("u1"), "mono8")
+        taxels = np.asarray(ev.get("taxels", []), dtype=np.float64)
+        values = np.nan_to_num(taxels).clip(0, np.iinfo(dtype).max).astype(dtype)
+        if values.ndim != 2 or values.shape[1] != rows * cols or self._frames is None:
+            return
+        frame_id = self.cfg.frame_id
+        with self._lock:
+            if self._stop.is_set():
+                return
+            for t_us, row in zip(ev.get("t_device", []), values, strict=False):
+                sec, usec = divmod(int(t_us), 1_000_000)
+                msg = Image(height=rows, width=cols, encoding=encoding, is_bigendian=0,
+                            step=cols * dtype.itemsize, data=row.tobytes())
+                msg.header.stamp.sec, msg.header.stamp.nanosec = sec, usec * 1000
+                msg.header.frame_id = frame_id
+                self._frames.publish(msg)
 
     def _publish_status(self, ev: dict[str, Any]) -> None:
         ev.pop("event", None)

@@ -351,6 +351,7 @@ class PredictionStream(Iterator[Prediction]):
         self._stride = stride
         self._emit_no_contact = emit_no_contact
         self.stats = StreamStats()
+        self.last_batch = FrameBatch.empty(clf.metadata.geometry.taxels)  # the one poll() read
         self._serving = clf._serving
         self._refused: _Serving | None = None  # a reloaded model this source cannot feed
         self._tracker = self._make_tracker(self._serving.bundle.metadata)
@@ -387,6 +388,7 @@ class PredictionStream(Iterator[Prediction]):
         if read is None:
             raise ConfigError("poll() needs a source with read(timeout), e.g. a FrameSource")
         batch: FrameBatch = read(timeout)
+        self.last_batch = batch  # the daemon forwards it to the clients that ask for frames
         return self._process(batch)
 
     @property
