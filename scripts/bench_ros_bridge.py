@@ -17,6 +17,8 @@ so the difference is what the bridge adds. ROS traffic stays on the loopback
   the first the bridge delivered to the last the daemon sent must reach the subscriber
   (what a daemon publishes before the bridge has reconnected is the restart's gap,
   counted apart).
+- ``frames``: the cost of ``--frames``: the bridge's and the daemon's CPU with a bridge
+  without, then with the raw frames, half of ``--seconds`` each, on one daemon.
 - ``unplug``: the skin unplugged (sim faults) ``--unplugs`` times; seconds from each
   unplug to ERROR on /diagnostics, and from its return to OK.
 """
@@ -24,6 +26,7 @@ so the difference is what the bridge adds. ROS traffic stays on the loopback
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -38,7 +41,7 @@ from typing import Any
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import String
 
@@ -134,7 +137,7 @@ def pct(values: list[float], q: float) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("mode", choices=("latency", "soak", "unplug"))
+    ap.add_argument("mode", choices=("latency", "soak", "unplug", "frames"))
     ap.add_argument("--seconds", type=float, default=120.0)
     ap.add_argument("--restarts", type=int, default=10)
     ap.add_argument("--unplugs", type=int, default=5)
@@ -155,16 +158,25 @@ def main() -> int:
     period = 1.0
     daemon = start_daemon(tmp, sock, source, args.stride, period)
     bridge_log = open(tmp / "bridge.log", "wb")  # noqa: SIM115
-    bridge = subprocess.Popen([sys.executable, "-m", "tactedge", "ros", str(sock),
-                               "--namespace", NS], stdout=subprocess.DEVNULL, stderr=bridge_log)
+
+    def start_bridge(*extra: str) -> subprocess.Popen[bytes]:
+        return subprocess.Popen([sys.executable, "-m", "tactedge", "ros", str(sock),
+                                 "--namespace", NS, *extra], stdout=subprocess.DEVNULL,
+                                stderr=bridge_log)
+
+    bridge = start_bridge()
     sink = Sink()
     socket_log = tmp / "socket.txt"
     reader = subprocess.Popen([sys.executable, "-c", SOCKET_CLIENT, str(sock), str(socket_log)])
     node, ctx = ros_node(sink)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
-    spinning = threading.Thread(target=lambda: [ex.spin_once(0.05) for _ in iter(ctx.ok, False)],
-                                daemon=True)
+    def spin() -> None:
+        with contextlib.suppress(ExternalShutdownException):
+            while ctx.ok():
+                ex.spin_once(0.05)
+
+    spinning = threading.Thread(target=spin, daemon=True)
     spinning.start()
 
     # warm-up: both paths deliver before the clock starts
@@ -177,7 +189,24 @@ def main() -> int:
     pids = [daemon.pid]
     restart_at = [t0 + args.seconds * (k + 1) / (args.restarts + 1)
                   for k in range(args.restarts)] if args.mode == "soak" else []
-    while time.monotonic() - t0 < args.seconds:
+    phases: list[dict[str, Any]] = []
+    if args.mode == "frames":  # the same daemon: a bridge without frames, then one with them
+        for name, extra in (("without --frames", ()), ("with --frames", ("--frames",))):
+            if extra:
+                bridge.send_signal(signal.SIGINT)
+                bridge.wait(30)
+                bridge = start_bridge(*extra)
+                time.sleep(5.0)  # its start (imports, discovery) is not its running cost
+            b0, d0, w0 = cpu_seconds(bridge.pid), cpu_seconds(daemon.pid), time.monotonic()
+            time.sleep(args.seconds / 2)
+            w = time.monotonic() - w0
+            phases.append({"bridge": name,
+                           "bridge_cpu_percent_of_core": round(100 * (cpu_seconds(bridge.pid)
+                                                                      - b0) / w, 2),
+                           "daemon_cpu_percent_of_core": round(100 * (cpu_seconds(daemon.pid)
+                                                                      - d0) / w, 2)})
+        c0 = cpu_seconds(bridge.pid)
+    while args.mode != "frames" and time.monotonic() - t0 < args.seconds:
         if restart_at and time.monotonic() >= restart_at[0]:
             restart_at.pop(0)
             daemon.send_signal(signal.SIGTERM)
@@ -188,7 +217,12 @@ def main() -> int:
     wall, cpu = time.monotonic() - t0, cpu_seconds(bridge.pid) - c0
     daemon.send_signal(signal.SIGTERM)
     daemon.wait(30)
-    time.sleep(1.0)  # the last lines in flight, then both paths are read out
+    drain_until = time.monotonic() + 30  # the last lines in flight: until 2 s bring nothing
+    count, quiet_since = -1, time.monotonic()
+    while time.monotonic() < drain_until and time.monotonic() - quiet_since < 2.0:
+        if len(sink.ros) != count:
+            count, quiet_since = len(sink.ros), time.monotonic()
+        time.sleep(0.1)
     reader.terminate()
     reader.wait(30)
     read_socket_log(socket_log, sink)
@@ -220,10 +254,12 @@ def main() -> int:
             continue
         last = max(ros_seqs[-1], sock_seqs[-1] if sock_seqs else 0)
         expected = set(range(ros_seqs[0], last + 1))
+        missing = sorted(expected - set(ros_seqs))
         per_daemon.append({"pid": pid, "first_seq": ros_seqs[0], "last_seq": last,
-                           "received": len(ros_seqs), "lost": len(expected - set(ros_seqs)),
-                           "before_reconnect": ros_seqs[0] - 1})
+                           "received": len(ros_seqs), "lost": len(missing),
+                           "missing": missing[:20], "before_reconnect": ros_seqs[0] - 1})
     out["daemons"] = per_daemon
+    out["frames_phases"] = phases
     out["lost_total"] = sum(d.get("lost", 0) for d in per_daemon)
     if args.mode == "unplug":
         out["diagnostics"] = unplug_delays(sink.t_host, sink.diagnostics, downtime)
@@ -236,9 +272,16 @@ def main() -> int:
             d = out[name]
             print(f"  {name:<15} n={d['n']:<6} p50={d['p50']:.3f}  p99={d['p99']:.3f}")
         print(f"  ROS p99 beyond the socket client's: {out['p99_beyond_socket_ms']:.3f} ms")
+        for d in per_daemon:
+            if d.get("lost"):
+                print(f"  daemon {d['pid']}: seqs {d['first_seq']}..{d['last_seq']}, missing "
+                      f"{d['missing']}")
         print(f"  lost by seq (bridge path): {out['lost_total']} over {len(pids)} daemons; "
               f"before the bridge reconnected: "
               f"{[d.get('before_reconnect') for d in per_daemon]}")
+        for ph in phases:
+            print(f"  bridge {ph['bridge']:<17} bridge CPU {ph['bridge_cpu_percent_of_core']} %"
+                  f", daemon CPU {ph['daemon_cpu_percent_of_core']} % of a core")
         if "diagnostics" in out:
             print(f"  unplug -> ERROR (s): {out['diagnostics']['to_error_s']}")
             print(f"  return -> OK (s):    {out['diagnostics']['to_ok_s']}")

@@ -104,8 +104,11 @@ def test_predictions_diagnostics_and_reload_through_ros(tmp_path: Path,
         listener.wait(lambda: any(p["model"] == new for p in listener.predictions[n:]))
         # a corrupt file is refused with the daemon's reason; the new model keeps serving
         live.write_bytes(b"not a model")
+        seen = len(listener.diagnostics)
         refused = listener.reload()
         assert not refused.success and "refused" in refused.message
+        _, _, warn = listener.wait_diagnostic(DiagnosticStatus.WARN, seen)
+        assert "1 reloads refused" in warn.message
         n = len(listener.predictions)
         after = listener.wait(lambda: listener.predictions[n:] and listener.predictions[n:])
         assert after[0]["model"] == new

@@ -101,6 +101,7 @@ class TactileBridge:
         self._why_down = "waiting for the daemon"
         self._last_unreachable = 0.0
         self.published = 0  # predictions published
+        self.daemon_dropped = 0  # events the daemon dropped for this bridge (slow to read)
         self.connects = 0
         self._events = ["prediction", "status", "model", *(["frames"] if cfg.frames else [])]
         self._timer = node.create_timer(0.25, self._watch)
@@ -129,6 +130,11 @@ class TactileBridge:
         for ev in client.events():
             if self._stop.is_set():
                 return
+            dropped = ev.pop("dropped", 0)  # to a subscriber, a gap in seq
+            if dropped:
+                self.daemon_dropped += dropped
+                log.warning("the daemon dropped %d events for this bridge (it fell behind)",
+                            dropped)
             kind = ev.get("event")
             if kind == "prediction":
                 self._publish_prediction(ev)
@@ -138,8 +144,9 @@ class TactileBridge:
                 self._publish_status(ev)
             elif kind == "hello":  # a new daemon behind the same socket
                 self._hello_from(ev)
-            elif kind == "model":
-                self._hello_from({**self._hello, "model": ev.get("model", {})})
+            elif kind == "model":  # a reload (served or refused): the model served now
+                self._hello["model"] = ev.get("model", {})
+                self._publish_model()
             elif kind == "bye":
                 self._down("the daemon is stopping")
 
@@ -151,14 +158,16 @@ class TactileBridge:
         if not self._connected:
             self.connects += 1
         self._connected = True
-        model = {"daemon_pid": hello.get("pid"), **hello.get("model", {})}
+        self._publish_model()
+
+    def _publish_model(self) -> None:
+        model = {"daemon_pid": self._hello.get("pid"), **self._hello.get("model", {})}
         with self._lock:
             if not self._stop.is_set():
                 self._model.publish(String(data=json.dumps(model)))
 
     def _publish_prediction(self, ev: dict[str, Any]) -> None:
         ev.pop("event", None)
-        ev.pop("dropped", None)  # the bridge's own loss shows as a gap in seq
         t_end = ev.get("t_end", 0)
         sec, usec = divmod(int(t_end), 1_000_000)
         ev["stamp"] = {"sec": sec, "nanosec": usec * 1000}
