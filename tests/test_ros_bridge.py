@@ -30,6 +30,9 @@ from runtime_bundles import write_bundle  # noqa: E402
 from tactedge.ros.localhost import localhost_env  # noqa: E402
 
 REAL_TIME_SIM = "sim://?material=1&seed=3"  # 750 frames/s, as a skin sends them
+# Stride 75: 10 windows a second, as deployed. The bridge's publisher keeps the last 10
+# (PREDICTIONS_QOS), so this process may stall for a second, under any load, and still
+# see every seq.
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 
@@ -64,7 +67,7 @@ def test_predictions_diagnostics_and_reload_through_ros(tmp_path: Path,
     models = tmp_path / "models"
     models.mkdir()
     live = write_bundle(models / "live.onnx")
-    d = Daemon(tmp_path, "--source", REAL_TIME_SIM, "--model", str(live), "--stride", "25",
+    d = Daemon(tmp_path, "--source", REAL_TIME_SIM, "--model", str(live), "--stride", "75",
                "--status-period", "0.2")
     bridge = Bridge(tmp_path, d.socket, listener.ns)
     try:
@@ -122,9 +125,10 @@ def test_predictions_diagnostics_and_reload_through_ros(tmp_path: Path,
         d.stop()
 
 
+@pytest.mark.slow
 def test_the_ros_listener_example_reacts_to_a_material(tmp_path: Path) -> None:
     tiny = write_bundle(tmp_path / "m.onnx")
-    d = Daemon(tmp_path, "--source", REAL_TIME_SIM, "--model", str(tiny), "--stride", "25")
+    d = Daemon(tmp_path, "--source", REAL_TIME_SIM, "--model", str(tiny), "--stride", "75")
     listener = Listener("/tactedge")  # the example's topics
     bridge = Bridge(tmp_path, d.socket, "/tactedge")
     example = None
@@ -148,6 +152,7 @@ def test_the_ros_listener_example_reacts_to_a_material(tmp_path: Path) -> None:
         d.stop()
 
 
+@pytest.mark.slow
 def test_raw_frames_on_request(tmp_path: Path, listener: Listener) -> None:
     tiny = write_bundle(tmp_path / "m.onnx")
     d = Daemon(tmp_path, "--source", REAL_TIME_SIM, "--model", str(tiny))
@@ -176,7 +181,7 @@ def test_unplug_restart_and_sigint(tmp_path: Path, listener: Listener) -> None:
     # however long its start takes
     unplugs = ",".join(f"unplug@{n}" for n in range(3000, 120_000, 4500))
     sim = REAL_TIME_SIM + f"&faults={unplugs}&downtime=1.5"
-    args = ("--model", str(tiny), "--stride", "25", "--status-period", "0.2")
+    args = ("--model", str(tiny), "--stride", "75", "--status-period", "0.2")
     d = Daemon(tmp_path, "--source", sim, *args)
     bridge = Bridge(tmp_path, d.socket, listener.ns)
     try:
