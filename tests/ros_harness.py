@@ -54,7 +54,7 @@ class Listener:
         n.create_subscription(DiagnosticArray, "/diagnostics", self._diag, DIAGNOSTICS_QOS)
         n.create_subscription(Image, f"{namespace}/frames",
                               lambda m: self._add(self.frames, m), FRAMES_QOS)
-        self.reload_client = n.create_client(Trigger, f"{namespace}/reload")
+        self.reload_client: Any = n.create_client(Trigger, f"{namespace}/reload")
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(n)
         self._thread = threading.Thread(target=self._spin, daemon=True)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import copy
+import subprocess
+import sys
 from typing import Any
 
 import pytest
@@ -73,3 +75,14 @@ def test_the_first_status_of_a_daemon_has_no_deltas_and_model_warnings_warn() ->
 def test_no_daemon_is_an_error_that_names_the_socket() -> None:
     a = unreachable("the daemon is stopping", "/run/tactedge/tactedge.sock")
     assert a.level == ERROR and a.values == (("socket", "/run/tactedge/tactedge.sock"),)
+
+
+def test_the_daemon_and_the_package_never_import_ros() -> None:
+    code = ("import sys, tactedge, tactedge.daemon.service, tactedge.commands.daemon, "
+            "tactedge.ros.diagnostics, tactedge.commands.ros\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('rclpy', 'std_msgs', 'diagnostic_msgs', 'sensor_msgs', 'rmw'))\n"
+            "print(','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True)
+    assert out.stdout.strip() == ""
