@@ -26,6 +26,7 @@ so the difference is what the bridge adds. ROS traffic stays on the loopback
 from __future__ import annotations
 
 import argparse
+import calendar
 import contextlib
 import json
 import os
@@ -55,7 +56,8 @@ NS = "/bench"
 def start_daemon(tmp: Path, sock: Path, source: str, stride: int, period: float
                  ) -> subprocess.Popen[bytes]:
     argv = [sys.executable, "-m", "tactedge", "daemon", "--socket", str(sock), "--source",
-            source, "--stride", str(stride), "--status-period", str(period)]
+            source, "--stride", str(stride), "--status-period", str(period),
+            "--log-format", "json"]
     log = open(tmp / "daemon.log", "ab")  # noqa: SIM115 - lives as long as the process
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=log)
     end = time.monotonic() + 60
@@ -76,12 +78,11 @@ class Sink:
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self.t_host: list[float] = []  # every prediction's t_host, socket path
         self.socket: dict[tuple[int, int], float] = {}
         self.socket_t: dict[tuple[int, int], float] = {}
         self.ros: dict[tuple[int, int], float] = {}
-        self.diagnostics: list[tuple[float, int, str]] = []  # (monotonic, level, message)
-        self.t0 = 0.0  # windows that ended before this are the warm-up
+        self.diagnostics: list[tuple[float, int, str]] = []  # (Unix time, level, message)
+        self.ros_t: dict[tuple[int, int], float] = {}
 
 
 # The socket path runs in its own process: in this one it would share the GIL with the
@@ -106,7 +107,6 @@ def read_socket_log(path: Path, sink: Sink) -> None:
         pid, seq, ms, t_host = line.split()
         sink.socket[(int(pid), int(seq))] = float(ms)
         sink.socket_t[(int(pid), int(seq))] = float(t_host)
-        sink.t_host.append(float(t_host))
 
 
 def ros_node(sink: Sink) -> tuple[Node, rclpy.Context]:
@@ -118,13 +118,13 @@ def ros_node(sink: Sink) -> tuple[Node, rclpy.Context]:
         now = time.monotonic()
         p = json.loads(msg.data)
         with sink.lock:
-            if p["t_host"] >= sink.t0:
-                sink.ros[(p["daemon_pid"], p["seq"])] = (now - p["t_host"]) * 1e3
+            sink.ros[(p["daemon_pid"], p["seq"])] = (now - p["t_host"]) * 1e3
+            sink.ros_t[(p["daemon_pid"], p["seq"])] = p["t_host"]
 
     def diag(msg: DiagnosticArray) -> None:
         for s in msg.status:
             if s.name.startswith(NS + "/"):
-                sink.diagnostics.append((time.monotonic(), s.level[0], s.message))
+                sink.diagnostics.append((time.time(), s.level[0], s.message))
 
     node.create_subscription(String, f"{NS}/predictions", pred, PREDICTIONS_QOS)
     node.create_subscription(DiagnosticArray, "/diagnostics", diag, DIAGNOSTICS_QOS)
@@ -185,7 +185,6 @@ def main() -> int:
             and time.monotonic() < end:
         time.sleep(0.1)
     t0, c0 = time.monotonic(), cpu_seconds(bridge.pid)
-    sink.t0 = t0
     pids = [daemon.pid]
     restart_at = [t0 + args.seconds * (k + 1) / (args.restarts + 1)
                   for k in range(args.restarts)] if args.mode == "soak" else []
@@ -227,7 +226,10 @@ def main() -> int:
     reader.wait(30)
     read_socket_log(socket_log, sink)
     # the same span on both paths: windows that ended after the warm-up
+    # (whenever they arrived: a window made before t0 may arrive after it)
     sink.socket = {k: v for k, v in sink.socket.items() if sink.socket_t[k] >= t0}
+    with sink.lock:
+        sink.ros = {k: v for k, v in sink.ros.items() if sink.ros_t[k] >= t0}
     bridge.send_signal(signal.SIGTERM)
     bridge_rc = bridge.wait(30)
     ctx.try_shutdown()
@@ -262,7 +264,7 @@ def main() -> int:
     out["frames_phases"] = phases
     out["lost_total"] = sum(d.get("lost", 0) for d in per_daemon)
     if args.mode == "unplug":
-        out["diagnostics"] = unplug_delays(sink.t_host, sink.diagnostics, downtime)
+        out["diagnostics"] = unplug_delays(tmp / "daemon.log", sink.diagnostics, downtime)
     if args.json:
         print(json.dumps(out, indent=1))
     else:
@@ -279,35 +281,45 @@ def main() -> int:
         print(f"  lost by seq (bridge path): {out['lost_total']} over {len(pids)} daemons; "
               f"before the bridge reconnected: "
               f"{[d.get('before_reconnect') for d in per_daemon]}")
+        if phases:
+            print("  (frames: the bridge is replaced halfway, so its gap is in the loss above)")
         for ph in phases:
             print(f"  bridge {ph['bridge']:<17} bridge CPU {ph['bridge_cpu_percent_of_core']} %"
                   f", daemon CPU {ph['daemon_cpu_percent_of_core']} % of a core")
         if "diagnostics" in out:
+            print(f"  unplugs: {out['diagnostics']['unplugs']}")
             print(f"  unplug -> ERROR (s): {out['diagnostics']['to_error_s']}")
             print(f"  return -> OK (s):    {out['diagnostics']['to_ok_s']}")
     return 0
 
 
-def unplug_delays(t_host: list[float], diags: list[tuple[float, int, str]],
+def unplug_delays(daemon_log: Path, diags: list[tuple[float, int, str]],
                   downtime: float) -> dict[str, Any]:
-    """Seconds from each unplug to ERROR, and from the skin's return to OK.
+    """Seconds from each unplug to ERROR on /diagnostics, and from the skin's return to OK.
 
-    The unplug is taken at the last window before the gap in predictions (it is at
-    most one stride later), its return ``downtime`` after that: both delays are upper
-    bounds, by up to one stride."""
+    The unplug's time is the daemon's log record of it: the emulated skin vanishes inside
+    the daemon's read, so that record is the unplug itself. The return is ``downtime``
+    later (when the emulated skin is back; the daemon notices within its reconnect
+    backoff, which the figure includes)."""
+    unplugs = []
+    for line in daemon_log.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if "the skin is unplugged" in rec.get("message", ""):
+            t = calendar.timegm(time.strptime(rec["time"][:19], "%Y-%m-%dT%H:%M:%S"))
+            unplugs.append(t + float("0." + rec["time"][20:23]))
     to_error, to_ok = [], []
-    ts = sorted(t_host)
-    for a, b in zip(ts, ts[1:], strict=False):
-        if b - a < downtime:
-            continue
-        err = next((t for t, lvl, _ in diags if t > a and lvl == 2), None)
-        if err is None:
-            continue
-        ok = next((t for t, lvl, _ in diags if t > err and lvl == 0), None)
-        to_error.append(round(err - a, 3))
+    for u in unplugs:
+        err = next((t for t, lvl, _ in diags if t > u and lvl == 2), None)
+        back = u + downtime
+        ok = next((t for t, lvl, _ in diags if t > back and lvl == 0), None)
+        if err is not None:
+            to_error.append(round(err - u, 3))
         if ok is not None:
-            to_ok.append(round(ok - (a + downtime), 3))
-    return {"to_error_s": to_error, "to_ok_s": to_ok}
+            to_ok.append(round(ok - back, 3))
+    return {"unplugs": len(unplugs), "to_error_s": to_error, "to_ok_s": to_ok}
 
 
 if __name__ == "__main__":

@@ -558,7 +558,7 @@ class Service:
             log.warning("the skin is back")
         else:
             log.warning("the skin is unplugged; waiting for it (the service keeps running)")
-        self.notifier.status(self._status_text())
+        self._publish_status(now)  # at once, not at the period's end: watchers act on it
 
     def _status_text(self) -> str:
         clients = self.server.clients if hasattr(self, "server") else 0
