@@ -63,8 +63,10 @@ class BridgeConfig:
     """``socket``: the daemon's (None: the SDK's default). ``namespace``: where the
     topics and the service live. ``frame_id``: the headers' frame. ``frames``: also
     publish every raw taxel frame (off by default: 750 messages a second on the
-    default skin). ``read_timeout``: silence (s) after which the daemon counts as
-    wedged and is reconnected."""
+    default skin). A daemon that says nothing for 2.5 status periods is reported as
+    ERROR (it sends status every period, unplugged skin or not); the connection is
+    kept, since a wedged daemon is restarted by its unit's watchdog and its socket
+    then closes, which the bridge follows."""
 
     socket: str | None = None
     namespace: str = "tactedge"
@@ -72,7 +74,6 @@ class BridgeConfig:
     frame_id: str = "tactile_skin"
     frames: bool = False
     reload_timeout: float = 30.0
-    read_timeout: float = 5.0
 
 
 class TactileBridge:
@@ -115,8 +116,7 @@ class TactileBridge:
             try:
                 # reconnect_timeout: a bounded wait, so a stop is seen while no daemon runs
                 with DaemonClient(self.cfg.socket, probabilities=True, reconnect_timeout=1.0,
-                                  timeout=self.cfg.read_timeout, events=self._events
-                                  ) as client:
+                                  events=self._events) as client:
                     self._serve(client)
             except DaemonError as exc:
                 self._down(str(exc))
@@ -263,5 +263,7 @@ class TactileBridge:
         """Stop reading and publishing; the node is destroyed (the context stays)."""
         with self._lock:
             self._stop.set()
-        self._reader.join(timeout=self.cfg.read_timeout + 1.0)
+        # it sees the stop at its next event (status comes every period) or reconnect try;
+        # a daemon thread, so a wedged daemon cannot hold the process
+        self._reader.join(timeout=2.0 * self._period + 1.0)
         self.node.destroy_node()
