@@ -6,12 +6,13 @@ from __future__ import annotations
 import http.client
 import os
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from daemon_harness import TINY_SIM, Daemon
+from daemon_harness import HANG_S, TINY_SIM, Daemon
 from runtime_bundles import write_bundle
 
 from tactedge.commands.metrics import CONTENT_TYPE, make_server
@@ -119,7 +120,12 @@ def test_the_running_daemon_writes_what_its_status_says(
     d, prom = daemon_with_metrics
     c = d.client()
     first = c.until(lambda e: e["event"] == "status")
-    c.until(lambda e: e["event"] == "status")  # the file of `first` was written before this
+    # written by the daemon's own thread after the event: wait for it (a hang guard only)
+    end = time.monotonic() + HANG_S
+    while not (prom.exists() and value(families(prom.read_text()), "tactedge_predictions_total")
+               >= first["predictions"]):
+        assert time.monotonic() < end, "no metrics file after a status event"
+        c.until(lambda e: e["event"] == "status")
     fams = families(prom.read_text())
     assert value(fams, "tactedge_source_frames_total") >= first["source"]["counters"]["frames"]
     assert value(fams, "tactedge_predictions_total") >= first["predictions"] > 0

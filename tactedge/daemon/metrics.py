@@ -23,7 +23,9 @@ import logging
 import math
 import os
 import re
+import threading
 from collections.abc import Iterable, Mapping
+from pathlib import Path
 from typing import Any
 
 from tactedge._atomic import check_writable
@@ -157,9 +159,13 @@ class MetricsFile:
 
     A folder that cannot take the file is refused at start (ConfigError); a write
     that fails later (a full disk) is logged once and retried next period, never a
-    reason to stop serving."""
+    reason to stop serving. With ``background``, :meth:`write` only renders the text
+    (tens of microseconds) and a thread of its own replaces the file: the file system
+    (milliseconds on a busy SD card) never holds up the serving loop; a text not yet
+    written when the next comes is replaced by it."""
 
-    def __init__(self, path: str | os.PathLike[str] | None, start_time: float) -> None:
+    def __init__(self, path: str | os.PathLike[str] | None, start_time: float,
+                 background: bool = False) -> None:
         self.path = None if path is None else check_writable(path, force=True,
                                                               what="--metrics-file")
         self.start_time = start_time
@@ -167,6 +173,11 @@ class MetricsFile:
         self.end_to_end = Histogram()
         self.writes = 0
         self._failing = False
+        self._pending: str | None = None
+        self._cond = threading.Condition()
+        if background and self.path is not None:
+            threading.Thread(target=self._writer, name="tactedge-metrics", daemon=True).start()
+        self._background = background
 
     def observe_ms(self, inference: Iterable[float], end_to_end: Iterable[float]) -> None:
         """Fold one period's classified windows into the histograms."""
@@ -178,20 +189,36 @@ class MetricsFile:
         if self.path is None:
             return
         text = render(status, self.inference, self.end_to_end, self.start_time)
-        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")  # not *.prom
+        if not self._background:
+            self._replace(self.path, text)
+            return
+        with self._cond:
+            self._pending = text
+            self._cond.notify()
+
+    def _writer(self) -> None:
+        assert self.path is not None
+        while True:
+            with self._cond:
+                while self._pending is None:
+                    self._cond.wait()
+                text, self._pending = self._pending, None
+            self._replace(self.path, text)
+
+    def _replace(self, path: Path, text: str) -> None:
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # not *.prom
         try:
             tmp.write_text(text, encoding="utf-8")
             os.chmod(tmp, 0o644)  # node_exporter runs as its own account
-            os.replace(tmp, self.path)
+            os.replace(tmp, path)
         except OSError as exc:
             if not self._failing:
                 log.warning("cannot write the metrics file %s: %s (retrying every period)",
-                            self.path, exc.strerror or exc)
+                            path, exc.strerror or exc)
             self._failing = True
             tmp.unlink(missing_ok=True)
             return
         if self._failing:
-            log.warning("the metrics file %s is written again", self.path)
+            log.warning("the metrics file %s is written again", path)
         self._failing = False
         self.writes += 1
-

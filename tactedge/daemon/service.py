@@ -167,7 +167,7 @@ class Service:
         self._trim_at: float | None = None  # the settled trim after a reload is due then
         self._logs = LogBudget()  # what one client's requests may write to the log
         self.started = time.monotonic()
-        self.metrics = MetricsFile(cfg.metrics_file, time.time())  # off without the option
+        self.metrics = MetricsFile(cfg.metrics_file, time.time(), background=True)
 
     # -- setup -------------------------------------------------------------------------
 
