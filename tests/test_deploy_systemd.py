@@ -179,6 +179,12 @@ def test_the_ros_unit_starts_after_the_daemon_and_can_reach_its_socket() -> None
     assert "SupplementaryGroups=tactedge" in text  # /run/tactedge is 0750 tactedge
     assert "SuccessExitStatus=143" in text  # its SIGTERM exit is a clean stop
     assert not re.search(r"^(IPAddressDeny|PrivateDevices)=", text, re.M)  # DDS needs both
+    readme = (ROS_UNIT.parent / "README.md").read_text()
+    docs = re.findall(r"^Documentation=(\S+)", text, re.M)
+    assert docs
+    for uri in docs:
+        name = uri.removeprefix("file:///usr/share/doc/tactedge/")
+        assert (ROOT / "docs" / name).is_file() and f"docs/{name}" in readme, uri
 
 
 def test_systemd_analyze_verify_the_ros_unit(tmp_path: Path) -> None:
