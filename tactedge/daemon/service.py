@@ -36,6 +36,7 @@ from tactedge._version import __version__
 from tactedge.daemon import protocol
 from tactedge.daemon.config import DaemonConfig, default_socket_path
 from tactedge.daemon.limits import LogBudget
+from tactedge.daemon.metrics import MetricsFile
 from tactedge.daemon.notify import Notifier
 from tactedge.daemon.reloader import Reloader, ReloadJob
 from tactedge.daemon.server import SocketServer, bind_socket, check_descriptors
@@ -166,6 +167,7 @@ class Service:
         self._trim_at: float | None = None  # the settled trim after a reload is due then
         self._logs = LogBudget()  # what one client's requests may write to the log
         self.started = time.monotonic()
+        self.metrics = MetricsFile(cfg.metrics_file, time.time(), background=True)
 
     # -- setup -------------------------------------------------------------------------
 
@@ -208,7 +210,7 @@ class Service:
             "stride": self._stride(),
             "fuse": self.cfg.fuse,
             "status_period_s": self.cfg.status_period,
-            "events": list(protocol.EVENTS),
+            "events": list(protocol.DEFAULT_EVENTS),
             "probabilities": False,
         })
 
@@ -280,6 +282,8 @@ class Service:
         self._period_preds = 0
         while not self._stop:
             preds = self.stream.poll(POLL_S)
+            if self.server.any_frames and len(self.stream.last_batch):
+                self.server.publish("frames", protocol.frames_line(self.stream.last_batch))
             if preds:
                 self._publish(preds, time.monotonic())
             if self._release_at is not None or self._trim_at is not None:
@@ -554,7 +558,7 @@ class Service:
             log.warning("the skin is back")
         else:
             log.warning("the skin is unplugged; waiting for it (the service keeps running)")
-        self.notifier.status(self._status_text())
+        self._publish_status(now)  # at once, not at the period's end: watchers act on it
 
     def _status_text(self) -> str:
         clients = self.server.clients if hasattr(self, "server") else 0
@@ -577,11 +581,13 @@ class Service:
             "latency_ms": {"inference": _pct(self._inf), "end_to_end": _pct(self._e2e),
                            "windows": len(self._inf)},
         }
+        self.metrics.observe_ms(self._inf, self._e2e)
         self._inf.clear()
         self._e2e.clear()
         self._period_start, self._period_frames, self._period_preds = now, frames, 0
         body = self._status_body(now)
         self.server.publish("status", protocol.encode({"event": "status", **body}))
+        self.metrics.write(body)
         self.notifier.status(self._status_text())
 
     def _status_body(self, now: float) -> dict[str, Any]:
