@@ -165,10 +165,14 @@ def test_a_client_burst_of_one_model_costs_one_preparation(held: Held) -> None:
     held.wait_calls(1)
     a.send("\n".join([f'reload {{"model": "third.onnx", "id": {i}}}' for i in range(10)]
                      + ['status {"id": "after"}']))
+    # all eleven lines read and held behind the first reload before its preparation may end:
+    # on a loaded machine the loop could otherwise read some of them only after the next
+    # preparation started, and they would cost one more
+    until_true(lambda: sum(len(v) for v in list(held.svc._held.values())) == 11)
     held.gate.set()
     replies = [a.read() for _ in range(12)]
     assert [x["id"] for x in replies] == ["first", *range(10), "after"]
-    assert all(x["ok"] for x in replies)
+    assert all(x["ok"] for x in replies), replies
     assert all(x["model"]["path"].endswith("third.onnx") for x in replies[1:11])
     assert [n for n, _ in held.calls] == ["other.onnx", "third.onnx"]
 
