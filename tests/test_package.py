@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import pkgutil
 import subprocess
@@ -14,7 +15,10 @@ import tactedge
 # train/ is the only room of the package where torch may appear (export is installed as
 # tactedge.export from export/, outside this tree); __main__ runs the CLI when imported.
 TORCH_ROOMS = ("tactedge.train",)
-NOT_IMPORTABLE = ("tactedge.__main__",)
+# The ROS 2 node imports rclpy at its top: it is the ros extra, absent where the dev extra
+# leaves it out (outside Linux). Where rclpy is installed it is checked like the rest.
+NOT_IMPORTABLE = ("tactedge.__main__",
+                  *(("tactedge.ros.node",) if importlib.util.find_spec("rclpy") is None else ()))
 
 
 def robot_modules() -> list[str]:
