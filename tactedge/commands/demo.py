@@ -171,9 +171,12 @@ def run(args: argparse.Namespace) -> int:
                 stream = clf.stream(_Limited(skin, frames_each))
                 try:
                     for pred in stream:
-                        records.append(_record(sim_names[m], m, pred))
+                        rec = _record(sim_names[m], m, pred)
+                        # printed first, counted right after: a Ctrl-C while the line is
+                        # formatted leaves it out of both, so the summary counts what was shown
                         if not args.json:
-                            print(_line(records[-1]), flush=True)
+                            print(_line(rec), flush=True)
+                        records.append(rec)
                 finally:  # an interrupted material counts what it got this far
                     for key in totals:
                         totals[key] += int(getattr(stream.stats, key))
