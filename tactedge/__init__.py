@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 from tactedge import errors
 from tactedge._version import __version__
+from tactedge.errors import DaemonError  # what DaemonClient raises (docs/daemon.md)
 from tactedge.frame import Frame, FrameBatch
 from tactedge.geometry import SensorGeometry, WindowSpec
 
@@ -34,6 +35,7 @@ __all__ = [
     "Bundle",
     "Classifier",
     "DaemonClient",
+    "DaemonError",
     "Dataset",
     "DecisionFusion",
     "Frame",

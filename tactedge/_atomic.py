@@ -18,7 +18,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
-from tactedge.errors import ConfigError
+from tactedge._cli_types import check_output_file
 
 __all__ = [
     "atomic_file", "atomic_write_bytes", "atomic_write_text", "check_writable", "fsync_dir",
@@ -38,34 +38,9 @@ def partial_path(path: str | os.PathLike[str]) -> Path:
 
 def check_writable(path: str | os.PathLike[str], force: bool = False,
                    what: str = "") -> Path:
-    """Refuse now, in one line, an output that :func:`atomic_file` could not write later.
-
-    ``path`` must not be a folder or any other non-regular file (even with
-    ``force``: replacing ``/dev/null`` or a directory is never meant), must not
-    exist unless ``force``, and its folder must exist and accept a new file —
-    tried for real, with a file created and removed, because permission bits
-    say nothing about read-only mounts, ``/proc`` or root. ``what`` names the
-    option in the message (``"--out"``). Raises :class:`ConfigError`.
-    """
-    target = Path(path)
-    name = f"{what} {target}" if what else str(target)
-    if target.is_dir():
-        raise ConfigError(f"{name} is a directory; give the name of a file to write")
-    if target.exists() or target.is_symlink():
-        if not target.is_file():
-            raise ConfigError(f"{name} exists and is not a regular file; refusing to replace it")
-        if not force:
-            raise ConfigError(f"{name} exists; pass --force to replace it")
-    folder = target.parent
-    if not folder.is_dir():
-        raise ConfigError(f"{name}: the folder {folder} does not exist")
-    try:
-        fd, probe = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".probe", dir=folder)
-    except OSError as exc:
-        raise ConfigError(f"{name}: cannot create a file in {folder} ({exc.strerror})") from exc
-    os.close(fd)
-    os.unlink(probe)
-    return target
+    """Refuse now, in one line, an output that :func:`atomic_file` could not write later
+    (the rule of :func:`tactedge._cli_types.check_output_file`); raises ``ConfigError``."""
+    return check_output_file(path, force, what)
 
 
 def fsync_dir(folder: Path) -> None:

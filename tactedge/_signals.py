@@ -15,7 +15,12 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from types import FrameType
 
-__all__ = ["Terminated", "interrupt_status", "sigterm_interrupts"]
+__all__ = ["Terminated", "interrupt_status", "raise_stop", "sigterm_interrupts"]
+
+# The stop signals received inside ``sigterm_interrupts``: a loop that catches the
+# interrupt to keep its work (training keeps its best epoch) can still end the command
+# with the status of the signal that stopped it (``raise_stop``).
+_received: list[int] = []
 
 
 class Terminated(KeyboardInterrupt):
@@ -31,7 +36,16 @@ def interrupt_status(exc: BaseException) -> int:
     return 128 + int(getattr(exc, "signum", signal.SIGINT))
 
 
+def raise_stop() -> None:
+    """Raise again the stop a caller caught: :class:`Terminated` after a SIGTERM, else a
+    plain ``KeyboardInterrupt`` (Ctrl-C), so the command exits 143 or 130."""
+    if _received:
+        raise Terminated(_received[-1])
+    raise KeyboardInterrupt
+
+
 def _raise_terminated(signum: int, frame: FrameType | None) -> None:
+    _received.append(signum)
     raise Terminated(signum)
 
 
@@ -49,6 +63,7 @@ def sigterm_interrupts() -> Iterator[None]:
     if previous is not signal.SIG_DFL:
         yield
         return
+    del _received[:]
     signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         yield

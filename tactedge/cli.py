@@ -6,6 +6,9 @@ Each command lives in its own module exposing ``add_arguments(parser)`` and
 
 What every command gets from here, once:
 
+- every argument typed with ``tactedge._cli_types`` checked before ``run``: numbers
+  finite and in range, outputs regular files or absent (``--force`` to replace), inputs
+  regular files, all refused in one line before any work;
 - a ``TactedgeError`` is one line on stderr, exit status 1;
 - a missing optional module (``torch`` on the robot-side install) is one line
   naming the extra to install, exit status 1;
@@ -25,6 +28,7 @@ import os
 import sys
 from collections.abc import Sequence
 
+from tactedge._cli_types import check_outputs, install_force
 from tactedge._signals import interrupt_status, sigterm_interrupts
 from tactedge._version import __version__
 from tactedge.errors import TactedgeError, missing_extra
@@ -74,6 +78,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return STDOUT_CLOSED
 
 
+def _parse(parser: argparse.ArgumentParser,
+           argv: Sequence[str]) -> argparse.Namespace | int:
+    """The parsed arguments, or the status argparse exits with (2 after it said why on
+    stderr, 0 after --help), returned so that ``main`` returns a status in-process too."""
+    try:
+        return parser.parse_args(argv)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 2
+
+
 def _main(argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     top = argparse.ArgumentParser(
@@ -86,7 +100,9 @@ def _main(argv: Sequence[str] | None) -> int:
     top.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     top.add_argument("command", nargs="?", choices=sorted(COMMANDS), metavar="COMMAND")
     top.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-    ns = top.parse_args(argv)
+    ns = _parse(top, argv)
+    if isinstance(ns, int):
+        return ns
     if ns.command is None:
         top.print_help()
         return 2
@@ -99,7 +115,11 @@ def _main(argv: Sequence[str] | None) -> int:
         module = importlib.import_module(module_name)
         parser = argparse.ArgumentParser(prog=f"tactedge {ns.command}", description=help_)
         module.add_arguments(parser)
-        args = parser.parse_args(ns.args)
+        install_force(parser)
+        args = _parse(parser, ns.args)
+        if isinstance(args, int):
+            return args
+        check_outputs(parser, args)  # before the first unit of work (tactedge._cli_types)
         with sigterm_interrupts():
             return int(module.run(args))
     except TactedgeError as exc:

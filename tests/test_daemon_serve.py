@@ -256,7 +256,7 @@ def test_fuse_publishes_fused_decisions(tmp_path: Path, tiny: Path) -> None:
         assert d.stop() == 0
     bad = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--fuse", "0",
                  wait_ready=False)
-    assert bad.wait() == 1 and "fuse must be >= 1" in bad.log()
+    assert bad.wait() == 2 and "--fuse: must be >= 1, got 0" in bad.log()  # bad usage
 
 
 def test_default_socket_paths_and_a_missing_folder(tmp_path: Path, tiny: Path) -> None:

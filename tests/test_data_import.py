@@ -143,13 +143,16 @@ def test_command_line_refusals_name_the_reason(tmp_path: Path, capsys) -> None:
         ([str(tmp_path / "pickled.npy"), *base, *out, "--unlabelled"], "not a numpy"),
         ([str(tmp_path / "gone.npy"), *base, *out, "--unlabelled"], "no such samples file"),
         ([str(tmp_path / "s.npy"), *base, "--out", str(tmp_path), "--unlabelled"], "directory"),
-        ([str(tmp_path / "s.npy"), *base[:2], "--rate", "0", *base[4:], *out, "--unlabelled"],
-         "--rate must be a positive"),
     ]
     for argv, reason in cases:
         assert _imp(*argv) == 1, argv
         err = capsys.readouterr().err
         assert reason in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    # a number out of range is bad usage (status 2): the usage, then the reason
+    assert _imp(str(tmp_path / "s.npy"), *base[:2], "--rate", "0", *base[4:], *out,
+                "--unlabelled") == 2
+    err = capsys.readouterr().err
+    assert err.strip().splitlines()[-1].endswith("argument --rate: must be > 0 Hz, got 0")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["pickled.npy", "s.npy", "two.npz"]
     # An unlabelled corpus needs no class names.
     assert _imp(str(tmp_path / "s.npy"), *base, *out, "--unlabelled") == 0

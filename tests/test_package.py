@@ -44,7 +44,8 @@ def test_version_flag() -> None:
 def test_public_names_are_exactly_the_intended_ones() -> None:
     assert sorted(tactedge.__all__) == sorted(
         [
-            "Bundle", "Classifier", "DaemonClient", "Dataset", "DecisionFusion", "Frame",
+            "Bundle", "Classifier", "DaemonClient", "DaemonError", "Dataset", "DecisionFusion",
+            "Frame",
             "FrameBatch",
             "FrameSource", "Normalizer", "Prediction", "RunningStats", "SensorGeometry",
             "WindowSpec", "Windower", "__version__", "default_model_path", "errors", "load_dataset",
@@ -53,6 +54,7 @@ def test_public_names_are_exactly_the_intended_ones() -> None:
     )
     for name in tactedge.__all__:
         assert getattr(tactedge, name) is not None
+    assert tactedge.DaemonError is tactedge.errors.DaemonError  # the one class, not a copy
 
 
 def test_robot_module_list_comes_from_the_tree() -> None:

@@ -55,8 +55,8 @@ def test_what_cannot_make_a_window_is_refused_with_the_reason(
 ) -> None:
     out = tmp_path / "x.tds"
     assert main(["record", SIM, "--seconds", "2", "--label", "x", "--out", str(out),
-                 "--stride", "0"]) == 1
-    assert "--stride must be positive, got 0" in capsys.readouterr().err
+                 "--stride", "0"]) == 2  # a number out of range is bad usage
+    assert "argument --stride: must be >= 1, got 0" in capsys.readouterr().err
     assert main(["record", SIM, "--seconds", "0.5", "--label", "x", "--out", str(out)]) == 1
     err = capsys.readouterr().err
     assert "375 frames" in err and "--length 1000" in err and "1.33 s" in err

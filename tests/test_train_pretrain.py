@@ -252,6 +252,5 @@ def test_train_patience_flag(data: Path, tmp_path: Path, capsys: pytest.CaptureF
     assert main([*base, "--out", str(tmp_path / "b"), "--patience", "3"]) == 0
     assert json.loads((tmp_path / "b" / "config.json").read_text())["profile"]["patience"] == 3
     capsys.readouterr()
-    with pytest.raises(SystemExit):
-        main([*base, "--out", str(tmp_path / "c"), "--patience", "0"])
+    assert main([*base, "--out", str(tmp_path / "c"), "--patience", "0"]) == 2
     assert "patience must be >= 1 or 'none', got 0" in capsys.readouterr().err

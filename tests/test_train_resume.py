@@ -147,7 +147,7 @@ def test_an_unreadable_checkpoint_is_set_aside_not_fatal(tmp_path: Path, damage:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("how", ["SIGKILL", "SIGINT"])
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGINT", "SIGTERM"])
 def test_train_resume_after_a_kill_ends_where_an_unbroken_run_ends(tmp_path: Path,
                                                                    how: str) -> None:
     """The command a user runs: ``tactedge train --resume``, killed once its first epoch
@@ -189,12 +189,13 @@ def test_train_resume_after_a_kill_ends_where_an_unbroken_run_ends(tmp_path: Pat
         cut = json.loads((out / "config.json").read_text())
         assert cut["metrics"]["stopped"] == "interrupted", "the kill must land mid-run"
         assert f"the same command with --resume goes on from {out / 'resume.pt'}" in err
+        assert proc.returncode == 128 + getattr(signal, how), (proc.returncode, err)
     # without --resume the command says what it leaves unused (here on a copy)
     forgot = tmp_path / "forgot"
     shutil.copytree(out, forgot)
     note = subprocess.run(cmd(forgot, "--epochs", "1"), capture_output=True, text=True)
     assert f"{forgot / 'resume.pt'} is the epoch checkpoint of an unfinished run" in note.stderr
-    if how == "SIGINT":  # the cut-short run is not overwritten without --force
+    if how != "SIGKILL":  # the cut-short run is not overwritten without --force
         assert note.returncode == 1
         assert (f"{forgot} holds a run cut short, with its epoch checkpoint resume.pt: add "
                 "--resume to go on from it, or --force to start over") in note.stderr

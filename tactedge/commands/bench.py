@@ -7,6 +7,8 @@ from __future__ import annotations
 import argparse
 import importlib
 
+from tactedge._cli_types import COUNT, SECONDS, InputPath, OutputFile
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
@@ -14,25 +16,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="'preprocess', 'fusion', 'daemon', or the path of a model bundle (.onnx)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON document")
-    parser.add_argument("--baseline", metavar="RUN_DIR", help="torch eager baseline (bundle only)")
-    parser.add_argument("--plot", metavar="PNG", help="accuracy against latency plot (bundle only)")
-    parser.add_argument("--data", metavar="PATH", help="dataset for accuracy (bundle only)")
-    parser.add_argument("--repeats", type=int, default=None, help="timing repetitions")
+    parser.add_argument("--baseline", metavar="RUN_DIR", type=InputPath(dirs=True),
+                        help="torch eager baseline (bundle only)")
+    parser.add_argument("--plot", metavar="PNG", type=OutputFile(),
+                        help="accuracy against latency plot (bundle only)")
+    parser.add_argument("--data", metavar="PATH", type=InputPath(),
+                        help="dataset for accuracy (bundle only)")
+    parser.add_argument("--repeats", type=COUNT, default=None, help="timing repetitions")
     parser.add_argument(
-        "--model", default=None, help="bundle (fusion, daemon; default: the shipped model)"
+        "--model", default=None, type=InputPath(),
+        help="bundle (fusion, daemon; default: the shipped model)"
     )
-    parser.add_argument("--seeds", type=int, default=2, help="simulated days (fusion; default 2)")
+    parser.add_argument("--seeds", type=COUNT, default=2, help="simulated days (fusion; default 2)")
     parser.add_argument(
-        "--sweeps", type=int, default=10, help="sweeps per material (fusion; default 10)"
+        "--sweeps", type=COUNT, default=10, help="sweeps per material (fusion; default 10)"
     )
-    parser.add_argument("--stride", type=int, default=75, help="window stride (fusion; default 75)")
+    parser.add_argument("--stride", type=COUNT, default=75,
+                        help="window stride (fusion; default 75)")
     parser.add_argument(
-        "--materials", type=int, default=None, help="materials toured (fusion; default all)"
+        "--materials", type=COUNT, default=None, help="materials toured (fusion; default all)"
     )
     parser.add_argument(
-        "--seconds", type=float, default=120.0, help="real-time run (daemon; default 120)"
+        "--seconds", type=SECONDS, default=120.0, help="real-time run (daemon; default 120)"
     )
-    parser.add_argument("--fuse", type=int, default=1, help="daemon --fuse N (daemon; default 1)")
+    parser.add_argument("--fuse", type=COUNT, default=1, help="daemon --fuse N (daemon; default 1)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -16,26 +16,43 @@ import sys
 import time
 from typing import Any
 
+from tactedge._cli_types import (
+    COUNT,
+    SECONDS,
+    THREADS,
+    InputPath,
+    Number,
+    OutputSocket,
+    check_folder,
+    check_input,
+    check_socket,
+)
+
 __all__ = ["add_arguments", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     a = parser.add_argument
-    a("--config", metavar="FILE.toml", help="settings file; every key is also a flag, flags win")
+    a("--config", metavar="FILE.toml", type=InputPath(),
+      help="settings file; every key is also a flag, flags win")
     a("--source", help="skin URL (default hid://1209:0001; e.g. sim://?material=3&seed=1)")
-    a("--model", help="bundle (.onnx); default: the shipped model. SIGHUP re-reads it")
-    a("--socket", help="socket path (default: $RUNTIME_DIRECTORY/tactedge.sock under systemd, "
+    a("--model", type=InputPath(),
+      help="bundle (.onnx); default: the shipped model. SIGHUP re-reads it")
+    a("--socket", type=OutputSocket(),
+      help="socket path (default: $RUNTIME_DIRECTORY/tactedge.sock under systemd, "
                        "else $XDG_RUNTIME_DIR/tactedge/tactedge.sock)")
-    a("--stride", type=int, help="frames between windows (default: the bundle's)")
-    a("--fuse", type=int, help="decision fusion over the last N in-contact windows (1 = off)")
+    a("--stride", type=COUNT, help="frames between windows (default: the bundle's)")
+    a("--fuse", type=COUNT, help="decision fusion over the last N in-contact windows (1 = off)")
     a("--group", help="give the socket (mode 0660) to this group")
     a("--models-dir", help="folder that `reload {\"model\": NAME}` may load from (nothing else)")
     a("--log-format", choices=("text", "json"), help="log lines on stderr (default text)")
-    a("--status-period", type=float, help="seconds between status events (default 1)")
-    a("--client-queue", type=int, help="events queued per client before the oldest drop (256)")
-    a("--stall-timeout", type=float, help="disconnect a client that reads nothing this long (5 s)")
-    a("--max-clients", type=int, help="connections served at once (default 32)")
-    a("--threads", type=int, help="inference threads (default 1)")
+    a("--status-period", type=SECONDS, help="seconds between status events (default 1)")
+    a("--client-queue", type=COUNT, help="events queued per client before the oldest drop (256)")
+    a("--stall-timeout", type=SECONDS,
+      help="disconnect a client that reads nothing this long (5 s)")
+    a("--max-clients", type=Number(lo=1, hi=65536, integer=True),
+      help="connections served at once (default 32)")
+    a("--threads", type=THREADS, help="inference threads (default 1)")
 
 
 _FLAGS = ("source", "model", "socket", "stride", "fuse", "group", "models_dir", "log_format",
@@ -76,5 +93,12 @@ def run(args: argparse.Namespace) -> int:
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     file_values = load_toml(args.config) if args.config else {}
     cfg = DaemonConfig.build(file_values, {k: getattr(args, k) for k in _FLAGS})
+    # the file's paths get the flags' rule, before the skin is opened
+    if cfg.socket is not None:
+        check_socket(cfg.socket, "socket")
+    if cfg.models_dir is not None:
+        check_folder(cfg.models_dir, "models_dir")
+    if cfg.model is not None:
+        check_input(cfg.model, "model")
     _logging(cfg.log_format)
     return Service(cfg).run()

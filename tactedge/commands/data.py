@@ -4,35 +4,42 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
+
+from tactedge._cli_types import COUNT, RATE, SEED, InputPath, Number, OutputFile
+
+_TAXELS = Number(lo=1, hi=4096, integer=True)
+_BITS = Number(lo=1, hi=16, integer=True)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
     s = sub.add_parser("synth", help="write a synthetic dataset (the simulated skin)")
-    s.add_argument("--out", required=True, help="output dataset file")
-    s.add_argument("--materials", type=int, default=36, help="classes (labelled corpus)")
-    s.add_argument("--per-class", type=int, default=100, help="sweeps per material")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True, type=OutputFile(), help="output dataset file")
+    s.add_argument("--materials", type=COUNT, default=36, help="classes (labelled corpus)")
+    s.add_argument("--per-class", type=COUNT, default=100, help="sweeps per material")
+    s.add_argument("--seed", type=SEED, default=0)
     s.add_argument("--corpus", choices=("labelled", "unlabelled"), default="labelled",
                    help="'unlabelled': the ~6200-sample pretraining corpus of another set-up")
-    s.add_argument("--rows", type=int, default=4)
-    s.add_argument("--cols", type=int, default=4)
-    s.add_argument("--rate", type=float, default=750.0, help="sample rate, Hz")
-    s.add_argument("--bits", type=int, default=8, help="ADC bits")
-    s.add_argument("--length", type=int, default=1000, help="steps per sample")
+    s.add_argument("--rows", type=_TAXELS, default=4)
+    s.add_argument("--cols", type=_TAXELS, default=4)
+    s.add_argument("--rate", type=RATE, default=750.0, help="sample rate, Hz")
+    s.add_argument("--bits", type=_BITS, default=8, help="ADC bits")
+    s.add_argument("--length", type=Number(lo=8, hi=10**7, integer=True), default=1000,
+                   help="steps per sample")
     s.add_argument("--json", action="store_true", help="print a JSON summary")
 
     i = sub.add_parser("info", help="describe a dataset (tactedge or TactMat .h5)")
-    i.add_argument("path")
+    i.add_argument("path", type=InputPath())
     i.add_argument("--verify", action="store_true", help="check checksums / the TactMat hash")
     i.add_argument("--json", action="store_true", help="print one JSON document")
 
     c = sub.add_parser("convert", help="convert a dataset (e.g. tactmat.h5) to the tactedge format")
-    c.add_argument("path")
-    c.add_argument("--out", required=True)
+    c.add_argument("path", type=InputPath())
+    c.add_argument("--out", required=True, type=OutputFile())
     # The non-finite rule always applies (dropped and counted); kept for old scripts.
     c.add_argument("--drop-nonfinite", action="store_true", help=argparse.SUPPRESS)
 
@@ -41,15 +48,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         description="Import samples and labels held as numpy arrays. The layout names the "
                     "samples array's axes: N samples, L steps, R rows and C cols, or T taxels "
                     "flattened row-major (e.g. N,R,C,L or N,L,T).")
-    im.add_argument("path", help="samples: a .npy file, or a .npz holding samples (and labels)")
-    im.add_argument("--out", required=True, help="dataset file to write")
+    im.add_argument("path", type=InputPath(),
+                    help="samples: a .npy file, or a .npz holding samples (and labels)")
+    im.add_argument("--out", required=True, type=OutputFile(), help="dataset file to write")
     im.add_argument("--layout", required=True, help="axis order of the samples, e.g. N,R,C,L")
-    im.add_argument("--rate", type=float, required=True, help="sample rate, Hz")
-    im.add_argument("--adc-bits", type=int, default=8,
+    im.add_argument("--rate", type=RATE, required=True, help="sample rate, Hz")
+    im.add_argument("--adc-bits", type=_BITS, default=8,
                     help="the ADC's resolution; values at 2**bits-1 count as saturated "
                          "(default 8)")
-    im.add_argument("--rows", type=int, default=None, help="taxel rows (needed with a T axis)")
-    im.add_argument("--cols", type=int, default=None, help="taxel columns (needed with T)")
+    im.add_argument("--rows", type=_TAXELS, default=None, help="taxel rows (needed with a T axis)")
+    im.add_argument("--cols", type=_TAXELS, default=None, help="taxel columns (needed with T)")
     im.add_argument("--samples-key", default=None,
                     help="array name in a .npz (default: 'samples', or its only array)")
     lab = im.add_mutually_exclusive_group()
@@ -59,21 +67,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lab.add_argument("--unlabelled", action="store_true", help="an unlabelled corpus")
     names = im.add_mutually_exclusive_group()
     names.add_argument("--classes", default=None, help="class names, comma-separated")
-    names.add_argument("--classes-file", default=None, help="class names, one a line")
+    names.add_argument("--classes-file", default=None, type=InputPath(),
+                       help="class names, one a line")
     im.add_argument("--force", action="store_true", help="replace an existing --out")
     im.add_argument("--json", action="store_true", help="print a JSON summary")
 
     pl = sub.add_parser("plot", help="draw samples of a dataset to a PNG (all taxels over time)")
-    pl.add_argument("path")
-    pl.add_argument("--out", required=True, help="PNG to write")
-    pl.add_argument("--index", type=int, nargs="+", help="sample indices (default: one per "
+    pl.add_argument("path", type=InputPath())
+    pl.add_argument("--out", required=True, type=OutputFile(), help="PNG to write")
+    pl.add_argument("--index", type=Number(lo=0, hi=2**62, integer=True), nargs="+",
+                    help="sample indices (default: one per "
                     "class for up to 6 classes)")
 
     sp = sub.add_parser("split", help="print the study's split of a dataset as JSON")
-    sp.add_argument("path")
+    sp.add_argument("path", type=InputPath())
     sp.add_argument("--split", default="full", choices=("full", "50/50", "80/20", "95/5"))
-    sp.add_argument("--seed", type=int, default=0)
-    sp.add_argument("--out", help="write split.json here instead of stdout")
+    sp.add_argument("--seed", type=SEED, default=0)
+    sp.add_argument("--out", type=OutputFile(), help="write split.json here instead of stdout")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -133,6 +143,22 @@ def _print(summary: dict[str, Any], as_json: bool) -> None:
         print(f"  meta: {json.dumps(summary['meta'], sort_keys=True)}")
 
 
+def _fits_in_memory(args: argparse.Namespace, geometry: Any) -> None:
+    """Refuse a corpus larger than half the machine's memory before drawing any of it."""
+    from tactedge.errors import ConfigError
+
+    n = args.per_class * (args.materials if args.corpus == "labelled" else 62)
+    need = n * args.length * geometry.taxels * (1 if geometry.adc_bits <= 8 else 2)
+    try:
+        have = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return  # the system does not say: let the allocation decide
+    if need > have // 2:
+        raise ConfigError(f"{n} samples × {args.length} steps × {geometry.taxels} taxels need "
+                          f"{need / 2**30:.1f} GiB, more than half of this machine's "
+                          f"{have / 2**30:.1f} GiB; ask for fewer (--per-class, --length)")
+
+
 def _synth(args: argparse.Namespace) -> int:
     import time
 
@@ -142,6 +168,7 @@ def _synth(args: argparse.Namespace) -> int:
 
     geometry = SensorGeometry(rows=args.rows, cols=args.cols, rate_hz=args.rate,
                               adc_bits=args.bits)
+    _fits_in_memory(args, geometry)
     t0 = time.perf_counter()
     ds = synthesize(materials=args.materials, per_class=args.per_class, seed=args.seed,
                     geometry=geometry, length=args.length, corpus=args.corpus)
@@ -240,18 +267,6 @@ def _import_arrays(args: argparse.Namespace) -> tuple[Any, Any, str]:
     return samples, labels, name
 
 
-def _check_out(out: Path, force: bool) -> None:
-    """Refuse an output that cannot be written before reading any input."""
-    from tactedge.errors import ConfigError
-
-    if out.is_dir():
-        raise ConfigError(f"--out {out} is a directory; name the dataset file")
-    if not out.parent.is_dir():
-        raise ConfigError(f"--out {out}: the folder {out.parent} does not exist")
-    if out.exists() and not force:
-        raise ConfigError(f"--out {out} exists (pass --force to replace it)")
-
-
 def _class_names(args: argparse.Namespace) -> list[str] | None:
     from tactedge.errors import DatasetError
 
@@ -276,12 +291,8 @@ def _import(args: argparse.Namespace) -> int:
 
     from tactedge.data import save_dataset
     from tactedge.data.arrays import dataset_from_arrays
-    from tactedge.errors import ConfigError
 
-    if not args.rate > 0:
-        raise ConfigError(f"--rate must be a positive sample rate in Hz, got {args.rate:g}")
-    out = Path(args.out)
-    _check_out(out, args.force)
+    out = Path(args.out)  # checked by the CLI before this runs (tactedge._cli_types)
     samples, labels, name = _import_arrays(args)
     ds = dataset_from_arrays(
         samples, labels, layout=args.layout, rate_hz=args.rate, adc_bits=args.adc_bits,
@@ -347,7 +358,6 @@ def _plot(args: argparse.Namespace) -> int:
         ax.set_title(f"sample {i}: {label}", fontsize=9, loc="left")
     axes[-1, 0].set_xlabel("time [s]")
     fig.tight_layout()
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=100)
     plt.close(fig)
     print(f"wrote {args.out}", file=sys.stderr)

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from tactedge._cli_types import SECONDS, SEED, THREADS, InputPath, Number
 from tactedge.errors import ConfigError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
@@ -43,7 +44,7 @@ DEFAULT_SECONDS = 5.0
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--material",
-        type=int,
+        type=Number(lo=0, hi=10**6, integer=True),
         action="append",
         default=None,
         metavar="M",
@@ -51,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--seconds",
-        type=float,
+        type=SECONDS,
         default=DEFAULT_SECONDS,
         help=f"simulated seconds per material (default {DEFAULT_SECONDS:g})",
     )
@@ -60,9 +61,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="1.0",
         help="'1.0' = real time (default), another factor, or 'max' = as fast as possible",
     )
-    parser.add_argument("--model", default=None, help="bundle (.onnx); default: the shipped model")
-    parser.add_argument("--seed", type=int, default=1, help="simulation seed (default 1)")
-    parser.add_argument("--threads", type=int, default=1, help="inference threads (default 1)")
+    parser.add_argument("--model", default=None, type=InputPath(),
+                        help="bundle (.onnx); default: the shipped model")
+    parser.add_argument("--seed", type=SEED, default=1, help="simulation seed (default 1)")
+    parser.add_argument("--threads", type=THREADS, default=1, help="inference threads (default 1)")
     parser.add_argument("--json", action="store_true", help="print one JSON document at the end")
 
 
@@ -104,8 +106,8 @@ def _speed(text: str) -> str:
         value = float(text)
     except ValueError:
         value = -1.0
-    if not value > 0:
-        raise ConfigError(f"--speed must be a positive factor or 'max', got {text!r}")
+    if not 0 < value <= 1e6:  # a finite factor: 'max' is the way to say "no limit"
+        raise ConfigError(f"--speed must be a positive factor up to 1e6 or 'max', got {text!r}")
     return f"{value:g}"
 
 

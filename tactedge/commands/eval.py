@@ -19,12 +19,17 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge._cli_types import InputPath, OutputFile
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("target", metavar="RUN_DIR|BUNDLE", help="run directory or .onnx bundle")
-    parser.add_argument("--data", required=True, metavar="PATH", help="the dataset trained on")
+    parser.add_argument("target", metavar="RUN_DIR|BUNDLE", type=InputPath(dirs=True),
+                        help="run directory or .onnx bundle")
+    parser.add_argument("--data", required=True, metavar="PATH", type=InputPath(),
+                        help="the dataset trained on")
     parser.add_argument("--json", action="store_true", help="print one JSON document")
-    parser.add_argument("--plot", metavar="PNG", help="write the normalized confusion matrix")
+    parser.add_argument("--plot", metavar="PNG", type=OutputFile(),
+                        help="write the normalized confusion matrix")
     parser.add_argument("--device", default="cpu", help="torch device for a RUN_DIR (default cpu)")
 
 

@@ -12,19 +12,23 @@ import json
 import sys
 from typing import Any
 
+from tactedge._cli_types import COUNT, FRACTION, InputPath, OutputFile
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_dir", metavar="RUN_DIR", help="training run to export")
-    parser.add_argument("--out", required=True, metavar="PATH", help="bundle to write (.onnx)")
+    parser.add_argument("run_dir", metavar="RUN_DIR", type=InputPath(dirs=True),
+                        help="training run to export")
+    parser.add_argument("--out", required=True, metavar="PATH", type=OutputFile(),
+                        help="bundle to write (.onnx)")
     parser.add_argument("--precision", choices=["fp32", "int8"], default="int8",
                         help="int8: static QDQ, calibrated on the training split (default)")
-    parser.add_argument("--calib", metavar="DATA",
+    parser.add_argument("--calib", metavar="DATA", type=InputPath(),
                         help="calibrate on this dataset instead of the run's training split")
-    parser.add_argument("--data", metavar="PATH",
+    parser.add_argument("--data", metavar="PATH", type=InputPath(),
                         help="the run's dataset, if it moved since training")
     parser.add_argument("--calibration", choices=["minmax", "entropy", "percentile"],
                         default=None, help="int8 calibration method (default: the measured best)")
-    parser.add_argument("--calib-windows", type=int, default=None, metavar="N",
+    parser.add_argument("--calib-windows", type=COUNT, default=None, metavar="N",
                         help="at most N calibration windows (default 512)")
     parser.add_argument("--form", choices=["conv2d", "taxel-major"], default=None,
                         help="graph form of the exported model (default: fastest for precision)")
@@ -39,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="int8 for any x86 robot (default: no uint8×int8 product pair "
                              "can saturate the kernels of CPUs without VNNI) or for robots "
                              "with VNNI only (8-bit input grid and weights, as before)")
-    parser.add_argument("--min-agreement", type=float, default=None, metavar="F",
+    parser.add_argument("--min-agreement", type=FRACTION, default=None, metavar="F",
                         help="fail unless int8 and fp32 agree on this fraction (default 0.97)")
     parser.add_argument("--no-memory", action="store_true",
                         help="leave out the class memory (per-class statistics of the training "

@@ -6,10 +6,13 @@ import argparse
 import json
 from typing import Any
 
+from tactedge._cli_types import InputPath
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "bundle", nargs="?", default=None, help="bundle (.onnx); default: the shipped model"
+        "bundle", nargs="?", default=None, type=InputPath(),
+        help="bundle (.onnx); default: the shipped model"
     )
     parser.add_argument("--json", action="store_true", help="print the metadata as JSON")
 

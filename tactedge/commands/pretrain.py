@@ -8,12 +8,21 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tactedge._cli_types import COUNT, SEED, THREADS, InputPath, Number, OutputDir
+from tactedge.commands._runs import end_of_run, main_rank
+
+_LR = Number(lo=0, lo_open=True, hi=100)
+_FINITE = Number()  # the ranges are MaskSettings's, said there
+_BATCH = Number(lo=1, hi=2**24, integer=True)
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", required=True, choices=["ae", "mae", "jepa"],
                         help="autoencoder, masked autoencoder or CNN-JEPA")
-    parser.add_argument("--data", required=True, metavar="PATH", help="dataset file")
-    parser.add_argument("--out", required=True, metavar="ENC_DIR", help="encoder directory")
+    parser.add_argument("--data", required=True, metavar="PATH", type=InputPath(),
+                        help="dataset file")
+    parser.add_argument("--out", required=True, metavar="ENC_DIR", type=OutputDir(),
+                        help="encoder directory")
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--split", choices=["50/50", "80/20", "95/5"],
                        help="pretrain on this split's pretraining part (fine-tune with the same "
@@ -22,19 +31,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="pretrain on every sample of PATH (an unlabelled corpus)")
     parser.add_argument("--profile", default="cpu", choices=["smoke", "cpu", "paper"],
                         help="smoke: seconds; cpu: a 2-core workstation; paper: 150 epochs")
-    parser.add_argument("--seed", type=int, default=0, help="seeds split, init, order, masks")
+    parser.add_argument("--seed", type=SEED, default=0, help="seeds split, init, order, masks")
     parser.add_argument("--latent", default="prepool", choices=["prepool", "reshape"],
                         help="time-preserving map before the last pool, or the study's "
                              "channel-to-time reshape")
-    parser.add_argument("--reshape-positions", type=int, default=16,
+    parser.add_argument("--reshape-positions", type=COUNT, default=16,
                         help="time positions the reshape latent folds channels into")
-    parser.add_argument("--mask-ratio", type=float,
+    parser.add_argument("--mask-ratio", type=_FINITE,
                         help="share of time the MAE hides (default 0.75; Table I: 0.7)")
-    parser.add_argument("--context-ratio", type=float,
+    parser.add_argument("--context-ratio", type=_FINITE,
                         help="share of time JEPA's context hides (default 0.6, Table I)")
-    parser.add_argument("--mask-blocks", type=int, help="blocks per mask (default 3)")
-    parser.add_argument("--targets", type=int, help="JEPA target blocks (default 4)")
-    parser.add_argument("--target-scale", type=float, nargs=2, metavar=("LO", "HI"),
+    parser.add_argument("--mask-blocks", type=COUNT, help="blocks per mask (default 3)")
+    parser.add_argument("--targets", type=COUNT, help="JEPA target blocks (default 4)")
+    parser.add_argument("--target-scale", type=_FINITE, nargs=2, metavar=("LO", "HI"),
                         help="share of the encoded sequence per target block (0.15 0.2)")
     parser.add_argument("--jepa-loss", default="l2", choices=["l2", "smooth_l1"],
                         help="l2 (the study) or smooth_l1 (CNN-JEPA's code)")
@@ -42,10 +51,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="which JEPA encoder to keep (default: the EMA target)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
     parser.add_argument("--precision", default="fp32", choices=["auto", "fp32", "bf16"])
-    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
-    parser.add_argument("--epochs", type=int, help="override the profile's epoch count")
-    parser.add_argument("--batch-size", type=int, help="override the profile's batch size")
-    parser.add_argument("--lr", type=float, help="override the profile's learning rate")
+    parser.add_argument("--threads", type=THREADS, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--epochs", type=COUNT, help="override the profile's epoch count")
+    parser.add_argument("--batch-size", type=_BATCH, help="override the profile's batch size")
+    parser.add_argument("--lr", type=_LR, help="override the profile's learning rate")
     parser.add_argument("--force", action="store_true", help="overwrite an existing encoder")
     parser.add_argument("--resume", action="store_true",
                         help="keep an epoch checkpoint in OUT/resume.pt and go on from one "
@@ -70,7 +79,7 @@ def _settings(args: argparse.Namespace) -> Any:
 def run(args: argparse.Namespace) -> int:
     from tactedge.train.pretrain import PretrainRequest, pretrain
     from tactedge.train.profiles import get_pretrain_profile
-    from tactedge.train.resume import checkpoint_for, tell_how_to_go_on
+    from tactedge.train.resume import checkpoint_for
 
     profile = get_pretrain_profile(args.profile)
     changes = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size),
@@ -87,7 +96,9 @@ def run(args: argparse.Namespace) -> int:
         resume=checkpoint_for(Path(args.out), args.resume),
     )
     config = pretrain(req)
-    tell_how_to_go_on(config, req.resume)
+    end_of_run(config, req.resume, args.out, "encoder")
+    if not main_rank():
+        return 0  # torchrun: rank 0 prints the summary once
     m, t = config["metrics"], config["timing"]
     summary = {
         "enc_dir": args.out, "method": config["method"], "latent": config["pretrain"]["latent"],

@@ -17,17 +17,19 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tactedge._cli_types import COUNT, SECONDS, InputPath, OutputFile, check_output_file
 from tactedge.errors import ConfigError, RecalibrationError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", default=None, help="parent bundle (default: the shipped one)")
-    parser.add_argument("--out", required=True, help="the new bundle to write")
+    parser.add_argument("--model", default=None, type=InputPath(),
+                        help="parent bundle (default: the shipped one)")
+    parser.add_argument("--out", required=True, type=OutputFile(), help="the new bundle to write")
     src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--data", help="recorded, labelled dataset of the shots")
+    src.add_argument("--data", type=InputPath(), help="recorded, labelled dataset of the shots")
     src.add_argument("--source", help="live skin URL (sim://, hid://, usb://, replay://)")
     parser.add_argument("--labels", default=None, help="with --source: comma-separated labels")
-    parser.add_argument("--shots", type=int, default=5, help="with --source: touches per label")
+    parser.add_argument("--shots", type=COUNT, default=5, help="with --source: touches per label")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--add", action="store_true", help="add the shots' classes to the known ones")
     mode.add_argument("--replace", action="store_true",
@@ -38,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--features", choices=("hidden", "embedding"), default="hidden",
                         help="fit on the hidden layer of the trained head (default) or the "
                              "encoder output")
-    parser.add_argument("--memory-from", default=None,
+    parser.add_argument("--memory-from", default=None, type=InputPath(),
                         help="labelled dataset of the known classes, for a bundle that carries "
                              "no class memory (--add / --replace / --drift; a --drift-only "
                              "bundle keeps it, so the next day's refit needs only its recording)")
@@ -49,14 +51,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--drift-only", action="store_true",
                         help="with --drift: change only the normalizer and gate, keep the head")
     parser.add_argument("--install", nargs="?", const="", default=None, metavar="PATH",
+                        type=OutputFile(replace=True),
                         help="also replace the daemon's model file atomically (PATH, else the "
                              "'model' of --daemon-config) and ask a running daemon to reload")
-    parser.add_argument("--daemon-config", default=None, metavar="FILE.toml",
+    parser.add_argument("--daemon-config", default=None, metavar="FILE.toml", type=InputPath(),
                         help="the daemon's settings file (its 'model' and 'socket')")
     parser.add_argument("--socket", default=None,
                         help="with --install: the daemon's socket (default: its config's, "
                              "else the daemon's default)")
-    parser.add_argument("--timeout", type=float, default=30.0,
+    parser.add_argument("--timeout", type=SECONDS, default=30.0,
                         help="with --source: seconds to wait for each touch")
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -76,9 +79,10 @@ def _capture(args: argparse.Namespace, parent: bytes) -> Any:
 
     if not args.labels:
         raise ConfigError("--source needs --labels a,b,...")
-    labels = [s.strip() for s in args.labels.split(",") if s.strip()]
-    if args.shots < 1:
-        raise ConfigError(f"--shots must be >= 1, got {args.shots}")
+    labels = [s.strip() for s in args.labels.split(",")]
+    if not all(labels) or len(set(labels)) != len(labels):
+        raise ConfigError(f"--labels {args.labels!r}: every label must be named once "
+                          "(no empty or repeated names)")
     meta = Bundle.from_bytes(parent).metadata
     interactive = sys.stdin.isatty()
     with open_sensor(args.source) as skin:
@@ -124,21 +128,22 @@ def run(args: argparse.Namespace) -> int:
     from tactedge.recalibrate import Options, recalibrate
     from tactedge.recalibrate.core import Mode
     from tactedge.recalibrate.writer import write_bundle
-    from tactedge.runtime.bundle import default_model_path
+    from tactedge.runtime.bundle import Bundle, default_model_path
 
     parent_path = Path(args.model) if args.model else default_model_path()
     out = Path(args.out)
     if out.exists() and out.resolve() == parent_path.resolve():
         raise RecalibrationError(f"--out {out} is the parent bundle; it is never modified")
-    if out.exists() and not args.force:
-        raise ConfigError(f"{out} exists (use --force to replace it)")
     if (args.socket or args.daemon_config) and args.install is None:
         raise ConfigError("--socket and --daemon-config go with --install")
     install = _install_target(args) if args.install is not None else None
+    if install is not None:  # also a path from --daemon-config: the same rule, before the work
+        check_output_file(install[0], True, "--install")
     try:
         parent = parent_path.read_bytes()
     except OSError as exc:
         raise RecalibrationError(f"cannot read the parent bundle {parent_path}: {exc}") from exc
+    Bundle.from_bytes(parent, path=parent_path)  # refused now, under the user's name for it
     shots = _shots_from_data(args.data) if args.data else _capture(args, parent)
     memory = _shots_from_data(args.memory_from) if args.memory_from else None
     mode: Mode = "add" if args.add else "replace" if args.replace else "fresh"

@@ -34,6 +34,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge._cli_types import COUNT, SECONDS, InputPath, OutputFile
+
 if TYPE_CHECKING:
     from tactedge.data import Dataset
     from tactedge.geometry import SensorGeometry
@@ -45,19 +47,20 @@ DEFAULT_LENGTH = 1000
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("url", nargs="?",
                         help="sim://..., hid://VID:PID, usb://VID:PID, replay://PATH")
-    parser.add_argument("--seconds", type=float, help="how long to record")
+    parser.add_argument("--seconds", type=SECONDS, help="how long to record")
     parser.add_argument("--label", help="material name of this session")
-    parser.add_argument("--out", help="dataset file to write")
-    parser.add_argument("--length", type=int, default=None,
+    parser.add_argument("--out", type=OutputFile(), help="dataset file to write")
+    parser.add_argument("--length", type=COUNT, default=None,
                         help=f"window length (default {DEFAULT_LENGTH})")
-    parser.add_argument("--stride", type=int, default=None, help="default: --length")
-    parser.add_argument("--capture", default=None, help="also write the raw bytes (.tecap)")
+    parser.add_argument("--stride", type=COUNT, default=None, help="default: --length")
+    parser.add_argument("--capture", default=None, type=OutputFile(),
+                        help="also write the raw bytes (.tecap)")
     parser.add_argument("--session", default=None, help="session id (default: start time)")
     parser.add_argument("--force", action="store_true",
                         help="replace --out and --capture if they exist")
     parser.add_argument("--reconnect", action="store_true",
                         help="wait for an unplugged skin and go on (no window spans the gap)")
-    parser.add_argument("--recover", metavar="PARTIAL",
+    parser.add_argument("--recover", metavar="PARTIAL", type=InputPath(),
                         help="turn the .partial file of a killed recording into its dataset "
                              "(and capture); no URL needed")
     parser.add_argument("--json", action="store_true", help="print a JSON summary")

@@ -8,10 +8,18 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tactedge._cli_types import COUNT, SEED, THREADS, InputPath, Number, OutputDir
+from tactedge.commands._runs import end_of_run, main_rank
+
+_LR = Number(lo=0, lo_open=True, hi=100)
+_BATCH = Number(lo=1, hi=2**24, integer=True)
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, metavar="PATH", help="dataset file")
-    parser.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory to write")
+    parser.add_argument("--data", required=True, metavar="PATH", type=InputPath(),
+                        help="dataset file")
+    parser.add_argument("--out", required=True, metavar="RUN_DIR", type=OutputDir(),
+                        help="run directory to write")
     parser.add_argument(
         "--split", default="full", choices=["50/50", "80/20", "95/5", "full"],
         help="pretrain/downstream split of the non-test samples (default: full)",
@@ -23,15 +31,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default="tacnet", choices=["tacnet", "linear"],
                         help="TacNet-II CNN or the linear baseline on normalized windows")
     parser.add_argument("--head", choices=["tacnet", "mlp3"], help="classifier head (TacNet only)")
-    parser.add_argument("--dropout", type=float, help="override the model's dropout")
-    parser.add_argument("--seed", type=int, default=0, help="seeds split, init and order")
+    parser.add_argument("--dropout", type=Number(lo=0, hi=1, hi_open=True),
+                        help="override the model's dropout")
+    parser.add_argument("--seed", type=SEED, default=0, help="seeds split, init and order")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
     parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
                         help="bf16 mixed precision where the hardware has it (auto)")
-    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
-    parser.add_argument("--epochs", type=int, help="override the profile's epoch count")
-    parser.add_argument("--batch-size", type=int, help="override the profile's batch size")
-    parser.add_argument("--lr", type=float, help="override the profile's peak learning rate")
+    parser.add_argument("--threads", type=THREADS, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--epochs", type=COUNT, help="override the profile's epoch count")
+    parser.add_argument("--batch-size", type=_BATCH, help="override the profile's batch size")
+    parser.add_argument("--lr", type=_LR, help="override the profile's peak learning rate")
     parser.add_argument(
         "--patience", type=_patience, metavar="N|none", default=argparse.SUPPRESS,
         help="epochs without a better validation accuracy before stopping; 'none' trains every "
@@ -39,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
              "fine-tuning early on noise)",
     )
     parser.add_argument(
-        "--init", metavar="ENC_DIR",
+        "--init", metavar="ENC_DIR", type=InputPath(dirs=True),
         help="fine-tune from a pretrained encoder (tactedge pretrain) with Table I's dropout and "
              "learning rates for its method",
     )
@@ -90,7 +99,7 @@ def _summary(config: dict[str, Any], out: str) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     from tactedge.train.profiles import get_profile
-    from tactedge.train.resume import checkpoint_for, tell_how_to_go_on
+    from tactedge.train.resume import checkpoint_for
     from tactedge.train.supervised import TrainRequest, train_supervised
 
     profile = get_profile(args.profile)
@@ -116,7 +125,9 @@ def run(args: argparse.Namespace) -> int:
         resume=checkpoint_for(Path(args.out), args.resume),
     )
     config = train_supervised(req)
-    tell_how_to_go_on(config, req.resume)
+    end_of_run(config, req.resume, args.out, "run")
+    if not main_rank():
+        return 0  # torchrun: rank 0 prints the summary once
     summary = _summary(config, args.out)
     if args.json:
         print(json.dumps(summary, indent=2))

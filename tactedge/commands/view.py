@@ -16,14 +16,16 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge._cli_types import COUNT, SECONDS
+
 _SHADES = " .:-=+*#%@"
 _REFRESH_S = 0.1
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("url", help="sim://..., hid://VID:PID, usb://VID:PID, replay://PATH")
-    parser.add_argument("--seconds", type=float, default=None, help="stop after N seconds")
-    parser.add_argument("--frames", type=int, default=None, help="stop after N frames")
+    parser.add_argument("--seconds", type=SECONDS, default=None, help="stop after N seconds")
+    parser.add_argument("--frames", type=COUNT, default=None, help="stop after N frames")
     parser.add_argument("--once", action="store_true", help="draw once and exit")
     parser.add_argument("--reconnect", action="store_true", help="wait for a replugged skin")
     parser.add_argument("--json", action="store_true", help="print the final counters as JSON")

@@ -18,6 +18,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, cast
 
+from tactedge._cli_types import YEAR_S, check_number
 from tactedge.errors import ConfigError
 
 __all__ = ["SOCKET_NAME", "DaemonConfig", "default_socket_path", "load_toml"]
@@ -46,19 +47,16 @@ class DaemonConfig:
     threads: int = 1
 
     def __post_init__(self) -> None:
-        if self.stride is not None and self.stride < 1:
-            raise ConfigError(f"stride must be >= 1, got {self.stride}")
-        if self.fuse < 1:
-            raise ConfigError(f"fuse must be >= 1 (1 = off), got {self.fuse}")
+        # the flags' rule (tactedge._cli_types), for values from the TOML file and the SDK
+        if self.stride is not None:
+            check_number("stride", self.stride, lo=1, hi=10**9, integer=True)
+        check_number("fuse", self.fuse, lo=1, hi=10**9, integer=True)
         if self.log_format not in ("text", "json"):
             raise ConfigError(f"log_format must be 'text' or 'json', got {self.log_format!r}")
-        if not self.status_period > 0:
-            raise ConfigError(f"status_period must be > 0 s, got {self.status_period}")
-        if not self.stall_timeout > 0:
-            raise ConfigError(f"stall_timeout must be > 0 s, got {self.stall_timeout}")
-        for name in ("client_queue", "max_clients", "threads"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("status_period", "stall_timeout"):
+            check_number(name, getattr(self, name), lo=0, lo_open=True, hi=YEAR_S, unit="s")
+        for name, hi in (("client_queue", 10**9), ("max_clients", 65536), ("threads", 1024)):
+            check_number(name, getattr(self, name), lo=1, hi=hi, integer=True)
 
     @classmethod
     def build(cls, file_values: dict[str, Any], flags: dict[str, Any]) -> DaemonConfig:

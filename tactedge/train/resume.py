@@ -45,7 +45,7 @@ if TYPE_CHECKING:
     from tactedge.train.loop import LoopResult
 
 __all__ = ["CHECKPOINT_NAME", "RESUME_FORMAT", "Resume", "checkpoint_for", "data_identity",
-           "discard", "refuse_to_replace", "resumed_summary", "tell_how_to_go_on"]
+           "discard", "refuse_to_replace", "resumed_summary"]
 
 RESUME_FORMAT = "tactedge-resume/1"
 CHECKPOINT_NAME = "resume.pt"  # inside the run's OUT (``tactedge train|pretrain --resume``)
@@ -113,13 +113,6 @@ def checkpoint_for(out: Path, wanted: bool) -> Path | None:
         print(f"note: {path} is the epoch checkpoint of an unfinished run; add --resume to "
               "go on from it (this run starts from epoch 1)", file=sys.stderr)
     return None
-
-
-def tell_how_to_go_on(config: Mapping[str, Any], resume: Path | None) -> None:
-    """After a Ctrl-C'd run of a command with ``--resume``: where its epochs wait."""
-    if resume is not None and config["metrics"]["stopped"] == "interrupted":
-        print(f"stopped after epoch {config['metrics']['epochs_run']}: the same command with "
-              f"--resume goes on from {resume}", file=sys.stderr)
 
 
 def refuse_to_replace(out: Path, what: str, force: bool, resume: Path | None) -> None:
