@@ -41,7 +41,7 @@ __all__ = [
     "COUNT", "FRACTION", "RATE", "SECONDS", "SEED", "THREADS", "YEAR_S", "InputPath", "Number",
     "OutputDir", "OutputFile", "OutputSocket", "check_folder", "check_input", "check_number",
     "check_output_dir", "check_output_file", "check_outputs", "check_socket", "describe",
-    "install_force",
+    "install_force", "not_regular",
 ]
 
 # Durations: a year is more than any recording, demo or timeout means, and small enough
@@ -183,6 +183,16 @@ def check_output_dir(path: str | os.PathLike[str], what: str = "") -> Path:
         raise ConfigError(f"{label}: {folder} is not a directory")
     _probe(folder, target.name, label)
     return target
+
+
+def not_regular(path: str | os.PathLike[str]) -> str | None:
+    """What ``path`` is when it exists and is not a regular file (``"a FIFO (named pipe)"``),
+    else None: the check a reader makes before ``open``, which blocks on a FIFO."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return None if stat.S_ISREG(st.st_mode) else describe(st.st_mode)
 
 
 def check_input(path: str | os.PathLike[str], what: str = "", dirs: bool = False) -> Path:

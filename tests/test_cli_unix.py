@@ -116,3 +116,30 @@ def test_eval_of_a_bundle_needs_no_torch(tiny: tuple[Path, Path]) -> None:
     assert free.returncode == 0, free.stderr
     assert free.stderr.strip().splitlines()[-1] == "torch modules: []"
     assert free.stdout == blocked.stdout
+
+
+def test_the_readme_example_of_141_is_true() -> None:
+    """``tactedge demo | head -1``: the reader leaves after the first line; the demo's next
+    line meets a closed pipe and it exits 141 in silence. The reader here is this test: it
+    reads one line and closes the pipe (what head does), so no race with head's exit."""
+    proc = subprocess.Popen([sys.executable, "-m", "tactedge", "demo"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stderr is not None
+    first = proc.stdout.readline()
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=300) == 141, err
+    assert first.startswith("tactedge demo: ") and err == ""
+
+
+def test_table2_on_the_robot_side_install_refuses_before_writing(tiny: tuple[Path, Path],
+                                                                 tmp_path: Path) -> None:
+    data, _ = tiny
+    grid = tmp_path / "grid"
+    done = _no_torch("experiment", "table2", "--data", str(data), "--out", str(grid),
+                     "--profile", "smoke", "--seeds", "1")
+    err = done.stderr.strip().splitlines()[:-1]  # the last line is the probe's
+    assert done.returncode == 1 and len(err) == 1, done.stderr
+    assert err[0].startswith("tactedge experiment: error:") and "tactedge[train]" in err[0]
+    assert "not available yet" not in done.stderr
+    assert not grid.exists() and list(tmp_path.iterdir()) == []

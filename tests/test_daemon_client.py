@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -96,13 +97,43 @@ def test_watch_json_and_screen(tmp_path: Path, tiny: Path) -> None:
         assert lines[0]["event"] == "hello"
         preds = [x for x in lines if x["event"] == "prediction"]
         assert len(preds) == 3 and all(len(p["probabilities"]) == 3 for p in preds)
+        # into a pipe (or a file): plain lines, the header once, no terminal codes
         out = subprocess.run([*cmd, "--count", "40"], capture_output=True, text=True,
                              timeout=HANG_S, check=True)
-        screen = out.stdout.split("\x1b[H\x1b[J")[-1]
+        plain = out.stdout.splitlines()
+        assert "\x1b" not in out.stdout and plain[0].startswith("tactedge daemon ")
+        assert d.client().hello["model"]["digest"][:12] in plain[0]
+        assert sum(ln.startswith("label: material_") for ln in plain) == 40
+        assert any(ln.startswith("status: skin: connected") for ln in plain)
+        # on a terminal: the screen, redrawn in place
+        screen = _on_a_terminal([*cmd, "--count", "40"]).split("\x1b[H\x1b[J")[-1]
         assert "label: material_" in screen and "confidence" in screen
         assert d.client().hello["model"]["digest"][:12] in screen
     finally:
         assert d.stop() == 0
+
+
+def _on_a_terminal(cmd: list[str]) -> str:
+    """What ``cmd`` writes when its stdout is a terminal (a pseudo-terminal read to the end)."""
+    import pty
+
+    master, slave = pty.openpty()
+    proc = subprocess.Popen(cmd, stdout=slave, stderr=subprocess.DEVNULL)
+    os.close(slave)
+    chunks = []
+    try:
+        while True:
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:  # EIO: the terminal's last writer has gone
+                break
+            if not chunk:
+                break
+            chunks.append(chunk)
+    finally:
+        os.close(master)
+        assert proc.wait(timeout=HANG_S) == 0
+    return b"".join(chunks).decode("utf-8", "replace")
 
 
 def test_watch_screen_shows_the_models_warnings() -> None:

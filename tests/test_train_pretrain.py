@@ -152,8 +152,11 @@ def test_refuse_mask_ratio_outside_0_1(data: Path, tmp_path: Path, ratio: float,
                                        capsys: pytest.CaptureFixture[str]) -> None:
     rc = main(["pretrain", "--method", "mae", "--data", str(data), "--out", str(tmp_path / "e"),
                "--split", "50/50", "--profile", "smoke", "--mask-ratio", str(ratio), "--quiet"])
-    assert rc != 0 and f"MAE mask ratio {ratio} must lie strictly between 0 and 1" in \
-        capsys.readouterr().err
+    err = capsys.readouterr().err
+    if ratio > 1:  # outside [0, 1]: refused as bad usage by the flag's type (status 2)
+        assert rc == 2 and "argument --mask-ratio: must be <= 1, got 1.2" in err
+    else:
+        assert rc == 1 and f"MAE mask ratio {ratio} must lie strictly between 0 and 1" in err
     assert not (tmp_path / "e").exists()
     with pytest.raises(ConfigError, match=f"context mask ratio {ratio}"):
         pretrain(_req(data, tmp_path / "e", "jepa", masks=MaskSettings(context_ratio=ratio)))

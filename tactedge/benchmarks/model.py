@@ -145,12 +145,17 @@ def _provenance_dataset(bundle_path: Path, prov: dict[str, Any]) -> Path:
     if not isinstance(name, str) or not name:
         raise DatasetError("no test data: the bundle's provenance names no dataset; "
                            "pass --data PATH")
+    want = prov.get("dataset_sha256")
+    if any(c.isspace() for c in name) or ":" in name:
+        # a description of the data (the shipped model says how to make it), not a path
+        digest = f" (SHA-256 {want[:12]}…)" if isinstance(want, str) else ""
+        raise DatasetError(f"no test data: the bundle was made from {name}{digest}; "
+                           "make that file and pass --data PATH")
     tried = [bundle_path.parent / name, Path(name)]
     path = next((p for p in tried if p.is_file()), None)
     if path is None:
         where = " or ".join(str(p) for p in dict.fromkeys(tried))
         raise DatasetError(f"no test data: {name} is not at {where}; pass --data PATH")
-    want = prov.get("dataset_sha256")
     if isinstance(want, str) and file_sha256(path) != want:
         raise DatasetError(f"{path} is not the dataset the bundle was made from "
                            "(its SHA-256 differs); pass --data PATH")

@@ -89,8 +89,6 @@ def run(args: argparse.Namespace) -> int:
     from tactedge.daemon.config import DaemonConfig, load_toml
     from tactedge.daemon.service import Service
 
-    # `kill -USR1 PID` prints every thread's stack to the log: a wedged service explains itself
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
     file_values = load_toml(args.config) if args.config else {}
     cfg = DaemonConfig.build(file_values, {k: getattr(args, k) for k in _FLAGS})
     # the file's paths get the flags' rule, before the skin is opened
@@ -100,5 +98,7 @@ def run(args: argparse.Namespace) -> int:
         check_folder(cfg.models_dir, "models_dir")
     if cfg.model is not None:
         check_input(cfg.model, "model")
+    # `kill -USR1 PID` prints every thread's stack to the log: a wedged service explains itself
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     _logging(cfg.log_format)
     return Service(cfg).run()

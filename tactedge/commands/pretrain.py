@@ -12,7 +12,7 @@ from tactedge._cli_types import COUNT, SEED, THREADS, InputPath, Number, OutputD
 from tactedge.commands._runs import end_of_run, main_rank
 
 _LR = Number(lo=0, lo_open=True, hi=100)
-_FINITE = Number()  # the ranges are MaskSettings's, said there
+_SHARE = Number(lo=0, hi=1)  # the open ends are MaskSettings's rule, said there
 _BATCH = Number(lo=1, hi=2**24, integer=True)
 
 
@@ -37,13 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "channel-to-time reshape")
     parser.add_argument("--reshape-positions", type=COUNT, default=16,
                         help="time positions the reshape latent folds channels into")
-    parser.add_argument("--mask-ratio", type=_FINITE,
+    parser.add_argument("--mask-ratio", type=_SHARE,
                         help="share of time the MAE hides (default 0.75; Table I: 0.7)")
-    parser.add_argument("--context-ratio", type=_FINITE,
+    parser.add_argument("--context-ratio", type=_SHARE,
                         help="share of time JEPA's context hides (default 0.6, Table I)")
     parser.add_argument("--mask-blocks", type=COUNT, help="blocks per mask (default 3)")
     parser.add_argument("--targets", type=COUNT, help="JEPA target blocks (default 4)")
-    parser.add_argument("--target-scale", type=_FINITE, nargs=2, metavar=("LO", "HI"),
+    parser.add_argument("--target-scale", type=_SHARE, nargs=2, metavar=("LO", "HI"),
                         help="share of the encoded sequence per target block (0.15 0.2)")
     parser.add_argument("--jepa-loss", default="l2", choices=["l2", "smooth_l1"],
                         help="l2 (the study) or smooth_l1 (CNN-JEPA's code)")

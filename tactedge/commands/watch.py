@@ -104,6 +104,8 @@ def run(args: argparse.Namespace) -> int:
                       probabilities=args.probabilities) as client:
         if args.json:
             print(json.dumps(client.hello), flush=True)
+        elif not terminal:
+            sys.stdout.write(_plain(client.hello, {"event": "hello"}))
         try:
             for ev in client.events():
                 kind = ev.get("event")

@@ -13,6 +13,7 @@ import logging
 import os
 from pathlib import Path
 
+from tactedge._cli_types import not_regular
 from tactedge.data.format import Dataset, read_tactedge, write_tactedge
 from tactedge.errors import DatasetError
 
@@ -43,6 +44,9 @@ def load_dataset(
     logged as a warning), never silently dropped.
     """
     p = Path(path)
+    kind = not_regular(p)
+    if kind is not None:
+        raise DatasetError(f"{p} is {kind}, not a dataset file")
     if not p.is_file():
         raise DatasetError(f"{p}: no such dataset file")
     try:

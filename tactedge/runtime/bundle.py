@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge._cli_types import not_regular
 from tactedge.errors import (
     BundleCorruptError,
     BundleError,
@@ -166,6 +167,9 @@ class Bundle:
     def load(cls, path: str | os.PathLike[str], threads: int = 1) -> Bundle:
         """Read, parse and validate ``path``; :class:`BundleError` subclasses on refusal."""
         p = Path(path)
+        kind = not_regular(p)
+        if kind is not None:  # reading a FIFO would wait for a writer for ever
+            raise BundleError(f"{p} is {kind}, not a bundle file")
         try:
             # One read: the session is built from exactly the bytes validated here, even
             # if someone replaces the file meanwhile.
