@@ -593,3 +593,25 @@ def test_bench_says_which_data_the_shipped_model_wants(capsys: pytest.CaptureFix
     assert "the bundle was made from synthetic skin v2: tactedge data synth --per-class 100 " \
            "--seed 0" in err and "pass --data PATH" in err
     assert " is not at " not in err  # a description is not a path
+
+
+def test_a_stopped_grid_says_what_it_keeps_and_exits_with_its_signal(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    import signal
+
+    pytest.importorskip("torch")
+
+    def stopped(req: Any) -> dict[str, Any]:
+        os.kill(os.getpid(), signal.SIGTERM)  # lands in a cell; nothing catches it
+        raise AssertionError("the signal did not interrupt")
+
+    monkeypatch.setattr(importlib.import_module("tactedge.train.experiment"), "run_grid",
+                        stopped)
+    data = tmp_path / "d.tds"
+    data.write_bytes(b"never read")
+    grid = tmp_path / "grid"
+    assert cli.main(["experiment", "table2", "--data", str(data), "--out", str(grid)]) == 143
+    assert capsys.readouterr().err == (
+        f"stopped: the finished cells (and the epoch checkpoints of the cells that were "
+        f"running) are kept in {grid}; the same command goes on from them\n")
