@@ -104,7 +104,8 @@ def test_watch_json_and_screen(tmp_path: Path, tiny: Path) -> None:
         assert "\x1b" not in out.stdout and plain[0].startswith("tactedge daemon ")
         assert d.client().hello["model"]["digest"][:12] in plain[0]
         assert sum(ln.startswith("label: material_") for ln in plain) == 40
-        assert any(ln.startswith("status: skin: connected") for ln in plain)
+        # a status line comes only when a status period ends inside the 40 windows
+        assert all(ln.startswith(("label: ", "status: skin: ")) for ln in plain[1:])
         # on a terminal: the screen, redrawn in place
         screen = _on_a_terminal([*cmd, "--count", "40"]).split("\x1b[H\x1b[J")[-1]
         assert "label: material_" in screen and "confidence" in screen
