@@ -12,19 +12,23 @@ import json
 import sys
 from typing import Any
 
+from tactedge._cli_types import COUNT, FRACTION, InputPath, Number, OutputFile
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_dir", metavar="RUN_DIR", help="training run to export")
-    parser.add_argument("--out", required=True, metavar="PATH", help="bundle to write (.onnx)")
+    parser.add_argument("run_dir", metavar="RUN_DIR", type=InputPath(dirs=True),
+                        help="training run to export")
+    parser.add_argument("--out", required=True, metavar="PATH", type=OutputFile(),
+                        help="bundle to write (.onnx)")
     parser.add_argument("--precision", choices=["fp32", "int8"], default="int8",
                         help="int8: static QDQ, calibrated on the training split (default)")
-    parser.add_argument("--calib", metavar="DATA",
+    parser.add_argument("--calib", metavar="DATA", type=InputPath(),
                         help="calibrate on this dataset instead of the run's training split")
-    parser.add_argument("--data", metavar="PATH",
+    parser.add_argument("--data", metavar="PATH", type=InputPath(),
                         help="the run's dataset, if it moved since training")
     parser.add_argument("--calibration", choices=["minmax", "entropy", "percentile"],
                         default=None, help="int8 calibration method (default: the measured best)")
-    parser.add_argument("--calib-windows", type=int, default=None, metavar="N",
+    parser.add_argument("--calib-windows", type=COUNT, default=None, metavar="N",
                         help="at most N calibration windows (default 512)")
     parser.add_argument("--form", choices=["conv2d", "taxel-major"], default=None,
                         help="graph form of the exported model (default: fastest for precision)")
@@ -39,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="int8 for any x86 robot (default: no uint8×int8 product pair "
                              "can saturate the kernels of CPUs without VNNI) or for robots "
                              "with VNNI only (8-bit input grid and weights, as before)")
-    parser.add_argument("--min-agreement", type=float, default=None, metavar="F",
+    parser.add_argument("--min-agreement", type=FRACTION, default=None, metavar="F",
                         help="fail unless int8 and fp32 agree on this fraction (default 0.97)")
     parser.add_argument("--no-memory", action="store_true",
                         help="leave out the class memory (per-class statistics of the training "
@@ -47,14 +51,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--baseline", choices=["track", "off"], default=None,
                         help="ask the runtime to track the skin's no-contact baseline (track) "
                              "or not (off); default: as the training run's config says")
-    parser.add_argument("--baseline-reference", metavar="DATA",
+    parser.add_argument("--baseline-reference", metavar="DATA", type=InputPath(),
                         help="dataset recorded on the training skin with frames out of contact: "
                              "their median is the tracker's reference (default for synthetic "
                              "training data: the synthetic skin's level)")
-    parser.add_argument("--baseline-rate", type=float, default=None, metavar="DIGITS_PER_S",
+    parser.add_argument("--baseline-rate", type=Number(lo=0, lo_open=True, hi=1e6),
+                        default=None, metavar="DIGITS_PER_S",
                         help="most the baseline may move per second (default 0.5)")
-    parser.add_argument("--baseline-hold", type=float, default=None, metavar="S",
-                        help="seconds the baseline stays frozen after a contact (default 1)")
+    parser.add_argument("--baseline-hold", type=Number(lo=0, hi=3600, unit="s"),
+                        default=None, metavar="S",
+                        help="seconds the baseline stays frozen after a contact (default 0.5)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     parser.add_argument("--json", action="store_true", help="print the bundle report as JSON")
 

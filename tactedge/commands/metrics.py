@@ -16,6 +16,7 @@ import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
+from tactedge._cli_types import SECONDS
 from tactedge.errors import ConfigError
 
 __all__ = ["CONTENT_TYPE", "add_arguments", "make_server", "run"]
@@ -29,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", help="the daemon's --metrics-file")
     parser.add_argument("--listen", default="127.0.0.1:9811", metavar="HOST:PORT",
                         help="address to serve on (default 127.0.0.1:9811)")
-    parser.add_argument("--max-age", type=float, default=10.0, metavar="S",
+    parser.add_argument("--max-age", type=SECONDS, default=10.0, metavar="S",
                         help="answer 503 when the file is older than this (default 10 s)")
 
 

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tactedge._cli_types import COUNT, SECONDS, InputPath, OutputFile, check_output_file
 from tactedge.errors import ConfigError, RecalibrationError
 
 # Bump when what memory_from_dataset computes changes: older cache entries are not read.
@@ -24,15 +25,16 @@ MEMORY_CACHE_VERSION = 2
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", default=None, help="parent bundle (default: the shipped one)")
-    parser.add_argument("--out", required=True, help="the new bundle to write")
+    parser.add_argument("--model", default=None, type=InputPath(),
+                        help="parent bundle (default: the shipped one)")
+    parser.add_argument("--out", required=True, type=OutputFile(), help="the new bundle to write")
     src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--data", nargs="+", metavar="PATH",
+    src.add_argument("--data", nargs="+", metavar="PATH", type=InputPath(),
                      help="recorded, labelled datasets of the shots (several recordings, e.g. "
                           "one `tactedge record --touches` per material, are merged)")
     src.add_argument("--source", help="live skin URL (sim://, hid://, usb://, replay://)")
     parser.add_argument("--labels", default=None, help="with --source: comma-separated labels")
-    parser.add_argument("--shots", type=int, default=5, help="with --source: touches per label")
+    parser.add_argument("--shots", type=COUNT, default=5, help="with --source: touches per label")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--add", action="store_true", help="add the shots' classes to the known ones")
     mode.add_argument("--replace", action="store_true",
@@ -44,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--features", choices=("hidden", "embedding"), default="hidden",
                         help="fit on the hidden layer of the trained head (default) or the "
                              "encoder output")
-    parser.add_argument("--memory-from", default=None,
+    parser.add_argument("--memory-from", default=None, type=InputPath(),
                         help="labelled dataset of the known classes (the parent's training "
                              "split), for a bundle that carries no class memory: computed once "
                              "and kept (a cache keyed by both files' digests; every bundle "
@@ -60,14 +62,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--drift-only", action="store_true",
                         help="with --drift: change only the normalizer and gate, keep the head")
     parser.add_argument("--install", nargs="?", const="", default=None, metavar="PATH",
+                        type=OutputFile(replace=True),
                         help="also replace the daemon's model file atomically (PATH, else the "
                              "'model' of --daemon-config) and ask a running daemon to reload")
-    parser.add_argument("--daemon-config", default=None, metavar="FILE.toml",
+    parser.add_argument("--daemon-config", default=None, metavar="FILE.toml", type=InputPath(),
                         help="the daemon's settings file (its 'model' and 'socket')")
     parser.add_argument("--socket", default=None,
                         help="with --install: the daemon's socket (default: its config's, "
                              "else the daemon's default)")
-    parser.add_argument("--timeout", type=float, default=30.0,
+    parser.add_argument("--timeout", type=SECONDS, default=30.0,
                         help="with --source: seconds to wait for each touch")
     parser.add_argument("--force", action="store_true",
                         help="overwrite --out if it exists, and write a new bundle even when "
@@ -145,9 +148,10 @@ def _capture(args: argparse.Namespace, parent: bytes) -> Any:
 
     if not args.labels:
         raise ConfigError("--source needs --labels a,b,...")
-    labels = [s.strip() for s in args.labels.split(",") if s.strip()]
-    if args.shots < 1:
-        raise ConfigError(f"--shots must be >= 1, got {args.shots}")
+    labels = [s.strip() for s in args.labels.split(",")]
+    if not all(labels) or len(set(labels)) != len(labels):
+        raise ConfigError(f"--labels {args.labels!r}: every label must be named once "
+                          "(no empty or repeated names)")
     meta = Bundle.from_bytes(parent).metadata
     interactive = sys.stdin.isatty()
     with open_sensor(args.source) as skin:
@@ -193,21 +197,22 @@ def run(args: argparse.Namespace) -> int:
     from tactedge.recalibrate import Options, recalibrate
     from tactedge.recalibrate.core import Mode
     from tactedge.recalibrate.writer import write_bundle
-    from tactedge.runtime.bundle import default_model_path
+    from tactedge.runtime.bundle import Bundle, default_model_path
 
     parent_path = Path(args.model) if args.model else default_model_path()
     out = Path(args.out)
     if out.exists() and out.resolve() == parent_path.resolve():
         raise RecalibrationError(f"--out {out} is the parent bundle; it is never modified")
-    if out.exists() and not args.force:
-        raise ConfigError(f"{out} exists (use --force to replace it)")
     if (args.socket or args.daemon_config) and args.install is None:
         raise ConfigError("--socket and --daemon-config go with --install")
     install = _install_target(args) if args.install is not None else None
+    if install is not None:  # also a path from --daemon-config: the same rule, before the work
+        check_output_file(install[0], True, "--install")
     try:
         parent = parent_path.read_bytes()
     except OSError as exc:
         raise RecalibrationError(f"cannot read the parent bundle {parent_path}: {exc}") from exc
+    Bundle.from_bytes(parent, path=parent_path)  # refused now, under the user's name for it
     shots = _shots_from_data(args.data) if args.data else _capture(args, parent)
     mode: Mode = "add" if args.add else "replace" if args.replace else "fresh"
     if args.drift_only and args.drift == "none":
