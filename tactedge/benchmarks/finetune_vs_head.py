@@ -312,13 +312,19 @@ def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
                           f"{scenario} k={k}")
             bundles: dict[str, bytes] = {"base": parent}
             k_rows = []
+            # accept_worse and drift_today: this comparison measures each arm's fit as it
+            # comes out (scored on held-out windows below); whether recalibrate would write
+            # it against its parent is recalibration_days.py's question
+            def opts_of(**kw: Any) -> Options:
+                return Options(accept_worse=True, drift_today=True, **kw)
+
             arms: list[tuple[str, Any]] = (
-                [("head-only logreg", Options(mode="add", method="logreg")),
-                 ("head-only prototype", Options(mode="add", method="prototype"))]
+                [("head-only logreg", opts_of(mode="add", method="logreg")),
+                 ("head-only prototype", opts_of(mode="add", method="prototype"))]
                 if scenario == "new" else
-                [("head-only offsets+scales", Options(mode="replace", drift="auto",
+                [("head-only offsets+scales", opts_of(mode="replace", drift="auto",
                                                       fit_head=False)),
-                 ("head-only offsets+scales+head", Options(mode="replace", drift="auto"))])
+                 ("head-only offsets+scales+head", opts_of(mode="replace", drift="auto"))])
             for arm, opts in arms:
                 t = _clock()
                 r = recalibrate(parent, shots, opts)
