@@ -282,6 +282,12 @@ def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
     from tactedge.runtime.bundle import Bundle
     from tactedge.train.run import read_config
 
+    def opts_of(**kw: Any) -> Options:
+        # accept_worse and drift_today: this comparison measures each arm's fit as it comes
+        # out (scored on held-out windows below); whether recalibrate would write it against
+        # its parent is recalibration_days.py's question
+        return Options(accept_worse=True, drift_today=True, **kw)
+
     say = log or (lambda row: None)
     parent = bundle.read_bytes()
     pmeta = Bundle.from_bytes(parent).metadata
@@ -312,12 +318,6 @@ def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
                           f"{scenario} k={k}")
             bundles: dict[str, bytes] = {"base": parent}
             k_rows = []
-            # accept_worse and drift_today: this comparison measures each arm's fit as it
-            # comes out (scored on held-out windows below); whether recalibrate would write
-            # it against its parent is recalibration_days.py's question
-            def opts_of(**kw: Any) -> Options:
-                return Options(accept_worse=True, drift_today=True, **kw)
-
             arms: list[tuple[str, Any]] = (
                 [("head-only logreg", opts_of(mode="add", method="logreg")),
                  ("head-only prototype", opts_of(mode="add", method="prototype"))]
