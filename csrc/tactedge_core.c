@@ -1,6 +1,6 @@
 /*
  * tactedge C preprocessing core. Semantics are defined by, and tested against,
- * the numpy twin in tactedge/_preprocess_ref.py; keep the two in step.
+ * the numpy twin in tactedge/preprocess/reference.py; keep the two in step.
  *
  * Non-finite policy (both modes): NaN -> 0, +Inf -> +clip, -Inf -> -clip, and
  * every such input value is counted. Fixed mode repeats the numpy reference's
@@ -436,7 +436,7 @@ int64_t te_softmax(float *z, int64_t rows, int64_t k, int64_t *argmax) {
  * frames (one drift for all of them), so the dtype is switched on once per run and
  * the loops vectorize across taxels with no per-frame overhead; the windower calls
  * it one frame at a time, fused with the conversion it does anyway. The order of
- * every float operation is tactedge/_baseline_ref.py's. */
+ * every float operation is tactedge/preprocess/baseline_reference.py's. */
 static void tracker_block(te_tracker *tr);
 
 #define TE_TRACK_RUN(T_, ACC_, CAST_)                                                  \

@@ -3,7 +3,7 @@
  * statistics.
  *
  * C99, libc/libm only. The core never allocates: every buffer (ring, output,
- * scratch, accumulators) is owned by the Python wrapper (tactedge/preprocess.py)
+ * scratch, accumulators) is owned by the Python wrapper (tactedge/preprocess/__init__.py)
  * and handed in by pointer, so lifetimes are numpy's and a failed call leaves
  * nothing behind. Functions return TE_OK (0) or a negative te_status; counting
  * functions return a count (>= 0) or a negative te_status.
@@ -72,7 +72,7 @@ typedef struct {
     int32_t magic;
 } te_windower;
 
-/* Per-taxel no-contact baseline tracker (semantics: tactedge/_baseline_ref.py).
+/* Per-taxel no-contact baseline tracker (semantics: tactedge/preprocess/baseline_reference.py).
  * Every array is [taxels], owned by the wrapper: reference, offset and inv_scale are
  * read; baseline, iacc / acc (the block's running sums of integer and of float32
  * frames) and drift (float32(baseline - reference), what each frame has removed) are

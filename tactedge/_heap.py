@@ -11,7 +11,7 @@ Two opposite needs, one per side of the project:
   Zen 4 EPYC VM. With mmap off and the heap never trimmed, freed blocks are
   reused as they are: the same epoch in 22 s instead of 37–41 s, bit for bit the
   same weights, for about 50 % more peak RSS (the heap keeps its high-water
-  mark). ``scripts/bench_heap.py`` measures it per method side by side.
+  mark). ``bench/heap.py`` measures it per method side by side.
   ``TACTEDGE_KEEP_FREED_MEMORY=0`` leaves glibc's defaults alone.
 * **The daemon gives freed memory back** (:func:`trim`) after a reload, so that
   a long-running process does not keep the high-water mark of two models.

@@ -6,8 +6,8 @@ import signal
 import pytest
 from hypothesis import HealthCheck, settings
 
-from tactedge import _preprocess_ref as ref
 from tactedge import preprocess as pp
+from tactedge.preprocess import reference as ref
 
 # Tests never depend on timing: no hypothesis deadlines, and a fixed profile so CI is repeatable.
 settings.register_profile(

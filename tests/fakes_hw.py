@@ -20,7 +20,7 @@ import errno
 from collections import deque
 from typing import Any
 
-from tactedge.protocol import DeviceInfo
+from tactedge.wire.decoder import DeviceInfo
 
 
 class FakeClock:

@@ -39,7 +39,7 @@ def _cpu_doc(total: float, skin: float) -> dict[str, object]:
 
 
 def test_the_cpu_line_never_prints_a_negative_share() -> None:
-    from tactedge.benchmarks.daemon import _cpu_line
+    from tactedge.bench.daemon import _cpu_line
 
     # measured on a Zen 5 EPYC: the skin alone (its own process) above the whole daemon
     line = _cpu_line(_cpu_doc(0.0389, 0.0477), "ok")

@@ -1,4 +1,4 @@
-"""Head-only recalibration against full fine-tuning (tactedge/benchmarks/finetune_vs_head.py):
+"""Head-only recalibration against full fine-tuning (bench/finetune_vs_head.py):
 the comparison runs end to end on the tiny smoke run, and its pieces do what they say."""
 
 from __future__ import annotations
@@ -7,8 +7,7 @@ import json
 
 import numpy as np
 import pytest
-
-from tactedge.benchmarks.finetune_vs_head import balanced_order
+from tactedge.bench.finetune_vs_head import balanced_order
 
 
 def test_balanced_order_draws_every_group_alike() -> None:
@@ -31,14 +30,14 @@ def test_comparison_runs_and_fine_tuning_learns(tmp_path) -> None:  # type: igno
     recognises the new materials well above chance after."""
     import torch
     from export_runs import built
-
-    from tactedge.benchmarks.finetune_vs_head import (
+    from tactedge.bench.finetune_vs_head import (
         Recipe,
         compare,
         finetune,
         main,
         standard_corpus,
     )
+
     from tactedge.train.run import load_run
 
     b = built()

@@ -9,9 +9,9 @@ import io
 import json
 
 import pytest
+from tactedge.bench.model import Variant, check_floors
+from tactedge.bench.peak import KERNELS, PEAK_VERSION, KernelRate, MeasuredPeak, measure_peak
 
-from tactedge.benchmarks.model import Variant, check_floors
-from tactedge.benchmarks.peak import KERNELS, PEAK_VERSION, KernelRate, MeasuredPeak, measure_peak
 from tactedge.errors import ConfigError
 
 _peak = pytest.importorskip("tactedge._peak")

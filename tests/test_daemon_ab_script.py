@@ -15,7 +15,7 @@ def test_the_ab_script_runs_the_daemon_from_each_tree(tmp_path: Path) -> None:
     other = tmp_path / "b"
     other.symlink_to(ROOT)  # the same code under a second name: two trees, one build
     out = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "daemon_ab.py"), "--seconds", "1.5",
+        [sys.executable, "-m", "tactedge.bench.daemon_ab", "--seconds", "1.5",
          "--rounds", "2", "--json", str(ROOT), str(other)],
         capture_output=True, text=True, check=True, timeout=240,
     )
@@ -29,7 +29,7 @@ def test_the_ab_script_runs_the_daemon_from_each_tree(tmp_path: Path) -> None:
 
 def test_the_ab_script_refuses_what_is_no_source_tree(tmp_path: Path) -> None:
     out = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "daemon_ab.py"), str(tmp_path), str(ROOT)],
+        [sys.executable, "-m", "tactedge.bench.daemon_ab", str(tmp_path), str(ROOT)],
         capture_output=True, text=True,
     )
     assert out.returncode == 2 and "is not a tactedge source tree" in out.stderr

@@ -1,23 +1,15 @@
-"""scripts/fuzz_daemon.py in a short form: random request lines of every kind from
+"""bench/fuzz_daemon.py in a short form: random request lines of every kind from
 several clients at once, against the real daemon, while a subscriber counts
 predictions. Bounded by a number of lines (a few seconds of work); the script's long
 run (``--minutes 10``) is the one reported in closing notes."""
 
 from __future__ import annotations
 
-import importlib.util
 import random
-import sys
 from pathlib import Path
 
 from runtime_bundles import write_bundle
-
-_PATH = Path(__file__).resolve().parents[1] / "scripts" / "fuzz_daemon.py"
-_spec = importlib.util.spec_from_file_location("fuzz_daemon", _PATH)
-assert _spec is not None and _spec.loader is not None
-fuzz = importlib.util.module_from_spec(_spec)
-sys.modules["fuzz_daemon"] = fuzz  # dataclasses look their module up while the class is made
-_spec.loader.exec_module(fuzz)
+from tactedge.bench import fuzz_daemon as fuzz
 
 
 def test_every_line_gets_one_reply_in_order_and_the_daemon_misses_nothing(

@@ -83,11 +83,9 @@ def test_a_training_loop_keeps_freed_memory_and_says_so_per_process() -> None:
 
 @pytest.mark.slow
 def test_the_heap_benchmark_runs_both_settings_and_finds_the_same_weights() -> None:
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parents[1] / "scripts" / "bench_heap.py"
-    out = subprocess.run([sys.executable, str(script), "--methods", "none", "--rounds", "1",
-                          "--json"], capture_output=True, text=True, check=True, timeout=300)
+    out = subprocess.run([sys.executable, "-m", "tactedge.bench.heap", "--methods", "none",
+                          "--rounds", "1", "--json"],
+                         capture_output=True, text=True, check=True, timeout=300)
     row = json.loads(out.stdout)["methods"]["none"]
     assert row["same_weights"] is True and row["recorded"] == ["kept", "returned"]
     # each setting did what it says: fewer page faults where freed blocks are kept

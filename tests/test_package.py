@@ -13,12 +13,14 @@ import pytest
 import tactedge
 
 # train/ is the only room of the package where torch may appear (export is installed as
-# tactedge.export from export/, outside this tree); __main__ runs the CLI when imported.
-TORCH_ROOMS = ("tactedge.train",)
+# tactedge.export from export/, outside this tree), with the one benchmark that times torch's
+# own training step; __main__ runs the CLI when imported.
+TORCH_ROOMS = ("tactedge.train", "tactedge.bench.pretrain_step_cost")
 # The ROS 2 node imports rclpy at its top: it is the ros extra, absent where the dev extra
 # leaves it out (outside Linux). Where rclpy is installed it is checked like the rest.
 NOT_IMPORTABLE = ("tactedge.__main__",
-                  *(("tactedge.ros.node",) if importlib.util.find_spec("rclpy") is None else ()))
+                  *(("tactedge.ros.node", "tactedge.bench.ros_bridge")
+                    if importlib.util.find_spec("rclpy") is None else ()))
 
 
 def robot_modules() -> list[str]:
@@ -35,6 +37,12 @@ def robot_modules() -> list[str]:
                 walk(os.path.join(path, m.name.rpartition(".")[2]), m.name + ".")
 
     walk(tactedge.__path__[0], "tactedge.")
+    # The benchmarks are installed as tactedge.bench from bench/, outside this tree: what
+    # `tactedge bench` dispatches runs on the robot-side install too.
+    bench = importlib.util.find_spec("tactedge.bench")
+    assert bench is not None and bench.submodule_search_locations
+    out.append("tactedge.bench")
+    walk(list(bench.submodule_search_locations)[0], "tactedge.bench.")
     return ["tactedge", *sorted(out)]
 
 
@@ -65,7 +73,7 @@ def test_robot_module_list_comes_from_the_tree() -> None:
     mods = robot_modules()
     # Spot checks that the walk descends into every room, not that the list is complete.
     for m in ("tactedge.cli", "tactedge.runtime.contact", "tactedge.commands.export",
-              "tactedge.sources.usb", "tactedge.data.format", "tactedge.benchmarks.model"):
+              "tactedge.sources.usb", "tactedge.data.format", "tactedge.bench.model"):
         assert m in mods
     assert not [m for m in mods if m.startswith("tactedge.train")]
 

@@ -10,9 +10,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from tactedge import _preprocess_ref as ref
 from tactedge import preprocess as pp
 from tactedge.errors import ConfigError
+from tactedge.preprocess import reference as ref
 
 pytestmark = pytest.mark.skipif(pp.BACKEND != "c", reason="the C core is not built")
 

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 import tactedge
-from tactedge import _preprocess_ref as ref
 from tactedge import preprocess as pp
 from tactedge.errors import ConfigError, PreprocessError
+from tactedge.preprocess import reference as ref
 
 ROOT = Path(__file__).resolve().parents[1]
 

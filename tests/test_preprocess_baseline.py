@@ -8,8 +8,9 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from tactedge import _baseline_ref, preprocess
+from tactedge import preprocess
 from tactedge.errors import ConfigError, PreprocessError
+from tactedge.preprocess import baseline_reference as _baseline_ref
 
 pytestmark = pytest.mark.skipif(preprocess.BACKEND != "c", reason="the C core is not built")
 

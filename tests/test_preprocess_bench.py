@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 
+from tactedge.bench import preprocess as bench
+
 from tactedge import preprocess as pp
-from tactedge.benchmarks import preprocess as bench
 
 
 def test_bench_preprocess_json(capsys):

@@ -10,7 +10,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from tactedge import _preprocess_ref as ref
+from tactedge.preprocess import reference as ref
 
 
 def _zscore_exact(x: np.ndarray) -> np.ndarray:

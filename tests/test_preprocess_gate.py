@@ -14,9 +14,9 @@ import os
 import numpy as np
 import pytest
 
-from tactedge import _preprocess_ref as ref
 from tactedge import preprocess as pp
 from tactedge.errors import ConfigError
+from tactedge.preprocess import reference as ref
 from tactedge.runtime.classifier import softmax
 from tactedge.runtime.contact import ContactGate
 

@@ -9,13 +9,15 @@ import numpy as np
 import pytest
 from fakes_hw import FakeClock, FakeHidBus, FakeSkin
 
-from tactedge._crc import crc32
-from tactedge._wire import CRC, HEADER
 from tactedge.data import Dataset, save_dataset
 from tactedge.errors import ConfigError, ProtocolError, SourceError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
-from tactedge.protocol import (
+from tactedge.sources._firmware import SimFirmware
+from tactedge.sources.hid import HidSource
+from tactedge.sources.replay import ReplaySource
+from tactedge.wire.crc import crc32
+from tactedge.wire.decoder import (
     RELEARN_AFTER,
     Decoder,
     DeviceInfo,
@@ -24,9 +26,7 @@ from tactedge.protocol import (
     encode_report,
     frame_bulk,
 )
-from tactedge.sources._firmware import SimFirmware
-from tactedge.sources.hid import HidSource
-from tactedge.sources.replay import ReplaySource
+from tactedge.wire.layouts import CRC, HEADER
 
 T = 16
 P = 1333
@@ -316,7 +316,7 @@ def test_an_unpinned_bulk_decoder_never_mixes_layouts_in_one_call() -> None:
     of the call), a garbage byte, then RELEARN_AFTER valid frames of another layout, all in
     one feed_stream call. The call's batch holds the old layout; the relearn waits for the
     next call, whose first report of the new layout starts the new stream."""
-    from tactedge.protocol import _FAST_MIN
+    from tactedge.wire.decoder import _FAST_MIN
 
     dec = Decoder()
     dec.feed_stream(b"".join(_bulk(s) for s in range(0, 4, 2)), 0.0)  # the layout is learnt

@@ -7,11 +7,11 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from tactedge._crc import CRC32_CHECK, crc32, crc32_batch, crc32_bitwise
 from tactedge.errors import ProtocolError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
-from tactedge.protocol import (
+from tactedge.wire.crc import CRC32_CHECK, crc32, crc32_batch, crc32_bitwise
+from tactedge.wire.decoder import (
     Command,
     Decoder,
     DeviceInfo,

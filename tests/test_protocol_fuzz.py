@@ -1,23 +1,13 @@
-"""scripts/fuzz_decoder.py in a short form, driven by hypothesis."""
+"""bench/fuzz_decoder.py in a short form, driven by hypothesis."""
 
 from __future__ import annotations
-
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from tactedge.bench import fuzz_decoder as fuzz
 
-from tactedge.protocol import Decoder
-
-_PATH = Path(__file__).resolve().parents[1] / "scripts" / "fuzz_decoder.py"
-_spec = importlib.util.spec_from_file_location("fuzz_decoder", _PATH)
-assert _spec is not None and _spec.loader is not None
-fuzz = importlib.util.module_from_spec(_spec)
-sys.modules["fuzz_decoder"] = fuzz  # dataclasses look their module up while the class is made
-_spec.loader.exec_module(fuzz)
+from tactedge.wire.decoder import Decoder
 
 
 @settings(max_examples=15)
@@ -73,7 +63,7 @@ def test_an_unpinned_bulk_decoder_takes_any_mix_of_layouts_without_raising(
     """Runs of frames of two layouts, garbage bytes and false syncs, cut anywhere: the
     decoder never raises, each call's batch holds one layout (PROTOCOL.md §9.6), and
     every frame it delivers is counted once."""
-    from tactedge.protocol import encode_report, frame_bulk
+    from tactedge.wire.decoder import encode_report, frame_bulk
 
     seq = {"a": 0, "b": 1000}
     stream = bytearray()

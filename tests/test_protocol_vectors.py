@@ -12,10 +12,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tactedge._crc import crc32
-from tactedge._wire import HEADER
 from tactedge.frame import FrameBatch
-from tactedge.protocol import Decoder, Flag, SampleFormat, encode_report, frame_bulk
+from tactedge.wire.crc import crc32
+from tactedge.wire.decoder import Decoder, Flag, SampleFormat, encode_report, frame_bulk
+from tactedge.wire.layouts import HEADER
 
 ROOT = Path(__file__).resolve().parents[1]
 VECTORS = ROOT / "firmware_protocol" / "vectors"
@@ -130,7 +130,7 @@ def test_c_header_passes_the_same_vectors(c_test: Path) -> None:
 
 
 def test_feature_report_vectors_decode() -> None:
-    from tactedge.protocol import DeviceInfo, decode_status
+    from tactedge.wire.decoder import DeviceInfo, decode_status
 
     info = DeviceInfo.decode((VECTORS / "device_info.bin").read_bytes())
     assert (info.serial, info.geometry.taxels, info.geometry.rate_hz) == ("SKIN-0042", 16, 750.0)

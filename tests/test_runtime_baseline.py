@@ -11,10 +11,10 @@ import numpy.typing as npt
 import pytest
 from runtime_bundles import ListSource, make_metadata, write_bundle
 
-from tactedge import _baseline_ref
 from tactedge.errors import BundleCorruptError, ConfigError
 from tactedge.frame import FrameBatch
 from tactedge.preprocess import Normalizer, Windower
+from tactedge.preprocess import baseline_reference as _baseline_ref
 from tactedge.runtime.baseline import BaselineTracking, make_tracker, track_frames
 from tactedge.runtime.classifier import Classifier
 from tactedge.runtime.metadata import BundleMetadata

@@ -1,22 +1,14 @@
 from __future__ import annotations
 
 import importlib.util
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "soak_daemon.py"
-
 
 def _load() -> Any:
-    spec = importlib.util.spec_from_file_location("soak_daemon", SCRIPT)
-    assert spec and spec.loader
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["soak_daemon"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return importlib.import_module("tactedge.bench.soak_daemon")
 
 
 def _status(**stream: int) -> dict[str, Any]:

@@ -116,7 +116,7 @@ def test_replay_keeps_the_original_timing_on_a_fake_clock(tmp_path: Path) -> Non
     from fakes_hw import FakeClock
 
     from tactedge.geometry import SensorGeometry
-    from tactedge.protocol import encode_report
+    from tactedge.wire.decoder import encode_report
 
     cap = CaptureWriter(tmp_path / "t.tecap", SensorGeometry(), "reports")
     for k in range(5):  # one report every 0.5 s

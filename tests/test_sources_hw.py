@@ -21,12 +21,12 @@ from tactedge.errors import (
 )
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
-from tactedge.protocol import Command, encode_command
 from tactedge.sources import open_sensor
 from tactedge.sources._firmware import SimFirmware
 from tactedge.sources._os import holders
 from tactedge.sources.hid import HidSource, enumerate_hid
 from tactedge.sources.usb import UsbSource, enumerate_usb, usb_backend
+from tactedge.wire.decoder import Command, encode_command
 
 G = SensorGeometry()
 

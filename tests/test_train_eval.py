@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tactedge.errors import ConfigError
-from tactedge.evaluate import classification_report
+from tactedge.runtime.scoring import classification_report
 
 
 def test_report_counts_and_normalizes() -> None:
@@ -33,7 +33,7 @@ def test_absent_class_has_no_accuracy_and_bad_labels_are_refused() -> None:
 
 def test_plot_writes_a_png(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
-    from tactedge.evaluate import plot_confusion
+    from tactedge.runtime.scoring import plot_confusion
 
     rep = classification_report([0, 1, 1], [0, 1, 0], ("a", "b"))
     plot_confusion(rep, ("a", "b"), tmp_path / "cm.png")

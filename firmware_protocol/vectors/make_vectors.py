@@ -22,10 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from tactedge._crc import crc32
-from tactedge._wire import CRC, HEADER
 from tactedge.geometry import SensorGeometry
-from tactedge.protocol import (
+from tactedge.wire.crc import crc32
+from tactedge.wire.decoder import (
     HID_REPORT_BYTES,
     Command,
     DeviceInfo,
@@ -38,6 +37,7 @@ from tactedge.protocol import (
     frame_bulk,
     report_size,
 )
+from tactedge.wire.layouts import CRC, HEADER
 
 HERE = Path(__file__).resolve().parent
 COUNTERS = ("reports", "frames", "crc_errors", "malformed", "wrong_layout", "relearns", "lost",

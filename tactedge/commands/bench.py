@@ -45,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.target in ("preprocess", "fusion", "daemon", "peak"):
-        module = importlib.import_module(f"tactedge.benchmarks.{args.target}")
+        module = importlib.import_module(f"tactedge.bench.{args.target}")
     else:
-        module = importlib.import_module("tactedge.benchmarks.model")
+        module = importlib.import_module("tactedge.bench.model")
     return int(module.run(args))

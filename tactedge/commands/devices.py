@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from tactedge.errors import MissingDependencyError
-    from tactedge.protocol import TEST_PID, TEST_VID
+    from tactedge.wire.decoder import TEST_PID, TEST_VID
 
     vid = None if args.any else (args.vid if args.vid is not None else TEST_VID)
     pid = None if args.any else (args.pid if args.pid is not None else TEST_PID)

@@ -125,8 +125,8 @@ def _what(scope: dict[str, Any], split: str, data: Path) -> dict[str, Any]:
 def _eval_run(run_dir: Path, args: argparse.Namespace) -> dict[str, Any]:
     from tactedge.data import load_dataset
     from tactedge.data.prepare import check_matches, normalize, supervised_labels
-    from tactedge.evaluate import classification_report
     from tactedge.preprocess import Normalizer
+    from tactedge.runtime.scoring import classification_report
     from tactedge.train.evaluate import predict_logits
     from tactedge.train.run import load_run
 
@@ -160,8 +160,8 @@ def _eval_bundle(path: Path, args: argparse.Namespace) -> dict[str, Any]:
     from tactedge.data import load_dataset
     from tactedge.data.prepare import check_matches, supervised_labels
     from tactedge.errors import GeometryMismatchError
-    from tactedge.evaluate import classification_report
     from tactedge.runtime.classifier import Classifier
+    from tactedge.runtime.scoring import classification_report
 
     clf = Classifier.load(path)
     meta = clf.metadata
@@ -227,7 +227,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         raise ConfigError(f"{target}: neither a run directory nor a bundle file")
     if args.plot:
-        from tactedge.evaluate import plot_confusion
+        from tactedge.runtime.scoring import plot_confusion
 
         plot_confusion(result, list(result["per_class_accuracy"]), Path(args.plot),
                        title=f"{result.get('method')} {result['split']}: "

@@ -136,7 +136,7 @@ def release_memory() -> None:
     of the two (the old, or a refused new one); glibc keeps the freed tens of MB in
     the process, so every reload raised the high-water RSS: 10-15 MB over the first
     reloads of the shipped model, measured. Trimming after each reload keeps RSS
-    where it was (``scripts/soak_daemon.py`` reloads four times in a soak)."""
+    where it was (``bench/soak_daemon.py`` reloads four times in a soak)."""
     gc.collect()
     trim()
 

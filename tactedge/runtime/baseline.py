@@ -39,7 +39,7 @@ from tactedge.errors import ConfigError
 from tactedge.runtime.contact import check_fit
 
 if TYPE_CHECKING:
-    from tactedge._baseline_ref import BaselineTracker
+    from tactedge.preprocess.baseline_reference import BaselineTracker
 
 __all__ = ["DEFAULTS", "MODES", "BaselineTracking", "make_tracker", "track_frames"]
 

@@ -36,10 +36,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from tactedge._preprocess_ref import frames_above
 from tactedge.errors import BundleCorruptError, BundleGeometryError, ConfigError, PreprocessError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
+from tactedge.preprocess.reference import frames_above
 from tactedge.runtime.baseline import make_tracker
 from tactedge.runtime.bundle import MAX_BATCH, Bundle
 from tactedge.runtime.contact import ContactGate

@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from tactedge._preprocess_ref import frame_means, frames_above
 from tactedge.errors import ConfigError
+from tactedge.preprocess.reference import frame_means, frames_above
 
 __all__ = ["MARGIN", "MIN_FRACTION", "PERCENTILE", "STATISTIC", "ContactGate", "check_fit"]
 

@@ -14,10 +14,9 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from tactedge._wire import device_info_problem, period_us_for
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
-from tactedge.protocol import (
+from tactedge.wire.decoder import (
     HID_REPORT_BYTES,
     DeviceInfo,
     Flag,
@@ -27,6 +26,7 @@ from tactedge.protocol import (
     frames_per_report,
     report_size,
 )
+from tactedge.wire.layouts import device_info_problem, period_us_for
 
 FrameGenerator = Callable[[int], npt.NDArray[Any]]  # n -> [n, T] raw units
 

@@ -20,7 +20,7 @@ from typing import Any, ClassVar, Literal, Self
 from tactedge.errors import DeviceDisconnectedError, SourceError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
-from tactedge.protocol import Decoder, SampleFormat
+from tactedge.wire.decoder import Decoder, SampleFormat
 
 __all__ = ["EndOfStream", "FrameSource", "SourceCounters"]
 

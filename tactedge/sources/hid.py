@@ -23,7 +23,10 @@ from tactedge.errors import (
     SourceError,
     require,
 )
-from tactedge.protocol import (
+from tactedge.sources import SourceURL
+from tactedge.sources._os import UDEV_HINT, busy_text
+from tactedge.sources.base import FrameSource, RawChunk
+from tactedge.wire.decoder import (
     HID_REPORT_BYTES,
     REPORT_INFO_BYTES,
     TEST_PID,
@@ -33,9 +36,6 @@ from tactedge.protocol import (
     encode_command,
     report_size,
 )
-from tactedge.sources import SourceURL
-from tactedge.sources._os import UDEV_HINT, busy_text
-from tactedge.sources.base import FrameSource, RawChunk
 
 __all__ = ["HidSource", "enumerate_hid"]
 

@@ -17,13 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from tactedge._wire import device_info_problem, period_us_for
 from tactedge.errors import ConfigError, SourceError
 from tactedge.geometry import SensorGeometry
-from tactedge.protocol import SampleFormat, encode_report, frames_per_report
 from tactedge.sources import SourceURL
 from tactedge.sources.base import EndOfStream, FrameSource, RawChunk
 from tactedge.sources.capture import BULK, MAGIC, read_capture
+from tactedge.wire.decoder import SampleFormat, encode_report, frames_per_report
+from tactedge.wire.layouts import device_info_problem, period_us_for
 
 __all__ = ["ReplaySource"]
 

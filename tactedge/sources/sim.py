@@ -42,10 +42,10 @@ import numpy as np
 
 from tactedge.errors import ConfigError, DeviceDisconnectedError
 from tactedge.geometry import SensorGeometry
-from tactedge.protocol import DeviceInfo, report_size
 from tactedge.sources import SourceURL
 from tactedge.sources._firmware import FrameGenerator, SimFirmware
 from tactedge.sources.base import FrameSource, RawChunk
+from tactedge.wire.decoder import DeviceInfo, report_size
 
 __all__ = ["FAULT_KINDS", "FaultPlan", "SimCounters", "SimSource"]
 

@@ -24,7 +24,10 @@ from tactedge.errors import (
     TactedgeError,
     require,
 )
-from tactedge.protocol import (
+from tactedge.sources import SourceURL
+from tactedge.sources._os import UDEV_HINT, busy_text
+from tactedge.sources.base import FrameSource, RawChunk
+from tactedge.wire.decoder import (
     REPORT_INFO,
     REPORT_INFO_BYTES,
     TEST_PID,
@@ -33,9 +36,6 @@ from tactedge.protocol import (
     DeviceInfo,
     encode_command,
 )
-from tactedge.sources import SourceURL
-from tactedge.sources._os import UDEV_HINT, busy_text
-from tactedge.sources.base import FrameSource, RawChunk
 
 __all__ = ["UsbSource", "enumerate_usb", "usb_backend"]
 

@@ -26,8 +26,8 @@ from tactedge._heap import freed_memory
 from tactedge.data.prepare import fit_normalizer, normalize, supervised_labels
 from tactedge.data.splits import Splits, make_group_splits, make_splits, split_kind
 from tactedge.errors import ConfigError, DatasetError
-from tactedge.evaluate import classification_report
 from tactedge.preprocess import Normalizer
+from tactedge.runtime.scoring import classification_report
 from tactedge.train import finetune
 from tactedge.train.augment import Augmentation, SensorAugment, augment_rng
 from tactedge.train.device import memory_layout, resolve_device, resolve_precision

@@ -5,7 +5,7 @@ One optimizer step (forward, backward, Adam) on a batch of 64 random 1000 × 16 
 background load hits every method alike. Prints ms per sample and the ratio to the
 supervised step (what one epoch costs relative to one fine-tuning epoch).
 
-    python scripts/pretrain_step_cost.py [--json]
+    python -m tactedge.bench.pretrain_step_cost [--json]
 """
 
 from __future__ import annotations

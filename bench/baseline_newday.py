@@ -1,6 +1,6 @@
 """New-day accuracy with the runtime's baseline tracking, on recordings with their idle time.
 
-    python scripts/baseline_newday.py [--model tactedge/models/default.onnx]
+    python -m tactedge.bench.baseline_newday [--model tactedge/models/default.onnx]
         [--seeds 12 13 14] [--per-class 10] [--lead-s 0 30] [--json]
 
 A dataset of ``tactedge data synth`` holds the middle of each sweep only: no frame out
@@ -31,7 +31,7 @@ from tactedge.runtime.baseline import BaselineTracking, track_frames
 from tactedge.runtime.classifier import Classifier
 
 DEFAULT_MODEL = "tactedge/models/default.onnx"
-TRAIN = {"materials": 36, "per_class": 100, "seed": 0}  # the shipped model's corpus
+TRAIN: dict[str, Any] = {"materials": 36, "per_class": 100, "seed": 0}  # the shipped model's corpus
 
 
 def recording(seed: int, per_class: int, lead_s: float, geometry: Any
@@ -48,7 +48,8 @@ def recording(seed: int, per_class: int, lead_s: float, geometry: Any
         t = np.arange(n) / rate
         hum = 0.3 * np.sin(2 * np.pi * 50 * t + rng.uniform(0, 2 * np.pi))[:, None]
         x = level[None, :] + hum + 0.7 * rng.standard_normal((n, taxels))
-        return np.clip(np.rint(x), 0, geometry.adc_max).astype(np.uint8)
+        out: np.ndarray = np.clip(np.rint(x), 0, geometry.adc_max)
+        return out.astype(np.uint8)
 
     start = (c.n_steps - length) // 2
     parts = [idle(int(lead_s * rate), offset[0])]

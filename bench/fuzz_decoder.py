@@ -1,7 +1,7 @@
 """Fuzz and benchmark the protocol decoder.
 
-    python scripts/fuzz_decoder.py                 # 1,000,000 HID reports + 200,000 bulk frames
-    python scripts/fuzz_decoder.py --reports 20000 --json
+    python -m tactedge.bench.fuzz_decoder     # 1,000,000 HID reports + 200,000 bulk frames
+    python -m tactedge.bench.fuzz_decoder --reports 20000 --json
 
 A stream of valid reports is interleaved with mutated ones (bit flips, byte
 overwrites, bursts, truncations, header tweaks: each a corrupted transmission
@@ -23,13 +23,14 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 
-from tactedge._crc import crc32_batch
-from tactedge.protocol import (
+from tactedge.wire.crc import crc32_batch
+from tactedge.wire.decoder import (
     HID_REPORT_BYTES,
     Decoder,
     SampleFormat,
@@ -173,9 +174,10 @@ def fuzz_bulk(n: int, seed: int = 0) -> FuzzResult:
                 pending += rng.integers(0, 256, int(rng.integers(1, 100)), np.uint8).tobytes()
                 res.random += 1
             if u < 0.5 and rng.random() < 0.5:
-                wire = bytearray(wire)
-                i = int(rng.integers(len(wire)))
-                wire[i] ^= int(rng.integers(1, 256))
+                flipped = bytearray(wire)
+                i = int(rng.integers(len(flipped)))
+                flipped[i] ^= int(rng.integers(1, 256))
+                wire = bytes(flipped)
                 res.corrupt += 1
                 trailing += 1
                 leading += res.valid == 0
@@ -220,13 +222,14 @@ def bench(reports: int = 100_000, rate_hz: float = 750.0) -> dict[str, Any]:
     reps = [stream.next()[1] for _ in range(reports)]
     bulk = b"".join(frame_bulk(r[:SIZE]) for r in reps)
     out: dict[str, Any] = {"sensor_rate_hz": rate_hz, "reports": reports, "frames": reports * FPR}
-    for name, run in (
+    runs: tuple[tuple[str, Callable[[Decoder], object]], ...] = (
         ("hid", lambda d: [d.feed_reports(reps[i : i + 64], 0.0) for i in range(0, reports, 64)]),
         # a real-time reader gets one report per read: the per-report path, batch of one
         ("hid_one_by_one", lambda d: [d.feed_reports([r], 0.0) for r in reps]),
         ("bulk", lambda d: [d.feed_stream(bulk[i : i + 4096], 0.0)
                             for i in range(0, len(bulk), 4096)]),
-    ):
+    )
+    for name, run in runs:
         best, best_wall = float("inf"), float("inf")
         for _ in range(3):
             dec = Decoder(T)

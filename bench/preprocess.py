@@ -51,8 +51,8 @@ def _time_all(
 
 
 def _backends() -> dict[str, Any]:
-    from tactedge import _preprocess_ref as ref
     from tactedge import preprocess as pp
+    from tactedge.preprocess import reference as ref
 
     out: dict[str, Any] = {"numpy": ref}
     if pp.BACKEND == "c":

@@ -1,6 +1,6 @@
 """The daemon's real-time latency, two source trees side by side (A/B), in one run.
 
-    python scripts/daemon_ab.py [--seconds 60] [--rounds 3] [--json] TREE_A TREE_B
+    python -m tactedge.bench.daemon_ab [--seconds 60] [--rounds 3] [--json] TREE_A TREE_B
 
 Each TREE is a tactedge checkout with its C core built in place (``pip install -e .``
 there, or ``git worktree add /tmp/old <commit>`` and a build). Rounds alternate the
@@ -25,8 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from tactedge.benchmarks import daemon as bench
+from tactedge.bench import daemon as bench
 
 URL = f"sim://?rate={bench.RATE}&seed=1&material=5"
 
@@ -66,8 +65,8 @@ def _summary(rec: dict[str, list[float]]) -> dict[str, Any]:
 
 
 def measure(trees: list[Path], seconds: float, rounds: int) -> dict[str, Any]:
-    pool = {str(t): {k: [] for k in ("e2e", "inf", "int", "idle", "cpu", "wall")}
-            for t in trees}
+    keys = ("e2e", "inf", "int", "idle", "cpu", "wall")
+    pool: dict[str, dict[str, list[float]]] = {str(t): {k: [] for k in keys} for t in trees}
     loads = [round(os.getloadavg()[0], 2)]
     here = Path.cwd()
     with tempfile.TemporaryDirectory(prefix="tactedge-ab-") as tmp:

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Soak the daemon: a faulty simulated skin, unruly clients, bad reloads; then account.
 
-    python scripts/soak_daemon.py --minutes 30 [--json] [--workdir DIR]
+    python -m tactedge.bench.soak_daemon --minutes 30 [--json] [--workdir DIR]
 
 Runs the real ``tactedge daemon`` process on ``sim://`` in real time with a
 fault mix (dropped and corrupted reports, the skin unplugged and replugged about

@@ -1,6 +1,6 @@
 """Where the daemon's per-window overhead goes, and the floor this machine puts under it.
 
-    python scripts/daemon_floor.py [--seconds 40] [--json]
+    python -m tactedge.bench.daemon_floor [--seconds 40] [--json]
 
 Three measurements, one after the other, each of ``--seconds``:
 
@@ -35,9 +35,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tactedge.bench import daemon as bench
 
 from tactedge._machine import cpu_label
-from tactedge.benchmarks import daemon as bench
 
 URL = "sim://?rate=750&seed=1&material=5"
 

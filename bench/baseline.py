@@ -1,6 +1,6 @@
 """What baseline tracking adds to the windower, side by side in one run.
 
-    python scripts/bench_baseline.py [--seconds 20] [--repeats 15] [--json]
+    python -m tactedge.bench.baseline [--seconds 20] [--repeats 15] [--json]
 
 The same recording (uint8, 4×4 taxels at 750 Hz: idle stretches, presses, a level
 step) is pushed in the chunk sizes a daemon meets (1, 8, 64 and 750 frames) through
@@ -25,8 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from tactedge import _baseline_ref, preprocess
+from tactedge import preprocess
 from tactedge._machine import cpu_label
+from tactedge.preprocess import baseline_reference as _baseline_ref
 
 L, S, T, RATE = 1000, 250, 16, 750
 CHUNKS = (1, 8, 64, 750)
@@ -43,7 +44,8 @@ def recording(seconds: float, seed: int = 0) -> np.ndarray:
     for a in range(0, n, 3 * RATE):  # a 2 s press every 3 s
         level[a + RATE : a + 3 * RATE] += 60.0
     level[n // 2 :] += 5.0
-    return np.clip(np.rint(level + rng.normal(0, 0.7, (n, T))), 0, 255).astype(np.uint8)
+    out: np.ndarray = np.clip(np.rint(level + rng.normal(0, 0.7, (n, T))), 0, 255)
+    return out.astype(np.uint8)
 
 
 def _pusher(x: np.ndarray, chunk: int, tracked: bool, backend: Any) -> Callable[[], int]:

@@ -17,7 +17,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import numpy.typing as npt
 
-from tactedge._wire import (
+from tactedge.errors import ConfigError
+from tactedge.frame import FrameBatch
+from tactedge.wire.layouts import (
     BULK_PREFIX,
     CRC,
     HEADER,
@@ -50,8 +52,6 @@ from tactedge._wire import (
     report_size,
     unpack_samples,
 )
-from tactedge.errors import ConfigError
-from tactedge.frame import FrameBatch
 
 __all__ = [
     "HID_REPORT_BYTES", "MAX_REPORT_BYTES", "PROTOCOL_VERSION", "REPORT_COMMAND", "REPORT_FRAMES",

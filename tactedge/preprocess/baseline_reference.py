@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tactedge._preprocess_ref import as_frames
 from tactedge.errors import ConfigError
+from tactedge.preprocess.reference import as_frames
 
 __all__ = ["BaselineTracker", "tracker_constants"]
 

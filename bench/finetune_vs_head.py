@@ -1,7 +1,7 @@
 """Error against run time: head-only recalibration on the robot against full fine-tuning of
 the whole network in torch on the workstation, on the same k-shot data.
 
-``python -m tactedge.benchmarks.finetune_vs_head --run RUN_DIR --bundle BASE.onnx``
+``python -m tactedge.bench.finetune_vs_head --run RUN_DIR --bundle BASE.onnx``
 (``docs/recalibration.md`` quotes its output). ``RUN_DIR`` is the base's torch run
 (``tactedge train``), ``BASE.onnx`` its int8 export (``tactedge export``, which writes the
 class memory). Two scenarios, k shots per class for each k:
@@ -42,9 +42,9 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from tactedge.bench.recalibration import _accuracy, _latency, _subset, _windows
 
 from tactedge._machine import cpu_label
-from tactedge.benchmarks.recalibration import _accuracy, _latency, _subset, _windows
 
 __all__ = ["KS", "Corpus", "Recipe", "balanced_order", "choose_recipe", "compare", "finetune",
            "main", "merge", "standard_corpus", "tables"]
@@ -198,9 +198,10 @@ def _export(run_dir: Path, model: Any, names: tuple[str, ...], data_path: Path,
             train: I64, test: I64, out: Path, note: dict[str, Any]) -> dict[str, Any]:
     """``model`` as a run folder over ``data_path`` (split: ``train`` / ``test``), exported
     by the export command's own pipeline to the int8 bundle ``out``."""
+    from tactedge.export.pipeline import ExportOptions, export_run
+
     from tactedge.data.splits import Splits
     from tactedge.errors import VerificationError
-    from tactedge.export.pipeline import ExportOptions, export_run
     from tactedge.train.run import read_config, save_run
 
     config = {k: v for k, v in read_config(run_dir).items()
@@ -555,7 +556,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tactedge.benchmarks.finetune_vs_head",
+    ap = argparse.ArgumentParser(prog="python -m tactedge.bench.finetune_vs_head",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", help="the base's torch run (tactedge train)")
     ap.add_argument("--bundle", help="its int8 bundle (tactedge export; carries class memory)")

@@ -1,6 +1,6 @@
 """Training with freed memory kept against glibc's defaults, side by side, per method.
 
-    python scripts/bench_heap.py [--epochs 1] [--rounds 2] [--json]
+    python -m tactedge.bench.heap [--epochs 1] [--rounds 2] [--json]
 
 For each of the supervised run (``tactedge train``, the "none" of Table II) and the
 three pretraining methods, the same short run on a small synthetic skin twice per

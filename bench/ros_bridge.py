@@ -1,8 +1,8 @@
 """``tactedge ros`` measured against the daemon's own socket, side by side in one run.
 
-    python scripts/bench_ros_bridge.py latency --seconds 120   # overhead and CPU
-    python scripts/bench_ros_bridge.py soak --seconds 600 --restarts 10
-    python scripts/bench_ros_bridge.py unplug --unplugs 5
+    python -m tactedge.bench.ros_bridge latency --seconds 120   # overhead and CPU
+    python -m tactedge.bench.ros_bridge soak --seconds 600 --restarts 10
+    python -m tactedge.bench.ros_bridge unplug --unplugs 5
 
 One daemon on a real-time ``sim://`` skin (750 Hz, stride 75 by default) and one bridge,
 as processes; a socket client (``DaemonClient``, its own process) and, in this one, a
@@ -247,7 +247,7 @@ def main() -> int:
                      "p99": pct(list(ros_lat.values()), 99)}
     out["p99_beyond_socket_ms"] = out["ros_ms"]["p99"] - out["socket_ms"]["p99"]
     out["paired_diff_ms"] = {"n": len(diff), "p50": pct(diff, 50), "p99": pct(diff, 99)}
-    per_daemon = []
+    per_daemon: list[dict[str, Any]] = []
     for pid in pids:
         ros_seqs = sorted(s for p, s in ros_lat if p == pid)
         sock_seqs = sorted(s for p, s in sock_lat if p == pid)

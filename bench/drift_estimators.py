@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Variants of the drift refit's estimator, compared away from the goal's data set.
 
-    python scripts/drift_estimators.py            # about 3 min on 2 shared cores
+    python -m tactedge.bench.drift_estimators            # about 3 min on 2 shared cores
 
 ``--drift auto`` (tactedge/recalibrate/drift.py) takes each taxel's new scale as the
 median over the recorded classes of the ratio of the recording's within-window spread
@@ -25,8 +25,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-
-from tactedge.benchmarks.recalibration import (
+from tactedge.bench.recalibration import (
     _accuracy_under,
     _subset,
     _windows,
@@ -36,6 +35,7 @@ from tactedge.benchmarks.recalibration import (
     same_day_split,
     second_skin,
 )
+
 from tactedge.data.splits import make_splits
 from tactedge.data.synth import synthesize
 from tactedge.runtime.bundle import Bundle, default_model_path
@@ -60,7 +60,8 @@ def refit(norm: dict[str, Any], memory: Any, raw: npt.NDArray[Any], labels: npt.
     ratio = np.where((ratio > 0.25) & (ratio < 4), ratio, 1.0)
     new_sc = sc * ratio
     pick = np.median if variant == "median offsets" else np.mean
-    return _with(norm, pick(r - new_sc * lv, axis=0), new_sc)
+    out: dict[str, Any] = _with(norm, pick(r - new_sc * lv, axis=0), new_sc)
+    return out
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""Recalibration figures, reproducible: ``python -m tactedge.benchmarks.recalibration``.
+"""Recalibration figures, reproducible: ``python -m tactedge.bench.recalibration``.
 
 Everything in one run on the synthetic skin and the shipped model (``docs/recalibration.md``
 quotes its output):
@@ -604,7 +604,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tactedge.benchmarks.recalibration")
+    ap = argparse.ArgumentParser(prog="python -m tactedge.bench.recalibration")
     ap.add_argument("--parts", default="goal,design,new,drift")
     ap.add_argument("--geometry-bundle", default=None, help="another grid's int8 bundle")
     ap.add_argument("--repeats", type=int, default=200)

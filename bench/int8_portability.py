@@ -2,7 +2,7 @@
 """How far an int8 bundle's logits on this CPU are from the int8 model it encodes, and
 from fp32: the check for CPUs whose int8 kernels saturate (``docs/export.md``).
 
-    python scripts/int8_portability.py --data synth.tedata FP32.onnx INT8.onnx [INT8.onnx ...]
+    python -m tactedge.bench.int8_portability --data synth.tedata FP32.onnx INT8.onnx [...]
 
 For each int8 bundle, on the fp32 bundle's test split (rebuilt from its provenance,
 as ``tactedge eval`` does; give bundles of one run): onnxruntime's fused int8 kernels
@@ -23,6 +23,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnxruntime as ort
@@ -66,12 +67,13 @@ def main() -> int:
     labels, _ = supervised_labels(ds)
     ref = Classifier.load(args.fp32)
     test, _, _ = _test_indices_from_provenance(ref.metadata.provenance, labels,
-                                               len(ds.class_names))
+                                               len(ds.class_names), ds.provenance)
     n, length = ds.samples.shape[:2]
     raw = ds.samples.reshape(n, length, -1)[test]
     x = ref._prepare(ref._serving, raw).reshape(len(test), 1, length, -1)
     fp32 = _logits(args.fp32, x, True)
-    out = {"cpu": cpu_label(), "probe": probe_value(), "saturates": u8s8_saturates(),
+    out: dict[str, Any] = {
+           "cpu": cpu_label(), "probe": probe_value(), "saturates": u8s8_saturates(),
            "fp32_accuracy": float((fp32.argmax(1) == labels[test]).mean()), "bundles": {}}
     for path in args.int8:
         kernels, exact = _logits(path, x, True), _logits(path, x, False)

@@ -1,6 +1,6 @@
 """Pretraining samples per second on 1 and 2 ranks of a sharded corpus, side by side.
 
-``python -m tactedge.benchmarks.pretrain_ranks [--shards 8 --per-shard 256 --rows 4
+``python -m tactedge.bench.pretrain_ranks [--shards 8 --per-shard 256 --rows 4
 --cols 4 --length 1000 --method ae --epochs 1 --batch 64 --rounds 2] [--json]``
 
 Writes a synthetic unlabelled corpus in shards (:func:`tactedge.data.shards.write_corpus`,
@@ -55,7 +55,7 @@ def write_synthetic_corpus(folder: Path, shards: int, per_shard: int, rows: int,
                           labels=np.full(per_shard, -1, np.int64), class_names=(),
                           geometry=geometry)
 
-    write_corpus(folder, parts(), meta={"generator": "tactedge.benchmarks.pretrain_ranks"})
+    write_corpus(folder, parts(), meta={"generator": "tactedge.bench.pretrain_ranks"})
     return folder
 
 

@@ -2,7 +2,7 @@
 
 Everything here is pure layout: constants, sample packing, and the encoders the
 sim firmware emulator and the golden-vector generator use. Decoding a stream
-(sequence logic, resynchronisation, counters) is :class:`tactedge.protocol.Decoder`.
+(sequence logic, resynchronisation, counters) is :class:`tactedge.wire.decoder.Decoder`.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ from enum import IntEnum, IntFlag
 import numpy as np
 import numpy.typing as npt
 
-from tactedge._crc import crc32
 from tactedge.errors import ConfigError, ProtocolError
 from tactedge.geometry import SensorGeometry
+from tactedge.wire.crc import crc32
 
 PROTOCOL_VERSION = 1
 TEST_VID = 0x1209  # pid.codes open VID

@@ -450,7 +450,7 @@ class Windower:
         self.frame_threshold = frame_threshold
         if tracker is not None and getattr(tracker, "taxels", None) != self.taxels:
             raise ConfigError(f"tracker must be a BaselineTracker of {self.taxels} taxels")
-        # Frames go through the tracker before the ring (tactedge._baseline_ref).
+        # Frames go through the tracker before the ring (tactedge.preprocess.baseline_reference).
         self.tracker = tracker
         self._count = 0
         self._last_gap = 0

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Fuzz the daemon's socket protocol: random request lines from several clients at once.
 
-    python scripts/fuzz_daemon.py --minutes 10 [--clients 6] [--seed 1] [--json]
+    python -m tactedge.bench.fuzz_daemon --minutes 10 [--clients 6] [--seed 1] [--json]
 
 Runs the real ``tactedge daemon`` (a real-time ``sim://`` skin, ``--models-dir`` set)
 and, round after round, connects ``--clients`` clients that each send a few hundred
@@ -37,6 +37,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -107,7 +108,7 @@ def make_line(rng: random.Random, n: int, models: list[str]) -> tuple[bytes, Any
     none). ``n`` makes each valid id unique."""
     pick = rng.random()
     if pick < 0.2:  # junk: never an id
-        return rng.choice([
+        junk: list[Callable[[], bytes]] = [
             lambda: b"",
             lambda: b"   \t",
             lambda: bytes(rng.randrange(256) for _ in range(rng.randint(1, 200))).replace(
@@ -120,7 +121,8 @@ def make_line(rng: random.Random, n: int, models: list[str]) -> tuple[bytes, Any
             lambda: b"status {",
             lambda: b"reload 5",
             lambda: rng.choice(["status", "reload", "subscribe", "bogus", "STATUS"]).encode(),
-        ])(), None
+        ]
+        return rng.choice(junk)(), None
     kind: Any = rng.choice(KINDS) if rng.random() < 0.85 else _value(rng, models)
     args = _args(rng, kind, models)
     r = rng.random()

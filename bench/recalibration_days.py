@@ -1,4 +1,4 @@
-"""Recalibration on days the model never saw: ``python -m tactedge.benchmarks.recalibration_days``.
+"""Recalibration on days the model never saw: ``python -m tactedge.bench.recalibration_days``.
 
 The protocol of issue 26's goals, on the synthetic skin and the shipped model, in one run:
 

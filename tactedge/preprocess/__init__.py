@@ -3,7 +3,7 @@
 This is the one module that talks to ``tactedge._core`` (cffi). It checks every
 return code, turns failures into :mod:`tactedge.errors` exceptions, and owns
 every buffer it hands to C (ring, outputs, accumulators are numpy arrays).
-Semantics are those of the numpy twin, :mod:`tactedge._preprocess_ref`, which
+Semantics are those of the numpy twin, :mod:`tactedge.preprocess.reference`, which
 the tests hold the C path to.
 
 ``BACKEND`` says which path is live: ``"c"`` (the default) or ``"numpy"``, the
@@ -30,10 +30,10 @@ from typing import Any, cast
 import numpy as np
 from numpy.typing import NDArray
 
-from tactedge import _baseline_ref
-from tactedge import _preprocess_ref as _ref
-from tactedge._preprocess_ref import Windows, frame_means, frames_above
 from tactedge.errors import PreprocessError
+from tactedge.preprocess import baseline_reference as _baseline_ref
+from tactedge.preprocess import reference as _ref
+from tactedge.preprocess.reference import Windows, frame_means, frames_above
 
 F32 = NDArray[np.float32]
 _F32 = np.dtype(np.float32)
