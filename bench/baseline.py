@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from tactedge import preprocess
-from tactedge._machine import cpu_label
+from tactedge.machine import cpu_label
 from tactedge.preprocess import baseline_reference as _baseline_ref
 
 L, S, T, RATE = 1000, 250, 16, 750

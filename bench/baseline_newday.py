@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from tactedge._machine import cpu_label
 from tactedge.data import synth
+from tactedge.machine import cpu_label
 from tactedge.runtime.baseline import BaselineTracking, track_frames
 from tactedge.runtime.classifier import Classifier
 

@@ -41,8 +41,8 @@ from typing import Any
 
 import numpy as np
 
-from tactedge._machine import cpu_label
 from tactedge.errors import ConfigError
+from tactedge.machine import cpu_label
 
 __all__ = ["GOALS", "measure", "run"]
 

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 from tactedge.bench import daemon as bench
 
-from tactedge._machine import cpu_label
+from tactedge.machine import cpu_label
 
 URL = "sim://?rate=750&seed=1&material=5"
 

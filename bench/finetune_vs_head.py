@@ -44,7 +44,7 @@ import numpy as np
 import numpy.typing as npt
 from tactedge.bench.recalibration import _accuracy, _latency, _subset, _windows
 
-from tactedge._machine import cpu_label
+from tactedge.machine import cpu_label
 
 __all__ = ["KS", "Corpus", "Recipe", "balanced_order", "choose_recipe", "compare", "finetune",
            "main", "merge", "standard_corpus", "tables"]

@@ -34,10 +34,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from tactedge._machine import cpu_label
 from tactedge.data.synth import SweepStream
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
+from tactedge.machine import cpu_label
 from tactedge.runtime.classifier import Prediction
 from tactedge.runtime.fusion import DecisionFusion
 

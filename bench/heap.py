@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from tactedge._heap import KEEP_ENV
-from tactedge._machine import cpu_label
+from tactedge.machine import cpu_label
 from tactedge.runtime.integrity import file_sha256
 
 METHODS = ("none", "ae", "mae", "jepa")

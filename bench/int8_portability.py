@@ -28,10 +28,10 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from tactedge._machine import cpu_label
-from tactedge.commands.eval import _test_indices_from_provenance
 from tactedge.data import load_dataset
 from tactedge.data.prepare import supervised_labels
+from tactedge.data.splits import test_indices_from_provenance
+from tactedge.machine import cpu_label
 from tactedge.runtime.classifier import Classifier
 from tactedge.runtime.saturation import PRECISE_KEY, probe_value, u8s8_saturates
 
@@ -66,7 +66,7 @@ def main() -> int:
     ds = load_dataset(args.data)
     labels, _ = supervised_labels(ds)
     ref = Classifier.load(args.fp32)
-    test, _, _ = _test_indices_from_provenance(ref.metadata.provenance, labels,
+    test, _, _ = test_indices_from_provenance(ref.metadata.provenance, labels,
                                                len(ds.class_names), ds.provenance)
     n, length = ds.samples.shape[:2]
     raw = ds.samples.reshape(n, length, -1)[test]

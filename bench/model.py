@@ -30,7 +30,7 @@ from tactedge._atomic import atomic_file
 from tactedge.errors import ConfigError, DatasetError
 
 if TYPE_CHECKING:
-    from tactedge.bench.peak import MeasuredPeak
+    from tactedge.machine.peak import MeasuredPeak
 
 __all__ = ["Variant", "check_floors", "measure", "run"]
 
@@ -253,9 +253,8 @@ def _limits(model: bytes, peak: MeasuredPeak | None) -> dict[str, Any]:
 
 
 def _measured_peak() -> MeasuredPeak | None:
-    from tactedge.bench.peak import measure_peak
-
     from tactedge.errors import BenchmarkError
+    from tactedge.machine.peak import measure_peak
 
     try:
         return measure_peak()

@@ -28,11 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from tactedge._machine import cpu_label
 from tactedge.data import Dataset
 from tactedge.data.shards import write_corpus
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
+from tactedge.machine import cpu_label
 
 __all__ = ["main", "write_synthetic_corpus"]
 

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from tactedge._machine import cpu_label
+from tactedge.machine import cpu_label
 from tactedge.recalibrate.core import Method
 from tactedge.recalibrate.features import Features
 

@@ -58,7 +58,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tactedge._machine import cpu_label
+from tactedge.machine import cpu_label
 
 REPORTS_PER_S = 375  # 750 Hz, two frames per HID report
 FLOOD = 20  # reload requests in the flood

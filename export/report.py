@@ -6,7 +6,7 @@ printed is the one of the graph that runs, not of a formula that may drift from 
 A convolution's kernel taps that fall on its zero padding are not counted: they
 multiply nothing the input holds, so a floor that included them would be one a
 kernel skipping them could beat. :func:`peak_limits` turns MACs into the latency
-floor the measured peak (:mod:`tactedge.bench.peak`) allows; ``docs/export.md``
+floor the measured peak (:mod:`tactedge.machine.peak`) allows; ``docs/export.md``
 carries the arithmetic.
 """
 
@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from tactedge.bench.peak import MeasuredPeak
 
 from tactedge.errors import BundleCorruptError, ConfigError
+from tactedge.machine.peak import MeasuredPeak
 
 __all__ = [
     "conv_taps",

@@ -29,10 +29,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from tactedge._machine import cpu_label
 from tactedge.data import load_dataset
 from tactedge.data.prepare import normalize, supervised_labels
 from tactedge.data.splits import make_splits
+from tactedge.machine import cpu_label
 from tactedge.preprocess import Normalizer
 from tactedge.recalibrate.heads import fit_linear_head
 from tactedge.train.encoder_ckpt import load_encoder

@@ -10,9 +10,9 @@ import json
 
 import pytest
 from tactedge.bench.model import Variant, check_floors
-from tactedge.bench.peak import KERNELS, PEAK_VERSION, KernelRate, MeasuredPeak, measure_peak
 
 from tactedge.errors import ConfigError
+from tactedge.machine.peak import KERNELS, PEAK_VERSION, KernelRate, MeasuredPeak, measure_peak
 
 _peak = pytest.importorskip("tactedge._peak")
 

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tactedge._machine import cpu_model
+from tactedge.machine import cpu_model
 
 
 def test_cpu_model_reads_the_first_model_name(tmp_path: Path) -> None:
@@ -18,7 +18,7 @@ def test_cpu_model_without_cpuinfo_still_names_something(tmp_path: Path) -> None
 
 
 def test_cpu_label_names_family_model_and_the_isa_that_matters(tmp_path: Path) -> None:
-    from tactedge._machine import cpu_details, cpu_label
+    from tactedge.machine import cpu_details, cpu_label
 
     info = tmp_path / "cpuinfo"
     info.write_text("processor\t: 0\ncpu family\t: 25\nmodel\t\t: 1\nmodel name\t: AMD EPYC\n"

@@ -30,6 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge._cli_types import InputPath, OutputFile
+from tactedge.data.splits import test_indices_from_provenance
 from tactedge.runtime.integrity import file_sha256
 
 
@@ -47,37 +48,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plot", metavar="PNG", type=OutputFile(),
                         help="write the normalized confusion matrix")
     parser.add_argument("--device", default="cpu", help="torch device for a RUN_DIR (default cpu)")
-
-
-def _test_indices_from_provenance(prov: dict[str, Any], labels: npt.NDArray[np.int64],
-                                  k: int, groups: dict[str, npt.NDArray[Any]]
-                                  ) -> tuple[npt.NDArray[np.int64], str, int]:
-    from tactedge.data.splits import GROUP_PREFIX, make_group_splits, make_splits
-    from tactedge.errors import DatasetError
-
-    split = prov.get("split")
-    # The split's own seed when the bundle records it, else the training seed (the same
-    # number for runs written by ``tactedge train``).
-    seed = prov.get("split_seed")
-    if seed is None:
-        seed = prov.get("seed", 0)
-    if isinstance(split, dict):
-        if "test" in split:
-            return np.asarray(split["test"], dtype=np.int64), str(split.get("name", "?")), int(
-                split.get("seed", seed)
-            )
-        name, seed = split.get("name"), split.get("seed", seed)
-    else:
-        name = split
-    if not isinstance(name, str) or not isinstance(seed, int):
-        raise DatasetError(f"the bundle's provenance names no usable split: {split!r}")
-    if name.startswith(GROUP_PREFIX):
-        key = name[len(GROUP_PREFIX):]
-        if key not in groups:
-            raise DatasetError(f"the bundle's split holds out {key!r}, which the dataset lacks")
-        return make_group_splits(labels, groups[key], key, seed, n_classes=k).test, name, seed
-    splits = make_splits(labels, name, seed, n_classes=k)
-    return splits.test, name, seed
 
 
 def _scope(asked: str, trained_on: str | None, data: Path, same: bool | None) -> dict[str, Any]:
@@ -181,8 +151,8 @@ def _eval_bundle(path: Path, args: argparse.Namespace) -> dict[str, Any]:
     name, seed = str(prov.get("split", "?")), prov.get("split_seed", prov.get("seed"))
     test = None
     if scope["scope"] == "test":
-        test, name, seed = _test_indices_from_provenance(prov, labels, len(ds.class_names),
-                                                         ds.provenance)
+        test, name, seed = test_indices_from_provenance(prov, labels, len(ds.class_names),
+                                                        ds.provenance)
         if test.size and test.max() >= ds.samples.shape[0]:
             raise GeometryMismatchError(f"the bundle's test set indexes sample {test.max()} of "
                                         f"only {ds.samples.shape[0]}: another dataset?")

@@ -37,7 +37,8 @@ import numpy.typing as npt
 
 from tactedge.errors import ConfigError, DatasetError
 
-__all__ = ["GROUP_PREFIX", "SPLITS", "Splits", "make_group_splits", "make_splits", "split_kind"]
+__all__ = ["GROUP_PREFIX", "SPLITS", "Splits", "make_group_splits", "make_splits", "split_kind",
+           "test_indices_from_provenance"]
 
 # split name -> fraction of the non-test samples that is downstream (labelled)
 SPLITS: dict[str, float] = {"50/50": 0.5, "80/20": 0.2, "95/5": 0.05, "full": 1.0}
@@ -211,3 +212,35 @@ def make_group_splits(labels: npt.ArrayLike, groups: npt.ArrayLike, key: str, se
                                f"no {part} sample (e.g. class {missing[0]}): another key?")
     return Splits(name=GROUP_PREFIX + key, seed=int(seed),
                   **{p: v.astype(np.int64) for p, v in parts.items()})
+
+
+def test_indices_from_provenance(prov: dict[str, Any], labels: npt.NDArray[np.int64],
+                                 k: int, groups: dict[str, npt.NDArray[Any]]
+                                 ) -> tuple[npt.NDArray[np.int64], str, int]:
+    """The test indices of the split a bundle's provenance records, rebuilt on ``labels``
+    (and ``groups``, the dataset's provenance arrays, for a held-out-group split):
+    ``(test, split name, seed)``; :class:`DatasetError` when it names no usable split."""
+
+    split = prov.get("split")
+    # The split's own seed when the bundle records it, else the training seed (the same
+    # number for runs written by ``tactedge train``).
+    seed = prov.get("split_seed")
+    if seed is None:
+        seed = prov.get("seed", 0)
+    if isinstance(split, dict):
+        if "test" in split:
+            return np.asarray(split["test"], dtype=np.int64), str(split.get("name", "?")), int(
+                split.get("seed", seed)
+            )
+        name, seed = split.get("name"), split.get("seed", seed)
+    else:
+        name = split
+    if not isinstance(name, str) or not isinstance(seed, int):
+        raise DatasetError(f"the bundle's provenance names no usable split: {split!r}")
+    if name.startswith(GROUP_PREFIX):
+        key = name[len(GROUP_PREFIX):]
+        if key not in groups:
+            raise DatasetError(f"the bundle's split holds out {key!r}, which the dataset lacks")
+        return make_group_splits(labels, groups[key], key, seed, n_classes=k).test, name, seed
+    splits = make_splits(labels, name, seed, n_classes=k)
+    return splits.test, name, seed

@@ -48,8 +48,8 @@ from pathlib import Path
 from typing import Any
 
 from tactedge import table2
-from tactedge._machine import cpu_details, cpu_model, describe_cpu
 from tactedge.errors import ConfigError, DatasetError, GeometryMismatchError
+from tactedge.machine import cpu_details, cpu_model, describe_cpu
 from tactedge.train.files import write_json
 from tactedge.train.profiles import TABLE_I, Profile, get_profile
 

@@ -187,7 +187,7 @@ def train_loop(
     t_run, c_run = time.perf_counter(), time.process_time()
 
     def segment(last: int) -> dict[str, Any]:
-        from tactedge._machine import cpu_label
+        from tactedge.machine import cpu_label
 
         return {"epochs": [first, last], "cpu": cpu_label(), "freed_memory": freed_memory(),
                 "seconds": time.perf_counter() - t_run, "cpu_seconds": time.process_time() - c_run}
