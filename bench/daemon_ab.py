@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from tactedge.bench import daemon as bench
 
 URL = f"sim://?rate={bench.RATE}&seed=1&material=5"

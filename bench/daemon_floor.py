@@ -35,9 +35,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tactedge.bench import daemon as bench
 
+import tactedge.runtime.classifier as classifier
+from tactedge.bench import daemon as bench
 from tactedge.machine import cpu_label
+from tactedge.runtime.bundle import default_model_path
+from tactedge.sources import open_sensor
 
 URL = "sim://?rate=750&seed=1&material=5"
 
@@ -79,10 +82,6 @@ def stall_floor(seconds: float, interval_us: float = 3000.0) -> dict[str, Any]:
 
 
 def stages(seconds: float) -> dict[str, Any]:
-    import tactedge.runtime.classifier as classifier
-    from tactedge.runtime.bundle import default_model_path
-    from tactedge.sources import open_sensor
-
     clf = classifier.Classifier.load(default_model_path(), threads=1)
     src = open_sensor(URL, reconnect=True)
     stream = clf.stream(src, bench.STRIDE, emit_no_contact=True)

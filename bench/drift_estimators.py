@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+
 from tactedge.bench.recalibration import (
     _accuracy_under,
     _subset,
@@ -35,7 +36,6 @@ from tactedge.bench.recalibration import (
     same_day_split,
     second_skin,
 )
-
 from tactedge.data.splits import make_splits
 from tactedge.data.synth import synthesize
 from tactedge.runtime.bundle import Bundle, default_model_path

@@ -42,8 +42,8 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from tactedge.bench.recalibration import _accuracy, _latency, _subset, _windows
 
+from tactedge.bench.recalibration import _accuracy, _latency, _subset, _windows
 from tactedge.machine import cpu_label
 
 __all__ = ["KS", "Corpus", "Recipe", "balanced_order", "choose_recipe", "compare", "finetune",
@@ -198,10 +198,9 @@ def _export(run_dir: Path, model: Any, names: tuple[str, ...], data_path: Path,
             train: I64, test: I64, out: Path, note: dict[str, Any]) -> dict[str, Any]:
     """``model`` as a run folder over ``data_path`` (split: ``train`` / ``test``), exported
     by the export command's own pipeline to the int8 bundle ``out``."""
-    from tactedge.export.pipeline import ExportOptions, export_run
-
     from tactedge.data.splits import Splits
     from tactedge.errors import VerificationError
+    from tactedge.export.pipeline import ExportOptions, export_run
     from tactedge.train.run import read_config, save_run
 
     config = {k: v for k, v in read_config(run_dir).items()

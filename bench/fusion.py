@@ -34,12 +34,15 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge.data.materials import labelled_bank
 from tactedge.data.synth import SweepStream
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
 from tactedge.machine import cpu_label
-from tactedge.runtime.classifier import Prediction
+from tactedge.runtime.bundle import default_model_path
+from tactedge.runtime.classifier import Classifier, Prediction
 from tactedge.runtime.fusion import DecisionFusion
+from tactedge.sources.sim import SimSource
 
 __all__ = ["FUSE_N", "MaterialTour", "measure", "run"]
 
@@ -85,8 +88,6 @@ class _Run:
 
 
 def _collect(clf: Any, seed: int, sweeps: int, stride: int, materials: int) -> _Run:
-    from tactedge.sources.sim import SimSource
-
     order = [int(m) for m in np.random.default_rng([seed, 0xF05E]).permutation(materials)]
     tour = MaterialTour(order, sweeps, seed, clf.metadata.geometry)
     total = sweeps * materials
@@ -167,10 +168,6 @@ def _agreement(runs: list[_Run]) -> float:
 
 def measure(model: str | None = None, seeds: int = 2, sweeps: int = 10, stride: int = 75,
             materials: int | None = None, fuse: tuple[int, ...] = FUSE_N) -> dict[str, Any]:
-    from tactedge.data.materials import labelled_bank
-    from tactedge.runtime.bundle import default_model_path
-    from tactedge.runtime.classifier import Classifier
-
     if seeds < 1 or sweeps < 1 or stride < 1:
         raise ConfigError("bench fusion needs --seeds, --sweeps and --stride >= 1")
     path = str(model if model is not None else default_model_path())

@@ -42,6 +42,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tactedge.runtime.bundle import default_model_path
+
 HANG_S = 60.0  # a guard against a wedged daemon, never a timing expectation
 HANG_S_POLLS = 1200  # x 0.05 s
 MAX_LINE = 4096  # docs/daemon-protocol.md §5
@@ -345,7 +347,6 @@ def run(work: Path, *, seconds: float | None = None, rounds: int | None = None,
         progress: bool = False) -> Figures:
     """Fuzz until ``seconds`` have passed or ``rounds`` are done (one of them)."""
     if model is None:
-        from tactedge.runtime.bundle import default_model_path
 
         model = default_model_path()
     models = work / "models"

@@ -31,7 +31,9 @@ import onnxruntime as ort
 from tactedge.data import load_dataset
 from tactedge.data.prepare import supervised_labels
 from tactedge.data.splits import test_indices_from_provenance
+from tactedge.export.report import make_session
 from tactedge.machine import cpu_label
+from tactedge.runtime.bundle import Bundle
 from tactedge.runtime.classifier import Classifier
 from tactedge.runtime.saturation import PRECISE_KEY, probe_value, u8s8_saturates
 
@@ -108,10 +110,6 @@ def main() -> int:
 
 
 def _latency(paths: list[str], x: np.ndarray, rounds: int) -> dict[str, dict[str, float]]:
-    from tactedge.export.report import make_session
-
-    from tactedge.runtime.bundle import Bundle
-
     calls = {}
     for p in paths:
         b = Bundle.load(p)  # the robot's session: unfused where the kernels would saturate

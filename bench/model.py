@@ -27,7 +27,17 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge._atomic import atomic_file
-from tactedge.errors import ConfigError, DatasetError
+from tactedge.data import load_dataset
+from tactedge.data.prepare import normalize, supervised_labels
+from tactedge.data.splits import make_splits
+from tactedge.errors import BenchmarkError, ConfigError, DatasetError, require
+from tactedge.export.quantize import CALIBRATION_METHODS, QuantConfig, export_int8
+from tactedge.export.report import count_macs, interleaved_ms, make_session, peak_limits
+from tactedge.machine.peak import measure_peak
+from tactedge.preprocess import Normalizer
+from tactedge.runtime.bundle import Bundle
+from tactedge.runtime.integrity import file_sha256
+from tactedge.runtime.saturation import bundle_warnings
 
 if TYPE_CHECKING:
     from tactedge.machine.peak import MeasuredPeak
@@ -57,7 +67,6 @@ def _ort_variant(name: str, precision: str, model: bytes, note: str = "",
                  exact_int8: bool = False) -> Variant:
     """``exact_int8``: as the runtime would run it on this CPU
     (:mod:`tactedge.runtime.saturation`)."""
-    from tactedge.export.report import make_session
 
     def make(threads: int) -> Callable[[F32], F32]:
         sess = make_session(model, threads, exact_int8)
@@ -102,7 +111,6 @@ def _bind(fn: Callable[[F32], F32], x: F32) -> Callable[[], object]:
 def measure(variants: list[Variant], test_x: F32, test_y: npt.NDArray[np.int64] | None,
             repeats: int = 200, batch_repeats: int = 20) -> None:
     """Fill each variant's ``results``: accuracy, agreement, latency, throughput."""
-    from tactedge.export.report import interleaved_ms
     if len(test_x) == 0:
         raise DatasetError("no test windows to measure on")
     one = np.ascontiguousarray(test_x[:1])
@@ -142,7 +150,6 @@ def measure(variants: list[Variant], test_x: F32, test_y: npt.NDArray[np.int64] 
 def _provenance_dataset(bundle_path: Path, prov: dict[str, Any]) -> Path:
     """The dataset a bundle's provenance names (a file name and its SHA-256), looked up
     beside the bundle, then in the working directory; refused when its digest differs."""
-    from tactedge.runtime.integrity import file_sha256
 
     name = prov.get("dataset")
     if not isinstance(name, str) or not name:
@@ -168,10 +175,6 @@ def _provenance_dataset(bundle_path: Path, prov: dict[str, Any]) -> Path:
 def _test_windows_from_bundle(bundle: Any, bundle_path: Path,
                               data: str | None) -> tuple[F32, npt.NDArray[np.int64]]:
     """The bundle's test split, rebuilt from its provenance (dataset, split, seed)."""
-    from tactedge.data import load_dataset
-    from tactedge.data.prepare import normalize, supervised_labels
-    from tactedge.data.splits import make_splits
-    from tactedge.preprocess import Normalizer
 
     meta = bundle.metadata
     prov = meta.provenance
@@ -195,7 +198,6 @@ def _baseline_variants(run_dir: str, data: str | None, bundle_bytes: bytes, bund
                        ) -> tuple[list[Variant], F32, npt.NDArray[np.int64]]:
     from tactedge.export.onnx_export import build_export_module, to_onnx_bytes
     from tactedge.export.pipeline import prepare_run
-    from tactedge.export.quantize import CALIBRATION_METHODS, QuantConfig, export_int8
 
     prep = prepare_run(run_dir, data=data)
     cfg = prep.model.cfg
@@ -226,7 +228,6 @@ def _baseline_variants(run_dir: str, data: str | None, bundle_bytes: bytes, bund
     ]
     alternatives += [(f"ORT int8 taxel-major {m}", "taxel-major", QuantConfig(method=m), "")
                      for m in CALIBRATION_METHODS if m != QuantConfig().method]
-    from tactedge.runtime.saturation import bundle_warnings
 
     for name, form, qc, note in alternatives:
         int8, _ = export_int8(prep.model, form, prep.calib_x, qc)
@@ -241,8 +242,6 @@ def _baseline_variants(run_dir: str, data: str | None, bundle_bytes: bytes, bund
 
 
 def _limits(model: bytes, peak: MeasuredPeak | None) -> dict[str, Any]:
-    from tactedge.export.report import count_macs, peak_limits
-
     try:
         macs = count_macs(model)
     except ImportError:
@@ -253,9 +252,6 @@ def _limits(model: bytes, peak: MeasuredPeak | None) -> dict[str, Any]:
 
 
 def _measured_peak() -> MeasuredPeak | None:
-    from tactedge.errors import BenchmarkError
-    from tactedge.machine.peak import measure_peak
-
     try:
         return measure_peak()
     except BenchmarkError as exc:
@@ -270,7 +266,6 @@ def check_floors(variants: list[Variant], peak: MeasuredPeak, bundle_precision: 
     (:meth:`MeasuredPeak.floor_ms`), per thread count, and its p50 against it. Returns
     the variants that came out faster than their floor: each one means the floor is
     wrong (a peak measured low, or MACs miscounted)."""
-    from tactedge.export.report import count_macs
 
     def total(model: bytes) -> int | None:
         try:
@@ -302,7 +297,6 @@ def check_floors(variants: list[Variant], peak: MeasuredPeak, bundle_precision: 
 
 
 def _plot(variants: list[Variant], path: Path) -> None:
-    from tactedge.errors import require
 
     require("matplotlib", "plot", "the accuracy-latency plot")
     import matplotlib
@@ -345,8 +339,6 @@ def _ratio(variants: list[Variant], a: str, b: str) -> float | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tactedge.runtime.bundle import Bundle
-
     path = Path(args.target)
     bundle = Bundle.load(path)
     data = path.read_bytes()

@@ -27,6 +27,9 @@ from typing import Any
 
 import numpy as np
 
+from tactedge import preprocess as pp
+from tactedge.preprocess import reference as ref
+
 L, T, RATE = 1000, 16, 750
 BATCH = 64  # windows per timed push in the per-window measurement
 
@@ -51,9 +54,6 @@ def _time_all(
 
 
 def _backends() -> dict[str, Any]:
-    from tactedge import preprocess as pp
-    from tactedge.preprocess import reference as ref
-
     out: dict[str, Any] = {"numpy": ref}
     if pp.BACKEND == "c":
         out = {"c": pp, "numpy": ref}
@@ -122,8 +122,6 @@ def _ratio(res: dict[str, Any], key: str) -> float | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tactedge import preprocess as pp
-
     repeats = int(args.repeats) if getattr(args, "repeats", None) else 50
     window = bench_window(repeats)
     stream = bench_stream(max(1, repeats // 6))

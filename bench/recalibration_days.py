@@ -36,7 +36,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge.data import load_dataset, save_dataset
+from tactedge.data.synth import synthesize
+from tactedge.errors import RecalibrationError, ShotError
 from tactedge.machine import cpu_label
+from tactedge.recalibrate import Options, Shots, memory_from_dataset, recalibrate
+from tactedge.runtime.bundle import Bundle, default_model_path
+from tactedge.runtime.classifier import Classifier
+from tactedge.runtime.head import ClassMemory
 
 MODES: dict[str, dict[str, Any]] = {
     "fresh": {},
@@ -48,9 +55,6 @@ NEW = tuple(range(36, 41))  # material-37..41: no shipped model knows them
 
 
 def _dataset(work: Path, name: str, **kw: Any) -> Any:
-    from tactedge.data import load_dataset, save_dataset
-    from tactedge.data.synth import synthesize
-
     path = work / f"{name}.tds"
     if not path.exists():
         save_dataset(synthesize(**kw), path)
@@ -58,8 +62,6 @@ def _dataset(work: Path, name: str, **kw: Any) -> Any:
 
 
 def _shots(ds: Any, idx: npt.NDArray[np.int64] | None = None, source: str = "") -> Any:
-    from tactedge.recalibrate import Shots
-
     idx = np.arange(len(ds.labels)) if idx is None else idx
     raw = np.asarray(ds.samples[idx])
     return Shots(raw.reshape(len(idx), raw.shape[1], -1),
@@ -67,18 +69,12 @@ def _shots(ds: Any, idx: npt.NDArray[np.int64] | None = None, source: str = "") 
 
 
 def _accuracy(data: bytes, shots: Any) -> float:
-    from tactedge.runtime.bundle import Bundle
-    from tactedge.runtime.classifier import Classifier
-
     clf = Classifier(Bundle.from_bytes(data))
     logits, _ = clf.predict(shots.raw)
     return float((np.array(clf.class_names)[logits.argmax(1)] == np.array(shots.labels)).mean())
 
 
 def _memory(work: Path, parent: bytes) -> Any:
-    from tactedge.recalibrate import memory_from_dataset
-    from tactedge.runtime.head import ClassMemory
-
     path = work / "memory.json"
     if path.exists():
         return ClassMemory.from_dict(json.loads(path.read_text()))
@@ -89,9 +85,6 @@ def _memory(work: Path, parent: bytes) -> Any:
 
 def _run_modes(parent: bytes, shots: Any, test: Any, memory: Any, today: bool
                ) -> list[dict[str, Any]]:
-    from tactedge.errors import RecalibrationError, ShotError
-    from tactedge.recalibrate import Options, recalibrate
-
     base = _accuracy(parent, test)
     rows = []
     for name, opts in MODES.items():
@@ -141,8 +134,6 @@ def add(work: Path, parent: bytes, memory: Any) -> list[dict[str, Any]]:
     """--add of the 5 new materials; beside the memory's diagonal Gaussians (what the
     bundle carries), stored exemplars: 5 real training windows of each known class (their
     features are what a bundle would store), given as that class's shots."""
-    from tactedge.errors import RecalibrationError
-    from tactedge.recalibrate import Options, Shots, recalibrate
 
     rec = _dataset(work, "new21", materials=41, per_class=5, seed=21)
     later = _dataset(work, "new22", materials=41, per_class=10, seed=22)
@@ -244,8 +235,6 @@ def tables(result: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tactedge.runtime.bundle import default_model_path
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", default="recal-days-work", help="datasets and memory kept here")
     ap.add_argument("--model", default=None, help="parent bundle (default: the shipped one)")

@@ -59,6 +59,10 @@ from pathlib import Path
 from typing import Any
 
 from tactedge.machine import cpu_label
+from tactedge.runtime.bundle import default_model_path
+from tactedge.runtime.integrity import seal
+from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
+from tactedge.runtime.onnx_props import read_props, with_props
 
 REPORTS_PER_S = 375  # 750 Hz, two frames per HID report
 FLOOD = 20  # reload requests in the flood
@@ -71,7 +75,6 @@ RSS_GROWTH_MB = 5.0
 def make_bundles(models: Path) -> dict[str, Path]:
     """good.onnx (the shipped model), good2.onnx (a copy), corrupt.onnx (truncated),
     rate1000.onnx (the shipped model relabelled for a 1000 Hz skin, properly sealed)."""
-    from tactedge.runtime.bundle import default_model_path
 
     models.mkdir(parents=True, exist_ok=True)
     src = default_model_path()
@@ -86,10 +89,6 @@ def make_bundles(models: Path) -> dict[str, Path]:
 
 
 def _other_geometry(data: bytes) -> bytes:
-    from tactedge.runtime.integrity import seal
-    from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
-    from tactedge.runtime.onnx_props import read_props, with_props
-
     props = read_props(data)
     doc = json.loads(props[METADATA_KEY])
     doc["geometry"]["rate_hz"] = 1000.0

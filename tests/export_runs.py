@@ -55,9 +55,8 @@ def smoke_run() -> tuple[Path, Path, Path]:
 
 @functools.lru_cache(maxsize=1)
 def built() -> Built:
-    from tactedge.export.pipeline import ExportOptions, export_run
-
     from tactedge.cli import main
+    from tactedge.export.pipeline import ExportOptions, export_run
 
     root, data, run = smoke_run()
     fp32, int8 = root / "fp32.onnx", root / "int8.onnx"

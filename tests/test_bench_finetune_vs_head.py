@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+
 from tactedge.bench.finetune_vs_head import balanced_order
 
 
@@ -30,6 +31,7 @@ def test_comparison_runs_and_fine_tuning_learns(tmp_path) -> None:  # type: igno
     recognises the new materials well above chance after."""
     import torch
     from export_runs import built
+
     from tactedge.bench.finetune_vs_head import (
         Recipe,
         compare,
@@ -37,7 +39,6 @@ def test_comparison_runs_and_fine_tuning_learns(tmp_path) -> None:  # type: igno
         main,
         standard_corpus,
     )
-
     from tactedge.train.run import load_run
 
     b = built()

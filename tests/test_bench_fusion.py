@@ -5,8 +5,8 @@ import io
 import json
 
 import numpy as np
-from tactedge.bench.fusion import MaterialTour, _collect, _score_episode, _score_sweeps
 
+from tactedge.bench.fusion import MaterialTour, _collect, _score_episode, _score_sweeps
 from tactedge.cli import main
 from tactedge.data.materials import labelled_bank
 from tactedge.runtime.bundle import default_model_path

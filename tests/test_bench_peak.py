@@ -9,8 +9,8 @@ import io
 import json
 
 import pytest
-from tactedge.bench.model import Variant, check_floors
 
+from tactedge.bench.model import Variant, check_floors
 from tactedge.errors import ConfigError
 from tactedge.machine.peak import KERNELS, PEAK_VERSION, KernelRate, MeasuredPeak, measure_peak
 

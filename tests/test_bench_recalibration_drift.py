@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from tactedge.bench.recalibration import (
     DRIFT_CLASSES,
     drift_materials,
@@ -13,7 +14,6 @@ from tactedge.bench.recalibration import (
     oracle_true_skin,
     same_day_split,
 )
-
 from tactedge.data.synth import DAY_CHANGES, skin_gain_offset, synthesize
 from tactedge.errors import ConfigError
 from tactedge.preprocess import Normalizer

@@ -9,6 +9,7 @@ import random
 from pathlib import Path
 
 from runtime_bundles import write_bundle
+
 from tactedge.bench import fuzz_daemon as fuzz
 
 

@@ -7,6 +7,8 @@ import onnx
 import pytest
 import torch
 from onnx import TensorProto, helper, numpy_helper
+
+from tactedge.errors import ConfigError, ExportError
 from tactedge.export.first_layer import (
     Band,
     InputGrid,
@@ -18,8 +20,6 @@ from tactedge.export.first_layer import (
 from tactedge.export.onnx_export import build_export_module
 from tactedge.export.quantize import QuantConfig, _conv_input, _first_conv, export_int8
 from tactedge.export.report import make_session
-
-from tactedge.errors import ConfigError, ExportError
 from tactedge.train.model import build_model
 
 LENGTH, TAXELS = 60, 9

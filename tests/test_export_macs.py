@@ -8,6 +8,7 @@ import pytest
 
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
+
 from tactedge.export.report import conv_taps, count_macs  # noqa: E402
 
 

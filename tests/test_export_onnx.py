@@ -4,10 +4,10 @@ import numpy as np
 import onnx
 import pytest
 import torch
-from tactedge.export.onnx_export import build_export_module, fold_batchnorm, to_onnx_bytes
-from tactedge.export.report import count_macs, make_session
 
 from tactedge.errors import ConfigError
+from tactedge.export.onnx_export import build_export_module, fold_batchnorm, to_onnx_bytes
+from tactedge.export.report import count_macs, make_session
 from tactedge.train.model import build_model
 
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 from export_runs import LENGTH, built
-from tactedge.export.pipeline import ExportOptions, export_run, prepare_run
 
 from tactedge.errors import BundleCorruptError, DatasetError, VerificationError
+from tactedge.export.pipeline import ExportOptions, export_run, prepare_run
 from tactedge.runtime.bundle import Bundle
 from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
 

@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from tactedge.bench import preprocess as bench
-
 from tactedge import preprocess as pp
+from tactedge.bench import preprocess as bench
 
 
 def test_bench_preprocess_json(capsys):

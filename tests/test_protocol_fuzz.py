@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from tactedge.bench import fuzz_decoder as fuzz
 
+from tactedge.bench import fuzz_decoder as fuzz
 from tactedge.wire.decoder import Decoder
 
 

@@ -148,6 +148,7 @@ def test_metadata_round_trips_the_gate() -> None:
 def test_export_fits_the_gate_on_the_training_split() -> None:
     pytest.importorskip("torch")
     from export_runs import built
+
     from tactedge.export.pipeline import prepare_run
 
     b = built()

@@ -83,7 +83,6 @@ def test_pretrain_finetune_export_and_the_robot_loads_it(data: Path, tmp_path: P
                                                          capsys: pytest.CaptureFixture[str]
                                                          ) -> None:
     from tactedge.export.pipeline import ExportOptions, export_run
-
     from tactedge.runtime.classifier import Classifier
 
     enc = tmp_path / "enc"

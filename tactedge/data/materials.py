@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge.errors import ConfigError
+
 __all__ = ["FAMILIES", "WORLD_MATERIALS", "Material", "check_world_material", "labelled_bank",
            "unlabelled_bank"]
 
@@ -130,7 +132,6 @@ def check_world_material(index: int) -> Material:
     materials; ``labelled_bank(n)`` with ``n`` beyond them invents numbered ones for
     bigger synthetic datasets, which a ``sim://`` index never reaches.
     """
-    from tactedge.errors import ConfigError
 
     bank = labelled_bank(WORLD_MATERIALS)
     if not 0 <= index < WORLD_MATERIALS:

@@ -29,6 +29,8 @@ import numpy.typing as npt
 
 from tactedge.data.format import MAX_NONFINITE_FRACTION, check_nonfinite
 from tactedge.errors import DatasetError, GeometryMismatchError
+from tactedge.geometry import SensorGeometry
+from tactedge.preprocess import Normalizer, RunningStats
 
 if TYPE_CHECKING:
     from tactedge.data import Dataset
@@ -85,7 +87,6 @@ def supervised_labels(ds: Dataset) -> tuple[I64, int]:
 
 def check_matches(ds: Dataset, config: dict[str, Any]) -> None:
     """Refuse a dataset whose geometry, window length or classes disagree with a run."""
-    from tactedge.geometry import SensorGeometry
 
     want = SensorGeometry.from_dict(config["geometry"])
     g = ds.geometry
@@ -148,7 +149,6 @@ def normalizer_blocks(ds: Dataset, idx: I64, rank: int = 0, world: int = 1,
     is: a sharded fit equals the one-process fit exactly, and no process ever
     holds more than one chunk of the corpus.
     """
-    from tactedge.preprocess import RunningStats
 
     if not 0 <= rank < world or chunk < 1:
         raise DatasetError(f"rank {rank} outside a world of {world}, or chunk {chunk} < 1")
@@ -172,7 +172,6 @@ def normalizer_blocks(ds: Dataset, idx: I64, rank: int = 0, world: int = 1,
 
 def normalizer_from_blocks(ds: Dataset, blocks: Blocks) -> Normalizer:
     """The fixed-mode :class:`Normalizer` of summed :func:`normalizer_blocks`."""
-    from tactedge.preprocess import Normalizer, RunningStats
 
     counts, means, m2 = blocks
     stats = RunningStats(means.shape[1])

@@ -46,6 +46,7 @@ from tactedge.data.format import (
 )
 from tactedge.errors import DatasetError, GeometryMismatchError
 from tactedge.geometry import SensorGeometry
+from tactedge.preprocess import Normalizer, RunningStats
 
 if TYPE_CHECKING:
     from tactedge.preprocess import Normalizer
@@ -252,7 +253,6 @@ def shard_blocks(corpus: ShardedCorpus, idx: I64, shards: Iterable[int]) -> Bloc
     """Per-taxel moments ``(counts, means, m2)``, each ``float64 [shards, T]``: row ``s``
     summarises the samples of ``idx`` in shard ``s``, for the shards named (the other
     rows stay zero). Read a few MB at a time; a row depends on its shard alone."""
-    from tactedge.preprocess import RunningStats
 
     t = corpus.geometry.taxels
     counts = np.zeros((corpus.shards, t), np.float64)
@@ -275,7 +275,6 @@ def shard_blocks(corpus: ShardedCorpus, idx: I64, shards: Iterable[int]) -> Bloc
 
 def normalizer_from_shard_blocks(blocks: Blocks, adc_max: int | None) -> Normalizer:
     """The fixed-mode per-taxel :class:`Normalizer` of (summed) :func:`shard_blocks`."""
-    from tactedge.preprocess import Normalizer, RunningStats
 
     counts, means, m2 = blocks
     stats = RunningStats(means.shape[1])
