@@ -196,6 +196,7 @@ def _test_windows_from_bundle(bundle: Any, bundle_path: Path,
 def _baseline_variants(run_dir: str, data: str | None, bundle_bytes: bytes, bundle_name: str,
                        bundle_exact: bool = False,
                        ) -> tuple[list[Variant], F32, npt.NDArray[np.int64]]:
+    # torch (the train extra): only a bench given a run directory needs it
     from tactedge.export.onnx_export import build_export_module, to_onnx_bytes
     from tactedge.export.pipeline import prepare_run
 

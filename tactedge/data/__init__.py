@@ -51,6 +51,7 @@ def load_dataset(
         raise DatasetError(f"{p}: no such dataset file")
     try:
         if _is_hdf5(p):
+            # h5py (the tactmat extra), and the reader imports this package
             from tactedge.data.tactmat import read_tactmat
 
             ds = read_tactmat(p, check_hash=verify)

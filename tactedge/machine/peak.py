@@ -50,7 +50,7 @@ PRECISIONS = ("fp32", "int8")
 
 
 def _lib() -> Any:
-    try:
+    try:  # built by setup.py; where it is not, the bench says how to build it
         from tactedge import _peak
     except ImportError as exc:
         raise BenchmarkError(
