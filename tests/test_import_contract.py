@@ -34,7 +34,18 @@ def _copy(tmp: Path) -> Path:
 def test_the_tree_keeps_the_contract() -> None:
     out = _run(ROOT)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
-    assert "broken" not in out.stdout.split("Contracts:")[-1].split(",")[0]
+    assert "import cycles: 0" in out.stdout
+
+
+def test_a_cycle_hidden_in_a_function_is_found(tmp_path: Path) -> None:
+    repo = _copy(tmp_path)
+    path = repo / "tactedge" / "wire" / "crc.py"  # decoder -> layouts -> crc -> decoder
+    path.write_text(path.read_text() + "\n\ndef _loop() -> None:\n"
+                    "    from tactedge.wire import decoder  # noqa: F401\n")
+    out = _run(repo)
+    assert out.returncode != 0
+    assert "import cycle: tactedge.wire.crc <-> tactedge.wire.decoder <-> tactedge.wire.layouts" \
+        in out.stdout
 
 
 @pytest.mark.parametrize(("where", "line", "contract"), [
