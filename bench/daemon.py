@@ -122,6 +122,14 @@ def _start(tmp: Path, name: str, source: str, extra: list[str], timeout: float) 
     return d
 
 
+def _scheduling(pid: int) -> dict[str, Any]:
+    """The daemon's main thread's policy and real-time priority, read from /proc
+    (man 5 proc: stat fields 41 and 40)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    return {"policy": {0: "other", 1: "fifo", 2: "rr"}.get(int(fields[38]), fields[38]),
+            "priority": int(fields[37])}
+
+
 def _stop(d: _Daemon) -> int:
     if d.proc.poll() is None:
         d.proc.terminate()
@@ -257,17 +265,44 @@ def _sim_alone(url: str, seconds: float) -> dict[str, Any]:
     return doc
 
 
+# A competitor: one process that keeps a core busy, as a robot's controller or planner
+# does, at the default policy and nice level.
+_BUSY = "while True:\n    pass\n"
+
+
+def _competitors(n: int) -> list[subprocess.Popen[bytes]]:
+    return [subprocess.Popen([sys.executable, "-c", _BUSY], stdin=subprocess.DEVNULL)
+            for _ in range(n)]
+
+
+def _stop_competitors(procs: list[subprocess.Popen[bytes]]) -> list[float]:
+    """Stop them; each one's CPU seconds (what it took from the daemon's cores), or -1
+    for one that was no longer running."""
+    out = []
+    for p in procs:
+        out.append(_cpu_seconds(p.pid) if p.poll() is None else -1.0)
+        p.kill()
+        p.wait()
+    return out
+
+
 def measure(seconds: float = 120.0, flat_seconds: float = 10.0, model: str | None = None,
-            fuse: int = 1) -> dict[str, Any]:
+            fuse: int = 1, load: int = 0, realtime_priority: int = 0) -> dict[str, Any]:
+    """The real-time run beside ``load`` busy competitors (the daemon under SCHED_FIFO at
+    ``realtime_priority`` when not 0, as the unit runs it), then the flat-out run alone."""
     if not seconds > 0 or not flat_seconds > 0:
         raise ConfigError("bench daemon needs --seconds > 0")
     extra = [] if model is None else ["--model", model]
     if fuse > 1:
         extra += ["--fuse", str(fuse)]
+    if realtime_priority:
+        extra += ["--realtime-priority", str(realtime_priority)]
     url = f"sim://?rate={RATE}&seed=1&material=5"
     with tempfile.TemporaryDirectory(prefix="tactedge-bench-") as tmpdir:
         tmp = Path(tmpdir)
         d = _start(tmp, "rt", url, extra, timeout=30.0)
+        busy = _competitors(load)
+        t_busy = time.monotonic()
         try:
             real = _phase(d, seconds)
             real["peak_rss_mb"] = round(_status_kb(d.proc.pid, "VmHWM") / 1024, 1)
@@ -275,7 +310,11 @@ def measure(seconds: float = 120.0, flat_seconds: float = 10.0, model: str | Non
             real["forbidden_mapped"] = _forbidden_mapped(d.proc.pid)
             real["ready_s"] = round(d.ready_s or -1.0, 3)
             real["notify"] = d.notify
+            real["scheduling"] = _scheduling(d.proc.pid)
         finally:
+            cpu = _stop_competitors(busy)
+            real["competitors"] = {"n": load, "cpu_share": [
+                round(c / max(time.monotonic() - t_busy, 1e-9), 3) for c in cpu]}
             real["exit_code"] = _stop(d)
         alone = _sim_alone(url, min(seconds, 30.0))
         flat_d = _start(tmp, "max", url + "&speed=max", extra, timeout=30.0)
@@ -302,6 +341,8 @@ def measure(seconds: float = 120.0, flat_seconds: float = 10.0, model: str | Non
         "source": url,
         "stride": STRIDE,
         "fuse": fuse,
+        "load": load,
+        "realtime_priority": realtime_priority,
         "real_time": real,
         "sim_alone": alone,
         "daemon_minus_sim_cpu_share": net,
@@ -344,6 +385,10 @@ def _table(doc: dict[str, Any]) -> str:
     return "\n".join([
         f"bench daemon: {doc['source']}, stride {doc['stride']}, fuse {doc['fuse']}; "
         f"{doc['cpu']}, {doc['cores']} cores, load {doc['load_avg_1m']}",
+        f"beside {doc['load']} busy competitor(s) (CPU share "
+        f"{', '.join(f'{100 * c:.0f} %' for c in r['competitors']['cpu_share']) or '-'}); "
+        f"serving loop under {r['scheduling']['policy'].upper()}"
+        f"{' ' + str(r['scheduling']['priority']) if r['scheduling']['priority'] else ''}",
         f"real time ({r['seconds']:.0f} s, {r['events']} events, {r['classified']} classified):",
         f"  end to end        p50 {_fmt(r['e2e_ms']['p50'])}  p99 {_fmt(r['e2e_ms']['p99'])}"
         f"  (max {_fmt(r['e2e_ms']['max'])})",
@@ -376,7 +421,8 @@ def _table(doc: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     doc = measure(seconds=args.seconds, flat_seconds=max(2.0, args.seconds / 12),
-                  model=args.model, fuse=args.fuse)
+                  model=args.model, fuse=args.fuse, load=args.load,
+                  realtime_priority=args.realtime_priority)
     if args.json:
         json.dump(doc, sys.stdout, indent=2)
         print()

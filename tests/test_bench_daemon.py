@@ -46,3 +46,33 @@ def test_the_cpu_line_never_prints_a_negative_share() -> None:
     assert "-0.88" not in line and "not resolved" in line and "3.89 %" in line
     line = _cpu_line(_cpu_doc(0.0690, 0.0460), "ok")
     assert "the daemon without it 2.30 %" in line and "not resolved" not in line
+
+
+@pytest.mark.slow
+def test_bench_daemon_beside_busy_competitors_under_the_units_scheduling() -> None:
+    """--load N runs N busy processes for the real-time phase and stops them after;
+    --realtime-priority runs the daemon's serving loop under SCHED_FIFO (where this
+    process may grant it), and the report says what it ran under."""
+    import os
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = main(["bench", "daemon", "--json", "--seconds", "3", "--load", "2",
+                   "--realtime-priority", "5"])
+    assert rc == 0
+    doc = json.loads(out.getvalue())
+    rt = doc["real_time"]
+    assert doc["load"] == 2 and rt["competitors"]["n"] == 2
+    # each competitor ran through the whole phase and used CPU (how much depends on the
+    # machine's other load: not asserted)
+    assert len(rt["competitors"]["cpu_share"]) == 2
+    assert all(share > 0 for share in rt["competitors"]["cpu_share"])
+    assert rt["events"] > 0 and rt["exit_code"] == 0
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        allowed = True
+    except OSError:
+        allowed = False
+    want = {"policy": "fifo", "priority": 5} if allowed else {"policy": "other", "priority": 0}
+    assert rt["scheduling"] == want

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-from tactedge._cli_types import COUNT, SECONDS, InputPath, OutputFile
+from tactedge._cli_types import COUNT, SECONDS, InputPath, Number, OutputFile
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,6 +41,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seconds", type=SECONDS, default=120.0, help="real-time run (daemon; default 120)"
     )
     parser.add_argument("--fuse", type=COUNT, default=1, help="daemon --fuse N (daemon; default 1)")
+    parser.add_argument("--load", type=Number(lo=0, hi=256, integer=True), default=0,
+                        help="busy competitor processes beside the daemon (daemon; default 0)")
+    parser.add_argument("--realtime-priority", type=Number(lo=0, hi=99, integer=True),
+                        default=0, help="daemon --realtime-priority P, as the unit runs it "
+                                        "(daemon; default 0: off)")
 
 
 def run(args: argparse.Namespace) -> int:

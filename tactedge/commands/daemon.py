@@ -57,11 +57,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--metrics-file", metavar="PATH.prom", type=OutputFile(replace=True),
       help="write Prometheus metrics here every status period (node_exporter's textfile "
            "collector); replaced each time")
+    a("--realtime-priority", type=Number(lo=0, hi=99, integer=True),
+      help="SCHED_FIFO priority (1-99) of the serving loop and socket I/O; 0: off (default). "
+           "Needs CAP_SYS_NICE or LimitRTPRIO= (docs/daemon.md)")
+    a("--cpu-affinity", metavar="CPUS",
+      help="run the daemon on these CPUs only, e.g. 1 or 0-1,3 (default: all)")
 
 
 _FLAGS = ("source", "model", "socket", "stride", "fuse", "group", "models_dir", "log_format",
           "status_period", "client_queue", "stall_timeout", "max_clients", "threads",
-          "metrics_file")
+          "metrics_file", "realtime_priority", "cpu_affinity")
 
 
 class _JsonFormatter(logging.Formatter):

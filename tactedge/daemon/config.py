@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, cast
 
 from tactedge._cli_types import YEAR_S, check_number
+from tactedge.daemon.scheduling import parse_cpus
 from tactedge.errors import ConfigError
 
 __all__ = ["SOCKET_NAME", "DaemonConfig", "check_private_dir", "default_socket_path",
@@ -47,6 +48,8 @@ class DaemonConfig:
     max_clients: int = 32
     threads: int = 1
     metrics_file: str | None = None  # None: no Prometheus textfile
+    realtime_priority: int = 0  # SCHED_FIFO priority of the serving path; 0: off
+    cpu_affinity: str | None = None  # "0-1,3": the CPUs the daemon runs on; None: all
 
     def __post_init__(self) -> None:
         # the flags' rule (tactedge._cli_types), for values from the TOML file and the SDK
@@ -59,6 +62,9 @@ class DaemonConfig:
             check_number(name, getattr(self, name), lo=0, lo_open=True, hi=YEAR_S, unit="s")
         for name, hi in (("client_queue", 10**9), ("max_clients", 65536), ("threads", 1024)):
             check_number(name, getattr(self, name), lo=1, hi=hi, integer=True)
+        check_number("realtime_priority", self.realtime_priority, lo=0, hi=99, integer=True)
+        if self.cpu_affinity is not None:
+            parse_cpus(self.cpu_affinity)
 
     @classmethod
     def build(cls, file_values: dict[str, Any], flags: dict[str, Any]) -> DaemonConfig:

@@ -30,6 +30,7 @@ from typing import Any
 
 from tactedge._atomic import check_writable
 from tactedge._version import __version__
+from tactedge.daemon.scheduling import background
 
 __all__ = ["LATENCY_BUCKETS_S", "MetricsFile", "render"]
 
@@ -198,6 +199,7 @@ class MetricsFile:
 
     def _writer(self) -> None:
         assert self.path is not None
+        background("tactedge-metrics")
         while True:
             with self._cond:
                 while self._pending is None:

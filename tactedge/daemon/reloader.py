@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tactedge.daemon.scheduling import background
 from tactedge.errors import TactedgeError
 
 __all__ = ["MAX_ABANDONED", "MIN_INTERVAL_S", "PREPARE_TIMEOUT_S", "ReloadJob", "Reloader"]
@@ -148,6 +149,8 @@ class Reloader:
             self._thread.start()
 
     def _run(self, job: ReloadJob) -> None:
+        # a preparation's seconds of CPU never run ahead of the robot's own work
+        background("tactedge-reload")
         try:
             job.prepared = self._prepare(job.path)
         except TactedgeError as exc:

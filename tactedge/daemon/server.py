@@ -36,6 +36,7 @@ from typing import Any
 
 from tactedge.daemon import protocol
 from tactedge.daemon.config import MAX_SOCKET_PATH, private_dir
+from tactedge.daemon.scheduling import name_thread
 from tactedge.errors import ConfigError, DaemonError
 
 __all__ = ["Client", "ServerCounters", "SocketServer", "bind_socket", "check_descriptors"]
@@ -391,6 +392,7 @@ class SocketServer:
         _unlink_if(self.path, self._ident)
 
     def _loop(self) -> None:
+        name_thread("tactedge-io")
         try:
             while True:
                 if self._stop_at is not None and self._listen.fileno() != -1:

@@ -39,6 +39,7 @@ from tactedge.daemon.limits import LogBudget
 from tactedge.daemon.metrics import MetricsFile
 from tactedge.daemon.notify import Notifier
 from tactedge.daemon.reloader import Reloader, ReloadJob
+from tactedge.daemon.scheduling import pin, serve_realtime
 from tactedge.daemon.server import SocketServer, bind_socket, check_descriptors
 from tactedge.errors import BundleError, DaemonError, TactedgeError
 from tactedge.runtime.bundle import Bundle, default_model_path
@@ -239,7 +240,10 @@ class Service:
 
     def _run(self) -> int:
         check_descriptors(self.cfg.max_clients)
+        cpus = pin(self.cfg.cpu_affinity)  # first: every thread started later inherits it
         self.clf, self.source, self.stream = self._open()
+        # before the I/O thread and any reload start: they inherit it (reloads step down)
+        self.scheduling = serve_realtime(self.cfg.realtime_priority, cpus)
         self.fusion = self._fusion()
         self._hello = self._make_hello()
         path = Path(self.cfg.socket) if self.cfg.socket else default_socket_path()
@@ -611,6 +615,7 @@ class Service:
             "fuse": self.cfg.fuse,
             "predictions": self._pred_seq,
             "baseline": _baseline_status(self.stream.tracker),
+            "scheduling": self.scheduling.to_dict(),
         }
 
 

@@ -1,0 +1,150 @@
+"""Where and how urgently the daemon's serving path runs: CPU affinity and real-time priority.
+
+On a robot the daemon shares its cores with the controller and whatever else the hand
+runs. Under the default policy (SCHED_OTHER) a prediction that is ready waits behind
+those processes for its time slice, and the latency the daemon adds grows with the
+machine's load. Two settings, both off unless asked for (``daemon.toml`` or flags):
+
+- ``cpu_affinity`` (``"1"``, ``"0-1"``, ``"2,3"``): the CPUs the whole daemon may run on,
+  set before any thread starts, so every thread inherits it;
+- ``realtime_priority`` (1–99; 0 = off): SCHED_FIFO at that priority for the two threads
+  on the path from a frame to a client (the serving loop and the socket I/O thread it
+  starts). Model preparation and the metrics writer go back to SCHED_OTHER at their
+  start (:func:`background`): a reload's seconds of CPU must never run ahead of the
+  robot's own processes.
+
+A real-time thread that never blocks would starve everything below it; the serving
+loop blocks on every read of the skin. ``deploy/systemd/tactedge.service`` grants the
+priority (``LimitRTPRIO=``, with ``RestrictRealtime=no``) and bounds it
+(``LimitRTTIME=``: a thread that runs that long without blocking is stopped), and the
+kernel's real-time throttling leaves the rest of the machine a share in any case.
+
+A priority the process may not take (EPERM: no ``CAP_SYS_NICE`` and ``RLIMIT_RTPRIO``
+below it) is not fatal: the daemon serves under SCHED_OTHER, warns once, and its
+status says what it asked for and why it did not get it.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import threading
+from dataclasses import dataclass
+
+from tactedge.errors import ConfigError
+
+__all__ = ["Scheduling", "background", "name_thread", "parse_cpus", "pin", "serve_realtime"]
+
+log = logging.getLogger("tactedge.daemon")
+
+MAX_PRIORITY = 99
+
+
+def parse_cpus(text: str) -> tuple[int, ...]:
+    """``"0-1,3"`` → ``(0, 1, 3)``, as systemd's ``CPUAffinity=`` writes CPU sets."""
+    cpus: set[int] = set()
+    for part in text.replace(" ", "").split(","):
+        lo, sep, hi = part.partition("-")
+        try:
+            a, b = int(lo), int(hi if sep else lo)
+        except ValueError:
+            raise ConfigError(f"cpu_affinity: {part!r} is not a CPU number or range "
+                              "(e.g. \"1\", \"0-1\", \"2,3\")") from None
+        if a < 0 or b < a:
+            raise ConfigError(f"cpu_affinity: {part!r} is not a CPU range")
+        cpus.update(range(a, b + 1))
+    if not cpus:
+        raise ConfigError("cpu_affinity names no CPU")
+    return tuple(sorted(cpus))
+
+
+@dataclass(frozen=True)
+class Scheduling:
+    """What the serving path asked for and what it runs under (the status event's
+    ``scheduling``)."""
+
+    policy: str  # "fifo" or "other": what the serving loop runs under
+    priority: int
+    asked_priority: int
+    cpus: tuple[int, ...] | None  # None: every CPU the daemon was started with
+    error: str | None = None  # why the asked priority was not taken
+
+    def to_dict(self) -> dict[str, object]:
+        return {"policy": self.policy, "priority": self.priority,
+                "asked_priority": self.asked_priority,
+                "cpus": list(self.cpus) if self.cpus is not None else None,
+                "error": self.error}
+
+
+def pin(cpu_affinity: str | None) -> tuple[int, ...] | None:
+    """Keep every thread of the daemon on these CPUs: those running now, and those started
+    afterwards (the model's inference threads among them), which inherit it from their
+    creator. ConfigError for CPUs this daemon may not use."""
+    if not cpu_affinity:
+        return None
+    cpus = parse_cpus(cpu_affinity)
+    try:
+        os.sched_setaffinity(0, cpus)
+        for tid in _other_threads():
+            try:
+                os.sched_setaffinity(tid, cpus)
+            except ProcessLookupError:
+                pass  # ended meanwhile
+    except OSError as exc:
+        have = sorted(os.sched_getaffinity(0))
+        raise ConfigError(f"cpu_affinity {cpu_affinity!r}: {exc.strerror} (this daemon "
+                          f"may run on CPUs {have})") from exc
+    return cpus
+
+
+def _other_threads() -> list[int]:
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return []
+    return [t for t in tids if t != threading.get_native_id()]
+
+
+def serve_realtime(priority: int, cpus: tuple[int, ...] | None) -> Scheduling:
+    """Put the calling thread (the serving loop) under SCHED_FIFO; the threads it starts
+    afterwards inherit it. Call it once the model is loaded, so that the model's own
+    inference threads stay under SCHED_OTHER."""
+    if not 0 <= priority <= MAX_PRIORITY:
+        raise ConfigError(f"realtime_priority must be 0 (off) to {MAX_PRIORITY}, "
+                          f"got {priority}")
+    if priority == 0:
+        return Scheduling("other", 0, 0, cpus)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        why = errno.errorcode.get(exc.errno or 0, "error")
+        error = (f"SCHED_FIFO {priority} refused ({why}: {exc.strerror}); serving under "
+                 "SCHED_OTHER. Grant it with LimitRTPRIO= (and RestrictRealtime=no) in the "
+                 "unit, or CAP_SYS_NICE")
+        log.warning("%s", error)
+        return Scheduling("other", 0, priority, cpus, error)
+    log.info("serving loop under SCHED_FIFO %d%s", priority,
+             f" on CPUs {list(cpus)}" if cpus is not None else "")
+    return Scheduling("fifo", priority, priority, cpus)
+
+
+def name_thread(name: str) -> None:
+    """Give the calling thread its name in the kernel too (``top -H``, ``ps -L``,
+    /proc/PID/task/TID/comm: 15 characters), so an operator sees which thread is which
+    and under what policy. Best effort: outside Linux nothing happens."""
+    try:
+        with open(f"/proc/self/task/{threading.get_native_id()}/comm", "w") as comm:
+            comm.write(name[:15])
+    except OSError:
+        pass
+
+
+def background(name: str) -> None:
+    """Name the calling thread and put it back under SCHED_OTHER, for work that must never
+    run ahead of the robot's own processes (model preparation, the metrics writer).
+    Lowering one's own policy is always allowed; under SCHED_OTHER already, nothing
+    happens."""
+    name_thread(name)
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
