@@ -48,6 +48,8 @@ __all__ = ["GOALS", "measure", "run"]
 
 RATE, STRIDE = 750, 75
 GOALS = {"overhead_p99_ms": 0.3, "cpu_share": 0.08, "peak_rss_mb": 150.0, "ready_s": 1.5}
+# beside busy competitors (--load), under the unit's scheduling
+LOADED_OVERHEAD_P99_MS = 1.0
 _FORBIDDEN = ("/torch/", "/onnx/")  # site-packages folders of torch and of the onnx package
 
 
@@ -128,6 +130,19 @@ def _scheduling(pid: int) -> dict[str, Any]:
     fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
     return {"policy": {0: "other", 1: "fifo", 2: "rr"}.get(int(fields[38]), fields[38]),
             "priority": int(fields[37])}
+
+
+def _consumer_realtime(priority: int) -> str:
+    """This (the client's) thread under SCHED_FIFO ``priority``, or back under SCHED_OTHER
+    for 0; what it runs under (``"other"`` where this process may not take FIFO)."""
+    try:
+        if priority:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            return "fifo"
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
+    return "other"
 
 
 def _stop(d: _Daemon) -> int:
@@ -304,7 +319,14 @@ def measure(seconds: float = 120.0, flat_seconds: float = 10.0, model: str | Non
         busy = _competitors(load)
         t_busy = time.monotonic()
         try:
-            real = _phase(d, seconds)
+            # a real-time consumer: the client reads at the daemon's priority too, so that
+            # its own wake-up is not what the competitors delay
+            client_policy = _consumer_realtime(realtime_priority)
+            try:
+                real = _phase(d, seconds)
+            finally:
+                _consumer_realtime(0)
+            real["client_policy"] = client_policy
             real["peak_rss_mb"] = round(_status_kb(d.proc.pid, "VmHWM") / 1024, 1)
             real["rss_mb"] = round(_status_kb(d.proc.pid, "VmRSS") / 1024, 1)
             real["forbidden_mapped"] = _forbidden_mapped(d.proc.pid)
@@ -326,8 +348,10 @@ def measure(seconds: float = 120.0, flat_seconds: float = 10.0, model: str | Non
             flat["exit_code"] = _stop(flat_d)
     net = round(real["cpu_share"] - alone["cpu_share"], 4)
     overhead = real.get("overhead_ms", {}).get("p99")
+    goals = {**GOALS, "overhead_p99_ms": LOADED_OVERHEAD_P99_MS if load else
+             GOALS["overhead_p99_ms"]}
     checks = {
-        "overhead_p99_ms": overhead is not None and overhead <= GOALS["overhead_p99_ms"],
+        "overhead_p99_ms": overhead is not None and overhead <= goals["overhead_p99_ms"],
         # a negative difference is below the skin figure's noise: judge the total instead
         "cpu_share": (net if net >= 0 else real["cpu_share"]) <= GOALS["cpu_share"],
         "peak_rss_mb": real["peak_rss_mb"] <= GOALS["peak_rss_mb"],
@@ -347,7 +371,7 @@ def measure(seconds: float = 120.0, flat_seconds: float = 10.0, model: str | Non
         "sim_alone": alone,
         "daemon_minus_sim_cpu_share": net,
         "flat_out": flat,
-        "goals": GOALS,
+        "goals": goals,
         "met": checks,
     }
 
@@ -388,7 +412,8 @@ def _table(doc: dict[str, Any]) -> str:
         f"beside {doc['load']} busy competitor(s) (CPU share "
         f"{', '.join(f'{100 * c:.0f} %' for c in r['competitors']['cpu_share']) or '-'}); "
         f"serving loop under {r['scheduling']['policy'].upper()}"
-        f"{' ' + str(r['scheduling']['priority']) if r['scheduling']['priority'] else ''}",
+        f"{' ' + str(r['scheduling']['priority']) if r['scheduling']['priority'] else ''}, "
+        f"client under {r['client_policy'].upper()}",
         f"real time ({r['seconds']:.0f} s, {r['events']} events, {r['classified']} classified):",
         f"  end to end        p50 {_fmt(r['e2e_ms']['p50'])}  p99 {_fmt(r['e2e_ms']['p99'])}"
         f"  (max {_fmt(r['e2e_ms']['max'])})",

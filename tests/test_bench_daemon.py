@@ -75,4 +75,4 @@ def test_bench_daemon_beside_busy_competitors_under_the_units_scheduling() -> No
     except OSError:
         allowed = False
     want = {"policy": "fifo", "priority": 5} if allowed else {"policy": "other", "priority": 0}
-    assert rt["scheduling"] == want
+    assert rt["scheduling"] == want and rt["client_policy"] == want["policy"]
