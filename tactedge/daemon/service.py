@@ -60,8 +60,8 @@ _LATENCY_SAMPLES = 20_000  # per status period, at most (memory bound at any fra
 # After a reload that read a file, the heap is trimmed at once and again this long after,
 # once serving has settled on the new session: the trim at once misses what the first
 # seconds of serving free (glibc's mmap threshold has risen with the old session's blocks,
-# so the new one's fall into the heap). Without the second trim the first three reloads of
-# the shipped model left 19 MB resident in a serving process (docs/daemon.md).
+# so the new one's fall into the heap). Without the second trim the first few reloads each
+# left heap resident in a process that serves for days (docs/results/daemon.md).
 TRIM_AFTER_RELOAD_S = 5.0
 _NAME_MAX = 255  # bytes in one file name (Linux NAME_MAX)
 

@@ -75,10 +75,10 @@ def _ort() -> Any:
 
 # The most windows one session call takes (callers split larger batches). onnxruntime
 # keeps the working memory of the largest batch a session has run for the rest of its
-# life: measured on the shipped model (4×4 taxels, 1000 steps), RSS rose 11 MB over a
-# batch of 1 once a batch of 8 had run, 56 MB for 32, 244 MB for 128 and 495 MB for
-# 256, while the time per window stayed 1.19-1.26 ms from batch 1 to 64. So a small
-# ceiling costs no throughput and bounds the robot's memory; the Classifier runs one
+# life, and that memory grows with the batch while the time per window hardly falls
+# past a few windows (measured: docs/results/daemon.md, the soaks). So a small ceiling
+# costs no throughput and bounds the robot's memory whatever backlog a stream meets;
+# the Classifier runs one
 # batch of this size at load, so its ceiling is reached before it serves.
 MAX_BATCH = 8
 
@@ -115,10 +115,10 @@ def session_options(threads: int = 1, exact_int8: bool = False) -> onnxruntime.S
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     # No per-shape memory plans: with them, each batch size met a second time gets its
-    # own block for the session's life (a run of 8 windows, twice: +7 MB more), so RSS
-    # grew with every new backlog size a stream read; without them it is bounded by the
-    # largest batch (MAX_BATCH). Batch-1 latency, interleaved runs of 1,200 each:
-    # p50 1.182 / 1.183 ms, p99 1.314 / 1.314 ms with and without.
+    # own block for the session's life, so RSS would grow with every new backlog size a
+    # stream reads; without them it is bounded by the largest batch (MAX_BATCH). The
+    # plans buy nothing here: batch-1 latency measured side by side is the same with and
+    # without them (docs/results/daemon.md, the soaks).
     so.enable_mem_pattern = False
     precise = exact_int8 and precise_kernels_exact()
     so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_BASIC

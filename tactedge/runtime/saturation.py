@@ -6,9 +6,9 @@ VNNI (``VPDPBUSD``) the products are summed in 32 bits. Without it (AVX2, and
 AVX-512 without VNNI) the kernels use ``VPMADDUBSW``, which adds each *pair* of
 products in a saturating 16-bit lane: ``255·127 + 255·127 = 64770`` becomes 32767.
 A bundle whose uint8 inputs reach 255 against 8-bit weights then computes other
-logits than the int8 model it is (measured in ``docs/export.md``: the split first
-layer of the model shipped until 2026-12-23, on an AMD EPYC with AVX2 only, 2.7 % RMS
-logit error and 3 of 360 test windows classified differently).
+logits than the int8 model it is, enough to change which class wins on some windows
+(``docs/export.md``, "CPUs without VNNI"): a wrong answer that no error message would
+ever show, which is why the runtime checks rather than trusts.
 
 The CPU flags are not asked: which kernel runs depends on the CPU, the onnxruntime
 build and its dispatch. A 238-byte ``QLinearConv`` (two inputs of 255, two weights of
@@ -22,9 +22,9 @@ For a bundle that can saturate, onnxruntime has a remedy of its own: the session
 session is built and runs its uint8×uint8 kernels, which widen to 16 bits before they
 multiply and cannot saturate. Whether it works on this CPU and build is measured the
 same way, the probe run once more in that mode (:func:`precise_kernels_exact`); where it
-gives 200 the runtime builds such bundles' sessions in it (measured on that model, on
-an AMD EPYC with AVX2 only: 9.95 ms p50 against 16.75 ms unfused and 6.95 ms with the
-saturating kernels; logits within 0.011 % RMS of the exact integers, against 2.7 %).
+gives 200 the runtime builds such bundles' sessions in it: slower than the saturating
+kernels, but exact, and much faster than the graph unfused, since it keeps the fused
+int8 kernels (figures for named CPUs: ``docs/results/export.md``).
 Where it does not, the graph runs unfused, as written.
 """
 
