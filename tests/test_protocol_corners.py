@@ -316,7 +316,7 @@ def test_an_unpinned_bulk_decoder_never_mixes_layouts_in_one_call() -> None:
     of the call), a garbage byte, then RELEARN_AFTER valid frames of another layout, all in
     one feed_stream call. The call's batch holds the old layout; the relearn waits for the
     next call, whose first report of the new layout starts the new stream."""
-    from tactedge.wire.decoder import _FAST_MIN
+    from tactedge.wire.vectorized import FAST_MIN as _FAST_MIN
 
     dec = Decoder()
     dec.feed_stream(b"".join(_bulk(s) for s in range(0, 4, 2)), 0.0)  # the layout is learnt
