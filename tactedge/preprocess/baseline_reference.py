@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tactedge.errors import ConfigError
-from tactedge.preprocess.reference import as_frames
+from tactedge.preprocess.inputs import as_frames
 
 __all__ = ["BaselineTracker", "tracker_constants"]
 

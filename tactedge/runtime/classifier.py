@@ -39,7 +39,7 @@ import numpy.typing as npt
 from tactedge.errors import BundleCorruptError, BundleGeometryError, ConfigError, PreprocessError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
-from tactedge.preprocess.reference import frames_above
+from tactedge.preprocess.gate import frames_above
 from tactedge.runtime.baseline import make_tracker
 from tactedge.runtime.bundle import MAX_BATCH, Bundle
 from tactedge.runtime.contact import ContactGate

@@ -29,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.errors import ConfigError
-from tactedge.preprocess.reference import frame_means, frames_above
+from tactedge.preprocess.gate import frame_means, frames_above
 
 __all__ = ["MARGIN", "MIN_FRACTION", "PERCENTILE", "STATISTIC", "ContactGate", "check_fit"]
 
