@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 import tactedge.runtime.classifier as classifier
+import tactedge.runtime.stream as stream_mod
 from tactedge.bench import daemon as bench
 from tactedge.machine import cpu_label
 from tactedge.runtime.bundle import default_model_path
@@ -101,7 +102,7 @@ def stages(seconds: float) -> dict[str, Any]:
 
     timed(src._decoder, "feed_reports", "decode")
     timed(stream._windower, "push", "window")
-    timed(classifier, "_infer", "model")
+    timed(stream_mod, "infer", "model")
     timed(stream, "_softmax", "softmax")
     kept: dict[str, list[float]] = defaultdict(list)
     t0 = time.monotonic()

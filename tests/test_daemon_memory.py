@@ -16,7 +16,8 @@ from tactedge.daemon import service as service_mod
 from tactedge.daemon.config import DaemonConfig
 from tactedge.daemon.service import release_memory
 from tactedge.runtime.bundle import MAX_BATCH, default_model_path, session_options
-from tactedge.runtime.classifier import Classifier, _infer
+from tactedge.runtime.classifier import Classifier
+from tactedge.runtime.serving import infer as _infer
 
 
 def _rss_mb() -> float:
