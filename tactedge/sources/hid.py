@@ -17,7 +17,6 @@ from typing import Any
 from tactedge.errors import (
     DeviceBusyError,
     DeviceDisconnectedError,
-    DeviceNotFoundError,
     DevicePermissionError,
     ProtocolError,
     SourceError,
@@ -25,7 +24,8 @@ from tactedge.errors import (
 )
 from tactedge.sources import SourceURL
 from tactedge.sources._os import UDEV_HINT, busy_text
-from tactedge.sources.base import FrameSource, RawChunk
+from tactedge.sources.base import RawChunk
+from tactedge.sources.device import DeviceSource
 from tactedge.wire.decoder import (
     HID_REPORT_BYTES,
     REPORT_INFO_BYTES,
@@ -40,7 +40,6 @@ from tactedge.wire.decoder import (
 __all__ = ["HidSource", "enumerate_hid"]
 
 log = logging.getLogger(__name__)
-_POLL_MS = 250  # a blocking read wakes up this often so close() and timeouts stay prompt
 _DRAIN = 64  # reports taken per read once one has arrived, to decode in batches
 
 
@@ -74,7 +73,7 @@ def _text(path: bytes | str) -> str:
     return path.decode(errors="replace") if isinstance(path, bytes) else str(path)
 
 
-class HidSource(FrameSource):
+class HidSource(DeviceSource):
     """A skin on HID. ``serial`` picks one of several; after the first open the source is
     pinned to that serial, so a reconnect never picks up a different skin."""
 
@@ -83,10 +82,7 @@ class HidSource(FrameSource):
     def __init__(self, vid: int = TEST_VID, pid: int = TEST_PID, serial: str | None = None,
                  *, hidapi: Any = None, **common: Any) -> None:
         self._hid = _hidraw(hidapi)
-        self.vid, self.pid, self.serial = vid, pid, serial
-        self._dev: Any = None
-        self.info = self._connect()
-        super().__init__(self.info.geometry, **common)
+        super().__init__(vid, pid, serial, **common)
         size = report_size(self.info.sample_format, self.info.frames_per_report,
                            self.info.geometry.taxels)
         self._read_bytes = max(HID_REPORT_BYTES, size)
@@ -100,11 +96,6 @@ class HidSource(FrameSource):
         kwargs.update(options)
         return cls(vid, pid, **kwargs)
 
-    @property
-    def name(self) -> str:
-        serial = f"?serial={self.serial}" if self.serial else ""
-        return f"hid://{self.vid:04X}:{self.pid:04X}{serial}"
-
     # -- connection ---------------------------------------------------------------------
 
     def _find(self) -> dict[str, Any] | None:
@@ -113,12 +104,7 @@ class HidSource(FrameSource):
                 return dict(d)
         return None
 
-    def _connect(self) -> DeviceInfo:
-        found = self._find()
-        if found is None:
-            raise DeviceNotFoundError(
-                f"no skin at {self.name}; 'tactedge devices' lists the connected ones"
-            )
+    def _open(self, found: dict[str, Any]) -> DeviceInfo:
         path = found["path"]
         dev = self._hid.device()
         try:
@@ -151,41 +137,23 @@ class HidSource(FrameSource):
             return DeviceBusyError(busy_text(path))
         return SourceError(f"could not open {self.name} at {path}: {exc}")
 
-    def _reconnect(self) -> bool:
-        self._drop_handle()
-        if self._find() is None:
-            return False
-        info = self._connect()
-        if info.geometry != self.geometry:
-            self._drop_handle()
-            raise SourceError(
-                f"{self.name} came back as a {info.geometry.rows}x{info.geometry.cols} skin, "
-                f"not the {self.geometry.rows}x{self.geometry.cols} it was"
-            )
-        self.info = info
-        return True
-
-    def _drop_handle(self) -> None:
-        if self._dev is not None:
-            try:
-                self._dev.close()
-            except (OSError, ValueError):
-                pass
-            self._dev = None
+    def _release(self, dev: Any) -> None:
+        try:
+            dev.close()
+        except (OSError, ValueError):
+            pass
 
     # -- data ---------------------------------------------------------------------------
 
     def _read_raw(self, timeout: float | None) -> RawChunk:
-        if self._dev is None:
-            raise DeviceDisconnectedError(f"{self.name} is not connected")
-        ms = _POLL_MS if timeout is None else max(1, min(_POLL_MS, round(timeout * 1000)))
+        dev = self._handle()
         try:
-            first = self._dev.read(self._read_bytes, ms)
+            first = dev.read(self._read_bytes, self._poll_ms(timeout))
             if not first:
                 return []
             out = [bytes(first)]
             for _ in range(_DRAIN):
-                more = self._dev.read(self._read_bytes, 0)  # non-blocking: what is queued
+                more = dev.read(self._read_bytes, 0)  # non-blocking: what is queued
                 if not more:
                     break
                 out.append(bytes(more))

@@ -16,7 +16,6 @@ from typing import Any
 from tactedge.errors import (
     DeviceBusyError,
     DeviceDisconnectedError,
-    DeviceNotFoundError,
     DevicePermissionError,
     MissingDependencyError,
     ProtocolError,
@@ -26,7 +25,8 @@ from tactedge.errors import (
 )
 from tactedge.sources import SourceURL
 from tactedge.sources._os import UDEV_HINT, busy_text
-from tactedge.sources.base import FrameSource, RawChunk
+from tactedge.sources.base import RawChunk
+from tactedge.sources.device import DeviceSource
 from tactedge.wire.decoder import (
     REPORT_INFO,
     REPORT_INFO_BYTES,
@@ -40,7 +40,6 @@ from tactedge.wire.decoder import (
 __all__ = ["UsbSource", "enumerate_usb", "usb_backend"]
 
 log = logging.getLogger(__name__)
-_POLL_MS = 250
 _VENDOR_IN = 0xC1  # vendor request, interface recipient, device-to-host
 _VENDOR_OUT = 0x41
 _NO_DEVICE = -4  # LIBUSB_ERROR_NO_DEVICE, when pyusb leaves errno unset
@@ -111,7 +110,7 @@ def enumerate_usb(vid: int | None = TEST_VID, pid: int | None = TEST_PID, *, usb
     return out
 
 
-class UsbSource(FrameSource):
+class UsbSource(DeviceSource):
     """A skin's bulk IN ``endpoint`` on its vendor ``interface`` (PROTOCOL.md §3: interface 1,
     endpoint 0x82 on a composite HID + bulk skin; ``?interface=0&endpoint=0x81`` for a
     bulk-only one)."""
@@ -125,11 +124,8 @@ class UsbSource(FrameSource):
                  **common: Any) -> None:
         self._core, self._util = _modules(usb_core, usb_util)
         self._backend = backend if backend is not None else usb_backend()
-        self.vid, self.pid, self.serial = vid, pid, serial
         self.interface, self.endpoint, self.chunk = interface, endpoint, chunk
-        self._dev: Any = None
-        self.info = self._connect()
-        super().__init__(self.info.geometry, **common)
+        super().__init__(vid, pid, serial, **common)
 
     @classmethod
     def from_url(cls, url: SourceURL, **options: Any) -> UsbSource:
@@ -142,11 +138,6 @@ class UsbSource(FrameSource):
         }
         kwargs.update(options)
         return cls(vid, pid, **kwargs)
-
-    @property
-    def name(self) -> str:
-        serial = f"?serial={self.serial}" if self.serial else ""
-        return f"usb://{self.vid:04X}:{self.pid:04X}{serial}"
 
     def _find(self) -> Any:
         try:
@@ -170,12 +161,7 @@ class UsbSource(FrameSource):
             )
         return None
 
-    def _connect(self) -> DeviceInfo:
-        dev = self._find()
-        if dev is None:
-            raise DeviceNotFoundError(
-                f"no skin at {self.name}; 'tactedge devices' lists the connected ones"
-            )
+    def _open(self, dev: Any) -> DeviceInfo:
         try:
             if dev.is_kernel_driver_active(self.interface):
                 dev.detach_kernel_driver(self.interface)
@@ -200,38 +186,20 @@ class UsbSource(FrameSource):
         self._dev = dev
         return info
 
-    def _reconnect(self) -> bool:
-        self._drop_handle()
+    def _release(self, dev: Any) -> None:
         try:
-            if self._find() is None:
-                return False
-            info = self._connect()
-        except DeviceDisconnectedError:
-            return False  # it vanished again while we opened it
-        if info.geometry != self.geometry:
-            self._drop_handle()
-            raise SourceError(f"{self.name} came back with another geometry")
-        self.info = info
-        return True
-
-    def _drop_handle(self) -> None:
-        if self._dev is not None:
-            try:
-                self._util.dispose_resources(self._dev)
-            except self._core.USBError:
-                pass
-            self._dev = None
+            self._util.dispose_resources(dev)
+        except self._core.USBError:
+            pass
 
     def _read_raw(self, timeout: float | None) -> RawChunk:
-        if self._dev is None:
-            raise DeviceDisconnectedError(f"{self.name} is not connected")
-        ms = _POLL_MS if timeout is None else max(1, min(_POLL_MS, round(timeout * 1000)))
+        dev = self._handle()
         try:
-            return bytes(self._dev.read(self.endpoint, self.chunk, ms))
+            return bytes(dev.read(self.endpoint, self.chunk, self._poll_ms(timeout)))
         except self._core.USBTimeoutError:
             return b""
         except self._core.USBError as exc:
-            err = translate(self._core, exc, self.name, self._dev)
+            err = translate(self._core, exc, self.name, dev)
             if isinstance(err, DeviceDisconnectedError):
                 self._drop_handle()
             raise err from exc
