@@ -19,7 +19,7 @@ from runtime_bundles import make_metadata, model_bytes
 from tactedge.cli import main
 from tactedge.data import Dataset, save_dataset
 from tactedge.recalibrate import Shots
-from tactedge.recalibrate.capture import Capture
+from tactedge.recalibrate.touches import Capture
 from tactedge.runtime.bundle import Bundle
 
 LABELS = ["oak", "felt", "steel"]

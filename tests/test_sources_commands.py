@@ -11,7 +11,7 @@ import pytest
 from tactedge.cli import main
 from tactedge.data import load_dataset
 from tactedge.sources import open_sensor
-from tactedge.sources.capture import CaptureWriter, read_capture
+from tactedge.sources.tecap import CaptureWriter, read_capture
 
 SIM = "sim://?material=2&seed=4&speed=max"
 

@@ -142,7 +142,7 @@ def _memory(path: str, parent: bytes, features: Any) -> tuple[Any, dict[str, Any
 
 
 def _capture(args: argparse.Namespace, parent: bytes) -> Any:
-    from tactedge.recalibrate.capture import Capture
+    from tactedge.recalibrate.touches import Capture
     from tactedge.runtime.bundle import Bundle
     from tactedge.sources import open_sensor
 

@@ -277,7 +277,7 @@ def _record(plan: _Plan, args: argparse.Namespace) -> int:
     from tactedge.data import save_dataset
     from tactedge.errors import SourceError
     from tactedge.sources import open_sensor
-    from tactedge.sources.capture import CaptureWriter
+    from tactedge.sources.tecap import CaptureWriter
 
     status = 0
     failure: SourceError | None = None
@@ -391,7 +391,7 @@ def _recover(args: argparse.Namespace) -> int:
     from tactedge._atomic import check_writable, fsync_dir
     from tactedge.data import save_dataset
     from tactedge.errors import ConfigError
-    from tactedge.sources.capture import read_capture
+    from tactedge.sources.tecap import read_capture
     from tactedge.sources.replay import ReplaySource
 
     journal = Path(args.recover)

@@ -17,11 +17,12 @@ from typing import Any
 
 import numpy as np
 
+from tactedge.data import load_dataset
 from tactedge.errors import ConfigError, SourceError
 from tactedge.geometry import SensorGeometry
 from tactedge.sources import SourceURL
 from tactedge.sources.base import EndOfStream, FrameSource, RawChunk
-from tactedge.sources.capture import BULK, MAGIC, read_capture
+from tactedge.sources.tecap import BULK, MAGIC, read_capture
 from tactedge.wire.decoder import SampleFormat, encode_report, frames_per_report
 from tactedge.wire.layouts import device_info_problem, period_us_for
 
@@ -50,8 +51,6 @@ class ReplaySource(FrameSource):
             geometry = SensorGeometry.from_dict(self.header["geometry"])
             self._windows: Iterator[Any] | None = None
         else:
-            from tactedge.data import load_dataset
-
             ds = load_dataset(self.path)
             self.header = {"format": "tactedge-dataset", "meta": ds.meta}
             geometry = ds.geometry

@@ -40,6 +40,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from tactedge.data.synth import SweepStream
 from tactedge.errors import ConfigError, DeviceDisconnectedError
 from tactedge.geometry import SensorGeometry
 from tactedge.sources import SourceURL
@@ -152,8 +153,6 @@ class SimSource(FrameSource):
         self.material: int | None = None
         self.material_name: str | None = None  # None with a caller's own generator
         if generator is None:
-            from tactedge.data.synth import SweepStream
-
             stream = SweepStream(material, seed, geometry, skin=skin)
             self.material, self.material_name = material, stream.material_info.name
             generator = stream.read
