@@ -29,17 +29,25 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from tactedge._atomic import check_writable, fsync_dir, partial_path
 from tactedge._cli_types import COUNT, SECONDS, InputPath, OutputFile
-
-if TYPE_CHECKING:
-    from tactedge.data import Dataset
-    from tactedge.geometry import SensorGeometry
-    from tactedge.sources.base import FrameSource
+from tactedge._signals import interrupt_status
+from tactedge.data import Dataset, save_dataset
+from tactedge.errors import ConfigError, SourceError
+from tactedge.geometry import SensorGeometry
+from tactedge.preprocess import Normalizer
+from tactedge.recalibrate.shots import WHOLE_WINDOW
+from tactedge.runtime.bundle import Bundle, default_model_path
+from tactedge.runtime.cutter import WindowCutter
+from tactedge.sources import open_sensor
+from tactedge.sources.base import FrameSource
+from tactedge.sources.replay import ReplaySource
+from tactedge.sources.tecap import CaptureWriter, read_capture
 
 DEFAULT_LENGTH = 1000
 
@@ -78,15 +86,9 @@ class _Touches:
     (at least ``WHOLE_WINDOW`` of them), as ``tactedge recalibrate`` checks its shots."""
 
     def __init__(self, model: str | None) -> None:
-        from tactedge.preprocess import Normalizer
-        from tactedge.recalibrate.shots import WHOLE_WINDOW
-        from tactedge.runtime.bundle import Bundle, default_model_path
-
         path = Path(model) if model else default_model_path()
         meta = Bundle.load(path).metadata
         if meta.contact_gate is None:
-            from tactedge.errors import ConfigError
-
             raise ConfigError(f"{path} has no contact gate: --touches cannot tell contact")
         self.gate = meta.contact_gate
         self.norm = Normalizer.from_dict(meta.normalization)
@@ -99,49 +101,6 @@ class _Touches:
         x = self.norm(window[None].astype(np.float32))
         above = self.gate.frame_statistic(x)[0] > self.gate.frame_threshold
         return bool(above.mean() >= self.whole)
-
-
-class _Cutter:
-    """Cuts windows from a frame stream, restarting at every gap. With ``touch``, only
-    windows it accepts are kept, and the next starts after the kept one ends."""
-
-    def __init__(self, length: int, stride: int, taxels: int, dtype: Any,
-                 touch: _Touches | None = None) -> None:
-        self.touch = touch
-        self.rejected = 0  # windows searched and not kept (--touches)
-        self.length, self.stride = length, stride
-        self.buf = np.empty((0, taxels), dtype)
-        self.windows: list[npt.NDArray[Any]] = []
-        self.t_start: list[int] = []
-        self.dropped_partial = 0
-        self.frames = 0
-        self._t = np.empty(0, np.int64)
-
-    def push(self, taxels: npt.NDArray[Any], t_device: npt.NDArray[np.int64],
-             lost_before: npt.NDArray[np.int64]) -> None:
-        self.frames += len(taxels)
-        cuts = np.flatnonzero(lost_before)
-        bounds = [0, *cuts.tolist(), len(taxels)]
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            if a in cuts:  # a gap: what was buffered can never complete a window
-                if len(self.buf):
-                    self.dropped_partial += 1
-                self.buf = self.buf[:0]
-                self._t = self._t[:0]
-            self.buf = np.concatenate([self.buf, taxels[a:b]])
-            self._t = np.concatenate([self._t, t_device[a:b]])
-            while len(self.buf) >= self.length:
-                window = self.buf[: self.length]
-                step = self.stride
-                if self.touch is None or self.touch(window):
-                    self.windows.append(window.copy())
-                    self.t_start.append(int(self._t[0]))
-                    if self.touch is not None:
-                        step = self.length  # touches never overlap
-                else:
-                    self.rejected += 1
-                self.buf = self.buf[step:]
-                self._t = self._t[step:]
 
 
 @dataclass(frozen=True)
@@ -165,8 +124,6 @@ class _Plan:
 
     @property
     def journal(self) -> Path:
-        from tactedge._atomic import partial_path
-
         return partial_path(self.capture if self.capture is not None else self.out)
 
 
@@ -179,8 +136,6 @@ def _progress(done: float, total: float, windows: int, counters: Any) -> None:
 
 
 def _window_args(length: int | None, stride: int | None) -> tuple[int, int]:
-    from tactedge.errors import ConfigError
-
     length = DEFAULT_LENGTH if length is None else length
     stride = length if stride is None else stride
     for flag, value in (("--length", length), ("--stride", stride)):
@@ -190,9 +145,6 @@ def _window_args(length: int | None, stride: int | None) -> tuple[int, int]:
 
 
 def _check_outputs(out: Path, capture: Path | None, force: bool) -> None:
-    from tactedge._atomic import check_writable, partial_path
-    from tactedge.errors import ConfigError
-
     check_writable(out, force, "--out")
     if capture is not None:
         check_writable(capture, force, "--capture")
@@ -208,8 +160,6 @@ def _check_outputs(out: Path, capture: Path | None, force: bool) -> None:
 
 
 def _check_long_enough(seconds: float, length: int, g: SensorGeometry) -> None:
-    from tactedge.errors import ConfigError
-
     frames = int(seconds * g.rate_hz)
     if frames < length:
         raise ConfigError(
@@ -218,10 +168,8 @@ def _check_long_enough(seconds: float, length: int, g: SensorGeometry) -> None:
             f"{length / g.rate_hz:.3g} s or shorten --length")
 
 
-def _dataset(plan: _Plan, cutter: _Cutter, g: SensorGeometry, dtype: Any,
+def _dataset(plan: _Plan, cutter: WindowCutter, g: SensorGeometry, dtype: Any,
              meta: dict[str, Any]) -> Dataset:
-    from tactedge.data import Dataset
-
     n = len(cutter.windows)
     samples = (np.stack(cutter.windows) if n else np.empty((0, plan.length, g.taxels), dtype))
     return Dataset(
@@ -238,7 +186,7 @@ def _dataset(plan: _Plan, cutter: _Cutter, g: SensorGeometry, dtype: Any,
     )
 
 
-def _no_window(plan: _Plan, cutter: _Cutter) -> str:
+def _no_window(plan: _Plan, cutter: WindowCutter) -> str:
     return (f"no complete window: {cutter.frames} frames arrived, a window needs "
             f"{plan.length} contiguous frames; nothing written to {plan.out}")
 
@@ -246,8 +194,6 @@ def _no_window(plan: _Plan, cutter: _Cutter) -> str:
 def run(args: argparse.Namespace) -> int:
     if args.recover is not None:
         return _recover(args)
-    from tactedge.errors import ConfigError
-
     missing = [flag for flag, v in (("URL", args.url), ("--seconds", args.seconds),
                                     ("--label", args.label), ("--out", args.out)) if v is None]
     if missing:
@@ -274,33 +220,23 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _record(plan: _Plan, args: argparse.Namespace) -> int:
-    from tactedge.data import save_dataset
-    from tactedge.errors import SourceError
-    from tactedge.sources import open_sensor
-    from tactedge.sources.tecap import CaptureWriter
-
     status = 0
     failure: SourceError | None = None
+    touch: _Touches | None = getattr(args, "touch", None)
     with open_sensor(plan.url, reconnect=args.reconnect) as src:
         g = src.geometry
         _check_long_enough(args.seconds, plan.length, g)
-        journal = CaptureWriter(plan.capture, g, src.framing,
-                                {"url": plan.url, "started": plan.started, "label": plan.label,
-                                 "recording": plan.to_dict()}, journal=plan.journal)
-        src.tap = journal
+        journal = _journal(plan, src)
         try:
             first = src.read(1.0)
         except BaseException:
             journal.abort()
             raise
-        touch = getattr(args, "touch", None)
         if touch is not None and touch.taxels != g.taxels:
-            from tactedge.errors import ConfigError
-
             journal.abort()
             raise ConfigError(f"--touches: {touch.model} reads {touch.taxels} taxels, the "
                               f"skin has {g.taxels}")
-        cutter = _Cutter(plan.length, plan.stride, g.taxels, first.taxels.dtype, touch)
+        cutter = WindowCutter(plan.length, plan.stride, g.taxels, first.taxels.dtype, touch)
         try:
             status, failure = _loop(src, cutter, first, args)
         except BaseException:
@@ -324,6 +260,25 @@ def _record(plan: _Plan, args: argparse.Namespace) -> int:
         journal.commit()
     else:
         journal.abort()  # the dataset is safely written; the raw bytes were only insurance
+    _report(plan, args, cutter, counters, interrupted, failure, touch)
+    if status:
+        return status
+    return 1 if failure is not None or not n else 0
+
+
+def _journal(plan: _Plan, src: FrameSource) -> CaptureWriter:
+    """The raw bytes as they arrive, in the journal (and, with --capture, the capture)."""
+    journal = CaptureWriter(plan.capture, src.geometry, src.framing,
+                            {"url": plan.url, "started": plan.started, "label": plan.label,
+                             "recording": plan.to_dict()}, journal=plan.journal)
+    src.tap = journal
+    return journal
+
+
+def _report(plan: _Plan, args: argparse.Namespace, cutter: WindowCutter,
+            counters: dict[str, int], interrupted: bool, failure: SourceError | None,
+            touch: _Touches | None) -> None:
+    n = len(cutter.windows)
     summary = {"out": str(plan.out) if n else None, "windows": n, "frames": cutter.frames,
                "interrupted": interrupted, "capture": args.capture,
                **({"touches": True, "searched_not_kept": cutter.rejected}
@@ -341,17 +296,11 @@ def _record(plan: _Plan, args: argparse.Namespace) -> int:
               + ("; --touches kept none: no window was in contact throughout (touch and "
                  "slide for longer than one window)" if touch is not None else ""),
               file=sys.stderr)
-    if status:
-        return status
-    return 1 if failure is not None or not n else 0
 
 
-def _loop(src: FrameSource, cutter: _Cutter, first: Any,
+def _loop(src: FrameSource, cutter: WindowCutter, first: Any,
           args: argparse.Namespace) -> tuple[int, Any]:
     """Read until ``--seconds`` or the end of the source; the exit status of a stop, if any."""
-    from tactedge._signals import interrupt_status
-    from tactedge.errors import SourceError
-
     g = src.geometry
     batch = first
     t0 = time.monotonic()
@@ -388,12 +337,6 @@ def _keep(journal: Any) -> None:
 
 
 def _recover(args: argparse.Namespace) -> int:
-    from tactedge._atomic import check_writable, fsync_dir
-    from tactedge.data import save_dataset
-    from tactedge.errors import ConfigError
-    from tactedge.sources.tecap import read_capture
-    from tactedge.sources.replay import ReplaySource
-
     journal = Path(args.recover)
     header, _ = read_capture(journal)
     rec: dict[str, Any] = dict(header.get("recording") or {})
@@ -414,16 +357,16 @@ def _recover(args: argparse.Namespace) -> int:
         check_writable(plan.capture, args.force, "--capture")
     with ReplaySource(journal, speed=None) as src:
         g = src.geometry
-        cutter: _Cutter | None = None
+        cutter: WindowCutter | None = None
         dtype: Any = np.uint8 if g.adc_bits <= 8 else np.uint16
         for batch in src:
             if cutter is None:
-                cutter = _Cutter(length, stride, g.taxels, batch.taxels.dtype)
+                cutter = WindowCutter(length, stride, g.taxels, batch.taxels.dtype)
                 dtype = batch.taxels.dtype
             if len(batch):
                 cutter.push(batch.taxels, batch.t_device, batch.lost_before)
         counters = src.counters.as_dict()
-    cutter = cutter or _Cutter(length, stride, g.taxels, dtype)
+    cutter = cutter or WindowCutter(length, stride, g.taxels, dtype)
     n = len(cutter.windows)
     if not n:
         raise ConfigError(_no_window(plan, cutter) + f"; {journal} is left as it was")

@@ -1,7 +1,8 @@
 """Interactive capture: one labelled touch at a time from a live skin.
 
 For each label and shot the technician is prompted, the stream is read until
-a whole window is in contact (the bundle's contact gate, every frame), the
+a whole window is in contact (the bundle's contact gate, every frame; the windows
+are cut as ``tactedge record`` cuts them, :mod:`tactedge.runtime.cutter`), the
 window is checked (:func:`tactedge.recalibrate.shots.problems`) and, when a
 check fails, the touch is asked for again. The clock and the prompt are
 injectable so that tests drive it with a fake source and no terminal.
@@ -19,7 +20,9 @@ import numpy.typing as npt
 
 from tactedge.errors import ShotError
 from tactedge.frame import FrameBatch
+from tactedge.preprocess import Normalizer
 from tactedge.recalibrate.shots import Shots, problems
+from tactedge.runtime.cutter import WindowCutter
 from tactedge.runtime.metadata import BundleMetadata
 
 __all__ = ["Capture"]
@@ -38,47 +41,31 @@ class Capture:
     clock: Callable[[], float] = time.monotonic
 
     def __post_init__(self) -> None:
-        from tactedge.preprocess import Normalizer
-
         self._norm = Normalizer.from_dict(self.meta.normalization)
         self._frames: Iterator[FrameBatch] = iter(self.source)
-        self._buf = np.empty((0, self.meta.geometry.taxels), np.float32)
         self.redone = 0
 
-    def _next_window(self) -> npt.NDArray[Any]:
-        """The next window of L frames in contact throughout (no gap inside)."""
-        length = self.meta.window.length
+    def _in_contact(self, window: npt.NDArray[Any]) -> bool:
+        """Every frame of a raw window in contact (the bundle's gate; no gate: any window)."""
         gate = self.meta.contact_gate
+        if gate is None:
+            return True
+        x = self._norm(window[None])[0]
+        return bool((gate.frame_statistic(x[None])[0] > gate.frame_threshold).all())
+
+    def _next_window(self) -> npt.NDArray[Any]:
+        """The first window of L frames in contact throughout (no gap inside), searched
+        at every frame on the runtime's windowing path; frames before it are dropped."""
+        cutter = WindowCutter(self.meta.window.length, 1, self.meta.geometry.taxels,
+                              np.float32, accept=self._in_contact)
         start = self.clock()
         while self.clock() - start < self.timeout_s:
             try:
                 batch = next(self._frames)
             except StopIteration:
                 raise ShotError("the source ended before a touch was recorded") from None
-            if len(batch) == 0:
-                continue
-            lost = np.asarray(batch.lost_before)
-            cut = np.flatnonzero(lost > 0)
-            frames = np.asarray(batch.taxels)
-            if cut.size:
-                self._buf = self._buf[:0]
-                frames = frames[int(cut[-1]):]
-            self._buf = np.concatenate([self._buf, frames.astype(np.float32)])
-            if gate is not None and len(self._buf):
-                x = self._norm(self._buf[None])[0]
-                touching = gate.frame_statistic(x[None])[0] > gate.frame_threshold
-                # Keep only the frames after the last one out of contact: a window must be
-                # in contact from its first frame to its last.
-                idle = np.flatnonzero(~touching)
-                if idle.size and len(self._buf) - int(idle[-1]) - 1 < length:
-                    tail = self._buf[int(idle[-1]) + 1:]
-                    if len(tail) < length:
-                        self._buf = tail
-                        continue
-            if len(self._buf) >= length:
-                window = self._buf[-length:].copy()
-                self._buf = self._buf[:0]
-                return window
+            if len(batch) and cutter.push(batch.taxels, batch.t_device, batch.lost_before):
+                return cutter.windows[0]
         raise ShotError(f"no steady contact within {self.timeout_s:g} s")
 
     def collect(self, labels: list[str], shots: int) -> Shots:

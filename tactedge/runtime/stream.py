@@ -27,6 +27,7 @@ from tactedge.preprocess.gate import frames_above
 from tactedge.preprocess.windowing import Windows
 from tactedge.runtime.baseline import make_tracker
 from tactedge.runtime.bundle import Bundle
+from tactedge.runtime.cutter import gap_runs
 from tactedge.runtime.metadata import BundleMetadata
 from tactedge.runtime.prediction import NO_PROBS, Prediction, StreamStats
 from tactedge.runtime.serving import Serving, gate_threshold, infer
@@ -211,11 +212,9 @@ class PredictionStream(Iterator[Prediction]):
         if not lost.any():  # nearly every batch: one run of frames, nothing lost before it
             classified = self._segment(batch, 0, batch.taxels, out)
         else:
-            cuts = np.flatnonzero(lost > 0)
-            stats.lost_frames += int(lost[cuts].sum())
-            starts = [0, *[int(c) for c in cuts if c > 0], n]
+            stats.lost_frames += int(lost[lost > 0].sum())
             classified = 0
-            for a, b in zip(starts[:-1], starts[1:], strict=True):
+            for a, b in gap_runs(lost):
                 if lost[a] > 0 and self._reset_pending:
                     self._take_reset()
                 if lost[a] > 0 and self._windower.frames_pushed > 0:
