@@ -22,18 +22,21 @@ import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from tactedge._cli_types import SECONDS, SEED, THREADS, InputPath, Number
+from tactedge._signals import interrupt_status
+from tactedge.data.materials import labelled_bank
 from tactedge.errors import ConfigError
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
-
-if TYPE_CHECKING:
-    from tactedge.runtime.classifier import Prediction
-    from tactedge.runtime.contact import ContactGate
+from tactedge.runtime.bundle import default_model_path
+from tactedge.runtime.classifier import Classifier, Prediction
+from tactedge.runtime.contact import ContactGate
+from tactedge.runtime.metadata import BundleMetadata
+from tactedge.sources import open_sensor
 
 DEFAULT_MATERIALS = 4
 # Long enough for two sweeps per material: the skin idles between sweeps and only
@@ -127,12 +130,6 @@ def _percentile(values: list[float], q: float) -> float | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tactedge._signals import interrupt_status
-    from tactedge.data.materials import labelled_bank
-    from tactedge.runtime.bundle import default_model_path
-    from tactedge.runtime.classifier import Classifier
-    from tactedge.sources import open_sensor
-
     if not args.seconds > 0:
         raise ConfigError(f"--seconds must be positive, got {args.seconds}")
     speed = _speed(args.speed)
@@ -140,48 +137,19 @@ def run(args: argparse.Namespace) -> int:
     clf = Classifier.load(model, threads=args.threads)
     meta = clf.metadata
     materials = _materials(args.material, meta.num_classes)
-    # Score by name: the simulated skin's material m is the labelled world's m-th material;
-    # a model trained on other classes still runs, it just cannot be scored.
-    sim_names = [mat.name for mat in labelled_bank(max(materials) + 1)]
     frames_each = max(1, int(round(args.seconds * meta.geometry.rate_hz)))
     out = sys.stderr if args.json else sys.stdout
-    print(
-        f"tactedge demo: sim skin {meta.geometry.rows}×{meta.geometry.cols} @ "
-        f"{meta.geometry.rate_hz:g} Hz, speed {speed} → C windowing/normalization → "
-        f"{meta.precision} model ({meta.num_classes} classes, window {meta.window.length}, "
-        f"stride {meta.window.stride})",
-        file=out,
-    )
     w = meta.window
     per = _windows_per_material(frames_each, w.length, w.stride)
-    print(
-        f"{len(materials)} material{'s' if len(materials) > 1 else ''} × {args.seconds:g} s "
-        f"= {frames_each} frames each: "
-        f"{per} windows of {w.length} frames (stride {w.stride}) per material",
-        file=out,
-    )
-    records: list[dict[str, Any]] = []
-    totals = {"frames": 0, "lost_frames": 0, "windows": 0, "dropped_gap": 0, "no_contact": 0}
+    _introduce(meta, speed, len(materials), args.seconds, frames_each, per, out)
     gate = clf.contact_gate
     print(_gate_note(gate), file=out)
+    records: list[dict[str, Any]] = []
+    totals = {"frames": 0, "lost_frames": 0, "windows": 0, "dropped_gap": 0, "no_contact": 0}
     t0 = time.perf_counter()
     status = 0
     try:
-        for m in materials:
-            url = f"sim://?material={m}&seed={args.seed}&speed={speed}"
-            with open_sensor(url) as skin:
-                stream = clf.stream(_Limited(skin, frames_each))
-                try:
-                    for pred in stream:
-                        rec = _record(sim_names[m], m, pred)
-                        # printed first, counted right after: a Ctrl-C while the line is
-                        # formatted leaves it out of both, so the summary counts what was shown
-                        if not args.json:
-                            print(_line(rec), flush=True)
-                        records.append(rec)
-                finally:  # an interrupted material counts what it got this far
-                    for key in totals:
-                        totals[key] += int(getattr(stream.stats, key))
+        _sweep(clf, materials, frames_each, speed, args, records, totals)
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (tactedge._signals)
         status = interrupt_status(exc)
         print("interrupted", file=out)
@@ -196,6 +164,49 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(_format_summary(summary))
     return status
+
+
+def _introduce(meta: BundleMetadata, speed: str, materials: int, seconds: float,
+               frames_each: int, per: int, out: Any) -> None:
+    """The first lines: what runs, and how many frames and windows that makes."""
+    w = meta.window
+    print(
+        f"tactedge demo: sim skin {meta.geometry.rows}×{meta.geometry.cols} @ "
+        f"{meta.geometry.rate_hz:g} Hz, speed {speed} → C windowing/normalization → "
+        f"{meta.precision} model ({meta.num_classes} classes, window {w.length}, "
+        f"stride {w.stride})",
+        file=out,
+    )
+    print(
+        f"{materials} material{'s' if materials > 1 else ''} × {seconds:g} s "
+        f"= {frames_each} frames each: "
+        f"{per} windows of {w.length} frames (stride {w.stride}) per material",
+        file=out,
+    )
+
+
+def _sweep(clf: Classifier, materials: list[int], frames_each: int, speed: str,
+           args: argparse.Namespace, records: list[dict[str, Any]],
+           totals: dict[str, int]) -> None:
+    """Classify each material's simulated sweeps in turn, into ``records`` and ``totals``."""
+    # Score by name: the simulated skin's material m is the labelled world's m-th material;
+    # a model trained on other classes still runs, it just cannot be scored.
+    sim_names = [mat.name for mat in labelled_bank(max(materials) + 1)]
+    for m in materials:
+        url = f"sim://?material={m}&seed={args.seed}&speed={speed}"
+        with open_sensor(url) as skin:
+            stream = clf.stream(_Limited(skin, frames_each))
+            try:
+                for pred in stream:
+                    rec = _record(sim_names[m], m, pred)
+                    # printed first, counted right after: a Ctrl-C while the line is
+                    # formatted leaves it out of both, so the summary counts what was shown
+                    if not args.json:
+                        print(_line(rec), flush=True)
+                    records.append(rec)
+            finally:  # an interrupted material counts what it got this far
+                for key in totals:
+                    totals[key] += int(getattr(stream.stats, key))
 
 
 def _windows_per_material(frames: int, length: int, stride: int) -> int:

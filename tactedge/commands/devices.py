@@ -11,6 +11,10 @@ import argparse
 import json
 from typing import Any
 
+from tactedge.errors import MissingDependencyError
+from tactedge.sources import hid, usb
+from tactedge.wire.decoder import TEST_PID, TEST_VID
+
 
 def _hex(text: str) -> int:
     return int(text, 16)
@@ -25,27 +29,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tactedge.errors import MissingDependencyError
-    from tactedge.wire.decoder import TEST_PID, TEST_VID
-
     vid = None if args.any else (args.vid if args.vid is not None else TEST_VID)
     pid = None if args.any else (args.pid if args.pid is not None else TEST_PID)
     found: list[dict[str, Any]] = []
     problems: list[str] = []
     if args.bus in ("hid", "all"):
-        from tactedge.sources.hid import enumerate_hid
-
         try:
-            found += enumerate_hid(vid, pid)
+            found += hid.enumerate_hid(vid, pid)
         except MissingDependencyError as exc:
             problems.append(f"hid: {exc}")
         except OSError as exc:
             problems.append(f"hid: enumeration failed: {exc}")
     if args.bus in ("usb", "all"):
-        from tactedge.sources.usb import enumerate_usb
-
         try:
-            found += enumerate_usb(vid, pid)
+            found += usb.enumerate_usb(vid, pid)
         except MissingDependencyError as exc:
             problems.append(f"usb: {exc}")
         except (OSError, ValueError) as exc:

@@ -30,8 +30,14 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge._cli_types import InputPath, OutputFile
-from tactedge.data.splits import test_indices_from_provenance
+from tactedge.data import load_dataset
+from tactedge.data.prepare import check_matches, normalize, supervised_labels
+from tactedge.data.splits import split_kind, test_indices_from_provenance
+from tactedge.errors import ConfigError, GeometryMismatchError
+from tactedge.preprocess import Normalizer
+from tactedge.runtime.classifier import Classifier
 from tactedge.runtime.integrity import file_sha256
+from tactedge.runtime.scoring import classification_report, plot_confusion
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,8 +58,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _scope(asked: str, trained_on: str | None, data: Path, same: bool | None) -> dict[str, Any]:
     """``{"scope": "test" | "all", "same_file", "note"}`` for ``--scope asked``."""
-    from tactedge.errors import ConfigError
-
     if asked == "test" and not same:
         why = ("is another file than" if same is False
                else "cannot be matched (no digest recorded) with")
@@ -79,8 +83,6 @@ def _score_indices(scope: dict[str, Any], labels: npt.NDArray[np.int64],
 
 def _what(scope: dict[str, Any], split: str, data: Path) -> dict[str, Any]:
     """The result's description of what was scored, its kind first."""
-    from tactedge.data.splits import split_kind
-
     if scope["scope"] == "test":
         kind = split_kind(split)
         scored = (f"the test set of split {split} of the training file"
@@ -93,10 +95,7 @@ def _what(scope: dict[str, Any], split: str, data: Path) -> dict[str, Any]:
 
 
 def _eval_run(run_dir: Path, args: argparse.Namespace) -> dict[str, Any]:
-    from tactedge.data import load_dataset
-    from tactedge.data.prepare import check_matches, normalize, supervised_labels
-    from tactedge.preprocess import Normalizer
-    from tactedge.runtime.scoring import classification_report
+    # why: a run directory holds a torch checkpoint; scoring a bundle needs no torch
     from tactedge.train.evaluate import predict_logits
     from tactedge.train.run import load_run
 
@@ -127,12 +126,6 @@ def _eval_run(run_dir: Path, args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _eval_bundle(path: Path, args: argparse.Namespace) -> dict[str, Any]:
-    from tactedge.data import load_dataset
-    from tactedge.data.prepare import check_matches, supervised_labels
-    from tactedge.errors import GeometryMismatchError
-    from tactedge.runtime.classifier import Classifier
-    from tactedge.runtime.scoring import classification_report
-
     clf = Classifier.load(path)
     meta = clf.metadata
     data = Path(args.data)
@@ -187,8 +180,6 @@ def _table(result: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tactedge.errors import ConfigError
-
     target = Path(args.target)
     if target.is_dir():
         result = _eval_run(target, args)
@@ -197,8 +188,6 @@ def run(args: argparse.Namespace) -> int:
     else:
         raise ConfigError(f"{target}: neither a run directory nor a bundle file")
     if args.plot:
-        from tactedge.runtime.scoring import plot_confusion
-
         plot_confusion(result, list(result["per_class_accuracy"]), Path(args.plot),
                        title=f"{result.get('method')} {result['split']}: "
                        f"{result['accuracy']:.1%} (n = {result['n']})")

@@ -7,6 +7,7 @@ import json
 from typing import Any
 
 from tactedge._cli_types import InputPath
+from tactedge.runtime.bundle import Bundle, default_model_path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -18,8 +19,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tactedge.runtime.bundle import Bundle, default_model_path
-
     path = args.bundle if args.bundle is not None else default_model_path()
     bundle = Bundle.load(path)
     meta = bundle.metadata

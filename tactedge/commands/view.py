@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge._cli_types import COUNT, SECONDS
+from tactedge.sources import open_sensor
 
 _SHADES = " .:-=+*#%@"
 _REFRESH_S = 0.1
@@ -52,8 +53,6 @@ def status_line(frames: int, rate: float, counters: Any, what: str = "") -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tactedge.sources import open_sensor
-
     tty = sys.stdout.isatty() and not args.once
     frames = 0
     with open_sensor(args.url, reconnect=args.reconnect) as src:
