@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from tactedge.data import synth
+from tactedge.data import physics, synth
 from tactedge.machine import cpu_label
 from tactedge.runtime.baseline import BaselineTracking, track_frames
 from tactedge.runtime.classifier import Classifier
@@ -58,7 +58,7 @@ def recording(seed: int, per_class: int, lead_s: float, geometry: Any
     for lo in range(0, c.mat_idx.size, 48):
         hi = min(c.mat_idx.size, lo + 48)
         part = {k: v[lo:hi] for k, v in c.params.items()}
-        digits = synth._render(part, c.bank, geometry, c.n_steps, c.skin, c.days, c.day_idx[lo:hi])
+        digits = physics.render(part, c.bank, geometry, c.n_steps, c.skin, c.days, c.day_idx[lo:hi])
         sweeps = synth._quantize(digits, geometry)
         for j in range(hi - lo):
             gap = idle(int(rng.uniform(0.2, 0.8) * rate), offset[lo + j])
@@ -111,7 +111,7 @@ def main() -> int:
             tracked = cut(tracked_frames, rec["starts"], rec["length"])
             # the drift removed from each window (its first frame), against the day's truth
             drift = (raw[:, 0].astype(np.float32) - tracked[:, 0]).astype(np.float64)
-            truth = rec["day_offset"] + (synth._Skin.make(g.taxels).offset
+            truth = rec["day_offset"] + (physics.Skin.make(g.taxels).offset
                                          - np.asarray(tracking.reference))
             ceiling = raw.astype(np.float32) - truth[:, None, :].astype(np.float32)
             y = rec["labels"]
