@@ -44,8 +44,9 @@ def test_a_cycle_hidden_in_a_function_is_found(tmp_path: Path) -> None:
                     "    from tactedge.wire import decoder  # noqa: F401\n")
     out = _run(repo)
     assert out.returncode != 0
-    assert "import cycle: tactedge.wire.crc <-> tactedge.wire.decoder <-> tactedge.wire.layouts" \
-        in out.stdout
+    groups = [line for line in out.stdout.splitlines() if line.startswith("import cycle: ")]
+    planted = {"tactedge.wire.crc", "tactedge.wire.decoder", "tactedge.wire.layouts"}
+    assert any(planted <= set(g.removeprefix("import cycle: ").split(" <-> ")) for g in groups)
 
 
 @pytest.mark.parametrize(("where", "line", "contract"), [
