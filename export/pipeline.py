@@ -13,7 +13,7 @@ import logging
 import os
 import platform
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -21,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.errors import ConfigError, DatasetError, ExportError, VerificationError
+from tactedge.runtime.head import MEMORY_ENCODINGS
 from tactedge.runtime.metadata import plain_json
 
 from .integrity import check as check_integrity
@@ -61,6 +62,9 @@ class ExportOptions:
     max_accuracy_drop_pp: float = 2.0
     timing_repeats: int = 50
     memory: bool = True  # class memory of the training split, for `recalibrate --add`
+    # How the memory's arrays are stored (tactedge.runtime.head.MEMORY_ENCODINGS): "f32"
+    # exactly; "compact" about 6x smaller, what fits the shipped model's 2 MB budget.
+    memory_encoding: str = "f32"
     # Baseline tracking the bundle asks the runtime for (tactedge.runtime.baseline): a
     # partial BaselineTracking dict ({} = the defaults); None: the training run's config
     # "baseline" if it has one. "reference" may be left out where it can be measured:
@@ -74,6 +78,9 @@ class ExportOptions:
             raise ConfigError(f"precision must be fp32 or int8, got {self.precision!r}")
         if not 0.0 <= self.min_agreement <= 1.0:
             raise ConfigError(f"min_agreement must be within [0, 1], got {self.min_agreement}")
+        if self.memory_encoding not in MEMORY_ENCODINGS:
+            raise ConfigError(f"memory_encoding must be one of {MEMORY_ENCODINGS}, "
+                              f"got {self.memory_encoding!r}")
 
 
 @dataclass(frozen=True)
@@ -344,7 +351,8 @@ def export_prepared(
     memory = None
     if options.memory:
         say("class memory from the training split")
-        memory, report["memory"] = _class_memory(run, final, metadata({}, None))
+        memory, report["memory"] = _class_memory(run, final, metadata({}, None),
+                                                 options.memory_encoding)
     say("sealing, loading back through the runtime, writing")
     data, _ = seal(build)
     # The robot's own loader must accept exactly these bytes before they reach disk.
@@ -364,7 +372,7 @@ def export_prepared(
     return ExportResult(path=out_path, metadata=meta, size_bytes=len(data))
 
 
-def _class_memory(run: PreparedRun, graph: bytes, meta: Any
+def _class_memory(run: PreparedRun, graph: bytes, meta: Any, encoding: str = "f32"
                   ) -> tuple[dict[str, Any] | None, dict[str, Any]]:
     """The bundle's class memory (``docs/recalibration.md``): per class of the run, the
     mean of the trained head's hidden layer (the features ``tactedge recalibrate`` fits
@@ -384,11 +392,11 @@ def _class_memory(run: PreparedRun, graph: bytes, meta: Any
         log.warning("no class memory: no training window of %s", lacking[:3])
         return None, {"written": False, "why": f"no training window of {lacking[:3]}"}
     features = FeatureGraph.of(graph, meta, "hidden")
-    memory = class_memory(features(run.train_x), run.train_y, names, run.train_x,
-                          features.tensor)
+    memory = replace(class_memory(features(run.train_x), run.train_y, names, run.train_x,
+                                  features.tensor), encoding=encoding)
     return memory.to_dict(), {"written": True, "windows": int(run.train_y.size),
                               "features": features.features, "tensor": features.tensor,
-                              "dim": features.dim}
+                              "dim": features.dim, "encoding": encoding}
 
 
 def _contact_gate(run: PreparedRun) -> dict[str, Any] | None:
@@ -478,9 +486,14 @@ def update_metadata(
     bundle: bytes,
     provenance: dict[str, Any] | None = None,
     report: dict[str, Any] | None = None,
+    *,
+    memory: dict[str, Any] | None = None,
+    baseline: dict[str, Any] | None = None,
 ) -> bytes:
     """``bundle`` with ``provenance`` / ``report`` entries merged into its metadata,
-    validated, re-sealed (a fresh integrity digest) and checked by the runtime loader.
+    validated, re-sealed (a fresh integrity digest) and checked by the runtime loader;
+    ``memory`` (``ClassMemory.to_dict()``) and ``baseline`` (``BaselineTracking.to_dict()``)
+    replace the bundle's own where given (a memory needs format version 2).
 
     The one way to amend a bundle after export: editing ``metadata_props`` by hand
     would leave a digest that no longer matches the file.
@@ -499,6 +512,12 @@ def update_metadata(
     doc = json.loads(props[METADATA_KEY])
     doc["provenance"].update(provenance or {})
     doc["report"].update(report or {})
+    if memory is not None:
+        if doc.get("format_version") != 2:
+            raise ExportError("a class memory needs a version 2 bundle")
+        doc["memory"] = memory
+    if baseline is not None:
+        doc["baseline"] = baseline
 
     def build(integrity: dict[str, Any]) -> bytes:
         doc["report"]["integrity"] = integrity

@@ -7,7 +7,7 @@ import pytest
 import torch
 from export_runs import LENGTH, built
 
-from tactedge.errors import BundleCorruptError, DatasetError, VerificationError
+from tactedge.errors import BundleCorruptError, ConfigError, DatasetError, VerificationError
 from tactedge.export.pipeline import ExportOptions, export_run, prepare_run
 from tactedge.runtime.bundle import Bundle
 from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
@@ -199,6 +199,35 @@ def test_update_metadata_reseals_the_bundle() -> None:
     assert meta.provenance["built_by"] == "test" and meta.report["note"] == "amended"
     assert check(data, meta.report["integrity"])
     assert meta.report["accuracy"] == b.int8_report["accuracy"]
+
+
+def test_update_metadata_adds_a_compact_memory_and_the_baseline() -> None:
+    """What a regrafted shipped model gets (scripts/build_default_model.py --graph-from):
+    the memory stored compactly, read back as such, and the tracking key; a bundle's
+    exact memory re-stored compactly is several times smaller; a bad option is refused."""
+    from dataclasses import replace
+
+    from tactedge.export.pipeline import update_metadata
+
+    from tactedge.runtime.baseline import BaselineTracking
+
+    b = built()
+    data = b.int8.read_bytes()
+    meta = Bundle.from_bytes(data).metadata
+    exact = meta.class_memory
+    assert exact is not None and exact.encoding == "f32"
+    compact = replace(exact, encoding="compact").to_dict()
+    assert len(json.dumps(compact)) < len(json.dumps(meta.memory)) / 3
+    tracking = BaselineTracking.from_levels(np.full(meta.geometry.taxels, 12.0))
+    out = Bundle.from_bytes(update_metadata(data, memory=compact,
+                                            baseline=tracking.to_dict())).metadata
+    mem = out.class_memory
+    assert mem is not None and mem.encoding == "compact" and mem.count == exact.count
+    assert np.abs(mem.mean - exact.mean).max() <= 0.51 * float(exact.std.max())
+    assert out.baseline_tracking is not None
+    assert out.baseline_tracking.reference == tracking.reference
+    with pytest.raises(ConfigError, match="memory_encoding"):
+        ExportOptions(memory_encoding="f8")
 
 
 def test_bundle_provenance_is_names_and_digests() -> None:

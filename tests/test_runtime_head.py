@@ -4,7 +4,9 @@ before."""
 
 from __future__ import annotations
 
+import base64
 import json
+import zlib
 from dataclasses import replace
 from pathlib import Path
 
@@ -203,3 +205,92 @@ def test_memory_names_the_features_it_is_of() -> None:
     head = replace(_head(k=3, d=3), input="hidden", tensor="z")
     with pytest.raises(BundleCorruptError, match="the head reads 'z'"):
         replace(_v2(base, head, base.class_names), memory=m.to_dict())
+
+
+def _relu_memory(k: int = 6, d: int = 64, t: int = 16, seed: int = 0,
+                 encoding: str = "compact") -> ClassMemory:
+    """A memory shaped like a hidden ReLU layer's: some dead units, means of a few stds."""
+    rng = np.random.default_rng(seed)
+    std = rng.uniform(0.05, 2.0, d).astype(np.float32)
+    std[: d // 8] = 0.0  # dead units: every window reads 0
+    mean = np.maximum(rng.normal(0, 3, (k, d)), 0).astype(np.float32) * std
+    level = rng.normal(0, 1, (k, t)).astype(np.float32)
+    return ClassMemory(tuple(f"c{i}" for i in range(k)), mean, std, tuple(range(1, k + 1)),
+                       level, rng.uniform(0, 1, (k, t)).astype(np.float32), "hid",
+                       rng.uniform(0, 0.3, t).astype(np.float32), encoding)
+
+
+def test_compact_memory_is_within_half_a_step_and_reads_back_as_stored() -> None:
+    """The compact encoding: means within MEMORY_STEP / 2 of each dimension's spread (dead
+    units exactly 0), std float16, the other arrays within half a step of max|a| / 127;
+    read back it keeps its encoding and writes the same document again; it is far smaller
+    than the exact one; a bundle carries it."""
+    from tactedge.runtime.head import MEMORY_STEP
+
+    m = _relu_memory()
+    doc = json.loads(json.dumps(m.to_dict()))
+    back = ClassMemory.from_dict(doc)
+    assert back.encoding == "compact" and back.tensor == "hid" and back.count == m.count
+    np.testing.assert_allclose(back.std, m.std, rtol=1e-3)
+    live = m.std > 0
+    err = np.abs(back.mean - m.mean)[:, live] / m.std[live]
+    assert err.max() <= MEMORY_STEP / 2 * 1.01 and err.max() > 0
+    assert (back.mean[:, ~live] == 0).all()
+    for a, b in ((back.level, m.level), (back.spread, m.spread),
+                 (back.day_spread, m.day_spread)):
+        assert a is not None and b is not None
+        assert np.abs(a - b).max() <= np.abs(b).max() / 254 * 1.01
+    assert back.to_dict() == doc  # idempotent: a recalibration writes it back unchanged
+    exact_doc = replace(m, encoding="f32").to_dict()
+    exact = json.dumps(exact_doc)
+    assert len(json.dumps(doc["mean"])) < 0.2 * len(json.dumps(exact_doc["mean"]))
+    assert ClassMemory.from_dict(json.loads(exact)).encoding == "f32"  # version-2 memory
+    base = make_metadata()
+    meta = BundleMetadata.from_json(replace(base, format_version=2, memory=doc).to_json())
+    assert meta.class_memory is not None and meta.class_memory.encoding == "compact"
+
+
+def test_compact_memory_refuses_what_it_cannot_read() -> None:
+    doc = _relu_memory().to_dict()
+    mean, level = doc["mean"], doc["level"]
+    exact = _relu_memory(encoding="f32").to_dict()
+    bad_mean = {
+        "steps of": {**mean, "std_steps": 0.5},
+        "valid zlib": {**mean, "i8z": base64_of(b"not zlib")},
+        "bytes for int8": {**mean, "i8z": base64_of(zlib_of(b"\0" * 10))},
+        "does not fit std": {**mean, "shape": [mean["shape"][0], 3]},
+        "must be": {**mean, "extra": 1},
+    }
+    for match, m in bad_mean.items():
+        with pytest.raises(ConfigError, match=match):
+            ClassMemory.from_dict({**doc, "mean": m})
+    with pytest.raises(ConfigError, match="must be"):  # the mean's steps need the std
+        ClassMemory.from_dict({**doc, "level": {**mean}})
+    with pytest.raises(ConfigError, match="step must be a positive"):
+        ClassMemory.from_dict({**doc, "level": {**level, "step": -1.0}})
+    big = zlib_of(b"\0" * (10 * len(zlib.decompress(base64.b64decode(level["i8z"])))))
+    with pytest.raises(ConfigError, match="bytes for int8"):  # inflated only to its size
+        ClassMemory.from_dict({**doc, "level": {**level, "i8z": base64_of(big)}})
+    with pytest.raises(ConfigError, match="stored"):  # one memory, one encoding
+        ClassMemory.from_dict({**doc, "level": exact["level"]})
+    with pytest.raises(ConfigError, match="stored"):
+        ClassMemory.from_dict({**exact, "std": doc["std"]})
+    with pytest.raises(ConfigError, match="must be"):  # a head stays exact
+        Head.from_dict({**_head().to_dict(), "mean": doc["std"]})
+    with pytest.raises(ConfigError, match="float16"):
+        replace(_relu_memory(), std=np.full(64, 1e6, np.float32)).to_dict()
+    with pytest.raises(ConfigError, match="int8 steps"):  # a mean 200 stds out
+        m = _relu_memory()
+        replace(m, mean=m.mean + 200 * m.std.max()).to_dict()
+    with pytest.raises(ConfigError, match="encoding"):
+        _relu_memory(encoding="f8")
+    with pytest.raises(ConfigError, match="bytes for float16"):
+        ClassMemory.from_dict({**doc, "std": {**doc["std"], "shape": [3]}})
+
+
+def base64_of(raw: bytes) -> str:
+    return base64.b64encode(raw).decode("ascii")
+
+
+def zlib_of(raw: bytes) -> bytes:
+    return zlib.compress(raw)

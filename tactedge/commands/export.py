@@ -48,6 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-memory", action="store_true",
                         help="leave out the class memory (per-class statistics of the training "
                              "split that `tactedge recalibrate --add` learns new classes against)")
+    parser.add_argument("--memory-encoding", choices=["f32", "compact"], default="f32",
+                        help="how the class memory is stored: f32 exactly (default), or compact "
+                             "(means in quarter-std steps, zlib; the rest float16: about 6x "
+                             "smaller)")
     parser.add_argument("--baseline", choices=["track", "off"], default=None,
                         help="ask the runtime to track the skin's no-contact baseline (track) "
                              "or not (off); default: as the training run's config says")
@@ -95,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
         opts["min_agreement"] = args.min_agreement
     if args.no_memory:
         opts["memory"] = False
+    opts["memory_encoding"] = args.memory_encoding
     if args.baseline == "off":
         opts["no_baseline"] = True
     elif args.baseline == "track" or args.baseline_reference or args.baseline_rate is not None \

@@ -734,7 +734,7 @@ def _merge_memory(old: ClassMemory | None, feat: F64, y: I64, names: tuple[str, 
         std = (np.sqrt((resid**2).sum(axis=0) / dof) if dof > 0 else feat.std(axis=0))
     day = old.day_spread if old is not None and level is not None else None
     return ClassMemory(names, mean, std.astype(np.float32), tuple(count), level, spread,
-                       None, day)
+                       None, day, "f32" if old is None else old.encoding)  # kept as stored
 
 
 def _carried(memory: ClassMemory | None, tensor: str, pmeta: BundleMetadata

@@ -19,13 +19,19 @@ materials). Two kinds, both one matrix product on the standardised input
   vectors (nearest prototype by cosine similarity, ``τ`` its temperature).
 
 Arrays travel as base64 of little-endian float32, so the document stays plain
-JSON and reading it back gives exactly the numbers that were fitted.
+JSON and reading it back gives exactly the numbers that were fitted. A class memory
+may instead be stored compactly (:data:`MEMORY_ENCODINGS`, ``ClassMemory.encoding``):
+its per-class means as integer steps of a fraction of each dimension's pooled
+within-class spread, zlib-compressed, and its other arrays as float16; the shipped
+bundle carries its memory so within its 2 MB budget (``docs/results/default-model.md``).
 """
 
 from __future__ import annotations
 
 import base64
 import math
+import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -34,7 +40,8 @@ import numpy.typing as npt
 
 from tactedge.errors import ConfigError
 
-__all__ = ["HEAD_INPUTS", "HEAD_KINDS", "ClassMemory", "Head", "decode_array", "encode_array"]
+__all__ = ["HEAD_INPUTS", "HEAD_KINDS", "MEMORY_ENCODINGS", "MEMORY_STEP", "ClassMemory", "Head",
+           "decode_array", "encode_array"]
 
 F32 = npt.NDArray[np.float32]
 HeadKind = Literal["linear", "cosine"]
@@ -43,6 +50,16 @@ HEAD_INPUTS = ("embedding", "hidden")
 _KEYS = frozenset({"kind", "input", "tensor", "graph_classes", "mean", "scale", "weight", "bias",
                    "temperature", "fit"})
 _EPS = 1e-12
+# How a class memory's arrays are stored: "f32" exactly (base64 of float32), or "compact":
+# the means in int8 steps of MEMORY_STEP pooled within-class standard deviations (each
+# mean within half a step of its value), std as float16, level, spread and day_spread in
+# int8 steps of max|a| / 127; the int8 arrays zlib-compressed.
+MEMORY_ENCODINGS = ("f32", "compact")
+MEMORY_STEP = 1.0
+# A dimension whose pooled spread is (near) zero is stepped in this fraction of the median
+# dimension's spread instead: a dead unit's means then quantize to exact zeros.
+_STEP_FLOOR = 1.0 / 64
+_I8 = 127
 
 
 def encode_array(a: npt.ArrayLike) -> dict[str, Any]:
@@ -177,6 +194,112 @@ class Head:
         )
 
 
+def _encode_half(a: npt.ArrayLike, what: str) -> dict[str, Any]:
+    """``{"shape", "f16le"}``: float16 values as base64."""
+    full = np.asarray(a, dtype="<f4")
+    if not (np.abs(full) <= np.finfo(np.float16).max).all():
+        raise ConfigError(f"memory {what} holds values outside float16's range")
+    arr = np.ascontiguousarray(full.astype("<f2"))
+    return {"shape": list(arr.shape), "f16le": base64.b64encode(arr.tobytes()).decode("ascii")}
+
+
+def _step_unit(std: F32, steps: float) -> F32:
+    """Per dimension, the size of one step of the compact means: ``steps`` of its pooled
+    std, floored for (near) dead dimensions."""
+    positive = std[std > 0]
+    floor = _STEP_FLOOR * (float(np.median(positive)) if positive.size else 1.0)
+    unit: F32 = (steps * np.maximum(std, floor)).astype(np.float32)
+    return unit
+
+
+def _int8_steps(a: F32, unit: npt.ArrayLike, what: str) -> str:
+    """``a / unit`` rounded to int8, in column order (a class memory's columns are its
+    dimensions: alike values side by side compress better), zlib, base64."""
+    q = np.rint(np.asarray(a, np.float64) / np.asarray(unit, np.float64))
+    if not (np.abs(q) <= _I8).all():
+        raise ConfigError(f"memory {what} does not fit int8 steps")
+    raw = q.astype(np.int8).tobytes(order="F")
+    return base64.b64encode(zlib.compress(raw, 9)).decode("ascii")
+
+
+def _encode_stepped(a: F32, what: str) -> dict[str, Any]:
+    """``{"shape", "step", "i8z"}``: ``a`` in int8 steps of ``max|a| / 127``."""
+    top = float(np.abs(a).max()) if a.size else 0.0
+    step = top / _I8 if top > 0 else 1.0
+    return {"shape": list(a.shape), "step": step, "i8z": _int8_steps(a, step, what)}
+
+
+def _encode_mean(mean: F32, std: F32) -> dict[str, Any]:
+    """``{"shape", "std_steps", "i8z"}``: the means in int8 steps of :data:`MEMORY_STEP`
+    times each dimension's pooled std (``std`` as it is read back)."""
+    return {"shape": list(mean.shape), "std_steps": MEMORY_STEP,
+            "i8z": _int8_steps(mean, _step_unit(std, MEMORY_STEP)[None, :], "mean")}
+
+
+def _inflate_int8(text: Any, shape: list[int], what: str) -> npt.NDArray[np.float64]:
+    want = math.prod(shape)
+    inflate = zlib.decompressobj()
+    try:
+        raw = inflate.decompress(_b64(text, what), want + 1)  # bounded: no zlib bomb
+    except zlib.error as exc:
+        raise ConfigError(f"memory {what} is not valid zlib data") from exc
+    if len(raw) != want or not inflate.eof or inflate.unconsumed_tail:
+        raise ConfigError(f"memory {what}: {len(raw)} bytes for int8 shape {shape}")
+    q: npt.NDArray[np.float64] = np.frombuffer(raw, np.int8).astype(np.float64).reshape(
+        shape, order="F")
+    return q
+
+
+def _decode_memory_array(d: Any, what: str, std: F32 | None = None) -> tuple[F32, str]:
+    """A memory array in any of its encodings, and which ("f32" or "compact"); ``std``:
+    the decoded pooled std the compact means are stepped in (only for the mean)."""
+    keys = set(d) if isinstance(d, dict) else set()
+    if "f32le" in keys:
+        return decode_array(d, f"memory {what}"), "f32"
+    if keys == {"shape", "f16le"} and std is None:
+        shape = _shape(d["shape"], what)
+        raw = _b64(d["f16le"], what)
+        if len(raw) != 2 * math.prod(shape):
+            raise ConfigError(f"memory {what}: {len(raw)} bytes for float16 shape {shape}")
+        half = np.frombuffer(raw, dtype="<f2").astype(np.float32).reshape(shape)
+        if not np.isfinite(half).all():
+            raise ConfigError(f"memory {what} holds non-finite values")
+        return half, "compact"
+    if keys == {"shape", "step", "i8z"} and std is None:
+        shape, step = _shape(d["shape"], what), d["step"]
+        if not (isinstance(step, float) and math.isfinite(step) and step > 0):
+            raise ConfigError(f"memory {what} step must be a positive number, got {step!r}")
+        out: F32 = (_inflate_int8(d["i8z"], shape, what) * step).astype(np.float32)
+        return out, "compact"
+    if keys == {"shape", "std_steps", "i8z"} and std is not None:
+        shape = _shape(d["shape"], what)
+        if d["std_steps"] != MEMORY_STEP:
+            raise ConfigError(f"memory {what}: steps of {d['std_steps']!r} std, this runtime "
+                              f"reads {MEMORY_STEP}")
+        if len(shape) != 2 or shape[1] != std.shape[0]:
+            raise ConfigError(f"memory {what}: shape {shape} does not fit std [{std.shape[0]}]")
+        unit = _step_unit(std, MEMORY_STEP).astype(np.float64)
+        mean: F32 = (_inflate_int8(d["i8z"], shape, what) * unit[None, :]).astype(np.float32)
+        return mean, "compact"
+    allowed = ("{'shape', 'f32le'} or {'shape', 'std_steps', 'i8z'}" if std is not None else
+               "{'shape', 'f32le'}, {'shape', 'f16le'} or {'shape', 'step', 'i8z'}")
+    raise ConfigError(f"memory {what} must be {allowed}")
+
+
+def _shape(shape: Any, what: str) -> list[int]:
+    if not (isinstance(shape, list) and all(isinstance(n, int) and not isinstance(n, bool)
+                                            and n >= 0 for n in shape)):
+        raise ConfigError(f"memory {what} shape must be a list of sizes, got {shape!r}")
+    return shape
+
+
+def _b64(text: Any, what: str) -> bytes:
+    try:
+        return base64.b64decode(str(text), validate=True)
+    except ValueError as exc:
+        raise ConfigError(f"memory {what} is not valid base64") from exc
+
+
 @dataclass(frozen=True, eq=False)
 class ClassMemory:
     """Per-class statistics of the embedding: ``mean [K, D]``, pooled within-class
@@ -194,6 +317,9 @@ class ClassMemory:
     input (or, without a head, the ``embedding``). The export writes it explicitly — the
     hidden layer of the trained head, which the graph does not output — so that a
     recalibration can tell whether the memory fits the features it fits on.
+
+    ``encoding`` (:data:`MEMORY_ENCODINGS`) is how :meth:`to_dict` stores the arrays; a
+    memory read back keeps the encoding it was stored in.
     """
 
     class_names: tuple[str, ...]
@@ -206,9 +332,13 @@ class ClassMemory:
     # [T]: how far one recording day moves each taxel's mean normalized level (the pooled
     # std of the (class, day) means about their class's); None without two days
     day_spread: F32 | None = None
+    encoding: str = "f32"
 
     def __post_init__(self) -> None:
         k = len(self.class_names)
+        if self.encoding not in MEMORY_ENCODINGS:
+            raise ConfigError(f"memory encoding must be one of {MEMORY_ENCODINGS}, "
+                              f"got {self.encoding!r}")
         if self.level is not None and (self.level.ndim != 2 or self.level.shape[0] != k):
             raise ConfigError(f"memory level must be [{k}, T], got {list(self.level.shape)}")
         if self.spread is not None and (self.level is None
@@ -236,16 +366,26 @@ class ClassMemory:
         return int(self.mean.shape[1])
 
     def to_dict(self) -> dict[str, Any]:
-        d = {"class_names": list(self.class_names), "mean": encode_array(self.mean),
-             "std": encode_array(self.std), "count": list(self.count)}
+        enc: Callable[[F32, str], dict[str, Any]]
+        if self.encoding == "compact":
+            enc = _encode_stepped
+            std = _encode_half(self.std, "std")
+            # The steps are of the std as it is read back, so reading gives the same means.
+            mean = _encode_mean(self.mean, _decode_memory_array(std, "std")[0])
+        else:
+            def enc(a: F32, what: str) -> dict[str, Any]:
+                return encode_array(a)
+            std, mean = encode_array(self.std), encode_array(self.mean)
+        d: dict[str, Any] = {"class_names": list(self.class_names), "mean": mean, "std": std,
+                             "count": list(self.count)}
         if self.level is not None:
-            d["level"] = encode_array(self.level)
+            d["level"] = enc(self.level, "level")
         if self.spread is not None:
-            d["spread"] = encode_array(self.spread)
+            d["spread"] = enc(self.spread, "spread")
         if self.tensor is not None:
             d["tensor"] = self.tensor
         if self.day_spread is not None:
-            d["day_spread"] = encode_array(self.day_spread)
+            d["day_spread"] = enc(self.day_spread, "day_spread")
         return d
 
     @classmethod
@@ -260,9 +400,18 @@ class ClassMemory:
             raise ConfigError("memory class_names must be a list of names")
         if not isinstance(count, list):
             raise ConfigError("memory count must be a list")
-        level = decode_array(d["level"], "memory level") if "level" in d else None
-        spread = decode_array(d["spread"], "memory spread") if "spread" in d else None
-        day = decode_array(d["day_spread"], "memory day_spread") if "day_spread" in d else None
-        return cls(tuple(names), decode_array(d["mean"], "memory mean"),
-                   decode_array(d["std"], "memory std"), tuple(count), level, spread,
-                   d.get("tensor"), day)
+        std, std_enc = _decode_memory_array(d["std"], "std")
+        if std.ndim != 1 or not (std >= 0).all():
+            raise ConfigError("memory std must be [D], non-negative")
+        mean, encoding = _decode_memory_array(d["mean"], "mean", std)
+        arrays: dict[str, F32 | None] = {}
+        for key in ("level", "spread", "day_spread"):
+            arrays[key] = None
+            if key in d:
+                arrays[key], enc = _decode_memory_array(d[key], key)
+                if enc != encoding:
+                    raise ConfigError(f"memory {key} is stored {enc}, its mean {encoding}")
+        if std_enc != encoding:
+            raise ConfigError(f"memory std is stored {std_enc}, its mean {encoding}")
+        return cls(tuple(names), mean, std, tuple(count), arrays["level"], arrays["spread"],
+                   d.get("tensor"), arrays["day_spread"], encoding)
