@@ -8,8 +8,11 @@
 Only the project's own commands are used, in order:
 
 1. ``tactedge data synth``  — the labelled synthetic-skin corpus (36 materials);
-2. ``tactedge train``       — supervised TacNet-II on the study's fixed test split;
-3. ``tactedge export``      — fp32 → calibrated static int8, parity-verified;
+2. ``tactedge train``       — supervised TacNet-II on the study's fixed test split, every
+   batch through a random sensor day (``--augment``, ``tactedge/train/augment.py``);
+3. ``tactedge export``      — fp32 → calibrated static int8, parity-verified, with the
+   runtime's baseline tracking (``--baseline track``) and the class memory stored
+   compactly (``--memory-encoding compact``: the exact one passes the 2 MB cap);
 4. verification             — the runtime loads it, it is int8 and <= 2 MB, and
    ``tactedge demo`` on the simulated skin classifies clearly above chance;
 5. the bundle's provenance is completed (profile, corpus, commands) and the file
@@ -27,6 +30,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +46,12 @@ MIN_SIM_ACCURACY_VS_CHANCE = 4.0
 CALIBRATIONS = ("minmax", "entropy", "percentile")
 # What the provenance completion adds to the exported bundle, at most.
 PROVENANCE_ROOM = 8_000
+# The sensor augmentation a rebuild trains with: about one recording day of the synthetic
+# skin (offset 2.5 digits, gain 0.04, force and hardness 0.04 and 0.03), the offset a little
+# wider so that it covers both an untracked day and the tracker's residual (median 0.15,
+# p90 0.4 digits). Not yet chosen on held-out days; the `day` scale, twice the skin's,
+# reached 55.6 % same-day in 6 epochs (docs/results/default-model.md).
+AUGMENT = "offset=3,gain=0.04,force=0.05,speed=0.03,dropout=0.01"
 
 
 def _tactedge(*args: str, may_fail: bool = False) -> dict[str, Any] | None:
@@ -129,6 +139,89 @@ def _train_summary(run_dir: Path) -> dict[str, Any]:
     }
 
 
+def _regraft(source: Path, data: Path, out: Path) -> dict[str, Any]:
+    """``source``'s graph, normalization and gate with what the export now adds, written to
+    ``out``: the runtime's baseline tracking (reference: the synthetic skin's no-contact
+    level of the training corpus) and the class memory of the corpus's training split
+    under that graph, stored compactly. ``data`` must be the corpus ``source`` was trained
+    on (its digest is checked). Returns the source's provenance."""
+    import hashlib
+
+    import numpy as np
+    from tactedge.export import update_metadata
+
+    from tactedge.data import load_dataset
+    from tactedge.data.prepare import supervised_labels
+    from tactedge.data.splits import make_splits
+    from tactedge.data.synth import no_contact_level
+    from tactedge.recalibrate.core import memory_of
+    from tactedge.recalibrate.shots import Shots
+    from tactedge.runtime.baseline import BaselineTracking
+    from tactedge.runtime.bundle import Bundle
+
+    raw = source.read_bytes()
+    meta = Bundle.from_bytes(raw).metadata
+    prov = meta.provenance
+    digest = hashlib.sha256(data.read_bytes()).hexdigest()
+    if digest != prov.get("dataset_sha256"):
+        sys.exit(f"build_default_model: {data} is not the corpus {source.name} was trained on "
+                 f"(sha256 {digest[:16]}, provenance {str(prov.get('dataset_sha256'))[:16]})")
+    ds = load_dataset(data)
+    labels, _ = supervised_labels(ds)
+    splits = make_splits(labels, str(prov["split"]), int(prov["split_seed"]),
+                         n_classes=len(ds.class_names))  # as tactedge train drew them
+    train = np.asarray(splits.train, np.int64)
+    train = train[labels[train] >= 0]
+    train = train[np.argsort(labels[train], kind="stable")]  # the memory in class order
+    names = tuple(ds.class_names)
+    if names != meta.class_names:
+        sys.exit("build_default_model: the corpus's classes are not the bundle's")
+    print(f"+ class memory of {train.size} training windows through {source.name}",
+          file=sys.stderr, flush=True)
+    t0 = time.monotonic()
+    samples = np.asarray(ds.samples[train])
+    shots = Shots(raw=samples.reshape(train.size, samples.shape[1], -1),
+                  labels=tuple(names[int(c)] for c in labels[train]), source=data.name)
+    days = (ds.provenance or {}).get("day")
+    memory = memory_of(raw, shots, "hidden",
+                       None if days is None else np.asarray(days)[train])
+    print(f"  done in {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
+    m = ds.meta
+    level = no_contact_level(materials=int(m["materials"]), per_class=int(m["per_class"]),
+                             seed=int(m["seed"]), geometry=meta.geometry,
+                             length=int(m["length"]), corpus=m.get("corpus", "labelled"),
+                             skin=int(m.get("skin", 0)))
+    tracking = BaselineTracking.from_levels(
+        level, fit={"source": f"{data.name}: the synthetic skin's no-contact level over the "
+                              "recording's days"})
+    tracking.check(meta.geometry.taxels, meta.geometry.rate_hz, meta.geometry.adc_max)
+    compact = replace(memory, encoding="compact").to_dict()
+    memory_report = {"written": True, "windows": int(train.size), "features": "hidden",
+                     "tensor": memory.tensor, "dim": memory.dim, "encoding": "compact"}
+    out.write_bytes(update_metadata(raw, report={"memory": memory_report},
+                                    memory=compact, baseline=tracking.to_dict()))
+    return prov
+
+
+def _tracked_new_day(bundle: Path, seeds: list[int], per_class: int) -> dict[str, Any]:
+    """The bundle on the same recordings laid out as the robot lives them (the skin idle
+    between sweeps) and tracked by the runtime: ``scripts/baseline_newday.py``."""
+    cmd = [sys.executable, str(ROOT / "scripts" / "baseline_newday.py"), "--model", str(bundle),
+           "--seeds", *map(str, seeds), "--per-class", str(per_class), "--lead-s", "0", "--json"]
+    print("+ scripts/baseline_newday.py --seeds " + " ".join(map(str, seeds)), file=sys.stderr,
+          flush=True)
+    t0 = time.monotonic()
+    doc = json.loads(subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=True).stdout)
+    print(f"  done in {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
+    rows = [{"seed": r["seed"], "accuracy": round(r["tracked"], 4), "n": r["windows"]}
+            for r in doc["rows"]]
+    accs = [r["accuracy"] for r in rows]
+    return {"accuracy": round(sum(accs) / len(accs), 4), "spread": round(max(accs) - min(accs), 4),
+            "recordings": rows,
+            "what": "the same, each recording streamed with idle skin between sweeps and "
+                    "tracked (scripts/baseline_newday.py --lead-s 0)"}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--profile", default="cpu", help="training profile (default: cpu)")
@@ -145,8 +238,8 @@ def main() -> int:
     parser.add_argument("--min-agreement", type=float, default=MIN_AGREEMENT,
                         help=f"int8/fp32 top-1 agreement the export must verify "
                              f"(default {MIN_AGREEMENT})")
-    parser.add_argument("--augment", default="day",
-                        help="sensor augmentation passed to tactedge train (default: day)")
+    parser.add_argument("--augment", default=AUGMENT,
+                        help=f"sensor augmentation passed to tactedge train (default: {AUGMENT})")
     parser.add_argument("--new-day-seeds", default="12,13,14",
                         help="synthetic recordings (seeds the corpus never used) the bundle is "
                              "scored on: its new-day accuracy (default 12,13,14)")
@@ -158,6 +251,10 @@ def main() -> int:
                              "(one export instead of two where the cap is known to be passed)")
     parser.add_argument("--resume", action="store_true",
                         help="reuse the corpus and run already in --work (after a failed step)")
+    parser.add_argument("--graph-from", type=Path, default=None, metavar="BUNDLE",
+                        help="no training: take BUNDLE's graph (trained on the corpus this "
+                             "build synthesizes, checked by digest) and add the baseline "
+                             "tracking and the compact class memory")
     args = parser.parse_args()
 
     work_ctx = tempfile.TemporaryDirectory(prefix="tactedge-build-") if args.work is None else None
@@ -177,33 +274,45 @@ def main() -> int:
     # With its class memory when the bundle stays under the 2 MB cap (the memory is
     # 36 classes x the head's hidden features); else without, said in the provenance
     # (recalibrating then takes --memory-from with the corpus, docs/recalibration.md).
-    export_args = ["export", str(run_dir), "--out", str(bundle), "--precision", "int8", "--json"]
+    export_args = ["export", str(run_dir), "--out", str(bundle), "--precision", "int8",
+                   "--baseline", "track", "--memory-encoding", "compact", "--json"]
     if args.form:
         export_args += ["--form", args.form]
     export_args += ["--min-agreement", str(args.min_agreement)]
 
     t0 = time.monotonic()
     resume = args.resume and (run_dir / "config.json").is_file()
-    if resume:
+    memory_note = "class memory of the training split, compact (tactedge.runtime.head)"
+    source_prov: dict[str, Any] | None = None
+    if args.graph_from is not None:
+        corpus = _tactedge(*(["data", "info", str(data), "--json"] if data.is_file()
+                             else synth_args)) or {}
+        source_prov = _regraft(args.graph_from, data, bundle)
+        trained = {**(source_prov.get("training") or {})}
+        exported = {"size_bytes": bundle.stat().st_size}
+    elif resume:
         corpus = _tactedge("data", "info", str(data), "--json") or {}
         trained = _train_summary(run_dir)
     else:
         corpus = _tactedge(*synth_args) or {}
         trained = _tactedge(*train_args) or {}
-    if args.memory == "no":
-        export_args.append("--no-memory")
-    exported = _export(export_args, args.calibration)
-    memory_note = "class memory of the training split (metadata class_memory)"
-    if args.memory == "no":
-        memory_note = ("no class memory (--memory no: with it the bundle passes the "
-                       f"{MAX_BYTES}-byte cap)")
-    elif bundle.stat().st_size > MAX_BYTES - PROVENANCE_ROOM:
+    if source_prov is None:
+        if args.memory == "no":
+            export_args.append("--no-memory")
+        exported = _export(export_args, args.calibration)
+        if args.memory == "no":
+            memory_note = ("no class memory (--memory no: with it the bundle passes the "
+                           f"{MAX_BYTES}-byte cap)")
+    # (A regrafted bundle already carries its whole provenance: the final size check holds.)
+    if source_prov is None and args.memory != "no" \
+            and bundle.stat().st_size > MAX_BYTES - PROVENANCE_ROOM:
         memory_note = (f"no class memory: with it the bundle is {bundle.stat().st_size} bytes, "
                        f"over the {MAX_BYTES}-byte cap")
         print(f"  {memory_note}; exporting without", file=sys.stderr, flush=True)
         export_args.append("--no-memory")
         exported = _export(export_args, args.calibration)
-    export_args += ["--calibration", exported["calibration_used"]]
+    if source_prov is None:
+        export_args += ["--calibration", exported["calibration_used"]]
 
     from tactedge._atomic import atomic_write_bytes
     from tactedge.data.synth import SYNTH_VERSION
@@ -218,8 +327,10 @@ def main() -> int:
     chance = 1.0 / meta.num_classes
     if demo["accuracy"] is None or demo["accuracy"] < MIN_SIM_ACCURACY_VS_CHANCE * chance:
         sys.exit(f"build_default_model: sim accuracy {demo['accuracy']} is too close to chance")
-    new_day = _new_day_accuracy(bundle, [int(v) for v in args.new_day_seeds.split(",") if v],
-                                args.new_day_per_class, work)
+    seeds = [int(v) for v in args.new_day_seeds.split(",") if v]
+    new_day = _new_day_accuracy(bundle, seeds, args.new_day_per_class, work)
+    tracked = (_tracked_new_day(bundle, seeds, args.new_day_per_class)
+               if seeds and meta.baseline_tracking is not None else None)
     same_day = (meta.report.get("accuracy") or {}).get("int8")
     extra = {
         "dataset": (f"synthetic skin v{SYNTH_VERSION}: tactedge data synth --per-class "
@@ -240,6 +351,7 @@ def main() -> int:
         # New-day first: what the robot sees on a day the model never saw.
         "accuracy": {
             "new_day": new_day,
+            **({"new_day_tracked": tracked} if tracked else {}),
             "same_day": {"accuracy": same_day, "what": "int8 on the corpus's fixed test split "
                          "(the training days)"},
         },
@@ -251,6 +363,14 @@ def main() -> int:
         "commands": ["tactedge " + shlex.join(_portable(a, work))
                      for a in (synth_args, train_args, export_args)],
     }
+    if source_prov is not None:  # the graph is the source's: so are its training and commands
+        extra["training"] = source_prov.get("training")
+        extra["commands"] = [*source_prov.get("commands", []),
+                             "python scripts/build_default_model.py --graph-from "
+                             f"{args.graph_from.name}: baseline tracking and the class memory "
+                             "added (tactedge.export.update_metadata)"]
+        extra["graph"] = ("the graph, normalization and contact gate of the bundle those "
+                          "commands built, unchanged")
     # The build's temporary paths mean nothing on the robot: name the corpus instead.
     quant = {**meta.report.get("quantization", {}),
              "calibration_source": "the training split of the corpus in provenance.dataset"}
@@ -261,7 +381,7 @@ def main() -> int:
     acc = meta.report.get("accuracy", {})
     print(json.dumps({
         "out": str(args.out), "size_bytes": len(final), "profile": args.profile,
-        "new_day_accuracy": new_day, "same_day_test_accuracy": acc,
+        "new_day_accuracy": new_day, "new_day_tracked": tracked, "same_day_test_accuracy": acc,
         "sim_accuracy": demo["accuracy"], "class_memory": memory_note,
         "export": {k: exported.get(k) for k in ("size_bytes", "latency_ms") if k in exported},
         "minutes": round((time.monotonic() - t0) / 60, 1),

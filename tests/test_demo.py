@@ -116,3 +116,22 @@ def test_shipped_model_states_its_new_day_accuracy_first() -> None:
     mean = sum(r["accuracy"] for r in recs) / len(recs)
     assert acc["new_day"]["accuracy"] == pytest.approx(mean, abs=1e-4)
     assert prov["sim_check"]["kind"].startswith("new-day")
+
+
+def test_shipped_model_carries_tracking_and_its_class_memory() -> None:
+    """The shipped model asks the runtime to track the skin's baseline, says what that is
+    worth on the same new days, and carries its class memory (compact, to fit 2 MB) for
+    `tactedge recalibrate --add`, one mean per class of its training split."""
+    meta = Bundle.load(default_model_path()).metadata
+    tracking = meta.baseline_tracking
+    assert tracking is not None and tracking.taxels == meta.geometry.taxels
+    mem = meta.class_memory
+    assert mem is not None and mem.encoding == "compact"
+    assert mem.class_names == meta.class_names and mem.tensor is not None
+    assert sum(mem.count) == meta.provenance["training"]["split_sizes"]["train"]
+    acc = meta.provenance["accuracy"]
+    tracked, untracked = acc["new_day_tracked"], acc["new_day"]
+    assert [r["seed"] for r in tracked["recordings"]] == [r["seed"]
+                                                         for r in untracked["recordings"]]
+    mean = sum(r["accuracy"] for r in tracked["recordings"]) / len(tracked["recordings"])
+    assert tracked["accuracy"] == pytest.approx(mean, abs=1e-4)
