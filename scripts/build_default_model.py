@@ -148,12 +148,12 @@ def _regraft(source: Path, data: Path, out: Path) -> dict[str, Any]:
     import hashlib
 
     import numpy as np
-    from tactedge.export import update_metadata
 
     from tactedge.data import load_dataset
     from tactedge.data.prepare import supervised_labels
     from tactedge.data.splits import make_splits
     from tactedge.data.synth import no_contact_level
+    from tactedge.export import update_metadata
     from tactedge.recalibrate.core import memory_of
     from tactedge.recalibrate.shots import Shots
     from tactedge.runtime.baseline import BaselineTracking
@@ -205,11 +205,11 @@ def _regraft(source: Path, data: Path, out: Path) -> dict[str, Any]:
 
 def _tracked_new_day(bundle: Path, seeds: list[int], per_class: int) -> dict[str, Any]:
     """The bundle on the same recordings laid out as the robot lives them (the skin idle
-    between sweeps) and tracked by the runtime: ``scripts/baseline_newday.py``."""
-    cmd = [sys.executable, str(ROOT / "scripts" / "baseline_newday.py"), "--model", str(bundle),
+    between sweeps) and tracked by the runtime: ``tactedge.bench.baseline_newday``."""
+    cmd = [sys.executable, "-m", "tactedge.bench.baseline_newday", "--model", str(bundle),
            "--seeds", *map(str, seeds), "--per-class", str(per_class), "--lead-s", "0", "--json"]
-    print("+ scripts/baseline_newday.py --seeds " + " ".join(map(str, seeds)), file=sys.stderr,
-          flush=True)
+    print("+ python -m tactedge.bench.baseline_newday --seeds " + " ".join(map(str, seeds)),
+          file=sys.stderr, flush=True)
     t0 = time.monotonic()
     doc = json.loads(subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=True).stdout)
     print(f"  done in {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
@@ -219,7 +219,7 @@ def _tracked_new_day(bundle: Path, seeds: list[int], per_class: int) -> dict[str
     return {"accuracy": round(sum(accs) / len(accs), 4), "spread": round(max(accs) - min(accs), 4),
             "recordings": rows,
             "what": "the same, each recording streamed with idle skin between sweeps and "
-                    "tracked (scripts/baseline_newday.py --lead-s 0)"}
+                    "tracked (python -m tactedge.bench.baseline_newday --lead-s 0)"}
 
 
 def main() -> int:

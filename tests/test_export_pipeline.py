@@ -208,7 +208,6 @@ def test_update_metadata_adds_a_compact_memory_and_the_baseline() -> None:
     from dataclasses import replace
 
     from tactedge.export.pipeline import update_metadata
-
     from tactedge.runtime.baseline import BaselineTracking
 
     b = built()
