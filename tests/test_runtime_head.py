@@ -280,8 +280,8 @@ def test_compact_memory_refuses_what_it_cannot_read() -> None:
     with pytest.raises(ConfigError, match="float16"):
         replace(_relu_memory(), std=np.full(64, 1e6, np.float32)).to_dict()
     with pytest.raises(ConfigError, match="int8 steps"):  # a mean 200 stds out
-        m = _relu_memory()
-        replace(m, mean=m.mean + 200 * m.std.max()).to_dict()
+        far = _relu_memory()
+        replace(far, mean=far.mean + 200 * far.std.max()).to_dict()
     with pytest.raises(ConfigError, match="encoding"):
         _relu_memory(encoding="f8")
     with pytest.raises(ConfigError, match="bytes for float16"):
