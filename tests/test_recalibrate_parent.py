@@ -296,7 +296,11 @@ def test_record_touches_keeps_only_windows_in_contact(
     assert main(["recalibrate", "--out", str(tmp_path / "hand.onnx"), "--data", str(touches),
                  str(other), "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
-    assert rep["classes"] == 2 and rep["warnings"] == []
+    assert rep["classes"] == 2 and rep["held_out_accuracy"] == 1.0
+    # The shipped model carries its class memory: felt's remembered mean (the training
+    # days) is what cork is compared against, and it lies closer than the shots' spread.
+    # That warning, and only that one, is expected (the held-out shots are all right).
+    assert all("lie closer together" in w and "'felt'" in w for w in rep["warnings"])
 
 
 def test_the_simulated_skin_takes_a_skin_and_new_materials() -> None:
