@@ -15,7 +15,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from types import FrameType
 
-__all__ = ["Terminated", "interrupt_status", "raise_stop", "sigterm_interrupts"]
+__all__ = ["Terminated", "interrupt_status", "raise_stop", "sigterm_interrupts", "stops_deferred"]
 
 # The stop signals received inside ``sigterm_interrupts``: a loop that catches the
 # interrupt to keep its work (training keeps its best epoch) can still end the command
@@ -69,3 +69,32 @@ def sigterm_interrupts() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+_STOPS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextmanager
+def stops_deferred() -> Iterator[None]:
+    """Within the block, a SIGINT or SIGTERM waits until the block has ended, then acts as
+    it would have: for two steps that must happen both or neither (a line printed and
+    counted), whatever moment the signal comes. Outside the main thread nothing changes.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, frame: pending.append(signum))
+                for s in _STOPS}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        for signum in pending[:1]:
+            handler = previous[signal.Signals(signum)]
+            if callable(handler):
+                handler(signum, None)
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(signum)
+

@@ -85,7 +85,9 @@ def test_a_training_loop_keeps_freed_memory_and_says_so_per_process() -> None:
 def test_the_heap_benchmark_runs_both_settings_and_finds_the_same_weights() -> None:
     out = subprocess.run([sys.executable, "-m", "tactedge.bench.heap", "--methods", "none",
                           "--rounds", "1", "--json"],
-                         capture_output=True, text=True, check=True, timeout=300)
+                         # a hang guard only: two cpu-profile epochs take minutes on a
+                         # loaded 2-core machine, and nothing here asserts a time
+                         capture_output=True, text=True, check=True, timeout=3600)
     row = json.loads(out.stdout)["methods"]["none"]
     assert row["same_weights"] is True and row["recorded"] == ["kept", "returned"]
     # each setting did what it says: fewer page faults where freed blocks are kept

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from tactedge._cli_types import SECONDS, SEED, THREADS, InputPath, Number
-from tactedge._signals import interrupt_status
+from tactedge._signals import interrupt_status, stops_deferred
 from tactedge.data.materials import labelled_bank
 from tactedge.errors import ConfigError
 from tactedge.frame import FrameBatch
@@ -199,11 +199,12 @@ def _sweep(clf: Classifier, materials: list[int], frames_each: int, speed: str,
             try:
                 for pred in stream:
                     rec = _record(sim_names[m], m, pred)
-                    # printed first, counted right after: a Ctrl-C while the line is
-                    # formatted leaves it out of both, so the summary counts what was shown
-                    if not args.json:
-                        print(_line(rec), flush=True)
-                    records.append(rec)
+                    # printed and counted, or neither: a Ctrl-C between the two waits, so
+                    # the summary counts exactly the lines that were shown
+                    with stops_deferred():
+                        if not args.json:
+                            print(_line(rec), flush=True)
+                        records.append(rec)
             finally:  # an interrupted material counts what it got this far
                 for key in totals:
                     totals[key] += int(getattr(stream.stats, key))
