@@ -34,6 +34,7 @@ import tactedge.preprocess  # noqa: F401 - the classifier's per-window imports, 
 import tactedge.runtime.saturation  # noqa: F401 - imported by every bundle load
 from tactedge._heap import trim
 from tactedge.daemon import protocol
+from tactedge.daemon.clients import check_descriptors
 from tactedge.daemon.config import DaemonConfig, default_socket_path
 from tactedge.daemon.limits import LogBudget
 from tactedge.daemon.metrics import MetricsFile
@@ -47,7 +48,7 @@ from tactedge.daemon.ordering import RequestOrder
 from tactedge.daemon.reloader import Reloader, ReloadJob
 from tactedge.daemon.reloads import Reloads, Waiters
 from tactedge.daemon.scheduling import Scheduling, pin, serve_realtime
-from tactedge.daemon.server import SocketServer, bind_socket, check_descriptors
+from tactedge.daemon.server import SocketServer, bind_socket
 from tactedge.daemon.status import StatusBoard
 from tactedge.runtime.bundle import Bundle
 from tactedge.runtime.classifier import Classifier
