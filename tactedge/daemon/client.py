@@ -38,6 +38,78 @@ Event = dict[str, Any]
 _MAX_LINE = 1 << 20  # a daemon line is a few KiB at most; more means the peer is not one
 
 
+def _check_fallback(path: Path) -> None:
+    """Refuse the /tmp fallback folder unless it is ours and closed (never retried:
+    a folder someone else made does not become ours by waiting)."""
+    why = check_private_dir(path.parent)
+    if why is not None:
+        raise DaemonError(f"not connecting to {path}: {why}; another user could "
+                          "serve fake predictions there (set TACTEDGE_SOCKET or "
+                          "XDG_RUNTIME_DIR)")
+
+
+def _hello_refusal(path: Path, hello: Event) -> str | None:
+    """Why the daemon's first line is not a hello this client can talk to (None: it is)."""
+    if hello.get("event") == "error":  # e.g. over its --max-clients
+        return f"the daemon at {path} refused the connection: {hello.get('error')}"
+    if hello.get("event") != "hello":
+        return f"{path}: expected hello, got {hello.get('event')!r}"
+    if hello.get("protocol") != 1:
+        return f"{path}: daemon speaks protocol {hello.get('protocol')!r}, this client 1"
+    return None
+
+
+class _Lines:
+    """One connection to the daemon at ``path``, read a protocol line at a time."""
+
+    def __init__(self, sock: socket.socket, path: Path) -> None:
+        self._sock = sock
+        self._path = path
+        self._buf = bytearray()
+
+    @classmethod
+    def open(cls, path: Path, timeout: float | None) -> _Lines:
+        """Connect (waiting ``timeout``, else 10 s, for the daemon to accept)."""
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        try:
+            sock.settimeout(timeout if timeout is not None else 10.0)
+            sock.connect(str(path))
+            sock.settimeout(timeout)
+        except OSError:
+            sock.close()
+            raise
+        return cls(sock, path)
+
+    def read(self) -> Event:
+        """The next line, decoded; ConnectionResetError when the daemon closed it,
+        TimeoutError when it said nothing for the socket's timeout."""
+        while True:
+            nl = self._buf.find(b"\n")
+            if nl >= 0:
+                line = bytes(self._buf[:nl])
+                del self._buf[: nl + 1]
+                try:
+                    doc = json.loads(line)
+                except ValueError as exc:
+                    raise DaemonError(f"{self._path}: not a protocol line: {line[:80]!r}"
+                                      ) from exc
+                if not isinstance(doc, dict):
+                    raise DaemonError(f"{self._path}: not a protocol line: {line[:80]!r}")
+                return doc
+            if len(self._buf) > _MAX_LINE:
+                raise DaemonError(f"{self._path}: line longer than {_MAX_LINE} bytes")
+            data = self._sock.recv(65536)
+            if not data:
+                raise ConnectionResetError("the daemon closed the connection")
+            self._buf += data
+
+    def send(self, doc: Event) -> None:
+        self._sock.sendall(json.dumps(doc).encode() + b"\n")
+
+    def close(self) -> None:
+        self._sock.close()
+
+
 class DaemonClient:
     """A connection to ``tactedge daemon``.
 
@@ -78,8 +150,7 @@ class DaemonClient:
         self._events = list(events) if events is not None else None
         self._probabilities = probabilities
         self.timeout = timeout
-        self._sock: socket.socket | None = None
-        self._buf = bytearray()
+        self._conn: _Lines | None = None
         self._pending: deque[Event] = deque()
         self._next_id = 1
         self.hello: Event = {}
@@ -98,39 +169,18 @@ class DaemonClient:
             self._reconnect(exc)
 
     def _trusted(self) -> None:
-        """Refuse the /tmp fallback folder unless it is ours and closed (never retried:
-        a folder someone else made does not become ours by waiting)."""
         if self._private:
-            why = check_private_dir(self.path.parent)
-            if why is not None:
-                raise DaemonError(f"not connecting to {self.path}: {why}; another user could "
-                                  "serve fake predictions there (set TACTEDGE_SOCKET or "
-                                  "XDG_RUNTIME_DIR)")
+            _check_fallback(self.path)
 
     def _connect(self) -> None:
         self._trusted()
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
-        try:
-            sock.settimeout(self.timeout if self.timeout is not None else 10.0)
-            sock.connect(str(self.path))
-            sock.settimeout(self.timeout)
-        except OSError:
-            sock.close()
-            raise
-        self._sock, self._buf = sock, bytearray()
+        self._conn = _Lines.open(self.path, self.timeout)
         self._pending.clear()
         hello = self._read_event()
-        if hello.get("event") == "error":  # e.g. over its --max-clients
+        why = _hello_refusal(self.path, hello)
+        if why is not None:
             self.close()
-            raise DaemonError(f"the daemon at {self.path} refused the connection: "
-                              f"{hello.get('error')}")
-        if hello.get("event") != "hello":
-            self.close()
-            raise DaemonError(f"{self.path}: expected hello, got {hello.get('event')!r}")
-        if hello.get("protocol") != 1:
-            self.close()
-            raise DaemonError(f"{self.path}: daemon speaks protocol {hello.get('protocol')!r}, "
-                              "this client 1")
+            raise DaemonError(why)
         self.hello = hello
         self.connects += 1
         if self._events is not None or self._probabilities:
@@ -172,9 +222,9 @@ class DaemonClient:
             delay = min(delay * 2, self._backoff[1])
 
     def close(self) -> None:
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
 
     def __enter__(self) -> Self:
         return self
@@ -186,30 +236,14 @@ class DaemonClient:
     # -- reading -----------------------------------------------------------------------
 
     def _read_event(self) -> Event:
-        if self._sock is None:
+        if self._conn is None:
             raise DaemonError("not connected")
-        while True:
-            nl = self._buf.find(b"\n")
-            if nl >= 0:
-                line = bytes(self._buf[:nl])
-                del self._buf[: nl + 1]
-                try:
-                    doc = json.loads(line)
-                except ValueError as exc:
-                    raise DaemonError(f"{self.path}: not a protocol line: {line[:80]!r}") from exc
-                if not isinstance(doc, dict):
-                    raise DaemonError(f"{self.path}: not a protocol line: {line[:80]!r}")
-                self.dropped += int(doc.get("dropped", 0))
-                return doc
-            if len(self._buf) > _MAX_LINE:
-                raise DaemonError(f"{self.path}: line longer than {_MAX_LINE} bytes")
-            try:
-                data = self._sock.recv(65536)
-            except TimeoutError as exc:
-                raise DaemonError(f"no word from the daemon for {self.timeout} s") from exc
-            if not data:
-                raise ConnectionResetError("the daemon closed the connection")
-            self._buf += data
+        try:
+            doc = self._conn.read()
+        except TimeoutError as exc:
+            raise DaemonError(f"no word from the daemon for {self.timeout} s") from exc
+        self.dropped += int(doc.get("dropped", 0))
+        return doc
 
     def _next(self) -> Event:
         """The next event; reconnects (if allowed) when the daemon goes away."""
@@ -217,7 +251,7 @@ class DaemonClient:
             if self._pending:
                 return self._pending.popleft()
             try:
-                if self._sock is None:
+                if self._conn is None:
                     raise ConnectionResetError("not connected")
                 ev = self._read_event()
             except OSError:
@@ -255,7 +289,7 @@ class DaemonClient:
         daemon that goes away first (restart, ``bye``) is waited for as :meth:`events`
         does, and the request sent again to the next one."""
         while True:
-            if self._sock is None:
+            if self._conn is None:
                 if not (self.reconnect and resend):
                     raise ConnectionResetError("not connected to the daemon")
                 self._reconnect(ConnectionResetError("not connected"))
@@ -272,11 +306,10 @@ class DaemonClient:
     def _exchange(self, kind: str, args: dict[str, Any] | None, keep: bool) -> Event | None:
         """One request on the current connection: its reply, or None if the daemon said
         ``bye`` first (it is stopping; the reply will not come)."""
-        assert self._sock is not None
+        assert self._conn is not None
         rid = self._next_id
         self._next_id += 1
-        doc = {"request": kind, "id": rid, **(args or {})}
-        self._sock.sendall(json.dumps(doc).encode() + b"\n")
+        self._conn.send({"request": kind, "id": rid, **(args or {})})
         held: list[Event] = []
         while True:
             ev = self._read_event()
