@@ -28,6 +28,8 @@ from tactedge._cli_types import (
     check_input,
     check_socket,
 )
+from tactedge.daemon.config import DaemonConfig, load_toml
+from tactedge.daemon.service import Service
 
 __all__ = ["add_arguments", "run"]
 
@@ -96,9 +98,6 @@ def _logging(fmt: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tactedge.daemon.config import DaemonConfig, load_toml
-    from tactedge.daemon.service import Service
-
     file_values = load_toml(args.config) if args.config else {}
     cfg = DaemonConfig.build(file_values, {k: getattr(args, k) for k in _FLAGS})
     # the file's paths get the flags' rule, before the skin is opened

@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    from tactedge.ros.node import BridgeConfig, TactileBridge
+    from tactedge.ros.node import BridgeConfig, TactileBridge  # why: imports rclpy ('ros' extra)
 
     # Fast DDS's default hands each message to a sending thread of its own: one more thread
     # to be scheduled between the daemon's line and the subscriber, which a loaded robot

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from tactedge._cli_types import COUNT
+from tactedge.daemon.client import DaemonClient
 
 __all__ = ["add_arguments", "run"]
 
@@ -95,8 +96,6 @@ def _ms(d: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tactedge.daemon.client import DaemonClient
-
     seen = 0
     pred: dict[str, Any] | None = None
     status: dict[str, Any] | None = None
