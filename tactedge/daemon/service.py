@@ -85,6 +85,17 @@ def release_memory() -> None:
     trim()
 
 
+def _socket_place(cfg: DaemonConfig) -> tuple[Path, str]:
+    """Where the socket goes, and what :func:`bind_socket` may do to its folder: a path
+    given must be in a folder that exists; the default one under a service manager's
+    runtime folder is created, and the /tmp fallback must be private."""
+    path = Path(cfg.socket) if cfg.socket else default_socket_path()
+    if cfg.socket is not None:
+        return path, "existing"
+    under_manager = os.environ.get("RUNTIME_DIRECTORY") or os.environ.get("XDG_RUNTIME_DIR")
+    return path, "create" if under_manager else "private"
+
+
 class Service:
     """``tactedge daemon``: built from a :class:`DaemonConfig`, run with :meth:`run`."""
 
@@ -150,12 +161,7 @@ class Service:
 
     def _listen(self) -> tuple[Path, SocketServer]:
         """The socket, bound and served (its I/O thread started)."""
-        path = Path(self.cfg.socket) if self.cfg.socket else default_socket_path()
-        folder = "existing"
-        if self.cfg.socket is None:
-            under_manager = os.environ.get("RUNTIME_DIRECTORY") or os.environ.get(
-                "XDG_RUNTIME_DIR")
-            folder = "create" if under_manager else "private"
+        path, folder = _socket_place(self.cfg)
         try:
             sock = bind_socket(path, self.cfg.group, folder=folder,
                                backlog=self.cfg.max_clients)
