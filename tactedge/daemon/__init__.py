@@ -3,7 +3,9 @@
 - :mod:`~tactedge.daemon.config`: settings (TOML file + flags) and the socket's default path;
 - :mod:`~tactedge.daemon.protocol`: the NDJSON socket protocol, version 1
   (``docs/daemon-protocol.md``);
-- :mod:`~tactedge.daemon.server`: the Unix socket server (one I/O thread, bounded queues);
+- :mod:`~tactedge.daemon.server`: the Unix socket server (the socket file, one I/O thread),
+  over :mod:`~tactedge.daemon.clients` (each client's bounded queue, the table the serving
+  thread publishes to);
 - :mod:`~tactedge.daemon.notify`: the systemd notify protocol;
 - :mod:`~tactedge.daemon.service`: the serving loop (read, classify, publish, swap a model in),
   over its named parts: :mod:`~tactedge.daemon.ordering` (replies in each client's order),
