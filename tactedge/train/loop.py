@@ -37,6 +37,7 @@ from torch import Tensor, nn
 
 from tactedge._heap import freed_memory, keep_freed_memory
 from tactedge.errors import ConfigError
+from tactedge.machine import cpu_label
 from tactedge.train.progress import Progress
 from tactedge.train.resume import Resume, rng_state, set_rng_state
 
@@ -44,6 +45,7 @@ __all__ = [
     "Evaluation",
     "LoopConfig",
     "LoopResult",
+    "LoopState",
     "StepContext",
     "StepOut",
     "batches",
@@ -133,6 +135,132 @@ def _summary(values: dict[str, float]) -> str:
     return " ".join(f"{k.removeprefix('train_')} {v:.3f}" for k, v in values.items())
 
 
+@dataclass
+class LoopState:
+    """Everything the next epoch depends on beyond the module and the optimizer: what an
+    epoch checkpoint keeps (:mod:`tactedge.train.resume`) and a stop hands back."""
+
+    order: np.random.Generator  # the batch order, one permutation per epoch
+    history: list[dict[str, float]] = field(default_factory=list)
+    best: tuple[float, ...] = ()
+    best_state: dict[str, Tensor] = field(default_factory=dict)
+    best_epoch: int = 0  # 1-based; 0 before the first epoch
+    since_best: int = 0  # epochs without a better score (patience)
+    global_step: int = 0
+    done: int = 0  # the last finished epoch
+    ended: str = ""  # how a restored run had ended ("early"), else ""
+    prior: list[dict[str, Any]] = field(default_factory=list)  # earlier processes' segments
+
+    @classmethod
+    def fresh(cls, seed: int) -> LoopState:
+        return cls(np.random.default_rng([seed, ORDER_STREAM]))
+
+    def restore(self, saved: dict[str, Any], model: nn.Module,
+                optimizer: torch.optim.Optimizer) -> None:
+        """Take up a run from its epoch checkpoint (``saved``: :meth:`checkpoint`'s dict)."""
+        model.load_state_dict(saved["model"])
+        optimizer.load_state_dict(saved["optimizer"])
+        self.order.bit_generator.state = saved["order_rng"]
+        set_rng_state(saved["rng"])
+        self.history, self.best = list(saved["history"]), tuple(saved["best"])
+        self.best_state, self.best_epoch = saved["best_state"], int(saved["best_epoch"])
+        self.since_best, self.global_step = int(saved["since_best"]), int(saved["global_step"])
+        self.done, self.ended = int(saved["epoch"]), str(saved["ended"])
+        self.prior = list(saved["segments"])
+
+    def checkpoint(self, epoch: int, how: str, model: nn.Module,
+                   optimizer: torch.optim.Optimizer, segment: dict[str, Any]) -> dict[str, Any]:
+        """What :meth:`restore` takes up, after ``epoch`` (``how``: "early" or "")."""
+        return {
+            "epoch": epoch, "ended": how, "model": snapshot(model),
+            "optimizer": optimizer.state_dict(), "order_rng": self.order.bit_generator.state,
+            "rng": rng_state(), "history": self.history, "best": list(self.best),
+            "best_state": self.best_state, "best_epoch": self.best_epoch,
+            "since_best": self.since_best, "global_step": self.global_step,
+            "segments": [*self.prior, segment],
+        }
+
+    def result(self, stopped: str, restored: int, this: list[dict[str, Any]]) -> LoopResult:
+        return LoopResult(self.best_state, self.history, self.best_epoch, stopped,
+                          resumed_epochs=restored,
+                          prior_seconds=sum(float(g["seconds"]) for g in self.prior),
+                          prior_cpu_seconds=sum(float(g["cpu_seconds"]) for g in self.prior),
+                          segments=(*self.prior, *this))
+
+    def score(self, epoch: int, ev: Evaluation, model: nn.Module) -> bool:
+        """Keep ``model`` if ``ev`` beats the best so far; True if it did."""
+        if ev.score > self.best:
+            self.best, self.best_epoch, self.since_best = ev.score, epoch, 0
+            self.best_state = snapshot(model)
+            return True
+        self.since_best += 1
+        return False
+
+
+class _Segment:
+    """The time one process spends in the loop (a resumed run sums its segments)."""
+
+    def __init__(self, first: int) -> None:
+        self.first = first
+        self.t0, self.c0 = time.perf_counter(), time.process_time()
+
+    def __call__(self, last: int) -> dict[str, Any]:
+        return {"epochs": [self.first, last], "cpu": cpu_label(), "freed_memory": freed_memory(),
+                "seconds": time.perf_counter() - self.t0,
+                "cpu_seconds": time.process_time() - self.c0}
+
+
+def _loop_resume(resume: Resume, n_samples: int, cfg: LoopConfig) -> Resume:
+    """The loop's own terms belong to the run's identity too."""
+    return Resume(resume.path, {**resume.identity, "loop": {
+        "samples": n_samples, "epochs": cfg.epochs, "batch_size": cfg.batch_size,
+        "seed": cfg.seed, "patience": cfg.patience}})
+
+
+def _restore(state: LoopState, resume: Resume | None, model: nn.Module,
+             optimizer: torch.optim.Optimizer, cfg: LoopConfig, progress: bool,
+             what: str) -> None:
+    saved = resume.load(lambda m: print(m, file=sys.stderr)) if resume is not None else None
+    if saved is None or resume is None:
+        return
+    state.restore(saved, model, optimizer)
+    if progress:
+        print(f"resuming after {what} {state.done}/{cfg.epochs} from {resume.path}"
+              + (f" (it had ended: {state.ended})" if state.ended else ""), file=sys.stderr)
+
+
+def _epoch(model: nn.Module, optimizer: torch.optim.Optimizer, state: LoopState, epoch: int,
+           n_samples: int, step: Callable[[I64, StepContext], StepOut],
+           lr: Callable[[StepContext], float], cfg: LoopConfig, steps_per_epoch: int,
+           after_step: Callable[[StepContext], None] | None,
+           bar: Progress) -> tuple[dict[str, float], float]:
+    """Train one epoch; return the per-sample means of its sums and its first lr."""
+    model.train()
+    plan = batches(state.order.permutation(n_samples).astype(np.int64), cfg.batch_size)
+    sums: dict[str, float] = {"loss": 0.0}
+    seen, first_lr = 0, 0.0
+    for b, idx in enumerate(plan, 1):
+        ctx = StepContext(epoch, b, state.global_step, steps_per_epoch,
+                          steps_per_epoch * cfg.epochs, cfg.seed)
+        rate = lr(ctx)
+        first_lr = rate if b == 1 else first_lr
+        for group in optimizer.param_groups:
+            group["lr"] = rate * group.get("lr_scale", 1.0)
+        out = step(idx, ctx)
+        optimizer.zero_grad(set_to_none=True)
+        out.loss.backward()  # type: ignore[no-untyped-call]
+        optimizer.step()
+        if after_step is not None:
+            after_step(ctx)
+        state.global_step += 1
+        sums["loss"] += float(out.loss.detach()) * out.n
+        for k, v in out.sums.items():
+            sums[k] = sums.get(k, 0.0) + v
+        seen += out.n
+        bar.step(epoch, b, len(plan), f"loss {sums['loss'] / seen:.3f}")
+    return {f"train_{k}": v / max(1, seen) for k, v in sums.items()}, first_lr
+
+
 def train_loop(
     model: nn.Module,
     optimizer: torch.optim.Optimizer,
@@ -146,115 +274,45 @@ def train_loop(
     what: str = "epoch",
     resume: Resume | None = None,
 ) -> LoopResult:
-    """Train ``model`` in place over ``n_samples`` training samples; see the module docstring.
-
-    Ctrl-C after the first epoch ends training and keeps the best epoch so far
-    (``stopped == "interrupted"``), so a long run is never thrown away; with
-    ``resume``, the next call with the same checkpoint goes on from there.
-    """
+    """Train ``model`` in place over ``n_samples`` training samples (the module docstring).
+    Ctrl-C after the first epoch keeps the best epoch so far (``"interrupted"``)."""
     if n_samples < 2:
         raise ConfigError(f"need at least 2 training samples, got {n_samples}")
     keep_freed_memory()  # every step frees and reallocates the same large blocks: reuse them
-    rng = np.random.default_rng([cfg.seed, ORDER_STREAM])
     steps_per_epoch = len(batches(np.arange(n_samples, dtype=np.int64), cfg.batch_size))
-    max_steps = steps_per_epoch * cfg.epochs
-    history: list[dict[str, float]] = []
-    best: tuple[float, ...] = ()
-    best_state: dict[str, Tensor] = {}
-    best_epoch, since_best, stopped, global_step = 0, 0, "completed", 0
-    done, ended = 0, ""
-    if resume is not None:  # the loop's own terms belong to the run's identity too
-        resume = Resume(resume.path, {**resume.identity, "loop": {
-            "samples": n_samples, "epochs": cfg.epochs, "batch_size": cfg.batch_size,
-            "seed": cfg.seed, "patience": cfg.patience}})
-    saved = resume.load(lambda m: print(m, file=sys.stderr)) if resume is not None else None
-    if saved is not None and resume is not None:
-        model.load_state_dict(saved["model"])
-        optimizer.load_state_dict(saved["optimizer"])
-        rng.bit_generator.state = saved["order_rng"]
-        set_rng_state(saved["rng"])
-        history, best = list(saved["history"]), tuple(saved["best"])
-        best_state, best_epoch = saved["best_state"], int(saved["best_epoch"])
-        since_best, global_step = int(saved["since_best"]), int(saved["global_step"])
-        done, ended = int(saved["epoch"]), str(saved["ended"])
-        if progress:
-            print(f"resuming after {what} {done}/{cfg.epochs} from {resume.path}"
-                  + (f" (it had ended: {ended})" if ended else ""), file=sys.stderr)
-    restored, first = done, done + 1
-    prior = list(saved["segments"]) if saved is not None else []
-    prior_s = sum(float(g["seconds"]) for g in prior)
-    prior_cpu = sum(float(g["cpu_seconds"]) for g in prior)
-    t_run, c_run = time.perf_counter(), time.process_time()
-
-    def segment(last: int) -> dict[str, Any]:
-        from tactedge.machine import cpu_label
-
-        return {"epochs": [first, last], "cpu": cpu_label(), "freed_memory": freed_memory(),
-                "seconds": time.perf_counter() - t_run, "cpu_seconds": time.process_time() - c_run}
-
-    def checkpoint(epoch: int, how: str) -> None:
-        if resume is None:
-            return
-        resume.save({
-            "epoch": epoch, "ended": how, "model": snapshot(model),
-            "optimizer": optimizer.state_dict(), "order_rng": rng.bit_generator.state,
-            "rng": rng_state(), "history": history, "best": list(best),
-            "best_state": best_state, "best_epoch": best_epoch, "since_best": since_best,
-            "global_step": global_step, "segments": [*prior, segment(epoch)],
-        })
-
-    bar = Progress(cfg.epochs, what=what, enabled=progress, first=first)
+    state = LoopState.fresh(cfg.seed)
+    resume = _loop_resume(resume, n_samples, cfg) if resume is not None else None
+    _restore(state, resume, model, optimizer, cfg, progress, what)
+    restored = state.done
+    segment = _Segment(state.done + 1)
+    bar = Progress(cfg.epochs, what=what, enabled=progress, first=segment.first)
+    stopped = "completed"
     try:
-        for epoch in range(done + 1, cfg.epochs + 1 if not ended else done + 1):
+        for epoch in range(state.done + 1, cfg.epochs + 1 if not state.ended else state.done + 1):
             t0 = time.perf_counter()
-            model.train()
-            plan = batches(rng.permutation(n_samples).astype(np.int64), cfg.batch_size)
-            sums: dict[str, float] = {"loss": 0.0}
-            seen, first_lr = 0, 0.0
-            for b, idx in enumerate(plan, 1):
-                ctx = StepContext(epoch, b, global_step, steps_per_epoch, max_steps, cfg.seed)
-                rate = lr(ctx)
-                first_lr = rate if b == 1 else first_lr
-                for group in optimizer.param_groups:
-                    group["lr"] = rate * group.get("lr_scale", 1.0)
-                out = step(idx, ctx)
-                optimizer.zero_grad(set_to_none=True)
-                out.loss.backward()  # type: ignore[no-untyped-call]
-                optimizer.step()
-                if after_step is not None:
-                    after_step(ctx)
-                global_step += 1
-                sums["loss"] += float(out.loss.detach()) * out.n
-                for k, v in out.sums.items():
-                    sums[k] = sums.get(k, 0.0) + v
-                seen += out.n
-                bar.step(epoch, b, len(plan), f"loss {sums['loss'] / seen:.3f}")
-            train = {f"train_{k}": v / max(1, seen) for k, v in sums.items()}
+            train, first_lr = _epoch(model, optimizer, state, epoch, n_samples, step, lr, cfg,
+                                     steps_per_epoch, after_step, bar)
             ev = evaluate(epoch) if evaluate is not None else Evaluation((float(epoch),))
-            history.append({"epoch": epoch, "lr": first_lr, **train, **ev.metrics,
-                            "seconds": time.perf_counter() - t0})
-            improved = ev.score > best
-            if improved:
-                best, best_epoch, since_best = ev.score, epoch, 0
-                best_state = snapshot(model)
-            else:
-                since_best += 1
-            early = cfg.patience is not None and since_best >= cfg.patience
-            checkpoint(epoch, "early" if early else "")
-            done = epoch
+            state.history.append({"epoch": epoch, "lr": first_lr, **train, **ev.metrics,
+                                  "seconds": time.perf_counter() - t0})
+            improved = state.score(epoch, ev, model)
+            early = cfg.patience is not None and state.since_best >= cfg.patience
+            if resume is not None:
+                resume.save(state.checkpoint(epoch, "early" if early else "", model, optimizer,
+                                             segment(epoch)))
+            state.done = epoch
             bar.end_epoch(epoch, _summary({**train, **ev.metrics}) + (" *" if improved else ""))
             if early:
                 stopped = "early"
                 break
     except KeyboardInterrupt:
-        if not best_state:
+        if not state.best_state:
             raise
         stopped = "interrupted"
         if progress:
-            print(f"\ninterrupted: keeping the best epoch so far ({best_epoch})", file=sys.stderr)
-    if ended:
-        stopped = ended
-    this = [segment(done)] if done >= first else []
-    return LoopResult(best_state, history, best_epoch, stopped, resumed_epochs=restored,
-                      prior_seconds=prior_s, prior_cpu_seconds=prior_cpu,
-                      segments=(*prior, *this))
+            print(f"\ninterrupted: keeping the best epoch so far ({state.best_epoch})",
+                  file=sys.stderr)
+    if state.ended:
+        stopped = state.ended
+    this = [segment(state.done)] if state.done >= segment.first else []
+    return state.result(stopped, restored, this)
