@@ -48,6 +48,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from tactedge.data.prepare import normalize
 from tactedge.errors import ConfigError
 from tactedge.train.loop import StepOut
 
@@ -275,8 +276,6 @@ class ShardedReader:
 
     def read(self, batch: I64) -> tuple[slice, Tensor]:
         """``(rows, x [n_local, 1, L, T])`` for positions ``batch`` of the global batch."""
-        from tactedge.data.prepare import normalize
-
         rows = self.ctx.rows(len(batch))
         x = normalize(self.normalizer, self.ds, self.indices[np.asarray(batch)[rows]])
         return rows, torch.from_numpy(x)[:, None].to(self.ctx.device, torch.get_default_dtype())

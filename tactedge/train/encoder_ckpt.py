@@ -31,6 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.errors import DatasetError, GeometryMismatchError
+from tactedge.geometry import SensorGeometry
 from tactedge.train.files import write_json
 from tactedge.train.model import ModelConfig, TacNetEncoder, build_encoder
 from tactedge.train.run import load_config_json, load_state, save_checkpoint
@@ -109,8 +110,6 @@ def check_encoder_fits(config: dict[str, Any], geometry: dict[str, Any], length:
     ``normalization`` (optional) is what the data would be normalized with; it
     must agree with the encoder's in mode, taxel count and ADC range.
     """
-    from tactedge.geometry import SensorGeometry
-
     want, got = SensorGeometry.from_dict(config["geometry"]), SensorGeometry.from_dict(geometry)
     if (want.rows, want.cols) != (got.rows, got.cols):
         raise GeometryMismatchError(

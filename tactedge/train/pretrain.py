@@ -16,18 +16,19 @@ numpy generators keyed by the seed).
 from __future__ import annotations
 
 import hashlib
-import os
-import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import torch
 
-from tactedge._heap import freed_memory
+from tactedge._version import __version__
+from tactedge.data import Dataset, load_dataset
+from tactedge.data.format import check_nonfinite
 from tactedge.data.prepare import (
     CHUNK,
     fit_normalizer,
@@ -37,11 +38,12 @@ from tactedge.data.prepare import (
     supervised_labels,
 )
 from tactedge.data.shards import ShardedCorpus, is_corpus
+from tactedge.data.splits import make_splits
 from tactedge.errors import ConfigError, DatasetError
+from tactedge.preprocess import Normalizer
 from tactedge.train.corpus import ShardGroupReader, corpus_normalizer
-from tactedge.train.device import resolve_device, resolve_precision
+from tactedge.train.device import resolve_device
 from tactedge.train.distributed import (
-    SINGLE,
     DistContext,
     ShardedReader,
     global_batchnorm,
@@ -52,28 +54,20 @@ from tactedge.train.encoder_ckpt import ENCODER_FORMAT, save_encoder
 from tactedge.train.loop import (
     Evaluation,
     LoopConfig,
+    LoopResult,
     StepContext,
     StepOut,
     seed_everything,
     train_loop,
 )
-from tactedge.train.masks import MaskSet, MaskSettings, TimeBlockMasker
+from tactedge.train.masks import MaskSettings, TimeBlockMasker
 from tactedge.train.methods import JEPA, METHODS, Method, build_method
 from tactedge.train.methods.batch import MaskCollator, MethodBatch
 from tactedge.train.methods.latent import LatentSpec, latent_spec
 from tactedge.train.model import ModelConfig, build_encoder
-from tactedge.train.profiles import Profile, lr_at
-from tactedge.train.resume import (
-    Resume,
-    data_identity,
-    discard,
-    refuse_to_replace,
-    resumed_summary,
-)
-
-if TYPE_CHECKING:
-    from tactedge.data import Dataset
-    from tactedge.preprocess import Normalizer
+from tactedge.train.profiles import Profile, get_pretrain_profile, lr_at
+from tactedge.train.resume import Resume, data_identity
+from tactedge.train.scaffold import RunScaffold
 
 __all__ = [
     "CollapseWarning",
@@ -118,8 +112,6 @@ class PretrainRequest:
 def select_samples(ds: Dataset | ShardedCorpus, req: PretrainRequest,
                    ) -> tuple[I64, int, dict[str, Any] | None]:
     """``(indices pretrained on, non-finite dropped, split summary or None)``."""
-    from tactedge.data.splits import make_splits
-
     if (req.split is None) == (not req.unlabelled):
         raise ConfigError("pretraining needs exactly one of --split NAME or --unlabelled")
     if isinstance(ds, ShardedCorpus):
@@ -128,8 +120,6 @@ def select_samples(ds: Dataset | ShardedCorpus, req: PretrainRequest,
         return (*ds.usable(), None)
     if req.unlabelled:
         bad = ds.nonfinite_mask()
-        from tactedge.data.format import check_nonfinite
-
         n_bad = check_nonfinite(bad, np.ones(len(ds), dtype=bool))
         return np.flatnonzero(~bad).astype(np.int64), n_bad, None
     assert req.split is not None
@@ -166,35 +156,20 @@ def _model_config(req: PretrainRequest, length: int, taxels: int) -> ModelConfig
     return ModelConfig.from_dict({**ModelConfig().to_dict(), "pools": [], **overrides, **base})
 
 
-def _run(method: Method, x: torch.Tensor | None,
-         reader: ShardedReader | ShardGroupReader | None, n: int,
-         masker: TimeBlockMasker, req: PretrainRequest, device: torch.device, precision: str,
-         dctx: DistContext = SINGLE, resume: Resume | None = None) -> tuple[Any, list[float]]:
-    """``x``: every window on the device (one process); ``reader``: this rank's shards
-    (under torchrun), with the step's masks drawn for the global batch and sliced."""
-    params = [p for p in method.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=req.profile.lr, weight_decay=req.profile.weight_decay)
-    model = wrap(method, dctx)  # DistributedDataParallel under torchrun, else method itself
-    spreads: list[float] = []
-    epoch_spread: list[tuple[float, int]] = []
-
-    collate = MaskCollator(x, masker, method.masks, req.seed) if x is not None else None
+def _steps(method: Method, model: Any, collate: MaskCollator, feed: _Feed,
+           dctx: DistContext, device: torch.device, precision: str,
+           epoch_spread: list[tuple[float, int]]) -> Callable[[I64, StepContext], StepOut]:
+    """One pretraining step over this process's batch (``feed``) with its masks."""
 
     def batch_of(idx: I64, ctx: StepContext) -> tuple[MethodBatch, int]:
         """The batch this process trains on, and the global batch's size."""
-        if collate is not None:
+        if feed.reader is None:
             return collate(idx, ctx), int(idx.size)
-        assert reader is not None
-        if isinstance(reader, ShardGroupReader):  # a sharded corpus: its own shards' rows
-            rows, xb, n_global = reader.read(ctx)
+        if isinstance(feed.reader, ShardGroupReader):  # a sharded corpus: its own shards' rows
+            rows, xb, n_global = feed.reader.read(ctx)
         else:
-            (rows, xb), n_global = reader.read(idx), int(idx.size)  # its rows of the batch
-        if method.masks is None:
-            return MethodBatch(xb), n_global
-        draw = masker.mae if method.masks == "mae" else masker.jepa
-        m = draw(n_global, req.seed, ctx.epoch, ctx.step)  # the same on every rank
-        return MethodBatch.of(xb, MaskSet(m.visible[rows], m.visible_latent[rows],
-                                          m.targets[rows])), n_global
+            (rows, xb), n_global = feed.reader.read(idx), int(idx.size)  # its rows of the batch
+        return collate.collate(xb, ctx, rows, n_global), n_global
 
     def step(idx: I64, ctx: StepContext) -> StepOut:
         batch, n_global = batch_of(idx, ctx)
@@ -206,6 +181,13 @@ def _run(method: Method, x: torch.Tensor | None,
             epoch_spread.append((metrics["target_std"], b))
         return dctx.step_out(loss.float(), b, n_global,
                              {k: v * b for k, v in metrics.items()}, weight=weight)
+
+    return step
+
+
+def _spread_check(method: Method, epoch_spread: list[tuple[float, int]],
+                  spreads: list[float]) -> Callable[[int], Evaluation]:
+    """Each epoch: the JEPA target embeddings' spread, with a warning when they collapse."""
 
     def evaluate(epoch: int) -> Evaluation:
         if epoch_spread:
@@ -220,14 +202,28 @@ def _run(method: Method, x: torch.Tensor | None,
                     stacklevel=2)
         return Evaluation((float(epoch),))
 
-    after = getattr(method, "after_step", None)
-    result = train_loop(
-        method, opt, n, step, lambda ctx: lr_at(req.profile, ctx.epoch - 1),
+    return evaluate
+
+
+def _run(method: Method, feed: _Feed, masker: TimeBlockMasker, req: PretrainRequest,
+         run: RunScaffold, dctx: DistContext, resume: Resume | None,
+         spreads: list[float]) -> LoopResult:
+    """Pretrain ``method`` over ``feed`` (every window on the device in one process, or this
+    rank's reader under torchrun, with the step's masks drawn for the global batch);
+    ``spreads`` gets the JEPA target spread of each epoch."""
+    params = [p for p in method.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=req.profile.lr, weight_decay=req.profile.weight_decay)
+    model = wrap(method, dctx)  # DistributedDataParallel under torchrun, else method itself
+    epoch_spread: list[tuple[float, int]] = []
+    collate = MaskCollator(feed.x, masker, method.masks, req.seed)
+    step = _steps(method, model, collate, feed, dctx, run.device, run.precision, epoch_spread)
+    return train_loop(
+        method, opt, feed.n, step, lambda ctx: lr_at(req.profile, ctx.epoch - 1),
         LoopConfig(req.profile.epochs, req.profile.batch_size, req.seed),
-        evaluate=evaluate, after_step=after, progress=req.progress and dctx.main,
+        evaluate=_spread_check(method, epoch_spread, spreads),
+        after_step=getattr(method, "after_step", None), progress=req.progress and dctx.main,
         what=f"{method.name} epoch", resume=resume,
     )
-    return result, spreads
 
 
 def _fit_normalizer(ds: Dataset, idx: I64, dctx: DistContext, chunk: int = CHUNK) -> Normalizer:
@@ -242,93 +238,73 @@ def _fit_normalizer(ds: Dataset, idx: I64, dctx: DistContext, chunk: int = CHUNK
     return normalizer_from_blocks(ds, (summed[0], summed[1], summed[2]))
 
 
-def _identity(req: PretrainRequest, ds: Dataset | ShardedCorpus, idx: I64, cfg: ModelConfig,
-               device: torch.device, precision: str) -> dict[str, Any]:
+def _identity(req: PretrainRequest, ds: Dataset | ShardedCorpus, idx: I64,
+              cfg: ModelConfig) -> dict[str, Any]:
     """What a pretraining run's epoch checkpoint must match to be resumed."""
-    from tactedge import __version__
-
     data = ds.identity() if isinstance(ds, ShardedCorpus) else data_identity(Path(req.data))
     return {"kind": "pretrain", "method": req.method, "data": data,
             "samples": hashlib.sha256(idx.tobytes()).hexdigest(), "split": req.split,
             "seed": req.seed, "profile": req.profile.to_dict(), "model": cfg.to_dict(),
             "latent": req.latent, "reshape_positions": req.reshape_positions,
             "masks": req.masks.to_dict(), "jepa_loss": req.jepa_loss, "jepa_keep": req.jepa_keep,
-            "shard_groups": req.shard_groups,
-            "device": device.type, "precision": precision, "code_version": __version__,
-            "geometry": ds.geometry.to_dict()}
+            "shard_groups": req.shard_groups, "geometry": ds.geometry.to_dict()}
 
 
-def pretrain(req: PretrainRequest) -> dict[str, Any]:
-    """Pretrain per the module docstring; write the ENC_DIR and return its config."""
-    from tactedge import __version__
-    from tactedge.data import load_dataset
+@dataclass(frozen=True)
+class _Feed:
+    """Where the pretraining windows come from: all of them on the device (``x``, one
+    process) or a reader of this process's shards (``reader``); ``n`` samples in all."""
 
-    out = Path(req.out)
-    refuse_to_replace(out, "an encoder", req.force, req.resume)
-    t_start = time.perf_counter()
-    if req.threads:
-        torch.set_num_threads(req.threads)
-    dctx = init_distributed(req.device)  # SINGLE unless started by torchrun
-    if req.resume is not None and dctx.active:
-        raise ConfigError("epoch checkpoints (--resume) are not kept under torchrun; "
-                          "run without --resume there")
-    device = dctx.device if dctx.active else resolve_device(req.device)
-    precision = resolve_precision(req.precision, device)
+    norm: Normalizer
+    n: int
+    x: torch.Tensor | None = None
+    reader: ShardedReader | ShardGroupReader | None = None
+
+
+def _open_data(req: PretrainRequest) -> Dataset | ShardedCorpus:
     ds: Dataset | ShardedCorpus = (ShardedCorpus(req.data) if is_corpus(req.data)
                                    else load_dataset(Path(req.data)))
     if req.shard_groups is not None and not isinstance(ds, ShardedCorpus):
         raise ConfigError("--shard-groups applies to a sharded corpus (a folder with "
                           f"corpus.json); {req.data} is one dataset file")
-    length, taxels = ds.length, ds.geometry.taxels
-    cfg = _model_config(req, length, taxels)
-    spec, masker = check_request(req, cfg)
-    idx, n_bad, split = select_samples(ds, req)
-    if idx.size < 2:
-        raise DatasetError(f"need at least 2 pretraining samples, got {idx.size}")
-    x: torch.Tensor | None = None
-    reader: ShardedReader | ShardGroupReader | None = None
+    return ds
+
+
+def _feed(req: PretrainRequest, ds: Dataset | ShardedCorpus, idx: I64, dctx: DistContext,
+          device: torch.device) -> _Feed:
+    """The normalizer, fitted once on the pretraining samples, and the windows' feed."""
     if isinstance(ds, ShardedCorpus):  # each process reads only its own shards
         groups = req.shard_groups or dctx.world
         norm = corpus_normalizer(ds, idx, groups, dctx)
-        reader = ShardGroupReader(ds, norm, idx, req.seed, groups, dctx)
-    elif dctx.active:  # each rank reads only its shard of every global batch
-        norm = _fit_normalizer(ds, idx, dctx)
-        reader = ShardedReader(ds, norm, idx, dctx)
-    else:
-        norm = _fit_normalizer(ds, idx, dctx)
-        x = torch.from_numpy(normalize(norm, ds, idx)).to(device, torch.get_default_dtype())
+        return _Feed(norm, int(idx.size),
+                     reader=ShardGroupReader(ds, norm, idx, req.seed, groups, dctx))
+    norm = _fit_normalizer(ds, idx, dctx)
+    if dctx.active:  # each rank reads only its shard of every global batch
+        return _Feed(norm, int(idx.size), reader=ShardedReader(ds, norm, idx, dctx))
+    x = torch.from_numpy(normalize(norm, ds, idx)).to(device, torch.get_default_dtype())
+    return _Feed(norm, int(idx.size), x=x)
 
-    seed_everything(req.seed)
-    encoder = build_encoder(cfg)
-    method = build_method(req.method, encoder, spec, cfg, jepa_loss=req.jepa_loss,
-                          jepa_keep=req.jepa_keep).to(device)
-    t_fit = time.perf_counter()
-    if dctx.active:
-        global_batchnorm(method)  # batch statistics of the global batch on every rank
-    resume = None
-    if req.resume is not None:
-        resume = Resume(Path(req.resume), _identity(req, ds, idx, cfg, device, precision))
-    result, spreads = _run(method, x, reader, int(idx.size), masker, req, device, precision,
-                           dctx, resume)
-    fit_seconds = time.perf_counter() - t_fit + result.prior_seconds
-    method.load_state_dict(result.state)
-    kept = method.kept_encoder().to("cpu")
 
+def _config(req: PretrainRequest, ds: Dataset | ShardedCorpus, idx: I64, n_bad: int,
+            split: dict[str, Any] | None, cfg: ModelConfig, spec: LatentSpec, norm: Normalizer,
+            result: LoopResult, spreads: list[float], run: RunScaffold) -> dict[str, Any]:
+    """The ENC_DIR's ``config.json``."""
     history = result.history
-    config: dict[str, Any] = {
+    jepa = req.method == "jepa"
+    return {
         "format": ENCODER_FORMAT,
         "model": cfg.to_dict(),
         "geometry": ds.geometry.to_dict(),
-        "window": {"length": length, "stride": max(1, length // 4)},
+        "window": {"length": ds.length, "stride": max(1, ds.length // 4)},
         "normalization": norm.to_dict(),
         "method": req.method,
         "pretrain": {
             "latent": req.latent, "latent_shape": [spec.channels, spec.positions, spec.taxels],
             "reshape_positions": req.reshape_positions if req.latent == "reshape" else None,
             "masks": req.masks.to_dict() if req.method != "ae" else None,
-            "jepa_loss": req.jepa_loss if req.method == "jepa" else None,
-            "jepa_keep": req.jepa_keep if req.method == "jepa" else None,
-            "momentum": [0.996, 1.0] if req.method == "jepa" else None,
+            "jepa_loss": req.jepa_loss if jepa else None,
+            "jepa_keep": req.jepa_keep if jepa else None,
+            "momentum": [0.996, 1.0] if jepa else None,
         },
         "data": {"path": str(Path(req.data).resolve()), "samples": int(len(ds)),
                  "used": int(idx.size), "nonfinite_samples": n_bad, "meta": ds.meta},
@@ -343,21 +319,39 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
             # a resumed run that had already finished its last epoch reads it from the history
             "target_std": spreads[-1] if spreads else history[-1].get("train_target_std"),
         },
-        "timing": {
-            "device": str(device), "precision": precision, "threads": torch.get_num_threads(),
-            "freed_memory": freed_memory(),  # tactedge._heap: kept (reused) or returned
-            "fit_seconds": round(fit_seconds, 3),
-            "seconds_per_epoch": round(fit_seconds / max(1, len(history)), 3),
-            "total_seconds": round(time.perf_counter() - t_start, 3),
-            "cpu_count": os.cpu_count(),
-            "resumed": resumed_summary(result),
-        },
+        "timing": run.timing(result),
         "history": history,
     }
+
+
+def pretrain(req: PretrainRequest) -> dict[str, Any]:
+    """Pretrain per the module docstring; write the ENC_DIR and return its config."""
+    run = RunScaffold.open(Path(req.out), "an encoder", req.force, req.resume, req.threads)
+    dctx = init_distributed(req.device)  # SINGLE unless started by torchrun
+    if req.resume is not None and dctx.active:
+        raise ConfigError("epoch checkpoints (--resume) are not kept under torchrun; "
+                          "run without --resume there")
+    run.on(dctx.device if dctx.active else resolve_device(req.device), req.precision)
+    ds = _open_data(req)
+    cfg = _model_config(req, ds.length, ds.geometry.taxels)
+    spec, masker = check_request(req, cfg)
+    idx, n_bad, split = select_samples(ds, req)
+    if idx.size < 2:
+        raise DatasetError(f"need at least 2 pretraining samples, got {idx.size}")
+    feed = _feed(req, ds, idx, dctx, run.device)
+    seed_everything(req.seed)
+    method = build_method(req.method, build_encoder(cfg), spec, cfg, jepa_loss=req.jepa_loss,
+                          jepa_keep=req.jepa_keep).to(run.device)
+    if dctx.active:
+        global_batchnorm(method)  # batch statistics of the global batch on every rank
+    resume = run.checkpoint(_identity(req, ds, idx, cfg))
+    spreads: list[float] = []
+    result = run.fit(lambda: _run(method, feed, masker, req, run, dctx, resume, spreads))
+    method.load_state_dict(result.state)
+    kept = method.kept_encoder().to("cpu")
+    config = _config(req, ds, idx, n_bad, split, cfg, spec, feed.norm, result, spreads, run)
     if dctx.main:
-        save_encoder(out, kept, config, idx)
-        if result.stopped != "interrupted":
-            discard(req.resume)  # done: a rerun must not go on from this run's epochs
+        run.finish(result, lambda: save_encoder(run.out, kept, config, idx))
     return config
 
 
@@ -368,8 +362,6 @@ def run_job(job: Any) -> dict[str, Any]:
     ``{epochs, final_loss, samples, seconds, resumed}`` (``resumed``: what earlier
     processes of this run spent, or None); an unfinished ENC_DIR from a killed run is
     overwritten."""
-    from tactedge.train.profiles import get_pretrain_profile
-
     config = pretrain(PretrainRequest(
         data=Path(job.data), out=Path(job.out), method=job.method,
         profile=get_pretrain_profile(job.profile), split=job.split,

@@ -40,6 +40,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from tactedge._atomic import atomic_write_bytes
+from tactedge.errors import ConfigError
+from tactedge.runtime.integrity import file_sha256
 
 if TYPE_CHECKING:
     from tactedge.train.loop import LoopResult
@@ -119,8 +121,6 @@ def refuse_to_replace(out: Path, what: str, force: bool, resume: Path | None) ->
     """Refuse to replace the ``what`` (a run, an encoder) that ``OUT`` holds without --force.
     A run asked to resume that has its checkpoint may: what OUT holds is then its own
     cut-short result (Ctrl-C writes one). A refusal says how to go on when it can."""
-    from tactedge.errors import ConfigError
-
     if not (Path(out) / "config.json").exists() or force:
         return
     if resume is not None and Path(resume).exists():
@@ -156,8 +156,6 @@ def set_rng_state(state: Mapping[str, Any]) -> None:
 
 def data_identity(path: Path) -> dict[str, Any]:
     """A data file by content (a regenerated identical file still matches)."""
-    from tactedge.runtime.integrity import file_sha256
-
     return {"sha256": file_sha256(path), "bytes": Path(path).stat().st_size}
 
 

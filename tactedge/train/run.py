@@ -19,16 +19,14 @@ import io
 import json
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
+from tactedge.data.splits import Splits
 from tactedge.errors import ConfigError, DatasetError
 from tactedge.train.files import atomic_write_bytes, write_json
 from tactedge.train.model import TactileModel, build_model
-
-if TYPE_CHECKING:
-    from tactedge.data.splits import Splits
 
 __all__ = [
     "RUN_FORMAT",
@@ -113,8 +111,6 @@ def load_state(path: Path, model: torch.nn.Module) -> None:
 
 def load_run(run_dir: str | os.PathLike[str]) -> tuple[TactileModel, dict[str, Any], Splits]:
     """``(model in eval mode on CPU, config, Splits)`` of a finished run."""
-    from tactedge.data.splits import Splits
-
     run_dir = Path(run_dir)
     config = read_config(run_dir)
     model = build_model(config["model"])

@@ -11,18 +11,17 @@ set, and write the run atomically (``model.pt``, ``split.json``, then
 
 from __future__ import annotations
 
-import os
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import torch
 import torch.nn.functional as F
 
-from tactedge._heap import freed_memory
+from tactedge._version import __version__
+from tactedge.data import Dataset, load_dataset
 from tactedge.data.prepare import fit_normalizer, normalize, supervised_labels
 from tactedge.data.splits import Splits, make_group_splits, make_splits, split_kind
 from tactedge.errors import ConfigError, DatasetError
@@ -44,17 +43,9 @@ from tactedge.train.loop import (
 )
 from tactedge.train.model import ModelConfig, TacNet, TactileModel, build_model
 from tactedge.train.profiles import Profile, lr_at
-from tactedge.train.resume import (
-    Resume,
-    data_identity,
-    discard,
-    refuse_to_replace,
-    resumed_summary,
-)
+from tactedge.train.resume import Resume, data_identity
 from tactedge.train.run import RUN_FORMAT, save_run
-
-if TYPE_CHECKING:
-    from tactedge.data import Dataset
+from tactedge.train.scaffold import RunScaffold
 
 __all__ = [
     "FitResult",
@@ -107,15 +98,12 @@ def fit(
 ) -> FitResult:
     """Train in place; return the best state_dict, the per-epoch history and how it ended.
 
-    ``x_*: [N, L, T]`` normalized windows; the best epoch is chosen on validation
-    accuracy (ties: lower loss); with no validation samples, the last epoch wins.
-    Ctrl-C after the first epoch ends training and keeps the best epoch so far
-    (``stopped == "interrupted"``), so a long run is never thrown away.
-    ``param_groups`` (optional) replaces ``model.parameters()`` for Adam, e.g. an
-    encoder group with ``lr_scale`` below the classifier's (fine-tuning). ``resume``
-    keeps an epoch checkpoint (:mod:`tactedge.train.resume`). ``augment`` redraws each
-    training batch through a random sensor (:mod:`tactedge.train.augment`), seeded by
-    (seed, epoch, step); validation never is.
+    ``x_*: [N, L, T]`` normalized windows; the best epoch has the best validation
+    accuracy (ties: lower loss), or is the last without validation samples; Ctrl-C
+    after the first epoch keeps the best so far (``"interrupted"``). ``param_groups``
+    replaces ``model.parameters()`` for Adam (fine-tuning's encoder ``lr_scale``);
+    ``resume`` keeps an epoch checkpoint (:mod:`tactedge.train.resume`); ``augment``
+    redraws each training batch through a random sensor seeded by (seed, epoch, step).
     """
     if x_train.shape[0] < 2:
         raise ConfigError(f"need at least 2 training samples, got {x_train.shape[0]}")
@@ -185,12 +173,6 @@ def _init_summary(req: TrainRequest, enc: dict[str, Any] | None,
     }
 
 
-def _load(path: Path) -> Dataset:
-    from tactedge.data import load_dataset
-
-    return load_dataset(path)
-
-
 def _draw_splits(req: TrainRequest, ds: Dataset, labels: npt.NDArray[np.int64],
                  k: int) -> Splits:
     """The study's split (``req.split``), or whole provenance groups held out
@@ -207,86 +189,86 @@ def _draw_splits(req: TrainRequest, ds: Dataset, labels: npt.NDArray[np.int64],
     return make_group_splits(labels, col, req.hold_out, req.seed, n_classes=k)
 
 
-def train_supervised(req: TrainRequest) -> dict[str, Any]:
-    """Run the whole protocol of the module docstring; return the run's config."""
-    from tactedge import __version__
-    out = Path(req.out)
-    refuse_to_replace(out, "a run", req.force, req.resume)
-    if req.init is not None and req.arch != "tacnet":
-        raise ConfigError(
-            f"--init fine-tunes a pretrained TacNet-II encoder; --model {req.arch} has no encoder"
-        )
-    t_start = time.perf_counter()
-    if req.threads:
-        torch.set_num_threads(req.threads)
-    device = resolve_device(req.device)
-    precision = resolve_precision(req.precision, device)
-    ds = _load(Path(req.data))
+@dataclass(frozen=True)
+class _Prepared:
+    """The dataset cut and normalized for one run: ``x_*: [N, L, T]``, ``y_*: [N]``."""
+
+    ds: Dataset
+    labels: npt.NDArray[np.int64]
+    n_nonfinite: int
+    splits: Splits
+    norm: Normalizer
+    enc: dict[str, Any] | None  # the ENC_DIR's config when fine-tuning (--init)
+    x: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]
+    y: tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]]
+
+    @property
+    def length(self) -> int:
+        return int(self.ds.samples.shape[1])
+
+
+def _prepare(req: TrainRequest) -> _Prepared:
+    """Load, label and split the data; normalize it with the run's normalizer (fitted on
+    the training part, or the pretrained encoder's when fine-tuning)."""
+    ds = load_dataset(Path(req.data))
     labels, n_nonfinite = supervised_labels(ds)
-    k = len(ds.class_names)
-    splits = _draw_splits(req, ds, labels, k)
-    length, taxels = ds.samples.shape[1], ds.geometry.taxels
+    splits = _draw_splits(req, ds, labels, len(ds.class_names))
     enc = None
     if req.init is not None:
-        enc = finetune.read_init(req.init, req.arch, req.model, ds.geometry.to_dict(), length)
+        enc = finetune.read_init(req.init, req.arch, req.model, ds.geometry.to_dict(),
+                                 ds.samples.shape[1])
         finetune.check_no_leak(enc, req.init, Path(req.data), splits.test)
         norm = Normalizer.from_dict(enc["normalization"])  # fitted once, on the pretraining data
     else:
         norm = fit_normalizer(ds, splits.train)
-    x_tr, x_va, x_te = (normalize(norm, ds, idx) for idx in (splits.train, splits.val, splits.test))
-    y_tr, y_va, y_te = (labels[idx] for idx in (splits.train, splits.val, splits.test))
+    parts = (splits.train, splits.val, splits.test)
+    x_tr, x_va, x_te = (normalize(norm, ds, idx) for idx in parts)
+    y_tr, y_va, y_te = (labels[idx] for idx in parts)
+    return _Prepared(ds, labels, n_nonfinite, splits, norm, enc, (x_tr, x_va, x_te),
+                     (y_tr, y_va, y_te))
 
-    augment = None
-    if req.augment.active:
-        augment = SensorAugment(req.augment, norm.offset, norm.inv_scale,
-                                SensorAugment.fit_base(x_tr), norm.clip, norm.adc_max)
 
-    seed_everything(req.seed)
-    groups = None
-    if enc is not None and req.init is not None:
-        cfg = finetune.init_config(enc, req.model, k)
+def _augmenter(req: TrainRequest, prep: _Prepared) -> SensorAugment | None:
+    if not req.augment.active:
+        return None
+    norm = prep.norm
+    return SensorAugment(req.augment, norm.offset, norm.inv_scale,
+                         SensorAugment.fit_base(prep.x[0]), norm.clip, norm.adc_max)
+
+
+def _build(req: TrainRequest, prep: _Prepared
+           ) -> tuple[ModelConfig, TactileModel, list[dict[str, Any]] | None]:
+    """The model (from random weights, or the pretrained encoder's) and, when fine-tuning,
+    its Adam parameter groups."""
+    k = len(prep.ds.class_names)
+    if prep.enc is not None and req.init is not None:
+        cfg = finetune.init_config(prep.enc, req.model, k)
         model = build_model(cfg)
         assert isinstance(model, TacNet)
         finetune.load_init(model, req.init)
-        groups = finetune.param_groups(model, str(enc["method"]))
-    else:
-        cfg = _model_config(req, length, taxels, k)
-        model = build_model(cfg)
-    resume = None
-    if req.resume is not None:
-        resume = Resume(Path(req.resume), {
-            "kind": "train", "data": data_identity(Path(req.data)), "split": splits.name,
-            "augment": req.augment.to_dict(),
-            "seed": req.seed, "profile": req.profile.to_dict(), "model": cfg.to_dict(),
-            "init": data_identity(Path(req.init) / ENCODER_FILE) if req.init else None,
-            "device": device.type, "precision": precision, "code_version": __version__})
-    t_fit = time.perf_counter()
-    result = fit(
-        model, x_tr, y_tr, x_va, y_va, req.profile, device, req.seed, req.progress, precision,
-        param_groups=groups, resume=resume, augment=augment,
-    )
-    best_state, history, best_epoch = result.state, result.history, result.best_epoch
-    fit_seconds = time.perf_counter() - t_fit + result.prior_seconds
-    model.load_state_dict(best_state)
-    logits = predict_logits(model, x_te, str(device))
-    test = classification_report(y_te, logits.argmax(1), ds.class_names)
-    model.to("cpu")
-    model.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]
+        return cfg, model, finetune.param_groups(model, str(prep.enc["method"]))
+    cfg = _model_config(req, prep.length, prep.ds.geometry.taxels, k)
+    return cfg, build_model(cfg), None
 
-    best = history[best_epoch - 1]
-    config: dict[str, Any] = {
-        "format": RUN_FORMAT,
-        "model": cfg.to_dict(),
-        "geometry": ds.geometry.to_dict(),
-        "window": {"length": length, "stride": max(1, length // 4)},
-        "normalization": norm.to_dict(),
-        "class_names": list(ds.class_names),
+
+def _identity(req: TrainRequest, prep: _Prepared, cfg: ModelConfig) -> dict[str, Any]:
+    """What a training run's epoch checkpoint must match to be resumed."""
+    return {"kind": "train", "data": data_identity(Path(req.data)), "split": prep.splits.name,
+            "augment": req.augment.to_dict(), "seed": req.seed,
+            "profile": req.profile.to_dict(), "model": cfg.to_dict(),
+            "init": data_identity(Path(req.init) / ENCODER_FILE) if req.init else None}
+
+
+def _records(req: TrainRequest, prep: _Prepared) -> dict[str, Any]:
+    """The run config's ``data`` and ``split`` records."""
+    ds, splits = prep.ds, prep.splits
+    return {
         "data": {
             "path": str(Path(req.data).resolve()),
             "sha256": data_identity(Path(req.data))["sha256"],  # what eval matches files by
             "samples": int(ds.samples.shape[0]),
-            "labelled": int((labels >= 0).sum()),
-            "nonfinite_samples": n_nonfinite,
+            "labelled": int((prep.labels >= 0).sum()),
+            "nonfinite_samples": prep.n_nonfinite,
             "meta": ds.meta,
         },
         "split": {
@@ -296,34 +278,66 @@ def train_supervised(req: TrainRequest) -> dict[str, Any]:
             "kind": split_kind(splits.name),
             "hold_out": req.hold_out,
         },
+    }
+
+
+def _config(req: TrainRequest, prep: _Prepared, cfg: ModelConfig,
+            groups: list[dict[str, Any]] | None, result: LoopResult, test: dict[str, Any],
+            run: RunScaffold) -> dict[str, Any]:
+    """The run's ``config.json``."""
+    best = result.history[result.best_epoch - 1]
+    records = _records(req, prep)
+    return {
+        "format": RUN_FORMAT,
+        "model": cfg.to_dict(),
+        "geometry": prep.ds.geometry.to_dict(),
+        "window": {"length": prep.length, "stride": max(1, prep.length // 4)},
+        "normalization": prep.norm.to_dict(),
+        "class_names": list(prep.ds.class_names),
+        "data": records["data"],
+        "split": records["split"],
         "augment": req.augment.to_dict(),
-        "method": _method(cfg, enc),
-        "init": _init_summary(req, enc, groups),
+        "method": _method(cfg, prep.enc),
+        "init": _init_summary(req, prep.enc, groups),
         "profile": req.profile.to_dict(),
         "seed": req.seed,
         "code_version": __version__,
         "metrics": {
             "test_accuracy": test["accuracy"],
             "val_accuracy": best.get("val_accuracy"),  # None: no validation set
-            "best_epoch": best_epoch,
-            "epochs_run": len(history),
+            "best_epoch": result.best_epoch,
+            "epochs_run": len(result.history),
             "stopped": result.stopped,
             "test": test,
         },
-        "timing": {
-            "device": str(device),
-            "precision": precision,
-            "threads": torch.get_num_threads(),
-            "freed_memory": freed_memory(),  # tactedge._heap: kept (reused) or returned
-            "fit_seconds": round(fit_seconds, 3),
-            "seconds_per_epoch": round(fit_seconds / max(1, len(history)), 3),
-            "total_seconds": round(time.perf_counter() - t_start, 3),
-            "cpu_count": os.cpu_count(),
-            "resumed": resumed_summary(result),
-        },
-        "history": history,
+        "timing": run.timing(result),
+        "history": result.history,
     }
-    save_run(out, model, config, splits)
-    if result.stopped != "interrupted":
-        discard(req.resume)  # done: a rerun must not go on from this run's epochs
+
+
+def train_supervised(req: TrainRequest) -> dict[str, Any]:
+    """Run the whole protocol of the module docstring; return the run's config."""
+    run = RunScaffold.open(Path(req.out), "a run", req.force, req.resume, req.threads)
+    if req.init is not None and req.arch != "tacnet":
+        raise ConfigError(
+            f"--init fine-tunes a pretrained TacNet-II encoder; --model {req.arch} has no encoder"
+        )
+    run.on(resolve_device(req.device), req.precision)
+    prep = _prepare(req)
+    augment = _augmenter(req, prep)
+    seed_everything(req.seed)
+    cfg, model, groups = _build(req, prep)
+    resume = run.checkpoint(_identity(req, prep, cfg))
+    (x_tr, x_va, x_te), (y_tr, y_va, y_te) = prep.x, prep.y
+    result = run.fit(lambda: fit(
+        model, x_tr, y_tr, x_va, y_va, req.profile, run.device, req.seed, req.progress,
+        run.precision, param_groups=groups, resume=resume, augment=augment,
+    ))
+    model.load_state_dict(result.state)
+    logits = predict_logits(model, x_te, str(run.device))
+    test = classification_report(y_te, logits.argmax(1), prep.ds.class_names)
+    model.to("cpu")
+    model.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]
+    config = _config(req, prep, cfg, groups, result, test, run)
+    run.finish(result, lambda: save_run(run.out, model, config, prep.splits))
     return config

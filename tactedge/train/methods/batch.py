@@ -44,15 +44,31 @@ class MethodBatch:
 
 
 class MaskCollator:
-    """``windows: [N, L, T]`` (normalized, on the training device) -> batches with masks."""
+    """``windows: [N, L, T]`` (normalized, on the training device) -> batches with masks.
 
-    def __init__(self, windows: Tensor, masker: TimeBlockMasker,
+    Under torchrun a rank holds only its rows of each global batch (``windows`` is None
+    and a reader supplies them): :meth:`collate` draws the global batch's masks, the same
+    on every rank, and keeps this rank's rows of them."""
+
+    def __init__(self, windows: Tensor | None, masker: TimeBlockMasker,
                  kind: MaskKind | None, seed: int) -> None:
         self.windows, self.masker, self.kind, self.seed = windows, masker, kind, seed
 
     def __call__(self, idx: npt.NDArray[np.int64], ctx: StepContext) -> MethodBatch:
+        assert self.windows is not None, "a collator without windows collates a reader's rows"
         x = self.windows[torch.from_numpy(idx).to(self.windows.device), None]
+        return self.collate(x, ctx)
+
+    def collate(self, x: Tensor, ctx: StepContext, rows: slice | None = None,
+                n_global: int | None = None) -> MethodBatch:
+        """``x: [b, 1, L, T]``: the whole batch, or (``rows``) this rank's rows of a global
+        batch of ``n_global`` windows."""
         if self.kind is None:
             return MethodBatch(x)
         draw = self.masker.mae if self.kind == "mae" else self.masker.jepa
-        return MethodBatch.of(x, draw(int(idx.size), self.seed, ctx.epoch, ctx.step))
+        if rows is None:
+            return MethodBatch.of(x, draw(int(x.shape[0]), self.seed, ctx.epoch, ctx.step))
+        assert n_global is not None
+        m = draw(n_global, self.seed, ctx.epoch, ctx.step)
+        return MethodBatch.of(x, MaskSet(m.visible[rows], m.visible_latent[rows],
+                                         m.targets[rows]))
