@@ -32,11 +32,11 @@ import torch
 from tactedge.data import load_dataset
 from tactedge.data.prepare import normalize, supervised_labels
 from tactedge.data.splits import make_splits
+from tactedge.experiment.plan import Cell
 from tactedge.machine import cpu_label
 from tactedge.preprocess import Normalizer
 from tactedge.recalibrate.heads import fit_linear_head
 from tactedge.train.encoder_ckpt import load_encoder
-from tactedge.train.experiment import Cell
 from tactedge.train.model import ModelConfig, build_encoder
 
 

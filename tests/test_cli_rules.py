@@ -606,7 +606,7 @@ def test_a_stopped_grid_says_what_it_keeps_and_exits_with_its_signal(
         os.kill(os.getpid(), signal.SIGTERM)  # lands in a cell; nothing catches it
         raise AssertionError("the signal did not interrupt")
 
-    monkeypatch.setattr(importlib.import_module("tactedge.train.experiment"), "run_grid",
+    monkeypatch.setattr(importlib.import_module("tactedge.experiment.grid"), "run_grid",
                         stopped)
     data = tmp_path / "d.tds"
     data.write_bytes(b"never read")

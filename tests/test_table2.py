@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from tactedge import table2
+from tactedge.experiment import table as table2
 
 
 def _cell(method: str, setting: str, seed: int, acc: float,

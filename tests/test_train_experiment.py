@@ -23,7 +23,8 @@ from tactedge.cli import main  # noqa: E402
 from tactedge.data import Dataset, save_dataset  # noqa: E402
 from tactedge.data.synth import synthesize  # noqa: E402
 from tactedge.errors import ConfigError, GeometryMismatchError  # noqa: E402
-from tactedge.train.experiment import GridRequest, plan_cells, run_grid  # noqa: E402
+from tactedge.experiment.grid import run_grid  # noqa: E402
+from tactedge.experiment.plan import GridRequest, plan_cells  # noqa: E402
 
 EASY = [0, 8, 16, 24]  # one material of each of four families: an easy 4-class set
 
@@ -165,7 +166,8 @@ def test_a_cut_short_fine_tuning_is_not_a_finished_cell(
     """Ctrl-C / SIGTERM make the loop keep its best epoch so far; the grid must not record
     that as the cell's result (a rerun trains it fully)."""
     import tactedge.train.supervised as sup
-    from tactedge.train.experiment import Cell, _read_cell, run_cell
+    from tactedge.experiment.cells import _read_cell, run_cell
+    from tactedge.experiment.plan import Cell
 
     real = sup.train_supervised
 
@@ -192,14 +194,9 @@ def test_a_cell_of_an_older_fine_tuning_protocol_is_rerun_and_left_out(
     """Changing a profile's fine-tuning (the `cpu` grid went from 25 epochs with patience
     to 50 without) must not mix the two protocols in one table: the old cell is not
     finished, the report leaves it out and says so, and a rerun fine-tunes it again."""
-    from tactedge.train.experiment import (
-        GRID_PROFILES,
-        Cell,
-        cell_log,
-        finished_cells,
-        last_line,
-        report,
-    )
+    from tactedge.experiment.cells import cell_log, finished_cells, last_line
+    from tactedge.experiment.plan import GRID_PROFILES, Cell
+    from tactedge.experiment.report import report
 
     labelled, _ = data
     out = tmp_path / "g"
@@ -239,7 +236,7 @@ def test_a_cell_of_an_older_fine_tuning_protocol_is_rerun_and_left_out(
 
 
 def test_the_report_says_which_rows_mix_machines_or_precisions() -> None:
-    from tactedge.train.experiment import _hardware_notes
+    from tactedge.experiment.report import _hardware_notes
 
     xeon: dict[str, Any] = {"cpu_model": "Intel(R) Xeon(R) Processor", "device": "cpu",
                             "precision": "bf16"}
@@ -266,7 +263,7 @@ def test_the_report_says_which_rows_mix_machines_or_precisions() -> None:
 
 
 def test_freed_memory_is_summed_over_a_cells_processes() -> None:
-    from tactedge.train.experiment import freed_memory_of
+    from tactedge.experiment.cells import freed_memory_of
 
     assert freed_memory_of({"freed_memory": "kept"}) == "kept"
     assert freed_memory_of({"threads": 1}) == "returned"  # a record from before the field
@@ -323,7 +320,8 @@ def test_a_cell_stopped_mid_pretraining_and_mid_fine_tuning_goes_on_from_its_epo
 
     import tactedge.train.pretrain as pt
     import tactedge.train.supervised as sup
-    from tactedge.train.experiment import Cell, finetune_checkpoint, run_cell
+    from tactedge.experiment.cells import finetune_checkpoint, run_cell
+    from tactedge.experiment.plan import Cell
 
     def cell(out: Path) -> Cell:
         return Cell("jepa", "80/20", 0, data=data[0], data_sha256="d", profile="smoke",
@@ -368,7 +366,8 @@ def test_a_cell_stopped_mid_pretraining_and_mid_fine_tuning_goes_on_from_its_epo
 def test_cells_left_half_done_run_first_and_the_grid_says_so(
     data: tuple[Path, Path], tmp_path: Path
 ) -> None:
-    from tactedge.train.experiment import Cell, finetune_checkpoint
+    from tactedge.experiment.cells import finetune_checkpoint
+    from tactedge.experiment.plan import Cell
 
     out = tmp_path / "g"
     # what a killed run leaves of seed 1's fine-tuning: its epoch checkpoint (here an

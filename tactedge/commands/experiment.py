@@ -8,6 +8,10 @@ import sys
 from pathlib import Path
 
 from tactedge._cli_types import THREADS, InputPath, Number, OutputDir
+from tactedge.errors import ConfigError, require
+from tactedge.experiment import grid, table
+from tactedge.experiment.plan import GridRequest, plan_cells
+from tactedge.experiment.report import report
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,14 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tactedge import table2
-    from tactedge.errors import ConfigError, require
-
     if not args.report_only:  # refuse first, on the robot-side install: nothing written yet
         if not args.data:
             raise ConfigError("--data is required (unless --report-only)")
         require("torch", "train", "training the Table II grid")
-    from tactedge.train.experiment import GridRequest, plan_cells, report, run_grid
 
     def say(msg: str) -> None:
         if not args.quiet:
@@ -61,8 +61,8 @@ def run(args: argparse.Namespace) -> int:
         data=Path(args.data or ""), out=Path(args.out), profile=args.profile, seeds=args.seeds,
         unlabelled=Path(args.unlabelled) if args.unlabelled else None, jobs=args.jobs,
         device=args.device, threads=args.threads,
-        methods=tuple(args.methods or table2.METHODS),
-        settings=tuple(args.settings or table2.SETTINGS), progress=say,
+        methods=tuple(args.methods or table.METHODS),
+        settings=tuple(args.settings or table.SETTINGS), progress=say,
         status_seconds=60.0 * args.status_every,
     )
     if args.report_only:
@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
         doc = report(req.out, req, plan)
     else:
         try:
-            doc = run_grid(req)
+            doc = grid.run_grid(req)
         except KeyboardInterrupt:
             print(f"stopped: the finished cells (and the epoch checkpoints of the cells "
                   f"that were running) are kept in {args.out}; the same command goes on "

@@ -1,7 +1,7 @@
 """The study's Table II from finished experiment cells: statistics, tables, plots (no torch).
 
 A *cell* is one ``(method, setting, seed)`` of the grid that
-:mod:`tactedge.train.experiment` runs; its JSON record holds the test accuracy
+:mod:`tactedge.experiment.grid` runs; its JSON record holds the test accuracy
 and the cost of pretraining and fine-tuning. This module only reads records:
 
 * :func:`aggregate` — per ``(method, setting)``: mean and **sample** standard
@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import io
 import math
+from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from tactedge._atomic import atomic_write_bytes
 from tactedge.errors import require
 
 __all__ = [
@@ -193,8 +195,6 @@ def _pyplot() -> Any:
 def plot_table(table: Mapping[str, Mapping[str, Mapping[str, Any]]], path: Path,
                title: str) -> None:
     """Grouped bars (settings × methods) with ±1 std error bars; the study's values as ticks."""
-    from tactedge._atomic import atomic_write_bytes
-
     plt = _pyplot()
     methods = list(table)
     width = 0.8 / max(1, len(methods))
@@ -247,10 +247,6 @@ def plot_time(cells: Sequence[Mapping[str, Any]], path: Path, title: str,
     per method, one marker per setting. ``machine_of`` names the machine of a cell: where
     the cells ran on more than one, those off the most common machine are drawn hollow
     (their seconds are another CPU's, and do not compare)."""
-    from collections import Counter
-
-    from tactedge._atomic import atomic_write_bytes
-
     plt = _pyplot()
     markers = dict(zip(SETTINGS, ("o", "s", "^", "D"), strict=True))
     methods = [m for m in METHODS if any(c["method"] == m for c in cells)]
