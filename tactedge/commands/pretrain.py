@@ -83,7 +83,7 @@ def _settings(args: argparse.Namespace) -> Any:
 def run(args: argparse.Namespace) -> int:
     from tactedge.train.pretrain import PretrainRequest, pretrain
     from tactedge.train.profiles import get_pretrain_profile
-    from tactedge.train.resume import checkpoint_for
+    from tactedge.train.resume import CHECKPOINT_NAME, checkpoint_for
 
     profile = get_pretrain_profile(args.profile)
     changes = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size),
@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
         resume=checkpoint_for(Path(args.out), args.resume), shard_groups=args.shard_groups,
     )
     config = pretrain(req)
-    end_of_run(config, req.resume, args.out, "encoder")
+    end_of_run(config, req.resume, args.out, "encoder", Path(args.out) / CHECKPOINT_NAME)
     if not main_rank():
         return 0  # torchrun: rank 0 prints the summary once
     m, t = config["metrics"], config["timing"]

@@ -115,7 +115,7 @@ def _summary(config: dict[str, Any], out: str) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     from tactedge.train.augment import Augmentation
     from tactedge.train.profiles import get_profile
-    from tactedge.train.resume import checkpoint_for
+    from tactedge.train.resume import CHECKPOINT_NAME, checkpoint_for
     from tactedge.train.supervised import TrainRequest, train_supervised
 
     profile = get_profile(args.profile)
@@ -142,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
         augment=Augmentation.parse(args.augment), hold_out=args.hold_out,
     )
     config = train_supervised(req)
-    end_of_run(config, req.resume, args.out, "run")
+    end_of_run(config, req.resume, args.out, "run", Path(args.out) / CHECKPOINT_NAME)
     if not main_rank():
         return 0  # torchrun: rank 0 prints the summary once
     summary = _summary(config, args.out)

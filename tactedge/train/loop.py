@@ -19,7 +19,9 @@ loop itself draws nothing else, so a seeded run repeats bit for bit on CPU.
 
 ``resume`` (a :class:`~tactedge.train.resume.Resume`) keeps an epoch checkpoint:
 a run killed at any point continues from its last finished epoch, bit for bit,
-and its result says how much time the earlier processes spent.
+and its result says how much time the earlier processes spent. With
+``resume.every_epoch`` False the checkpoint is written only when a stop (Ctrl-C,
+SIGTERM) ends the run: the state of the last finished epoch, held since it ended.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -212,7 +214,7 @@ class _Segment:
 
 def _loop_resume(resume: Resume, n_samples: int, cfg: LoopConfig) -> Resume:
     """The loop's own terms belong to the run's identity too."""
-    return Resume(resume.path, {**resume.identity, "loop": {
+    return replace(resume, identity={**resume.identity, "loop": {
         "samples": n_samples, "epochs": cfg.epochs, "batch_size": cfg.batch_size,
         "seed": cfg.seed, "patience": cfg.patience}})
 
@@ -220,13 +222,24 @@ def _loop_resume(resume: Resume, n_samples: int, cfg: LoopConfig) -> Resume:
 def _restore(state: LoopState, resume: Resume | None, model: nn.Module,
              optimizer: torch.optim.Optimizer, cfg: LoopConfig, progress: bool,
              what: str) -> None:
-    saved = resume.load(lambda m: print(m, file=sys.stderr)) if resume is not None else None
-    if saved is None or resume is None:
+    if resume is None or not resume.every_epoch:
+        return
+    saved = resume.load(lambda m: print(m, file=sys.stderr))
+    if saved is None:
         return
     state.restore(saved, model, optimizer)
     if progress:
         print(f"resuming after {what} {state.done}/{cfg.epochs} from {resume.path}"
               + (f" (it had ended: {state.ended})" if state.ended else ""), file=sys.stderr)
+
+
+def _keep(resume: Resume, checkpoint: dict[str, Any]) -> bytes:
+    """Write the epoch's checkpoint (``--resume``), or return it for a stop to write."""
+    data = resume.encode(checkpoint)
+    if not resume.every_epoch:
+        return data
+    resume.write(data)
+    return b""
 
 
 def _epoch(model: nn.Module, optimizer: torch.optim.Optimizer, state: LoopState, epoch: int,
@@ -286,7 +299,7 @@ def train_loop(
     restored = state.done
     segment = _Segment(state.done + 1)
     bar = Progress(cfg.epochs, what=what, enabled=progress, first=segment.first)
-    stopped = "completed"
+    stopped, held = "completed", b""  # held: the checkpoint a stop writes (every_epoch off)
     try:
         for epoch in range(state.done + 1, cfg.epochs + 1 if not state.ended else state.done + 1):
             t0 = time.perf_counter()
@@ -298,8 +311,8 @@ def train_loop(
             improved = state.score(epoch, ev, model)
             early = cfg.patience is not None and state.since_best >= cfg.patience
             if resume is not None:
-                resume.save(state.checkpoint(epoch, "early" if early else "", model, optimizer,
-                                             segment(epoch)))
+                held = _keep(resume, state.checkpoint(epoch, "early" if early else "", model,
+                                                      optimizer, segment(epoch)))
             state.done = epoch
             bar.end_epoch(epoch, _summary({**train, **ev.metrics}) + (" *" if improved else ""))
             if early:
@@ -309,6 +322,8 @@ def train_loop(
         if not state.best_state:
             raise
         stopped = "interrupted"
+        if resume is not None and held:
+            resume.write(held)  # what --resume goes on from, though this run had none
         if progress:
             print(f"\ninterrupted: keeping the best epoch so far ({state.best_epoch})",
                   file=sys.stderr)

@@ -344,7 +344,8 @@ def pretrain(req: PretrainRequest) -> dict[str, Any]:
                           jepa_keep=req.jepa_keep).to(run.device)
     if dctx.active:
         global_batchnorm(method)  # batch statistics of the global batch on every rank
-    resume = run.checkpoint(_identity(req, ds, idx, cfg))
+    # under torchrun no checkpoint is kept, not even at a stop (--resume is refused there)
+    resume = run.checkpoint(_identity(req, ds, idx, cfg), at_stop=not dctx.active)
     spreads: list[float] = []
     result = run.fit(lambda: _run(method, feed, masker, req, run, dctx, resume, spreads))
     method.load_state_dict(result.state)

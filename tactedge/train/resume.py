@@ -23,6 +23,12 @@ renamed ``NAME.refused`` and the run starts from epoch 1, with a line saying
 which key differed. An unreadable one is set aside the same way. The caller
 removes the checkpoint once the run's result is safely written
 (:func:`discard`).
+
+A run started without ``--resume`` keeps one too, at the stop: with
+``Resume(..., every_epoch=False)`` the loop neither reads a checkpoint nor writes
+one after each epoch; it holds the last finished epoch's state (serialized, as it
+would be written) and writes it only when a signal stops the run, so the same
+command with ``--resume`` goes on from there.
 """
 
 from __future__ import annotations
@@ -63,13 +69,23 @@ class Resume:
 
     path: Path
     identity: Mapping[str, Any]  # JSON-able; compared key by key on load
+    # True: go on from a checkpoint at ``path`` and write one after every epoch (--resume);
+    # False: start from epoch 1 and write one only when a signal stops the run
+    every_epoch: bool = True
 
-    def save(self, state: dict[str, Any]) -> None:
+    def encode(self, state: dict[str, Any]) -> bytes:
+        """The checkpoint file's bytes for ``state`` (tensors copied out as they are now)."""
         buf = io.BytesIO()
         torch.save({"format": RESUME_FORMAT, "identity": _canonical(self.identity), **state},
                    buf)
+        return buf.getvalue()
+
+    def write(self, data: bytes) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(self.path, buf.getvalue())
+        atomic_write_bytes(self.path, data)
+
+    def save(self, state: dict[str, Any]) -> None:
+        self.write(self.encode(state))
 
     def load(self, say: Callable[[str], None]) -> dict[str, Any] | None:
         """The saved state, or None (no checkpoint, or one set aside with a line to ``say``)."""

@@ -9,11 +9,14 @@ Supervised training (:mod:`tactedge.train.supervised`) and pretraining
   run's clock and sets torch's CPU threads;
 * :meth:`RunScaffold.on` records the device and the precision resolved for it;
 * :meth:`RunScaffold.checkpoint` names the run for its epoch checkpoint: the
-  caller's terms plus the device type, precision and code version;
+  caller's terms plus the device type, precision and code version. A run without
+  ``--resume`` still gets one, ``OUT/resume.pt``, written only if a signal stops
+  it, so that the same command with ``--resume`` goes on from the stop;
 * :meth:`RunScaffold.fit` times the loop (a resumed run adds what its earlier
   processes spent) and :meth:`RunScaffold.timing` writes the timing record;
 * :meth:`RunScaffold.finish` writes the result and then drops the checkpoint of
-  a run that is done, so a rerun does not go on from its epochs.
+  a run that is done (a stale one of an earlier run in OUT too: OUT now holds this
+  run), so a rerun does not go on from its epochs.
 """
 
 from __future__ import annotations
@@ -31,7 +34,13 @@ from tactedge._heap import freed_memory
 from tactedge._version import __version__
 from tactedge.train.device import resolve_precision
 from tactedge.train.loop import LoopResult
-from tactedge.train.resume import Resume, discard, refuse_to_replace, resumed_summary
+from tactedge.train.resume import (
+    CHECKPOINT_NAME,
+    Resume,
+    discard,
+    refuse_to_replace,
+    resumed_summary,
+)
 
 __all__ = ["RunScaffold"]
 
@@ -41,7 +50,7 @@ class RunScaffold:
     """One run's frame: where it goes, its checkpoint, its device and its clocks."""
 
     out: Path
-    resume: Path | None  # the epoch checkpoint kept (``--resume``), else None
+    resume: Path | None  # the epoch checkpoint kept after every epoch (``--resume``), else None
     t_start: float = field(default_factory=time.perf_counter)
     device: torch.device = field(default_factory=lambda: torch.device("cpu"))
     precision: str = "fp32"
@@ -62,14 +71,21 @@ class RunScaffold:
         self.device = device
         self.precision = resolve_precision(precision, device)
 
-    def checkpoint(self, identity: Mapping[str, Any]) -> Resume | None:
-        """The run's epoch checkpoint (None without one), named by ``identity`` and the
-        device type, precision and code version it trains with."""
-        if self.resume is None:
+    @property
+    def checkpoint_path(self) -> Path:
+        """Where the run's epoch checkpoint goes: ``--resume``'s, else ``OUT/resume.pt``."""
+        return Path(self.resume) if self.resume is not None else self.out / CHECKPOINT_NAME
+
+    def checkpoint(self, identity: Mapping[str, Any], at_stop: bool = True) -> Resume | None:
+        """The run's epoch checkpoint, named by ``identity`` and the device type, precision
+        and code version it trains with: written after every epoch with ``--resume``, else
+        only when a signal stops the run (``at_stop``; None: not at all)."""
+        if self.resume is None and not at_stop:
             return None
-        return Resume(Path(self.resume), {**identity, "device": self.device.type,
-                                          "precision": self.precision,
-                                          "code_version": __version__})
+        return Resume(self.checkpoint_path, {**identity, "device": self.device.type,
+                                             "precision": self.precision,
+                                             "code_version": __version__},
+                      every_epoch=self.resume is not None)
 
     def fit(self, loop: Callable[[], LoopResult]) -> LoopResult:
         """Run ``loop``, timing it; a resumed run's fit time includes its earlier processes."""
@@ -97,4 +113,4 @@ class RunScaffold:
         """``write`` the result; a run that is done (not stopped) drops its checkpoint."""
         write()
         if result.stopped != "interrupted":
-            discard(self.resume)  # done: a rerun must not go on from this run's epochs
+            discard(self.checkpoint_path)  # done: a rerun must not go on from its epochs
