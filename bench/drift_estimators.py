@@ -26,10 +26,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from tactedge.bench.recalibration import (
-    _accuracy_under,
-    _subset,
-    _windows,
+from tactedge.bench.bundle_scores import accuracy_under, subset, windows
+from tactedge.bench.recalibration_drift import (
     _with,
     drift_memory,
     drift_split,
@@ -68,15 +66,15 @@ def main() -> None:
     parent = default_model_path().read_bytes()
     norm = Bundle.from_bytes(parent).metadata.normalization
     base = synthesize(36, 100, seed=0)
-    memory = drift_memory(parent, _subset(base, make_splits(base.labels, "full", seed=0).train))
+    memory = drift_memory(parent, subset(base, make_splits(base.labels, "full", seed=0).train))
     names = np.array(base.class_names)
     for seed in (5, 6):
         skin = second_skin(seed)
         for k in (1, 2, 5):
             idx, held = drift_split(skin.labels, k)
-            raw, lab = _windows(skin, idx), names[skin.labels[idx]]
-            acc = {v: round(_accuracy_under(parent, refit(norm, memory, raw, lab, v),
-                                            _windows(skin, held), names[skin.labels[held]]), 4)
+            raw, lab = windows(skin, idx), names[skin.labels[idx]]
+            acc = {v: round(accuracy_under(parent, refit(norm, memory, raw, lab, v),
+                                            windows(skin, held), names[skin.labels[held]]), 4)
                    for v in VARIANTS}
             print(json.dumps({"set": f"later days, seed {seed}", "k": k, **acc}), flush=True)
     skin = second_skin(4, 40)
@@ -85,10 +83,10 @@ def main() -> None:
         per: dict[str, list[float]] = {v: [] for v in VARIANTS}
         for d in range(4):
             idx, hs, _ = same_day_split(skin.labels, days, d, k)
-            raw, lab = _windows(skin, idx), names[skin.labels[idx]]
+            raw, lab = windows(skin, idx), names[skin.labels[idx]]
             for v in VARIANTS:
-                per[v].append(_accuracy_under(parent, refit(norm, memory, raw, lab, v),
-                                              _windows(skin, hs), names[skin.labels[hs]]))
+                per[v].append(accuracy_under(parent, refit(norm, memory, raw, lab, v),
+                                              windows(skin, hs), names[skin.labels[hs]]))
         print(json.dumps({"set": "same day, seed 4", "k": k,
                           **{v: round(float(np.mean(a)), 4) for v, a in per.items()}}),
               flush=True)

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from tactedge.bench.recalibration import _accuracy, _latency, _subset, _windows
+from tactedge.bench.bundle_scores import accuracy, latency, subset, windows
 from tactedge.machine import cpu_label
 
 __all__ = ["KS", "Corpus", "Recipe", "balanced_order", "choose_recipe", "compare", "finetune",
@@ -296,25 +296,25 @@ def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
                          "tactedge (the head-only arm learns against it)")
     norm = Normalizer.from_dict(read_config(run_dir)["normalization"])
     te = corpus.base_test
-    test_raw = _windows(te, np.arange(len(te.labels)))
+    test_raw = windows(te, np.arange(len(te.labels)))
     test_truth = np.array(te.class_names)[te.labels]
     result: dict[str, Any] = {
         "cpu": f"{cpu_label()} ({os.cpu_count()} cores)", "ks": list(ks),
-        "recipe": asdict(recipe), "base_old_accuracy": round(_accuracy(parent, test_raw,
+        "recipe": asdict(recipe), "base_old_accuracy": round(accuracy(parent, test_raw,
                                                                        test_truth), 4)}
     for scenario in parts:
         path, names, at = _scenario_data(corpus, scenario, work)
         ds, labels = at["dataset"], at["labels"]
-        held_raw = _windows(ds, at["held"])
+        held_raw = windows(ds, at["held"])
         held_truth = np.array(names)[labels[at["held"]]]
         rows: list[dict[str, Any]] = []
         if scenario == "drift":
             rows.append({"k": 0, "arm": "parent as is",
-                         "accuracy": round(_accuracy(parent, held_raw, held_truth), 4),
+                         "accuracy": round(accuracy(parent, held_raw, held_truth), 4),
                          "orig_accuracy": result["base_old_accuracy"]})
         for k in ks:
             shot_idx = _shots_of(at["pool"], labels, k)
-            shots = Shots(_windows(ds, shot_idx), tuple(names[i] for i in labels[shot_idx]),
+            shots = Shots(windows(ds, shot_idx), tuple(names[i] for i in labels[shot_idx]),
                           f"{scenario} k={k}")
             bundles: dict[str, bytes] = {"base": parent}
             k_rows = []
@@ -343,7 +343,7 @@ def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
                 groups = labels[train].copy()
                 if scenario == "drift":  # each recorded class on the new skin: its own group
                     groups[at["train"].size:] += len(names)
-                x = norm(_windows(ds, train))
+                x = norm(windows(ds, train))
                 model, cost = finetune(run_dir, x, labels[train], groups, len(names), recipe)
                 del x
                 cost.update(_export(run_dir, model, names, path, train,
@@ -351,18 +351,18 @@ def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
                                     {"scenario": scenario, "k": k, "recipe": asdict(recipe)}))
             bundles["full fine-tuning"] = out.read_bytes()
             k_rows.append({"k": k, "arm": "full fine-tuning", **cost})
-            lat = _latency(bundles, pmeta.window.length, pmeta.geometry.taxels, repeats)
+            lat = latency(bundles, pmeta.window.length, pmeta.geometry.taxels, repeats)
             result.setdefault("base_latency", []).append({"scenario": scenario, "k": k,
                                                           **lat["base"]})
             for row in k_rows:
                 data = bundles[row["arm"]]
                 row.update(bundle_size_bytes=len(data), latency_batch1=lat[row["arm"]])
                 if scenario == "new":
-                    row["new_accuracy"] = round(_accuracy(data, held_raw, held_truth), 4)
-                    row["old_accuracy"] = round(_accuracy(data, test_raw, test_truth), 4)
+                    row["new_accuracy"] = round(accuracy(data, held_raw, held_truth), 4)
+                    row["old_accuracy"] = round(accuracy(data, test_raw, test_truth), 4)
                 else:
-                    row["accuracy"] = round(_accuracy(data, held_raw, held_truth), 4)
-                    row["orig_accuracy"] = round(_accuracy(data, test_raw, test_truth), 4)
+                    row["accuracy"] = round(accuracy(data, held_raw, held_truth), 4)
+                    row["orig_accuracy"] = round(accuracy(data, test_raw, test_truth), 4)
                 say(row)
             rows.extend(k_rows)
         result[scenario] = rows
@@ -387,8 +387,8 @@ def standard_corpus(run_dir: Path, new_per_class: int = 30) -> Corpus:
     skin = synthesize(k, new_per_class, seed=2, skin=1, geometry=geometry, length=length)
     drift = tuple(int(c) for c in np.random.default_rng(0).choice(k, min(DRIFT_CLASSES, k),
                                                                    replace=False))
-    return Corpus(_subset(base, sp.train), _subset(base, sp.test), new, skin,
-                  tuple(range(k, k + NEW_MATERIALS)), drift, _subset(base, sp.val))
+    return Corpus(subset(base, sp.train), subset(base, sp.test), new, skin,
+                  tuple(range(k, k + NEW_MATERIALS)), drift, subset(base, sp.val))
 
 
 def choose_recipe(run_dir: Path, corpus: Corpus, k: int, recipes: dict[str, Recipe],
@@ -408,11 +408,11 @@ def choose_recipe(run_dir: Path, corpus: Corpus, k: int, recipes: dict[str, Reci
     shots = _first(new, corpus.new_classes, 0, k)
     val_new = _first(new, corpus.new_classes, k, SHOTS_MAX)
     relabel = {c: n_old + j for j, c in enumerate(corpus.new_classes)}
-    x = norm(np.concatenate([_windows(tr, np.arange(len(tr.labels))), _windows(new, shots)]))
+    x = norm(np.concatenate([windows(tr, np.arange(len(tr.labels))), windows(new, shots)]))
     y = np.concatenate([tr.labels, [relabel[int(c)] for c in new.labels[shots]]]).astype(np.int64)
-    xv_new, yv_new = norm(_windows(new, val_new)), np.array(
+    xv_new, yv_new = norm(windows(new, val_new)), np.array(
         [relabel[int(c)] for c in new.labels[val_new]])
-    xv_old, yv_old = norm(_windows(va, np.arange(len(va.labels)))), va.labels
+    xv_old, yv_old = norm(windows(va, np.arange(len(va.labels)))), va.labels
     rows = []
     for name, recipe in recipes.items():
         model, cost = finetune(run_dir, x, y, y, n_old + len(relabel), recipe)
