@@ -35,194 +35,43 @@ import json
 import os
 import sys
 import tempfile
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from tactedge._atomic import atomic_file, atomic_write_text
 from tactedge.bench.bundle_scores import accuracy, latency, subset, windows
+from tactedge.bench.finetune_arm import (
+    SHOTS_MAX,
+    Corpus,
+    Recipe,
+    balanced_order,
+    choose_recipe,
+    clock,
+    export_finetuned,
+    finetune,
+    first_sweeps,
+    since,
+)
+from tactedge.data import Dataset, load_dataset, save_dataset
+from tactedge.data.splits import Splits
+from tactedge.data.synth import synthesize
+from tactedge.geometry import SensorGeometry
 from tactedge.machine import cpu_label
+from tactedge.preprocess import Normalizer
+from tactedge.recalibrate import Options, Shots, recalibrate
+from tactedge.runtime.bundle import Bundle
 
 __all__ = ["KS", "Corpus", "Recipe", "balanced_order", "choose_recipe", "compare", "finetune",
            "main", "merge", "standard_corpus", "tables"]
 
 KS = (1, 2, 4, 5, 8, 16)  # 5: the goal figure
-SHOTS_MAX = 16  # the first k ≤ 16 sweeps of a class are its shots; the rest are held out
 NEW_MATERIALS = 6
 DRIFT_CLASSES = 9
 I64 = npt.NDArray[np.int64]
-
-
-@dataclass(frozen=True)
-class Recipe:
-    """Full fine-tuning of the whole network, few-shot: from the base checkpoint, Adam with
-    the profiles' coupled L2, the encoder at a tenth of the head's rate, class-balanced
-    epochs (every class — for drift every class *and skin* — drawn ``per_group`` times,
-    shots repeated), BatchNorm in eval mode (the base's running statistics kept: batches
-    full of repeated shots would corrupt them; BN's scale and shift still train), dropout
-    as trained, the last epoch kept (no validation windows: they would be extra labels).
-    New classes' rows of the last layer start at their shots' mean hidden activation,
-    scaled to the old rows' norm (imprinting). Chosen by :func:`choose_recipe` at k = 5
-    among 12 epochs / 6 epochs / 6 epochs with the head at 1e-4 (``docs/recalibration.md``)."""
-
-    epochs: int = 6
-    per_group: int = 16
-    batch_size: int = 36
-    head_lr: float = 1e-3
-    encoder_lr: float = 1e-4
-    weight_decay: float = 1e-3
-    freeze_bn: bool = True
-    seed: int = 0
-
-
-@dataclass(frozen=True)
-class Corpus:
-    base_train: Any  # Dataset: the base run's training split
-    base_test: Any  # its test split
-    new: Any  # Dataset holding the new materials (labels new_classes)
-    skin: Any  # a second skin, the base's classes
-    new_classes: tuple[int, ...]
-    drift_classes: tuple[int, ...]
-    base_val: Any = None  # the run's validation split (choosing the recipe, never scoring)
-
-
-def _first(ds: Any, classes: tuple[int, ...] | range, start: int, stop: int | None) -> I64:
-    return np.concatenate([np.flatnonzero(ds.labels == c)[start:stop] for c in classes]
-                          ).astype(np.int64)
-
-
-def balanced_order(groups: I64, per_group: int, rng: np.random.Generator) -> I64:
-    """One epoch's sample order: ``per_group`` indices of every group (without replacement
-    where the group is large enough, its members repeated evenly where not), shuffled."""
-    out = []
-    for g in np.unique(groups):
-        members = np.flatnonzero(groups == g)
-        if members.size >= per_group:
-            out.append(rng.choice(members, per_group, replace=False))
-        else:
-            out.append(np.resize(rng.permutation(members), per_group))
-    order = np.concatenate(out).astype(np.int64)
-    return order[rng.permutation(order.size)]
-
-
-def _clock() -> tuple[float, float, float]:
-    return time.perf_counter(), time.process_time(), os.getloadavg()[0]
-
-
-def _since(t: tuple[float, float, float]) -> dict[str, float]:
-    return {"fit_wall_s": round(time.perf_counter() - t[0], 2),
-            "fit_cpu_s": round(time.process_time() - t[1], 2),
-            "load_1min": round((t[2] + os.getloadavg()[0]) / 2, 2)}
-
-
-# --- the full fine-tuning arm (torch) ------------------------------------------------------
-
-
-def finetune(run_dir: Path, x: npt.NDArray[np.float32], y: I64, groups: I64, classes: int,
-             recipe: Recipe) -> tuple[Any, dict[str, Any]]:
-    """The base run's model fine-tuned on normalized windows ``x [N, L, T]`` (labels ``y``
-    in ``0..classes-1``; classes beyond the base's are new rows of the last layer).
-    ``(model in eval mode, what it cost)``."""
-    import torch
-    import torch.nn.functional as F
-    from torch import nn
-
-    from tactedge.train.model import TacNet, build_model
-    from tactedge.train.run import load_run
-
-    torch.set_num_threads(1)
-    torch.manual_seed(recipe.seed)
-    t = _clock()
-    base, _, _ = load_run(run_dir)
-    if not isinstance(base, TacNet):
-        raise SystemExit("full fine-tuning needs a TacNet-II run")
-    old = int(base.cfg.classes)
-    model = build_model(base.cfg.with_(classes=classes))
-    assert isinstance(model, TacNet)
-    state = base.state_dict()
-    last = f"head.layers.{len(base.head.layers) - 1}"
-    new_state = model.state_dict()
-    base.eval()
-    with torch.no_grad():
-        for key, value in state.items():
-            if key.startswith(last + "."):
-                new_state[key][:old] = value
-            else:
-                new_state[key] = value
-    if classes > old:  # imprinting: new rows at their shots' mean hidden activation
-        with torch.no_grad():
-            sel = np.flatnonzero(y >= old)
-            xb = torch.from_numpy(np.ascontiguousarray(x[sel]))[:, None]
-            h = base.head.layers[:-1](torch.flatten(base.encoder(xb), 1))
-            w_old = state[last + ".weight"]
-            norm = w_old.norm(dim=1).mean()
-            for c in range(old, classes):
-                m = h[torch.from_numpy(y[sel] == c)].mean(0)
-                new_state[last + ".weight"][c] = m / m.norm().clamp_min(1e-12) * norm
-            new_state[last + ".bias"][old:] = state[last + ".bias"].mean()
-    model.load_state_dict(new_state)
-    opt = torch.optim.Adam(
-        [{"params": list(model.encoder.parameters()), "lr": recipe.encoder_lr},
-         {"params": list(model.head.parameters()), "lr": recipe.head_lr}],
-        weight_decay=recipe.weight_decay)
-    xt, yt = torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(y)
-    rng = np.random.default_rng([recipe.seed, 11])
-    losses = []
-    for _ in range(recipe.epochs):
-        model.train()
-        if recipe.freeze_bn:
-            for m in model.modules():
-                if isinstance(m, nn.modules.batchnorm._BatchNorm):
-                    m.eval()
-        order = balanced_order(groups, recipe.per_group, rng)
-        total = 0.0
-        for i in range(0, order.size, recipe.batch_size):
-            idx = torch.from_numpy(order[i : i + recipe.batch_size])
-            logits, _ = model(xt[idx, None])
-            loss = F.cross_entropy(logits, yt[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()  # type: ignore[no-untyped-call]
-            opt.step()
-            total += float(loss.detach()) * idx.numel()
-        losses.append(round(total / order.size, 4))
-    model.eval()
-    per_epoch = int(np.unique(groups).size) * recipe.per_group
-    return model, {**_since(t), "train_loss": losses, "windows": int(x.shape[0]),
-                   "steps": recipe.epochs * -(-per_epoch // recipe.batch_size)}
-
-
-def _export(run_dir: Path, model: Any, names: tuple[str, ...], data_path: Path,
-            train: I64, test: I64, out: Path, note: dict[str, Any]) -> dict[str, Any]:
-    """``model`` as a run folder over ``data_path`` (split: ``train`` / ``test``), exported
-    by the export command's own pipeline to the int8 bundle ``out``."""
-    from tactedge.data.splits import Splits
-    from tactedge.errors import VerificationError
-    from tactedge.export.pipeline import ExportOptions, export_run
-    from tactedge.train.run import read_config, save_run
-
-    config = {k: v for k, v in read_config(run_dir).items()
-              if k not in ("metrics", "history", "timing", "init")}  # the base's, not these
-    empty = np.zeros(0, np.int64)
-    config.update(model=model.cfg.to_dict(), class_names=list(names),
-                  data={"path": str(data_path)}, finetuned_from=Path(run_dir).name,
-                  finetune=note, split={"name": "full", "seed": 0, "sizes": {
-                      "test": int(test.size), "pretrain": 0, "train": int(train.size),
-                      "val": 0}})
-    splits = Splits(test=np.sort(test), pretrain=empty, train=np.sort(train), val=empty,
-                    name="full", seed=0)
-    ft_dir = out.with_suffix(".run")
-    save_run(ft_dir, model, config, splits)
-    t0 = time.perf_counter()
-    extra: dict[str, Any] = {}
-    try:
-        export_run(ft_dir, out, ExportOptions())
-    except VerificationError as exc:  # said in the result, never hidden
-        extra["export_note"] = f"default export refused ({exc}); exported with min_agreement 0"
-        export_run(ft_dir, out, ExportOptions(min_agreement=0.0, max_accuracy_drop_pp=100.0))
-    return {"export_wall_s": round(time.perf_counter() - t0, 2), **extra}
 
 
 # --- the two scenarios ----------------------------------------------------------------------
@@ -232,22 +81,21 @@ def _scenario_data(corpus: Corpus, scenario: str, work: Path
                    ) -> tuple[Path, tuple[str, ...], dict[str, Any]]:
     """One dataset file per scenario holding everything an arm may train or be scored on,
     and where each part lies in it (for the fine-tuned runs' splits)."""
-    from tactedge.data import Dataset, save_dataset
 
     tr, te = corpus.base_train, corpus.base_test
     names = tuple(tr.class_names)
     if scenario == "new":
         src = corpus.new
-        pool = _first(src, corpus.new_classes, 0, SHOTS_MAX)
-        held = _first(src, corpus.new_classes, SHOTS_MAX, None)
+        pool = first_sweeps(src, corpus.new_classes, 0, SHOTS_MAX)
+        held = first_sweeps(src, corpus.new_classes, SHOTS_MAX, None)
         names = names + tuple(src.class_names[c] for c in corpus.new_classes)
         relabel = {c: len(tr.class_names) + j for j, c in enumerate(corpus.new_classes)}
         parts = [(tr, np.arange(len(tr.labels)), None), (te, np.arange(len(te.labels)), None),
                  (src, pool, relabel), (src, held, relabel)]
     else:
         src = corpus.skin
-        pool = _first(src, corpus.drift_classes, 0, SHOTS_MAX)
-        held = _first(src, range(len(names)), SHOTS_MAX, None)
+        pool = first_sweeps(src, corpus.drift_classes, 0, SHOTS_MAX)
+        held = first_sweeps(src, range(len(names)), SHOTS_MAX, None)
         parts = [(tr, np.arange(len(tr.labels)), None), (te, np.arange(len(te.labels)), None),
                  (src, pool, None), (src, held, None)]
     samples, labels, where, at = [], [], [], 0
@@ -269,6 +117,46 @@ def _shots_of(pool: I64, labels: I64, k: int) -> I64:
     return np.concatenate([pool[labels[pool] == c][:k] for c in np.unique(labels[pool])])
 
 
+def _opts(**kw: Any) -> Options:
+    # accept_worse and drift_today: this comparison measures each arm's fit as it comes
+    # out (scored on held-out windows below); whether recalibrate would write it against
+    # its parent is recalibration_days.py's question
+    return Options(accept_worse=True, drift_today=True, **kw)
+
+
+def _head_only_arms(scenario: str) -> list[tuple[str, Options]]:
+    if scenario == "new":
+        return [("head-only logreg", _opts(mode="add", method="logreg")),
+                ("head-only prototype", _opts(mode="add", method="prototype"))]
+    return [("head-only offsets+scales", _opts(mode="replace", drift="auto", fit_head=False)),
+            ("head-only offsets+scales+head", _opts(mode="replace", drift="auto"))]
+
+
+def _full_finetuning(run_dir: Path, scenario: str, k: int, at: dict[str, Any],
+                     shot_idx: I64, names: tuple[str, ...], path: Path, norm: Normalizer,
+                     recipe: Recipe, out: Path, reuse: dict[str, Any] | None
+                     ) -> dict[str, Any]:
+    """The fine-tuned bundle of ``(scenario, k)`` written to ``out``, and what it cost (an
+    earlier run's figures when ``reuse`` holds them and its bundle is still there)."""
+    if reuse is not None and out.exists():
+        keep = ("fit_wall_s", "fit_cpu_s", "load_1min", "train_loss", "windows",
+                "steps", "export_wall_s", "export_note")
+        return {**{key: reuse[key] for key in keep if key in reuse}, "reused": True}
+    ds, labels = at["dataset"], at["labels"]
+    train = np.concatenate([at["train"], shot_idx])
+    groups = labels[train].copy()
+    if scenario == "drift":  # each recorded class on the new skin: its own group
+        groups[at["train"].size:] += len(names)
+    x = norm(windows(ds, train))
+    model, fit = finetune(run_dir, x, labels[train], groups, len(names), recipe)
+    del x
+    cost: dict[str, Any] = dict(fit)
+    cost.update(export_finetuned(run_dir, model, names, path, train,
+                                 np.concatenate([at["test"], at["held"]]), out,
+                                 {"scenario": scenario, "k": k, "recipe": asdict(recipe)}))
+    return cost
+
+
 def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
             recipe: Recipe, work: Path, parts: tuple[str, ...] = ("new", "drift"),
             repeats: int = 200, log: Any = None,
@@ -277,16 +165,7 @@ def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
     ``reuse_ft``: fine-tuning rows of an earlier run by ``(scenario, k)``, whose bundles are
     still in ``work``: not trained again (only the head-only arm reruns; accuracy and
     latency are measured again on the kept bundle)."""
-    from tactedge.preprocess import Normalizer
-    from tactedge.recalibrate import Options, Shots, recalibrate
-    from tactedge.runtime.bundle import Bundle
-    from tactedge.train.run import read_config
-
-    def opts_of(**kw: Any) -> Options:
-        # accept_worse and drift_today: this comparison measures each arm's fit as it comes
-        # out (scored on held-out windows below); whether recalibrate would write it against
-        # its parent is recalibration_days.py's question
-        return Options(accept_worse=True, drift_today=True, **kw)
+    from tactedge.train.run import read_config  # torch: the run's module
 
     say = log or (lambda row: None)
     parent = bundle.read_bytes()
@@ -296,21 +175,18 @@ def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
                          "tactedge (the head-only arm learns against it)")
     norm = Normalizer.from_dict(read_config(run_dir)["normalization"])
     te = corpus.base_test
-    test_raw = windows(te, np.arange(len(te.labels)))
-    test_truth = np.array(te.class_names)[te.labels]
+    test = (windows(te, np.arange(len(te.labels))), np.array(te.class_names)[te.labels])
     result: dict[str, Any] = {
         "cpu": f"{cpu_label()} ({os.cpu_count()} cores)", "ks": list(ks),
-        "recipe": asdict(recipe), "base_old_accuracy": round(accuracy(parent, test_raw,
-                                                                       test_truth), 4)}
+        "recipe": asdict(recipe), "base_old_accuracy": round(accuracy(parent, *test), 4)}
     for scenario in parts:
         path, names, at = _scenario_data(corpus, scenario, work)
         ds, labels = at["dataset"], at["labels"]
-        held_raw = windows(ds, at["held"])
-        held_truth = np.array(names)[labels[at["held"]]]
+        held = (windows(ds, at["held"]), np.array(names)[labels[at["held"]]])
         rows: list[dict[str, Any]] = []
         if scenario == "drift":
             rows.append({"k": 0, "arm": "parent as is",
-                         "accuracy": round(accuracy(parent, held_raw, held_truth), 4),
+                         "accuracy": round(accuracy(parent, *held), 4),
                          "orig_accuracy": result["base_old_accuracy"]})
         for k in ks:
             shot_idx = _shots_of(at["pool"], labels, k)
@@ -318,64 +194,45 @@ def compare(run_dir: Path, bundle: Path, corpus: Corpus, ks: tuple[int, ...],
                           f"{scenario} k={k}")
             bundles: dict[str, bytes] = {"base": parent}
             k_rows = []
-            arms: list[tuple[str, Any]] = (
-                [("head-only logreg", opts_of(mode="add", method="logreg")),
-                 ("head-only prototype", opts_of(mode="add", method="prototype"))]
-                if scenario == "new" else
-                [("head-only offsets+scales", opts_of(mode="replace", drift="auto",
-                                                      fit_head=False)),
-                 ("head-only offsets+scales+head", opts_of(mode="replace", drift="auto"))])
-            for arm, opts in arms:
-                t = _clock()
+            for arm, opts in _head_only_arms(scenario):
+                t = clock()
                 r = recalibrate(parent, shots, opts)
                 bundles[arm] = r.data
-                k_rows.append({"k": k, "arm": arm, **_since(t),
+                k_rows.append({"k": k, "arm": arm, **since(t),
                                "converged": r.report.get("convergence", {}).get("converged")})
             out = work / f"{scenario}_k{k}.onnx"
-            old = (reuse_ft or {}).get((scenario, k))
-            if old is not None and out.exists():
-                keep = ("fit_wall_s", "fit_cpu_s", "load_1min", "train_loss", "windows",
-                        "steps", "export_wall_s", "export_note")
-                cost = {key: old[key] for key in keep if key in old}
-                cost["reused"] = True
-            else:
-                train = np.concatenate([at["train"], shot_idx])
-                groups = labels[train].copy()
-                if scenario == "drift":  # each recorded class on the new skin: its own group
-                    groups[at["train"].size:] += len(names)
-                x = norm(windows(ds, train))
-                model, cost = finetune(run_dir, x, labels[train], groups, len(names), recipe)
-                del x
-                cost.update(_export(run_dir, model, names, path, train,
-                                    np.concatenate([at["test"], at["held"]]), out,
-                                    {"scenario": scenario, "k": k, "recipe": asdict(recipe)}))
+            cost = _full_finetuning(run_dir, scenario, k, at, shot_idx, names, path, norm,
+                                    recipe, out, (reuse_ft or {}).get((scenario, k)))
             bundles["full fine-tuning"] = out.read_bytes()
             k_rows.append({"k": k, "arm": "full fine-tuning", **cost})
             lat = latency(bundles, pmeta.window.length, pmeta.geometry.taxels, repeats)
             result.setdefault("base_latency", []).append({"scenario": scenario, "k": k,
                                                           **lat["base"]})
             for row in k_rows:
-                data = bundles[row["arm"]]
-                row.update(bundle_size_bytes=len(data), latency_batch1=lat[row["arm"]])
-                if scenario == "new":
-                    row["new_accuracy"] = round(accuracy(data, held_raw, held_truth), 4)
-                    row["old_accuracy"] = round(accuracy(data, test_raw, test_truth), 4)
-                else:
-                    row["accuracy"] = round(accuracy(data, held_raw, held_truth), 4)
-                    row["orig_accuracy"] = round(accuracy(data, test_raw, test_truth), 4)
+                _score(row, bundles[row["arm"]], lat[row["arm"]], scenario, held, test)
                 say(row)
             rows.extend(k_rows)
         result[scenario] = rows
     return result
 
 
+def _score(row: dict[str, Any], data: bytes, lat: dict[str, float], scenario: str,
+           held: tuple[npt.NDArray[Any], npt.NDArray[Any]],
+           test: tuple[npt.NDArray[Any], npt.NDArray[Any]]) -> None:
+    """An arm's bundle ``data`` scored on the held-out and the base's test windows."""
+    row.update(bundle_size_bytes=len(data), latency_batch1=lat)
+    if scenario == "new":
+        row["new_accuracy"] = round(accuracy(data, *held), 4)
+        row["old_accuracy"] = round(accuracy(data, *test), 4)
+    else:
+        row["accuracy"] = round(accuracy(data, *held), 4)
+        row["orig_accuracy"] = round(accuracy(data, *test), 4)
+
+
 def standard_corpus(run_dir: Path, new_per_class: int = 30) -> Corpus:
     """The page's corpus: the run's own dataset and split, 6 new materials, a second skin."""
-    from tactedge.data import load_dataset
-    from tactedge.data.splits import Splits
-    from tactedge.data.synth import synthesize
-    from tactedge.geometry import SensorGeometry
-    from tactedge.train.run import read_config
+    from tactedge.train.run import read_config  # torch: the run's module
+
 
     config = read_config(run_dir)
     base = load_dataset(config["data"]["path"])
@@ -389,41 +246,6 @@ def standard_corpus(run_dir: Path, new_per_class: int = 30) -> Corpus:
                                                                    replace=False))
     return Corpus(subset(base, sp.train), subset(base, sp.test), new, skin,
                   tuple(range(k, k + NEW_MATERIALS)), drift, subset(base, sp.val))
-
-
-def choose_recipe(run_dir: Path, corpus: Corpus, k: int, recipes: dict[str, Recipe],
-                  log: Any = None) -> list[dict[str, Any]]:
-    """The fine-tuning recipes tried before the comparison, on windows it never scores:
-    new materials from the first k sweeps, validated on their sweeps k+1..16 (the held-out
-    ones start at 17), the old classes on the base run's validation split; fp32 in torch."""
-    import torch
-
-    from tactedge.preprocess import Normalizer
-    from tactedge.train.evaluate import predict_logits
-    from tactedge.train.run import read_config
-
-    norm = Normalizer.from_dict(read_config(run_dir)["normalization"])
-    tr, va, new = corpus.base_train, corpus.base_val, corpus.new
-    n_old = len(tr.class_names)
-    shots = _first(new, corpus.new_classes, 0, k)
-    val_new = _first(new, corpus.new_classes, k, SHOTS_MAX)
-    relabel = {c: n_old + j for j, c in enumerate(corpus.new_classes)}
-    x = norm(np.concatenate([windows(tr, np.arange(len(tr.labels))), windows(new, shots)]))
-    y = np.concatenate([tr.labels, [relabel[int(c)] for c in new.labels[shots]]]).astype(np.int64)
-    xv_new, yv_new = norm(windows(new, val_new)), np.array(
-        [relabel[int(c)] for c in new.labels[val_new]])
-    xv_old, yv_old = norm(windows(va, np.arange(len(va.labels)))), va.labels
-    rows = []
-    for name, recipe in recipes.items():
-        model, cost = finetune(run_dir, x, y, y, n_old + len(relabel), recipe)
-        torch.set_num_threads(1)
-        rows.append({"recipe": name, **asdict(recipe), "k": k,
-                     "val_new": round(float((predict_logits(model, xv_new).argmax(1) == yv_new)
-                                            .mean()), 4),
-                     "val_old": round(float((predict_logits(model, xv_old).argmax(1) == yv_old)
-                                            .mean()), 4), **cost})
-        (log or (lambda r: None))(rows[-1])
-    return rows
 
 
 # --- output ---------------------------------------------------------------------------------
@@ -499,7 +321,6 @@ def plot(result: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from tactedge._atomic import atomic_file
 
     styles = {"head-only logreg": "o-", "head-only prototype": "s--",
               "head-only offsets+scales": "s--", "head-only offsets+scales+head": "o-",
@@ -554,7 +375,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
         fig.savefig(f, format="png", dpi=110)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m tactedge.bench.finetune_vs_head",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", help="the base's torch run (tactedge train)")
@@ -576,6 +397,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tables", default=None, nargs="+", metavar="RESULT.json",
                     help="only print the page's tables (and --plot, --json) from earlier "
                          "results (one per scenario, say: the first holding it wins)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = _parser()
     args = ap.parse_args(argv)
     if args.tables:
         result = merge([json.loads(Path(p).read_text()) for p in args.tables])
@@ -611,7 +437,6 @@ def main(argv: list[str] | None = None) -> int:
                     result.setdefault("reused", []).append(scenario)
         result["goal_5_shots"] = goal(result)
     if args.json:
-        from tactedge._atomic import atomic_write_text
 
         atomic_write_text(args.json, json.dumps(result, indent=1))
     print(tables(result))
