@@ -6,10 +6,21 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from tactedge._atomic import atomic_write_text
 from tactedge._cli_types import COUNT, RATE, SEED, InputPath, Number, OutputFile
+from tactedge.data import load_dataset, save_dataset
+from tactedge.data.arrays import dataset_from_arrays
+from tactedge.data.materials import WORLD_MATERIALS
+from tactedge.data.splits import make_splits
+from tactedge.data.synth import synthesize
+from tactedge.errors import ConfigError, DatasetError, require
+from tactedge.geometry import SensorGeometry
 
 _TAXELS = Number(lo=1, hi=4096, integer=True)
 _BITS = Number(lo=1, hi=16, integer=True)
@@ -17,6 +28,31 @@ _BITS = Number(lo=1, hi=16, integer=True)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+    _synth_arguments(sub)
+    i = sub.add_parser("info", help="describe a dataset (tactedge or TactMat .h5)")
+    i.add_argument("path", type=InputPath())
+    i.add_argument("--verify", action="store_true", help="check checksums / the TactMat hash")
+    i.add_argument("--json", action="store_true", help="print one JSON document")
+    c = sub.add_parser("convert", help="convert a dataset (e.g. tactmat.h5) to the tactedge format")
+    c.add_argument("path", type=InputPath())
+    c.add_argument("--out", required=True, type=OutputFile())
+    # The non-finite rule always applies (dropped and counted); kept for old scripts.
+    c.add_argument("--drop-nonfinite", action="store_true", help=argparse.SUPPRESS)
+    _import_arguments(sub)
+    pl = sub.add_parser("plot", help="draw samples of a dataset to a PNG (all taxels over time)")
+    pl.add_argument("path", type=InputPath())
+    pl.add_argument("--out", required=True, type=OutputFile(), help="PNG to write")
+    pl.add_argument("--index", type=Number(lo=0, hi=2**62, integer=True), nargs="+",
+                    help="sample indices (default: one per "
+                    "class for up to 6 classes)")
+    sp = sub.add_parser("split", help="print the study's split of a dataset as JSON")
+    sp.add_argument("path", type=InputPath())
+    sp.add_argument("--split", default="full", choices=("full", "50/50", "80/20", "95/5"))
+    sp.add_argument("--seed", type=SEED, default=0)
+    sp.add_argument("--out", type=OutputFile(), help="write split.json here instead of stdout")
+
+
+def _synth_arguments(sub: Any) -> None:
     s = sub.add_parser("synth", help="write a synthetic dataset (the simulated skin)")
     s.add_argument("--out", required=True, type=OutputFile(), help="output dataset file")
     s.add_argument("--materials", type=COUNT, default=36, help="classes (labelled corpus)")
@@ -35,17 +71,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="steps per sample")
     s.add_argument("--json", action="store_true", help="print a JSON summary")
 
-    i = sub.add_parser("info", help="describe a dataset (tactedge or TactMat .h5)")
-    i.add_argument("path", type=InputPath())
-    i.add_argument("--verify", action="store_true", help="check checksums / the TactMat hash")
-    i.add_argument("--json", action="store_true", help="print one JSON document")
 
-    c = sub.add_parser("convert", help="convert a dataset (e.g. tactmat.h5) to the tactedge format")
-    c.add_argument("path", type=InputPath())
-    c.add_argument("--out", required=True, type=OutputFile())
-    # The non-finite rule always applies (dropped and counted); kept for old scripts.
-    c.add_argument("--drop-nonfinite", action="store_true", help=argparse.SUPPRESS)
-
+def _import_arguments(sub: Any) -> None:
     im = sub.add_parser(
         "import", help="a dataset from numpy arrays (.npy / .npz) in any axis order",
         description="Import samples and labels held as numpy arrays. The layout names the "
@@ -75,19 +102,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     im.add_argument("--force", action="store_true", help="replace an existing --out")
     im.add_argument("--json", action="store_true", help="print a JSON summary")
 
-    pl = sub.add_parser("plot", help="draw samples of a dataset to a PNG (all taxels over time)")
-    pl.add_argument("path", type=InputPath())
-    pl.add_argument("--out", required=True, type=OutputFile(), help="PNG to write")
-    pl.add_argument("--index", type=Number(lo=0, hi=2**62, integer=True), nargs="+",
-                    help="sample indices (default: one per "
-                    "class for up to 6 classes)")
-
-    sp = sub.add_parser("split", help="print the study's split of a dataset as JSON")
-    sp.add_argument("path", type=InputPath())
-    sp.add_argument("--split", default="full", choices=("full", "50/50", "80/20", "95/5"))
-    sp.add_argument("--seed", type=SEED, default=0)
-    sp.add_argument("--out", type=OutputFile(), help="write split.json here instead of stdout")
-
 
 def run(args: argparse.Namespace) -> int:
     action: str = args.action
@@ -97,8 +111,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _summary(ds: Any, path: str) -> dict[str, Any]:
-    import numpy as np
-
     counts = ds.class_counts()
     w = ds.samples
     prov = {}
@@ -148,8 +160,6 @@ def _print(summary: dict[str, Any], as_json: bool) -> None:
 
 def _fits_in_memory(args: argparse.Namespace, geometry: Any) -> None:
     """Refuse a corpus larger than half the machine's memory before drawing any of it."""
-    from tactedge.errors import ConfigError
-
     n = args.per_class * (args.materials if args.corpus == "labelled" else 62)
     need = n * args.length * geometry.taxels * (1 if geometry.adc_bits <= 8 else 2)
     try:
@@ -163,13 +173,6 @@ def _fits_in_memory(args: argparse.Namespace, geometry: Any) -> None:
 
 
 def _synth(args: argparse.Namespace) -> int:
-    import time
-
-    from tactedge.data import save_dataset
-    from tactedge.data.materials import WORLD_MATERIALS
-    from tactedge.data.synth import synthesize
-    from tactedge.geometry import SensorGeometry
-
     geometry = SensorGeometry(rows=args.rows, cols=args.cols, rate_hz=args.rate,
                               adc_bits=args.bits)
     _fits_in_memory(args, geometry)
@@ -197,8 +200,6 @@ def _synth(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from tactedge.data import load_dataset
-
     ds = load_dataset(args.path, verify=args.verify)
     summary = _summary(ds, args.path)
     summary["verified"] = bool(args.verify)
@@ -216,8 +217,6 @@ def _drop_nonfinite(ds: Any) -> Any:
 
 
 def _convert(args: argparse.Namespace) -> int:
-    from tactedge.data import load_dataset, save_dataset
-
     ds = _drop_nonfinite(load_dataset(args.path))
     save_dataset(ds, args.out)
     print(f"wrote {args.out}: {len(ds)} samples", file=sys.stderr)
@@ -225,10 +224,6 @@ def _convert(args: argparse.Namespace) -> int:
 
 
 def _load_npy(path: Path, what: str) -> Any:
-    import numpy as np
-
-    from tactedge.errors import DatasetError
-
     try:
         return np.load(path, mmap_mode="r", allow_pickle=False)
     except FileNotFoundError as exc:
@@ -239,10 +234,6 @@ def _load_npy(path: Path, what: str) -> Any:
 
 def _import_arrays(args: argparse.Namespace) -> tuple[Any, Any, str]:
     """``(samples, labels or None, samples name)`` from the files the user named."""
-    import numpy as np
-
-    from tactedge.errors import DatasetError
-
     src = Path(args.path)
     loaded = _load_npy(src, "samples")
     labels = None
@@ -280,8 +271,6 @@ def _import_arrays(args: argparse.Namespace) -> tuple[Any, Any, str]:
 
 
 def _class_names(args: argparse.Namespace) -> list[str] | None:
-    from tactedge.errors import DatasetError
-
     if args.classes is not None:
         names = [c.strip() for c in args.classes.split(",")]
     elif args.classes_file is not None:
@@ -299,11 +288,6 @@ def _class_names(args: argparse.Namespace) -> list[str] | None:
 
 
 def _import(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from tactedge.data import save_dataset
-    from tactedge.data.arrays import dataset_from_arrays
-
     out = Path(args.out)  # checked by the CLI before this runs (tactedge._cli_types)
     samples, labels, name = _import_arrays(args)
     ds = dataset_from_arrays(
@@ -324,14 +308,10 @@ def _import(args: argparse.Namespace) -> int:
 
 
 def _split(args: argparse.Namespace) -> int:
-    from tactedge.data import load_dataset
-    from tactedge.data.splits import make_splits
-
     ds = load_dataset(args.path)
     sp = make_splits(ds.labels, args.split, args.seed, n_classes=ds.n_classes)
     text = json.dumps(sp.to_dict())
     if args.out:
-        from tactedge._atomic import atomic_write_text
 
         atomic_write_text(args.out, text)
     else:
@@ -340,11 +320,6 @@ def _split(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from tactedge.data import load_dataset
-    from tactedge.errors import ConfigError, require
-
     ds = load_dataset(args.path)
     if args.index:
         idx = list(args.index)

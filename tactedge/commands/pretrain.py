@@ -10,6 +10,8 @@ from typing import Any
 
 from tactedge._cli_types import COUNT, SEED, THREADS, InputPath, Number, OutputDir
 from tactedge.commands._runs import end_of_run, main_rank
+from tactedge.train.masks import MaskSettings  # torch-free, like the parser
+from tactedge.train.profiles import get_pretrain_profile
 
 _LR = Number(lo=0, lo_open=True, hi=100)
 _SHARE = Number(lo=0, hi=1)  # the open ends are MaskSettings's rule, said there
@@ -68,8 +70,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _settings(args: argparse.Namespace) -> Any:
-    from tactedge.train.masks import MaskSettings
-
     changes: dict[str, Any] = {}
     for name, value in (("mae_ratio", args.mask_ratio), ("context_ratio", args.context_ratio),
                         ("blocks", args.mask_blocks), ("targets", args.targets)):
@@ -81,8 +81,8 @@ def _settings(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch: imported when the command runs, so its --help and refusals work without it
     from tactedge.train.pretrain import PretrainRequest, pretrain
-    from tactedge.train.profiles import get_pretrain_profile
     from tactedge.train.resume import CHECKPOINT_NAME, checkpoint_for
 
     profile = get_pretrain_profile(args.profile)

@@ -10,6 +10,7 @@ from typing import Any
 
 from tactedge._cli_types import COUNT, SEED, THREADS, InputPath, Number, OutputDir
 from tactedge.commands._runs import end_of_run, main_rank
+from tactedge.train.profiles import get_profile  # torch-free, like the parser
 
 _LR = Number(lo=0, lo_open=True, hi=100)
 _BATCH = Number(lo=1, hi=2**24, integer=True)
@@ -113,8 +114,8 @@ def _summary(config: dict[str, Any], out: str) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch: imported when the command runs, so its --help and refusals work without it
     from tactedge.train.augment import Augmentation
-    from tactedge.train.profiles import get_profile
     from tactedge.train.resume import CHECKPOINT_NAME, checkpoint_for
     from tactedge.train.supervised import TrainRequest, train_supervised
 
