@@ -21,11 +21,13 @@ loop itself draws nothing else, so a seeded run repeats bit for bit on CPU.
 a run killed at any point continues from its last finished epoch, bit for bit,
 and its result says how much time the earlier processes spent. With
 ``resume.every_epoch`` False the checkpoint is written only when a stop (Ctrl-C,
-SIGTERM) ends the run: the state of the last finished epoch, held since it ended.
+SIGTERM) ends the run: the state of the last finished epoch, held (copied, in memory)
+since it ended.
 """
 
 from __future__ import annotations
 
+import copy
 import sys
 import time
 from collections.abc import Callable
@@ -233,13 +235,15 @@ def _restore(state: LoopState, resume: Resume | None, model: nn.Module,
               + (f" (it had ended: {state.ended})" if state.ended else ""), file=sys.stderr)
 
 
-def _keep(resume: Resume, checkpoint: dict[str, Any]) -> bytes:
-    """Write the epoch's checkpoint (``--resume``), or return it for a stop to write."""
-    data = resume.encode(checkpoint)
-    if not resume.every_epoch:
-        return data
-    resume.write(data)
-    return b""
+def _keep(resume: Resume, checkpoint: dict[str, Any]) -> dict[str, Any] | None:
+    """Write the epoch's checkpoint (``--resume``), or return it for a stop to write: a
+    copy that later steps do not change (the optimizer's moments are updated in place;
+    the model's state is already a snapshot, the best state is replaced, never changed)."""
+    if resume.every_epoch:
+        resume.save(checkpoint)
+        return None
+    return {**checkpoint, "optimizer": copy.deepcopy(checkpoint["optimizer"]),
+            "history": list(checkpoint["history"])}
 
 
 def _epoch(model: nn.Module, optimizer: torch.optim.Optimizer, state: LoopState, epoch: int,
@@ -299,7 +303,8 @@ def train_loop(
     restored = state.done
     segment = _Segment(state.done + 1)
     bar = Progress(cfg.epochs, what=what, enabled=progress, first=segment.first)
-    stopped, held = "completed", b""  # held: the checkpoint a stop writes (every_epoch off)
+    stopped = "completed"
+    held: dict[str, Any] | None = None  # the checkpoint a stop writes (every_epoch off)
     try:
         for epoch in range(state.done + 1, cfg.epochs + 1 if not state.ended else state.done + 1):
             t0 = time.perf_counter()
@@ -322,8 +327,8 @@ def train_loop(
         if not state.best_state:
             raise
         stopped = "interrupted"
-        if resume is not None and held:
-            resume.write(held)  # what --resume goes on from, though this run had none
+        if resume is not None and held is not None:
+            resume.save(held)  # what --resume goes on from, though this run had none
         if progress:
             print(f"\ninterrupted: keeping the best epoch so far ({state.best_epoch})",
                   file=sys.stderr)

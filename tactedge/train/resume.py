@@ -26,9 +26,9 @@ removes the checkpoint once the run's result is safely written
 
 A run started without ``--resume`` keeps one too, at the stop: with
 ``Resume(..., every_epoch=False)`` the loop neither reads a checkpoint nor writes
-one after each epoch; it holds the last finished epoch's state (serialized, as it
-would be written) and writes it only when a signal stops the run, so the same
-command with ``--resume`` goes on from there.
+one after each epoch; it holds a copy of the last finished epoch's state in memory
+and writes it only when a signal stops the run, so the same command with
+``--resume`` goes on from there.
 """
 
 from __future__ import annotations
