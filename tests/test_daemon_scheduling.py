@@ -21,6 +21,10 @@ from tactedge.daemon.scheduling import parse_cpus
 from tactedge.errors import ConfigError
 
 SCHED_OTHER, SCHED_FIFO = 0, 1
+# Paced at the skin's 750 Hz, as on the robot: the serving loop blocks between frames
+# (flat out, a FIFO loop never blocks and the metrics writer waits for the kernel's
+# real-time throttling to run).
+PACED_SIM = "sim://?material=1&seed=3"
 
 
 def _threads(pid: int) -> dict[str, tuple[int, int, set[int]]]:
@@ -61,7 +65,7 @@ needs_rt = pytest.mark.skipif(not hasattr(os, "sched_setscheduler") or not _can_
 @needs_rt
 def test_the_serving_path_runs_fifo_and_the_metrics_writer_does_not(tmp_path: Path) -> None:
     cpu = min(os.sched_getaffinity(0))
-    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(write_bundle(tmp_path / "m.onnx")),
+    d = Daemon(tmp_path, "--source", PACED_SIM, "--model", str(write_bundle(tmp_path / "m.onnx")),
                "--realtime-priority", "7", "--cpu-affinity", str(cpu),
                "--metrics-file", str(tmp_path / "m.prom"), "--status-period", "0.2")
     try:
@@ -69,7 +73,7 @@ def test_the_serving_path_runs_fifo_and_the_metrics_writer_does_not(tmp_path: Pa
         until(lambda: (tmp_path / "m.prom").exists())  # the writer has started and run
         threads = _threads(d.proc.pid)
         assert _threads_by_tid(d.proc.pid)[d.proc.pid] == (SCHED_FIFO, 7), threads
-        assert threads["tactedge-io"][:2] == (SCHED_FIFO, 7), threads
+        assert threads["tactedge-io"][:2] == (SCHED_FIFO, 8), threads  # one above the loop
         assert threads["tactedge-metric"][:2] == (SCHED_OTHER, 0), threads  # comm: 15 chars
         assert all(t[2] == {cpu} for t in threads.values()), threads
         assert status == {"policy": "fifo", "priority": 7, "asked_priority": 7,
@@ -122,8 +126,8 @@ def test_settings_are_checked_with_the_reason() -> None:
         with pytest.raises(ConfigError, match="cpu_affinity"):
             DaemonConfig(cpu_affinity=bad)
     with pytest.raises(ConfigError, match="realtime_priority"):
-        DaemonConfig(realtime_priority=100)
-    assert DaemonConfig(realtime_priority=99, cpu_affinity="0").realtime_priority == 99
+        DaemonConfig(realtime_priority=99)  # the I/O thread runs one above: 99 is the top
+    assert DaemonConfig(realtime_priority=98, cpu_affinity="0").realtime_priority == 98
 
 
 def test_a_cpu_the_daemon_may_not_use_is_refused_at_start(tmp_path: Path) -> None:
@@ -141,7 +145,7 @@ def _unit_values(key: str) -> list[str]:
 def test_the_unit_grants_the_priority_it_asks_for_and_bounds_it() -> None:
     start = _unit_values("ExecStart")[0].split()
     asked = int(start[start.index("--realtime-priority") + 1])
-    assert 1 <= asked <= int(_unit_values("LimitRTPRIO")[0])
+    assert 1 <= asked and asked + 1 <= int(_unit_values("LimitRTPRIO")[0])  # I/O: one above
     assert _unit_values("RestrictRealtime") == ["no"]  # "yes" refuses every RT policy
     assert _unit_values("LimitRTTIME"), "a real-time daemon needs a bound on its CPU time"
 
@@ -151,7 +155,7 @@ def test_the_unit_grants_the_priority_it_asks_for_and_bounds_it() -> None:
 def test_fifo_is_taken_under_the_units_own_syscall_filter(tmp_path: Path) -> None:
     start = _unit_values("ExecStart")[0].split()
     asked = start[start.index("--realtime-priority") + 1]
-    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(write_bundle(tmp_path / "m.onnx")),
+    d = Daemon(tmp_path, "--source", PACED_SIM, "--model", str(write_bundle(tmp_path / "m.onnx")),
                "--realtime-priority", asked, "--status-period", "0.2",
                prefix=(sys.executable, str(SANDBOX), str(UNIT), "--"))
     try:

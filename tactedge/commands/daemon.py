@@ -59,8 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--metrics-file", metavar="PATH.prom", type=OutputFile(replace=True),
       help="write Prometheus metrics here every status period (node_exporter's textfile "
            "collector); replaced each time")
-    a("--realtime-priority", type=Number(lo=0, hi=99, integer=True),
-      help="SCHED_FIFO priority (1-99) of the serving loop and socket I/O; 0: off (default). "
+    a("--realtime-priority", type=Number(lo=0, hi=98, integer=True),
+      help="SCHED_FIFO priority (1-98) of the serving loop, +1 for its socket I/O; 0: off. "
            "Needs CAP_SYS_NICE or LimitRTPRIO= (docs/daemon.md)")
     a("--cpu-affinity", metavar="CPUS",
       help="run the daemon on these CPUs only, e.g. 1 or 0-1,3 (default: all)")

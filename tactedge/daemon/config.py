@@ -62,7 +62,7 @@ class DaemonConfig:
             check_number(name, getattr(self, name), lo=0, lo_open=True, hi=YEAR_S, unit="s")
         for name, hi in (("client_queue", 10**9), ("max_clients", 65536), ("threads", 1024)):
             check_number(name, getattr(self, name), lo=1, hi=hi, integer=True)
-        check_number("realtime_priority", self.realtime_priority, lo=0, hi=99, integer=True)
+        check_number("realtime_priority", self.realtime_priority, lo=0, hi=98, integer=True)
         if self.cpu_affinity is not None:
             parse_cpus(self.cpu_affinity)
 

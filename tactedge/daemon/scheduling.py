@@ -7,9 +7,9 @@ machine's load. Two settings, both off unless asked for (``daemon.toml`` or flag
 
 - ``cpu_affinity`` (``"1"``, ``"0-1"``, ``"2,3"``): the CPUs the whole daemon may run on,
   set before any thread starts, so every thread inherits it;
-- ``realtime_priority`` (1–99; 0 = off): SCHED_FIFO at that priority for the two threads
-  on the path from a frame to a client (the serving loop and the socket I/O thread it
-  starts). Model preparation and the metrics writer go back to SCHED_OTHER at their
+- ``realtime_priority`` (1–98; 0 = off): SCHED_FIFO at that priority for the serving
+  loop, and one above it for the socket I/O thread it starts (:func:`io_thread`): the two
+  threads on the path from a frame to a client. Model preparation and the metrics writer go back to SCHED_OTHER at their
   start (:func:`background`): a reload's seconds of CPU must never run ahead of the
   robot's own processes.
 
@@ -34,7 +34,8 @@ from dataclasses import dataclass
 
 from tactedge.errors import ConfigError
 
-__all__ = ["Scheduling", "background", "name_thread", "parse_cpus", "pin", "serve_realtime"]
+__all__ = ["Scheduling", "background", "io_thread", "name_thread", "parse_cpus", "pin",
+           "serve_realtime"]
 
 log = logging.getLogger("tactedge.daemon")
 
@@ -138,6 +139,23 @@ def name_thread(name: str) -> None:
             comm.write(name[:15])
     except OSError:
         pass
+
+
+def io_thread(name: str) -> None:
+    """Name the socket I/O thread and, under SCHED_FIFO, put it one priority above the
+    serving loop that started it: it blocks in its selector almost all the time, and when
+    it has a line to send it must not wait for a loop that is catching up on a backlog of
+    frames (on one CPU, or on several with the loop's neighbours busy) — a FIFO thread of
+    equal priority would. Where the process may not go higher it stays at the loop's."""
+    name_thread(name)
+    if os.sched_getscheduler(0) != os.SCHED_FIFO:
+        return
+    above = os.sched_getparam(0).sched_priority + 1
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(above, MAX_PRIORITY)))
+    except OSError:
+        log.warning("socket I/O stays at the serving loop's SCHED_FIFO priority: %d refused "
+                    "(LimitRTPRIO= must allow the loop's priority + 1)", above)
 
 
 def background(name: str) -> None:

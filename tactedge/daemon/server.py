@@ -41,7 +41,7 @@ from tactedge.daemon.clients import (
     check_descriptors,
 )
 from tactedge.daemon.config import MAX_SOCKET_PATH, private_dir
-from tactedge.daemon.scheduling import name_thread
+from tactedge.daemon.scheduling import io_thread
 from tactedge.errors import ConfigError, DaemonError
 
 __all__ = ["Client", "ServerCounters", "SocketServer", "bind_socket", "check_descriptors"]
@@ -244,7 +244,7 @@ class SocketServer(ClientTable):
     # -- the I/O thread ----------------------------------------------------------------
 
     def _loop(self) -> None:
-        name_thread("tactedge-io")
+        io_thread("tactedge-io")
         try:
             while True:
                 if self._stop_at is not None and self._listen.fileno() != -1:
