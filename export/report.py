@@ -21,8 +21,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from tactedge.errors import BundleCorruptError, ConfigError
+from tactedge.errors import ConfigError
 from tactedge.machine.peak import MeasuredPeak
+from tactedge.runtime.bundle import open_session
 
 __all__ = [
     "conv_taps",
@@ -170,16 +171,8 @@ def make_session(model: bytes | str | Path, threads: int = 1, exact_int8: bool =
     bench measure is the latency of the session the runtime builds. ``exact_int8=True``
     where the runtime would avoid saturating int8 kernels too
     (``tactedge.runtime.saturation``)."""
-    import onnxruntime as ort
-
-    from tactedge.runtime.bundle import session_options
-
-    so = session_options(threads, exact_int8)
-    src = str(model) if isinstance(model, Path) else model
-    try:
-        return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
-    except Exception as exc:  # onnxruntime raises its own untyped errors
-        raise BundleCorruptError(f"onnxruntime cannot load the model: {exc}") from exc
+    return open_session(model, threads, exact_int8, where=str(model) if isinstance(
+        model, (str, Path)) else "<bytes>", refusal="onnxruntime cannot load the model")
 
 
 def interleaved_ms(

@@ -103,8 +103,8 @@ def test_onnx_graph_contract(form: str) -> None:
 
 def _options(session: object) -> dict[str, object]:
     """What decides how a session runs, read back from the live session."""
-    from tactedge.runtime.bundle import SESSION_CONFIG
     from tactedge.runtime.saturation import PRECISE_KEY
+    from tactedge.runtime.sessions import SESSION_CONFIG
 
     so = session.get_session_options()  # type: ignore[attr-defined]
     seen: dict[str, object] = {

@@ -23,10 +23,9 @@ from tactedge.errors import (
     BundleCorruptError,
     BundleError,
     BundleGeometryError,
-    ConfigError,
 )
 from tactedge.geometry import SensorGeometry
-from tactedge.runtime import integrity
+from tactedge.runtime import integrity, saturation, sessions
 from tactedge.runtime.metadata import (
     BATCH_DIM,
     INPUT_NAME,
@@ -38,7 +37,7 @@ from tactedge.runtime.metadata import (
 if TYPE_CHECKING:
     import onnxruntime
 
-__all__ = ["Bundle", "check_geometry", "default_model_path", "session_options"]
+__all__ = ["Bundle", "check_geometry", "default_model_path", "open_session", "session_options"]
 
 _MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 DEFAULT_MODEL_NAME = "default.onnx"
@@ -60,43 +59,25 @@ def default_model_path() -> Path:
     return path
 
 
-def _ort() -> Any:
-    # A core dependency, imported on first use so that `import tactedge` stays light.
-    # No telemetry from a robot. onnxruntime's starts when the module is imported (so no
-    # session option can stop it) and stores a device ID under $HOME: every start of a
-    # service whose home is hidden or read-only (systemd's ProtectHome=yes) warned
-    # "Failed to persist telemetry device ID". Its own switch, read at import; a value
-    # the user set is kept.
-    os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
-    import onnxruntime
-
-    return onnxruntime
-
-
 # The most windows one session call takes (callers split larger batches). onnxruntime
 # keeps the working memory of the largest batch a session has run for the rest of its
 # life, and that memory grows with the batch while the time per window hardly falls
 # past a few windows (measured: docs/results/daemon.md, the soaks). So a small ceiling
 # costs no throughput and bounds the robot's memory whatever backlog a stream meets;
-# the Classifier runs one
-# batch of this size at load, so its ceiling is reached before it serves.
+# the Classifier runs one batch of this size at load, so its ceiling is reached before
+# it serves.
 MAX_BATCH = 8
-
-# Session config entries every robot-side session carries (see session_options).
-SESSION_CONFIG = {
-    "session.intra_op.allow_spinning": "0",
-    "session.inter_op.allow_spinning": "0",
-}
 
 
 def session_options(threads: int = 1, exact_int8: bool = False) -> onnxruntime.SessionOptions:
     """Options for a robot-side session: the one place they are made.
 
     One intra-op thread by default and no spinning: the robot's CPU is shared with
-    control loops, and an idle spinning pool would steal their cycles between windows.
-    The export's and the bench's latency figures are measured on sessions built from
-    these same options (``tactedge.export.report.make_session``), so that they are the
-    figures of what the robot runs.
+    control loops, and an idle spinning pool would steal their cycles between windows
+    (:func:`tactedge.runtime.sessions.base_options`). The export's and the bench's
+    latency figures are measured on sessions built from these same options
+    (``tactedge.export.report.make_session``), so that they are the figures of what
+    the robot runs.
 
     ``exact_int8=True`` is for a bundle whose int8 kernels would saturate on this CPU
     (``tactedge.runtime.saturation``): onnxruntime's uint8×uint8 kernels
@@ -105,31 +86,23 @@ def session_options(threads: int = 1, exact_int8: bool = False) -> onnxruntime.S
     runs as written, dequantize → float op → quantize. Either gives the int8 model's
     result; the first is the faster.
     """
-    from tactedge.runtime.saturation import PRECISE_KEY, precise_kernels_exact
-
-    if threads < 1:
-        raise ConfigError(f"threads must be >= 1, got {threads}")
-    ort = _ort()
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    # No per-shape memory plans: with them, each batch size met a second time gets its
-    # own block for the session's life, so RSS would grow with every new backlog size a
-    # stream reads; without them it is bounded by the largest batch (MAX_BATCH). The
-    # plans buy nothing here: batch-1 latency measured side by side is the same with and
-    # without them (docs/results/daemon.md, the soaks).
-    so.enable_mem_pattern = False
-    precise = exact_int8 and precise_kernels_exact()
-    so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
-                                   if exact_int8 and not precise
-                                   else ort.GraphOptimizationLevel.ORT_ENABLE_ALL)
-    for key, value in SESSION_CONFIG.items():
-        so.add_session_config_entry(key, value)
+    so = sessions.base_options(threads)
+    precise = exact_int8 and saturation.precise_kernels_exact()
+    if exact_int8 and not precise:
+        so.graph_optimization_level = (
+            sessions.onnxruntime_module().GraphOptimizationLevel.ORT_ENABLE_BASIC)
     if precise:
-        so.add_session_config_entry(PRECISE_KEY, "1")
-    so.log_severity_level = 3
+        so.add_session_config_entry(saturation.PRECISE_KEY, "1")
     return so
+
+
+def open_session(model: bytes | str | Path, threads: int = 1, exact_int8: bool = False,
+                 where: str = "<bytes>", refusal: str = "not a readable ONNX model"
+                 ) -> onnxruntime.InferenceSession:
+    """A session of ``model`` with the robot's options (:func:`session_options`);
+    :class:`BundleCorruptError` when onnxruntime cannot build it
+    (:func:`tactedge.runtime.sessions.build`)."""
+    return sessions.build(model, session_options(threads, exact_int8), where, refusal)
 
 
 def check_geometry(meta: BundleMetadata, geometry: SensorGeometry) -> None:
@@ -191,17 +164,7 @@ class Bundle:
         where = str(path) if path is not None else "<bytes>"
         if not data:
             raise BundleCorruptError(f"{where}: empty file")
-        ort = _ort()
-        try:
-            session = ort.InferenceSession(
-                data, sess_options=session_options(threads), providers=["CPUExecutionProvider"]
-            )
-        except ConfigError:
-            raise
-        except Exception as exc:  # onnxruntime raises its own untyped errors
-            raise BundleCorruptError(
-                f"{where}: not a readable ONNX model ({_first_line(exc)})"
-            ) from exc
+        session = open_session(data, threads, where=where)
         try:
             props = session.get_modelmeta().custom_metadata_map
         except Exception as exc:
@@ -219,20 +182,12 @@ class Bundle:
         sealed = _check_integrity(data, meta, where)
         _check_graph(session, meta, where)
         digest = sealed or hashlib.sha256(data).hexdigest()
-        from tactedge.runtime.saturation import bundle_warnings
-
-        warnings = bundle_warnings(meta.precision, meta.report)
+        warnings = saturation.bundle_warnings(meta.precision, meta.report)
         if warnings:
             # This CPU's uint8×int8 kernels would change the logits: kernels that cannot
             # saturate instead: the int8 model's result (slower; the warning says so).
-            try:
-                session = ort.InferenceSession(
-                    data, sess_options=session_options(threads, exact_int8=True),
-                    providers=["CPUExecutionProvider"])
-            except Exception as exc:
-                raise BundleCorruptError(
-                    f"{where}: not loadable without saturating int8 kernels "
-                    f"({_first_line(exc)})") from exc
+            session = open_session(data, threads, exact_int8=True, where=where,
+                                   refusal="not loadable without saturating int8 kernels")
             if digest not in _WARNED:
                 _WARNED.add(digest)
                 for text in warnings:
@@ -258,7 +213,7 @@ class Bundle:
         try:
             outs = self.session.run(names, {INPUT_NAME: x})
         except Exception as exc:
-            raise BundleError(f"inference failed: {_first_line(exc)}") from exc
+            raise BundleError(f"inference failed: {sessions.first_line(exc)}") from exc
         logits, embedding = outs[0], outs[1]
         if head is not None:
             logits = head.logits(outs[-1])
@@ -284,11 +239,6 @@ def _check_integrity(data: bytes, meta: BundleMetadata, where: str) -> str | Non
             "(damaged or edited after sealing)"
         )
     return str(record["sha256"])
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _dims_match(actual: list[Any], declared: tuple[str | int, ...]) -> bool:

@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from tactedge.runtime import sessions
+
 __all__ = ["PRECISE_KEY", "PROBE_MODEL", "bundle_warnings", "precise_kernels_exact",
            "probe_value", "u8s8_saturates"]
 
@@ -60,14 +62,10 @@ def probe_value(precise: bool = False) -> int:
     """The probe's output on this CPU: 200 exact, 101 saturating (anything else: a
     kernel this module does not know). ``precise``: in onnxruntime's precise mode
     (:data:`PRECISE_KEY`)."""
-    from tactedge.runtime.bundle import _ort, session_options
-
-    ort = _ort()
-    so = session_options(1)
+    so = sessions.base_options(1)
     if precise:
         so.add_session_config_entry(PRECISE_KEY, "1")
-    session = ort.InferenceSession(PROBE_MODEL, sess_options=so,
-                                   providers=["CPUExecutionProvider"])
+    session = sessions.build(PROBE_MODEL, so, "the int8 saturation probe")
     y = session.run(None, {"x": np.full((1, 2, 1, 1), 255, np.uint8)})[0]
     return int(np.asarray(y).reshape(-1)[0])
 
