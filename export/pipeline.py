@@ -21,7 +21,9 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.errors import ConfigError, DatasetError, ExportError, VerificationError
+from tactedge.runtime.features import FeatureGraph
 from tactedge.runtime.head import MEMORY_ENCODINGS
+from tactedge.runtime.memory import class_memory
 from tactedge.runtime.metadata import plain_json
 
 from .integrity import check as check_integrity
@@ -380,9 +382,6 @@ def _class_memory(run: PreparedRun, graph: bytes, meta: Any, encoding: str = "f3
     within-class spread, and each class's normalized level and texture spread per taxel.
     ``(memory, what the report says of it)``; no memory when a class has no training
     window (said in the report)."""
-    from tactedge.recalibrate.core import class_memory
-    from tactedge.recalibrate.features import FeatureGraph
-
     names = tuple(run.config["class_names"])
     if run.train_x is None or run.train_y is None:
         return None, {"written": False, "why": "no labelled training windows"}

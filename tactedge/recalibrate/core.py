@@ -26,7 +26,6 @@ from tactedge.errors import (
 )
 from tactedge.recalibrate.blas import single_threaded
 from tactedge.recalibrate.drift import refit_gate, refit_normalization
-from tactedge.recalibrate.features import FeatureGraph, Features
 from tactedge.recalibrate.heads import (
     Anchor,
     HeadFit,
@@ -38,7 +37,9 @@ from tactedge.recalibrate.shots import WHOLE_WINDOW, Shots, problems
 from tactedge.recalibrate.writer import bundle_bytes
 from tactedge.runtime import integrity, onnx_props
 from tactedge.runtime.bundle import Bundle
+from tactedge.runtime.features import FeatureGraph, Features
 from tactedge.runtime.head import ClassMemory
+from tactedge.runtime.memory import class_memory, level_and_spread, pooled_std
 from tactedge.runtime.metadata import BundleMetadata, plain_json
 
 __all__ = ["MODES", "Options", "Result", "class_memory", "memory_from_dataset", "memory_of",
@@ -113,56 +114,6 @@ def _shot_warnings(parent: Bundle, shots: Shots, x: npt.NDArray[np.float32]) -> 
         prev = shots.raw[i - 1] if i and shots.labels[i - 1] == shots.labels[i] else None
         for p in problems(shots.raw[i], x[i], meta.contact_gate, meta.geometry.adc_max, prev):
             out.append(f"{shots.describe(i)}: {p}")
-    return out
-
-
-def class_memory(feat: F64, labels: I64, names: tuple[str, ...],
-                 x: npt.NDArray[np.float32] | None = None,
-                 tensor: str | None = None, days: npt.ArrayLike | None = None) -> ClassMemory:
-    """Per-class means and the pooled within-class std of ``feat`` (labels index names);
-    with the normalized windows ``x [N, L, T]``, each class's mean level per taxel too,
-    and with each window's recording day or session ``days [N]`` (any labels), how far
-    a day moves those levels (``day_spread``). ``tensor``: the graph tensor ``feat`` is
-    of (``ClassMemory.tensor``)."""
-    k = len(names)
-    counts = np.bincount(labels, minlength=k)
-    if (counts == 0).any():
-        raise RecalibrationError(f"no samples of {[names[c] for c in np.flatnonzero(counts == 0)]}")
-    mean = np.stack([feat[labels == c].mean(axis=0) for c in range(k)])
-    resid = feat - mean[labels]
-    dof = len(labels) - k
-    std = np.sqrt((resid**2).sum(axis=0) / dof) if dof > 0 else feat.std(axis=0)
-    level = spread = None
-    if x is not None:
-        level = np.stack([x[labels == c].mean(axis=(0, 1), dtype=np.float64)
-                          for c in range(k)]).astype(np.float32)
-        spread = np.stack([x[labels == c].std(axis=1, dtype=np.float64).mean(axis=0)
-                           for c in range(k)]).astype(np.float32)
-    day_spread = None
-    if x is not None and level is not None and days is not None:
-        day_spread = _day_spread(x, labels, np.asarray(days), level)
-    return ClassMemory(names, mean.astype(np.float32), std.astype(np.float32),
-                       tuple(int(c) for c in counts), level, spread, tensor, day_spread)
-
-
-def _day_spread(x: npt.NDArray[np.float32], labels: I64, days: npt.NDArray[Any],
-                level: npt.NDArray[np.float32]) -> npt.NDArray[np.float32] | None:
-    """Pooled std over (class, day) groups of the group's mean level about its class's."""
-    if days.shape != labels.shape:
-        raise RecalibrationError(f"days must give one value per window ({len(labels)}), "
-                                 f"got {list(days.shape)}")
-    per_window = x.mean(axis=1, dtype=np.float64)  # [N, T]
-    resid, groups = [], 0
-    for c in np.unique(labels):
-        for d in np.unique(days[labels == c]):
-            sel = (labels == c) & (days == d)
-            resid.append(per_window[sel].mean(axis=0) - level[c])
-            groups += 1
-    dof = groups - len(np.unique(labels))
-    if dof < 1:
-        return None  # one day per class: nothing says how a day moves the levels
-    out: npt.NDArray[np.float32] = np.sqrt((np.stack(resid) ** 2).sum(axis=0) / dof
-                                           ).astype(np.float32)
     return out
 
 
@@ -703,8 +654,7 @@ def _merge_memory(old: ClassMemory | None, feat: F64, y: I64, names: tuple[str, 
             mean[c] = feat[y == c].mean(axis=0)
             count.append(int(counts[c]))
             if level is not None and spread is not None:
-                level[c] = x[y == c].mean(axis=(0, 1), dtype=np.float64)
-                spread[c] = x[y == c].std(axis=1, dtype=np.float64).mean(axis=0)
+                level[c], spread[c] = level_and_spread(x[y == c])
             if old is not None and name in old.class_names:
                 j = old.class_names.index(name)
                 n_old, n_new = old.count[j], int(counts[c])
@@ -726,12 +676,8 @@ def _merge_memory(old: ClassMemory | None, feat: F64, y: I64, names: tuple[str, 
                     level[c], spread[c] = old.level[j], old.spread[j]
         else:
             return None
-    if old is not None:
-        std = old.std
-    else:
-        resid = feat - mean[y]
-        dof = len(y) - int((counts > 0).sum())
-        std = (np.sqrt((resid**2).sum(axis=0) / dof) if dof > 0 else feat.std(axis=0))
+    std = old.std if old is not None else pooled_std(feat, mean[y],
+                                                     len(y) - int((counts > 0).sum()))
     day = old.day_spread if old is not None and level is not None else None
     return ClassMemory(names, mean, std.astype(np.float32), tuple(count), level, spread,
                        None, day, "f32" if old is None else old.encoding)  # kept as stored
