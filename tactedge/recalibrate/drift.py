@@ -20,20 +20,31 @@ by the same rule the export uses (:meth:`ContactGate.fit_windows`).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from tactedge.errors import RecalibrationError
+from tactedge.errors import RecalibrationError, ShotError
+from tactedge.recalibrate.options import Options
+from tactedge.recalibrate.parent import Parent
+from tactedge.recalibrate.shots import WHOLE_WINDOW, Shots
 from tactedge.runtime.contact import ContactGate
 from tactedge.runtime.head import ClassMemory
+from tactedge.runtime.metadata import plain_json
 
-__all__ = ["MIN_CLASSES_FOR_SCALE", "refit_normalization"]
+__all__ = ["MIN_CLASSES_FOR_SCALE", "Refit", "refit", "refit_normalization"]
 
 MIN_CLASSES_FOR_SCALE = 3
 # A refitted scale outside [1/4, 4] × the old one is not a skin's gain change: keep the old.
 _SCALE_RANGE = 4.0
+# More than this share of the shots out of contact (as the parent sees them): a drift
+# refit would match idle frames to touches, and is refused.
+IDLE_SHARE_MAX = 0.5
+# A sliding touch's texture: a shot whose temporal spread is under this share of its
+# class's in the memory is no touch (idle frames are the sensor's noise only).
+TEXTURE_SHARE_MIN = 0.25
 
 
 def refit_normalization(
@@ -111,3 +122,60 @@ def refit_gate(old: ContactGate | None, x: npt.NDArray[np.float32]) -> ContactGa
     if old is None:
         return None
     return ContactGate.fit_windows(x, min_fraction=old.min_fraction, source="recalibration")
+
+
+@dataclass(frozen=True, eq=False)
+class Refit:
+    """The drift step's outcome: the shots ``x [N, L, T]`` under ``normalization``, the
+    bundle's ``contact`` gate, and the report (None: no refit was asked for)."""
+
+    x: npt.NDArray[np.float32]
+    normalization: dict[str, Any]
+    contact: dict[str, Any] | None
+    report: dict[str, Any] | None
+
+
+def refit(parent: Parent, shots: Shots, x_parent: npt.NDArray[np.float32],
+          memory: ClassMemory | None, options: Options) -> Refit:
+    """The drift step: the parent's normalizer and gate, or (``options.drift``) both
+    refitted on the shots; ``x_parent``: the shots as the parent normalizes them."""
+    pmeta = parent.meta
+    if options.drift == "none":
+        return Refit(x_parent, pmeta.normalization, pmeta.contact, None)
+    _refuse_idle(parent, shots, x_parent, memory)
+    if memory is None:
+        raise RecalibrationError("a drift refit needs class memory (--memory-from)")
+    normalization, report = refit_normalization(
+        pmeta.normalization, shots.raw, shots.labels, memory, scales=options.drift == "auto",
+        carry_over=not options.drift_today)
+    x = parent.normalized(shots, normalization)
+    gate = refit_gate(pmeta.contact_gate, x)
+    contact = None if gate is None else plain_json(gate.to_dict())
+    report["gate_threshold"] = {
+        "old": None if pmeta.contact_gate is None else pmeta.contact_gate.frame_threshold,
+        "new": None if gate is None else gate.frame_threshold}
+    return Refit(x, normalization, contact, report)
+
+
+def _refuse_idle(parent: Parent, shots: Shots, x: npt.NDArray[np.float32],
+                 memory: ClassMemory | None) -> None:
+    """Refuse a drift refit on a recording mostly out of contact. The texture's spread
+    is the test where the memory has it: unlike the gate's level it does not move with
+    the offsets the refit is there to find (a replaced skin's touches pass)."""
+    if memory is not None and memory.spread is not None:
+        ref = np.array([float(np.median(memory.spread[memory.class_names.index(c)]))
+                        if c in memory.class_names else np.nan for c in shots.labels])
+        seen = np.median(x.std(axis=1), axis=1)
+        in_contact = ~(seen < TEXTURE_SHARE_MIN * ref)  # a class the memory lacks passes
+    else:
+        gate = parent.meta.contact_gate
+        if gate is None:
+            return
+        stat = gate.frame_statistic(x)  # [N, L]
+        in_contact = (stat > gate.frame_threshold).mean(axis=1) >= WHOLE_WINDOW
+    idle = 1.0 - float(in_contact.mean())
+    if idle > IDLE_SHARE_MAX:
+        raise ShotError(
+            f"{idle:.0%} of the {len(shots)} shots are not in contact for the whole window "
+            "(the bundle's contact gate): a drift refit needs touches, not idle frames — "
+            "record with `tactedge record --touches` (docs/recording.md)")
