@@ -24,6 +24,7 @@ __all__ = ["dense_layer", "graph_outputs", "last_layer_input", "producer", "read
            "with_output", "with_props"]
 
 _METADATA_PROPS = 14  # ModelProto.metadata_props
+_IR_VERSION, _PRODUCER_NAME = 1, 2  # ModelProto.ir_version, .producer_name
 _WIRE_VARINT, _WIRE_I64, _WIRE_LEN, _WIRE_I32 = 0, 1, 2, 5
 
 
@@ -105,15 +106,28 @@ def _len_field(field: int, payload: bytes) -> bytes:
     return _encode_varint((field << 3) | _WIRE_LEN) + _encode_varint(len(payload)) + payload
 
 
-def with_props(data: bytes, props: Mapping[str, str]) -> bytes:
-    """``data`` with each ``props[key]`` set (earlier entries of those keys removed)."""
+def with_props(data: bytes, props: Mapping[str, str], producer: str | None = None) -> bytes:
+    """``data`` with each ``props[key]`` set (earlier entries of those keys removed) and,
+    given ``producer``, ``producer_name`` set to it where the ``onnx`` package's own
+    serializer puts it (in place, else after ``ir_version``)."""
+    name = None if producer is None else _len_field(_PRODUCER_NAME, producer.encode("utf-8"))
+    fields = list(_fields(data))
+    numbers = {f for f, *_ in fields}
+    insert = name if name is not None and _PRODUCER_NAME not in numbers else None
     parts: list[bytes] = []
-    for field, wire, start, payload, end in _fields(data):
+    if insert is not None and _IR_VERSION not in numbers:
+        parts.append(insert)
+    for field, wire, start, payload, end in fields:
         if field == _METADATA_PROPS and wire == _WIRE_LEN:
             key, _ = _entry(data[payload:end])
             if key in props:
                 continue
+        if field == _PRODUCER_NAME and name is not None:
+            parts.append(name)
+            continue
         parts.append(data[start:end])
+        if field == _IR_VERSION and insert is not None:
+            parts.append(insert)
     for key, value in props.items():
         entry = _len_field(1, key.encode("utf-8")) + _len_field(2, value.encode("utf-8"))
         parts.append(_len_field(_METADATA_PROPS, entry))
