@@ -1,34 +1,44 @@
-"""RUN_DIR → verified bundle: export, quantize, verify, measure, write atomically.
+"""RUN_DIR → verified bundle, in named steps: fp32 → int8 → report → seal → write.
 
 The order matters for "nothing lost, nothing half-written": every check runs on
 the in-memory bytes, the final bytes are loaded back through the runtime's own
-:meth:`Bundle.from_bytes` (the exact check the robot will make), and only then
-is the file written (temp file, fsync, ``os.replace``). Any failure raises and
-leaves whatever was at ``out`` untouched.
+:meth:`Bundle.from_bytes` (the exact check the robot will make,
+:func:`tactedge.runtime.sealing.seal_and_verify`), and only then is the file
+written (temp file, fsync, ``os.replace``). Any failure raises and leaves whatever
+was at ``out`` untouched.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import platform
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
+import torch
 
-from tactedge.errors import ConfigError, DatasetError, ExportError, VerificationError
-from tactedge.runtime.features import FeatureGraph
+from tactedge._atomic import atomic_write_bytes
+from tactedge._version import __version__
+from tactedge.errors import ConfigError, ExportError, VerificationError
+from tactedge.geometry import SensorGeometry, WindowSpec
 from tactedge.runtime.head import MEMORY_ENCODINGS
-from tactedge.runtime.memory import class_memory
-from tactedge.runtime.metadata import plain_json
+from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata, plain_json
+from tactedge.runtime.onnx_props import read_props, with_props
+from tactedge.runtime.saturation import bundle_warnings
+from tactedge.runtime.sealing import PRODUCER, seal_and_verify
+from tactedge.runtime.sealing import with_metadata as _with_metadata
+from tactedge.runtime.sessions import onnxruntime_module
 
-from .integrity import check as check_integrity
-from .integrity import file_sha256, seal
+from .fitted import baseline_tracking, class_memory_of, contact_gate
+from .integrity import file_sha256
 from .onnx_export import Form, auto_int8_form, build_export_module, to_onnx_bytes
+from .prepare import PreparedRun, prepare_run
 from .quantize import QuantConfig, calibration_subset, export_int8
 from .report import count_macs, interleaved_ms, make_session, summarize_ms
 from .verify import (
@@ -86,22 +96,6 @@ class ExportOptions:
 
 
 @dataclass(frozen=True)
-class PreparedRun:
-    """A run with its test and calibration windows, normalized as the robot does."""
-
-    model: Any  # TacNet in eval mode
-    config: dict[str, Any]
-    normalizer: Any
-    test_x: F32  # [n, 1, L, T]
-    test_y: npt.NDArray[np.int64]
-    calib_x: F32  # [m, 1, L, T], training split only
-    data_path: str  # where the dataset is on this machine (never written into a bundle)
-    calib_source: str  # "NAME:train" | "NAME:labelled": file names, nothing machine-specific
-    train_x: F32 | None = None  # [n, L, T], the whole labelled training split (class memory)
-    train_y: npt.NDArray[np.int64] | None = None
-
-
-@dataclass(frozen=True)
 class ExportResult:
     path: Path
     metadata: Any  # BundleMetadata
@@ -113,75 +107,13 @@ class ExportResult:
         return out
 
 
-def _dataset_path(config: dict[str, Any], override: str | os.PathLike[str] | None) -> Path:
-    if override is not None:
-        return Path(override)
-    data = config.get("data") or {}
-    path = data.get("path") if isinstance(data, dict) else None
-    if not path:
-        raise ExportError("the run does not name its dataset; pass --data PATH")
-    return Path(path)
+@dataclass(frozen=True, eq=False)
+class _Graph:
+    """A graph of one precision, checked: its bytes, its session, its test logits."""
 
-
-def prepare_run(
-    run_dir: str | os.PathLike[str],
-    data: str | os.PathLike[str] | None = None,
-    calib: str | os.PathLike[str] | None = None,
-    max_calib: int = 512,
-) -> PreparedRun:
-    """Load a run, its test split and calibration windows from its training split.
-
-    ``data`` overrides the dataset path recorded in the run. ``calib`` names a
-    different dataset to calibrate on (all of its labelled samples are used; it must
-    not be the run's test data); by default calibration uses the run's training split.
-    """
-    from tactedge.data import load_dataset
-    from tactedge.data.prepare import check_matches, normalize, supervised_labels
-    from tactedge.preprocess import Normalizer
-    from tactedge.train.run import load_run
-
-    model, config, splits = load_run(run_dir)
-    path = _dataset_path(config, data)
-    if not path.exists():
-        raise DatasetError(f"the run's dataset {path} is not there; pass --data PATH")
-    ds = load_dataset(path)
-    check_matches(ds, config)
-    labels, _ = supervised_labels(ds)
-    splits.check_fits(len(ds))
-    normalizer = Normalizer.from_dict(config["normalization"])
-    test = np.asarray(splits.test, dtype=np.int64)
-    test = test[labels[test] >= 0]
-    if test.size == 0:
-        raise DatasetError("the run's test split is empty")
-    test_x = normalize(normalizer, ds, test)[:, None]
-    calib_source = f"{path.name}:train"
-    if calib is not None and Path(calib).resolve() != path.resolve():
-        cds = load_dataset(calib)
-        check_matches(cds, config)
-        clabels, _ = supervised_labels(cds)
-        cidx = np.flatnonzero(clabels >= 0).astype(np.int64)
-        calib_source = f"{Path(calib).name}:labelled"
-    else:
-        cds, cidx = ds, np.asarray(splits.train, dtype=np.int64)
-        cidx = cidx[labels[cidx] >= 0]
-    if cidx.size == 0:
-        raise DatasetError("no calibration windows: the training split is empty")
-    if cidx.size > max_calib:  # evenly spaced so every class is seen
-        cidx = cidx[np.linspace(0, cidx.size - 1, max_calib).round().astype(np.int64)]
-    calib_x = normalize(normalizer, cds, cidx)[:, None]
-    train = np.asarray(splits.train, dtype=np.int64)
-    train = train[labels[train] >= 0]
-    return PreparedRun(
-        model=model, config=config, normalizer=normalizer, test_x=test_x,
-        test_y=labels[test], calib_x=calib_x, data_path=str(path), calib_source=calib_source,
-        train_x=normalize(normalizer, ds, train) if train.size else None, train_y=labels[train],
-    )
-
-
-def _fp32(run: PreparedRun, form: Form) -> tuple[bytes, Any]:
-    cfg = run.model.cfg
-    module = build_export_module(run.model, form)
-    return to_onnx_bytes(module, int(cfg.length), int(cfg.taxels)), module
+    data: bytes
+    session: Any
+    logits: F32
 
 
 def _call(session: Any, x: F32) -> Callable[[], object]:
@@ -193,28 +125,14 @@ def _accuracy(logits: F32, labels: npt.NDArray[np.int64]) -> float:
 
 
 def with_metadata(model: bytes, key: str, value: str) -> bytes:
-    """``model`` with ``metadata_props[key] = value`` (replacing any earlier value)."""
-    import onnx
-
-    proto = onnx.load_from_string(model)
-    keep = [p for p in proto.metadata_props if p.key != key]
-    del proto.metadata_props[:]
-    proto.metadata_props.extend(keep)
-    entry = proto.metadata_props.add()
-    entry.key, entry.value = key, value
-    proto.producer_name = "tactedge"
-    data: bytes = proto.SerializeToString()
-    return data
+    """``model`` with ``metadata_props[key] = value`` (replacing any earlier value) and
+    tactedge as its producer."""
+    return with_props(model, {key: value}, producer=PRODUCER)
 
 
 def _provenance(run: PreparedRun, run_dir: str | os.PathLike[str]) -> dict[str, Any]:
     """Where the bundle came from, in terms that mean the same on every machine: file
     names and content digests, never the paths of the machine that exported it."""
-    import onnxruntime
-    import torch
-
-    from tactedge._version import __version__
-
     cfg = run.config
     split = cfg.get("split") or {}
     return {
@@ -228,7 +146,8 @@ def _provenance(run: PreparedRun, run_dir: str | os.PathLike[str]) -> dict[str, 
         "run_dir": Path(run_dir).resolve().name,
         "calibration": run.calib_source,
         "exporter": {"tactedge": __version__, "torch": torch.__version__,
-                     "onnxruntime": onnxruntime.__version__, "python": platform.python_version()},
+                     "onnxruntime": onnxruntime_module().__version__,
+                     "python": platform.python_version()},
     }
 
 
@@ -254,21 +173,45 @@ def export_prepared(
     run: PreparedRun, run_dir: str | os.PathLike[str], out: str | os.PathLike[str],
     options: ExportOptions, say: Callable[[str], None] = lambda _: None,
 ) -> ExportResult:
-    from tactedge._atomic import atomic_write_bytes
-    from tactedge.geometry import SensorGeometry, WindowSpec
-    from tactedge.runtime.bundle import Bundle
-    from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
-
+    """Export a prepared run to ``out`` (:func:`export_run` after :func:`prepare_run`)."""
     cfg = run.model.cfg
     geometry = SensorGeometry.from_dict(run.config["geometry"])
-    norm = run.normalizer.to_dict()
     extremes = extreme_inputs(run.normalizer, int(cfg.length), int(cfg.taxels),
-                              geometry.adc_max, float(norm["clip"]))
+                              geometry.adc_max, float(run.normalizer.to_dict()["clip"]))
     verification: dict[str, Any] = {}
-
     # fp32: the reference every int8 number is compared against.
     say(f"fp32 graph ({options.fp32_form}) and its checks")
-    fp32, _ = _fp32(run, options.fp32_form)
+    fp32 = _fp32_step(run, options, extremes, verification)
+    one = np.ascontiguousarray(run.test_x[:1])
+    report: dict[str, Any] = {
+        "test_windows": len(run.test_y),
+        "accuracy": {"fp32": _accuracy(fp32.logits, run.test_y)},
+        "latency_ms": {"batch": 1, "threads": 1},
+        "size_bytes": {"fp32": len(fp32.data)},
+        "macs": count_macs(fp32.data)["total"],
+        "graph_form": {"fp32": options.fp32_form},
+    }
+    final, timed = fp32, {"fp32": fp32.session}
+    if options.precision == "int8":
+        final = _int8_step(run, options, extremes, fp32.logits, verification, report, say)
+        timed["int8"] = final.session
+    times = interleaved_ms([_call(s, one) for s in timed.values()], options.timing_repeats)
+    for name, t in zip(timed, times, strict=True):
+        report["latency_ms"][name] = summarize_ms(t)
+    report["verification"] = verification
+    data, meta = _seal_step(run, run_dir, options, final.data, report, geometry, one, say)
+    out_path = Path(out)
+    atomic_write_bytes(out_path, data)
+    log.info("wrote %s (%d bytes)", out_path, len(data))
+    return ExportResult(path=out_path, metadata=meta, size_bytes=len(data))
+
+
+def _fp32_step(run: PreparedRun, options: ExportOptions, extremes: Any,
+               verification: dict[str, Any]) -> _Graph:
+    """The fp32 graph, checked against torch, the ONNX reference and extreme inputs."""
+    cfg = run.model.cfg
+    module = build_export_module(run.model, options.fp32_form)
+    fp32 = to_onnx_bytes(module, int(cfg.length), int(cfg.taxels))
     verification["fp32_graph"] = check_graph(fp32)
     sess32 = make_session(fp32)
     verification["fp32_vs_torch"] = torch_parity(sess32, run.model, run.test_x, options.parity_tol)
@@ -276,57 +219,52 @@ def export_prepared(
         fp32, sess32, run.test_x[: options.reference_windows], options.parity_tol)
     verification["fp32_extremes"] = check_finite(sess32, extremes, "fp32")
     logits32, _ = run_session(sess32, run.test_x)
-    one = np.ascontiguousarray(run.test_x[:1])
-    report: dict[str, Any] = {
-        "test_windows": len(run.test_y),
-        "accuracy": {"fp32": _accuracy(logits32, run.test_y)},
-        "latency_ms": {"batch": 1, "threads": 1},
-        "size_bytes": {"fp32": len(fp32)},
-        "macs": count_macs(fp32)["total"],
-        "graph_form": {"fp32": options.fp32_form},
-    }
-    final = fp32
-    if options.precision == "int8":
-        form = auto_int8_form(run.model) if options.int8_form == "auto" else options.int8_form
-        say(f"int8: {form} graph, {options.quant.method} calibration, checks")
-        int8, src = export_int8(run.model, form, run.calib_x, options.quant)
-        verification["int8_source_vs_torch"] = torch_parity(
-            make_session(src), run.model, run.test_x[:32], options.parity_tol)
-        verification["int8_graph"] = check_graph(int8)
-        # As the runtime will run it on this CPU: with kernels that cannot saturate where
-        # the fast ones would on this graph (a --target vnni export on a CPU without VNNI).
-        from tactedge.runtime.saturation import bundle_warnings
+    return _Graph(fp32, sess32, logits32)
 
-        exact = bool(bundle_warnings("int8", {"quantization": options.quant.to_dict()}))
-        sess8 = make_session(int8, exact_int8=exact)
-        verification["int8_extremes"] = check_finite(sess8, extremes, "int8")
-        logits8, _ = run_session(sess8, run.test_x)
-        agree = agreement(logits32, logits8, run.test_y)
-        verification["int8_vs_fp32"] = agree
-        if agree["top1_agreement"] < options.min_agreement:
-            raise VerificationError(
-                f"int8 agrees with fp32 on only {agree['top1_agreement']:.1%} of "
-                f"{agree['windows']} test windows (need >= {options.min_agreement:.1%}); "
-                "try another --calibration method or --precision fp32")
-        if -agree.get("accuracy_diff_pp", 0.0) > options.max_accuracy_drop_pp:
-            raise VerificationError(
-                f"int8 loses {-agree['accuracy_diff_pp']:.2f} pp of test accuracy "
-                f"(allowed {options.max_accuracy_drop_pp} pp)")
-        report["accuracy"]["int8"] = agree.get("accuracy_int8")
-        report["top1_agreement"] = agree["top1_agreement"]
-        report["accuracy_diff_pp"] = agree.get("accuracy_diff_pp")
-        report["size_bytes"]["int8"] = len(int8)
-        report["graph_form"]["int8"] = form
-        used = len(calibration_subset(run.calib_x, options.quant))
-        report["quantization"] = {**options.quant.to_dict(), "calibration_windows": used,
-                                  "calibration_source": run.calib_source}
-        final = int8
-    timed = {"fp32": sess32} if options.precision == "fp32" else {"fp32": sess32, "int8": sess8}
-    times = interleaved_ms([_call(s, one) for s in timed.values()], options.timing_repeats)
-    for name, t in zip(timed, times, strict=True):
-        report["latency_ms"][name] = summarize_ms(t)
-    report["verification"] = verification
 
+def _int8_step(run: PreparedRun, options: ExportOptions, extremes: Any, logits32: F32,
+               verification: dict[str, Any], report: dict[str, Any],
+               say: Callable[[str], None]) -> _Graph:
+    """The calibrated int8 graph, refused unless it agrees with fp32 on the test set."""
+    form = auto_int8_form(run.model) if options.int8_form == "auto" else options.int8_form
+    say(f"int8: {form} graph, {options.quant.method} calibration, checks")
+    int8, src = export_int8(run.model, form, run.calib_x, options.quant)
+    verification["int8_source_vs_torch"] = torch_parity(
+        make_session(src), run.model, run.test_x[:32], options.parity_tol)
+    verification["int8_graph"] = check_graph(int8)
+    # As the runtime will run it on this CPU: with kernels that cannot saturate where
+    # the fast ones would on this graph (a --target vnni export on a CPU without VNNI).
+    exact = bool(bundle_warnings("int8", {"quantization": options.quant.to_dict()}))
+    sess8 = make_session(int8, exact_int8=exact)
+    verification["int8_extremes"] = check_finite(sess8, extremes, "int8")
+    logits8, _ = run_session(sess8, run.test_x)
+    agree = agreement(logits32, logits8, run.test_y)
+    verification["int8_vs_fp32"] = agree
+    if agree["top1_agreement"] < options.min_agreement:
+        raise VerificationError(
+            f"int8 agrees with fp32 on only {agree['top1_agreement']:.1%} of "
+            f"{agree['windows']} test windows (need >= {options.min_agreement:.1%}); "
+            "try another --calibration method or --precision fp32")
+    if -agree.get("accuracy_diff_pp", 0.0) > options.max_accuracy_drop_pp:
+        raise VerificationError(
+            f"int8 loses {-agree['accuracy_diff_pp']:.2f} pp of test accuracy "
+            f"(allowed {options.max_accuracy_drop_pp} pp)")
+    report["accuracy"]["int8"] = agree.get("accuracy_int8")
+    report["top1_agreement"] = agree["top1_agreement"]
+    report["accuracy_diff_pp"] = agree.get("accuracy_diff_pp")
+    report["size_bytes"]["int8"] = len(int8)
+    report["graph_form"]["int8"] = form
+    used = len(calibration_subset(run.calib_x, options.quant))
+    report["quantization"] = {**options.quant.to_dict(), "calibration_windows": used,
+                              "calibration_source": run.calib_source}
+    return _Graph(int8, sess8, logits8)
+
+
+def _seal_step(run: PreparedRun, run_dir: str | os.PathLike[str], options: ExportOptions,
+               final: bytes, report: dict[str, Any], geometry: SensorGeometry, one: F32,
+               say: Callable[[str], None]) -> tuple[bytes, BundleMetadata]:
+    """The metadata (with the gate, baseline and class memory fitted on the training
+    split), sealed, loaded back through the runtime and run once."""
     provenance = _provenance(run, run_dir)
 
     def metadata(integrity: dict[str, Any], memory: dict[str, Any] | None) -> BundleMetadata:
@@ -334,9 +272,9 @@ def export_prepared(
             class_names=tuple(run.config["class_names"]),
             geometry=geometry,
             window=WindowSpec.from_dict(run.config["window"]),
-            normalization=norm,
+            normalization=run.normalizer.to_dict(),
             precision=options.precision,
-            embedding_dim=int(cfg.embedding_dim),
+            embedding_dim=int(run.model.cfg.embedding_dim),
             provenance=provenance,
             report=plain_json({**report, "integrity": integrity}),
             contact=gate,
@@ -344,141 +282,20 @@ def export_prepared(
             memory=memory,
         )
 
-    def build(integrity: dict[str, Any]) -> bytes:
-        return with_metadata(final, METADATA_KEY, metadata(integrity, memory).to_json())
-
     say("contact gate from the training split")
-    gate = _contact_gate(run)
-    baseline = _baseline(run, options, gate, geometry)
+    gate = contact_gate(run)
+    baseline = baseline_tracking(run, options.baseline, options.no_baseline, gate, geometry)
     memory = None
     if options.memory:
         say("class memory from the training split")
-        memory, report["memory"] = _class_memory(run, final, metadata({}, None),
-                                                 options.memory_encoding)
+        memory, report["memory"] = class_memory_of(run, final, metadata({}, None),
+                                                   options.memory_encoding)
     say("sealing, loading back through the runtime, writing")
-    data, _ = seal(build)
     # The robot's own loader must accept exactly these bytes before they reach disk.
-    try:
-        loaded = Bundle.from_bytes(data)
-    except Exception as exc:
-        raise VerificationError(f"the runtime refuses the exported bundle: {exc}") from exc
-    meta = loaded.metadata
-    if not check_integrity(data, meta.report.get("integrity")):
-        raise VerificationError("the sealed bundle fails its own integrity check")
-    logits_back, _ = loaded.run(one)
-    if not np.isfinite(logits_back).all():
-        raise VerificationError("the written bundle gives non-finite logits")
-    out_path = Path(out)
-    atomic_write_bytes(out_path, data)
-    log.info("wrote %s (%d bytes)", out_path, len(data))
-    return ExportResult(path=out_path, metadata=meta, size_bytes=len(data))
-
-
-def _class_memory(run: PreparedRun, graph: bytes, meta: Any, encoding: str = "f32"
-                  ) -> tuple[dict[str, Any] | None, dict[str, Any]]:
-    """The bundle's class memory (``docs/recalibration.md``): per class of the run, the
-    mean of the trained head's hidden layer (the features ``tactedge recalibrate`` fits
-    on by default) over the whole training split under the final graph, their pooled
-    within-class spread, and each class's normalized level and texture spread per taxel.
-    ``(memory, what the report says of it)``; no memory when a class has no training
-    window (said in the report)."""
-    names = tuple(run.config["class_names"])
-    if run.train_x is None or run.train_y is None:
-        return None, {"written": False, "why": "no labelled training windows"}
-    counts = np.bincount(run.train_y, minlength=len(names))
-    if (counts == 0).any():
-        lacking = [names[c] for c in np.flatnonzero(counts == 0)]
-        log.warning("no class memory: no training window of %s", lacking[:3])
-        return None, {"written": False, "why": f"no training window of {lacking[:3]}"}
-    features = FeatureGraph.of(graph, meta, "hidden")
-    memory = replace(class_memory(features(run.train_x), run.train_y, names, run.train_x,
-                                  features.tensor), encoding=encoding)
-    return memory.to_dict(), {"written": True, "windows": int(run.train_y.size),
-                              "features": features.features, "tensor": features.tensor,
-                              "dim": features.dim, "encoding": encoding}
-
-
-def _contact_gate(run: PreparedRun) -> dict[str, Any] | None:
-    """The runtime's contact gate (``tactedge.runtime.contact``) fitted on training windows.
-
-    ``run.calib_x`` holds the run's training split (evenly spaced, normalized as on the
-    robot) unless ``--calib`` named another dataset; then the gate is left out rather
-    than fitted on data the model was not trained on. None too for z-score
-    normalization, which removes the signal level the gate reads.
-    """
-    from tactedge.runtime.contact import ContactGate
-
-    if run.calib_source != f"{Path(run.data_path).name}:train":
-        log.warning("no contact gate: calibration data is not the run's training split")
-        return None
-    if run.normalizer.mode != "fixed":
-        log.warning("no contact gate: it needs fixed-mode normalization")
-        return None
-    gate = ContactGate.fit_windows(run.calib_x[:, 0], source=run.calib_source)
-    return plain_json(gate.to_dict())  # type: ignore[no-any-return]
-
-
-def _baseline(run: PreparedRun, options: ExportOptions, gate: dict[str, Any] | None,
-              geometry: Any) -> dict[str, Any] | None:
-    """The bundle's ``"baseline"`` key (:class:`~tactedge.runtime.baseline.BaselineTracking`)
-    from ``options.baseline`` or the run's config, with its reference measured where the
-    spec leaves it out; None when neither asks for tracking."""
-    from tactedge.runtime.baseline import BaselineTracking
-
-    spec = options.baseline if options.baseline is not None else run.config.get("baseline")
-    if options.no_baseline or spec is None:
-        return None
-    if not isinstance(spec, dict):
-        raise ExportError(f"baseline must be an object of tracking parameters, got {spec!r}")
-    if gate is None:
-        raise ExportError("baseline tracking needs the contact gate (it moves only while the "
-                          "gate says no contact), and this export has none")
-    spec = {"mode": "track", **spec}
-    source = spec.pop("reference_from", None)
-    if "reference" not in spec:
-        level, fit = _no_contact_level(run, geometry, gate, source)
-        spec["reference"] = [round(float(v), 3) for v in level]
-        spec["fit"] = {**fit, **spec.get("fit", {})}
-    try:
-        tracking = BaselineTracking.from_dict(spec)
-        tracking.check(geometry.taxels, geometry.rate_hz, geometry.adc_max)
-    except ConfigError as exc:
-        raise ExportError(f"baseline: {exc}") from exc
-    return plain_json(tracking.to_dict())  # type: ignore[no-any-return]
-
-
-def _no_contact_level(run: PreparedRun, geometry: Any, gate: dict[str, Any], source: Any
-                      ) -> tuple[npt.NDArray[np.float64], dict[str, Any]]:
-    """Per-taxel no-contact level (raw units) and how it was measured: the median of the
-    frames of ``source`` (a dataset) that the gate calls no contact, or, with no source,
-    the synthetic skin's level over the training recording (its generator's draws)."""
-    from tactedge.data import load_dataset
-    from tactedge.data.synth import no_contact_level
-
-    if source is not None:
-        ds = load_dataset(source)
-        frames = np.asarray(ds.samples).reshape(-1, geometry.taxels)
-        x = np.asarray(run.normalizer(frames[:, None, :]))[:, 0]  # [n, T] normalized
-        idle = frames[x.mean(axis=-1, dtype=np.float32) <= float(gate["frame_threshold"])]
-        if idle.shape[0] < geometry.rate_hz:
-            raise ExportError(
-                f"baseline reference: {Path(str(source)).name} has {idle.shape[0]} frames "
-                f"without contact; at least one second ({geometry.rate_hz:g}) is needed")
-        level = np.median(idle.astype(np.float64), axis=0)
-        return level, {"source": Path(str(source)).name, "frames": int(idle.shape[0]),
-                       "statistic": "median of the frames the gate calls no contact"}
-    meta = load_dataset(run.data_path).meta  # memory-mapped: the header is what is read
-    if meta.get("generator") != "tactedge.data.synth":
-        raise ExportError(
-            "baseline tracking needs the skin's no-contact level the model was trained at: "
-            "give a reference (baseline.reference) or a recording with frames out of "
-            "contact (baseline.reference_from / --baseline-reference)")
-    level = no_contact_level(
-        materials=int(meta["materials"]), per_class=int(meta["per_class"]),
-        seed=int(meta["seed"]), geometry=geometry, length=int(meta["length"]),
-        corpus=meta.get("corpus", "labelled"), skin=int(meta.get("skin", 0)))
-    return level, {"source": f"{Path(run.data_path).name}: the synthetic skin's no-contact "
-                             "level over the recording's days"}
+    data, loaded = seal_and_verify(
+        lambda integrity: _with_metadata(final, metadata(integrity, memory).to_json(), PRODUCER),
+        VerificationError, "the exported bundle", one)
+    return data, loaded.metadata
 
 
 def update_metadata(
@@ -497,15 +314,7 @@ def update_metadata(
     The one way to amend a bundle after export: editing ``metadata_props`` by hand
     would leave a digest that no longer matches the file.
     """
-    import json
-
-    import onnx
-
-    from tactedge.runtime.bundle import Bundle
-    from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
-
-    proto = onnx.load_from_string(bundle)
-    props = {p.key: p.value for p in proto.metadata_props}
+    props = read_props(bundle)
     if METADATA_KEY not in props:
         raise ExportError("not a tactedge bundle: no metadata to update")
     doc = json.loads(props[METADATA_KEY])
@@ -521,10 +330,7 @@ def update_metadata(
     def build(integrity: dict[str, Any]) -> bytes:
         doc["report"]["integrity"] = integrity
         text = BundleMetadata.from_dict(doc).to_json()
-        return with_metadata(bundle, METADATA_KEY, text)
+        return _with_metadata(bundle, text, PRODUCER)
 
-    data, _ = seal(build)
-    loaded = Bundle.from_bytes(data)
-    if not check_integrity(data, loaded.metadata.report.get("integrity")):
-        raise VerificationError("the updated bundle fails its own integrity check")
+    data, _ = seal_and_verify(build, VerificationError, "the updated bundle")
     return data
