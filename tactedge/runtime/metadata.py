@@ -146,68 +146,17 @@ class BundleMetadata:
 
     def __post_init__(self) -> None:
         # Validate on construction so that the writer cannot produce what the reader refuses.
-        names = self.class_names
-        if not isinstance(names, tuple) or not names:
-            raise _bad("class_names must be a non-empty list of strings")
-        if not all(isinstance(n, str) and n for n in names):
-            raise _bad(f"class_names must be non-empty strings, got {list(names)!r}")
-        if len(set(names)) != len(names):
-            raise _bad(f"class_names must be unique, got {list(names)!r}")
-        if not isinstance(self.geometry, SensorGeometry):
-            raise _bad("geometry must be a SensorGeometry")
-        if not isinstance(self.window, WindowSpec):
-            raise _bad("window must be a WindowSpec")
-        if self.precision not in PRECISIONS:
-            raise _bad(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if not _is_int(self.embedding_dim) or self.embedding_dim < 1:
-            raise _bad(f"embedding_dim must be a positive integer, got {self.embedding_dim!r}")
-        if self.format_version not in READ_VERSIONS:
-            raise BundleVersionError(
-                f"bundle format version {self.format_version!r} is not supported "
-                f"(this runtime reads versions {list(READ_VERSIONS)})"
-            )
-        if self.format_version < 2 and (self.head is not None or self.memory is not None):
-            raise _bad("head and memory need format version 2")
+        _check_fields(self)
         _check_normalization(self.normalization, self.geometry.taxels)
-        if not isinstance(self.provenance, dict):
-            raise _bad("provenance must be an object")
-        missing = [k for k in PROVENANCE_KEYS if k not in self.provenance]
-        if missing:
-            raise _bad(f"provenance lacks {missing}")
-        if not isinstance(self.report, dict):
-            raise _bad("report must be an object")
+        _check_documents(self)
         if self.contact is not None:
             _ = self.contact_gate  # parses, so a bad gate is refused here
         if self.baseline is not None:
             _ = self.baseline_tracking  # parses and checks against geometry and gate
         if self.head is not None:
-            head = self.head_model
-            assert head is not None
-            dim_ok = head.input != "embedding" or head.dim == self.embedding_dim
-            if head.num_classes != self.num_classes or not dim_ok:
-                raise _bad(
-                    f"head maps {head.dim} → {head.num_classes}; the bundle needs "
-                    f"{self.embedding_dim} → {self.num_classes} (embedding → class_names)"
-                )
+            _check_head(self)
         if self.memory is not None:
-            memory = self.class_memory
-            assert memory is not None
-            head = self.head_model
-            # Which features the memory is of: its own ``tensor``, else the head's input,
-            # else the embedding. A hidden tensor without a head (an exported bundle's
-            # memory of the trained head's hidden layer) has no width declared here: the
-            # recalibration checks it against the graph.
-            if memory.tensor is None or memory.tensor == "embedding":
-                want: int | None = (self.embedding_dim if memory.tensor == "embedding"
-                                    or head is None else head.dim)
-            elif head is not None:
-                if memory.tensor != head.tensor:
-                    raise _bad(f"memory is of {memory.tensor!r}, the head reads {head.tensor!r}")
-                want = head.dim
-            else:
-                want = None
-            if want is not None and memory.dim != want:
-                raise _bad(f"memory has dimension {memory.dim}, the head's input has {want}")
+            _check_memory(self)
         _check_lineage(self.provenance, self.format_version)
         for what, value in (("provenance", self.provenance), ("report", self.report)):
             try:
@@ -383,6 +332,74 @@ class BundleMetadata:
         if outputs != expected:
             raise _bad(f"outputs must be {expected}, got {outputs!r}")
         return meta
+
+
+def _check_fields(meta: BundleMetadata) -> None:
+    """The scalar fields: class names, geometry, window, precision, width, version."""
+    names = meta.class_names
+    if not isinstance(names, tuple) or not names:
+        raise _bad("class_names must be a non-empty list of strings")
+    if not all(isinstance(n, str) and n for n in names):
+        raise _bad(f"class_names must be non-empty strings, got {list(names)!r}")
+    if len(set(names)) != len(names):
+        raise _bad(f"class_names must be unique, got {list(names)!r}")
+    if not isinstance(meta.geometry, SensorGeometry):
+        raise _bad("geometry must be a SensorGeometry")
+    if not isinstance(meta.window, WindowSpec):
+        raise _bad("window must be a WindowSpec")
+    if meta.precision not in PRECISIONS:
+        raise _bad(f"precision must be one of {PRECISIONS}, got {meta.precision!r}")
+    if not _is_int(meta.embedding_dim) or meta.embedding_dim < 1:
+        raise _bad(f"embedding_dim must be a positive integer, got {meta.embedding_dim!r}")
+    if meta.format_version not in READ_VERSIONS:
+        raise BundleVersionError(
+            f"bundle format version {meta.format_version!r} is not supported "
+            f"(this runtime reads versions {list(READ_VERSIONS)})"
+        )
+    if meta.format_version < 2 and (meta.head is not None or meta.memory is not None):
+        raise _bad("head and memory need format version 2")
+
+
+def _check_documents(meta: BundleMetadata) -> None:
+    if not isinstance(meta.provenance, dict):
+        raise _bad("provenance must be an object")
+    missing = [k for k in PROVENANCE_KEYS if k not in meta.provenance]
+    if missing:
+        raise _bad(f"provenance lacks {missing}")
+    if not isinstance(meta.report, dict):
+        raise _bad("report must be an object")
+
+
+def _check_head(meta: BundleMetadata) -> None:
+    head = meta.head_model
+    assert head is not None
+    dim_ok = head.input != "embedding" or head.dim == meta.embedding_dim
+    if head.num_classes != meta.num_classes or not dim_ok:
+        raise _bad(
+            f"head maps {head.dim} → {head.num_classes}; the bundle needs "
+            f"{meta.embedding_dim} → {meta.num_classes} (embedding → class_names)"
+        )
+
+
+def _check_memory(meta: BundleMetadata) -> None:
+    memory = meta.class_memory
+    assert memory is not None
+    head = meta.head_model
+    # Which features the memory is of: its own ``tensor``, else the head's input,
+    # else the embedding. A hidden tensor without a head (an exported bundle's
+    # memory of the trained head's hidden layer) has no width declared here: the
+    # recalibration checks it against the graph.
+    if memory.tensor is None or memory.tensor == "embedding":
+        want: int | None = (meta.embedding_dim if memory.tensor == "embedding"
+                            or head is None else head.dim)
+    elif head is not None:
+        if memory.tensor != head.tensor:
+            raise _bad(f"memory is of {memory.tensor!r}, the head reads {head.tensor!r}")
+        want = head.dim
+    else:
+        want = None
+    if want is not None and memory.dim != want:
+        raise _bad(f"memory has dimension {memory.dim}, the head's input has {want}")
 
 
 def _check_lineage(provenance: dict[str, Any], version: int) -> None:
