@@ -10,9 +10,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 from tactedge._cli_types import COUNT, FRACTION, InputPath, Number, OutputFile
+from tactedge.export.quantize import QuantConfig
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -70,12 +73,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
+    # torch (the train extra): the pipeline exports a torch model; `tactedge export --help`
+    # and every other command must work without it.
     from tactedge.export.pipeline import ExportOptions, export_run
-    from tactedge.export.quantize import QuantConfig
 
-    quant = QuantConfig()
+    def progress(stage: str) -> None:
+        if not args.quiet:
+            print(f"tactedge export: {stage} ...", file=sys.stderr, flush=True)
+
+    result = export_run(args.run_dir, args.out, ExportOptions(**_options(args)),
+                        data=args.data, calib=args.calib, progress=progress)
+    report = result.report
+    if args.json:
+        doc = {"path": str(result.path), "bytes": result.size_bytes,
+               "precision": args.precision, "report": report}
+        json.dump(doc, sys.stdout, indent=2)
+        print()
+        return 0
+    _print_report(result.path, result.size_bytes, args.precision, report)
+    return 0
+
+
+def _quant_config(args: argparse.Namespace) -> QuantConfig:
     changes: dict[str, Any] = {}
     if args.calibration is not None:
         changes["method"] = args.calibration
@@ -91,8 +110,12 @@ def run(args: argparse.Namespace) -> int:
         changes["split_input"] = False
     if args.target == "vnni":
         changes.update(portable=False, input_bits=8, residual_gain=16)  # earlier bundles
-    quant = replace(quant, **changes)
-    opts: dict[str, Any] = {"precision": args.precision, "quant": quant}
+    return replace(QuantConfig(), **changes)
+
+
+def _options(args: argparse.Namespace) -> dict[str, Any]:
+    """``ExportOptions`` keyword arguments from the command line."""
+    opts: dict[str, Any] = {"precision": args.precision, "quant": _quant_config(args)}
     if args.form is not None:
         opts["fp32_form" if args.precision == "fp32" else "int8_form"] = args.form
     if args.min_agreement is not None:
@@ -112,30 +135,20 @@ def run(args: argparse.Namespace) -> int:
         if args.baseline_hold is not None:
             spec["hold_s"] = args.baseline_hold
         opts["baseline"] = spec
-    def progress(stage: str) -> None:
-        if not args.quiet:
-            print(f"tactedge export: {stage} ...", file=sys.stderr, flush=True)
+    return opts
 
-    result = export_run(args.run_dir, args.out, ExportOptions(**opts), data=args.data,
-                        calib=args.calib, progress=progress)
-    report = result.report
-    if args.json:
-        doc = {"path": str(result.path), "bytes": result.size_bytes,
-               "precision": args.precision, "report": report}
-        json.dump(doc, sys.stdout, indent=2)
-        print()
-        return 0
+
+def _print_report(path: Path, size_bytes: int, precision: str, report: dict[str, Any]) -> None:
     acc, lat = report["accuracy"], report["latency_ms"]
-    print(f"wrote {result.path} ({result.size_bytes / 1e6:.2f} MB, {args.precision})")
+    print(f"wrote {path} ({size_bytes / 1e6:.2f} MB, {precision})")
     print(f"  test windows      {report['test_windows']}")
     print(f"  accuracy fp32     {acc['fp32']:.4f}")
     print(f"  ORT fp32 latency  p50 {lat['fp32']['p50']:.3f} ms  p99 {lat['fp32']['p99']:.3f} ms"
           "  (batch 1, 1 thread)")
-    if args.precision == "int8":
+    if precision == "int8":
         print(f"  accuracy int8     {acc['int8']:.4f}  ({report['accuracy_diff_pp']:+.2f} pp)")
         print(f"  top-1 agreement   {report['top1_agreement']:.4f}")
         print(f"  ORT int8 latency  p50 {lat['int8']['p50']:.3f} ms  "
               f"p99 {lat['int8']['p99']:.3f} ms")
     ver = report["verification"]
     print(f"  verified          {', '.join(ver)}")
-    return 0

@@ -12,13 +12,29 @@ daemon (``--socket``) to reload. Torch is never imported.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import os
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from tactedge._atomic import atomic_write_bytes
 from tactedge._cli_types import COUNT, SECONDS, InputPath, OutputFile, check_output_file
-from tactedge.errors import ConfigError, RecalibrationError
+from tactedge.daemon.client import DaemonClient
+from tactedge.daemon.config import load_toml
+from tactedge.data import load_dataset
+from tactedge.errors import ConfigError, RecalibrationError, ShotError, TactedgeError
+from tactedge.recalibrate import Options, Shots, memory_from_dataset, recalibrate
+from tactedge.recalibrate.options import Mode
+from tactedge.recalibrate.touches import Capture
+from tactedge.recalibrate.writer import write_bundle
+from tactedge.runtime.bundle import Bundle, check_geometry, default_model_path
+from tactedge.runtime.head import ClassMemory
+from tactedge.sources import open_sensor
 
 # Bump when what memory_from_dataset computes changes: older cache entries are not read.
 MEMORY_CACHE_VERSION = 2
@@ -80,12 +96,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _shots_from_data(paths: list[str]) -> Any:
     """The shots of one or several recordings, merged (same window length and taxels)."""
-    import numpy as np
-
-    from tactedge.data import load_dataset
-    from tactedge.errors import ShotError
-    from tactedge.recalibrate import Shots
-
     parts = [Shots.from_dataset(load_dataset(p), source=str(p)) for p in paths]
     first = parts[0]
     for p, s in zip(paths[1:], parts[1:], strict=True):
@@ -105,15 +115,6 @@ def _memory(path: str, parent: bytes, features: Any) -> tuple[Any, dict[str, Any
     """The class memory of the labelled dataset ``path`` under ``parent``: computed once
     (every window through the graph), then read back from a cache keyed by the digests
     of both files and the features (``$TACTEDGE_CACHE``, else ``~/.cache/tactedge``)."""
-    import hashlib
-    import os
-    import time
-
-    from tactedge._atomic import atomic_write_bytes
-    from tactedge.data import load_dataset
-    from tactedge.recalibrate import memory_from_dataset
-    from tactedge.runtime.head import ClassMemory
-
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -142,10 +143,6 @@ def _memory(path: str, parent: bytes, features: Any) -> tuple[Any, dict[str, Any
 
 
 def _capture(args: argparse.Namespace, parent: bytes) -> Any:
-    from tactedge.recalibrate.touches import Capture
-    from tactedge.runtime.bundle import Bundle
-    from tactedge.sources import open_sensor
-
     if not args.labels:
         raise ConfigError("--source needs --labels a,b,...")
     labels = [s.strip() for s in args.labels.split(",")]
@@ -157,8 +154,6 @@ def _capture(args: argparse.Namespace, parent: bytes) -> Any:
     with open_sensor(args.source) as skin:
         geometry = getattr(skin, "geometry", None)
         if geometry is not None:
-            from tactedge.runtime.bundle import check_geometry
-
             check_geometry(meta, geometry)
         cap = Capture(meta, skin, say=lambda s: print(s, file=sys.stderr, flush=True),
                       ask=input if interactive else None, timeout_s=args.timeout)
@@ -169,8 +164,6 @@ def _install_target(args: argparse.Namespace) -> tuple[Path, str | None]:
     """The daemon's model file and socket, from --install PATH or --daemon-config."""
     values: dict[str, Any] = {}
     if args.daemon_config:
-        from tactedge.daemon.config import load_toml
-
         values = {k.replace("-", "_"): v for k, v in load_toml(args.daemon_config).items()}
     target = args.install or values.get("model")
     if not target:
@@ -182,9 +175,6 @@ def _install_target(args: argparse.Namespace) -> tuple[Path, str | None]:
 def reload_daemon(sock_path: str | None, timeout: float = 10.0) -> dict[str, Any]:
     """Ask a running daemon to reload its configured model (``DaemonClient.reload``);
     ``{"ok": False, ...}`` when none answers (it loads the new file at its next start)."""
-    from tactedge.daemon.client import DaemonClient
-    from tactedge.errors import TactedgeError
-
     try:
         with DaemonClient(sock_path, reconnect=False, timeout=timeout) as client:
             model = client.reload()
@@ -194,11 +184,6 @@ def reload_daemon(sock_path: str | None, timeout: float = 10.0) -> dict[str, Any
 
 
 def run(args: argparse.Namespace) -> int:
-    from tactedge.recalibrate import Options, recalibrate
-    from tactedge.recalibrate.core import Mode
-    from tactedge.recalibrate.writer import write_bundle
-    from tactedge.runtime.bundle import Bundle, default_model_path
-
     parent_path = Path(args.model) if args.model else default_model_path()
     out = Path(args.out)
     if out.exists() and out.resolve() == parent_path.resolve():
