@@ -75,19 +75,11 @@ def refit_normalization(
     sc = np.asarray(normalization["scale"], np.float64)
     lv = np.stack([memory.level[memory.class_names.index(c)] for c in known]).astype(np.float64)
     r = np.stack([raw[lab == c].astype(np.float64).mean(axis=(0, 1)) for c in known])
-    new_off, new_sc = off.copy(), sc.copy()
-    fitted_scale = np.zeros(off.shape[0], bool)
+    new_off = off.copy()
+    new_sc, fitted_scale = sc.copy(), np.zeros(off.shape[0], bool)
     if scales and memory.spread is not None:
-        # A gain change scales each taxel's texture amplitude: the ratio of the recording's
-        # within-window spread to the memory's gives the new scale, whatever the offset.
-        sp = np.stack([memory.spread[memory.class_names.index(c)] for c in known]).astype(
-            np.float64)
-        rec = np.stack([raw[lab == c].astype(np.float64).std(axis=1).mean(axis=0)
-                        for c in known])
-        ratio = np.median(rec / np.maximum(sp * sc, 1e-12), axis=0)
-        ok = (ratio > 1 / _SCALE_RANGE) & (ratio < _SCALE_RANGE) & (len(known) >= 1)
-        new_sc = np.where(ok, sc * ratio, sc)
-        fitted_scale = ok
+        new_sc, fitted_scale = _refit_scales(raw, lab, known, memory.spread,
+                                             memory.class_names, sc)
     for t in range(off.shape[0]):
         new_off[t] = float(np.mean(r[:, t] - new_sc[t] * lv[:, t]))
     shrink = None
@@ -115,6 +107,21 @@ def refit_normalization(
                           else "the recording's day"),
     }
     return out, report
+
+
+def _refit_scales(raw: npt.NDArray[Any], lab: npt.NDArray[Any], known: list[str],
+                  spread: npt.NDArray[np.float32], names: tuple[str, ...],
+                  sc: npt.NDArray[np.float64]
+                  ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+    """``(scales, which taxels were refitted)``. A gain change scales each taxel's texture
+    amplitude: the ratio of the recording's within-window spread to the memory's gives
+    the new scale, whatever the offset."""
+    sp = np.stack([spread[names.index(c)] for c in known]).astype(np.float64)
+    rec = np.stack([raw[lab == c].astype(np.float64).std(axis=1).mean(axis=0)
+                    for c in known])
+    ratio = np.median(rec / np.maximum(sp * sc, 1e-12), axis=0)
+    ok = (ratio > 1 / _SCALE_RANGE) & (ratio < _SCALE_RANGE) & (len(known) >= 1)
+    return np.where(ok, sc * ratio, sc), ok
 
 
 def refit_gate(old: ContactGate | None, x: npt.NDArray[np.float32]) -> ContactGate | None:

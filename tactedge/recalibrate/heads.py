@@ -168,39 +168,13 @@ def choose_lambda(
     table = []
     best = (np.inf, PARENT if offset is not None else lambdas[0])
     preds: dict[float, I64] = {}
-    inits: dict[int, tuple[F64, F64]] = {}
+    cv = _FoldFits(z, y, k, weight, offset, known, row_scale, parts)
     grid = ((PARENT,) if offset is not None else ()) + tuple(lambdas)
     for lam in grid:
-        losses, correct = [], 0
-        pred = np.full(len(y), -1, np.int64)
-        for f, held in enumerate(parts):
-            if lam == PARENT:
-                assert offset is not None
-                logits = offset[held].copy()
-                if known is not None:
-                    logits[:, ~known] = -np.inf  # the parent cannot name a new class
-            else:
-                train = np.setdiff1d(np.arange(len(y)), held)
-                w = None if weight is None else weight[train]
-                init = inits.get(f) or (
-                    (np.zeros((k, z.shape[1])), np.zeros(k)) if offset is not None
-                    else prototype_init(z[train], y[train], k))
-                fit = fit_logreg(z[train], y[train], k, lam, sample_weight=w, init=init,
-                                 tol=1e-4, max_iter=200,
-                                 offset=None if offset is None else offset[train],
-                                 row_scale=row_scale)
-                inits[f] = (fit.weight, fit.bias)
-                logits = z[held] @ fit.weight.T + fit.bias
-                if offset is not None:
-                    logits = logits + offset[held]
-            losses.append(log_loss(logits, y[held]) * len(held))
-            correct += int((logits.argmax(1) == y[held]).sum())
-            pred[held] = logits.argmax(1)
-        n_held = sum(len(h) for h in parts)
-        loss = float(sum(losses) / n_held)
+        loss, accuracy, pred = cv.score(lam)
         row: dict[str, Any] = {"lambda": "parent" if lam == PARENT else lam,
                                "cv_log_loss": round(loss, 5) if np.isfinite(loss) else None,
-                               "cv_accuracy": round(correct / n_held, 4), "folds": len(parts)}
+                               "cv_accuracy": accuracy, "folds": len(parts)}
         preds[lam] = pred
         if lam == PARENT:
             table.append(row)
@@ -217,6 +191,58 @@ def choose_lambda(
     if offset is not None and best[1] not in preds:
         best = (np.inf, PARENT)
     return best[1], table, preds[best[1]]
+
+
+@dataclass(eq=False)
+class _FoldFits:
+    """The λ search's k-fold: each fold's fit warm-starts from the previous λ's."""
+
+    z: F64
+    y: I64
+    k: int
+    weight: F64 | None
+    offset: F64 | None
+    known: npt.NDArray[np.bool_] | None
+    row_scale: F64 | None
+    parts: list[I64]
+    inits: dict[int, tuple[F64, F64]] = field(default_factory=dict)
+
+    def score(self, lam: float) -> tuple[float, float, I64]:
+        """Held-out log-loss and accuracy at ``lam`` over the folds, and the held-out
+        predictions (-1 where a sample was never held out)."""
+        y = self.y
+        losses, correct = [], 0
+        pred = np.full(len(y), -1, np.int64)
+        for f, held in enumerate(self.parts):
+            logits = self._logits(lam, f, held)
+            losses.append(log_loss(logits, y[held]) * len(held))
+            correct += int((logits.argmax(1) == y[held]).sum())
+            pred[held] = logits.argmax(1)
+        n_held = sum(len(h) for h in self.parts)
+        return float(sum(losses) / n_held), round(correct / n_held, 4), pred
+
+    def _logits(self, lam: float, f: int, held: I64) -> F64:
+        z, y, k, offset = self.z, self.y, self.k, self.offset
+        if lam == PARENT:
+            assert offset is not None
+            logits: F64 = offset[held].copy()
+            if self.known is not None:
+                logits[:, ~self.known] = -np.inf  # the parent cannot name a new class
+            return logits
+        train = np.setdiff1d(np.arange(len(y)), held)
+        w = None if self.weight is None else self.weight[train]
+        init = self.inits.get(f) or (
+            (np.zeros((k, z.shape[1])), np.zeros(k)) if offset is not None
+            else prototype_init(z[train], y[train], k))
+        fit = fit_logreg(z[train], y[train], k, lam, sample_weight=w, init=init,
+                         tol=1e-4, max_iter=200,
+                         offset=None if offset is None else offset[train],
+                         row_scale=self.row_scale)
+        self.inits[f] = (fit.weight, fit.bias)
+        logits = z[held] @ fit.weight.T + fit.bias
+        if offset is not None:
+            logits = logits + offset[held]
+        return logits
 
 
 def _check(e: F64, y: I64, k: int) -> None:
@@ -274,24 +300,8 @@ def fit_linear_head(
     else:
         fit = fit_logreg(z, y, k, lam, sample_weight=weight, tol=tol, max_iter=max_iter,
                          offset=offset, row_scale=row_scale)
-    w_full = fit.weight @ proj.basis.T  # [K, D] in standardised coordinates
-    # A dimension constant on the shots carries no evidence: exactly no change (live data
-    # may vary there; rounding in the basis must not make it count).
-    w_full[:, std.constant_mask] = 0.0
-    bias = fit.bias
-    if a0 is not None and b0 is not None:
-        w_full += a0
-        bias = bias + b0
-    head = Head(
-        kind="linear",
-        mean=std.mean.astype(np.float32),
-        scale=std.scale.astype(np.float32),
-        weight=w_full.astype(np.float32),
-        bias=bias.astype(np.float32),
-        graph_classes=graph_classes,
-        fit={"method": "logreg", "lambda": None if lam == PARENT else lam,
-             **({"toward": "parent"} if anchor is not None else {})},
-    )
+    head = _linear_head(fit, proj, std, a0, b0, None if lam == PARENT else lam, graph_classes,
+                        anchor is not None)
     return HeadFit(
         head=head,
         method="logreg",
@@ -307,6 +317,31 @@ def fit_linear_head(
         cv_pred=cv_pred,
         anchor=None if a0 is None or b0 is None else (a0, b0),
         row_scale=row_scale,
+    )
+
+
+def _linear_head(fit: FitResult, proj: Projection, std: Standardizer, a0: F64 | None,
+                 b0: F64 | None, lam: float | None, graph_classes: int, toward_parent: bool
+                 ) -> Head:
+    """The head the runtime serves: the fit in the samples' row space brought back to
+    standardised coordinates, plus the parent's head it was anchored to."""
+    w_full = fit.weight @ proj.basis.T  # [K, D] in standardised coordinates
+    # A dimension constant on the shots carries no evidence: exactly no change (live data
+    # may vary there; rounding in the basis must not make it count).
+    w_full[:, std.constant_mask] = 0.0
+    bias = fit.bias
+    if a0 is not None and b0 is not None:
+        w_full += a0
+        bias = bias + b0
+    return Head(
+        kind="linear",
+        mean=std.mean.astype(np.float32),
+        scale=std.scale.astype(np.float32),
+        weight=w_full.astype(np.float32),
+        bias=bias.astype(np.float32),
+        graph_classes=graph_classes,
+        fit={"method": "logreg", "lambda": lam,
+             **({"toward": "parent"} if toward_parent else {})},
     )
 
 

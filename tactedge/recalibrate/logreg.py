@@ -18,6 +18,7 @@ recalibration report carries it.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,17 +113,9 @@ def prototype_init(x: F64, y: I64, k: int) -> tuple[F64, F64]:
 
 
 def fit_logreg(
-    x: F64,
-    y: I64,
-    k: int,
-    lam: float,
-    *,
-    sample_weight: F64 | None = None,
-    init: tuple[F64, F64] | None = None,
-    tol: float = 1e-5,
-    max_iter: int = 500,
-    offset: F64 | None = None,
-    row_scale: F64 | None = None,
+    x: F64, y: I64, k: int, lam: float, *, sample_weight: F64 | None = None,
+    init: tuple[F64, F64] | None = None, tol: float = 1e-5, max_iter: int = 500,
+    offset: F64 | None = None, row_scale: F64 | None = None,
 ) -> FitResult:
     """L-BFGS (two-loop recursion, Armijo backtracking) from ``init`` (default: prototypes;
     zero with an ``offset``).
@@ -139,63 +132,31 @@ def fit_logreg(
     onehot = np.zeros((n, k))
     onehot[np.arange(n), y] = 1.0
     w = np.full(n, 1.0 / n) if sample_weight is None else sample_weight / sample_weight.sum()
-    if init is not None:
-        a0, b0 = init
-    elif offset is not None:
-        a0, b0 = np.zeros((k, r)), np.zeros(k)
-    else:
-        a0, b0 = prototype_init(x, y, k)
-    theta = np.concatenate([a0.ravel(), b0])
-    # Diagonal preconditioner: the data term's curvature per coordinate is at most
-    # ~¼·mean(x_j²) (softmax), plus λ. In the projected coordinates xᵀx is diagonal, so
-    # this is most of the Hessian's conditioning; L-BFGS corrects the rest.
-    col = (w[:, None] * x * x).sum(axis=0)
+    if init is None:
+        init = (np.zeros((k, r)), np.zeros(k)) if offset is not None else prototype_init(x, y, k)
+    theta = np.concatenate([init[0].ravel(), init[1]])
     lam_rows = np.full(k, lam) if row_scale is None else lam * np.asarray(row_scale, float)
-    diag = np.concatenate([(1.0 / (0.25 * col[None, :] + lam_rows[:, None])).ravel(),
-                           np.full(k, 1.0 / (0.25 + float(np.mean(lam_rows)) * _BIAS_L2))])
+    diag = _preconditioner(x, w, lam_rows)
     lam_arg: float | F64 = lam if row_scale is None else lam_rows[:, None]
-    f, g = _objective(theta, x, onehot, lam_arg, w, offset)
+
+    def objective(t: F64) -> tuple[float, F64]:
+        return _objective(t, x, onehot, lam_arg, w, offset)
+
+    f, g = objective(theta)
     s_hist: list[F64] = []
     y_hist: list[F64] = []
     it = 0
     converged = float(np.abs(g).max()) <= tol
     while not converged and it < max_iter:
         it += 1
-        # Two-loop recursion: d = -H g.
-        q = g.copy()
-        alphas = []
-        for s, yv in zip(reversed(s_hist), reversed(y_hist), strict=True):
-            rho = 1.0 / float(yv @ s)
-            al = rho * float(s @ q)
-            alphas.append((rho, al))
-            q -= al * yv
-        if y_hist:
-            yl = y_hist[-1]
-            q *= diag * (float(s_hist[-1] @ yl) / float(yl @ (diag * yl)))
-        else:
-            q *= diag
-        for (rho, al), s, yv in zip(reversed(alphas), s_hist, y_hist, strict=True):
-            q += s * (al - rho * float(yv @ q))
-        d = -q
+        d = _direction(g, s_hist, y_hist, diag)
         slope = float(g @ d)
         if slope >= 0:  # not a descent direction (numerical trouble): restart on -g
             s_hist.clear()
             y_hist.clear()
             d, slope = -g, -float(g @ g)
-        step = 1.0
-        while True:
-            theta_new = theta + step * d
-            f_new, g_new = _objective(theta_new, x, onehot, lam_arg, w, offset)
-            if f_new <= f + 1e-4 * step * slope or step < 1e-12:
-                break
-            step *= 0.5
-        s_vec, y_vec = theta_new - theta, g_new - g
-        if float(s_vec @ y_vec) > 1e-12 * float(y_vec @ y_vec):
-            s_hist.append(s_vec)
-            y_hist.append(y_vec)
-            if len(s_hist) > _HISTORY:
-                s_hist.pop(0)
-                y_hist.pop(0)
+        step, theta_new, f_new, g_new = _backtrack(objective, theta, d, f, slope)
+        _remember(s_hist, y_hist, theta_new - theta, g_new - g)
         stalled = step < 1e-12
         theta, f, g = theta_new, f_new, g_new
         converged = float(np.abs(g).max()) <= tol
@@ -210,3 +171,55 @@ def fit_logreg(
         iterations=it,
         converged=converged,
     )
+
+
+def _preconditioner(x: F64, w: F64, lam_rows: F64) -> F64:
+    """Diagonal preconditioner: the data term's curvature per coordinate is at most
+    ~¼·mean(x_j²) (softmax), plus λ. In the projected coordinates xᵀx is diagonal, so
+    this is most of the Hessian's conditioning; L-BFGS corrects the rest."""
+    k = lam_rows.shape[0]
+    col = (w[:, None] * x * x).sum(axis=0)
+    return np.concatenate([(1.0 / (0.25 * col[None, :] + lam_rows[:, None])).ravel(),
+                           np.full(k, 1.0 / (0.25 + float(np.mean(lam_rows)) * _BIAS_L2))])
+
+
+def _direction(g: F64, s_hist: list[F64], y_hist: list[F64], diag: F64) -> F64:
+    """Two-loop recursion: ``d = -H g`` of the L-BFGS history, scaled by ``diag``."""
+    q = g.copy()
+    alphas = []
+    for s, yv in zip(reversed(s_hist), reversed(y_hist), strict=True):
+        rho = 1.0 / float(yv @ s)
+        al = rho * float(s @ q)
+        alphas.append((rho, al))
+        q -= al * yv
+    if y_hist:
+        yl = y_hist[-1]
+        q *= diag * (float(s_hist[-1] @ yl) / float(yl @ (diag * yl)))
+    else:
+        q *= diag
+    for (rho, al), s, yv in zip(reversed(alphas), s_hist, y_hist, strict=True):
+        q += s * (al - rho * float(yv @ q))
+    return -q
+
+
+def _remember(s_hist: list[F64], y_hist: list[F64], s_vec: F64, y_vec: F64) -> None:
+    """Keep the step and gradient change where the curvature is positive (the last
+    :data:`_HISTORY` pairs)."""
+    if float(s_vec @ y_vec) > 1e-12 * float(y_vec @ y_vec):
+        s_hist.append(s_vec)
+        y_hist.append(y_vec)
+        if len(s_hist) > _HISTORY:
+            s_hist.pop(0)
+            y_hist.pop(0)
+
+
+def _backtrack(objective: Callable[[F64], tuple[float, F64]], theta: F64, d: F64, f: float,
+               slope: float) -> tuple[float, F64, float, F64]:
+    """Armijo backtracking from a unit step: ``(step, theta, f, g)`` where it stopped."""
+    step = 1.0
+    while True:
+        theta_new = theta + step * d
+        f_new, g_new = objective(theta_new)
+        if f_new <= f + 1e-4 * step * slope or step < 1e-12:
+            return step, theta_new, f_new, g_new
+        step *= 0.5
