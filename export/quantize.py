@@ -169,6 +169,8 @@ def export_int8(model: Any, form: str, calibration: npt.NDArray[np.float32],
     """``(int8, fp32 source)`` ONNX of the torch ``model`` in graph ``form``: the whole
     int8 road (input split where the form has it, export, calibration, first-layer
     rounding, compact band), so that the export and the bench build the same thing."""
+    # torch (the train extra): QuantConfig and quantize_int8 of an ONNX file are used
+    # without it (tactedge export --help, the bench's graph passes).
     from .onnx_export import TaxelMajorTacNet, _is_tacnet, build_export_module, to_onnx_bytes
 
     grid = None
@@ -204,12 +206,7 @@ def quantize_int8(
     )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    calib = np.asarray(calibration, dtype=np.float32)
-    if calib.ndim != 4 or calib.shape[1] != 1 or len(calib) == 0:
-        raise ConfigError(f"calibration windows must be [n>=1, 1, L, T], got {calib.shape}")
-    if not np.isfinite(calib).all():
-        raise ConfigError("calibration windows hold NaN or Inf; normalize them first")
-    calib = calibration_subset(calib, config)
+    calib = _calibration_windows(calibration, config)
     method = {
         "minmax": CalibrationMethod.MinMax,
         "entropy": CalibrationMethod.Entropy,
@@ -225,24 +222,8 @@ def quantize_int8(
         # The symbolic shape pass is not needed for a static-shape CNN (and wants sympy).
         quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
         pre_proto = onnx.load(str(pre))
-        exclude = _logit_layers(pre) if config.float_logits else []
         first = _first_conv(pre_proto.graph)
-        if (grid is not None or band is not None) and first is None:
-            raise ConfigError("an input grid or band was given for a model without convolution")
-        if grid is not None:
-            # The split runs in float; its output goes onto the grid it was built for.
-            exclude += [n.name for n in _ancestors(pre_proto.graph, first.input[0])]
-            extra["TensorQuantOverrides"] = {first.input[0]: [{
-                "scale": np.array(grid.scale, dtype=np.float32),
-                "zero_point": np.array(grid.zero_point, dtype=np.uint8)}]}
-        if config.portable and not config.reduce_range:
-            overrides = extra.setdefault("TensorQuantOverrides", {})
-            for name, axis in _weights_to_reduce(pre_proto.graph, first, grid is not None,
-                                                 exclude):
-                # With per-channel weights the override must name the channel axis, or
-                # onnxruntime takes it for a per-tensor override (or refuses it).
-                overrides[name] = [{"reduce_range": True, **(
-                    {"axis": axis} if config.per_channel else {})}]
+        exclude = _exclusions(pre, pre_proto, first, config, grid, band, extra)
         # onnxruntime's calibrators print progress to stdout, which --json owns.
         with contextlib.redirect_stdout(io.StringIO()):
             quantize_static(
@@ -259,6 +240,49 @@ def quantize_int8(
                 nodes_to_exclude=exclude,
             )
         proto = onnx.load(str(dst))
+    _finish(proto, pre_proto, first, calib, config, band)
+    data: bytes = proto.SerializeToString()
+    return data
+
+
+def _calibration_windows(calibration: npt.NDArray[np.float32], config: QuantConfig
+                         ) -> npt.NDArray[np.float32]:
+    calib = np.asarray(calibration, dtype=np.float32)
+    if calib.ndim != 4 or calib.shape[1] != 1 or len(calib) == 0:
+        raise ConfigError(f"calibration windows must be [n>=1, 1, L, T], got {calib.shape}")
+    if not np.isfinite(calib).all():
+        raise ConfigError("calibration windows hold NaN or Inf; normalize them first")
+    return calibration_subset(calib, config)
+
+
+def _exclusions(pre: Path, pre_proto: Any, first: Any, config: QuantConfig,
+                grid: InputGrid | None, band: Band | None, extra: dict[str, Any]) -> list[str]:
+    """The nodes the quantizer leaves in float; the tensor overrides it must honour go
+    into ``extra`` (the input grid's scale, the portable bundle's 7-bit weights)."""
+    exclude = _logit_layers(pre) if config.float_logits else []
+    if (grid is not None or band is not None) and first is None:
+        raise ConfigError("an input grid or band was given for a model without convolution")
+    if grid is not None:
+        # The split runs in float; its output goes onto the grid it was built for.
+        exclude += [n.name for n in _ancestors(pre_proto.graph, first.input[0])]
+        extra["TensorQuantOverrides"] = {first.input[0]: [{
+            "scale": np.array(grid.scale, dtype=np.float32),
+            "zero_point": np.array(grid.zero_point, dtype=np.uint8)}]}
+    if config.portable and not config.reduce_range:
+        overrides = extra.setdefault("TensorQuantOverrides", {})
+        for name, axis in _weights_to_reduce(pre_proto.graph, first, grid is not None,
+                                             exclude):
+            # With per-channel weights the override must name the channel axis, or
+            # onnxruntime takes it for a per-tensor override (or refuses it).
+            overrides[name] = [{"reduce_range": True, **(
+                {"axis": axis} if config.per_channel else {})}]
+    return exclude
+
+
+def _finish(proto: Any, pre_proto: Any, first: Any, calib: npt.NDArray[np.float32],
+            config: QuantConfig, band: Band | None) -> None:
+    """After the quantizer, in place: GPTQ rounding and the compact band of the first
+    layer, fp16 weights of the float logit layer."""
     if config.quant_format == "qdq" and first is not None:
         weights = {i.name: i for i in pre_proto.graph.initializer}
         if config.rounding == "gptq" and not _gptq_first_layer(
@@ -269,8 +293,6 @@ def quantize_int8(
             pack_banded(proto, _weight_dq(proto.graph, first.name).input[0], band)
     if config.fp16_logit_weights and config.float_logits:
         _fp16_logit_weights(proto)
-    data: bytes = proto.SerializeToString()
-    return data
 
 
 def _weights_to_reduce(graph: Any, first: Any, split: bool,

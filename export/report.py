@@ -102,28 +102,11 @@ def count_macs(model: Any, batch: int = 1) -> dict[str, int]:
     shape inference with the batch dimension fixed, so every form is counted the same way.
     """
     import onnx
-    from onnx import numpy_helper, shape_inference
 
     proto = onnx.load_from_string(model) if isinstance(model, bytes) else onnx.ModelProto()
     if not isinstance(model, bytes):
         proto.CopyFrom(model)
-    for vi in proto.graph.input:
-        dims = vi.type.tensor_type.shape.dim
-        if dims and dims[0].dim_param:
-            dims[0].dim_value = batch
-    proto = shape_inference.infer_shapes(proto, data_prop=True)
-    shapes: dict[str, tuple[int, ...]] = {}
-    for vi in list(proto.graph.value_info) + list(proto.graph.input) + list(proto.graph.output):
-        dims = vi.type.tensor_type.shape.dim
-        if all(d.HasField("dim_value") for d in dims):
-            shapes[vi.name] = tuple(int(d.dim_value) for d in dims)
-    for init in proto.graph.initializer:
-        shapes[init.name] = tuple(numpy_helper.to_array(init).shape)
-    # Weights behind DequantizeLinear (QDQ graphs) have the initializer's shape.
-    for node in proto.graph.node:
-        if node.op_type == "DequantizeLinear" and node.input[0] in shapes:
-            shapes.setdefault(node.output[0], shapes[node.input[0]])
-
+    proto, shapes = _shapes(proto, batch)
     out: dict[str, int] = {}
     padded = 0
 
@@ -153,6 +136,30 @@ def count_macs(model: Any, batch: int = 1) -> dict[str, int]:
     out["total"] = sum(out.values())
     out["padded_total"] = out["total"] + padded
     return out
+
+
+def _shapes(proto: Any, batch: int) -> tuple[Any, dict[str, tuple[int, ...]]]:
+    """``proto`` shape-inferred with its batch dimension fixed at ``batch``, and every
+    tensor's static shape (weights behind DequantizeLinear: their initializer's)."""
+    from onnx import numpy_helper, shape_inference
+
+    for vi in proto.graph.input:
+        dims = vi.type.tensor_type.shape.dim
+        if dims and dims[0].dim_param:
+            dims[0].dim_value = batch
+    proto = shape_inference.infer_shapes(proto, data_prop=True)
+    shapes: dict[str, tuple[int, ...]] = {}
+    for vi in list(proto.graph.value_info) + list(proto.graph.input) + list(proto.graph.output):
+        dims = vi.type.tensor_type.shape.dim
+        if all(d.HasField("dim_value") for d in dims):
+            shapes[vi.name] = tuple(int(d.dim_value) for d in dims)
+    for init in proto.graph.initializer:
+        shapes[init.name] = tuple(numpy_helper.to_array(init).shape)
+    # Weights behind DequantizeLinear (QDQ graphs) have the initializer's shape.
+    for node in proto.graph.node:
+        if node.op_type == "DequantizeLinear" and node.input[0] in shapes:
+            shapes.setdefault(node.output[0], shapes[node.input[0]])
+    return proto, shapes
 
 
 def peak_limits(macs: int, peak: MeasuredPeak) -> dict[str, float]:
