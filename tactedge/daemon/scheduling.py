@@ -9,9 +9,9 @@ machine's load. Two settings, both off unless asked for (``daemon.toml`` or flag
   set before any thread starts, so every thread inherits it;
 - ``realtime_priority`` (1–98; 0 = off): SCHED_FIFO at that priority for the serving
   loop, and one above it for the socket I/O thread it starts (:func:`io_thread`): the two
-  threads on the path from a frame to a client. Model preparation and the metrics writer go back to SCHED_OTHER at their
-  start (:func:`background`): a reload's seconds of CPU must never run ahead of the
-  robot's own processes.
+  threads on the path from a frame to a client. Model preparation and the metrics writer
+  go back to SCHED_OTHER at their start (:func:`background`): a reload's seconds of CPU
+  must never run ahead of the robot's own processes.
 
 A real-time thread that never blocks would starve everything below it; the serving
 loop blocks on every read of the skin. ``deploy/systemd/tactedge.service`` grants the
