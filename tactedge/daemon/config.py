@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, cast
 
 from tactedge._cli_types import YEAR_S, check_number
-from tactedge.daemon.scheduling import parse_cpus
+from tactedge.daemon.scheduling import MAX_PRIORITY, parse_cpus
 from tactedge.errors import ConfigError
 
 __all__ = ["SOCKET_NAME", "DaemonConfig", "check_private_dir", "default_socket_path",
@@ -62,7 +62,8 @@ class DaemonConfig:
             check_number(name, getattr(self, name), lo=0, lo_open=True, hi=YEAR_S, unit="s")
         for name, hi in (("client_queue", 10**9), ("max_clients", 65536), ("threads", 1024)):
             check_number(name, getattr(self, name), lo=1, hi=hi, integer=True)
-        check_number("realtime_priority", self.realtime_priority, lo=0, hi=98, integer=True)
+        check_number("realtime_priority", self.realtime_priority, lo=0, hi=MAX_PRIORITY,
+                     integer=True)
         if self.cpu_affinity is not None:
             parse_cpus(self.cpu_affinity)
 

@@ -39,7 +39,7 @@ __all__ = ["Scheduling", "background", "io_thread", "name_thread", "parse_cpus",
 
 log = logging.getLogger("tactedge.daemon")
 
-MAX_PRIORITY = 99
+MAX_PRIORITY = 98  # the serving loop's highest: its I/O thread runs one above (99 at most)
 
 
 def parse_cpus(text: str) -> tuple[int, ...]:
@@ -152,7 +152,7 @@ def io_thread(name: str) -> None:
         return
     above = os.sched_getparam(0).sched_priority + 1
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(above, MAX_PRIORITY)))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(above, 99)))
     except OSError:
         log.warning("socket I/O stays at the serving loop's SCHED_FIFO priority: %d refused "
                     "(LimitRTPRIO= must allow the loop's priority + 1)", above)
