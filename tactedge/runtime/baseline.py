@@ -36,6 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.errors import ConfigError
+from tactedge.preprocess import BaselineTracker, Normalizer
 from tactedge.runtime.contact import check_fit
 
 if TYPE_CHECKING:
@@ -217,7 +218,6 @@ def make_tracker(
     """The runtime's tracker (C core when built) for a bundle's ``tracking``, its
     ``normalization`` (fixed mode: offset and scale) and its gate's ``frame_threshold``,
     at ``rate_hz`` frames per second."""
-    from tactedge.preprocess import BaselineTracker, Normalizer
 
     norm = Normalizer.from_dict(normalization)
     if norm.mode != "fixed":

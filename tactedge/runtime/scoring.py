@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from tactedge._atomic import atomic_write_bytes
 from tactedge.errors import ConfigError, require
 
 __all__ = ["classification_report", "plot_confusion"]
@@ -60,7 +61,6 @@ def plot_confusion(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from tactedge._atomic import atomic_write_bytes
 
     norm = np.asarray(report["confusion_normalized"], dtype=np.float64)
     k = len(class_names)
