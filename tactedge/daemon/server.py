@@ -369,11 +369,11 @@ class SocketServer(ClientTable):
         # drains must not keep this thread from the other clients (and the stall checks).
         for _ in range(self.queue_max + 1):
             if c.current is None:
-                with self._lock:
-                    line = c.next_out()
-                if line is None:
+                with self._lock:  # pending from the moment it leaves the queue (send_now)
+                    if c.current is None:  # a partial direct send may have set it meanwhile
+                        c.current = c.next_out()
+                if c.current is None:
                     break
-                c.current = line
             try:
                 n = c.sock.send(c.current)
             except (BlockingIOError, InterruptedError):
