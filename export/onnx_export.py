@@ -33,7 +33,7 @@ from tactedge.runtime.metadata import BATCH_DIM, INPUT_NAME, OUTPUT_NAMES
 from .first_layer import Band, InputGrid
 
 __all__ = ["FORMS", "MAX_BAND_BLOWUP", "OPSET", "Form", "SplitConv2d", "TaxelMajorTacNet",
-           "auto_int8_form", "build_export_module", "fold_batchnorm", "split_input",
+           "auto_int8_form", "build_export_module", "is_tacnet", "fold_batchnorm", "split_input",
            "to_onnx_bytes"]
 
 Form = Literal["conv2d", "taxel-major"]
@@ -171,7 +171,7 @@ class SplitConv2d(nn.Module):
         return out
 
 
-def _is_tacnet(model: nn.Module) -> bool:
+def is_tacnet(model: nn.Module) -> bool:
     enc = getattr(model, "encoder", None)
     return enc is not None and hasattr(enc, "blocks") and hasattr(model, "head")
 
@@ -179,7 +179,7 @@ def _is_tacnet(model: nn.Module) -> bool:
 def auto_int8_form(model: nn.Module) -> Form:
     """The int8 graph form for ``model``: ``taxel-major`` for TacNet on skins with few
     taxels (blow-up of the banded first layer ≤ :data:`MAX_BAND_BLOWUP`), else ``conv2d``."""
-    if not _is_tacnet(model):
+    if not is_tacnet(model):
         return "conv2d"
     cfg: Any = getattr(model, "cfg", None)
     taxels, kx = int(cfg.taxels), int(cfg.taxel_kernel)
@@ -199,10 +199,10 @@ def build_export_module(model: nn.Module, form: Form = "conv2d",
     model = model.eval()
     folded = fold_batchnorm(model)
     out: nn.Module = folded
-    if form == "taxel-major" and _is_tacnet(folded):
+    if form == "taxel-major" and is_tacnet(folded):
         out = TaxelMajorTacNet(folded, grid).eval()
     elif grid is not None:
-        if not _is_tacnet(folded):
+        if not is_tacnet(folded):
             raise ConfigError("the input split needs a TacNet")
         first: Any = folded.encoder.blocks[0]  # type: ignore[index, union-attr]
         first.conv = SplitConv2d(first.conv, grid)

@@ -37,7 +37,7 @@ from tactedge.runtime.sessions import onnxruntime_module
 
 from .fitted import baseline_tracking, class_memory_of, contact_gate
 from .integrity import file_sha256
-from .onnx_export import Form, auto_int8_form, build_export_module, to_onnx_bytes
+from .onnx_export import Form, auto_int8_form, build_export_module, is_tacnet, to_onnx_bytes
 from .prepare import PreparedRun, prepare_run
 from .quantize import QuantConfig, calibration_subset, export_int8
 from .report import count_macs, interleaved_ms, make_session, summarize_ms
@@ -67,7 +67,9 @@ class ExportOptions:
     precision: Precision = "int8"
     quant: QuantConfig = field(default_factory=QuantConfig)
     fp32_form: Form = "conv2d"  # fastest fp32 graph
-    int8_form: Form | Literal["auto"] = "auto"  # auto_int8_form: taxel-major on small skins
+    # "auto": every form the model has, timed at export; the fastest that meets the
+    # agreement bounds (_choose_form)
+    int8_form: Form | Literal["auto"] = "auto"
     parity_tol: float = PARITY_TOL
     reference_windows: int = 2
     min_agreement: float = 0.97  # int8 vs fp32 top-1 on the test set
@@ -222,42 +224,102 @@ def _fp32_step(run: PreparedRun, options: ExportOptions, extremes: Any,
     return _Graph(fp32, sess32, logits32)
 
 
-def _int8_step(run: PreparedRun, options: ExportOptions, extremes: Any, logits32: F32,
-               verification: dict[str, Any], report: dict[str, Any],
-               say: Callable[[str], None]) -> _Graph:
-    """The calibrated int8 graph, refused unless it agrees with fp32 on the test set."""
-    form = auto_int8_form(run.model) if options.int8_form == "auto" else options.int8_form
-    say(f"int8: {form} graph, {options.quant.method} calibration, checks")
+# A form other than the rule's (auto_int8_form) is chosen only when its measured p50 is
+# this much lower: a noisy timing on a shared machine must not flip the choice.
+FORM_MARGIN = 0.05
+
+
+@dataclass(frozen=True, eq=False)
+class _Candidate:
+    """One int8 graph form, exported and checked against fp32."""
+
+    form: Form
+    graph: _Graph
+    source: bytes
+    agree: dict[str, Any]
+    refused: str | None  # why the agreement bounds refuse it; None when it passes
+
+
+def _int8_candidate(run: PreparedRun, options: ExportOptions, form: Form,
+                    logits32: F32) -> _Candidate:
     int8, src = export_int8(run.model, form, run.calib_x, options.quant)
-    verification["int8_source_vs_torch"] = torch_parity(
-        make_session(src), run.model, run.test_x[:32], options.parity_tol)
-    verification["int8_graph"] = check_graph(int8)
+    check_graph(int8)
     # As the runtime will run it on this CPU: with kernels that cannot saturate where
     # the fast ones would on this graph (a --target vnni export on a CPU without VNNI).
     exact = bool(bundle_warnings("int8", {"quantization": options.quant.to_dict()}))
     sess8 = make_session(int8, exact_int8=exact)
-    verification["int8_extremes"] = check_finite(sess8, extremes, "int8")
     logits8, _ = run_session(sess8, run.test_x)
     agree = agreement(logits32, logits8, run.test_y)
-    verification["int8_vs_fp32"] = agree
+    refused = None
     if agree["top1_agreement"] < options.min_agreement:
-        raise VerificationError(
-            f"int8 agrees with fp32 on only {agree['top1_agreement']:.1%} of "
-            f"{agree['windows']} test windows (need >= {options.min_agreement:.1%}); "
-            "try another --calibration method or --precision fp32")
-    if -agree.get("accuracy_diff_pp", 0.0) > options.max_accuracy_drop_pp:
-        raise VerificationError(
-            f"int8 loses {-agree['accuracy_diff_pp']:.2f} pp of test accuracy "
-            f"(allowed {options.max_accuracy_drop_pp} pp)")
+        refused = (f"int8 ({form}) agrees with fp32 on only {agree['top1_agreement']:.1%} of "
+                   f"{agree['windows']} test windows (need >= {options.min_agreement:.1%})")
+    elif -agree.get("accuracy_diff_pp", 0.0) > options.max_accuracy_drop_pp:
+        refused = (f"int8 ({form}) loses {-agree['accuracy_diff_pp']:.2f} pp of test accuracy "
+                   f"(allowed {options.max_accuracy_drop_pp} pp)")
+    return _Candidate(form, _Graph(int8, sess8, logits8), src, agree, refused)
+
+
+def _choose_form(run: PreparedRun, options: ExportOptions, logits32: F32,
+                 say: Callable[[str], None]) -> tuple[_Candidate, dict[str, Any]]:
+    """The int8 form: ``--form`` as given, else every form this model has, each checked
+    against fp32 and timed here (batch 1, one thread, interleaved); the fastest that meets
+    the agreement bounds, the rule's form unless another is :data:`FORM_MARGIN` faster."""
+    rule = auto_int8_form(run.model)
+    if options.int8_form != "auto":
+        forms: tuple[Form, ...] = (options.int8_form,)
+    else:
+        forms = (rule,) + tuple(f for f in ("taxel-major", "conv2d") if f != rule) \
+            if is_tacnet(run.model) else (rule,)
+    cands = []
+    for form in forms:
+        say(f"int8: {form} graph, {options.quant.method} calibration, checks")
+        cands.append(_int8_candidate(run, options, form, logits32))
+    ok = [c for c in cands if c.refused is None]
+    if not ok:
+        raise VerificationError("; ".join(str(c.refused) for c in cands)
+                                + "; try another --calibration method or --precision fp32")
+    one = np.ascontiguousarray(run.test_x[:1])
+    times = interleaved_ms([_call(c.graph.session, one) for c in ok], options.timing_repeats) \
+        if len(ok) > 1 else [np.zeros(1)]
+    p50 = {c.form: float(np.percentile(t, 50)) for c, t in zip(ok, times, strict=True)}
+    chosen = ok[0]
+    for c in ok[1:]:
+        if p50[c.form] < (1 - FORM_MARGIN) * p50[chosen.form]:
+            chosen = c
+    choice = {
+        "rule": "as given (--form)" if options.int8_form != "auto" else
+                f"measured: the fastest passing form, {rule} (the size rule's) unless "
+                f"another is {FORM_MARGIN:.0%} faster",
+        "chosen": chosen.form,
+        "candidates": [{"form": c.form, "top1_agreement": c.agree["top1_agreement"],
+                        "p50_ms": round(p50[c.form], 4) if c.form in p50 and len(ok) > 1
+                        else None, "refused": c.refused} for c in cands],
+    }
+    return chosen, choice
+
+
+def _int8_step(run: PreparedRun, options: ExportOptions, extremes: Any, logits32: F32,
+               verification: dict[str, Any], report: dict[str, Any],
+               say: Callable[[str], None]) -> _Graph:
+    """The calibrated int8 graph, refused unless it agrees with fp32 on the test set."""
+    chosen, report["int8_form_choice"] = _choose_form(run, options, logits32, say)
+    form, graph = chosen.form, chosen.graph
+    verification["int8_source_vs_torch"] = torch_parity(
+        make_session(chosen.source), run.model, run.test_x[:32], options.parity_tol)
+    verification["int8_graph"] = check_graph(graph.data)
+    verification["int8_extremes"] = check_finite(graph.session, extremes, "int8")
+    agree = chosen.agree
+    verification["int8_vs_fp32"] = agree
     report["accuracy"]["int8"] = agree.get("accuracy_int8")
     report["top1_agreement"] = agree["top1_agreement"]
     report["accuracy_diff_pp"] = agree.get("accuracy_diff_pp")
-    report["size_bytes"]["int8"] = len(int8)
+    report["size_bytes"]["int8"] = len(graph.data)
     report["graph_form"]["int8"] = form
     used = len(calibration_subset(run.calib_x, options.quant))
     report["quantization"] = {**options.quant.to_dict(), "calibration_windows": used,
                               "calibration_source": run.calib_source}
-    return _Graph(int8, sess8, logits8)
+    return graph
 
 
 def _seal_step(run: PreparedRun, run_dir: str | os.PathLike[str], options: ExportOptions,

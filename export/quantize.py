@@ -171,10 +171,10 @@ def export_int8(model: Any, form: str, calibration: npt.NDArray[np.float32],
     rounding, compact band), so that the export and the bench build the same thing."""
     # torch (the train extra): QuantConfig and quantize_int8 of an ONNX file are used
     # without it (tactedge export --help, the bench's graph passes).
-    from .onnx_export import TaxelMajorTacNet, _is_tacnet, build_export_module, to_onnx_bytes
+    from .onnx_export import TaxelMajorTacNet, build_export_module, is_tacnet, to_onnx_bytes
 
     grid = None
-    if config.split_input and _is_tacnet(model):
+    if config.split_input and is_tacnet(model):
         grid = InputGrid.fit(calibration_subset(np.asarray(calibration, np.float32), config),
                              config.residual_gain, qmax=(1 << config.input_bits) - 1)
     module = build_export_module(model, form, grid)  # type: ignore[arg-type]

@@ -328,3 +328,46 @@ def test_cli_export_writes_the_baseline_key(tmp_path, capsys) -> None:  # type: 
                  "--quiet", "--baseline-reference", str(b.data)]) != 0
     assert "frames without contact; at least one second" in capsys.readouterr().err
     assert not (tmp_path / "x.onnx").exists()
+
+
+def test_int8_form_is_chosen_by_measurement() -> None:
+    """Without --form both graph forms are exported, checked and timed; the report says
+    which won and by what, and the bundle is in the chosen form."""
+    b = built()
+    choice = b.int8_report["int8_form_choice"]
+    forms = [c["form"] for c in choice["candidates"]]
+    assert sorted(forms) == ["conv2d", "taxel-major"]
+    assert choice["chosen"] == b.int8_report["graph_form"]["int8"]
+    assert choice["rule"].startswith("measured")
+    passing = [c for c in choice["candidates"] if c["refused"] is None]
+    assert passing and all(c["p50_ms"] > 0 for c in passing)
+    won = next(c for c in passing if c["form"] == choice["chosen"])
+    rule_form = forms[0]  # the size rule's form is tried first and kept unless beaten
+    if won["form"] != rule_form:
+        rule = next(c for c in passing if c["form"] == rule_form)
+        assert won["p50_ms"] < 0.95 * rule["p50_ms"]
+
+
+def test_int8_form_choice_skips_a_form_that_fails_the_agreement(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import tactedge.export.pipeline as pipeline
+
+    b = built()
+    real = pipeline.agreement
+    forms: list[str] = []
+    real_export = pipeline.export_int8
+
+    def export_int8(model, form, calib, quant):  # type: ignore[no-untyped-def]
+        forms.append(form)
+        return real_export(model, form, calib, quant)
+
+    def agreement(fp32_logits, int8_logits, labels):  # type: ignore[no-untyped-def]
+        out = real(fp32_logits, int8_logits, labels)
+        # the first candidate (the size rule's form) disagrees: the other must be chosen
+        return {**out, "top1_agreement": 0.5} if len(forms) == 1 else out
+
+    monkeypatch.setattr(pipeline, "export_int8", export_int8)
+    monkeypatch.setattr(pipeline, "agreement", agreement)
+    res = export_run(b.run, tmp_path / "m.onnx", ExportOptions(precision="int8", timing_repeats=2))
+    choice = res.report["int8_form_choice"]
+    assert choice["candidates"][0]["refused"].startswith(f"int8 ({forms[0]}) agrees")
+    assert choice["chosen"] == forms[1] == res.report["graph_form"]["int8"]

@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--calib-windows", type=COUNT, default=None, metavar="N",
                         help="at most N calibration windows (default 512)")
     parser.add_argument("--form", choices=["conv2d", "taxel-major"], default=None,
-                        help="graph form of the exported model (default: fastest for precision)")
+                        help="graph form of the exported model (default: int8 times both and "
+                             "keeps the fastest that passes; fp32 conv2d)")
     parser.add_argument("--reduce-range", action="store_true",
                         help="7-bit weights, for CPUs without AVX-512 VNNI / AVX-VNNI")
     parser.add_argument("--per-tensor", action="store_true", help="per-tensor int8 weights")
@@ -53,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "split that `tactedge recalibrate --add` learns new classes against)")
     parser.add_argument("--memory-encoding", choices=["f32", "compact"], default="f32",
                         help="how the class memory is stored: f32 exactly (default), or compact "
-                             "(means in quarter-std steps, zlib; the rest float16: about 6x "
+                             "(means in one-std steps, zlib; the rest float16: about 9x "
                              "smaller)")
     parser.add_argument("--baseline", choices=["track", "off"], default=None,
                         help="ask the runtime to track the skin's no-contact baseline (track) "
