@@ -238,7 +238,8 @@ def _table(doc: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    doc = measure(args.model, seeds=args.seeds, sweeps=args.sweeps, stride=args.stride,
+    sweeps = args.sweeps if args.sweeps is not None else 10
+    doc = measure(args.model, seeds=args.seeds, sweeps=sweeps, stride=args.stride,
                   materials=args.materials)
     if args.json:
         json.dump(doc, sys.stdout, indent=2)

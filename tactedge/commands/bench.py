@@ -1,20 +1,22 @@
 """``tactedge bench preprocess`` (the C core against its numpy twin), ``bench fusion``
 (single windows against fused decisions on the simulated skin), ``bench daemon`` (the
 daemon process on the simulated skin: latency, CPU, memory, start-up), ``bench peak``
-(the MAC throughput one core sustains, measured) or ``bench BUNDLE``."""
+(the MAC throughput one core sustains, measured), ``bench geometries`` (a briefly trained
+TacNet-II per skin geometry, every form timed side by side) or ``bench BUNDLE``."""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 
-from tactedge._cli_types import COUNT, SECONDS, InputPath, Number, OutputFile
+from tactedge._cli_types import COUNT, SECONDS, InputPath, Number, OutputDir, OutputFile
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "target",
-        help="'preprocess', 'fusion', 'daemon', 'peak', or the path of a model bundle (.onnx)",
+        help="'preprocess', 'fusion', 'daemon', 'peak', 'geometries', or the path of a model "
+             "bundle (.onnx)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON document")
     parser.add_argument("--baseline", metavar="RUN_DIR", type=InputPath(dirs=True),
@@ -30,8 +32,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seeds", type=COUNT, default=2, help="simulated days (fusion; default 2)")
     parser.add_argument(
-        "--sweeps", type=COUNT, default=10, help="sweeps per material (fusion; default 10)"
+        "--sweeps", type=COUNT, default=None,
+        help="sweeps per material (fusion: default 10; geometries: the corpus, default 20)"
     )
+    parser.add_argument("--geometries", default=None, metavar="RxC/STEPS,...",
+                        help="skins to sweep (geometries; default "
+                             "4x4/1000,6x10/75,8x8/500,16x16/250)")
+    parser.add_argument("--work", type=OutputDir(), default=None, metavar="DIR",
+                        help="keep the sweep's corpora, runs and bundles here and reuse them "
+                             "(geometries; default: a temporary folder)")
     parser.add_argument("--stride", type=COUNT, default=75,
                         help="window stride (fusion; default 75)")
     parser.add_argument(
@@ -49,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.target in ("preprocess", "fusion", "daemon", "peak"):
+    if args.target in ("preprocess", "fusion", "daemon", "peak", "geometries"):
         module = importlib.import_module(f"tactedge.bench.{args.target}")
     else:
         module = importlib.import_module("tactedge.bench.model")
