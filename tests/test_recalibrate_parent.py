@@ -217,6 +217,30 @@ def test_a_drift_refit_keeps_a_lasting_change_and_shrinks_a_days_own() -> None:
     assert np.abs(np.array(new2["offset"]) - 100.0 - skin).mean() < 0.1 * np.abs(skin).mean()
 
 
+def test_a_tracked_bundles_drift_refit_leaves_the_days_offset_to_the_tracker() -> None:
+    """The runtime hands a tracked bundle's normalizer every frame as at the reference: an
+    offset fitted on the shots' day would be taken off twice. Only the gain is fitted, and
+    the offsets follow it about the reference, whatever the day's shift."""
+    from runtime_bundles import norm_dict
+
+    norm = norm_dict(16, offset=100.0, scale=10.0)
+    mem = _levels_memory(day=0.25)
+    assert mem.level is not None
+    ref, gain = np.full(16, 90.0), 1.2
+    wiggle = np.where(np.arange(20) % 2 == 0, 1.0, -1.0)[:, None]  # the memory's spread 0.5
+    for shift in (np.random.default_rng(2).normal(0, 2.5, 16), np.full(16, -6.0)):
+        raw = np.stack([100.0 + 10.0 * mem.level[k] + shift + gain * 10.0 * 0.5 * wiggle
+                        for k in range(4)])
+        new, rep = refit_normalization(norm, raw, mem.class_names, mem, scales=True,
+                                       tracked_reference=ref)
+        assert np.allclose(new["scale"], 12.0, rtol=1e-6)
+        assert np.allclose(new["offset"], 90.0 + gain * 10.0, atol=1e-6)
+        assert rep["estimated_for"].startswith("every day")
+        untracked, _ = refit_normalization(norm, raw, mem.class_names, mem, scales=True,
+                                           carry_over=False)
+        assert not np.allclose(untracked["offset"], new["offset"], atol=0.5)  # it fits the day
+
+
 def test_a_drift_refit_on_idle_frames_is_refused() -> None:
     parent = _parent()
     mem = _memory(parent)

@@ -90,6 +90,10 @@ def _recalibrate(parent_data: bytes, shots: Shots, options: Options,
     # normalizer refitted on a recording out of contact would call that recording contact.
     warnings = _shot_warnings(parent, shots, x_parent)
     refit = drift.refit(parent, shots, x_parent, memory, options)
+    if options.drift == "offsets" and parent.meta.baseline_tracking is not None:
+        warnings.append("the bundle tracks its no-contact baseline, which follows every "
+                        "offset at run time: --drift offsets leaves the normalizer as it was "
+                        "(--drift auto fits the gains)")
     feat = _features(parent, shots, refit.x)
     if not options.fit_head:
         return _drift_only(parent, shots, x_parent, refit, warnings, t0,

@@ -54,12 +54,21 @@ def refit_normalization(
     memory: ClassMemory,
     scales: bool = True,
     carry_over: bool = True,
+    tracked_reference: npt.NDArray[np.float64] | None = None,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """``(new Normalizer.to_dict(), report)`` from recorded windows ``raw [N, L, T]``.
 
     ``carry_over``: keep of the offsets' change only what exceeds a recording day's own
     (the memory's ``day_spread``), so that the refit holds on other days too; False
-    fits the recording's day exactly (for use that day only)."""
+    fits the recording's day exactly (for use that day only).
+
+    ``tracked_reference``: the bundle tracks its no-contact baseline (its ``baseline``
+    key's reference, raw units). The runtime then hands the normalizer every frame as it
+    would read at that reference, whatever the day's offset, so an offset fitted on the
+    shots' day would be subtracted twice on that day and carried wrongly to the next.
+    Only the scales are fitted; each offset follows from them,
+    ``reference + (new scale / old scale) · (offset − reference)`` (a gain change about
+    the idle level), and holds on every day."""
     if normalization.get("mode") != "fixed":
         raise RecalibrationError("a drift refit needs fixed-mode normalization")
     if memory.level is None:
@@ -83,7 +92,10 @@ def refit_normalization(
     for t in range(off.shape[0]):
         new_off[t] = float(np.mean(r[:, t] - new_sc[t] * lv[:, t]))
     shrink = None
-    if carry_over and memory.day_spread is not None:
+    if tracked_reference is not None:
+        ref = np.asarray(tracked_reference, np.float64)
+        new_off = ref + (new_sc / sc) * (off - ref)
+    elif carry_over and memory.day_spread is not None:
         # The recording's day moves every taxel by its own day offset, which the next day
         # does not share. Empirical Bayes over the taxels: of the change seen, the share
         # that exceeds a day's own (the memory's day spread) is a lasting one (a replaced
@@ -103,10 +115,16 @@ def refit_normalization(
         "offset_change_mean_abs": float(np.abs(new_off - off).mean()),
         "scale_change_mean_rel": float(np.abs(new_sc / sc - 1).mean()),
         "offset_kept_share": None if shrink is None else round(float(np.mean(shrink)), 4),
-        "estimated_for": ("other days (day-to-day spread from the memory)" if shrink is not None
-                          else "the recording's day"),
+        "estimated_for": _estimated_for(shrink is not None, tracked_reference is not None),
     }
     return out, report
+
+
+def _estimated_for(shrunk: bool, tracked: bool) -> str:
+    if tracked:
+        return ("every day: the bundle tracks its baseline, so the offsets follow the fitted "
+                "scales about its reference")
+    return "other days (day-to-day spread from the memory)" if shrunk else "the recording's day"
 
 
 def _refit_scales(raw: npt.NDArray[Any], lab: npt.NDArray[Any], known: list[str],
@@ -152,9 +170,13 @@ def refit(parent: Parent, shots: Shots, x_parent: npt.NDArray[np.float32],
     _refuse_idle(parent, shots, x_parent, memory)
     if memory is None:
         raise RecalibrationError("a drift refit needs class memory (--memory-from)")
+    # A tracked parent's runtime removes each day's offset itself, today's included.
+    tracking = pmeta.baseline_tracking
     normalization, report = refit_normalization(
         pmeta.normalization, shots.raw, shots.labels, memory, scales=options.drift == "auto",
-        carry_over=not options.drift_today)
+        carry_over=not options.drift_today,
+        tracked_reference=None if tracking is None
+        else np.asarray(tracking.reference, np.float64))
     x = parent.normalized(shots, normalization)
     gate = refit_gate(pmeta.contact_gate, x)
     contact = None if gate is None else plain_json(gate.to_dict())
