@@ -28,6 +28,8 @@ from typing import Any
 CONFIGS: dict[str, str] = {
     "none": "none",
     "day": "day",
+    # the strengths scripts/build_default_model.py trains the shipped model with (one day)
+    "rebuild": "offset=3,gain=0.04,force=0.05,speed=0.03,dropout=0.01",
     "day -offset": "day,-offset",
     "day -gain": "day,-gain",
     "day -force": "day,-force",
