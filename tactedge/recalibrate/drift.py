@@ -62,13 +62,10 @@ def refit_normalization(
     (the memory's ``day_spread``), so that the refit holds on other days too; False
     fits the recording's day exactly (for use that day only).
 
-    ``tracked_reference``: the bundle tracks its no-contact baseline (its ``baseline``
-    key's reference, raw units). The runtime then hands the normalizer every frame as it
-    would read at that reference, whatever the day's offset, so an offset fitted on the
-    shots' day would be subtracted twice on that day and carried wrongly to the next.
-    Only the scales are fitted; each offset follows from them,
-    ``reference + (new scale / old scale) · (offset − reference)`` (a gain change about
-    the idle level), and holds on every day."""
+    ``tracked_reference`` (a tracked bundle's reference, raw units): the runtime hands the
+    normalizer every frame as at that reference, so a day's fitted offset would be taken
+    off twice. Only the scales are fitted; each offset follows them about the reference,
+    ``ref + (new scale / old scale) · (offset − ref)``, and holds on every day."""
     if normalization.get("mode") != "fixed":
         raise RecalibrationError("a drift refit needs fixed-mode normalization")
     if memory.level is None:
@@ -96,15 +93,7 @@ def refit_normalization(
         ref = np.asarray(tracked_reference, np.float64)
         new_off = ref + (new_sc / sc) * (off - ref)
     elif carry_over and memory.day_spread is not None:
-        # The recording's day moves every taxel by its own day offset, which the next day
-        # does not share. Empirical Bayes over the taxels: of the change seen, the share
-        # that exceeds a day's own (the memory's day spread) is a lasting one (a replaced
-        # or settled skin); the rest is that day's and is shrunk away.
-        change = new_off - off  # raw units
-        day_var = (memory.day_spread.astype(np.float64) * new_sc) ** 2
-        lasting = max(0.0, float(np.mean(change**2 - day_var)))
-        shrink = lasting / (lasting + day_var)
-        new_off = off + shrink * change
+        new_off, shrink = _carried_over(off, new_off, new_sc, memory.day_spread)
     out = dict(normalization)
     out["offset"] = [float(v) for v in new_off]
     out["scale"] = [float(v) for v in new_sc]
@@ -118,6 +107,21 @@ def refit_normalization(
         "estimated_for": _estimated_for(shrink is not None, tracked_reference is not None),
     }
     return out, report
+
+
+def _carried_over(off: npt.NDArray[np.float64], new_off: npt.NDArray[np.float64],
+                  new_sc: npt.NDArray[np.float64], day_spread: npt.NDArray[np.float32]
+                  ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """``(offsets, the share of the change kept)``. The recording's day moves every taxel
+    by its own day offset, which the next day does not share. Empirical Bayes over the
+    taxels: of the change seen, the share that exceeds a day's own (the memory's day
+    spread) is a lasting one (a replaced or settled skin); the rest is that day's and is
+    shrunk away."""
+    change = new_off - off  # raw units
+    day_var = (day_spread.astype(np.float64) * new_sc) ** 2
+    lasting = max(0.0, float(np.mean(change**2 - day_var)))
+    shrink = lasting / (lasting + day_var)
+    return off + shrink * change, shrink
 
 
 def _estimated_for(shrunk: bool, tracked: bool) -> str:
