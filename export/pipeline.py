@@ -37,7 +37,14 @@ from tactedge.runtime.sessions import onnxruntime_module
 
 from .fitted import baseline_tracking, class_memory_of, contact_gate
 from .integrity import file_sha256
-from .onnx_export import Form, auto_int8_form, build_export_module, is_tacnet, to_onnx_bytes
+from .onnx_export import (
+    MAX_BAND_BLOWUP,
+    Form,
+    auto_int8_form,
+    build_export_module,
+    is_tacnet,
+    to_onnx_bytes,
+)
 from .prepare import PreparedRun, prepare_run
 from .quantize import QuantConfig, calibration_subset, export_int8
 from .report import count_macs, interleaved_ms, make_session, summarize_ms
@@ -227,6 +234,9 @@ def _fp32_step(run: PreparedRun, options: ExportOptions, extremes: Any,
 # A form other than the rule's (auto_int8_form) is chosen only when its measured p50 is
 # this much lower: a noisy timing on a shared machine must not flip the choice.
 FORM_MARGIN = 0.05
+# The banded taxel-major form does T / kx times the first layer's MACs: beyond this many
+# times the rule's own bound it cannot win, and exporting it would cost minutes (16x16).
+MAX_CANDIDATE_BLOWUP = 4 * MAX_BAND_BLOWUP
 
 
 @dataclass(frozen=True, eq=False)
@@ -269,7 +279,10 @@ def _choose_form(run: PreparedRun, options: ExportOptions, logits32: F32,
     if options.int8_form != "auto":
         forms: tuple[Form, ...] = (options.int8_form,)
     else:
-        forms = (rule,) + tuple(f for f in ("taxel-major", "conv2d") if f != rule) \
+        cfg: Any = run.model.cfg
+        blowup = int(cfg.taxels) / int(getattr(cfg, "taxel_kernel", 1) or 1)
+        forms = (rule,) + tuple(f for f in ("taxel-major", "conv2d") if f != rule
+                                and (f == "conv2d" or blowup <= MAX_CANDIDATE_BLOWUP)) \
             if is_tacnet(run.model) else (rule,)
     cands = []
     for form in forms:

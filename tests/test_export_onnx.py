@@ -133,3 +133,32 @@ def test_report_latency_session_is_the_runtime_session(threads: int) -> None:
     assert robot["intra_op_num_threads"] == str(threads)
     # Kernels that cannot saturate where this CPU's would on it (test_runtime_saturation).
     assert _options(make_session(data, threads, exact_int8=bool(bundle.warnings))) == robot
+
+
+@pytest.mark.parametrize(("taxels", "tried"), [(16, ["taxel-major", "conv2d"]),
+                                               (60, ["conv2d", "taxel-major"]),
+                                               (100, ["conv2d"])])
+def test_the_int8_form_candidates_follow_the_band_blowup(taxels: int, tried: list[str],
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """Both forms are timed while the banded form's first layer stays within 16x the MACs
+    (T / kx); past that it cannot win and is not exported (16x16 would cost minutes)."""
+    from types import SimpleNamespace
+
+    import tactedge.export.pipeline as pipeline
+
+    seen: list[str] = []
+
+    def candidate(run, options, form, logits32):  # type: ignore[no-untyped-def]
+        seen.append(form)
+        return pipeline._Candidate(form, pipeline._Graph(b"", None, logits32), b"",
+                                   {"top1_agreement": 1.0}, None)
+
+    monkeypatch.setattr(pipeline, "_int8_candidate", candidate)
+    monkeypatch.setattr(pipeline, "interleaved_ms",
+                        lambda calls, repeats: [np.ones(3) for _ in calls])
+    run = SimpleNamespace(model=_model(taxels=taxels), test_x=np.zeros((1, 1, 60, taxels),
+                                                                        np.float32))
+    chosen, choice = pipeline._choose_form(run, pipeline.ExportOptions(), np.zeros((1, 4)),
+                                           lambda _: None)  # type: ignore[arg-type]
+    assert seen == tried and [c["form"] for c in choice["candidates"]] == tried
+    assert chosen.form == tried[0]  # equal timings: the rule's form is kept
