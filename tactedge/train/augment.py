@@ -123,9 +123,9 @@ class Augmentation:
         return out
 
 
-# The scale of one recording day, chosen on held-out days of the training corpus
-# (docs/training.md, "Sensor augmentation"): offsets twice the day-to-day spread the
-# synthetic skin documents (2.5 digits), gains and force at about twice theirs.
+# Twice the scale of one recording day (docs/training.md, "Sensor augmentation"): offsets
+# twice the day-to-day spread the synthetic skin documents (2.5 digits), gains and force at
+# about twice theirs. A margin, not yet chosen on held-out days (scripts/augment_ablation.py).
 DAY_SCALE = Augmentation(offset=5.0, gain=0.08, force=0.08, speed=0.05, dropout=0.01)
 
 
