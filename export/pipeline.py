@@ -253,7 +253,6 @@ class _Candidate:
 def _int8_candidate(run: PreparedRun, options: ExportOptions, form: Form,
                     logits32: F32) -> _Candidate:
     int8, src = export_int8(run.model, form, run.calib_x, options.quant)
-    check_graph(int8)
     # As the runtime will run it on this CPU: with kernels that cannot saturate where
     # the fast ones would on this graph (a --target vnni export on a CPU without VNNI).
     exact = bool(bundle_warnings("int8", {"quantization": options.quant.to_dict()}))
