@@ -81,19 +81,18 @@ def refit_normalization(
     sc = np.asarray(normalization["scale"], np.float64)
     lv = np.stack([memory.level[memory.class_names.index(c)] for c in known]).astype(np.float64)
     r = np.stack([raw[lab == c].astype(np.float64).mean(axis=(0, 1)) for c in known])
-    new_off = off.copy()
     new_sc, fitted_scale = sc.copy(), np.zeros(off.shape[0], bool)
     if scales and memory.spread is not None:
         new_sc, fitted_scale = _refit_scales(raw, lab, known, memory.spread,
                                              memory.class_names, sc)
-    for t in range(off.shape[0]):
-        new_off[t] = float(np.mean(r[:, t] - new_sc[t] * lv[:, t]))
     shrink = None
     if tracked_reference is not None:
         ref = np.asarray(tracked_reference, np.float64)
         new_off = ref + (new_sc / sc) * (off - ref)
-    elif carry_over and memory.day_spread is not None:
-        new_off, shrink = _carried_over(off, new_off, new_sc, memory.day_spread)
+    else:
+        new_off = np.mean(r - new_sc * lv, axis=0)
+        if carry_over and memory.day_spread is not None:
+            new_off, shrink = _carried_over(off, new_off, new_sc, memory.day_spread)
     out = dict(normalization)
     out["offset"] = [float(v) for v in new_off]
     out["scale"] = [float(v) for v in new_sc]
