@@ -231,9 +231,14 @@ def _fp32_step(run: PreparedRun, options: ExportOptions, extremes: Any,
     return _Graph(fp32, sess32, logits32)
 
 
-# A form other than the rule's (auto_int8_form) is chosen only when its measured p50 is
+# A form other than the rule's (auto_int8_form) is chosen only when its measured time is
 # this much lower: a noisy timing on a shared machine must not flip the choice.
 FORM_MARGIN = 0.05
+# The forms are timed call for call in turn (A, B, A, B, ...), and compared by the median
+# of the paired ratios: load from other processes that comes and goes between chunks of
+# calls falls on both forms of a pair alike, where two p50s taken chunk by chunk can
+# differ by the load alone.
+FORM_TIMING_CHUNK = 1
 # The banded taxel-major form does T / kx times the first layer's MACs: beyond this many
 # times the rule's own bound it cannot win, and exporting it would cost minutes (16x16).
 MAX_CANDIDATE_BLOWUP = 4 * MAX_BAND_BLOWUP
@@ -292,23 +297,47 @@ def _choose_form(run: PreparedRun, options: ExportOptions, logits32: F32,
         raise VerificationError("; ".join(str(c.refused) for c in cands)
                                 + "; try another --calibration method or --precision fp32")
     one = np.ascontiguousarray(run.test_x[:1])
-    times = interleaved_ms([_call(c.graph.session, one) for c in ok], options.timing_repeats) \
-        if len(ok) > 1 else [np.zeros(1)]
-    p50 = {c.form: float(np.percentile(t, 50)) for c, t in zip(ok, times, strict=True)}
-    chosen = ok[0]
-    for c in ok[1:]:
-        if p50[c.form] < (1 - FORM_MARGIN) * p50[chosen.form]:
-            chosen = c
+    times = interleaved_ms([_call(c.graph.session, one) for c in ok], options.timing_repeats,
+                           chunk=FORM_TIMING_CHUNK) if len(ok) > 1 else []
+    best, timing = pick_fastest(times, FORM_MARGIN)
+    chosen = ok[best]
+    timed = {c.form: t for c, t in zip(ok, timing, strict=True)}
     choice = {
         "rule": "as given (--form)" if options.int8_form != "auto" else
                 f"measured: the fastest passing form, {rule} (the size rule's) unless "
-                f"another is {FORM_MARGIN:.0%} faster",
+                f"another is {FORM_MARGIN:.0%} faster (median of paired per-call ratios)",
         "chosen": chosen.form,
         "candidates": [{"form": c.form, "top1_agreement": c.agree["top1_agreement"],
-                        "p50_ms": round(p50[c.form], 4) if c.form in p50 and len(ok) > 1
-                        else None, "refused": c.refused} for c in cands],
+                        **timed.get(c.form, {"p50_ms": None, "ratio_to_rule": None,
+                                             "faster_share": None}),
+                        "refused": c.refused} for c in cands],
     }
     return chosen, choice
+
+
+def pick_fastest(times: list[npt.NDArray[np.float64]], margin: float
+                 ) -> tuple[int, list[dict[str, float | None]]]:
+    """Which of several graphs to keep, from their per-call times (ms) taken in turn.
+
+    Each candidate is compared with the first (the default) by the median over calls of
+    its time divided by the first's time at the same turn; the lowest median below
+    ``1 - margin`` wins, else the first. Per candidate: its p50, that median ratio and
+    the share of turns it was faster than the first. No times (one candidate): index 0."""
+    if not times:
+        return 0, [{"p50_ms": None, "ratio_to_rule": None, "faster_share": None}]
+    n = min(len(t) for t in times)
+    first = np.asarray(times[0][:n], np.float64)
+    stats: list[dict[str, float | None]] = []
+    best, best_ratio = 0, 1.0 - margin
+    for i, t in enumerate(times):
+        ratios = np.asarray(t[:n], np.float64) / np.maximum(first, 1e-9)
+        med = float(np.median(ratios))
+        stats.append({"p50_ms": round(float(np.percentile(t, 50)), 4),
+                      "ratio_to_rule": round(med, 4),
+                      "faster_share": round(float(np.mean(ratios < 1.0)), 4)})
+        if i > 0 and med < best_ratio:
+            best, best_ratio = i, med
+    return best, stats
 
 
 def _int8_step(run: PreparedRun, options: ExportOptions, extremes: Any, logits32: F32,

@@ -8,7 +8,7 @@ import torch
 from export_runs import LENGTH, built
 
 from tactedge.errors import BundleCorruptError, ConfigError, DatasetError, VerificationError
-from tactedge.export.pipeline import ExportOptions, export_run, prepare_run
+from tactedge.export.pipeline import ExportOptions, export_run, pick_fastest, prepare_run
 from tactedge.runtime.bundle import Bundle
 from tactedge.runtime.metadata import METADATA_KEY, BundleMetadata
 
@@ -343,9 +343,34 @@ def test_int8_form_is_chosen_by_measurement() -> None:
     assert passing and all(c["p50_ms"] > 0 for c in passing)
     won = next(c for c in passing if c["form"] == choice["chosen"])
     rule_form = forms[0]  # the size rule's form is tried first and kept unless beaten
+    assert passing[0]["ratio_to_rule"] == 1.0
     if won["form"] != rule_form:
-        rule = next(c for c in passing if c["form"] == rule_form)
-        assert won["p50_ms"] < 0.95 * rule["p50_ms"]
+        assert won["ratio_to_rule"] < 0.95 and won["faster_share"] > 0.5
+    else:
+        assert all(c["ratio_to_rule"] >= 0.95 for c in passing[1:])
+
+
+def test_pick_fastest_compares_call_for_call() -> None:
+    rng = np.random.default_rng(0)
+    load = np.where(rng.random(200) < 0.3, 4.0, 1.0)  # the machine's load, turn by turn
+    rule = 10.0 * load
+    # 10 % faster at every turn, although load spikes hit it alone at a few turns
+    faster = 9.0 * load
+    faster[::25] *= 5
+    best, stats = pick_fastest([rule, faster], 0.05)
+    assert best == 1 and stats[1]["ratio_to_rule"] == 0.9 and stats[0]["ratio_to_rule"] == 1.0
+    # 3 % faster is within the margin: the rule's form stays
+    assert pick_fastest([rule, 9.7 * load], 0.05)[0] == 0
+    # far faster at 40 % of the turns but slower at the rest: its mean is lower, it loses
+    mixed = np.where(np.arange(200) % 5 < 2, 0.3, 1.05) * rule
+    assert mixed.mean() < rule.mean()
+    best, stats = pick_fastest([rule, mixed], 0.05)
+    assert best == 0 and stats[1]["faster_share"] == 0.4
+    # several candidates: the lowest median ratio wins
+    assert pick_fastest([rule, 9.0 * load, 8.0 * load], 0.05)[0] == 2
+    # one candidate: nothing timed, nothing to compare
+    assert pick_fastest([], 0.05) == (0, [{"p50_ms": None, "ratio_to_rule": None,
+                                           "faster_share": None}])
 
 
 def test_int8_form_choice_skips_a_form_that_fails_the_agreement(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
