@@ -14,7 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.data import load_dataset
-from tactedge.data.synth import no_contact_level
+from tactedge.data.synth import campaign_of, no_contact_level
 from tactedge.errors import ConfigError, ExportError
 from tactedge.runtime.baseline import BaselineTracking
 from tactedge.runtime.contact import ContactGate
@@ -98,10 +98,7 @@ def _no_contact_level(run: PreparedRun, geometry: Any, gate: dict[str, Any], sou
             "baseline tracking needs the skin's no-contact level the model was trained at: "
             "give a reference (baseline.reference) or a recording with frames out of "
             "contact (baseline.reference_from / --baseline-reference)")
-    level = no_contact_level(
-        materials=int(meta["materials"]), per_class=int(meta["per_class"]),
-        seed=int(meta["seed"]), geometry=geometry, length=int(meta["length"]),
-        corpus=meta.get("corpus", "labelled"), skin=int(meta.get("skin", 0)))
+    level = no_contact_level(geometry=geometry, **campaign_of(meta))
     return level, {"source": f"{Path(run.data_path).name}: the synthetic skin's no-contact "
                              "level over the recording's days"}
 

@@ -152,7 +152,7 @@ def _regraft(source: Path, data: Path, out: Path) -> dict[str, Any]:
     from tactedge.data import load_dataset
     from tactedge.data.prepare import supervised_labels
     from tactedge.data.splits import make_splits
-    from tactedge.data.synth import no_contact_level
+    from tactedge.data.synth import campaign_of, no_contact_level
     from tactedge.export import update_metadata
     from tactedge.recalibrate.core import memory_of
     from tactedge.recalibrate.shots import Shots
@@ -187,10 +187,7 @@ def _regraft(source: Path, data: Path, out: Path) -> dict[str, Any]:
                        None if days is None else np.asarray(days)[train])
     print(f"  done in {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
     m = ds.meta
-    level = no_contact_level(materials=int(m["materials"]), per_class=int(m["per_class"]),
-                             seed=int(m["seed"]), geometry=meta.geometry,
-                             length=int(m["length"]), corpus=m.get("corpus", "labelled"),
-                             skin=int(m.get("skin", 0)))
+    level = no_contact_level(geometry=meta.geometry, **campaign_of(m))
     tracking = BaselineTracking.from_levels(
         level, fit={"source": f"{data.name}: the synthetic skin's no-contact level over the "
                               "recording's days"})

@@ -193,3 +193,36 @@ def test_no_contact_level_is_what_the_skin_reads_between_touches() -> None:
     assert np.abs(idle - per_sample).max() < 1.5  # ~5 frames of 0.7-digit noise, per sample
     # the level follows the recording's days: another seed, other days, another level
     assert np.abs(synth.no_contact_level(3, 12, 5, g, 200) - level).max() > 0.5
+
+
+def test_a_corpus_without_day_offsets_is_recorded_as_such(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """``data synth --day-changes`` renders the days without the others, says so in the
+    header, and the no-contact level repeated from the header is that corpus's own."""
+    from tactedge import cli
+    from tactedge.data import load_dataset, synth
+
+    g = SensorGeometry()
+    out = tmp_path / "t.tedata"
+    assert cli.main(["data", "synth", "--out", str(out), "--materials", "3", "--per-class", "8",
+                     "--seed", "4", "--length", "200", "--day-changes", "force,gain"]) == 0
+    ds = load_dataset(out)
+    assert ds.meta["day_changes"] == ["gain", "force"]  # the generator's order
+    args = synth.campaign_of(ds.meta)
+    assert args["day_changes"] == ("gain", "force")
+    want = synth.synthesize(3, 8, 4, g, 200, day_changes=("gain", "force"))
+    assert np.array_equal(np.asarray(ds.samples), want.samples)
+    # without day offsets every day reads the skin's own offset between touches
+    level = synth.no_contact_level(geometry=g, **args)
+    skin = synth.no_contact_level(3, 8, 4, g, 200, day_changes=())
+    assert np.array_equal(level, skin)
+    assert np.abs(synth.no_contact_level(3, 8, 4, g, 200) - level).max() > 0.5
+    # the default corpus keeps its header as before; a plain dataset has no campaign
+    full = synth.synthesize(3, 8, 4, g, 200)
+    assert "day_changes" not in full.meta
+    assert synth.campaign_of(full.meta)["day_changes"] == synth.DAY_CHANGES
+    with pytest.raises(ConfigError, match="not a synthetic-skin dataset"):
+        synth.campaign_of({"generator": "tactedge.data.arrays"})
+    capsys.readouterr()
+    assert cli.main(["data", "synth", "--out", str(tmp_path / "x.tedata"),
+                     "--day-changes", "offset,mood"]) == 2
+    assert "give some of offset,gain,hardness,force, or 'none'" in capsys.readouterr().err

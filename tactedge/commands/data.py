@@ -18,7 +18,7 @@ from tactedge.data import load_dataset, save_dataset
 from tactedge.data.arrays import dataset_from_arrays
 from tactedge.data.materials import WORLD_MATERIALS
 from tactedge.data.splits import make_splits
-from tactedge.data.synth import synthesize
+from tactedge.data.synth import DAY_CHANGES, synthesize
 from tactedge.errors import ConfigError, DatasetError, require
 from tactedge.geometry import SensorGeometry
 
@@ -69,7 +69,22 @@ def _synth_arguments(sub: Any) -> None:
     s.add_argument("--bits", type=_BITS, default=8, help="ADC bits")
     s.add_argument("--length", type=Number(lo=8, hi=10**7, integer=True), default=1000,
                    help="steps per sample")
+    s.add_argument("--day-changes", type=_day_changes, default=DAY_CHANGES, metavar="LIST",
+                   help="what a recording day changes, of " + ",".join(DAY_CHANGES)
+                        + " (default: all) or 'none'; without offset, the days read as the "
+                          "runtime's baseline tracker hands them")
     s.add_argument("--json", action="store_true", help="print a JSON summary")
+
+
+def _day_changes(text: str) -> tuple[str, ...]:
+    if text.strip() == "none":
+        return ()
+    parts = tuple(p.strip() for p in text.split(",") if p.strip())
+    unknown = [p for p in parts if p not in DAY_CHANGES]
+    if unknown or not parts:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: give some of {','.join(DAY_CHANGES)}, or 'none'")
+    return tuple(c for c in DAY_CHANGES if c in parts)  # in the generator's order
 
 
 def _import_arguments(sub: Any) -> None:
@@ -178,7 +193,8 @@ def _synth(args: argparse.Namespace) -> int:
     _fits_in_memory(args, geometry)
     t0 = time.perf_counter()
     ds = synthesize(materials=args.materials, per_class=args.per_class, seed=args.seed,
-                    geometry=geometry, length=args.length, corpus=args.corpus, skin=args.skin)
+                    geometry=geometry, length=args.length, corpus=args.corpus, skin=args.skin,
+                    day_changes=args.day_changes)
     t1 = time.perf_counter()
     save_dataset(ds, args.out)
     summary = _summary(ds, args.out)

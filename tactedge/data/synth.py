@@ -42,8 +42,8 @@ from tactedge.data.physics import render as _render
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
 
-__all__ = ["DAY_CHANGES", "NEW_MATERIALS", "SYNTH_VERSION", "SweepStream", "no_contact_level",
-           "no_contact_levels", "skin_gain_offset", "synthesize"]
+__all__ = ["DAY_CHANGES", "NEW_MATERIALS", "SYNTH_VERSION", "SweepStream", "campaign_of",
+           "no_contact_level", "no_contact_levels", "skin_gain_offset", "synthesize"]
 
 # Bump whenever the generated data change; recorded in every dataset's meta.
 SYNTH_VERSION = 2
@@ -250,8 +250,21 @@ def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
         meta={"generator": "tactedge.data.synth", "synth_version": SYNTH_VERSION,
               "seed": int(seed), "corpus": corpus, "materials": n_mat,
               "per_class": int(per_class), "length": int(length),
-              "families": [m.family for m in bank], **({"skin": skin} if skin else {})},
+              "families": [m.family for m in bank], **({"skin": skin} if skin else {}),
+              **({"day_changes": list(day_changes)}
+                 if tuple(day_changes) != DAY_CHANGES else {})},
     )
+
+
+def campaign_of(meta: dict[str, Any]) -> dict[str, Any]:
+    """The :func:`synthesize` arguments (all but the geometry) that made a dataset, from its
+    header ``meta``: what :func:`no_contact_level` needs to repeat its draws."""
+    if meta.get("generator") != "tactedge.data.synth":
+        raise ConfigError("not a synthetic-skin dataset: its campaign cannot be repeated")
+    return {"materials": int(meta["materials"]), "per_class": int(meta["per_class"]),
+            "seed": int(meta["seed"]), "length": int(meta["length"]),
+            "corpus": meta.get("corpus", "labelled"), "skin": int(meta.get("skin", 0)),
+            "day_changes": tuple(meta.get("day_changes", DAY_CHANGES))}
 
 
 class SweepStream:
