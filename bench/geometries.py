@@ -10,6 +10,10 @@ against the measured peak. Prints per geometry the bundle's ratio to ORT fp32 an
 to its int8 floor, its size, and its accuracy against fp32's on the run's test
 windows; ``--json`` the whole document.
 
+A geometry may end in ``/rR`` (``6x10/75/r64``): the model's head then factors its
+first FC through R features (``tactedge train --head-rank R``), so that one sweep
+compares the full and the low-rank head on one skin side by side.
+
 The corpora and runs land in ``--work DIR`` (default: a temporary folder) and are
 reused when found there, so a second sweep only times. A brief run's accuracy says
 whether int8 keeps fp32's decisions, not how good the model is.
@@ -43,7 +47,7 @@ MIN_SPEEDUP_VS_ORT_FP32 = 2.0
 MAX_VS_FLOOR = 1.5
 MAX_ACCURACY_LOSS_PP = 0.5
 MAX_BUNDLE_BYTES = 2_000_000
-_SPEC = re.compile(r"^(\d+)x(\d+)/(\d+)$")
+_SPEC = re.compile(r"^(\d+)x(\d+)/(\d+)(?:/r(\d+))?$")
 
 
 @dataclass(frozen=True)
@@ -51,10 +55,12 @@ class Geometry:
     rows: int
     cols: int
     length: int  # window steps
+    head_rank: int = 0  # > 0: tactedge train --head-rank
 
     @property
     def name(self) -> str:
-        return f"{self.rows}x{self.cols}/{self.length}"
+        return f"{self.rows}x{self.cols}/{self.length}" + (f"/r{self.head_rank}"
+                                                           if self.head_rank else "")
 
     @property
     def taxels(self) -> int:
@@ -62,16 +68,20 @@ class Geometry:
 
 
 def parse_geometries(spec: str) -> list[Geometry]:
-    """``"4x4/1000,6x10/75"`` → geometries; a clear error for anything else."""
+    """``"4x4/1000,6x10/75,6x10/75/r64"`` → geometries; a clear error for anything else."""
     out = []
     for part in (p.strip() for p in spec.split(",")):
         m = _SPEC.match(part)
         if m is None:
-            raise ConfigError(f"--geometries: {part!r} is not ROWSxCOLS/STEPS (e.g. 6x10/75)")
-        g = Geometry(*(int(v) for v in m.groups()))
+            raise ConfigError(f"--geometries: {part!r} is not ROWSxCOLS/STEPS[/rRANK] "
+                              "(e.g. 6x10/75 or 6x10/75/r64)")
+        g = Geometry(*(int(v) for v in m.groups() if v is not None))
         if min(g.rows, g.cols) < 1 or g.taxels > 1024 or not 16 <= g.length <= 4000:
             raise ConfigError(f"--geometries: {part!r} is outside 1..1024 taxels and "
                               "16..4000 steps")
+        if m.group(4) is not None and not 1 <= g.head_rank < 512:
+            raise ConfigError(f"--geometries: {part!r}: the head rank must be 1..511 "
+                              "(below the head's 512 features)")
         out.append(g)
     if len({g.name for g in out}) != len(out):
         raise ConfigError(f"--geometries names one geometry twice: {spec!r}")
@@ -92,14 +102,16 @@ def _build(g: Geometry, work: Path, sweeps: int, threads: int) -> tuple[Path, Pa
     """The corpus, the smoke-trained run and its int8 bundle for ``g`` (reused if there)."""
     d = work / f"{g.rows}x{g.cols}-{g.length}-n{sweeps}"  # another --sweeps: another corpus
     d.mkdir(parents=True, exist_ok=True)
-    data, run_dir, bundle = d / "synth.tedata", d / "run", d / "bundle.onnx"
+    rank = f"-r{g.head_rank}" if g.head_rank else ""  # one corpus, a run per head
+    data, run_dir, bundle = d / "synth.tedata", d / f"run{rank}", d / f"bundle{rank}.onnx"
     if not data.is_file():
         _tactedge("data", "synth", "--out", str(data), "--rows", str(g.rows), "--cols",
                   str(g.cols), "--length", str(g.length), "--per-class", str(sweeps),
                   "--seed", "0", "--json")
     if not (run_dir / "config.json").is_file():
         _tactedge("train", "--data", str(data), "--out", str(run_dir), "--profile", "smoke",
-                  "--seed", "0", "--threads", str(threads), "--force", "--quiet", "--json")
+                  "--seed", "0", "--threads", str(threads), "--force", "--quiet", "--json",
+                  *(("--head-rank", str(g.head_rank)) if g.head_rank else ()))
     if not bundle.is_file():
         _tactedge("export", str(run_dir), "--out", str(bundle), "--precision", "int8",
                   "--no-memory", "--quiet", "--json")

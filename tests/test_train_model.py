@@ -68,6 +68,39 @@ def test_mlp3_head_and_linear_baseline() -> None:
     assert logits.shape == (3, 5) and emb.shape == (3, 200)
 
 
+def test_a_low_rank_head_is_small_on_a_large_skin_and_folds_like_the_full_one() -> None:
+    from tactedge.export.onnx_export import fold_batchnorm
+
+    def head_weights(m: TacNet) -> int:
+        return sum(p.numel() for p in m.head.parameters())
+
+    full = build_model(ModelConfig(length=75, taxels=60, classes=20))
+    low = build_model(ModelConfig(length=75, taxels=60, classes=20, head_rank=64))
+    assert isinstance(full, TacNet) and isinstance(low, TacNet)
+    # 7680 x 512 against 7680 x 64 + 64 x 512 (BN and the logit layer alike)
+    assert head_weights(full) - head_weights(low) == 7680 * 512 - (7680 * 64 + 64 * 512)
+    low.eval()
+    with torch.no_grad():
+        for m in low.modules():  # a BN that is not the identity, so folding has work to do
+            if isinstance(m, torch.nn.BatchNorm1d):
+                m.running_mean.uniform_(-1, 1)
+                m.running_var.uniform_(0.5, 2)
+        x = torch.randn(3, 1, 75, 60)
+        want = low(x)[0]
+        folded = fold_batchnorm(low)
+        got = folded(x)[0]
+    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in folded.modules())
+    assert torch.allclose(want, got, atol=1e-4)
+    mlp = build_model(ModelConfig(length=50, taxels=4, classes=5, head="mlp3", head_rank=8))
+    assert mlp.eval()(torch.zeros(2, 1, 50, 4))[0].shape == (2, 5)
+    with pytest.raises(ConfigError, match="must be below hidden"):
+        ModelConfig(head_rank=512)
+    with pytest.raises(ConfigError, match="linear baseline"):
+        ModelConfig(arch="linear", head_rank=8)
+    with pytest.raises(ConfigError, match="integer >= 0"):
+        ModelConfig(head_rank=-1)
+
+
 def test_bad_configs_are_refused() -> None:
     with pytest.raises(ConfigError):
         ModelConfig(classes=1)

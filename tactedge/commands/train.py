@@ -45,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
              "dropout=0.01 (docs/training.md)",
     )
     parser.add_argument("--head", choices=["tacnet", "mlp3"], help="classifier head (TacNet only)")
+    parser.add_argument("--head-rank", type=Number(lo=1, hi=4096, integer=True), default=None,
+                        metavar="R", help="factor the head's first FC through R features (its "
+                        "size grows with the taxel count: for large skins)")
     parser.add_argument("--dropout", type=Number(lo=0, hi=1, hi_open=True),
                         help="override the model's dropout")
     parser.add_argument("--seed", type=SEED, default=0, help="seeds split, init and order")
@@ -132,6 +135,8 @@ def run(args: argparse.Namespace) -> int:
     model: dict[str, Any] = {}
     if args.head is not None:
         model["head"] = args.head
+    if args.head_rank is not None:
+        model["head_rank"] = args.head_rank
     if args.dropout is not None:
         model["dropout"] = args.dropout
     req = TrainRequest(

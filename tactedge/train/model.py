@@ -18,6 +18,9 @@ Choices this module fixes (config fields, so a run records them):
   with dropout" without sizes; the original head is fully specified, has fewer
   parameters to overfit the few-label splits, and folds BN into the FC on export.
   ``head="mlp3"`` gives the study's three FC layers (512 → 128 → K) for comparison.
+* ``head_rank=r`` (0, off, by default) factors the head's first FC ``D × 512`` into
+  ``D × r`` and ``r × 512``: ``D`` is 128 per taxel, so on large skins that layer is
+  most of the model (a 6×10 skin: 3.9 M of 4.7 M weights); ``r = 64`` takes it to 0.5 M.
 * The embedding ``D`` is the flattened encoder output (``128 × T``; 2048 on the
   default skin), not the head's penultimate features: it does not depend on the
   label set, so recalibration on the robot can fit a new head for new materials
@@ -95,6 +98,7 @@ class ModelConfig:
     head: HeadKind = "tacnet"
     hidden: int = 512
     dropout: float = 0.3
+    head_rank: int = 0  # > 0: the head's first FC factored through this many features
 
     def __post_init__(self) -> None:
         if self.length < 1 or self.taxels < 1:
@@ -112,6 +116,14 @@ class ModelConfig:
             raise ConfigError(f"unknown head {self.head!r} (tacnet | mlp3)")
         if not self.channels or any(c < 1 for c in self.channels):
             raise ConfigError(f"channels must be positive, got {self.channels}")
+        if isinstance(self.head_rank, bool) or not isinstance(self.head_rank, int) \
+                or self.head_rank < 0:
+            raise ConfigError(f"head_rank must be an integer >= 0, got {self.head_rank!r}")
+        if self.head_rank and self.arch != "tacnet":
+            raise ConfigError("head_rank applies to the TacNet head; the linear baseline has none")
+        if self.head_rank and self.head_rank >= self.hidden:
+            raise ConfigError(f"head_rank {self.head_rank} must be below hidden {self.hidden} "
+                              "(a rank that large saves nothing)")
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"dropout must be within [0, 1), got {self.dropout}")
         if len(self.kernel) != 2 or min(self.kernel) < 1:
@@ -232,12 +244,16 @@ class TacNetHead(nn.Module):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
-        d, h, p = cfg.embedding_dim, cfg.hidden, cfg.dropout
+        d, h, p, r = cfg.embedding_dim, cfg.hidden, cfg.dropout, cfg.head_rank
+        # The first FC is D x H, and D grows with the skin (128 per taxel); a rank r
+        # factors it as D x r then r x H, kept adjacent so that BN still folds into it.
+        first: list[nn.Module] = [nn.Linear(d, h, bias=cfg.head != "tacnet")] if not r else \
+            [nn.Linear(d, r, bias=False), nn.Linear(r, h, bias=cfg.head != "tacnet")]
         layers: list[nn.Module]
         if cfg.head == "tacnet":
             layers = [
                 nn.Dropout(p),
-                nn.Linear(d, h, bias=False),
+                *first,
                 nn.BatchNorm1d(h),
                 nn.ReLU(inplace=True),
                 nn.Dropout(p),
@@ -247,7 +263,7 @@ class TacNetHead(nn.Module):
             h2 = max(cfg.classes, h // 4)
             layers = [
                 nn.Dropout(p),
-                nn.Linear(d, h),
+                *first,
                 nn.ReLU(inplace=True),
                 nn.Dropout(p),
                 nn.Linear(h, h2),
