@@ -237,6 +237,10 @@ def main() -> int:
                              f"(default {MIN_AGREEMENT})")
     parser.add_argument("--augment", default=AUGMENT,
                         help=f"sensor augmentation passed to tactedge train (default: {AUGMENT})")
+    parser.add_argument("--day-changes", default=None, metavar="LIST",
+                        help="passed to tactedge data synth: the corpus's day-to-day changes "
+                             "(default: all four; gain,hardness,force renders the days as the "
+                             "baseline tracker hands them)")
     parser.add_argument("--new-day-seeds", default="12,13,14",
                         help="synthetic recordings (seeds the corpus never used) the bundle is "
                              "scored on: its new-day accuracy (default 12,13,14)")
@@ -261,6 +265,8 @@ def main() -> int:
     seed = str(args.seed)
     synth_args = ["data", "synth", "--out", str(data), "--per-class", str(args.per_class),
                   "--seed", seed, "--json"]
+    if args.day_changes:
+        synth_args += ["--day-changes", args.day_changes]
     train_args = ["train", "--data", str(data), "--out", str(run_dir), "--profile", args.profile,
                   "--split", "full", "--seed", seed, "--augment", args.augment,
                   "--force", "--json"]
@@ -331,7 +337,9 @@ def main() -> int:
     same_day = (meta.report.get("accuracy") or {}).get("int8")
     extra = {
         "dataset": (f"synthetic skin v{SYNTH_VERSION}: tactedge data synth --per-class "
-                    f"{args.per_class} --seed {seed} ({corpus.get('n', '?')} sweeps, "
+                    f"{args.per_class} --seed {seed}"
+                    + (f" --day-changes {args.day_changes}" if args.day_changes else "")
+                    + f" ({corpus.get('n', '?')} sweeps, "
                     f"{meta.num_classes} materials)"),
         "run_dir": "(temporary)",
         "calibration": "the training split of that corpus",

@@ -226,3 +226,23 @@ def test_a_corpus_without_day_offsets_is_recorded_as_such(tmp_path, capsys) -> N
     assert cli.main(["data", "synth", "--out", str(tmp_path / "x.tedata"),
                      "--day-changes", "offset,mood"]) == 2
     assert "give some of offset,gain,hardness,force, or 'none'" in capsys.readouterr().err
+
+
+def test_more_days_spread_the_same_touches_over_other_days() -> None:
+    from tactedge.data import synth
+
+    g = SensorGeometry()
+    plan = synthesize(2, 40, 3, g, 120)  # 4 sessions a material: one day each, days 0..3
+    assert sorted(set(plan.provenance["day"].tolist())) == [0, 1, 2, 3]
+    many = synthesize(2, 40, 3, g, 120, days=20)  # more days than sessions: 2 sweeps a day
+    day = many.provenance["day"]
+    assert sorted(set(day.tolist())) == list(range(20))
+    assert np.array_equal(np.bincount(day[many.labels == 0]), np.full(20, 2))
+    assert many.meta["days"] == 20 and "days" not in plan.meta
+    assert synth.campaign_of(many.meta)["days"] == 20
+    # the days are drawn after the touches: without day changes both are the same sweeps
+    same = [synthesize(2, 40, 3, g, 120, day_changes=(), days=n).samples for n in (4, 20)]
+    assert np.array_equal(same[0], same[1])
+    assert not np.array_equal(plan.samples, many.samples)
+    with pytest.raises(ConfigError, match="days must be an integer"):
+        synthesize(2, 40, 3, g, 120, days=0)

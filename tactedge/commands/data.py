@@ -18,7 +18,7 @@ from tactedge.data import load_dataset, save_dataset
 from tactedge.data.arrays import dataset_from_arrays
 from tactedge.data.materials import WORLD_MATERIALS
 from tactedge.data.splits import make_splits
-from tactedge.data.synth import DAY_CHANGES, synthesize
+from tactedge.data.synth import DAY_CHANGES, N_DAYS, synthesize
 from tactedge.errors import ConfigError, DatasetError, require
 from tactedge.geometry import SensorGeometry
 
@@ -73,6 +73,10 @@ def _synth_arguments(sub: Any) -> None:
                    help="what a recording day changes, of " + ",".join(DAY_CHANGES)
                         + " (default: all) or 'none'; without offset, the days read as the "
                           "runtime's baseline tracker hands them")
+    s.add_argument("--days", type=COUNT, default=N_DAYS,
+                   help=f"recording days the sweeps are spread over (default {N_DAYS}: whole "
+                        "sessions on a day; more days than sessions change days within a "
+                        "session, for training across many draws of the day)")
     s.add_argument("--json", action="store_true", help="print a JSON summary")
 
 
@@ -194,7 +198,7 @@ def _synth(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     ds = synthesize(materials=args.materials, per_class=args.per_class, seed=args.seed,
                     geometry=geometry, length=args.length, corpus=args.corpus, skin=args.skin,
-                    day_changes=args.day_changes)
+                    day_changes=args.day_changes, days=args.days)
     t1 = time.perf_counter()
     save_dataset(ds, args.out)
     summary = _summary(ds, args.out)

@@ -42,7 +42,7 @@ from tactedge.data.physics import render as _render
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
 
-__all__ = ["DAY_CHANGES", "NEW_MATERIALS", "SYNTH_VERSION", "SweepStream", "campaign_of",
+__all__ = ["DAY_CHANGES", "NEW_MATERIALS", "N_DAYS", "SYNTH_VERSION", "SweepStream", "campaign_of",
            "no_contact_level", "no_contact_levels", "skin_gain_offset", "synthesize"]
 
 # Bump whenever the generated data change; recorded in every dataset's meta.
@@ -50,7 +50,7 @@ SYNTH_VERSION = 2
 
 SWEEP_S = 2.0
 _CHUNK = 48  # sweeps rendered at once (bounds memory; results do not depend on it)
-_N_DAYS = 4
+N_DAYS = 4  # recording days of a corpus (TactMat's plan), unless asked for more
 # What a recording day changes: per-taxel offsets and gains, the materials' hardness
 # (temperature) and the force bias.
 DAY_CHANGES = ("offset", "gain", "hardness", "force")
@@ -136,7 +136,8 @@ class _Campaign:
 
 
 def _campaign(materials: int, per_class: int, seed: int, geometry: SensorGeometry,
-              length: int, corpus: str, skin: int, day_changes: tuple[str, ...]) -> _Campaign:
+              length: int, corpus: str, skin: int, day_changes: tuple[str, ...],
+              days: int = N_DAYS) -> _Campaign:
     unknown = sorted(set(day_changes) - set(DAY_CHANGES))
     if unknown:
         raise ConfigError(f"unknown day changes {unknown}; known: {list(DAY_CHANGES)}")
@@ -156,7 +157,12 @@ def _campaign(materials: int, per_class: int, seed: int, geometry: SensorGeometr
     within = np.tile(np.arange(per_class), n_mat)
     session = within // _SESSION
     n_sessions = max(1, -(-per_class // _SESSION))
-    day_idx = (session * _N_DAYS // n_sessions).astype(np.int64)
+    if not (isinstance(days, int) and not isinstance(days, bool) and 1 <= days <= 10**6):
+        raise ConfigError(f"days must be an integer within 1..1000000, got {days!r}")
+    if days <= max(n_sessions, N_DAYS):  # a recording plan: whole sessions on a day
+        day_idx = (session * days // n_sessions).astype(np.int64)
+    else:  # more days than sessions (domain randomisation): days change within a session
+        day_idx = (within * days // per_class).astype(np.int64)
     if corpus == "labelled":
         motion = np.zeros(mat_idx.size, np.int64)
     else:
@@ -165,26 +171,29 @@ def _campaign(materials: int, per_class: int, seed: int, geometry: SensorGeometr
     n_steps = int(round(length * 1.5))
     duration = n_steps / geometry.rate_hz
     p = _sweep_params(rng, bank, mat_idx, motion, duration)
-    days = _days(rng, _N_DAYS, geometry.taxels)
+    # drawn after the sweeps: another number of days gives the same touches on other days
+    drawn = _days(rng, days, geometry.taxels)
     for what in set(DAY_CHANGES) - set(day_changes):  # drawn all the same: same sweeps
-        days[what] = np.zeros_like(days[what]) if what == "offset" else np.ones_like(days[what])
+        drawn[what] = np.zeros_like(drawn[what]) if what == "offset" \
+            else np.ones_like(drawn[what])
     if not (isinstance(skin, int) and skin >= 0):
         raise ConfigError(f"skin must be a non-negative integer, got {skin!r}")
-    return _Campaign(bank, mat_idx, session, n_sessions, day_idx, motion, n_steps, p, days,
+    return _Campaign(bank, mat_idx, session, n_sessions, day_idx, motion, n_steps, p, drawn,
                      _Skin.make(geometry.taxels, skin))
 
 
 def no_contact_levels(materials: int = 36, per_class: int = 100, seed: int = 0,
                       geometry: SensorGeometry | None = None, length: int = 1000,
                       corpus: Literal["labelled", "unlabelled"] = "labelled", skin: int = 0,
-                      day_changes: tuple[str, ...] = DAY_CHANGES) -> npt.NDArray[np.float64]:
+                      day_changes: tuple[str, ...] = DAY_CHANGES, days: int = N_DAYS
+                      ) -> npt.NDArray[np.float64]:
     """``[N, T]``: per sample of ``synthesize`` with the same arguments, the level (raw
     units) its skin reads out of contact on its day: the per-taxel offset plus the day's.
     A converged baseline tracker removes ``levels - reference`` from each sample
     (``tactedge.runtime.baseline``; the reference of a model trained on a recording is
     :func:`no_contact_level` of it). Nothing is rendered: only the draws are repeated."""
     geometry = geometry or SensorGeometry()
-    c = _campaign(materials, per_class, seed, geometry, length, corpus, skin, day_changes)
+    c = _campaign(materials, per_class, seed, geometry, length, corpus, skin, day_changes, days)
     level = c.skin.offset[None, :] + c.days["offset"][c.day_idx]
     out: npt.NDArray[np.float64] = level * (geometry.adc_max / 255.0)
     return out
@@ -193,19 +202,21 @@ def no_contact_levels(materials: int = 36, per_class: int = 100, seed: int = 0,
 def no_contact_level(materials: int = 36, per_class: int = 100, seed: int = 0,
                      geometry: SensorGeometry | None = None, length: int = 1000,
                      corpus: Literal["labelled", "unlabelled"] = "labelled", skin: int = 0,
-                     day_changes: tuple[str, ...] = DAY_CHANGES) -> npt.NDArray[np.float64]:
+                     day_changes: tuple[str, ...] = DAY_CHANGES, days: int = N_DAYS
+                     ) -> npt.NDArray[np.float64]:
     """``[T]``: :func:`no_contact_levels` averaged over the samples: what a recording of
     that campaign reads between touches, and so the reference of baseline tracking for
     a model trained on it."""
     out: npt.NDArray[np.float64] = no_contact_levels(
-        materials, per_class, seed, geometry, length, corpus, skin, day_changes).mean(axis=0)
+        materials, per_class, seed, geometry, length, corpus, skin, day_changes, days
+    ).mean(axis=0)
     return out
 
 
 def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
                geometry: SensorGeometry | None = None, length: int = 1000,
                corpus: Literal["labelled", "unlabelled"] = "labelled", skin: int = 0,
-               day_changes: tuple[str, ...] = DAY_CHANGES) -> Dataset:
+               day_changes: tuple[str, ...] = DAY_CHANGES, days: int = N_DAYS) -> Dataset:
     """A synthetic dataset: ``materials × per_class`` sweeps ``[N, length, rows, cols]``.
 
     ``corpus="unlabelled"``: the pretraining corpus of another set-up — other
@@ -217,11 +228,15 @@ def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
 
     ``day_changes``: which of the day-to-day changes (:data:`DAY_CHANGES`) the days
     apply; fewer renders the same sweeps without the others, to measure what they cost.
+
+    ``days``: recording days the sweeps are spread over (:data:`N_DAYS` by default, whole
+    sessions on a day); more days than sessions change days within a session, a domain
+    randomisation of the skin and the room rather than a recording plan.
     """
     geometry = geometry or SensorGeometry()
-    c = _campaign(materials, per_class, seed, geometry, length, corpus, skin, day_changes)
+    c = _campaign(materials, per_class, seed, geometry, length, corpus, skin, day_changes, days)
     bank, mat_idx, session, day_idx, motion = c.bank, c.mat_idx, c.session, c.day_idx, c.motion
-    n_steps, p, days, the_skin = c.n_steps, c.params, c.days, c.skin
+    n_steps, p, drawn, the_skin = c.n_steps, c.params, c.days, c.skin
     n_mat, n_sessions = len(bank), c.n_sessions
     start = (n_steps - length) // 2
     out = np.empty((mat_idx.size, length, geometry.taxels),
@@ -229,7 +244,7 @@ def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
     for lo in range(0, mat_idx.size, _CHUNK):
         hi = min(mat_idx.size, lo + _CHUNK)
         part = {k: v[lo:hi] for k, v in p.items()}
-        digits = _render(part, bank, geometry, n_steps, the_skin, days, day_idx[lo:hi])
+        digits = _render(part, bank, geometry, n_steps, the_skin, drawn, day_idx[lo:hi])
         out[lo:hi] = _quantize(digits[:, start:start + length], geometry)
     labelled = corpus == "labelled"
     motions = np.array(["sweep", "press", "rotate", "speed"])
@@ -252,7 +267,8 @@ def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
               "per_class": int(per_class), "length": int(length),
               "families": [m.family for m in bank], **({"skin": skin} if skin else {}),
               **({"day_changes": list(day_changes)}
-                 if tuple(day_changes) != DAY_CHANGES else {})},
+                 if tuple(day_changes) != DAY_CHANGES else {}),
+              **({"days": int(days)} if days != N_DAYS else {})},
     )
 
 
@@ -264,7 +280,8 @@ def campaign_of(meta: dict[str, Any]) -> dict[str, Any]:
     return {"materials": int(meta["materials"]), "per_class": int(meta["per_class"]),
             "seed": int(meta["seed"]), "length": int(meta["length"]),
             "corpus": meta.get("corpus", "labelled"), "skin": int(meta.get("skin", 0)),
-            "day_changes": tuple(meta.get("day_changes", DAY_CHANGES))}
+            "day_changes": tuple(meta.get("day_changes", DAY_CHANGES)),
+            "days": int(meta.get("days", N_DAYS))}
 
 
 class SweepStream:
