@@ -6,7 +6,7 @@ shipped model in its ``--models-dir``; one client reads predictions, another sen
 (default 20) ``reload`` requests of that copy in one write and waits for the N
 replies. Prints how long the replies took and how many preparations ran, the
 reader's end-to-end latency before and during the flood, the longest gap between
-its predictions, and what the skin lost (``docs/daemon.md``, "Reloads off the
+its predictions, and what the skin lost (``docs/results/daemon.md``, "Reloads off the
 serving loop"). Run it against another source tree with ``PYTHONPATH=TREE``.
 """
 

@@ -4,7 +4,7 @@ A reload reads, validates and test-runs a bundle: 25-30 ms for the shipped model
 a 2-core Zen 5, more on a robot's smaller CPU. Done on the serving loop, that time
 stalled every client's predictions and the reading of the skin, and a burst of 20
 valid ``reload`` requests from one client stopped predictions for 1.8 s and lost
-214 frames to the skin's overflow (``docs/daemon.md``, "Reloads off the serving
+214 frames to the skin's overflow (``docs/results/daemon.md``, "Reloads off the serving
 loop"). Here the loop only decides and swaps; a short-lived thread prepares
 (:meth:`tactedge.runtime.classifier.Classifier.prepare`).
 
