@@ -48,6 +48,20 @@ def test_no_window_in_contact_is_said_and_the_gate_is_explained(
     assert s["interrupted"] is False and s["accuracy"] is None
 
 
+def test_a_skin_faster_than_the_reader_is_said_to_overflow(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # At a million times real time the simulated skin's buffer (256 reports, fewer frames
+    # than a 1000-frame window) overflows before every read: each window spans lost frames.
+    model = write_bundle(tmp_path / "tiny.onnx", make_metadata(length=1000, stride=250))
+    assert main(["demo", "--model", str(model), "--speed", "1000000", "--seconds", "2",
+                 "--material", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "every window that formed spanned frames the skin lost" in out
+    assert "its buffer overflowed" in out and "--speed max" in out
+    assert "no window was in contact" not in out
+
+
 def test_ctrl_c_exits_130_with_the_counts_so_far(tmp_path: Path) -> None:
     model = write_bundle(tmp_path / "tiny.onnx", make_metadata(length=50, stride=25))
     proc = subprocess.Popen(

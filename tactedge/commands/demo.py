@@ -111,7 +111,8 @@ def _speed(text: str) -> str:
         value = -1.0
     if not 0 < value <= 1e6:  # a finite factor: 'max' is the way to say "no limit"
         raise ConfigError(f"--speed must be a positive factor up to 1e6 or 'max', got {text!r}")
-    return f"{value:g}"
+    # plain digits: "1e+06" would put a '+' in the sim:// query, which reads as a space
+    return f"{value:.10g}"
 
 
 def _materials(requested: list[int] | None, classes: int) -> list[int]:
@@ -291,7 +292,13 @@ def _why_not_scored(s: dict[str, Any]) -> str:
         return (f"no window formed: the skin sent {s['frames']} frames, "
                 f"{s['frames_per_material']} per material at most, and a window needs "
                 f"{length} frames of one material; give a longer --seconds")
-    if s["predictions"] == 0 and s["no_contact"] == s["windows"] - s["dropped_gap"]:
+    if s["predictions"] == 0 and s["dropped_gap"] and s["lost_frames"]:
+        return (f"every window that formed spanned frames the skin lost ({s['dropped_gap']} "
+                f"dropped, {s['lost_frames']} frames lost): the simulated skin produced "
+                f"faster than the model read, and its buffer overflowed, as a real device's "
+                "does; use a lower --speed, or --speed max (as fast as the reader reads)")
+    if s["predictions"] == 0 and s["no_contact"] and \
+            s["no_contact"] == s["windows"] - s["dropped_gap"]:
         return (f"no window was in contact: the contact gate set all {s['no_contact']} aside "
                 "as 'nothing touched' (the simulated skin rests between sweeps); a longer "
                 "--seconds covers more sweeps")
