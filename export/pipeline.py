@@ -234,7 +234,7 @@ def _fp32_step(run: PreparedRun, options: ExportOptions, extremes: Any,
 # A form other than the rule's (auto_int8_form) is chosen only when its measured time is
 # this much lower: a noisy timing on a shared machine must not flip the choice.
 FORM_MARGIN = 0.05
-# The forms are timed call for call in turn (A, B, A, B, ...), and compared by the median
+# The forms are timed call for call in turn (A B, B A, A B, ...), and compared by the median
 # of the paired ratios: load from other processes that comes and goes between chunks of
 # calls falls on both forms of a pair alike, where two p50s taken chunk by chunk can
 # differ by the load alone.
@@ -298,7 +298,7 @@ def _choose_form(run: PreparedRun, options: ExportOptions, logits32: F32,
                                 + "; try another --calibration method or --precision fp32")
     one = np.ascontiguousarray(run.test_x[:1])
     times = interleaved_ms([_call(c.graph.session, one) for c in ok], options.timing_repeats,
-                           chunk=FORM_TIMING_CHUNK) if len(ok) > 1 else []
+                           chunk=FORM_TIMING_CHUNK, alternate=True) if len(ok) > 1 else []
     best, timing = pick_fastest(times, FORM_MARGIN)
     chosen = ok[best]
     timed = {c.form: t for c, t in zip(ok, timing, strict=True)}

@@ -183,20 +183,27 @@ def make_session(model: bytes | str | Path, threads: int = 1, exact_int8: bool =
 
 
 def interleaved_ms(
-    calls: list[Callable[[], object]], repeats: int, chunk: int = 10, warmup: int = 3
+    calls: list[Callable[[], object]], repeats: int, chunk: int = 10, warmup: int = 3,
+    alternate: bool = False,
 ) -> list[npt.NDArray[np.float64]]:
     """Wall times (ms) of each call, ``repeats`` each, taken round-robin in chunks, so
-    that load from other processes falls on every call alike (the machine is shared)."""
+    that load from other processes falls on every call alike (the machine is shared).
+    ``alternate``: every other round runs the calls in reverse order, so that none
+    always runs right after another (whose data then fill the caches)."""
     if repeats < 1:
         raise ConfigError(f"repeats must be >= 1, got {repeats}")
     for c in calls:
         for _ in range(warmup):
             c()
     times: list[list[float]] = [[] for _ in calls]
-    done = 0
+    done, rnd = 0, 0
     while done < repeats:
         n = min(chunk, repeats - done)
-        for i, c in enumerate(calls):
+        order = list(enumerate(calls))
+        if alternate and rnd % 2:
+            order.reverse()
+        rnd += 1
+        for i, c in order:
             for _ in range(n):
                 t0 = time.perf_counter()
                 c()

@@ -155,7 +155,7 @@ def test_the_int8_form_candidates_follow_the_band_blowup(taxels: int, tried: lis
 
     monkeypatch.setattr(pipeline, "_int8_candidate", candidate)
     monkeypatch.setattr(pipeline, "interleaved_ms",
-                        lambda calls, repeats: [np.ones(3) for _ in calls])
+                        lambda calls, repeats, **_: [np.ones(3) for _ in calls])
     run = SimpleNamespace(model=_model(taxels=taxels), test_x=np.zeros((1, 1, 60, taxels),
                                                                         np.float32))
     chosen, choice = pipeline._choose_form(run, pipeline.ExportOptions(), np.zeros((1, 4)),

@@ -350,6 +350,19 @@ def test_int8_form_is_chosen_by_measurement() -> None:
         assert all(c["ratio_to_rule"] >= 0.95 for c in passing[1:])
 
 
+def test_form_timing_alternates_which_form_runs_first() -> None:
+    from tactedge.export.report import interleaved_ms
+
+    order: list[str] = []
+    times = interleaved_ms([lambda: order.append("A"), lambda: order.append("B")], 4,
+                           chunk=1, warmup=0, alternate=True)
+    assert "".join(order) == "ABBAABBA" and [len(t) for t in times] == [4, 4]
+    order.clear()
+    interleaved_ms([lambda: order.append("A"), lambda: order.append("B")], 4, chunk=2,
+                   warmup=0)
+    assert "".join(order) == "AABBAABB"
+
+
 def test_pick_fastest_compares_call_for_call() -> None:
     rng = np.random.default_rng(0)
     load = np.where(rng.random(200) < 0.3, 4.0, 1.0)  # the machine's load, turn by turn
