@@ -288,6 +288,40 @@ def test_the_class_memory_from_a_training_file_is_computed_once(
     assert a == b
 
 
+def test_record_touches_cuts_a_tracked_bundles_shots_from_the_tracked_stream(
+        tmp_path: Path) -> None:
+    """For a bundle that tracks its baseline, the shots are the frames the runtime hands
+    the model: the raw stream through the bundle's tracker, rounded to the digit."""
+    from tactedge.runtime.baseline import track_frames
+    from tactedge.sources.replay import ReplaySource
+
+    meta = Bundle.from_bytes(default_model_path().read_bytes()).metadata
+    tracking, gate = meta.baseline_tracking, meta.contact_gate
+    assert tracking is not None and gate is not None  # the shipped model tracks
+    out, cap = tmp_path / "felt.tds", tmp_path / "felt.tecap"
+    assert main(["record", "sim://?material=3&seed=1&speed=max", "--seconds", "12",
+                 "--label", "felt", "--out", str(out), "--capture", str(cap),
+                 "--touches", "--json"]) == 0
+    ds = load_dataset(out)
+    assert ds.meta["touches"]["tracked"]["reference"] == list(tracking.reference)
+    with ReplaySource(cap, speed=None) as src:
+        batches = list(src)
+    raw = np.concatenate([b.taxels for b in batches])
+    t_dev = np.concatenate([b.t_device for b in batches])
+    assert not any(b.lost_before.any() for b in batches)  # one run: one tracker, no reset
+    tracked = np.clip(np.rint(track_frames(raw, tracking, meta.normalization,
+                                           gate.frame_threshold, meta.geometry.rate_hz)),
+                      0, meta.geometry.adc_max).astype(raw.dtype)
+    length = meta.window.length
+    starts = np.searchsorted(t_dev, ds.provenance["t_device_us"])
+    assert len(starts) >= 3
+    shots = np.asarray(ds.samples).reshape(len(starts), length, -1)
+    want = np.stack([tracked[a:a + length] for a in starts])
+    assert np.array_equal(shots, want)
+    # the simulated skin's day has its own offsets: the tracker moved, the shots are not raw
+    assert not np.array_equal(shots, np.stack([raw[a:a + length] for a in starts]))
+
+
 def test_record_touches_keeps_only_windows_in_contact(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from tactedge.preprocess import Normalizer

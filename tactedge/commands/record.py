@@ -40,8 +40,9 @@ from tactedge._signals import interrupt_status
 from tactedge.data import Dataset, save_dataset
 from tactedge.errors import ConfigError, SourceError
 from tactedge.geometry import SensorGeometry
-from tactedge.preprocess import Normalizer
+from tactedge.preprocess import BaselineTracker, Normalizer
 from tactedge.recalibrate.shots import WHOLE_WINDOW
+from tactedge.runtime.baseline import make_tracker
 from tactedge.runtime.bundle import Bundle, default_model_path
 from tactedge.runtime.cutter import WindowCutter
 from tactedge.sources import open_sensor
@@ -77,13 +78,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "is searched every --stride frames (default: a tenth of --length)")
     parser.add_argument("--model", default=None,
                         help="with --touches: the bundle whose normalizer and contact gate say "
-                             "what contact is (default: the shipped model)")
+                             "what contact is, and whose baseline tracking (if any) the frames "
+                             "go through (default: the shipped model)")
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 
 
 class _Touches:
-    """Says whether a raw window is one touch: the bundle's contact gate on every frame
-    (at least ``WHOLE_WINDOW`` of them), as ``tactedge recalibrate`` checks its shots."""
+    """Says whether a window is one touch: the bundle's contact gate on every frame
+    (at least ``WHOLE_WINDOW`` of them), as ``tactedge recalibrate`` checks its shots.
+
+    A bundle that tracks its baseline gets its frames as the runtime hands them: the
+    stream goes through the bundle's tracker (:mod:`tactedge.runtime.baseline`, fed by
+    the untouched frames between touches and reset when the skin restarts), and the
+    windows are cut from the tracked frames, rounded to the digit. The shots are then
+    what the robot's model sees, not the day's raw levels."""
 
     def __init__(self, model: str | None) -> None:
         path = Path(model) if model else default_model_path()
@@ -96,6 +104,35 @@ class _Touches:
         self.model = str(path)
         self.length = meta.window.length
         self.taxels = meta.geometry.taxels
+        self.tracking = meta.baseline_tracking
+        self._meta = meta
+        self._tracker: BaselineTracker | None = None
+        self._restarts = 0
+
+    def start(self, g: SensorGeometry) -> None:
+        """Before the first frame of a skin of geometry ``g``: a fresh tracker, if any."""
+        if self.tracking is not None:
+            self._tracker = make_tracker(self.tracking, self._meta.normalization,
+                                         self.gate.frame_threshold, g.rate_hz)
+        self._adc_max = g.adc_max
+
+    def frames(self, taxels: npt.NDArray[Any], restarts: int) -> npt.NDArray[Any]:
+        """One batch's frames as the windows are cut from them (tracked, if the bundle
+        tracks); ``restarts``: the source's count of resets and reconnects so far."""
+        if self._tracker is None:
+            return taxels
+        if restarts != self._restarts:  # a new boot of the skin: its old level is gone
+            self._restarts = restarts
+            self._tracker.reset()
+        tracked = self._tracker.push(taxels)
+        return np.clip(np.rint(tracked), 0, self._adc_max).astype(taxels.dtype)
+
+    def describe(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"model": self.model}
+        if self.tracking is not None:
+            out["tracked"] = {"reference": list(self.tracking.reference),
+                              "rounded": "to the digit"}
+        return out
 
     def __call__(self, window: npt.NDArray[Any]) -> bool:
         x = self.norm(window[None].astype(np.float32))
@@ -238,6 +275,8 @@ def _record(plan: _Plan, args: argparse.Namespace) -> int:
                               f"skin has {g.taxels}")
         cutter = WindowCutter(plan.length, plan.stride, g.taxels, first.taxels.dtype, touch)
         try:
+            if touch is not None:
+                touch.start(g)
             status, failure = _loop(src, cutter, first, args)
         except BaseException:
             _keep(journal)
@@ -251,7 +290,7 @@ def _record(plan: _Plan, args: argparse.Namespace) -> int:
         if n:
             extra: dict[str, Any] = {"counters": counters, "interrupted": interrupted}
             if touch is not None:
-                extra["touches"] = {"model": touch.model, "searched_not_kept": cutter.rejected}
+                extra["touches"] = {**touch.describe(), "searched_not_kept": cutter.rejected}
             save_dataset(_dataset(plan, cutter, g, first.taxels.dtype, extra), plan.out)
     except BaseException:
         _keep(journal)
@@ -303,13 +342,16 @@ def _loop(src: FrameSource, cutter: WindowCutter, first: Any,
     """Read until ``--seconds`` or the end of the source; the exit status of a stop, if any."""
     g = src.geometry
     batch = first
+    touch: _Touches | None = getattr(args, "touch", None)
     t0 = time.monotonic()
     shown = -1.0
     tty = sys.stderr.isatty()
     try:
         while True:
             if len(batch):
-                cutter.push(batch.taxels, batch.t_device, batch.lost_before)
+                frames = batch.taxels if touch is None else touch.frames(
+                    batch.taxels, _restarts(src))
+                cutter.push(frames, batch.t_device, batch.lost_before)
             # recording time is device time when the device runs faster than real time
             elapsed = max(time.monotonic() - t0, cutter.frames / g.rate_hz)
             finished = elapsed >= args.seconds or src.exhausted
@@ -324,6 +366,11 @@ def _loop(src: FrameSource, cutter: WindowCutter, first: Any,
         return interrupt_status(exc), None
     except SourceError as exc:  # keep what was recorded; say why it stopped
         return 0, exc
+
+
+def _restarts(src: FrameSource) -> int:
+    n = getattr(src, "restarts", None)
+    return n if isinstance(n, int) else 0
 
 
 def _keep(journal: Any) -> None:
