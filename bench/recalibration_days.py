@@ -19,6 +19,13 @@ The protocol of issue 26's goals, on the synthetic skin and the shipped model, i
 The class memory is that of the parent's training corpus (``synthesize(per_class=100,
 seed=0)``), computed once with :func:`tactedge.recalibrate.memory_from_dataset` and
 kept in ``--work``. Prints one JSON document (``--json``) or tables.
+
+A parent that tracks its baseline is scored and recalibrated on what its runtime hands
+it (``--tracked auto``, the default): every recording with the day's no-contact level
+moved to the bundle's reference, as ``tactedge record --touches`` cuts such a bundle's
+shots; ``--tracked no`` scores raw windows. ``--train-days`` and
+``--train-day-changes`` say how the parent's corpus was drawn (``data synth --days``,
+``--day-changes``), for its class memory and exemplars.
 """
 
 from __future__ import annotations
@@ -29,7 +36,7 @@ import os
 import subprocess
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +44,13 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.data import load_dataset, save_dataset
-from tactedge.data.synth import synthesize
+from tactedge.data.synth import (
+    DAY_CHANGES,
+    N_DAYS,
+    campaign_of,
+    no_contact_levels,
+    synthesize,
+)
 from tactedge.errors import RecalibrationError, ShotError
 from tactedge.machine import cpu_label
 from tactedge.recalibrate import Options, Shots, memory_from_dataset, recalibrate
@@ -54,10 +67,39 @@ MODES: dict[str, dict[str, Any]] = {
 NEW = tuple(range(36, 41))  # material-37..41: no shipped model knows them
 
 
-def _dataset(work: Path, name: str, **kw: Any) -> Any:
-    path = work / f"{name}.tds"
+@dataclass(frozen=True)
+class Setup:
+    """What every recording of the run shares: the tracker's reference when the windows
+    are scored as a tracking bundle's runtime hands them (None: raw), and how the
+    parent's training corpus was drawn (``synthesize`` keywords)."""
+
+    reference: npt.NDArray[np.float64] | None = None
+    train: dict[str, Any] = field(default_factory=lambda: {"per_class": 100, "seed": 0})
+
+
+def _path(work: Path, setup: Setup, name: str) -> Path:
+    tracked = setup.reference is not None and name != "train"
+    return work / f"{name}{'-tracked' if tracked else ''}.tds"
+
+
+def _dataset(work: Path, setup: Setup, name: str, **kw: Any) -> Any:
+    """A synthetic recording, kept in ``work``. With a reference, each window is what a
+    converged tracker hands the model: the day's no-contact level moved to the
+    reference, rounded to the digit (as ``record --touches`` cuts a tracked bundle's
+    shots; the runtime's tracker leaves 0.15 digits at the median,
+    ``bench/baseline_newday.py``)."""
+    if name == "train":
+        kw = {**kw, **setup.train}
+    path = _path(work, setup, name)
     if not path.exists():
-        save_dataset(synthesize(**kw), path)
+        ds = synthesize(**kw)
+        if setup.reference is not None and name != "train":
+            g = ds.geometry
+            shift = no_contact_levels(geometry=g, **campaign_of(ds.meta)) - setup.reference
+            raw = np.asarray(ds.samples, np.float64).reshape(len(ds), -1, g.taxels)
+            moved = np.clip(np.rint(raw - shift[:, None, :]), 0, g.adc_max)
+            ds = replace(ds, samples=moved.astype(ds.samples.dtype).reshape(ds.samples.shape))
+        save_dataset(ds, path)
     return load_dataset(path)
 
 
@@ -74,11 +116,11 @@ def _accuracy(data: bytes, shots: Any) -> float:
     return float((np.array(clf.class_names)[logits.argmax(1)] == np.array(shots.labels)).mean())
 
 
-def _memory(work: Path, parent: bytes) -> Any:
+def _memory(work: Path, setup: Setup, parent: bytes) -> Any:
     path = work / "memory.json"
     if path.exists():
         return ClassMemory.from_dict(json.loads(path.read_text()))
-    memory = memory_from_dataset(parent, _dataset(work, "train", per_class=100, seed=0))
+    memory = memory_from_dataset(parent, _dataset(work, setup, "train", per_class=100, seed=0))
     path.write_text(json.dumps(memory.to_dict()))
     return memory
 
@@ -116,32 +158,32 @@ def _run_modes(parent: bytes, shots: Any, test: Any, memory: Any, today: bool
     return rows
 
 
-def other_day(work: Path, parent: bytes, memory: Any) -> list[dict[str, Any]]:
-    shots = _shots(_dataset(work, "s11", per_class=5, seed=11), source="seed 11")
-    test = _shots(_dataset(work, "s12", per_class=10, seed=12), source="seed 12")
+def other_day(work: Path, setup: Setup, parent: bytes, memory: Any) -> list[dict[str, Any]]:
+    shots = _shots(_dataset(work, setup, "s11", per_class=5, seed=11), source="seed 11")
+    test = _shots(_dataset(work, setup, "s12", per_class=10, seed=12), source="seed 12")
     return _run_modes(parent, shots, test, memory, today=False)
 
 
-def same_day(work: Path, parent: bytes, memory: Any) -> list[dict[str, Any]]:
-    ds = _dataset(work, "s12", per_class=10, seed=12)
+def same_day(work: Path, setup: Setup, parent: bytes, memory: Any) -> list[dict[str, Any]]:
+    ds = _dataset(work, setup, "s12", per_class=10, seed=12)
     first = np.concatenate([np.flatnonzero(ds.labels == c)[:5] for c in range(36)])
     rest = np.setdiff1d(np.arange(len(ds.labels)), first)
     return _run_modes(parent, _shots(ds, first, "seed 12, day of use"), _shots(ds, rest),
                       memory, today=True)
 
 
-def add(work: Path, parent: bytes, memory: Any) -> list[dict[str, Any]]:
+def add(work: Path, setup: Setup, parent: bytes, memory: Any) -> list[dict[str, Any]]:
     """--add of the 5 new materials; beside the memory's diagonal Gaussians (what the
     bundle carries), stored exemplars: 5 real training windows of each known class (their
     features are what a bundle would store), given as that class's shots."""
 
-    rec = _dataset(work, "new21", materials=41, per_class=5, seed=21)
-    later = _dataset(work, "new22", materials=41, per_class=10, seed=22)
-    known_test = _shots(_dataset(work, "s12", per_class=10, seed=12))
+    rec = _dataset(work, setup, "new21", materials=41, per_class=5, seed=21)
+    later = _dataset(work, setup, "new22", materials=41, per_class=10, seed=22)
+    known_test = _shots(_dataset(work, setup, "s12", per_class=10, seed=12))
     pick = np.flatnonzero(np.isin(rec.labels, NEW))
     held = np.flatnonzero(np.isin(later.labels, NEW))
     shots, new_test = _shots(rec, pick, "seed 21"), _shots(later, held)
-    train = _dataset(work, "train", per_class=100, seed=0)
+    train = _dataset(work, setup, "train", per_class=100, seed=0)
     ex_idx = np.concatenate([np.flatnonzero(train.labels == c)[::20] for c in range(36)])
     ex = _shots(train, ex_idx, "exemplars")
     with_ex = Shots(np.concatenate([shots.raw, ex.raw]), shots.labels + ex.labels, "+ex")
@@ -173,10 +215,10 @@ def add(work: Path, parent: bytes, memory: Any) -> list[dict[str, Any]]:
     return rows
 
 
-def timing(work: Path, parent_path: Path) -> list[dict[str, Any]]:
+def timing(work: Path, setup: Setup, parent_path: Path) -> list[dict[str, Any]]:
     """36 × 5 through the CLI in a fresh interpreter, without and with class memory."""
-    _dataset(work, "s11", per_class=5, seed=11)
-    _dataset(work, "train", per_class=100, seed=0)
+    _dataset(work, setup, "s11", per_class=5, seed=11)
+    _dataset(work, setup, "train", per_class=100, seed=0)
     env = {**os.environ, "TACTEDGE_CACHE": str(work / "cache")}
     rows = []
     for label, extra in (("no memory", []),
@@ -189,7 +231,7 @@ def timing(work: Path, parent_path: Path) -> list[dict[str, Any]]:
             "t0 = time.perf_counter()\n"
             "from tactedge.cli import main\n"
             f"rc = main(['recalibrate', '--model', {str(parent_path)!r}, '--out', "
-            f"{str(work / 'timing.onnx')!r}, '--data', {str(work / 's11.tds')!r}, "
+            f"{str(work / 'timing.onnx')!r}, '--data', {str(_path(work, setup, 's11'))!r}, "
             f"'--force', '--json', *{extra!r}])\n"
             "print(json.dumps({'rc': rc, 'wall_s': time.perf_counter() - t0,"
             " 'cpu_s': sum(resource.getrusage(resource.RUSAGE_SELF)[:2]),"
@@ -240,23 +282,42 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default=None, help="parent bundle (default: the shipped one)")
     ap.add_argument("--only", nargs="+", choices=("other-day", "same-day", "add", "timing"),
                     default=["other-day", "same-day", "add", "timing"])
+    ap.add_argument("--tracked", choices=("auto", "yes", "no"), default="auto",
+                    help="score and recalibrate on windows as the parent's baseline tracker "
+                         "hands them (auto: when the parent tracks)")
+    ap.add_argument("--train-days", type=int, default=N_DAYS,
+                    help="the parent's corpus: synthesize(days=...) (data synth --days)")
+    ap.add_argument("--train-day-changes", default=",".join(DAY_CHANGES),
+                    help="the parent's corpus: data synth --day-changes")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     work = Path(args.work)
-    work.mkdir(parents=True, exist_ok=True)
     parent_path = Path(args.model) if args.model else default_model_path()
     parent = parent_path.read_bytes()
-    result: dict[str, Any] = {"cpu": cpu_label(), "parent": str(parent_path)}
+    tracking = Bundle.from_bytes(parent).metadata.baseline_tracking
+    if args.tracked == "yes" and tracking is None:
+        raise SystemExit(f"--tracked yes: {parent_path} does not track its baseline")
+    tracked = tracking is not None and args.tracked != "no"
+    changes = tuple(c for c in args.train_day_changes.split(",") if c and c != "none")
+    setup = Setup(np.asarray(tracking.reference, np.float64) if tracked and tracking else None,
+                  {"per_class": 100, "seed": 0, "days": args.train_days,
+                   "day_changes": changes})
+    # one folder per corpus and scoring road: their recordings and memories differ
+    work = work / (f"train-d{args.train_days}-{'-'.join(changes) or 'none'}"
+                   + ("-tracked" if tracked else ""))
+    work.mkdir(parents=True, exist_ok=True)
+    result: dict[str, Any] = {"cpu": cpu_label(), "parent": str(parent_path),
+                              "tracked": tracked, "train": setup.train}
     if {"other-day", "same-day", "add"} & set(args.only):
-        memory = _memory(work, parent)
+        memory = _memory(work, setup, parent)
     if "other-day" in args.only:
-        result["other_day"] = other_day(work, parent, memory)
+        result["other_day"] = other_day(work, setup, parent, memory)
     if "same-day" in args.only:
-        result["same_day"] = same_day(work, parent, memory)
+        result["same_day"] = same_day(work, setup, parent, memory)
     if "add" in args.only:
-        result["add"] = add(work, parent, memory)
+        result["add"] = add(work, setup, parent, memory)
     if "timing" in args.only:
-        result["timing"] = timing(work, parent_path)
+        result["timing"] = timing(work, setup, parent_path)
     print(json.dumps(result, indent=2) if args.json else tables(result))
     return 0
 
