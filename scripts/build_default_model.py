@@ -8,8 +8,8 @@
 Only the project's own commands are used, in order:
 
 1. ``tactedge data synth``  — the labelled synthetic-skin corpus (36 materials);
-2. ``tactedge train``       — supervised TacNet-II on the study's fixed test split, every
-   batch through a random sensor day (``--augment``, ``tactedge/train/augment.py``);
+2. ``tactedge train``       — supervised TacNet-II on the study's fixed test split (with
+   ``--augment``, every batch through a random sensor day: ``tactedge/train/augment.py``);
 3. ``tactedge export``      — fp32 → calibrated static int8, parity-verified, with the
    runtime's baseline tracking (``--baseline track``) and the class memory stored
    compactly (``--memory-encoding compact``: the exact one passes the 2 MB cap);
@@ -46,12 +46,11 @@ MIN_SIM_ACCURACY_VS_CHANCE = 4.0
 CALIBRATIONS = ("minmax", "entropy", "percentile")
 # What the provenance completion adds to the exported bundle, at most.
 PROVENANCE_ROOM = 8_000
-# The sensor augmentation a rebuild trains with: about one recording day of the synthetic
-# skin (offset 2.5 digits, gain 0.04, force and hardness 0.04 and 0.03), the offset a little
-# wider so that it covers both an untracked day and the tracker's residual (median 0.15,
-# p90 0.4 digits). Not yet chosen on held-out days; the `day` scale, twice the skin's,
-# reached 55.6 % same-day in 6 epochs (docs/results/default-model.md).
-AUGMENT = "offset=3,gain=0.04,force=0.05,speed=0.03,dropout=0.01"
+# The sensor augmentation a rebuild trains with: none, the shipped model's recipe. One day's
+# strengths (offset=3,gain=0.04,force=0.05,speed=0.03,dropout=0.01) narrowed the same-day /
+# new-day gap but scored lower on every kind of day in the cpu profile's 25-35 epochs
+# (docs/results/default-model.md); --augment passes others.
+AUGMENT = "none"
 
 
 def _tactedge(*args: str, may_fail: bool = False) -> dict[str, Any] | None:
