@@ -230,8 +230,9 @@ def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
     apply; fewer renders the same sweeps without the others, to measure what they cost.
 
     ``days``: recording days the sweeps are spread over (:data:`N_DAYS` by default, whole
-    sessions on a day); more days than sessions change days within a session, a domain
-    randomisation of the skin and the room rather than a recording plan.
+    sessions on a day); more days than sessions (and than :data:`N_DAYS`) change days
+    within a session, a domain randomisation of the skin and the room rather than a
+    recording plan.
     """
     geometry = geometry or SensorGeometry()
     c = _campaign(materials, per_class, seed, geometry, length, corpus, skin, day_changes, days)
