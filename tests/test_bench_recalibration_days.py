@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -13,7 +14,7 @@ from tactedge.geometry import SensorGeometry
 
 def test_a_tracked_recording_reads_at_the_reference(tmp_path: Path) -> None:
     g = SensorGeometry()
-    kw = {"materials": 3, "per_class": 12, "seed": 5, "length": 120}
+    kw: dict[str, Any] = {"materials": 3, "per_class": 12, "seed": 5, "length": 120}
     # the reference of a model trained without day offsets: the skin's own offsets
     ref = synth.no_contact_level(geometry=g, day_changes=(), **kw)
     tracked = _dataset(tmp_path, Setup(reference=ref), "s5", **kw)
