@@ -10,6 +10,7 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -173,6 +174,30 @@ def test_interactive_capture_waits_for_contact_and_redoes_bad_touches() -> None:
     assert shots.raw.shape == (2, 20, 16) and cap.redone == 1
     assert shots.raw[0].mean() > 120 and shots.raw[1].mean() > 120
     assert any("saturated" in s for s in said)
+
+
+def test_interactive_capture_of_a_tracking_bundle_sees_the_tracked_frames() -> None:
+    """The skin idles 10 digits above the bundle's reference: once its tracker has
+    followed the idle frames, the touches come out 10 digits lower than they were read."""
+    from tactedge.frame import FrameBatch
+    from tactedge.runtime.contact import ContactGate
+
+    gate = ContactGate(frame_threshold=0.0, min_fraction=0.95).to_dict()
+    fast = {"mode": "track", "reference": [20.0] * 16, "rate_digits_per_s": 200.0,
+            "tau_s": 0.05}
+
+    def capture(baseline: dict[str, Any] | None) -> np.ndarray:
+        meta = make_metadata(dim=8, contact=gate, baseline=baseline)
+        rng = np.random.default_rng(0)
+        stream = [np.full((750, 16), 30, np.uint8),  # a second of idle skin, at 30
+                  np.clip(150 + rng.normal(0, 3, (40, 16)), 0, 255).astype(np.uint8)]
+        batches = [FrameBatch(seq=np.arange(len(b), dtype=np.int64),
+                              t_device=np.arange(len(b), dtype=np.int64), t_host=np.zeros(len(b)),
+                              taxels=b, lost_before=np.zeros(len(b), np.int64)) for b in stream]
+        return Capture(meta, batches, say=lambda _: None, ask=None).collect(["oak"], 1).raw[0]
+
+    raw, tracked = capture(None).astype(float), capture(fast).astype(float)
+    assert abs((raw - tracked).mean() - 10.0) < 0.6
 
 
 def _torch_free_script(tmp_path: Path, out: Path, data: Path, parent: Path) -> str:

@@ -22,6 +22,7 @@ from tactedge.errors import ShotError
 from tactedge.frame import FrameBatch
 from tactedge.preprocess import Normalizer
 from tactedge.recalibrate.shots import Shots, problems
+from tactedge.runtime.baseline import make_tracker
 from tactedge.runtime.cutter import WindowCutter
 from tactedge.runtime.metadata import BundleMetadata
 
@@ -44,6 +45,13 @@ class Capture:
         self._norm = Normalizer.from_dict(self.meta.normalization)
         self._frames: Iterator[FrameBatch] = iter(self.source)
         self.redone = 0
+        # A bundle that tracks its baseline is shown its frames as its runtime hands them
+        # (every frame read goes through the tracker, the idle ones between touches too),
+        # as ``tactedge record --touches`` cuts its shots.
+        tracking, gate = self.meta.baseline_tracking, self.meta.contact_gate
+        self._tracker = None if tracking is None or gate is None else make_tracker(
+            tracking, self.meta.normalization, gate.frame_threshold,
+            self.meta.geometry.rate_hz)
 
     def _in_contact(self, window: npt.NDArray[Any]) -> bool:
         """Every frame of a raw window in contact (the bundle's gate; no gate: any window)."""
@@ -64,7 +72,10 @@ class Capture:
                 batch = next(self._frames)
             except StopIteration:
                 raise ShotError("the source ended before a touch was recorded") from None
-            if len(batch) and cutter.push(batch.taxels, batch.t_device, batch.lost_before):
+            if not len(batch):
+                continue
+            frames = batch.taxels if self._tracker is None else self._tracker.push(batch.taxels)
+            if cutter.push(frames, batch.t_device, batch.lost_before):
                 return cutter.windows[0]
         raise ShotError(f"no steady contact within {self.timeout_s:g} s")
 
