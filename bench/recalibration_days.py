@@ -6,8 +6,9 @@ The protocol of issue 26's goals, on the synthetic skin and the shipped model, i
   (``synthesize(per_class=5, seed=11)``), scored on a third recording (seed 12, 10
   each) in every mode — fresh, ``--replace``, ``--drift auto``, ``--drift auto
   --drift-only`` — against the parent on the same windows;
-* ``same-day``: the shots recorded on the day of use (seed 12: 5 shots of each
-  material, the other 5 scored), the same modes (the drift refits ``--drift-today``);
+* ``same-day``: the shots recorded on the day of use (seed 12, or ``--day-of-use
+  SEED``: 5 shots of each material, the other 5 scored), the same modes (the drift
+  refits ``--drift-today``);
 * ``add``: 5 materials the parent never saw (``material-37..41``), 5 shots each
   from a recording of other days than the parent's training (seed 21); the new ones
   scored on yet another recording (seed 22, 10 each), the known 36 on seed 12;
@@ -75,6 +76,7 @@ class Setup:
 
     reference: npt.NDArray[np.float64] | None = None
     train: dict[str, Any] = field(default_factory=lambda: {"per_class": 100, "seed": 0})
+    day_of_use: int = 12  # the same-day protocol's recording (its seed)
 
 
 def _path(work: Path, setup: Setup, name: str) -> Path:
@@ -165,10 +167,11 @@ def other_day(work: Path, setup: Setup, parent: bytes, memory: Any) -> list[dict
 
 
 def same_day(work: Path, setup: Setup, parent: bytes, memory: Any) -> list[dict[str, Any]]:
-    ds = _dataset(work, setup, "s12", per_class=10, seed=12)
+    seed = setup.day_of_use
+    ds = _dataset(work, setup, f"s{seed}", per_class=10, seed=seed)
     first = np.concatenate([np.flatnonzero(ds.labels == c)[:5] for c in range(36)])
     rest = np.setdiff1d(np.arange(len(ds.labels)), first)
-    return _run_modes(parent, _shots(ds, first, "seed 12, day of use"), _shots(ds, rest),
+    return _run_modes(parent, _shots(ds, first, f"seed {seed}, day of use"), _shots(ds, rest),
                       memory, today=True)
 
 
@@ -249,7 +252,8 @@ def timing(work: Path, setup: Setup, parent_path: Path) -> list[dict[str, Any]]:
 def tables(result: dict[str, Any]) -> str:
     lines = [f"CPU: {result['cpu']}"]
     for key, title in (("other_day", "36 known, 5 shots of other days, scored on seed 12"),
-                       ("same_day", "36 known, 5 shots of the day of use, scored that day")):
+                       ("same_day", f"36 known, 5 shots of the day of use (seed "
+                                    f"{result.get('day_of_use', 12)}), scored that day")):
         if key not in result:
             continue
         lines += ["", title, "| mode | accuracy | parent | vs parent | s |",
@@ -289,6 +293,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="the parent's corpus: synthesize(days=...) (data synth --days)")
     ap.add_argument("--train-day-changes", default=",".join(DAY_CHANGES),
                     help="the parent's corpus: data synth --day-changes")
+    ap.add_argument("--day-of-use", type=int, default=12, metavar="SEED",
+                    help="the same-day protocol's recording (data synth --seed; 13 is a "
+                         "harder day for the shipped model than 12)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     work = Path(args.work)
@@ -301,13 +308,14 @@ def main(argv: list[str] | None = None) -> int:
     changes = tuple(c for c in args.train_day_changes.split(",") if c and c != "none")
     setup = Setup(np.asarray(tracking.reference, np.float64) if tracked and tracking else None,
                   {"per_class": 100, "seed": 0, "days": args.train_days,
-                   "day_changes": changes})
+                   "day_changes": changes}, args.day_of_use)
     # one folder per corpus and scoring road: their recordings and memories differ
     work = work / (f"train-d{args.train_days}-{'-'.join(changes) or 'none'}"
                    + ("-tracked" if tracked else ""))
     work.mkdir(parents=True, exist_ok=True)
     result: dict[str, Any] = {"cpu": cpu_label(), "parent": str(parent_path),
-                              "tracked": tracked, "train": setup.train}
+                              "tracked": tracked, "train": setup.train,
+                              "day_of_use": args.day_of_use}
     if {"other-day", "same-day", "add"} & set(args.only):
         memory = _memory(work, setup, parent)
     if "other-day" in args.only:

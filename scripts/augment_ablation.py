@@ -8,7 +8,9 @@ ingredient off) and every seed, ``tactedge train --hold-out day`` on one corpus
 (``tactedge data synth --seed 0``): the run's test accuracy is on a held-out day
 of that corpus (the days it validates and tests on are never trained on), and
 ``tactedge eval RUN --data NEW.tds`` scores it on a recording it never saw
-(``data synth --seed 12``: other days of the same skin). Only the project's own
+(``data synth --seed 12``: other days of the same skin), twice: as recorded, and
+rendered without its day offsets (``--day-changes gain,hardness,force``), which is
+what the runtime's converged baseline tracker hands the model. Only the project's own
 commands are used; each run lands in ``OUT/CONFIG-sSEED`` and is reused if its
 ``config.json`` is there, so the script can be stopped and started again. Prints
 a table (mean ± std over seeds) and writes ``OUT/ablation.json``.
@@ -66,17 +68,23 @@ def main() -> int:
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     corpus, new = args.out / "corpus.tds", args.out / f"new-{args.new_day_seed}.tds"
+    tracked = args.out / f"new-{args.new_day_seed}-tracked.tds"
     if not corpus.exists():
         _tactedge("data", "synth", "--out", str(corpus), "--per-class", str(args.per_class),
                   "--seed", "0", "--json")
     if not new.exists():
         _tactedge("data", "synth", "--out", str(new), "--per-class", "10",
                   "--seed", str(args.new_day_seed), "--json")
+    if not tracked.exists():
+        _tactedge("data", "synth", "--out", str(tracked), "--per-class", "10",
+                  "--seed", str(args.new_day_seed), "--day-changes", "gain,hardness,force",
+                  "--json")
     seeds = [int(s) for s in args.seeds.split(",") if s]
     rows: dict[str, dict[str, list[float]]] = {}
     for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
         spec = CONFIGS[name]
-        row = rows.setdefault(name, {"held_out_day": [], "new_recording": [], "val": []})
+        row = rows.setdefault(name, {"held_out_day": [], "new_recording": [], "tracked": [],
+                                     "val": []})
         for seed in seeds:
             run = args.out / f"{name.replace(' ', '')}-s{seed}"
             if not (run / "config.json").is_file():
@@ -90,14 +98,17 @@ def main() -> int:
                 row["val"].append(float(cfg["metrics"]["val_accuracy"]))
             scored = _tactedge("eval", str(run), "--data", str(new), "--json")
             row["new_recording"].append(float(scored["accuracy"]))
+            scored = _tactedge("eval", str(run), "--data", str(tracked), "--json")
+            row["tracked"].append(float(scored["accuracy"]))
             (args.out / "ablation.json").write_text(json.dumps(
                 {"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=2))
     print(f"| augmentation | held-out day (val day) | held-out day (test day) | "
-          f"new recording (seed {args.new_day_seed}) | seeds |")
-    print("|---|---|---|---|---|")
+          f"new recording (seed {args.new_day_seed}) | the same, offsets removed | seeds |")
+    print("|---|---|---|---|---|---|")
     for name, row in rows.items():
         print(f"| {name} | {_stat(row['val'])} | {_stat(row['held_out_day'])} | "
-              f"{_stat(row['new_recording'])} | {len(row['held_out_day'])} |")
+              f"{_stat(row['new_recording'])} | {_stat(row['tracked'])} | "
+              f"{len(row['held_out_day'])} |")
     return 0
 
 
