@@ -56,6 +56,18 @@ def test_linear_and_cosine_logits_match_their_formulas() -> None:
     assert np.allclose(cos.logits(e), 7.0 * un @ cos.weight.T + cos.bias, atol=1e-4)
 
 
+@pytest.mark.parametrize("kind", ["linear", "cosine"])
+def test_logits_into_gives_the_same_numbers_in_the_given_buffers(kind: str) -> None:
+    """The live stream's bound call computes a head's logits in place: bit for bit
+    what :meth:`Head.logits` gives, in the buffers it was handed."""
+    h = _head(k=5, d=4, kind=kind)
+    e = np.random.default_rng(3).normal(0, 3, (1, 4)).astype(np.float32)
+    scratch, out = np.empty((1, 4), np.float32), np.full((1, 5), np.nan, np.float32)
+    got = h.logits_into(e, scratch, out)
+    assert got is out
+    assert np.array_equal(out, h.logits(e))
+
+
 @pytest.mark.parametrize(
     "change, match",
     [

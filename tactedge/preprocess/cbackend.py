@@ -150,6 +150,11 @@ class BaselineTracker(_baseline_ref.BaselineTracker):
                "the tracker push")
         return out
 
+# Most windows one push keeps buffers for (``Windower(reuse=True)``): a live stream
+# completes one or two a read.
+REUSE_MAX = 8
+
+
 class Windower(_ref.Windower):
     __doc__ = _ref.Windower.__doc__
 
@@ -162,9 +167,10 @@ class Windower(_ref.Windower):
         *,
         frame_threshold: float | None = None,
         tracker: Any = None,
+        reuse: bool = False,
     ) -> None:
         super().__init__(length, stride, taxels, normalizer, frame_threshold=frame_threshold,
-                         tracker=tracker)
+                         tracker=tracker, reuse=reuse)
         L, T = self.length, self.taxels
         try:
             self._ring = np.zeros(2 * L * T, dtype=np.float32)
@@ -249,12 +255,15 @@ class Windower(_ref.Windower):
             if rc < 0:
                 _check(rc, "the push")
             return self._none
-        data = np.empty((m, self.length, self.taxels), dtype=np.float32)
-        end = np.empty(m, dtype=np.int64)
-        spans = np.empty(m, dtype=np.bool_)
         # with a normalizer in numpy, the count must be taken after it: below
         fused = self._thr_on and (self.normalizer is None or self._norm_c != ffi.NULL)
-        above = np.empty(m, dtype=np.int64) if fused else None
+        if self.reuse:
+            data, end, spans, above = self._reused(m, fused)
+        else:
+            data = np.empty((m, self.length, self.taxels), dtype=np.float32)
+            end = np.empty(m, dtype=np.int64)
+            spans = np.empty(m, dtype=np.bool_)
+            above = np.empty(m, dtype=np.int64) if fused else None
         c = self._counts
         c.nonfinite = c.saturated = 0
         rc = lib.te_windower_push_tracked(
@@ -277,6 +286,22 @@ class Windower(_ref.Windower):
         if self._thr_on and above is None:
             above = frames_above(data, cast(float, self._frame_threshold))
         return Windows(data, end, spans, above)
+
+    def _reused(self, m: int, counted: bool) -> tuple[F32, Any, Any, Any]:
+        """The windower's own output buffers for ``m`` windows, grown to the most windows
+        a push has completed; a backlog of more than ``REUSE_MAX`` (a read after a stall)
+        gets buffers of its own instead, so that one stall does not hold memory for good."""
+        bufs = self._bufs
+        if bufs is None or bufs[1].shape[0] < m:
+            fresh = (np.empty((m, self.length, self.taxels), np.float32), np.empty(m, np.int64),
+                     np.empty(m, np.bool_), np.empty(m, np.int64))
+            if m > REUSE_MAX:
+                return fresh[0], fresh[1], fresh[2], fresh[3] if counted else None
+            bufs = self._bufs = fresh
+        if bufs[1].shape[0] == m:
+            return bufs[0], bufs[1], bufs[2], bufs[3] if counted else None
+        return bufs[0][:m], bufs[1][:m], bufs[2][:m], bufs[3][:m] if counted else None
+
 
 def softmax_argmax(logits: object, *, inplace: bool = False) -> tuple[F32, list[int]]:
     z = logits

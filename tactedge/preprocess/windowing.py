@@ -56,7 +56,10 @@ class Windower:
     contact gate's statistic, fused into the same pass in the C backend. With
     ``tracker=`` (a :class:`~tactedge.preprocess.BaselineTracker`), every frame
     enters the ring minus its drift: windows are of the tracked frames (the C
-    backend fuses the tracker into the ring write).
+    backend fuses the tracker into the ring write). With ``reuse=True`` a push may hand
+    back the windower's own buffers, which the next push overwrites: for a caller that is
+    done with each push's windows before the next (the live stream), so that the
+    per-window path allocates no buffer (the C backend reuses; this twin allocates).
     """
 
     def __init__(
@@ -68,6 +71,7 @@ class Windower:
         *,
         frame_threshold: float | None = None,
         tracker: Any = None,
+        reuse: bool = False,
     ) -> None:
         self.length = positive_int("window length", length)
         self.stride = positive_int("window stride", stride)
@@ -90,6 +94,8 @@ class Windower:
             raise ConfigError(f"tracker must be a BaselineTracker of {self.taxels} taxels")
         # Frames go through the tracker before the ring (tactedge.preprocess.baseline_reference).
         self.tracker = tracker
+        self.reuse = bool(reuse)
+        self._bufs: tuple[F32, I64, NDArray[np.bool_], I64] | None = None
         self._count = 0
         self._last_gap = 0
         self._hist: F32 = np.empty((0, self.taxels), dtype=np.float32)

@@ -152,6 +152,20 @@ class Head:
         out: F32 = (u @ self.weight.T + self.bias).astype(np.float32, copy=False)
         return out
 
+    def logits_into(self, embedding: F32, scratch: F32, out: F32) -> F32:
+        """:meth:`logits` of a float32 ``embedding [N, D]`` written into ``out [N, K]``,
+        with ``scratch [N, D]`` for ``u``: the same operations in the same order (the same
+        numbers), without a buffer of its own (the live stream's bound call)."""
+        u = np.subtract(embedding, self.mean, out=scratch)
+        np.divide(u, self.scale, out=u)
+        if self.kind == "cosine":
+            norm = np.sqrt(np.einsum("nd,nd->n", u, u))[:, None]
+            np.multiply(u, np.float32(self.temperature) / np.maximum(norm, np.float32(_EPS)),
+                        out=u)
+        np.matmul(u, self.weight.T, out=out)
+        out += self.bias
+        return out
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "kind": self.kind,

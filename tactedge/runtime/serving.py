@@ -7,17 +7,20 @@ swapped whole on reload, so a reader never mixes two versions.
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
 
-from tactedge.errors import BundleCorruptError, ConfigError, PreprocessError
+from tactedge.errors import BundleCorruptError, BundleError, ConfigError, PreprocessError
 from tactedge.preprocess import Normalizer
 from tactedge.runtime.bundle import MAX_BATCH, Bundle
 from tactedge.runtime.contact import ContactGate
+from tactedge.runtime.metadata import INPUT_NAME, OUTPUT_NAMES
+from tactedge.runtime.sessions import first_line
 
-__all__ = ["CHUNK", "PreparedModel", "Serving", "gate_threshold", "infer", "serve"]
+__all__ = ["CHUNK", "BoundCall", "PreparedModel", "Serving", "gate_threshold", "infer", "serve"]
 
 # Largest batch handed to onnxruntime at once: bounds memory on the robot (bundle.py).
 CHUNK = MAX_BATCH
@@ -77,3 +80,50 @@ def infer(serving: Serving, x: F32) -> tuple[F32, F32]:
 
 def gate_threshold(serving: Serving) -> float | None:
     return None if serving.gate is None else serving.gate.frame_threshold
+
+
+class BoundCall:
+    """One stream's call of one model on one window at a time, into buffers it owns: the
+    session's input and outputs are bound once (onnxruntime's I/O binding) and a head's
+    logits computed in place, so that a window classified allocates no buffer. Results
+    are overwritten by the next call: the caller takes what it keeps before then. Not
+    shared between threads (one per stream)."""
+
+    def __init__(self, serving: Serving) -> None:
+        meta = serving.bundle.metadata
+        session = serving.bundle.session
+        head = meta.head_model
+        names = list(OUTPUT_NAMES)
+        if head is not None and head.input == "hidden":
+            names.append(head.tensor)
+        shapes = {o.name: o.shape for o in session.get_outputs()}
+        self.serving = serving
+        self.window = np.zeros((1, 1, meta.window.length, meta.geometry.taxels), np.float32)
+        self._outs = [np.empty((1, *_fixed(shapes[n][1:], n)), np.float32) for n in names]
+        self._io = session.io_binding()
+        self._io.bind_cpu_input(INPUT_NAME, self.window)
+        for name, buf in zip(names, self._outs, strict=True):
+            self._io.bind_output(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
+        self._head = head
+        if head is not None:
+            self._scratch = np.empty_like(self._outs[-1])
+            self._logits = np.empty((1, head.weight.shape[0]), np.float32)
+        self._run = session.run_with_iobinding
+
+    def __call__(self, x: F32) -> F32:
+        """``x [1, L, T]`` normalized → logits ``[1, K]`` (this call's own buffer)."""
+        np.copyto(self.window[0, 0], x[0])
+        try:
+            self._run(self._io)
+        except Exception as exc:
+            raise BundleError(f"inference failed: {first_line(exc)}") from exc
+        if self._head is None:
+            return self._outs[0]
+        return self._head.logits_into(self._outs[-1], self._scratch, self._logits)
+
+
+def _fixed(dims: Sequence[object], name: str) -> tuple[int, ...]:
+    out = tuple(d for d in dims if isinstance(d, int) and d > 0)
+    if len(out) != len(dims):
+        raise BundleCorruptError(f"the graph's output {name!r} has no fixed size: {dims}")
+    return out

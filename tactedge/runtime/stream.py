@@ -30,7 +30,7 @@ from tactedge.runtime.bundle import Bundle
 from tactedge.runtime.cutter import gap_runs
 from tactedge.runtime.metadata import BundleMetadata
 from tactedge.runtime.prediction import NO_PROBS, Prediction, StreamStats
-from tactedge.runtime.serving import Serving, gate_threshold, infer
+from tactedge.runtime.serving import BoundCall, Serving, gate_threshold, infer
 
 __all__ = ["PredictionStream"]
 
@@ -80,6 +80,7 @@ class PredictionStream(Iterator[Prediction]):
         self._resets_seen = self._source_resets() if self._tracker is not None else 0
         self._reset_pending = False
         self._softmax = softmax_argmax
+        self._bound: BoundCall | None = None  # one window at a time, into buffers kept
         self._windower = self._make_windower(self._serving.bundle.metadata)
         self._gen = self._run()
 
@@ -133,8 +134,10 @@ class PredictionStream(Iterator[Prediction]):
         # normalized in their own numpy buffer, with no extra pass or copy.
         self._norm = Normalizer.from_dict(meta.normalization)
         stride = self._stride or meta.window.stride
+        # reuse: each push's windows are classified before the next push
         return Windower(meta.window.length, stride, meta.geometry.taxels, normalizer=self._norm,
-                        frame_threshold=gate_threshold(self._serving), tracker=self._tracker)
+                        frame_threshold=gate_threshold(self._serving), tracker=self._tracker,
+                        reuse=True)
 
     def _source_resets(self) -> int:
         """Device resets and reconnects the source has counted (a new boot of the skin,
@@ -274,19 +277,35 @@ class PredictionStream(Iterator[Prediction]):
         one softmax pass (C) and a Prediction each."""
         t_device, seqs, t_host = batch.t_device, batch.seq, batch.t_host
         times = [(t_device.item(j), seqs.item(j), t_host.item(j)) for j in last]
+        bound = self._bound_call(serving) if len(last) == 1 else None
         t0 = time.perf_counter()
-        logits, _ = infer(serving, data)  # already normalized by the fused Windower
+        # already normalized by the fused Windower
+        logits = infer(serving, data)[0] if bound is None else bound(data)
         infer_ms = (time.perf_counter() - t0) * 1e3  # the model's own time, nothing else
         probs, best = self._softmax(logits, inplace=True)
         now = time.monotonic()
         names = serving.bundle.metadata.class_names
         digest = serving.bundle.digest
+        if bound is not None:  # the bound buffer is the next window's: the prediction's own
+            (k,), (te, sq, th) = best, times[0]
+            return [Prediction(names[k], k, probs.item(0, k), probs[0].copy(), te,
+                               (now - th) * 1e3, infer_ms, sq, digest)]
         out = [
             Prediction(names[k], k, probs.item(i, k), probs[i], te, (now - th) * 1e3, infer_ms,
                        sq, digest)
             for i, (k, (te, sq, th)) in enumerate(zip(best, times, strict=True))
         ]
         return out
+
+    def _bound_call(self, serving: Serving) -> BoundCall | None:
+        """This stream's bound one-window call of ``serving`` (made on first use and after
+        a reload); None for a graph whose batch is fixed at more than one."""
+        bound = self._bound
+        if bound is None or bound.serving is not serving:
+            if serving.fixed_batch not in (None, 1):
+                return None
+            bound = self._bound = BoundCall(serving)
+        return bound
 
 
 def _triage(serving: Serving, win: Windows, windower: Any, stats: StreamStats,
