@@ -13,6 +13,7 @@ import pytest
 
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
+from tactedge.runtime import stream as stream_module
 from tactedge.runtime.bundle import Bundle, default_model_path
 from tactedge.runtime.classifier import Classifier
 from tactedge.runtime.stream import PredictionStream
@@ -100,7 +101,7 @@ def test_the_measurement_sees_a_window_sized_buffer(shipped: Classifier,
     window_bytes = meta.window.length * meta.geometry.taxels * 4
     warm = meta.window.length // meta.window.stride + 3
     stream = _stream(shipped, warm, 10)
-    monkeypatch.setattr(stream, "_bound_call", lambda serving: None)
+    monkeypatch.setattr(stream_module, "_bound_for", lambda bound, serving: None)
     stream._windower.reuse = False
     peaks, classified = _peaks(stream, 10)
     assert classified == 10

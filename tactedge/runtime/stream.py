@@ -277,7 +277,9 @@ class PredictionStream(Iterator[Prediction]):
         one softmax pass (C) and a Prediction each."""
         t_device, seqs, t_host = batch.t_device, batch.seq, batch.t_host
         times = [(t_device.item(j), seqs.item(j), t_host.item(j)) for j in last]
-        bound = self._bound_call(serving) if len(last) == 1 else None
+        bound = None
+        if len(last) == 1:
+            bound = self._bound = _bound_for(self._bound, serving)
         t0 = time.perf_counter()
         # already normalized by the fused Windower
         logits = infer(serving, data)[0] if bound is None else bound(data)
@@ -297,15 +299,13 @@ class PredictionStream(Iterator[Prediction]):
         ]
         return out
 
-    def _bound_call(self, serving: Serving) -> BoundCall | None:
-        """This stream's bound one-window call of ``serving`` (made on first use and after
-        a reload); None for a graph whose batch is fixed at more than one."""
-        bound = self._bound
-        if bound is None or bound.serving is not serving:
-            if serving.fixed_batch not in (None, 1):
-                return None
-            bound = self._bound = BoundCall(serving)
+
+def _bound_for(bound: BoundCall | None, serving: Serving) -> BoundCall | None:
+    """A stream's bound one-window call of ``serving``: ``bound`` while it is of that model,
+    else a new one (first use, a reload); None for a graph whose batch is fixed above one."""
+    if bound is not None and bound.serving is serving:
         return bound
+    return BoundCall(serving) if serving.fixed_batch in (None, 1) else None
 
 
 def _triage(serving: Serving, win: Windows, windower: Any, stats: StreamStats,
