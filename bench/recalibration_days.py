@@ -11,7 +11,9 @@ The protocol of issue 26's goals, on the synthetic skin and the shipped model, i
   refits ``--drift-today``);
 * ``add``: 5 materials the parent never saw (``material-37..41``), 5 shots each
   from a recording of other days than the parent's training (seed 21); the new ones
-  scored on yet another recording (seed 22, 10 each), the known 36 on seed 12;
+  scored on yet another recording (seed 22, 10 each), the known 36 on seed 12; repeated
+  on ``--add-pairs`` pairs of recordings (21/22, 23/24, ...: one pair's 50 windows
+  swing the new classes' figure by 20 pp) and summed up over them;
   the report's own estimate of the known classes' loss beside what was measured;
 * ``timing``: 36 × 5 through the CLI in a fresh interpreter (robot-side install:
   torch and onnx are reported if imported), without and with class memory (the
@@ -24,7 +26,8 @@ kept in ``--work``. Prints one JSON document (``--json``) or tables.
 A parent that tracks its baseline is scored and recalibrated on what its runtime hands
 it (``--tracked auto``, the default): every recording with the day's no-contact level
 moved to the bundle's reference, as ``tactedge record --touches`` cuts such a bundle's
-shots; ``--tracked no`` scores raw windows. ``--train-days`` and
+shots, the parent's training corpus too (its class memory and exemplars are of the windows
+the runtime hands the model); ``--tracked no`` scores raw windows. ``--train-days`` and
 ``--train-day-changes`` say how the parent's corpus was drawn (``data synth --days``,
 ``--day-changes``), for its class memory and exemplars.
 """
@@ -77,10 +80,11 @@ class Setup:
     reference: npt.NDArray[np.float64] | None = None
     train: dict[str, Any] = field(default_factory=lambda: {"per_class": 100, "seed": 0})
     day_of_use: int = 12  # the same-day protocol's recording (its seed)
+    add_pairs: int = 5  # --add: recordings of shots and of new windows (seeds 21/22, 23/24, ..)
 
 
 def _path(work: Path, setup: Setup, name: str) -> Path:
-    tracked = setup.reference is not None and name != "train"
+    tracked = setup.reference is not None
     return work / f"{name}{'-tracked' if tracked else ''}.tds"
 
 
@@ -95,7 +99,7 @@ def _dataset(work: Path, setup: Setup, name: str, **kw: Any) -> Any:
     path = _path(work, setup, name)
     if not path.exists():
         ds = synthesize(**kw)
-        if setup.reference is not None and name != "train":
+        if setup.reference is not None:
             g = ds.geometry
             shift = no_contact_levels(geometry=g, **campaign_of(ds.meta)) - setup.reference
             raw = np.asarray(ds.samples, np.float64).reshape(len(ds), -1, g.taxels)
@@ -180,20 +184,28 @@ def add(work: Path, setup: Setup, parent: bytes, memory: Any) -> list[dict[str, 
     bundle carries), stored exemplars: 5 real training windows of each known class (their
     features are what a bundle would store), given as that class's shots."""
 
-    rec = _dataset(work, setup, "new21", materials=41, per_class=5, seed=21)
-    later = _dataset(work, setup, "new22", materials=41, per_class=10, seed=22)
     known_test = _shots(_dataset(work, setup, "s12", per_class=10, seed=12))
-    pick = np.flatnonzero(np.isin(rec.labels, NEW))
-    held = np.flatnonzero(np.isin(later.labels, NEW))
-    shots, new_test = _shots(rec, pick, "seed 21"), _shots(later, held)
     train = _dataset(work, setup, "train", per_class=100, seed=0)
     ex_idx = np.concatenate([np.flatnonzero(train.labels == c)[::20] for c in range(36)])
     ex = _shots(train, ex_idx, "exemplars")
-    with_ex = Shots(np.concatenate([shots.raw, ex.raw]), shots.labels + ex.labels, "+ex")
     before = _accuracy(parent, known_test)
     rows = []
-    for memory_kind, s in (("diagonal Gaussians (bundle memory)", shots),
-                           ("+ 5 stored exemplars per known class", with_ex)):
+    for a in range(21, 21 + 2 * setup.add_pairs, 2):
+        rec = _dataset(work, setup, f"new{a}", materials=41, per_class=5, seed=a)
+        later = _dataset(work, setup, f"new{a + 1}", materials=41, per_class=10, seed=a + 1)
+        shots = _shots(rec, np.flatnonzero(np.isin(rec.labels, NEW)), f"seed {a}")
+        new_test = _shots(later, np.flatnonzero(np.isin(later.labels, NEW)))
+        with_ex = Shots(np.concatenate([shots.raw, ex.raw]), shots.labels + ex.labels, "+ex")
+        rows += _add_pair(parent, memory, (shots, with_ex), new_test, known_test, before,
+                          (a, a + 1))
+    return rows
+
+
+def _add_pair(parent: bytes, memory: Any, given: tuple[Any, Any], new_test: Any,
+              known_test: Any, before: float, seeds: tuple[int, int]) -> list[dict[str, Any]]:
+    rows = []
+    for memory_kind, s in zip(("diagonal Gaussians (bundle memory)",
+                               "+ 5 stored exemplars per known class"), given, strict=True):
         t0 = time.perf_counter()
         refused = None
         try:
@@ -203,7 +215,8 @@ def add(work: Path, setup: Setup, parent: bytes, memory: Any) -> list[dict[str, 
             r = recalibrate(parent, s, Options(mode="add", accept_worse=True), memory=memory)
         dt = time.perf_counter() - t0
         after = _accuracy(r.data, known_test)
-        out = {"memory": memory_kind, "refused": refused, "new_materials": list(shots.counts()),
+        out = {"memory": memory_kind, "seeds": list(seeds), "refused": refused,
+               "new_materials": list(given[0].counts()),
                "shots_per_material": 5,
                "new_accuracy": round(_accuracy(r.data, new_test), 4),
                "known_parent": round(before, 4), "known_after": round(after, 4),
@@ -265,10 +278,12 @@ def tables(result: dict[str, Any]) -> str:
                     else "")
             lines.append(f"| {r['mode']}{note} | {r['accuracy']:.1%} | {r['parent']:.1%} | "
                          f"{100 * r['vs_parent']:+.1f} pp | {r['seconds']} |")
+    lines += _add_summary(result.get("add", []))
     for a in result.get("add", []):
         est = a["report_known_estimate"] or {}
-        lines += ["", f"--add of {len(a['new_materials'])} materials x 5 shots, {a['memory']}"
-                  + (" (refused; as forced)" if a.get("refused") else "") + ": "
+        lines += ["", f"--add of {len(a['new_materials'])} materials x 5 shots, {a['memory']}, "
+                  f"seeds {a['seeds']}" + (" (refused; as forced)" if a.get("refused") else "")
+                  + ": "
                   f"new {a['new_accuracy']:.1%}, known {a['known_after']:.1%} (parent "
                   f"{a['known_parent']:.1%}, {a['known_lost_pp']:+.1f} pp lost); the report's "
                   f"estimate for known classes without shots: {est.get('candidate')} "
@@ -278,6 +293,20 @@ def tables(result: dict[str, Any]) -> str:
                      f"(load {r['load_1min']:.1f}; "
                      f"torch {r['torch']}, onnx {r['onnx']})")
     return "\n".join(lines)
+
+
+def _add_summary(rows: list[dict[str, Any]]) -> list[str]:
+    """Per known classes' stand-in: the mean and range over the pairs of recordings."""
+    lines = []
+    for kind in dict.fromkeys(r["memory"] for r in rows):
+        mine = [r for r in rows if r["memory"] == kind]
+        new = [100 * r["new_accuracy"] for r in mine]
+        lost = [r["known_lost_pp"] for r in mine]
+        lines.append(f"--add, {kind}, {len(mine)} pairs: new {np.mean(new):.1f} % "
+                     f"({min(new):.0f}-{max(new):.0f}), known lost {np.mean(lost):.2f} pp "
+                     f"({min(lost):.2f}-{max(lost):.2f}); refused in "
+                     f"{sum(bool(r['refused']) for r in mine)}")
+    return ["", *lines] if lines else []
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -296,6 +325,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--day-of-use", type=int, default=12, metavar="SEED",
                     help="the same-day protocol's recording (data synth --seed; 13 is a "
                          "harder day for the shipped model than 12)")
+    ap.add_argument("--add-pairs", type=int, default=5, metavar="N",
+                    help="--add on N pairs of recordings (shots, new windows)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     work = Path(args.work)
@@ -308,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     changes = tuple(c for c in args.train_day_changes.split(",") if c and c != "none")
     setup = Setup(np.asarray(tracking.reference, np.float64) if tracked and tracking else None,
                   {"per_class": 100, "seed": 0, "days": args.train_days,
-                   "day_changes": changes}, args.day_of_use)
+                   "day_changes": changes}, args.day_of_use, args.add_pairs)
     # one folder per corpus and scoring road: their recordings and memories differ
     work = work / (f"train-d{args.train_days}-{'-'.join(changes) or 'none'}"
                    + ("-tracked" if tracked else ""))
