@@ -306,3 +306,38 @@ def base64_of(raw: bytes) -> str:
 
 def zlib_of(raw: bytes) -> bytes:
     return zlib.compress(raw)
+
+
+@pytest.mark.parametrize("kind", ["linear", "cosine"])
+def test_the_stream_serves_a_head_as_predict_does(kind: str) -> None:
+    """One window at a time the stream calls the graph through its binding and computes
+    the head in place: the same probabilities as ``predict`` on the same windows."""
+    from runtime_bundles import ListSource
+
+    from tactedge.frame import FrameBatch
+    from tactedge.preprocess import Windower
+    from tactedge.runtime.classifier import Classifier, softmax
+    from tactedge.runtime.serving import BoundCall
+
+    base = make_metadata()
+    names = ("a", "b", "c", "d", "e")
+    head = replace(_head(k=5, kind=kind), graph_classes=base.num_classes)
+    data = onnx_props.with_props(model_bytes(base), {METADATA_KEY: _v2(base, head, names)
+                                                     .to_json()})
+    clf = Classifier(Bundle.from_bytes(data))
+    assert BoundCall.of(clf._serving) is not None  # the stream below takes the bound call
+    rng = np.random.default_rng(4)
+    raw = rng.integers(0, 256, (60, 16), dtype=np.uint8)
+    batches = [FrameBatch(seq=np.arange(a, a + 5, dtype=np.int64),
+                          t_device=np.arange(a, a + 5, dtype=np.int64) * 1333,
+                          t_host=np.zeros(5), taxels=raw[a:a + 5],
+                          lost_before=np.zeros(5, np.int64)) for a in range(0, 60, 5)]
+    got = list(clf.stream(ListSource(batches)))
+    windows = Windower(base.window.length, base.window.stride, 16).push(raw).data
+    assert len(got) == len(windows) == 9  # one window a batch once the first is full
+    logits, _ = clf.predict(windows)
+    want = softmax(logits)
+    assert np.allclose(np.stack([p.probabilities for p in got]), want, atol=1e-6)
+    assert [p.index for p in got] == list(want.argmax(1))
+    # each prediction keeps its own probabilities (the bound buffer is the next window's)
+    assert len({id(p.probabilities) for p in got}) == len(got)

@@ -7,7 +7,6 @@ swapped whole on reload, so a reader never mixes two versions.
 from __future__ import annotations
 
 import threading
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -89,17 +88,27 @@ class BoundCall:
     are overwritten by the next call: the caller takes what it keeps before then. Not
     shared between threads (one per stream)."""
 
-    def __init__(self, serving: Serving) -> None:
+    @classmethod
+    def of(cls, serving: Serving) -> BoundCall | None:
+        """The bound call of ``serving``; None where its graph's batch is fixed above one
+        or an output's other sizes are not fixed (the plain call serves those)."""
+        if serving.fixed_batch not in (None, 1):
+            return None
+        shapes = {o.name: o.shape[1:] for o in serving.bundle.session.get_outputs()}
+        sizes = {n: tuple(d for d in dims if isinstance(d, int) and d > 0)
+                 for n, dims in shapes.items()}
+        if any(len(sizes[n]) != len(shapes[n]) for n in _outputs(serving)):
+            return None
+        return cls(serving, sizes)
+
+    def __init__(self, serving: Serving, sizes: dict[str, tuple[int, ...]]) -> None:
         meta = serving.bundle.metadata
         session = serving.bundle.session
         head = meta.head_model
-        names = list(OUTPUT_NAMES)
-        if head is not None and head.input == "hidden":
-            names.append(head.tensor)
-        shapes = {o.name: o.shape for o in session.get_outputs()}
+        names = _outputs(serving)
         self.serving = serving
         self.window = np.zeros((1, 1, meta.window.length, meta.geometry.taxels), np.float32)
-        self._outs = [np.empty((1, *_fixed(shapes[n][1:], n)), np.float32) for n in names]
+        self._outs = [np.empty((1, *sizes[n]), np.float32) for n in names]
         self._io = session.io_binding()
         self._io.bind_cpu_input(INPUT_NAME, self.window)
         for name, buf in zip(names, self._outs, strict=True):
@@ -122,8 +131,10 @@ class BoundCall:
         return self._head.logits_into(self._outs[-1], self._scratch, self._logits)
 
 
-def _fixed(dims: Sequence[object], name: str) -> tuple[int, ...]:
-    out = tuple(d for d in dims if isinstance(d, int) and d > 0)
-    if len(out) != len(dims):
-        raise BundleCorruptError(f"the graph's output {name!r} has no fixed size: {dims}")
-    return out
+def _outputs(serving: Serving) -> list[str]:
+    """The graph outputs a call reads: logits, embedding, and a hidden head's tensor."""
+    head = serving.bundle.metadata.head_model
+    names = list(OUTPUT_NAMES)
+    if head is not None and head.input == "hidden":
+        names.append(head.tensor)
+    return names

@@ -302,10 +302,10 @@ class PredictionStream(Iterator[Prediction]):
 
 def _bound_for(bound: BoundCall | None, serving: Serving) -> BoundCall | None:
     """A stream's bound one-window call of ``serving``: ``bound`` while it is of that model,
-    else a new one (first use, a reload); None for a graph whose batch is fixed above one."""
+    else a new one (first use, a reload); None where the graph cannot be bound."""
     if bound is not None and bound.serving is serving:
         return bound
-    return BoundCall(serving) if serving.fixed_batch in (None, 1) else None
+    return BoundCall.of(serving)
 
 
 def _triage(serving: Serving, win: Windows, windower: Any, stats: StreamStats,
