@@ -239,9 +239,9 @@ def timing(work: Path, setup: Setup, parent_path: Path) -> list[dict[str, Any]]:
     rows = []
     for label, extra in (("no memory", []),
                          ("memory, first (computed)", ["--replace", "--memory-from",
-                                                       str(work / "train.tds")]),
+                                                       str(_path(work, setup, "train"))]),
                          ("memory, kept", ["--replace", "--memory-from",
-                                           str(work / "train.tds")])):
+                                           str(_path(work, setup, "train"))])):
         code = (
             "import sys, time, json, os, resource\n"
             "t0 = time.perf_counter()\n"
