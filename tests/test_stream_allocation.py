@@ -101,7 +101,7 @@ def test_the_measurement_sees_a_window_sized_buffer(shipped: Classifier,
     window_bytes = meta.window.length * meta.geometry.taxels * 4
     warm = meta.window.length // meta.window.stride + 3
     stream = _stream(shipped, warm, 10)
-    monkeypatch.setattr(stream_module, "_bound_for", lambda bound, serving: None)
+    monkeypatch.setattr(stream_module, "_bound_for", lambda bound, serving: (serving, None))
     stream._windower.reuse = False
     peaks, classified = _peaks(stream, 10)
     assert classified == 10

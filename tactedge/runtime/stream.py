@@ -80,7 +80,8 @@ class PredictionStream(Iterator[Prediction]):
         self._resets_seen = self._source_resets() if self._tracker is not None else 0
         self._reset_pending = False
         self._softmax = softmax_argmax
-        self._bound: BoundCall | None = None  # one window at a time, into buffers kept
+        # one window at a time, into buffers kept: (the model, its bound call or None)
+        self._bound: tuple[Serving, BoundCall | None] | None = None
         self._windower = self._make_windower(self._serving.bundle.metadata)
         self._gen = self._run()
 
@@ -131,7 +132,7 @@ class PredictionStream(Iterator[Prediction]):
 
     def _make_windower(self, meta: BundleMetadata) -> Any:
         # This stream's own normalizer, fused into the C windower: windows come out
-        # normalized in their own numpy buffer, with no extra pass or copy.
+        # normalized in the windower's buffer, with no extra pass or copy.
         self._norm = Normalizer.from_dict(meta.normalization)
         stride = self._stride or meta.window.stride
         # reuse: each push's windows are classified before the next push
@@ -279,7 +280,8 @@ class PredictionStream(Iterator[Prediction]):
         times = [(t_device.item(j), seqs.item(j), t_host.item(j)) for j in last]
         bound = None
         if len(last) == 1:
-            bound = self._bound = _bound_for(self._bound, serving)
+            self._bound = _bound_for(self._bound, serving)
+            bound = self._bound[1]
         t0 = time.perf_counter()
         # already normalized by the fused Windower
         logits = infer(serving, data)[0] if bound is None else bound(data)
@@ -300,12 +302,13 @@ class PredictionStream(Iterator[Prediction]):
         return out
 
 
-def _bound_for(bound: BoundCall | None, serving: Serving) -> BoundCall | None:
+def _bound_for(bound: tuple[Serving, BoundCall | None] | None, serving: Serving
+               ) -> tuple[Serving, BoundCall | None]:
     """A stream's bound one-window call of ``serving``: ``bound`` while it is of that model,
     else a new one (first use, a reload); None where the graph cannot be bound."""
-    if bound is not None and bound.serving is serving:
+    if bound is not None and bound[0] is serving:
         return bound
-    return BoundCall.of(serving)
+    return serving, BoundCall.of(serving)
 
 
 def _triage(serving: Serving, win: Windows, windower: Any, stats: StreamStats,
