@@ -11,12 +11,16 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
+import tactedge.preprocess as pp
 from tactedge.frame import FrameBatch
 from tactedge.geometry import SensorGeometry
 from tactedge.runtime import stream as stream_module
 from tactedge.runtime.bundle import Bundle, default_model_path
 from tactedge.runtime.classifier import Classifier
 from tactedge.runtime.stream import PredictionStream
+
+# The claim is the C backend's: the numpy twin accepts reuse=True and still allocates.
+pytestmark = pytest.mark.skipif(pp.BACKEND != "c", reason="the numpy twin allocates")
 
 
 class _Replay:
