@@ -10,9 +10,10 @@ of that corpus (the days it validates and tests on are never trained on), and
 ``tactedge eval RUN --data NEW.tds`` scores it on a recording it never saw
 (``data synth --seed 12``: other days of the same skin), twice: as recorded, and
 rendered without its day offsets (``--day-changes gain,hardness,force``), which is
-what the runtime's converged baseline tracker hands the model. Only the project's own
-commands are used; each run lands in ``OUT/CONFIG-sSEED`` and is reused if its
-``config.json`` is there, so the script can be stopped and started again. Prints
+what the runtime's converged baseline tracker hands the model; the held-out day is
+scored tracked too (the corpus with each day's no-contact level moved to its mean). The
+runs use the project's own commands; each run lands in ``OUT/CONFIG-sSEED`` and is reused
+if its ``config.json`` is there, so the script can be stopped and started again. Prints
 a table (mean ± std over seeds) and writes ``OUT/ablation.json``.
 """
 
@@ -47,6 +48,45 @@ def _tactedge(*args: str) -> dict[str, Any]:
     return json.loads(out) if out.strip() else {}
 
 
+def _tracked_corpus(corpus: Path) -> Path:
+    """The corpus as a converged baseline tracker hands it: each day's no-contact level
+    moved to the corpus's mean level (the reference a bundle of it carries), rounded."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from tactedge.data import load_dataset, save_dataset
+    from tactedge.data.synth import campaign_of, no_contact_level, no_contact_levels
+
+    out = corpus.with_name(corpus.stem + "-tracked.tds")
+    if not out.exists():
+        ds = load_dataset(corpus)
+        g, campaign = ds.geometry, campaign_of(ds.meta)
+        shift = (no_contact_levels(geometry=g, **campaign)
+                 - no_contact_level(geometry=g, **campaign))
+        raw = np.asarray(ds.samples, np.float64).reshape(len(ds), -1, g.taxels)
+        moved = np.clip(np.rint(raw - shift[:, None, :]), 0, g.adc_max)
+        save_dataset(replace(ds, samples=moved.astype(ds.samples.dtype)
+                             .reshape(ds.samples.shape)), out)
+    return out
+
+
+def _held_out_day_tracked(run: Path, tracked: Path) -> float:
+    """The run's held-out test day, scored on the tracked corpus (the same windows)."""
+    from tactedge.data import load_dataset
+    from tactedge.data.prepare import normalize, supervised_labels
+    from tactedge.preprocess import Normalizer
+    from tactedge.train.evaluate import predict_logits
+    from tactedge.train.run import load_run
+
+    model, config, splits = load_run(run)
+    ds = load_dataset(tracked)
+    labels, _ = supervised_labels(ds)
+    x = normalize(Normalizer.from_dict(config["normalization"]), ds, splits.test)
+    pred = predict_logits(model, x, "cpu").argmax(1)
+    return float((pred == labels[splits.test]).mean())
+
+
 def _stat(xs: list[float]) -> str:
     if not xs:
         return "—"
@@ -79,12 +119,13 @@ def main() -> int:
         _tactedge("data", "synth", "--out", str(tracked), "--per-class", "10",
                   "--seed", str(args.new_day_seed), "--day-changes", "gain,hardness,force",
                   "--json")
+    corpus_tracked = _tracked_corpus(corpus)
     seeds = [int(s) for s in args.seeds.split(",") if s]
     rows: dict[str, dict[str, list[float]]] = {}
     for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
         spec = CONFIGS[name]
-        row = rows.setdefault(name, {"held_out_day": [], "new_recording": [], "tracked": [],
-                                     "val": []})
+        row = rows.setdefault(name, {"held_out_day": [], "held_out_day_tracked": [],
+                                     "new_recording": [], "tracked": [], "val": []})
         for seed in seeds:
             run = args.out / f"{name.replace(' ', '')}-s{seed}"
             if not (run / "config.json").is_file():
@@ -94,6 +135,7 @@ def main() -> int:
                           "--quiet", "--force", "--json")
             cfg = json.loads((run / "config.json").read_text())
             row["held_out_day"].append(float(cfg["metrics"]["test_accuracy"]))
+            row["held_out_day_tracked"].append(_held_out_day_tracked(run, corpus_tracked))
             if cfg["metrics"].get("val_accuracy") is not None:
                 row["val"].append(float(cfg["metrics"]["val_accuracy"]))
             scored = _tactedge("eval", str(run), "--data", str(new), "--json")
@@ -103,12 +145,13 @@ def main() -> int:
             (args.out / "ablation.json").write_text(json.dumps(
                 {"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=2))
     print(f"| augmentation | held-out day (val day) | held-out day (test day) | "
-          f"new recording (seed {args.new_day_seed}) | the same, offsets removed | seeds |")
-    print("|---|---|---|---|---|---|")
+          f"the same, tracked | new recording (seed {args.new_day_seed}) | "
+          "the same, tracked | seeds |")
+    print("|---|---|---|---|---|---|---|")
     for name, row in rows.items():
         print(f"| {name} | {_stat(row['val'])} | {_stat(row['held_out_day'])} | "
-              f"{_stat(row['new_recording'])} | {_stat(row['tracked'])} | "
-              f"{len(row['held_out_day'])} |")
+              f"{_stat(row['held_out_day_tracked'])} | {_stat(row['new_recording'])} | "
+              f"{_stat(row['tracked'])} | {len(row['held_out_day'])} |")
     return 0
 
 
