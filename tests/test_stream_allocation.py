@@ -114,21 +114,26 @@ def test_the_measurement_sees_a_window_sized_buffer(shipped: Classifier,
 
 def test_a_reusing_windower_gives_the_same_windows_and_keeps_no_backlog() -> None:
     """``Windower(reuse=True)``: the same windows as a fresh buffer each push; the buffers
-    are reused while pushes complete as many windows, and a backlog larger than
-    ``REUSE_MAX`` windows gets buffers of its own (one stall holds no memory for good)."""
+    are reused while pushes complete no more windows than before, and a backlog larger
+    than ``REUSE_MAX`` windows gets buffers of its own (one stall holds no memory)."""
     from tactedge.preprocess import Windower
     from tactedge.preprocess.cbackend import REUSE_MAX
 
     rng = np.random.default_rng(1)
     frames = rng.integers(0, 256, (4000, 16), dtype=np.uint8)
     plain, reusing = Windower(50, 10, 16), Windower(50, 10, 16, reuse=True)
-    seen = set()
-    for a, b in ((0, 60), (60, 70), (70, 80), (80, 80 + 10 * (REUSE_MAX + 5)), (500, 510)):
+
+    def push(a: int, b: int) -> tuple[int, int]:
         w0, w1 = plain.push(frames[a:b]), reusing.push(frames[a:b])
         assert np.array_equal(w0.data, w1.data) and np.array_equal(w0.end, w1.end)
-        if b - a == 10:
-            seen.add(w1.data.__array_interface__["data"][0])
-        else:
-            big = len(w1) > REUSE_MAX
-            assert not big or reusing._bufs is None or reusing._bufs[0].shape[0] <= REUSE_MAX
-    assert len(seen) == 1  # the same buffer, push after push
+        assert np.array_equal(w0.spans_gap, w1.spans_gap)
+        return len(w1), int(w1.data.__array_interface__["data"][0])
+
+    assert push(0, 60)[0] == 2  # windows ending at 50 and 60: buffers for two
+    kept = push(60, 70)
+    assert kept[0] == 1 and push(70, 80) == kept  # the same buffer, push after push
+    n, where = push(80, 80 + 10 * (REUSE_MAX + 5))
+    assert n == REUSE_MAX + 5 and where != kept[1]  # the backlog: buffers of its own
+    assert push(3000, 3010) == kept
+    bufs = reusing._bufs
+    assert bufs is not None and len(bufs[1]) == 2  # still two windows' worth kept
