@@ -198,6 +198,14 @@ class Bundle:
     def check_geometry(self, geometry: SensorGeometry) -> None:
         check_geometry(self.metadata, geometry)
 
+    def call_outputs(self) -> list[str]:
+        """The graph outputs a call reads: logits, embedding, and a hidden head's tensor."""
+        head = self.metadata.head_model
+        names = list(OUTPUT_NAMES)
+        if head is not None and head.input == "hidden":
+            names.append(head.tensor)
+        return names
+
     def run(
         self, x: npt.NDArray[np.float32]
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
@@ -207,11 +215,8 @@ class Bundle:
         serves that head's logits on the graph's embedding instead of the graph's own.
         """
         head = self.metadata.head_model
-        names = list(OUTPUT_NAMES)
-        if head is not None and head.input == "hidden":
-            names.append(head.tensor)
         try:
-            outs = self.session.run(names, {INPUT_NAME: x})
+            outs = self.session.run(self.call_outputs(), {INPUT_NAME: x})
         except Exception as exc:
             raise BundleError(f"inference failed: {sessions.first_line(exc)}") from exc
         logits, embedding = outs[0], outs[1]

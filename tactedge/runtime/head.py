@@ -145,17 +145,13 @@ class Head:
     def logits(self, embedding: npt.ArrayLike) -> F32:
         """``embedding: [N, D]`` → ``logits [N, K]`` (float32)."""
         e = np.asarray(embedding, dtype=np.float32)
-        u = (e - self.mean) / self.scale
-        if self.kind == "cosine":
-            norm = np.sqrt(np.einsum("nd,nd->n", u, u))[:, None]
-            u = u * (np.float32(self.temperature) / np.maximum(norm, np.float32(_EPS)))
-        out: F32 = (u @ self.weight.T + self.bias).astype(np.float32, copy=False)
-        return out
+        out = np.empty((e.shape[0], self.weight.shape[0]), np.float32)
+        return self.logits_into(e, np.empty_like(e), out)
 
     def logits_into(self, embedding: F32, scratch: F32, out: F32) -> F32:
         """:meth:`logits` of a float32 ``embedding [N, D]`` written into ``out [N, K]``,
-        with ``scratch [N, D]`` for ``u``: the same operations in the same order (the same
-        numbers), without a buffer of its own (the live stream's bound call)."""
+        with ``scratch [N, D]`` for ``u``: no buffer of its own (the live stream's bound
+        call keeps them)."""
         u = np.subtract(embedding, self.mean, out=scratch)
         np.divide(u, self.scale, out=u)
         if self.kind == "cosine":

@@ -16,7 +16,7 @@ from tactedge.errors import BundleCorruptError, BundleError, ConfigError, Prepro
 from tactedge.preprocess import Normalizer
 from tactedge.runtime.bundle import MAX_BATCH, Bundle
 from tactedge.runtime.contact import ContactGate
-from tactedge.runtime.metadata import INPUT_NAME, OUTPUT_NAMES
+from tactedge.runtime.metadata import INPUT_NAME
 from tactedge.runtime.sessions import first_line
 
 __all__ = ["CHUNK", "BoundCall", "PreparedModel", "Serving", "gate_threshold", "infer", "serve"]
@@ -97,7 +97,7 @@ class BoundCall:
         shapes = {o.name: o.shape[1:] for o in serving.bundle.session.get_outputs()}
         sizes = {n: tuple(d for d in dims if isinstance(d, int) and d > 0)
                  for n, dims in shapes.items()}
-        if any(len(sizes[n]) != len(shapes[n]) for n in _outputs(serving)):
+        if any(len(sizes[n]) != len(shapes[n]) for n in serving.bundle.call_outputs()):
             return None
         return cls(serving, sizes)
 
@@ -105,8 +105,7 @@ class BoundCall:
         meta = serving.bundle.metadata
         session = serving.bundle.session
         head = meta.head_model
-        names = _outputs(serving)
-        self.serving = serving
+        names = serving.bundle.call_outputs()
         self.window = np.zeros((1, 1, meta.window.length, meta.geometry.taxels), np.float32)
         self._outs = [np.empty((1, *sizes[n]), np.float32) for n in names]
         self._io = session.io_binding()
@@ -129,12 +128,3 @@ class BoundCall:
         if self._head is None:
             return self._outs[0]
         return self._head.logits_into(self._outs[-1], self._scratch, self._logits)
-
-
-def _outputs(serving: Serving) -> list[str]:
-    """The graph outputs a call reads: logits, embedding, and a hidden head's tensor."""
-    head = serving.bundle.metadata.head_model
-    names = list(OUTPUT_NAMES)
-    if head is not None and head.input == "hidden":
-        names.append(head.tensor)
-    return names
