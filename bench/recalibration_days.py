@@ -48,13 +48,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.data import load_dataset, save_dataset
-from tactedge.data.synth import (
-    DAY_CHANGES,
-    N_DAYS,
-    campaign_of,
-    no_contact_levels,
-    synthesize,
-)
+from tactedge.data.synth import DAY_CHANGES, N_DAYS, at_reference, synthesize
 from tactedge.errors import RecalibrationError, ShotError
 from tactedge.machine import cpu_label
 from tactedge.recalibrate import Options, Shots, memory_from_dataset, recalibrate
@@ -100,11 +94,7 @@ def _dataset(work: Path, setup: Setup, name: str, **kw: Any) -> Any:
     if not path.exists():
         ds = synthesize(**kw)
         if setup.reference is not None:
-            g = ds.geometry
-            shift = no_contact_levels(geometry=g, **campaign_of(ds.meta)) - setup.reference
-            raw = np.asarray(ds.samples, np.float64).reshape(len(ds), -1, g.taxels)
-            moved = np.clip(np.rint(raw - shift[:, None, :]), 0, g.adc_max)
-            ds = replace(ds, samples=moved.astype(ds.samples.dtype).reshape(ds.samples.shape))
+            ds = at_reference(ds, setup.reference)
         save_dataset(ds, path)
     return load_dataset(path)
 

@@ -51,23 +51,12 @@ def _tactedge(*args: str) -> dict[str, Any]:
 def _tracked_corpus(corpus: Path) -> Path:
     """The corpus as a converged baseline tracker hands it: each day's no-contact level
     moved to the corpus's mean level (the reference a bundle of it carries), rounded."""
-    from dataclasses import replace
-
-    import numpy as np
-
     from tactedge.data import load_dataset, save_dataset
-    from tactedge.data.synth import campaign_of, no_contact_level, no_contact_levels
+    from tactedge.data.synth import at_reference
 
     out = corpus.with_name(corpus.stem + "-tracked.tds")
     if not out.exists():
-        ds = load_dataset(corpus)
-        g, campaign = ds.geometry, campaign_of(ds.meta)
-        shift = (no_contact_levels(geometry=g, **campaign)
-                 - no_contact_level(geometry=g, **campaign))
-        raw = np.asarray(ds.samples, np.float64).reshape(len(ds), -1, g.taxels)
-        moved = np.clip(np.rint(raw - shift[:, None, :]), 0, g.adc_max)
-        save_dataset(replace(ds, samples=moved.astype(ds.samples.dtype)
-                             .reshape(ds.samples.shape)), out)
+        save_dataset(at_reference(load_dataset(corpus)), out)
     return out
 
 

@@ -42,7 +42,8 @@ from tactedge.data.physics import render as _render
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
 
-__all__ = ["DAY_CHANGES", "NEW_MATERIALS", "N_DAYS", "SYNTH_VERSION", "SweepStream", "campaign_of",
+__all__ = ["DAY_CHANGES", "NEW_MATERIALS", "N_DAYS", "SYNTH_VERSION", "SweepStream", "at_reference",
+           "campaign_of",
            "no_contact_level", "no_contact_levels", "skin_gain_offset", "synthesize"]
 
 # Bump whenever the generated data change; recorded in every dataset's meta.
@@ -211,6 +212,21 @@ def no_contact_level(materials: int = 36, per_class: int = 100, seed: int = 0,
         materials, per_class, seed, geometry, length, corpus, skin, day_changes, days
     ).mean(axis=0)
     return out
+
+
+def at_reference(ds: Dataset, reference: npt.ArrayLike | None = None) -> Dataset:
+    """A synthetic recording ``ds`` as a converged baseline tracker hands it: each sample's
+    no-contact level (:func:`no_contact_levels` of ``campaign_of(ds.meta)``) moved to
+    ``reference`` (default: the recording's own mean level), rounded to the digit."""
+    from dataclasses import replace
+
+    g, campaign = ds.geometry, campaign_of(ds.meta)
+    ref = (no_contact_level(geometry=g, **campaign) if reference is None
+           else np.asarray(reference, np.float64))
+    shift = no_contact_levels(geometry=g, **campaign) - ref
+    raw = np.asarray(ds.samples, np.float64).reshape(len(ds), -1, g.taxels)
+    moved = np.clip(np.rint(raw - shift[:, None, :]), 0, g.adc_max)
+    return replace(ds, samples=moved.astype(ds.samples.dtype).reshape(ds.samples.shape))
 
 
 def synthesize(materials: int = 36, per_class: int = 100, seed: int = 0,
