@@ -41,6 +41,21 @@ def test_demo_short_with_the_shipped_model(capsys: pytest.CaptureFixture[str]) -
     assert s["accuracy"] == pytest.approx(sum(p["label"] == p["true"] for p in preds) / len(preds))
     assert s["latency_ms_p99"] >= s["latency_ms_p50"] > 0
     assert s["dropped_gap"] == 0 and s["lost_frames"] == 0
+    lo, hi = s["accuracy_ci95"]
+    assert lo <= s["accuracy"] <= hi and hi - lo > 0.1  # a handful of windows: a wide interval
+
+
+@pytest.mark.parametrize(
+    ("correct", "n", "lo", "hi"),
+    # Wilson score intervals at z = 1.96, worked by hand from the formula: 0/10 has the
+    # well-known upper bound z^2 / (n + z^2) = 0.2775.
+    [(0, 10, 0.0, 0.2775), (10, 10, 0.7225, 1.0), (7, 13, 0.2914, 0.7679)],
+)
+def test_the_demo_s_interval_is_wilson_s(correct: int, n: int, lo: float, hi: float) -> None:
+    from tactedge.commands.demo import _wilson
+
+    assert _wilson(correct, n) == pytest.approx((lo, hi), abs=1e-4)
+    assert _wilson(0, 0) is None
 
 
 def test_demo_human_output_with_a_tiny_model(

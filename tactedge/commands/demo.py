@@ -130,6 +130,17 @@ def _percentile(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
+def _wilson(correct: int, n: int, z: float = 1.96) -> tuple[float, float] | None:
+    """The Wilson score interval (95 % by default) of ``correct`` out of ``n``: a tour of a
+    dozen windows says little about the model, and the summary should say how little."""
+    if n <= 0:
+        return None
+    p = correct / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * float(np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
 def run(args: argparse.Namespace) -> int:
     if not args.seconds > 0:
         raise ConfigError(f"--seconds must be positive, got {args.seconds}")
@@ -274,6 +285,7 @@ def _summary(
         "correct": correct,
         "scored": len(scored),
         "accuracy": correct / len(scored) if scored else None,
+        "accuracy_ci95": _wilson(correct, len(scored)) if scored else None,
         # The simulated skin streams a day of its own (SweepStream): the model never saw it.
         "accuracy_kind": "new-day",
         "latency_ms_p50": _percentile(lat, 50),
@@ -314,9 +326,11 @@ def _format_summary(s: dict[str, Any]) -> str:
     if s["accuracy"] is None:
         acc = f"n/a ({_why_not_scored(s)})"
     else:
+        lo, hi = s["accuracy_ci95"]
         acc = (
-            f"{100 * s['accuracy']:.1f} % ({s['correct']}/{s['scored']}) "
-            "against the simulated materials, on a day of the skin the model never saw"
+            f"{100 * s['accuracy']:.1f} % ({s['correct']}/{s['scored']}; 95 % interval "
+            f"{100 * lo:.0f}–{100 * hi:.0f} %) against the simulated materials, on a day of "
+            "the skin the model never saw"
         )
     return "\n".join(
         [
