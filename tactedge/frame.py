@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Frame", "FrameBatch"]
+__all__ = ["Frame", "FrameBatch", "source_restarts"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,3 +78,12 @@ class FrameBatch:
             taxels=np.concatenate([b.taxels for b in batches]),
             lost_before=np.concatenate([b.lost_before for b in batches]),
         )
+
+
+def source_restarts(source: Any) -> int:
+    """Device resets and reconnects a frame source has counted so far (``FrameSource.
+    restarts``): a new boot of the skin, or maybe another skin, so that a tracked baseline
+    no longer holds. 0 for an iterable of batches that counts neither (a replay, a test's
+    list). Read once a batch by every consumer that tracks the baseline."""
+    n = getattr(source, "restarts", None)
+    return n if isinstance(n, int) and not isinstance(n, bool) else 0

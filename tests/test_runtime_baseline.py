@@ -323,3 +323,22 @@ def test_a_simulated_skin_reboot_resets_the_tracker(tmp_path: Path) -> None:
         c = src.counters
         assert src.restarts == c.resets + c.reconnects == 1
         assert tracker.resets == 1 and stream.stats.gaps == 1
+
+
+@pytest.mark.parametrize("reset", [True, False])
+def test_a_device_reset_resets_the_capture_s_tracker(reset: bool) -> None:
+    """``tactedge recalibrate --capture`` shows the bundle its frames tracked, as the stream
+    does, and a new boot of the skin starts its tracker afresh as the stream's does."""
+    from tactedge.recalibrate.touches import Capture
+
+    meta = meta_with(tracking().to_dict())
+    rng = np.random.default_rng(10)
+    # 20 s idle off the reference (the tracker follows it), then a steady press
+    x = np.concatenate([frames(rng, 20, REF + 5), frames(rng, 3, REF + 60)])
+    src = CountingSource(batches_of(x, 750), reset_at=15 if reset else None, gap_at=0)
+    cap = Capture(meta, src, say=lambda _: None, ask=None)
+    shots = cap.collect(["oak"], 1)
+    assert shots.raw.shape[0] == 1
+    tr = cap._tracker
+    assert tr is not None and tr.updates > 0
+    assert tr.resets == int(reset)

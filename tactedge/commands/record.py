@@ -39,6 +39,7 @@ from tactedge._cli_types import COUNT, SECONDS, InputPath, OutputFile
 from tactedge._signals import interrupt_status
 from tactedge.data import Dataset, save_dataset
 from tactedge.errors import ConfigError, SourceError
+from tactedge.frame import source_restarts
 from tactedge.geometry import SensorGeometry
 from tactedge.preprocess import BaselineTracker, Normalizer
 from tactedge.recalibrate.shots import WHOLE_WINDOW
@@ -350,7 +351,7 @@ def _loop(src: FrameSource, cutter: WindowCutter, first: Any,
         while True:
             if len(batch):
                 frames = batch.taxels if touch is None else touch.frames(
-                    batch.taxels, _restarts(src))
+                    batch.taxels, source_restarts(src))
                 cutter.push(frames, batch.t_device, batch.lost_before)
             # recording time is device time when the device runs faster than real time
             elapsed = max(time.monotonic() - t0, cutter.frames / g.rate_hz)
@@ -366,11 +367,6 @@ def _loop(src: FrameSource, cutter: WindowCutter, first: Any,
         return interrupt_status(exc), None
     except SourceError as exc:  # keep what was recorded; say why it stopped
         return 0, exc
-
-
-def _restarts(src: FrameSource) -> int:
-    n = getattr(src, "restarts", None)
-    return n if isinstance(n, int) else 0
 
 
 def _keep(journal: Any) -> None:

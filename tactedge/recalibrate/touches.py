@@ -19,7 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.errors import ShotError
-from tactedge.frame import FrameBatch
+from tactedge.frame import FrameBatch, source_restarts
 from tactedge.preprocess import Normalizer
 from tactedge.recalibrate.shots import Shots, problems
 from tactedge.runtime.baseline import make_tracker
@@ -52,6 +52,18 @@ class Capture:
         self._tracker = None if tracking is None or gate is None else make_tracker(
             tracking, self.meta.normalization, gate.frame_threshold,
             self.meta.geometry.rate_hz)
+        self._restarts = source_restarts(self.source)
+
+    def _tracked(self, taxels: npt.NDArray[Any]) -> npt.NDArray[Any]:
+        """One batch through the tracker, started afresh when the skin has restarted since
+        the last batch (a new boot, maybe another skin: the old baseline no longer holds),
+        as the runtime's stream and ``tactedge record --touches`` do."""
+        assert self._tracker is not None
+        restarts = source_restarts(self.source)
+        if restarts != self._restarts:
+            self._restarts = restarts
+            self._tracker.reset()
+        return self._tracker.push(taxels)
 
     def _in_contact(self, window: npt.NDArray[Any]) -> bool:
         """Every frame of a raw window in contact (the bundle's gate; no gate: any window)."""
@@ -74,7 +86,7 @@ class Capture:
                 raise ShotError("the source ended before a touch was recorded") from None
             if not len(batch):
                 continue
-            frames = batch.taxels if self._tracker is None else self._tracker.push(batch.taxels)
+            frames = batch.taxels if self._tracker is None else self._tracked(batch.taxels)
             if cutter.push(frames, batch.t_device, batch.lost_before):
                 return cutter.windows[0]
         raise ShotError(f"no steady contact within {self.timeout_s:g} s")

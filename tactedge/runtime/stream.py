@@ -20,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tactedge.errors import BundleGeometryError, ConfigError
-from tactedge.frame import FrameBatch
+from tactedge.frame import FrameBatch, source_restarts
 from tactedge.geometry import SensorGeometry
 from tactedge.preprocess import BaselineTracker, Normalizer, Windower, softmax_argmax
 from tactedge.preprocess.gate import frames_above
@@ -141,11 +141,8 @@ class PredictionStream(Iterator[Prediction]):
                         reuse=True)
 
     def _source_resets(self) -> int:
-        """Device resets and reconnects the source has counted (a new boot of the skin,
-        or maybe another skin: the tracked baseline no longer holds): ``FrameSource.
-        restarts``, read every batch; 0 for a source that counts neither."""
-        restarts = getattr(self._source, "restarts", None)
-        return restarts if isinstance(restarts, int) else 0
+        """The source's resets and reconnects so far (:func:`tactedge.frame.source_restarts`)."""
+        return source_restarts(self._source)
 
     def _run(self) -> Generator[Prediction, None, None]:
         stats = self.stats
