@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Rebuild the shipped default model, tactedge/models/default.onnx, from scratch.
 
-    python scripts/build_default_model.py                 # cpu profile (about 40 min of training
-                                                          # on 2 shared cores: docs/training.md)
+    python scripts/build_default_model.py                 # cpu profile (about 45 min of training
+                                                          # on 2 cores: docs/results/default-model.md)
     python scripts/build_default_model.py --profile smoke # minutes; accuracy means nothing
 
 Only the project's own commands are used, in order:
@@ -44,8 +44,6 @@ MIN_SIM_ACCURACY_VS_CHANCE = 4.0
 # Tried in order until the export's int8-vs-fp32 verification passes (it refuses, never ships
 # a worse int8 model); minmax first, the export's measured default.
 CALIBRATIONS = ("minmax", "entropy", "percentile")
-# What the provenance completion adds to the exported bundle, at most.
-PROVENANCE_ROOM = 8_000
 # The sensor augmentation a rebuild trains with: none, the shipped model's recipe. One day's
 # strengths (offset=3,gain=0.04,force=0.05,speed=0.03,dropout=0.01) narrowed the same-day /
 # new-day gap but scored lower on every kind of day in the cpu profile's 25-35 epochs
@@ -218,10 +216,83 @@ def _tracked_new_day(bundle: Path, seeds: list[int], per_class: int) -> dict[str
                     "tracked (python -m tactedge.bench.baseline_newday --lead-s 0)"}
 
 
+def _finish(bundle: Path, args: argparse.Namespace, work: Path, corpus: dict[str, Any],
+            trained: dict[str, Any], steps: dict[str, list[str]], memory_note: str,
+            source_prov: dict[str, Any] | None) -> tuple[bytes, dict[str, Any]]:
+    """Verify the exported ``bundle`` (int8, the demo clearly above chance), score it on new
+    days, and return its bytes with the provenance completed, and what the build prints."""
+    from tactedge.data.synth import SYNTH_VERSION
+    from tactedge.runtime.bundle import Bundle
+
+    meta = Bundle.load(bundle).metadata
+    if meta.precision != "int8":
+        sys.exit(f"build_default_model: exported {meta.precision}, expected int8")
+    demo = (_tactedge("demo", "--model", str(bundle), "--speed", "max", "--seconds", "2",
+                      *[a for m in range(meta.num_classes) for a in ("--material", str(m))],
+                      "--json") or {})["summary"]
+    chance = 1.0 / meta.num_classes
+    if demo["accuracy"] is None or demo["accuracy"] < MIN_SIM_ACCURACY_VS_CHANCE * chance:
+        sys.exit(f"build_default_model: sim accuracy {demo['accuracy']} is too close to chance")
+    seeds = [int(v) for v in args.new_day_seeds.split(",") if v]
+    new_day = _new_day_accuracy(bundle, seeds, args.new_day_per_class, work)
+    tracked = (_tracked_new_day(bundle, seeds, args.new_day_per_class)
+               if seeds and meta.baseline_tracking is not None else None)
+    same_day = (meta.report.get("accuracy") or {}).get("int8")
+    extra: dict[str, Any] = {
+        "dataset": (f"synthetic skin v{SYNTH_VERSION}: tactedge data synth --per-class "
+                    f"{args.per_class} --seed {args.seed}"
+                    + (f" --day-changes {args.day_changes}" if args.day_changes else "")
+                    + f" ({corpus.get('n', '?')} sweeps, "
+                    f"{meta.num_classes} materials)"),
+        "run_dir": "(temporary)",
+        "calibration": "the training split of that corpus",
+        "training": {
+            "profile": trained.get("profile"),
+            "epochs_run": trained.get("epochs_run"),
+            "best_epoch": trained.get("best_epoch"),
+            "split_sizes": trained.get("split_sizes"),
+            "test_accuracy_torch": trained.get("test_accuracy"),
+            "val_accuracy": trained.get("val_accuracy"),
+            "fit_seconds": trained.get("fit_seconds"),
+            "threads": trained.get("threads"),
+        },
+        # New-day first: what the robot sees on a day the model never saw.
+        "accuracy": {
+            "new_day": new_day,
+            **({"new_day_tracked": tracked} if tracked else {}),
+            "same_day": {"accuracy": same_day, "what": "int8 on the corpus's fixed test split "
+                         "(the training days)"},
+        },
+        "class_memory": memory_note,
+        "sim_check": {"kind": "new-day (the simulated skin streams a day of its own)",
+                      **{k: demo[k] for k in ("predictions", "accuracy", "materials")}},
+        "built_by": "python scripts/build_default_model.py "
+                    + shlex.join(_portable(sys.argv[1:], work)),
+        "commands": ["tactedge " + shlex.join(_portable(a, work))
+                     for a in (steps["synth"], steps["train"], steps["export"])],
+    }
+    if source_prov is not None:  # the graph is the source's: so are its training and commands
+        extra["training"] = source_prov.get("training")
+        extra["commands"] = [*source_prov.get("commands", []),
+                             "python scripts/build_default_model.py --graph-from "
+                             f"{args.graph_from.name}: baseline tracking and the class memory "
+                             "added (tactedge.export.update_metadata)"]
+        extra["graph"] = ("the graph, normalization and contact gate of the bundle those "
+                          "commands built, unchanged")
+    # The build's temporary paths mean nothing on the robot: name the corpus instead.
+    quant = {**meta.report.get("quantization", {}),
+             "calibration_source": "the training split of the corpus in provenance.dataset"}
+    final = _complete_provenance(bundle, extra, {"quantization": quant})
+    return final, {"new_day_accuracy": new_day, "new_day_tracked": tracked,
+                   "same_day_test_accuracy": meta.report.get("accuracy", {}),
+                   "sim_accuracy": demo["accuracy"]}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--profile", default="cpu", help="training profile (default: cpu)")
-    parser.add_argument("--per-class", type=int, default=100, help="synthetic sweeps per material")
+    parser.add_argument("--per-class", type=int, default=200,
+                        help="synthetic sweeps per material (default 200, the shipped model's)")
     parser.add_argument("--seed", type=int, default=0, help="corpus and training seed")
     parser.add_argument("--threads", type=int, default=None, help="torch threads for training")
     parser.add_argument("--epochs", type=int, default=None, help="override the profile's epochs")
@@ -273,11 +344,10 @@ def main() -> int:
         train_args += ["--threads", str(args.threads)]
     if args.epochs:
         train_args += ["--epochs", str(args.epochs)]
-    # With its class memory when the bundle stays under the 2 MB cap (the memory is
-    # 36 classes x the head's hidden features); else without, said in the provenance
-    # (recalibrating then takes --memory-from with the corpus, docs/recalibration.md).
+    # (--force: the bundle in the work folder is this build's own, exported again without
+    # the class memory when the finished bundle would pass the cap.)
     export_args = ["export", str(run_dir), "--out", str(bundle), "--precision", "int8",
-                   "--baseline", "track", "--memory-encoding", "compact", "--json"]
+                   "--baseline", "track", "--memory-encoding", "compact", "--force", "--json"]
     if args.form:
         export_args += ["--form", args.form]
     export_args += ["--min-agreement", str(args.min_agreement)]
@@ -291,7 +361,7 @@ def main() -> int:
                              else synth_args)) or {}
         source_prov = _regraft(args.graph_from, data, bundle)
         trained = {**(source_prov.get("training") or {})}
-        exported = {"size_bytes": bundle.stat().st_size}
+        exported: dict[str, Any] = {"size_bytes": bundle.stat().st_size}
     elif resume:
         corpus = _tactedge("data", "info", str(data), "--json") or {}
         trained = _train_summary(run_dir)
@@ -301,92 +371,33 @@ def main() -> int:
     if source_prov is None:
         if args.memory == "no":
             export_args.append("--no-memory")
-        exported = _export(export_args, args.calibration)
-        if args.memory == "no":
             memory_note = ("no class memory (--memory no: with it the bundle passes the "
                            f"{MAX_BYTES}-byte cap)")
-    # (A regrafted bundle already carries its whole provenance: the final size check holds.)
-    if source_prov is None and args.memory != "no" \
-            and bundle.stat().st_size > MAX_BYTES - PROVENANCE_ROOM:
-        memory_note = (f"no class memory: with it the bundle is {bundle.stat().st_size} bytes, "
-                       f"over the {MAX_BYTES}-byte cap")
-        print(f"  {memory_note}; exporting without", file=sys.stderr, flush=True)
-        export_args.append("--no-memory")
         exported = _export(export_args, args.calibration)
-    if source_prov is None:
         export_args += ["--calibration", exported["calibration_used"]]
-
     from tactedge._atomic import atomic_write_bytes
-    from tactedge.data.synth import SYNTH_VERSION
-    from tactedge.runtime.bundle import Bundle
 
-    meta = Bundle.load(bundle).metadata
-    if meta.precision != "int8":
-        sys.exit(f"build_default_model: exported {meta.precision}, expected int8")
-    demo = (_tactedge("demo", "--model", str(bundle), "--speed", "max", "--seconds", "2",
-                      *[a for m in range(meta.num_classes) for a in ("--material", str(m))],
-                      "--json") or {})["summary"]
-    chance = 1.0 / meta.num_classes
-    if demo["accuracy"] is None or demo["accuracy"] < MIN_SIM_ACCURACY_VS_CHANCE * chance:
-        sys.exit(f"build_default_model: sim accuracy {demo['accuracy']} is too close to chance")
-    seeds = [int(v) for v in args.new_day_seeds.split(",") if v]
-    new_day = _new_day_accuracy(bundle, seeds, args.new_day_per_class, work)
-    tracked = (_tracked_new_day(bundle, seeds, args.new_day_per_class)
-               if seeds and meta.baseline_tracking is not None else None)
-    same_day = (meta.report.get("accuracy") or {}).get("int8")
-    extra = {
-        "dataset": (f"synthetic skin v{SYNTH_VERSION}: tactedge data synth --per-class "
-                    f"{args.per_class} --seed {seed}"
-                    + (f" --day-changes {args.day_changes}" if args.day_changes else "")
-                    + f" ({corpus.get('n', '?')} sweeps, "
-                    f"{meta.num_classes} materials)"),
-        "run_dir": "(temporary)",
-        "calibration": "the training split of that corpus",
-        "training": {
-            "profile": trained.get("profile"),
-            "epochs_run": trained.get("epochs_run"),
-            "best_epoch": trained.get("best_epoch"),
-            "split_sizes": trained.get("split_sizes"),
-            "test_accuracy_torch": trained.get("test_accuracy"),
-            "val_accuracy": trained.get("val_accuracy"),
-            "fit_seconds": trained.get("fit_seconds"),
-            "threads": trained.get("threads"),
-        },
-        # New-day first: what the robot sees on a day the model never saw.
-        "accuracy": {
-            "new_day": new_day,
-            **({"new_day_tracked": tracked} if tracked else {}),
-            "same_day": {"accuracy": same_day, "what": "int8 on the corpus's fixed test split "
-                         "(the training days)"},
-        },
-        "class_memory": memory_note,
-        "sim_check": {"kind": "new-day (the simulated skin streams a day of its own)",
-                      **{k: demo[k] for k in ("predictions", "accuracy", "materials")}},
-        "built_by": "python scripts/build_default_model.py "
-                    + shlex.join(_portable(sys.argv[1:], work)),
-        "commands": ["tactedge " + shlex.join(_portable(a, work))
-                     for a in (synth_args, train_args, export_args)],
-    }
-    if source_prov is not None:  # the graph is the source's: so are its training and commands
-        extra["training"] = source_prov.get("training")
-        extra["commands"] = [*source_prov.get("commands", []),
-                             "python scripts/build_default_model.py --graph-from "
-                             f"{args.graph_from.name}: baseline tracking and the class memory "
-                             "added (tactedge.export.update_metadata)"]
-        extra["graph"] = ("the graph, normalization and contact gate of the bundle those "
-                          "commands built, unchanged")
-    # The build's temporary paths mean nothing on the robot: name the corpus instead.
-    quant = {**meta.report.get("quantization", {}),
-             "calibration_source": "the training split of the corpus in provenance.dataset"}
-    final = _complete_provenance(bundle, extra, {"quantization": quant})
+    steps = {"synth": synth_args, "train": train_args, "export": export_args}
+    final, summary = _finish(bundle, args, work, corpus, trained, steps, memory_note,
+                             source_prov)
+    # With its class memory when the finished bundle stays under the 2 MB cap (the memory
+    # is 36 classes x the head's hidden features); else without, said in the provenance
+    # (recalibrating then takes --memory-from with the corpus, docs/recalibration.md).
+    if len(final) > MAX_BYTES and source_prov is None and args.memory == "auto":
+        memory_note = (f"no class memory: with it the bundle is {len(final)} bytes, over the "
+                       f"{MAX_BYTES}-byte cap")
+        print(f"  {memory_note}; exporting without", file=sys.stderr, flush=True)
+        export_args[export_args.index("--calibration"):] = ["--no-memory"]
+        exported = _export(export_args, exported["calibration_used"])
+        export_args += ["--calibration", exported["calibration_used"]]
+        final, summary = _finish(bundle, args, work, corpus, trained, steps, memory_note,
+                                 source_prov)
     if len(final) > MAX_BYTES:
         sys.exit(f"build_default_model: bundle is {len(final)} bytes (> {MAX_BYTES})")
     atomic_write_bytes(args.out, final)
-    acc = meta.report.get("accuracy", {})
     print(json.dumps({
         "out": str(args.out), "size_bytes": len(final), "profile": args.profile,
-        "new_day_accuracy": new_day, "new_day_tracked": tracked, "same_day_test_accuracy": acc,
-        "sim_accuracy": demo["accuracy"], "class_memory": memory_note,
+        **summary, "class_memory": memory_note,
         "export": {k: exported.get(k) for k in ("size_bytes", "latency_ms") if k in exported},
         "minutes": round((time.monotonic() - t0) / 60, 1),
     }, indent=2))

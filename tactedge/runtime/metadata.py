@@ -263,7 +263,8 @@ class BundleMetadata:
         return doc
 
     def to_json(self) -> str:
-        return json.dumps(self.to_dict(), sort_keys=True, allow_nan=False)
+        # Compact: the document rides inside a bundle whose 2 MB cap it shares with the graph.
+        return json.dumps(self.to_dict(), sort_keys=True, allow_nan=False, separators=(",", ":"))
 
     @classmethod
     def from_json(cls, text: str | bytes) -> BundleMetadata:
