@@ -588,10 +588,13 @@ def test_bench_says_which_data_the_shipped_model_wants(capsys: pytest.CaptureFix
                                                        ) -> None:
     from tactedge.runtime.bundle import default_model_path
 
+    from tactedge.runtime.bundle import Bundle
+
     assert cli.main(["bench", str(default_model_path())]) == 1
     err = capsys.readouterr().err
-    assert "the bundle was made from synthetic skin v2: tactedge data synth --per-class 100 " \
-           "--seed 0" in err and "pass --data PATH" in err
+    made_from = Bundle.load(default_model_path()).metadata.provenance["dataset"]
+    assert made_from.startswith("synthetic skin v2: tactedge data synth --per-class ")
+    assert f"the bundle was made from {made_from}" in err and "pass --data PATH" in err
     assert " is not at " not in err  # a description is not a path
 
 

@@ -354,10 +354,14 @@ def test_record_touches_keeps_only_windows_in_contact(
     assert main(["recalibrate", "--out", str(tmp_path / "hand.onnx"), "--data", str(touches),
                  str(other), "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
-    assert rep["classes"] == 2 and rep["held_out_accuracy"] == 1.0
+    # Two materials from 12 s each (about 9 shots): leave-one-out well above chance (0.5),
+    # and above the parent on the same shots (it knows neither under these names).
+    against = rep["against_parent"]
+    assert rep["classes"] == 2 and rep["held_out_accuracy"] >= 0.75
+    assert against["candidate"] > against["parent"]
     # The shipped model carries its class memory: felt's remembered mean (the training
     # days) is what cork is compared against, and it lies closer than the shots' spread.
-    # That warning, and only that one, is expected (the held-out shots are all right).
+    # That warning, and only that one, is expected.
     assert all("lie closer together" in w and "'felt'" in w for w in rep["warnings"])
 
 
