@@ -19,9 +19,10 @@ The protocol of issue 26's goals, on the synthetic skin and the shipped model, i
   torch and onnx are reported if imported), without and with class memory (the
   memory read back from the cache ``--memory-from`` keeps).
 
-The class memory is that of the parent's training corpus (``synthesize(per_class=100,
-seed=0)``), computed once with :func:`tactedge.recalibrate.memory_from_dataset` and
-kept in ``--work``. Prints one JSON document (``--json``) or tables.
+The class memory is that of the parent's training corpus (``synthesize(per_class=200,
+seed=0)``, the shipped model's; ``--train-per-class``), computed once with
+:func:`tactedge.recalibrate.memory_from_dataset` and kept in ``--work``. Prints one JSON
+document (``--json``) or tables.
 
 A parent that tracks its baseline is scored and recalibrated on what its runtime hands
 it (``--tracked auto``, the default): every recording with the day's no-contact level
@@ -72,7 +73,7 @@ class Setup:
     parent's training corpus was drawn (``synthesize`` keywords)."""
 
     reference: npt.NDArray[np.float64] | None = None
-    train: dict[str, Any] = field(default_factory=lambda: {"per_class": 100, "seed": 0})
+    train: dict[str, Any] = field(default_factory=lambda: {"per_class": 200, "seed": 0})
     day_of_use: int = 12  # the same-day protocol's recording (its seed)
     add_pairs: int = 5  # --add: recordings of shots and of new windows (seeds 21/22, 23/24, ..)
 
@@ -116,7 +117,7 @@ def _memory(work: Path, setup: Setup, parent: bytes) -> Any:
     path = work / "memory.json"
     if path.exists():
         return ClassMemory.from_dict(json.loads(path.read_text()))
-    memory = memory_from_dataset(parent, _dataset(work, setup, "train", per_class=100, seed=0))
+    memory = memory_from_dataset(parent, _dataset(work, setup, "train"))
     path.write_text(json.dumps(memory.to_dict()))
     return memory
 
@@ -175,7 +176,7 @@ def add(work: Path, setup: Setup, parent: bytes, memory: Any) -> list[dict[str, 
     features are what a bundle would store), given as that class's shots."""
 
     known_test = _shots(_dataset(work, setup, "s12", per_class=10, seed=12))
-    train = _dataset(work, setup, "train", per_class=100, seed=0)
+    train = _dataset(work, setup, "train")
     ex_idx = np.concatenate([np.flatnonzero(train.labels == c)[::20] for c in range(36)])
     ex = _shots(train, ex_idx, "exemplars")
     before = _accuracy(parent, known_test)
@@ -224,7 +225,7 @@ def _add_pair(parent: bytes, memory: Any, given: tuple[Any, Any], new_test: Any,
 def timing(work: Path, setup: Setup, parent_path: Path) -> list[dict[str, Any]]:
     """36 × 5 through the CLI in a fresh interpreter, without and with class memory."""
     _dataset(work, setup, "s11", per_class=5, seed=11)
-    _dataset(work, setup, "train", per_class=100, seed=0)
+    _dataset(work, setup, "train")
     env = {**os.environ, "TACTEDGE_CACHE": str(work / "cache")}
     rows = []
     for label, extra in (("no memory", []),
@@ -308,6 +309,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tracked", choices=("auto", "yes", "no"), default="auto",
                     help="score and recalibrate on windows as the parent's baseline tracker "
                          "hands them (auto: when the parent tracks)")
+    ap.add_argument("--train-per-class", type=int, default=200,
+                    help="the parent's corpus: data synth --per-class (default 200, the "
+                         "shipped model's)")
     ap.add_argument("--train-days", type=int, default=N_DAYS,
                     help="the parent's corpus: synthesize(days=...) (data synth --days)")
     ap.add_argument("--train-day-changes", default=",".join(DAY_CHANGES),
@@ -328,10 +332,11 @@ def main(argv: list[str] | None = None) -> int:
     tracked = tracking is not None and args.tracked != "no"
     changes = tuple(c for c in args.train_day_changes.split(",") if c and c != "none")
     setup = Setup(np.asarray(tracking.reference, np.float64) if tracked and tracking else None,
-                  {"per_class": 100, "seed": 0, "days": args.train_days,
+                  {"per_class": args.train_per_class, "seed": 0, "days": args.train_days,
                    "day_changes": changes}, args.day_of_use, args.add_pairs)
     # one folder per corpus and scoring road: their recordings and memories differ
-    work = work / (f"train-d{args.train_days}-{'-'.join(changes) or 'none'}"
+    work = work / (f"train-pc{args.train_per_class}-d{args.train_days}-"
+                   f"{'-'.join(changes) or 'none'}"
                    + ("-tracked" if tracked else ""))
     work.mkdir(parents=True, exist_ok=True)
     result: dict[str, Any] = {"cpu": cpu_label(), "parent": str(parent_path),
