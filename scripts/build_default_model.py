@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Rebuild the shipped default model, tactedge/models/default.onnx, from scratch.
 
-    python scripts/build_default_model.py                 # cpu profile (about 45 min of training
-                                                          # on 2 cores: docs/results/default-model.md)
+    python scripts/build_default_model.py                 # cpu profile (about 45 min of
+                                                          # training on 2 cores:
+                                                          # docs/results/default-model.md)
     python scripts/build_default_model.py --profile smoke # minutes; accuracy means nothing
 
 Only the project's own commands are used, in order:

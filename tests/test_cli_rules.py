@@ -586,9 +586,7 @@ def test_recalibrate_names_the_users_files_and_labels(tmp_path: Path,
 
 def test_bench_says_which_data_the_shipped_model_wants(capsys: pytest.CaptureFixture[str]
                                                        ) -> None:
-    from tactedge.runtime.bundle import default_model_path
-
-    from tactedge.runtime.bundle import Bundle
+    from tactedge.runtime.bundle import Bundle, default_model_path
 
     assert cli.main(["bench", str(default_model_path())]) == 1
     err = capsys.readouterr().err

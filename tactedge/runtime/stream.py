@@ -77,7 +77,7 @@ class PredictionStream(Iterator[Prediction]):
         self._serving = clf._serving
         self._refused: Serving | None = None  # a reloaded model this source cannot feed
         self._tracker = self._make_tracker(self._serving.bundle.metadata)
-        self._resets_seen = self._source_resets() if self._tracker is not None else 0
+        self._resets_seen = source_restarts(self._source) if self._tracker is not None else 0
         self._reset_pending = False
         self._softmax = softmax_argmax
         # one window at a time, into buffers kept: (the model, its bound call or None)
@@ -140,10 +140,6 @@ class PredictionStream(Iterator[Prediction]):
                         frame_threshold=gate_threshold(self._serving), tracker=self._tracker,
                         reuse=True)
 
-    def _source_resets(self) -> int:
-        """The source's resets and reconnects so far (:func:`tactedge.frame.source_restarts`)."""
-        return source_restarts(self._source)
-
     def _run(self) -> Generator[Prediction, None, None]:
         stats = self.stats
         for batch in self._source:
@@ -171,7 +167,7 @@ class PredictionStream(Iterator[Prediction]):
         tracked = ("baseline", "contact", "normalization", "geometry")
         if any(getattr(new, k) != getattr(old, k) for k in tracked):
             self._tracker = self._make_tracker(new)
-            self._resets_seen = self._source_resets()
+            self._resets_seen = source_restarts(self._source)
             self._windower.tracker = self._tracker
         # A new window shape needs a new Windower; the same shape keeps the history.
         if (new.window, new.geometry, new.normalization) != (
@@ -201,7 +197,7 @@ class PredictionStream(Iterator[Prediction]):
         stats.frames += n
         lost = batch.lost_before
         if self._tracker is not None:
-            resets = self._source_resets()
+            resets = source_restarts(self._source)
             if resets != self._resets_seen:
                 # The skin restarted within this batch, at its first discontinuity (the
                 # decoder marks one at every reset and reconnect): from there on its
