@@ -22,7 +22,7 @@ draws the campaigns (materials, days, sweep parameters) and streams;
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -42,9 +42,9 @@ from tactedge.data.physics import render as _render
 from tactedge.errors import ConfigError
 from tactedge.geometry import SensorGeometry
 
-__all__ = ["DAY_CHANGES", "NEW_MATERIALS", "N_DAYS", "SYNTH_VERSION", "SweepStream", "at_reference",
-           "campaign_of",
-           "no_contact_level", "no_contact_levels", "skin_gain_offset", "synthesize"]
+__all__ = ["DAY_CHANGES", "NEW_MATERIALS", "N_DAYS", "SYNTH_VERSION", "SweepStream",
+           "at_reference", "campaign_of", "no_contact_level", "no_contact_levels",
+           "skin_gain_offset", "synthesize"]
 
 # Bump whenever the generated data change; recorded in every dataset's meta.
 SYNTH_VERSION = 2
@@ -218,8 +218,6 @@ def at_reference(ds: Dataset, reference: npt.ArrayLike | None = None) -> Dataset
     """A synthetic recording ``ds`` as a converged baseline tracker hands it: each sample's
     no-contact level (:func:`no_contact_levels` of ``campaign_of(ds.meta)``) moved to
     ``reference`` (default: the recording's own mean level), rounded to the digit."""
-    from dataclasses import replace
-
     g, campaign = ds.geometry, campaign_of(ds.meta)
     ref = (no_contact_level(geometry=g, **campaign) if reference is None
            else np.asarray(reference, np.float64))
