@@ -302,9 +302,11 @@ def _stop_competitors(procs: list[subprocess.Popen[bytes]]) -> list[float]:
 
 
 def measure(seconds: float = 120.0, flat_seconds: float = 10.0, model: str | None = None,
-            fuse: int = 1, load: int = 0, realtime_priority: int = 0) -> dict[str, Any]:
+            fuse: int = 1, load: int = 0, realtime_priority: int = 0,
+            cpu_latency_us: int | None = None) -> dict[str, Any]:
     """The real-time run beside ``load`` busy competitors (the daemon under SCHED_FIFO at
-    ``realtime_priority`` when not 0, as the unit runs it), then the flat-out run alone."""
+    ``realtime_priority`` when not 0, and holding the CPUs' wake-up latency at
+    ``cpu_latency_us``, as the unit runs it), then the flat-out run alone."""
     if not seconds > 0 or not flat_seconds > 0:
         raise ConfigError("bench daemon needs --seconds > 0")
     extra = [] if model is None else ["--model", model]
@@ -312,6 +314,8 @@ def measure(seconds: float = 120.0, flat_seconds: float = 10.0, model: str | Non
         extra += ["--fuse", str(fuse)]
     if realtime_priority:
         extra += ["--realtime-priority", str(realtime_priority)]
+    if cpu_latency_us is not None:
+        extra += ["--cpu-latency-us", str(cpu_latency_us)]
     url = f"sim://?rate={RATE}&seed=1&material=5"
     with tempfile.TemporaryDirectory(prefix="tactedge-bench-") as tmpdir:
         tmp = Path(tmpdir)
@@ -367,6 +371,7 @@ def measure(seconds: float = 120.0, flat_seconds: float = 10.0, model: str | Non
         "fuse": fuse,
         "load": load,
         "realtime_priority": realtime_priority,
+        "cpu_latency_us": cpu_latency_us,
         "real_time": real,
         "sim_alone": alone,
         "daemon_minus_sim_cpu_share": net,
@@ -447,7 +452,8 @@ def _table(doc: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     doc = measure(seconds=args.seconds, flat_seconds=max(2.0, args.seconds / 12),
                   model=args.model, fuse=args.fuse, load=args.load,
-                  realtime_priority=args.realtime_priority)
+                  realtime_priority=args.realtime_priority,
+                  cpu_latency_us=args.cpu_latency_us)
     if args.json:
         json.dump(doc, sys.stdout, indent=2)
         print()

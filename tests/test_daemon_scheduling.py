@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import shutil
 import signal
+import struct
 import sys
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from runtime_bundles import write_bundle
 from test_deploy_systemd import SANDBOX, UNIT, _sandbox_missing
 
 from tactedge.daemon.config import DaemonConfig
-from tactedge.daemon.scheduling import parse_cpus
+from tactedge.daemon.scheduling import CPU_LATENCY_DEVICE, hold_cpu_latency, parse_cpus
 from tactedge.errors import ConfigError
 
 SCHED_OTHER, SCHED_FIFO = 0, 1
@@ -77,7 +78,7 @@ def test_the_serving_path_runs_fifo_and_the_metrics_writer_does_not(tmp_path: Pa
         assert threads["tactedge-metric"][:2] == (SCHED_OTHER, 0), threads  # comm: 15 chars
         assert all(t[2] == {cpu} for t in threads.values()), threads
         assert status == {"policy": "fifo", "priority": 7, "asked_priority": 7,
-                          "cpus": [cpu], "error": None}
+                          "cpus": [cpu], "error": None, "cpu_latency": None}
         # a reload's preparation runs under SCHED_OTHER, and serving stays FIFO after it
         at = len(d.notify.messages)
         d.signal(signal.SIGHUP)
@@ -128,6 +129,44 @@ def test_settings_are_checked_with_the_reason() -> None:
     with pytest.raises(ConfigError, match="realtime_priority"):
         DaemonConfig(realtime_priority=99)  # the I/O thread runs one above: 99 is the top
     assert DaemonConfig(realtime_priority=98, cpu_affinity="0").realtime_priority == 98
+
+
+def test_a_cpu_latency_request_is_written_held_and_dropped(tmp_path: Path) -> None:
+    # the kernel's PM QoS file reads one s32 per open; a plain file stands in for it here
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    req = hold_cpu_latency(0, device=str(dev))
+    assert req is not None and req.held and req.to_dict() == {"asked_us": 0, "held": True,
+                                                               "error": None}
+    assert dev.read_bytes() == struct.pack("=i", 0)
+    fd = req.fd
+    req.close()
+    assert not req.held
+    with pytest.raises(OSError):
+        os.fstat(fd)  # type: ignore[arg-type]
+    missing = hold_cpu_latency(20, device=str(tmp_path / "absent"))
+    assert missing is not None and not missing.held
+    assert "ENOENT" in str(missing.error) and "udev" in str(missing.error)
+    assert hold_cpu_latency(None) is None
+    with pytest.raises(ConfigError, match="cpu_latency_us"):
+        DaemonConfig(cpu_latency_us=-1)
+
+
+def test_the_daemon_holds_the_cpu_latency_it_asks_for_while_serving(tmp_path: Path) -> None:
+    d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(write_bundle(tmp_path / "m.onnx")),
+               "--cpu-latency-us", "0", "--status-period", "0.2")
+    try:
+        status = _status(d)
+        lat = status["cpu_latency"]
+        assert isinstance(lat, dict) and lat["asked_us"] == 0
+        held = [os.readlink(f) for f in Path(f"/proc/{d.proc.pid}/fd").iterdir()
+                if os.path.exists(f) and os.readlink(f) == CPU_LATENCY_DEVICE]
+        if lat["held"]:
+            assert held == [CPU_LATENCY_DEVICE]  # open for as long as it serves
+        else:  # not this account's to open: served anyway, and the status says why
+            assert held == [] and CPU_LATENCY_DEVICE in str(lat["error"])
+    finally:
+        assert d.stop() == 0, d.log()
 
 
 def test_a_cpu_the_daemon_may_not_use_is_refused_at_start(tmp_path: Path) -> None:

@@ -57,7 +57,11 @@ def test_unit_is_a_notify_service_with_a_watchdog_and_the_udev_group() -> None:
         assert s[key] == ["yes"], key
     assert s["ProtectSystem"] == ["strict"]
     assert s["RestrictAddressFamilies"] == ["AF_UNIX AF_NETLINK"]
-    assert set(s["DeviceAllow"]) == {"char-hidraw rw", "char-usb_device rw"}
+    assert set(s["DeviceAllow"]) == {"char-hidraw rw", "char-usb_device rw",
+                                     "/dev/cpu_dma_latency w"}
+    # the latency bound the daemon is told to hold is one the unit lets it open
+    assert "--cpu-latency-us" in s["ExecStart"][0]
+    assert 'KERNEL=="cpu_dma_latency"' in RULES.read_text()
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None,

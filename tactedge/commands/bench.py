@@ -55,6 +55,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime-priority", type=Number(lo=0, hi=99, integer=True),
                         default=0, help="daemon --realtime-priority P, as the unit runs it "
                                         "(daemon; default 0: off)")
+    parser.add_argument("--cpu-latency-us", type=Number(lo=0, hi=2_000_000_000, integer=True),
+                        default=None, metavar="US",
+                        help="daemon --cpu-latency-us US, as the unit runs it (daemon; "
+                             "default: off)")
 
 
 def run(args: argparse.Namespace) -> int:

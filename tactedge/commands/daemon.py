@@ -64,11 +64,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
            "Needs CAP_SYS_NICE or LimitRTPRIO= (docs/daemon.md)")
     a("--cpu-affinity", metavar="CPUS",
       help="run the daemon on these CPUs only, e.g. 1 or 0-1,3 (default: all)")
+    a("--cpu-latency-us", type=Number(lo=0, hi=2_000_000_000, integer=True), metavar="US",
+      help="hold the CPUs' wake-up latency at or below US microseconds while serving "
+           "(/dev/cpu_dma_latency; 0: idle cores poll, the lowest latency and the most "
+           "power; default: off)")
 
 
 _FLAGS = ("source", "model", "socket", "stride", "fuse", "group", "models_dir", "log_format",
           "status_period", "client_queue", "stall_timeout", "max_clients", "threads",
-          "metrics_file", "realtime_priority", "cpu_affinity")
+          "metrics_file", "realtime_priority", "cpu_affinity", "cpu_latency_us")
 
 
 class _JsonFormatter(logging.Formatter):

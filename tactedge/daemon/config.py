@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, cast
 
 from tactedge._cli_types import YEAR_S, check_number
-from tactedge.daemon.scheduling import MAX_PRIORITY, parse_cpus
+from tactedge.daemon.scheduling import MAX_CPU_LATENCY_US, MAX_PRIORITY, parse_cpus
 from tactedge.errors import ConfigError
 
 __all__ = ["SOCKET_NAME", "DaemonConfig", "check_private_dir", "default_socket_path",
@@ -50,6 +50,7 @@ class DaemonConfig:
     metrics_file: str | None = None  # None: no Prometheus textfile
     realtime_priority: int = 0  # SCHED_FIFO priority of the serving path; 0: off
     cpu_affinity: str | None = None  # "0-1,3": the CPUs the daemon runs on; None: all
+    cpu_latency_us: int | None = None  # PM QoS wake-up latency bound held; None: off
 
     def __post_init__(self) -> None:
         # the flags' rule (tactedge._cli_types), for values from the TOML file and the SDK
@@ -66,6 +67,9 @@ class DaemonConfig:
                      integer=True)
         if self.cpu_affinity is not None:
             parse_cpus(self.cpu_affinity)
+        if self.cpu_latency_us is not None:
+            check_number("cpu_latency_us", self.cpu_latency_us, lo=0, hi=MAX_CPU_LATENCY_US,
+                         integer=True)
 
     @classmethod
     def build(cls, file_values: dict[str, Any], flags: dict[str, Any]) -> DaemonConfig:

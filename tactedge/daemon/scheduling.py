@@ -7,6 +7,13 @@ machine's load. Two settings, both off unless asked for (``daemon.toml`` or flag
 
 - ``cpu_affinity`` (``"1"``, ``"0-1"``, ``"2,3"``): the CPUs the whole daemon may run on,
   set before any thread starts, so every thread inherits it;
+- ``cpu_latency_us`` (0 and up; unset = off): the most wake-up latency the CPUs may add,
+  asked of the kernel's PM QoS (``/dev/cpu_dma_latency``, held open while the daemon
+  runs, as ``cyclictest`` and tuned's latency profiles do). A core idle in a deep C-state
+  (or a virtual CPU halted in its hypervisor) takes tens to hundreds of microseconds to
+  wake for the next frame, the I/O thread and the client — each hop of a prediction's
+  path. 0 keeps idle cores polling: the lowest latency and the most power, a trade-off
+  for a robot on battery (:func:`hold_cpu_latency`);
 - ``realtime_priority`` (1–98; 0 = off): SCHED_FIFO at that priority for the serving
   loop, and one above it for the socket I/O thread it starts (:func:`io_thread`): the two
   threads on the path from a frame to a client. Model preparation and the metrics writer
@@ -29,17 +36,20 @@ from __future__ import annotations
 import errno
 import logging
 import os
+import struct
 import threading
 from dataclasses import dataclass
 
 from tactedge.errors import ConfigError
 
-__all__ = ["Scheduling", "background", "io_thread", "name_thread", "parse_cpus", "pin",
-           "serve_realtime"]
+__all__ = ["CPU_LATENCY_DEVICE", "CpuLatency", "Scheduling", "background", "hold_cpu_latency",
+           "io_thread", "name_thread", "parse_cpus", "pin", "serve_realtime"]
 
 log = logging.getLogger("tactedge.daemon")
 
 MAX_PRIORITY = 98  # the serving loop's highest: its I/O thread runs one above (99 at most)
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+MAX_CPU_LATENCY_US = 2_000_000_000  # the kernel's s32 request
 
 
 def parse_cpus(text: str) -> tuple[int, ...]:
@@ -70,12 +80,68 @@ class Scheduling:
     asked_priority: int
     cpus: tuple[int, ...] | None  # None: every CPU the daemon was started with
     error: str | None = None  # why the asked priority was not taken
+    cpu_latency: CpuLatency | None = None  # the PM QoS request, when one was asked for
 
     def to_dict(self) -> dict[str, object]:
         return {"policy": self.policy, "priority": self.priority,
                 "asked_priority": self.asked_priority,
                 "cpus": list(self.cpus) if self.cpus is not None else None,
-                "error": self.error}
+                "error": self.error,
+                "cpu_latency": None if self.cpu_latency is None else self.cpu_latency.to_dict()}
+
+
+@dataclass
+class CpuLatency:
+    """A held PM QoS request: ``fd`` open on :data:`CPU_LATENCY_DEVICE` with ``asked_us``
+    written (the kernel drops the request when the file is closed, the process ending
+    included); ``fd`` None and ``error`` when it could not be made."""
+
+    asked_us: int
+    fd: int | None
+    error: str | None = None
+
+    @property
+    def held(self) -> bool:
+        return self.fd is not None
+
+    def close(self) -> None:
+        if self.fd is not None:
+            try:
+                os.close(self.fd)
+            finally:
+                self.fd = None
+
+    def to_dict(self) -> dict[str, object]:
+        return {"asked_us": self.asked_us, "held": self.held, "error": self.error}
+
+
+def hold_cpu_latency(us: int | None, device: str = CPU_LATENCY_DEVICE) -> CpuLatency | None:
+    """Ask the kernel to keep every CPU's wake-up latency at or below ``us`` microseconds
+    for as long as the returned request stays open (None: nothing asked). Not fatal: where
+    the device is missing or not the daemon's to open, the daemon serves without it, warns
+    once, and its status says why."""
+    if us is None:
+        return None
+    if not 0 <= us <= MAX_CPU_LATENCY_US:
+        raise ConfigError(f"cpu_latency_us must be 0 to {MAX_CPU_LATENCY_US}, got {us}")
+    try:
+        fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as exc:
+        why = errno.errorcode.get(exc.errno or 0, "error")
+        error = (f"CPU latency {us} us not requested ({device}: {why}, {exc.strerror}); the "
+                 "CPUs idle as the system sets them. Grant it with the udev rule "
+                 "deploy/udev/70-tactedge.rules and DeviceAllow= in the unit")
+        log.warning("%s", error)
+        return CpuLatency(us, None, error)
+    try:
+        os.write(fd, struct.pack("=i", us))
+    except OSError as exc:
+        os.close(fd)
+        error = f"CPU latency {us} us refused by {device}: {exc.strerror}"
+        log.warning("%s", error)
+        return CpuLatency(us, None, error)
+    log.info("CPU wake-up latency held at <= %d us (%s)", us, device)
+    return CpuLatency(us, fd)
 
 
 def pin(cpu_affinity: str | None) -> tuple[int, ...] | None:
