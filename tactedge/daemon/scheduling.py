@@ -89,6 +89,11 @@ class Scheduling:
                 "error": self.error,
                 "cpu_latency": None if self.cpu_latency is None else self.cpu_latency.to_dict()}
 
+    def close(self) -> None:
+        """Drop what is held for the serving path (the PM QoS request)."""
+        if self.cpu_latency is not None:
+            self.cpu_latency.close()  # the kernel drops the request with the file
+
 
 @dataclass
 class CpuLatency:
@@ -173,15 +178,18 @@ def _other_threads() -> list[int]:
     return [t for t in tids if t != threading.get_native_id()]
 
 
-def serve_realtime(priority: int, cpus: tuple[int, ...] | None) -> Scheduling:
+def serve_realtime(priority: int, cpus: tuple[int, ...] | None,
+                   cpu_latency_us: int | None = None) -> Scheduling:
     """Put the calling thread (the serving loop) under SCHED_FIFO; the threads it starts
     afterwards inherit it. Call it once the model is loaded, so that the model's own
-    inference threads stay under SCHED_OTHER."""
+    inference threads stay under SCHED_OTHER. ``cpu_latency_us``: the wake-up latency
+    bound held beside it (:func:`hold_cpu_latency`), carried in the result."""
     if not 0 <= priority <= MAX_PRIORITY:
         raise ConfigError(f"realtime_priority must be 0 (off) to {MAX_PRIORITY}, "
                           f"got {priority}")
+    cpu_latency = hold_cpu_latency(cpu_latency_us)
     if priority == 0:
-        return Scheduling("other", 0, 0, cpus)
+        return Scheduling("other", 0, 0, cpus, cpu_latency=cpu_latency)
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except OSError as exc:
@@ -190,10 +198,10 @@ def serve_realtime(priority: int, cpus: tuple[int, ...] | None) -> Scheduling:
                  "SCHED_OTHER. Grant it with LimitRTPRIO= (and RestrictRealtime=no) in the "
                  "unit, or CAP_SYS_NICE")
         log.warning("%s", error)
-        return Scheduling("other", 0, priority, cpus, error)
+        return Scheduling("other", 0, priority, cpus, error, cpu_latency)
     log.info("serving loop under SCHED_FIFO %d%s", priority,
              f" on CPUs {list(cpus)}" if cpus is not None else "")
-    return Scheduling("fifo", priority, priority, cpus)
+    return Scheduling("fifo", priority, priority, cpus, cpu_latency=cpu_latency)
 
 
 def name_thread(name: str) -> None:

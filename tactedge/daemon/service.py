@@ -24,7 +24,6 @@ import logging
 import os
 import signal
 import time
-from dataclasses import replace
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
@@ -48,7 +47,7 @@ from tactedge.daemon.notify import Notifier
 from tactedge.daemon.ordering import RequestOrder
 from tactedge.daemon.reloader import Reloader, ReloadJob
 from tactedge.daemon.reloads import Reloads, Waiters
-from tactedge.daemon.scheduling import CpuLatency, Scheduling, hold_cpu_latency, pin, serve_realtime
+from tactedge.daemon.scheduling import Scheduling, pin, serve_realtime
 from tactedge.daemon.server import SocketServer, bind_socket
 from tactedge.daemon.status import StatusBoard
 from tactedge.runtime.bundle import Bundle
@@ -112,7 +111,6 @@ class Service:
         self.notifier = notifier or Notifier.from_env()
         self._stop = False
         self._hup = False
-        self._cpu_latency: CpuLatency | None = None
         self._pred_seq = 0
         self._release_at: float | None = None  # the collection and trim after a reload
         self._trim_at: float | None = None  # the settled trim after a reload is due then
@@ -204,16 +202,9 @@ class Service:
     def _run(self) -> int:
         check_descriptors(self.cfg.max_clients)
         cpus = pin(self.cfg.cpu_affinity)  # first: every thread started later inherits it
-        self._cpu_latency = hold_cpu_latency(self.cfg.cpu_latency_us)
-        try:
-            self.clf, self.source, self.stream = self._open()
-        except BaseException:
-            if self._cpu_latency is not None:
-                self._cpu_latency.close()
-            raise
+        self.clf, self.source, self.stream = self._open()
         # before the I/O thread and any reload start: they inherit it (reloads step down)
-        self.scheduling = replace(serve_realtime(self.cfg.realtime_priority, cpus),
-                                  cpu_latency=self._cpu_latency)
+        self.scheduling = serve_realtime(self.cfg.realtime_priority, cpus, self.cfg.cpu_latency_us)
         self.fusion = self._fusion()
         self._hello = self.status.hello()
         path, self.server = self._listen()
@@ -285,8 +276,7 @@ class Service:
             server.stop(protocol.encode({"event": "bye", "reason": "stopping"}), FLUSH_S)
         self._reloader.close(1.0)  # a preparation in progress: ~30 ms for the shipped model
         self.notifier.close()
-        if self._cpu_latency is not None:
-            self._cpu_latency.close()  # the kernel drops the request with the file
+        self.scheduling.close()
 
 
     # -- predictions -------------------------------------------------------------------
