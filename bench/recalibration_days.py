@@ -76,6 +76,9 @@ class Setup:
     train: dict[str, Any] = field(default_factory=lambda: {"per_class": 200, "seed": 0})
     day_of_use: int = 12  # the same-day protocol's recording (its seed)
     add_pairs: int = 5  # --add: recordings of shots and of new windows (seeds 21/22, 23/24, ..)
+    shot_copies: int = Options.shot_copies  # --add: recalibrate --shot-copies
+    shot_jitter: float = Options.shot_jitter  # ... and their spread
+    add_first: int = 21  # --add: the first pair's shot seed (another range: a selection set)
 
 
 def _path(work: Path, setup: Setup, name: str) -> Path:
@@ -181,34 +184,38 @@ def add(work: Path, setup: Setup, parent: bytes, memory: Any) -> list[dict[str, 
     ex = _shots(train, ex_idx, "exemplars")
     before = _accuracy(parent, known_test)
     rows = []
-    for a in range(21, 21 + 2 * setup.add_pairs, 2):
+    for a in range(setup.add_first, setup.add_first + 2 * setup.add_pairs, 2):
         rec = _dataset(work, setup, f"new{a}", materials=41, per_class=5, seed=a)
         later = _dataset(work, setup, f"new{a + 1}", materials=41, per_class=10, seed=a + 1)
         shots = _shots(rec, np.flatnonzero(np.isin(rec.labels, NEW)), f"seed {a}")
         new_test = _shots(later, np.flatnonzero(np.isin(later.labels, NEW)))
         with_ex = Shots(np.concatenate([shots.raw, ex.raw]), shots.labels + ex.labels, "+ex")
         rows += _add_pair(parent, memory, (shots, with_ex), new_test, known_test, before,
-                          (a, a + 1))
+                          (a, a + 1), (setup.shot_copies, setup.shot_jitter))
     return rows
 
 
 def _add_pair(parent: bytes, memory: Any, given: tuple[Any, Any], new_test: Any,
-              known_test: Any, before: float, seeds: tuple[int, int]) -> list[dict[str, Any]]:
+              known_test: Any, before: float, seeds: tuple[int, int],
+              copies: tuple[int, float]) -> list[dict[str, Any]]:
     rows = []
     for memory_kind, s in zip(("diagonal Gaussians (bundle memory)",
                                "+ 5 stored exemplars per known class"), given, strict=True):
         t0 = time.perf_counter()
         refused = None
         try:
-            r = recalibrate(parent, s, Options(mode="add"), memory=memory)
+            r = recalibrate(parent, s, Options(mode="add", shot_copies=copies[0],
+                                               shot_jitter=copies[1]), memory=memory)
         except RecalibrationError as exc:  # what it would have been, --force
             refused = str(exc)
-            r = recalibrate(parent, s, Options(mode="add", accept_worse=True), memory=memory)
+            r = recalibrate(parent, s, Options(mode="add", accept_worse=True,
+                                               shot_copies=copies[0], shot_jitter=copies[1]),
+                            memory=memory)
         dt = time.perf_counter() - t0
         after = _accuracy(r.data, known_test)
         out = {"memory": memory_kind, "seeds": list(seeds), "refused": refused,
                "new_materials": list(given[0].counts()),
-               "shots_per_material": 5,
+               "shots_per_material": 5, "shot_copies": copies[0], "shot_jitter": copies[1],
                "new_accuracy": round(_accuracy(r.data, new_test), 4),
                "known_parent": round(before, 4), "known_after": round(after, 4),
                "known_lost_pp": round(100 * (before - after), 2),
@@ -321,6 +328,12 @@ def main(argv: list[str] | None = None) -> int:
                          "harder day for the shipped model than 12)")
     ap.add_argument("--add-pairs", type=int, default=5, metavar="N",
                     help="--add on N pairs of recordings (shots, new windows)")
+    ap.add_argument("--shot-copies", type=int, default=Options.shot_copies, metavar="N",
+                    help="--add: jittered copies of each new shot (recalibrate --shot-copies)")
+    ap.add_argument("--add-first", type=int, default=21, metavar="SEED",
+                    help="--add: the first pair's shot recording (pairs SEED/SEED+1, ...)")
+    ap.add_argument("--shot-jitter", type=float, default=Options.shot_jitter, metavar="SIGMA",
+                    help="--add: the copies' gain and force spread (log scale)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     work = Path(args.work)
@@ -333,7 +346,8 @@ def main(argv: list[str] | None = None) -> int:
     changes = tuple(c for c in args.train_day_changes.split(",") if c and c != "none")
     setup = Setup(np.asarray(tracking.reference, np.float64) if tracked and tracking else None,
                   {"per_class": args.train_per_class, "seed": 0, "days": args.train_days,
-                   "day_changes": changes}, args.day_of_use, args.add_pairs)
+                   "day_changes": changes}, args.day_of_use, args.add_pairs, args.shot_copies,
+                  args.shot_jitter, args.add_first)
     # one folder per corpus and scoring road: their recordings and memories differ
     work = work / (f"train-pc{args.train_per_class}-d{args.train_days}-"
                    f"{'-'.join(changes) or 'none'}"

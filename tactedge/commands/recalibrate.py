@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from tactedge._atomic import atomic_write_bytes
-from tactedge._cli_types import COUNT, SECONDS, InputPath, OutputFile, check_output_file
+from tactedge._cli_types import COUNT, SECONDS, InputPath, Number, OutputFile, check_output_file
 from tactedge.daemon.client import DaemonClient
 from tactedge.daemon.config import load_toml
 from tactedge.data import load_dataset
@@ -67,6 +67,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "split), for a bundle that carries no class memory: computed once "
                              "and kept (a cache keyed by both files' digests; every bundle "
                              "recalibrate writes carries it too)")
+    parser.add_argument("--shot-copies", type=Number(lo=0, hi=64, integer=True), default=8,
+                        metavar="N",
+                        help="jittered copies of each shot of a new class, through a skin "
+                             "whose gains and force sit a little elsewhere (default 8; 0: "
+                             "none); held out with their shot")
     parser.add_argument("--drift", choices=("none", "offsets", "auto"), default="none",
                         help="refit the normalizer to a new skin or day from the shots: offsets, "
                              "or offsets and scales (auto); the contact gate is refitted too. "
@@ -208,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
                            if args.memory_from else (None, None))
     options = Options(mode=mode, method=args.method, features=args.features, drift=args.drift,
                       fit_head=not args.drift_only, drift_today=args.drift_today,
-                      accept_worse=args.force)
+                      accept_worse=args.force, shot_copies=int(args.shot_copies))
     result = recalibrate(parent, shots, options, memory=memory)
     write_bundle(out, result.data, parent=parent_path)
     report = dict(result.report)

@@ -23,6 +23,7 @@ import numpy.typing as npt
 from tactedge.errors import RecalibrationError, ShotError
 from tactedge.recalibrate import drift
 from tactedge.recalibrate.blas import single_threaded
+from tactedge.recalibrate.copies import jittered
 from tactedge.recalibrate.heads import Anchor, HeadFit, fit_linear_head, fit_prototype_head
 from tactedge.recalibrate.heldout import held_out, known_estimate, report_accuracy
 from tactedge.recalibrate.options import MODES, Drift, Method, Mode, Options
@@ -44,6 +45,8 @@ I64 = npt.NDArray[np.int64]
 # A new head may cost the known classes this much on the memory's draws (--add must
 # make room for the new ones); more is refused like a worse head on the shots.
 KNOWN_LOSS_MAX = 0.02
+# Jittered copies of new-class shots, in all (5 new materials × 5 shots × 8 fit within)
+MAX_COPIES = 256
 DEFAULT_OPTIONS = Options()
 
 
@@ -95,14 +98,19 @@ def _recalibrate(parent_data: bytes, shots: Shots, options: Options,
                         "offset at run time: --drift offsets leaves the normalizer as it was "
                         "(--drift auto fits the gains)")
     feat = _features(parent, shots, refit.x)
+    copies, copied = _copies(parent, shots, refit.x, refit.normalization, options)
     if not options.fit_head:
         return _drift_only(parent, shots, x_parent, refit, warnings, t0,
                            parent.carried(memory if fits else None), options.accept_worse)
-    ts = training_set(parent.meta.class_names, shots, feat, memory, options)
+    ts = training_set(parent.meta.class_names, shots, feat, memory, options, copies)
     warnings += ts.warnings
     fitted = _fit(parent, ts, options, warnings)
     report = _report(parent, shots, feat, x_parent, ts, fitted, memory, options, warnings,
                      refit.report)
+    n_new = sum(s in copied for s in shots.labels)
+    report["shot_copies"] = {"classes": copied, "copies": int(len(copies[1])),
+                             "per_shot": len(copies[1]) // n_new if n_new else 0,
+                             "jitter": options.shot_jitter}
     new_memory = _merge_memory(memory, ts.feat[ts.is_shot], ts.y_shot, ts.names,
                                ts.from_memory, refit.x)
     lineage = {**parent.lineage(shots, options.mode, _k(fitted.counts, shots), fitted.method,
@@ -152,11 +160,33 @@ def _shot_warnings(parent: Parent, shots: Shots, x: npt.NDArray[np.float32]) -> 
     return out
 
 
-def _features(parent: Parent, shots: Shots, x: npt.NDArray[np.float32]) -> F64:
+def _copies(parent: Parent, shots: Shots, x: npt.NDArray[np.float32],
+            normalization: dict[str, Any], options: Options
+            ) -> tuple[tuple[F64, I64], list[str]]:
+    """Features of the jittered copies of the shots of classes the parent does not know
+    (copies.py), with the shot each is of; and those classes. The known classes have
+    the parent's head and the class memory to stand for their other days. At most
+    MAX_COPIES in all: copies matter where shots are few, and every one is paid for in
+    each held-out refit."""
+    known = set(parent.meta.class_names)
+    which = np.array([i for i, s in enumerate(shots.labels) if s not in known], np.int64)
+    clip = normalization.get("clip")
+    per_shot = min(options.shot_copies, MAX_COPIES // max(1, len(which)))
+    xc, src = jittered(x, which, per_shot, options.shot_jitter, options.seed,
+                       None if clip is None else float(clip))
+    classes = list(dict.fromkeys(shots.labels[i] for i in which)) if len(src) else []
+    if not len(src):
+        return (np.zeros((0, parent.graph.dim)), src), classes
+    return (_features(parent, shots, xc, src), src), classes
+
+
+def _features(parent: Parent, shots: Shots, x: npt.NDArray[np.float32],
+              of: I64 | None = None) -> F64:
     feat = parent.graph(x)
     if not np.isfinite(feat).all():
         i = int(np.flatnonzero(~np.isfinite(feat).all(axis=1))[0])
-        raise ShotError(f"{shots.describe(i)} gives non-finite features")
+        raise ShotError(f"{shots.describe(i if of is None else int(of[i]))} gives non-finite "
+                        "features" + ("" if of is None else " (a jittered copy of it)"))
     return feat
 
 
@@ -172,7 +202,7 @@ def _fit(parent: Parent, ts: TrainingSet, options: Options, warnings: list[str])
     parent_head = parent.linear_head()
     anchor = parent.anchor(parent_head, ts.names) if options.toward_parent else None
     fit = (fit_linear_head(ts.feat, ts.y, ts.k, pmeta.graph_classes, weight=weight,
-                           anchor=anchor, holdable=ts.is_shot)
+                           anchor=anchor, holdable=ts.is_shot, group=ts.group)
            if method == "logreg" else fit_prototype_head(ts.feat, ts.y, ts.k,
                                                          pmeta.graph_classes))
     if not fit.convergence["converged"]:
@@ -195,7 +225,8 @@ def _report(parent: Parent, shots: Shots, feat: F64, x_parent: npt.NDArray[np.fl
     """The report step: held-out predictions of every shot, the candidate against the
     parent (refused when worse, unless ``accept_worse``), what changed."""
     pmeta, fit, names = parent.meta, fitted.fit, ts.names
-    pred, how, refits = held_out(fit, ts.feat, ts.y, ts.k, ts.is_shot, fitted.weight)
+    pred, how, refits = held_out(fit, ts.feat, ts.y, ts.k, ts.is_shot, fitted.weight,
+                                 ts.group)
     if refits and refits["converged"] < refits["refits"]:
         warnings.append(f"{refits['refits'] - refits['converged']} of {refits['refits']} "
                         "leave-one-out refits stopped before converging")

@@ -30,6 +30,7 @@ __all__ = [
     "fit_linear_head",
     "fit_prototype_head",
     "folds",
+    "training_without",
 ]
 
 F64 = npt.NDArray[np.float64]
@@ -153,6 +154,7 @@ def choose_lambda(
     z: F64, y: I64, k: int, weight: F64 | None = None, lambdas: tuple[float, ...] = LAMBDAS,
     offset: F64 | None = None, holdable: npt.NDArray[np.bool_] | None = None,
     known: npt.NDArray[np.bool_] | None = None, row_scale: F64 | None = None,
+    group: I64 | None = None,
 ) -> tuple[float, list[dict[str, Any]], I64 | None]:
     """λ with the lowest held-out log-loss over :func:`folds` (ties: the larger λ), the
     table, and the held-out predictions at that λ (-1 where a sample was never held out).
@@ -161,14 +163,15 @@ def choose_lambda(
     unchanged — is scored first on the same folds, and a refit competes only where the
     paired sign test on those held-out shots says it predicts better (z ≥ :data:`GAIN_Z`):
     shots of one day cannot show what a refit costs on other days, so a departure from
-    the parent must be earned, not merely not lost."""
+    the parent must be earned, not merely not lost. ``group``: samples that share a
+    group with a held-out one (a shot's jittered copies) leave the fold's training too."""
     parts = folds(y, k, holdable=holdable)
     if not parts:
         return (PARENT if offset is not None else lambdas[len(lambdas) // 2]), [], None
     table = []
     best = (np.inf, PARENT if offset is not None else lambdas[0])
     preds: dict[float, I64] = {}
-    cv = _FoldFits(z, y, k, weight, offset, known, row_scale, parts)
+    cv = _FoldFits(z, y, k, weight, offset, known, row_scale, parts, group)
     grid = ((PARENT,) if offset is not None else ()) + tuple(lambdas)
     for lam in grid:
         loss, accuracy, pred = cv.score(lam)
@@ -205,6 +208,7 @@ class _FoldFits:
     known: npt.NDArray[np.bool_] | None
     row_scale: F64 | None
     parts: list[I64]
+    group: I64 | None = None  # a held-out sample's group leaves the training with it
     inits: dict[int, tuple[F64, F64]] = field(default_factory=dict)
 
     def score(self, lam: float) -> tuple[float, float, I64]:
@@ -229,7 +233,7 @@ class _FoldFits:
             if self.known is not None:
                 logits[:, ~self.known] = -np.inf  # the parent cannot name a new class
             return logits
-        train = np.setdiff1d(np.arange(len(y)), held)
+        train = training_without(held, len(y), self.group)
         w = None if self.weight is None else self.weight[train]
         init = self.inits.get(f) or (
             (np.zeros((k, z.shape[1])), np.zeros(k)) if offset is not None
@@ -243,6 +247,17 @@ class _FoldFits:
         if offset is not None:
             logits = logits + offset[held]
         return logits
+
+
+def training_without(held: I64, n: int, group: I64 | None) -> I64:
+    """The indices that train when ``held`` are held out: all others, less those that
+    share a group with a held one (``group`` -1: a sample of no group)."""
+    out = np.ones(n, bool)
+    out[held] = False
+    if group is not None:
+        gone = np.unique(group[held])
+        out &= ~np.isin(group, gone[gone >= 0])
+    return np.flatnonzero(out)
 
 
 def _check(e: F64, y: I64, k: int) -> None:
@@ -262,16 +277,16 @@ def fit_linear_head(
     e: F64, y: I64, k: int, graph_classes: int, *, weight: F64 | None = None,
     lam: float | None = None, tol: float = 1e-5, max_iter: int = 1000,
     anchor: Anchor | None = None, holdable: npt.NDArray[np.bool_] | None = None,
+    group: I64 | None = None,
 ) -> HeadFit:
     """Multinomial logistic regression on standardised ``e [N, D]``; λ from
     :func:`choose_lambda` unless given. ``weight`` (sums to 1): per-sample weights.
-
-    ``anchor``: L2-SP (Li, Grandvalet & Davoine 2018) — the penalty is on the distance to
-    the parent's head, ``λ/2 ‖W − W₀‖²``, not on ``‖W‖``; rows of new classes have
+    ``anchor``: L2-SP (Li, Grandvalet & Davoine 2018), the penalty on the distance to the
+    parent's head, ``λ/2 ‖W − W₀‖²``, not on ``‖W‖``; rows of new classes have
     ``W₀ = 0`` (plain L2, as L2-SP treats a new layer). In the row space of the
     samples this is a logistic regression on ``Δ = W − W₀`` with the parent's logits as
-    a fixed offset, so it is solved exactly like the plain fit. ``holdable``: the samples
-    the λ search may hold out (the shots)."""
+    a fixed offset, so it is solved exactly like the plain fit. ``holdable``, ``group``:
+    the samples the λ search may hold out, and what leaves the training with each."""
     t0 = time.perf_counter()
     _check(e, y, k)
     std = Standardizer.fit(e)
@@ -291,7 +306,7 @@ def fit_linear_head(
         lam, table, cv_pred = choose_lambda(
             z, y, k, weight, ANCHORED_LAMBDAS if anchor is not None else LAMBDAS,
             offset=offset, holdable=holdable, known=None if anchor is None else anchor.known,
-            row_scale=row_scale)
+            row_scale=row_scale, group=group)
         how = f"{table[0]['folds']}-fold cross-validation on the shots" if table else (
             "default (too few shots per class to cross-validate)")
     if lam == PARENT:

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from tactedge.recalibrate.heads import Anchor, HeadFit, fit_prototype_head
+from tactedge.recalibrate.heads import Anchor, HeadFit, fit_prototype_head, training_without
 from tactedge.recalibrate.logreg import Projection, fit_logreg
 from tactedge.runtime.head import ClassMemory
 
@@ -29,17 +29,25 @@ _KNOWN_DRAWS = 50  # fresh memory draws per known class for the known classes' e
 
 
 def held_out(fit: HeadFit, feat: F64, y: I64, k: int, is_shot: npt.NDArray[np.bool_],
-         weight: F64 | None) -> tuple[I64, str, dict[str, int]]:
+             weight: F64 | None, group: I64 | None = None) -> tuple[I64, str, dict[str, int]]:
     """Held-out prediction of every shot: exact leave-one-out (warm-started refits of the
-    chosen model) up to LOO_MAX shots, otherwise the λ search's k-fold predictions."""
+    chosen model) up to LOO_MAX shots, otherwise the λ search's k-fold predictions.
+    ``group``: samples that leave with a held-out shot (its jittered copies)."""
     idx = np.flatnonzero(is_shot)
     pred = np.full(len(y), -1, np.int64)
-    counts = np.bincount(y, minlength=k)
+    # held out only where something of its class is left: a memory draw or another shot
+    counts = np.bincount(y if group is None else y[(group < 0) | is_shot], minlength=k)
+
+    def keep_of(i: Any) -> npt.NDArray[np.bool_]:
+        keep = np.zeros(len(y), bool)
+        keep[training_without(np.array([i]), len(y), group)] = True
+        return keep
+
     if fit.method == "prototype":
         for i in idx:
             if counts[y[i]] < 2:
                 continue
-            keep = np.arange(len(y)) != i
+            keep = keep_of(i)
             h = fit_prototype_head(feat[keep], y[keep], k, fit.head.graph_classes)
             pred[i] = int(h.head.logits(feat[i : i + 1]).argmax())
         return pred, "leave-one-out", {}
@@ -69,7 +77,7 @@ def held_out(fit: HeadFit, feat: F64, y: I64, k: int, is_shot: npt.NDArray[np.bo
     for i in idx:
         if counts[y[i]] < 2:
             continue
-        keep = np.arange(len(y)) != i
+        keep = keep_of(i)
         w = None if weight is None else weight[keep]
         r = fit_logreg(z[keep], y[keep], k, lam, sample_weight=w, init=init,
                        tol=_LOO_TOL, max_iter=_LOO_ITER,

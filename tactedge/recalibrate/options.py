@@ -33,6 +33,11 @@ class Options:
     toward_parent: bool = True  # L2-SP: known classes' rows pulled toward the parent's head
     memory_share: float = 0.5  # of a class with shots, the weight its memory draws carry
     accept_worse: bool = False  # write a candidate that scores below the parent (--force)
+    # jittered copies of each shot of a new class (copies.py), and their gain and force
+    # spread (log scale): the training augmentation's day scale; chosen on the --add
+    # benchmark's selection recordings (docs/results/recalibration-days.md)
+    shot_copies: int = 8
+    shot_jitter: float = 0.08
 
     def check(self) -> None:
         """Refuse a mode or method this room does not know (before the parent is read)."""
@@ -40,3 +45,6 @@ class Options:
             raise ConfigError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.method not in ("auto", "logreg", "prototype"):
             raise ConfigError(f"method must be auto, logreg or prototype, got {self.method!r}")
+        if self.shot_copies < 0 or not 0 <= self.shot_jitter <= 1:
+            raise ConfigError(f"shot copies must be >= 0 and their jitter within 0..1, got "
+                              f"{self.shot_copies} and {self.shot_jitter}")

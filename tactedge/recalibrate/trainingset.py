@@ -26,8 +26,10 @@ SAME_CLASS_RMS = 1e-3
 
 @dataclass(frozen=True, eq=False)
 class TrainingSet:
-    """``feat [M, D]`` and ``y [M]``: the shots first (``is_shot``), then the memory's
-    draws; ``names``: the new head's classes, ``from_memory`` those with no shots."""
+    """``feat [M, D]`` and ``y [M]``: the shots first (``is_shot``), then their jittered
+    copies, then the memory's draws; ``group``: the shot each sample is of (-1: a
+    memory draw); ``names``: the new head's classes, ``from_memory`` those with no
+    shots."""
 
     names: tuple[str, ...]
     from_memory: list[str]
@@ -36,6 +38,7 @@ class TrainingSet:
     feat: F64
     y: I64
     is_shot: npt.NDArray[np.bool_]
+    group: I64
     warnings: list[str]
 
     @property
@@ -46,13 +49,15 @@ class TrainingSet:
         """Per-sample weights (sum 1). Balanced: every class the same total, whatever its
         shots; within a class with shots and memory draws, the draws carry
         ``memory_share``."""
-        return _weights(self.y, self.is_shot, self.k, options)
+        return _weights(self.y, self.group >= 0, self.k, options)
 
 
 def training_set(parent_names: tuple[str, ...], shots: Shots, feat: F64,
-                 memory: ClassMemory | None, options: Options) -> TrainingSet:
-    """The shots' features ``feat`` (of ``shots``) with memory draws, labelled in the
-    new head's classes; raises where the mode cannot be honoured."""
+                 memory: ClassMemory | None, options: Options,
+                 copies: tuple[F64, I64] | None = None) -> TrainingSet:
+    """The shots' features ``feat`` (of ``shots``) with their copies' (``(features,
+    shot index)``) and memory draws, labelled in the new head's classes; raises where
+    the mode cannot be honoured."""
     shot_names = list(dict.fromkeys(shots.labels))
     names, from_memory = _label_set(options.mode, parent_names, shot_names, memory)
     if len(names) < 2:
@@ -60,11 +65,16 @@ def training_set(parent_names: tuple[str, ...], shots: Shots, feat: F64,
             f"a head needs at least two classes; the shots name only {shot_names}"
         )
     y_shot = np.array([names.index(s) for s in shots.labels], np.int64)
-    feats, ys = [feat], [y_shot]
+    feats, ys, groups = [feat], [y_shot], [np.arange(len(y_shot), dtype=np.int64)]
+    if copies is not None and len(copies[1]):
+        feats.append(copies[0])
+        ys.append(y_shot[copies[1]])
+        groups.append(copies[1].astype(np.int64))
     if memory is not None:
         for f, y in _draws(memory, names, from_memory, options):
             feats.append(f)
             ys.append(y)
+            groups.append(np.full(len(y), -1, np.int64))
     all_feat = np.concatenate(feats)
     y = np.concatenate(ys)
     is_shot = np.zeros(len(y), bool)
@@ -75,8 +85,11 @@ def training_set(parent_names: tuple[str, ...], shots: Shots, feat: F64,
     if memory is not None:
         exact = {names.index(c): memory.mean[memory.class_names.index(c)].astype(np.float64)
                  for c in from_memory}
-    warnings = _refuse_indistinct(all_feat, y, names, new, exact)
-    return TrainingSet(names, from_memory, shot_names, y_shot, all_feat, y, is_shot, warnings)
+    group = np.concatenate(groups)
+    real = is_shot | (group < 0)  # the copies would part two identical shots by their jitter
+    warnings = _refuse_indistinct(all_feat[real], y[real], names, new, exact)
+    return TrainingSet(names, from_memory, shot_names, y_shot, all_feat, y, is_shot, group,
+                       warnings)
 
 
 def _draws(memory: ClassMemory, names: tuple[str, ...], from_memory: list[str],
@@ -153,12 +166,13 @@ def _refuse_indistinct(feat: F64, y: I64, names: tuple[str, ...], new: set[str],
     return warnings
 
 
-def _weights(y: I64, is_shot: npt.NDArray[np.bool_], k: int, options: Options) -> F64 | None:
+def _weights(y: I64, of_shot: npt.NDArray[np.bool_], k: int, options: Options) -> F64 | None:
+    """``of_shot``: the shots and their copies (which share their shots' weight)."""
     if not options.balance:
         return None
     w = np.zeros(len(y))
     for c in range(k):
-        shot, mem = (y == c) & is_shot, (y == c) & ~is_shot
+        shot, mem = (y == c) & of_shot, (y == c) & ~of_shot
         share = options.memory_share if shot.any() and mem.any() else (0.0 if shot.any()
                                                                        else 1.0)
         if shot.any():
