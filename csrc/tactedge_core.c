@@ -502,7 +502,11 @@ static void tracker_block(te_tracker *tr) {
         tr->hold--;
         tr->hold_blocks++;
     } else {
-        const double step = tr->step, alpha = tr->alpha, band = tr->band;
+        /* the start-up calibration: the running mean of its blocks, unbounded; then the
+           slow average at a bounded rate */
+        const int acquiring = tr->acquired < tr->acquire_max;
+        const double alpha = acquiring ? 1.0 / (double)(tr->acquired + 1) : tr->alpha;
+        const double step = acquiring ? HUGE_VAL : tr->step, band = tr->band;
         int64_t skips = 0;
         for (int64_t t = 0; t < T; t++) { /* branch-free: it vectorizes */
             const double d = acc[t] - b[t];
@@ -515,6 +519,7 @@ static void tracker_block(te_tracker *tr) {
         }
         tr->band_skips += skips;
         tr->updates++;
+        tr->acquired += acquiring;
     }
     for (int64_t t = 0; t < T; t++) {
         tr->drift[t] = (float)(b[t] - ref[t]);
@@ -528,7 +533,7 @@ static int tracker_ok(const te_tracker *tr) { return tr && tr->magic == TE_MAGIC
 
 int te_tracker_init(te_tracker *tr) {
     if (!tr || tr->taxels < 1 || tr->block < 1 || tr->block > TE_TRACKER_MAX_BLOCK ||
-        tr->hold_max < 0)
+        tr->hold_max < 0 || tr->acquire_max < 0)
         return TE_EINVAL;
     if (!tr->reference || !tr->offset || !tr->inv_scale || !tr->baseline || !tr->iacc ||
         !tr->acc || !tr->work || !tr->drift)
@@ -553,6 +558,7 @@ void te_tracker_reset(te_tracker *tr) {
     }
     tr->filled = 0;
     tr->hold = 0;
+    tr->acquired = 0;
     tr->last_contact = 0;
 }
 

@@ -81,6 +81,8 @@ typedef struct {
     int64_t taxels;
     int64_t block;          /* frames per update */
     int64_t hold_max;       /* blocks frozen after a contact block */
+    int64_t acquire_max;    /* after a reset, this many no-contact blocks set the baseline
+                               to their running mean (no rate bound): the start-up calibration */
     double inv_block;       /* 1 / block: m = block sum * inv_block */
     double alpha;           /* slow average: b += clamp((m - b) * alpha, +-step) */
     double step;
@@ -96,6 +98,7 @@ typedef struct {
     float *drift;
     int64_t filled;         /* frames in the current block */
     int64_t hold;           /* blocks of hold left */
+    int64_t acquired;       /* start-up calibration blocks taken since the reset */
     int32_t last_contact;   /* the last completed block was in contact */
     int32_t magic;
     int64_t blocks, updates, contact_blocks, hold_blocks, band_skips;

@@ -154,7 +154,7 @@ def _regraft(source: Path, data: Path, out: Path) -> dict[str, Any]:
     from tactedge.export import update_metadata
     from tactedge.recalibrate.core import memory_of
     from tactedge.recalibrate.shots import Shots
-    from tactedge.runtime.baseline import BaselineTracking
+    from tactedge.runtime.baseline import ACQUIRE_S, BaselineTracking
     from tactedge.runtime.bundle import Bundle
 
     raw = source.read_bytes()
@@ -188,7 +188,7 @@ def _regraft(source: Path, data: Path, out: Path) -> dict[str, Any]:
     level = no_contact_level(geometry=meta.geometry, **campaign_of(m))
     tracking = BaselineTracking.from_levels(
         level, fit={"source": f"{data.name}: the synthetic skin's no-contact level over the "
-                              "recording's days"})
+                              "recording's days"}, acquire_s=ACQUIRE_S)
     tracking.check(meta.geometry.taxels, meta.geometry.rate_hz, meta.geometry.adc_max)
     compact = replace(memory, encoding="compact").to_dict()
     memory_report = {"written": True, "windows": int(train.size), "features": "hidden",

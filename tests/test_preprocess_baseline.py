@@ -63,12 +63,13 @@ def chunks(rng: np.random.Generator, n: int) -> list[tuple[int, int]]:
     return list(zip(b[:-1], b[1:], strict=True))
 
 
+@pytest.mark.parametrize("acquire_s", [0.0, 0.3])
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
 @pytest.mark.parametrize("taxels", [1, 3, 16, 60])
-def test_c_and_numpy_agree_bit_for_bit(dtype: Any, taxels: int) -> None:
+def test_c_and_numpy_agree_bit_for_bit(dtype: Any, taxels: int, acquire_s: float) -> None:
     rng = np.random.default_rng(taxels)
     x = stream(rng, 20_000, taxels, dtype)
-    c, r = pair(np.full(taxels, 20.0) + rng.normal(0, 2, taxels))
+    c, r = pair(np.full(taxels, 20.0) + rng.normal(0, 2, taxels), acquire_s=acquire_s)
     for a, b in chunks(rng, x.shape[0]):
         yc, yr = c.push(x[a:b]), r.push(x[a:b])
         assert yc.dtype == yr.dtype == np.float32
@@ -77,6 +78,7 @@ def test_c_and_numpy_agree_bit_for_bit(dtype: Any, taxels: int) -> None:
             c.reset()
             r.reset()
     assert_same(c, r)
+    assert c.acquired == r.acquired
     assert c.updates > 0 and c.contact_blocks > 0 and c.hold_blocks > 0
     # a light press on a quarter of the taxels: the band, not the gate (one taxel: the gate)
     assert (c.band_skips > 0) == (taxels > 1)

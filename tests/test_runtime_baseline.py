@@ -84,6 +84,33 @@ def test_a_five_digit_step_is_absorbed_within_30_s_of_no_contact() -> None:
     assert moved.max() <= 2 * 0.5 + 1e-4  # float32 rounding of the frames
 
 
+def test_the_start_up_calibration_takes_the_days_level_at_once() -> None:
+    rng = np.random.default_rng(7)
+    level = REF + np.where(rng.random(T) < 0.5, -4.0, 4.0)  # today's no-touch level
+    x = np.concatenate([frames(rng, 0.5, level), frames(rng, 2, level + 60),
+                        frames(rng, 1, level)])
+    acq = drift_of(x, acquire_s=0.25)
+    slow = drift_of(x)
+    after = int(0.3 * RATE)  # the calibration's blocks and one more
+    assert np.abs(acq[after] - (level - REF)).max() < 0.5  # the day's level, at once
+    assert np.abs(slow[after] - (level - REF)).min() > 3.0  # the slow tracking: not yet
+    # the press that follows is not taken in, and the tracking goes on slowly after it
+    assert np.abs(acq[-1] - acq[after]).max() < 0.3
+
+
+def test_the_start_up_calibration_waits_for_no_contact_and_restarts_on_reset() -> None:
+    rng = np.random.default_rng(8)
+    # the skin pressed from the first frame: nothing is calibrated while it is pressed
+    x = np.concatenate([frames(rng, 3, REF + 60), frames(rng, 1, REF + 4),
+                        frames(rng, 1, REF - 3)])
+    y = track_frames(x, tracking(acquire_s=0.25, hold_s=0.1), NORM, THRESHOLD, RATE,
+                     resets=[4 * RATE])
+    d = x.astype(np.float32) - y
+    assert np.abs(d[: 3 * RATE]).max() == 0.0
+    assert np.abs(d[4 * RATE - 1] - 4.0).max() < 0.5  # calibrated after the press
+    assert np.abs(d[-1] + 3.0).max() < 0.5  # ... and again after the reset
+
+
 def test_the_hold_keeps_the_baseline_after_contact() -> None:
     rng = np.random.default_rng(4)
     # a press, then the skin reads 5 digits lower than before (released slowly): with
@@ -138,6 +165,10 @@ def test_round_trip_and_defaults() -> None:
     short = BundleMetadata.from_dict({**meta.to_dict(), "baseline": {
         "mode": "track", "reference": [REF] * T}})
     assert short.baseline_tracking == tracking()
+    assert short.baseline_tracking.acquire_s == 0.0  # absent: no start-up calibration
+    cal = meta_with(tracking(acquire_s=0.25).to_dict())
+    assert BundleMetadata.from_json(cal.to_json()).baseline_tracking == tracking(acquire_s=0.25)
+    assert "acquire_s" not in meta.to_dict()["baseline"]  # documents without it unchanged
 
 
 @pytest.mark.parametrize(
@@ -150,6 +181,7 @@ def test_round_trip_and_defaults() -> None:
         ({"rate_digits_per_s": 0}, "rate_digits_per_s must be > 0"),
         ({"tau_s": float("inf")}, "tau_s must be a finite"),
         ({"hold_s": -1}, "hold_s must be >= 0"),
+        ({"acquire_s": -0.5}, "acquire_s must be >= 0"),
         ({"band_digits": True}, "band_digits must be a finite number"),
         ({"update_hz": 1000.0}, "exceeds the frame rate"),
         ({"spare": 1}, "unknown fields ['spare']"),

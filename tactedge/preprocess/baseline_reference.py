@@ -20,6 +20,11 @@ frame after frame in order):
   rate_digits_per_s * K / rate_hz`` (the bounded rate). ``m`` is the block's sum
   times ``1 / K`` (float64). A taxel more than the band
   above its baseline is pressed, whatever the whole frame says, and stays put.
+* the start-up calibration: the first ``acquire`` such blocks after a start or a reset
+  (``ceil(acquire_s * rate_hz / K)``; 0: none) move each taxel by ``d * g`` with
+  ``g = 1 / (j + 1)``, ``j`` the calibration blocks taken so far, and no rate bound:
+  the baseline becomes the running mean of the first untouched blocks, as a skin's
+  no-touch calibration at start does, and the slow tracking takes over from there.
 
 The new drift applies from the next frame on. ``reset()`` (a skin reset) puts the
 baseline back at the reference and forgets the partial block and the hold. The C
@@ -99,6 +104,7 @@ class BaselineTracker:
         hold_s: float,
         band_digits: float,
         update_hz: float,
+        acquire_s: float = 0.0,
     ) -> None:
         ref = np.array(reference, dtype=np.float64)
         off = np.array(offset, dtype=np.float32).astype(np.float64)
@@ -115,6 +121,8 @@ class BaselineTracker:
         self.block, self.hold_blocks_max, self.alpha, self.step = tracker_constants(
             rate_hz, rate_digits_per_s, tau_s, hold_s, update_hz)
         self.rate_hz = float(rate_hz)
+        acq = _finite("acquire_s", acquire_s, 0.0, False)
+        self.acquire_blocks = math.ceil(acq * self.rate_hz / self.block - 1e-9)
         self.inv_block = 1.0 / self.block  # the block mean is the sum times this
         for a in (ref, off, inv):
             a.setflags(write=False)
@@ -126,6 +134,7 @@ class BaselineTracker:
         self._drift32: F32 = np.zeros(ref.shape, np.float32)
         self._filled = 0
         self._hold = 0
+        self._acquired = 0
         self._last_contact = False
         self.resets = 0
         self._n = dict.fromkeys(COUNTERS, 0)
@@ -156,6 +165,11 @@ class BaselineTracker:
     def band_skips(self) -> int:
         """Taxel-blocks left alone for being more than the band above the baseline."""
         return self._count("band_skips")
+
+    @property
+    def acquired(self) -> int:
+        """Start-up calibration blocks taken since the start or the last reset."""
+        return self._acquired
 
     @property
     def taxels(self) -> int:
@@ -197,6 +211,7 @@ class BaselineTracker:
         self._drift32[:] = 0.0
         self._filled = 0
         self._hold = 0
+        self._acquired = 0
         self._last_contact = False
 
     def _frames(self, frames: object) -> NDArray[Any]:
@@ -242,14 +257,18 @@ class BaselineTracker:
             self._hold -= 1
             n["hold_blocks"] += 1
         else:
+            acquiring = self._acquired < self.acquire_blocks
+            alpha = 1.0 / float(self._acquired + 1) if acquiring else self.alpha
+            step = math.inf if acquiring else self.step
             with np.errstate(invalid="ignore", over="ignore"):
                 d = m - self._b
                 fin = np.isfinite(d)
                 ok = fin & (d <= self.band_digits)
-                u = np.minimum(np.maximum(d * self.alpha, -self.step), self.step)
+                u = np.minimum(np.maximum(d * alpha, -step), step)
             n["band_skips"] += int(np.count_nonzero(fin & ~ok))
             self._b = np.where(ok, self._b + u, self._b)
             n["updates"] += 1
+            self._acquired += acquiring
         self._drift32 = (self._b - self.reference).astype(np.float32)
         self._acc = np.zeros_like(self._acc)
         self._iacc = np.zeros_like(self._iacc)

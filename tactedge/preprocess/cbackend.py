@@ -116,6 +116,7 @@ class BaselineTracker(_baseline_ref.BaselineTracker):
         self._drift32 = np.zeros(self.taxels, np.float32)
         c = ffi.new("te_tracker *")
         c.taxels, c.block, c.hold_max = self.taxels, self.block, self.hold_blocks_max
+        c.acquire_max = self.acquire_blocks
         c.alpha, c.step, c.inv_block = self.alpha, self.step, self.inv_block
         self._work = np.zeros(self.taxels, np.float64)
         c.work = _ptr("double[]", self._work)
@@ -131,6 +132,10 @@ class BaselineTracker(_baseline_ref.BaselineTracker):
 
     def _count(self, name: str) -> int:
         return int(getattr(self._c, name))  # the state lives in the C struct
+
+    @property
+    def acquired(self) -> int:
+        return int(self._c.acquired)
 
     @property
     def state(self) -> str:

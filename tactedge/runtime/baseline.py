@@ -12,13 +12,17 @@ so under ``"baseline"``::
                  "hold_s": 0.5,              # frozen this long after the last contact
                  "band_digits": 12.0,        # a taxel this far above its baseline stays
                  "update_hz": 25.0,          # baseline updates per second (block means)
+                 "acquire_s": 0.25,          # optional: the start-up calibration (0: none)
                  "fit": {...}}               # free JSON: how the reference was measured
 
 The runtime (:class:`~tactedge.preprocess.BaselineTracker`, C core and numpy twin)
 hands the windower each frame minus its taxels' drift, ``baseline - reference``:
 the frame as it would read on the day the model was trained. The tracker starts
 at the reference (drift 0: a fresh tracker changes nothing) and is reset to it
-when the skin resets. It only moves while the bundle's contact gate says no
+when the skin resets. With ``acquire_s``, the first untouched blocks after a start
+or a reset calibrate it at once (their running mean), as a skin's no-touch
+calibration at start does; the slow, rate-bounded tracking follows. A bundle without
+the key has no start-up calibration (0). It only moves while the bundle's contact gate says no
 contact, so a bundle with tracking must have a gate. An absent key is a bundle
 served untracked, exactly as before the key existed.
 
@@ -42,7 +46,8 @@ from tactedge.runtime.contact import check_fit
 if TYPE_CHECKING:
     from tactedge.preprocess.baseline_reference import BaselineTracker
 
-__all__ = ["DEFAULTS", "MODES", "BaselineTracking", "make_tracker", "track_frames"]
+__all__ = ["ACQUIRE_S", "DEFAULTS", "MODES", "BaselineTracking", "make_tracker",
+           "track_frames"]
 
 MODES = ("track",)
 #: Defaults chosen for the 8-bit skin at 750 Hz (docs/runtime.md, "Baseline tracking"):
@@ -54,7 +59,10 @@ DEFAULTS: dict[str, float] = {
     "band_digits": 12.0,
     "update_hz": 25.0,
 }
-_KEYS = frozenset({"mode", "reference", *DEFAULTS, "fit"})
+#: The start-up calibration new bundles get (``scripts/build_default_model.py``): a bundle
+#: without the key has none, as before the key existed.
+ACQUIRE_S = 0.25
+_KEYS = frozenset({"mode", "reference", *DEFAULTS, "acquire_s", "fit"})
 
 
 def _number(name: str, value: object, *, minimum: float = 0.0, strict: bool = True) -> float:
@@ -80,6 +88,7 @@ class BaselineTracking:
     update_hz: float = DEFAULTS["update_hz"]
     mode: str = "track"
     fit: dict[str, Any] = field(default_factory=dict)
+    acquire_s: float = 0.0  # the start-up calibration's seconds of no contact; 0: none
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -94,6 +103,7 @@ class BaselineTracking:
         _number("hold_s", self.hold_s, strict=False)
         _number("band_digits", self.band_digits)
         _number("update_hz", self.update_hz)
+        _number("acquire_s", self.acquire_s, strict=False)
         check_fit("baseline", self.fit)
 
     @property
@@ -129,6 +139,7 @@ class BaselineTracking:
             "hold_s": self.hold_s,
             "band_digits": self.band_digits,
             "update_hz": self.update_hz,
+            **({"acquire_s": self.acquire_s} if self.acquire_s else {}),
             "fit": self.fit,
         }
 
@@ -150,7 +161,8 @@ class BaselineTracking:
         p = {k: d.get(k, v) for k, v in DEFAULTS.items()}
         return cls(reference=tuple(ref), mode=d["mode"], fit=d.get("fit", {}),
                    rate_digits_per_s=p["rate_digits_per_s"], tau_s=p["tau_s"],
-                   hold_s=p["hold_s"], band_digits=p["band_digits"], update_hz=p["update_hz"])
+                   hold_s=p["hold_s"], band_digits=p["band_digits"], update_hz=p["update_hz"],
+                   acquire_s=d.get("acquire_s", 0.0))
 
     @classmethod
     def from_levels(cls, levels: npt.ArrayLike, fit: dict[str, Any] | None = None,
@@ -158,13 +170,14 @@ class BaselineTracking:
         """Tracking with ``reference`` = ``levels`` (per-taxel no-contact levels) rounded
         to 1/1000 of a digit, other parameters from ``params`` or :data:`DEFAULTS`."""
         ref = np.asarray(levels, dtype=np.float64).ravel()
-        unknown = sorted(set(params) - set(DEFAULTS))
+        unknown = sorted(set(params) - set(DEFAULTS) - {"acquire_s"})
         if unknown:
             raise ConfigError(f"unknown baseline parameters {unknown}")
         p = {**DEFAULTS, **params}
         return cls(reference=tuple(round(float(v), 3) for v in ref), fit=fit or {},
                    rate_digits_per_s=p["rate_digits_per_s"], tau_s=p["tau_s"],
-                   hold_s=p["hold_s"], band_digits=p["band_digits"], update_hz=p["update_hz"])
+                   hold_s=p["hold_s"], band_digits=p["band_digits"], update_hz=p["update_hz"],
+                   acquire_s=params.get("acquire_s", 0.0))
 
 
 def track_frames(
@@ -234,4 +247,5 @@ def make_tracker(
         hold_s=tracking.hold_s,
         band_digits=tracking.band_digits,
         update_hz=tracking.update_hz,
+        acquire_s=tracking.acquire_s,
     )
