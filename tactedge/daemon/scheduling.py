@@ -120,6 +120,14 @@ class CpuLatency:
         return {"asked_us": self.asked_us, "held": self.held, "error": self.error}
 
 
+def _refused(exc: OSError, what: str, then: str) -> str:
+    """The warning (logged once) and status text of a setting the kernel refused."""
+    why = errno.errorcode.get(exc.errno or 0, "error")
+    error = f"{what} ({why}: {exc.strerror}); {then}"
+    log.warning("%s", error)
+    return error
+
+
 def hold_cpu_latency(us: int | None, device: str = CPU_LATENCY_DEVICE) -> CpuLatency | None:
     """Ask the kernel to keep every CPU's wake-up latency at or below ``us`` microseconds
     for as long as the returned request stays open (None: nothing asked). Not fatal: where
@@ -132,12 +140,10 @@ def hold_cpu_latency(us: int | None, device: str = CPU_LATENCY_DEVICE) -> CpuLat
     try:
         fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
     except OSError as exc:
-        why = errno.errorcode.get(exc.errno or 0, "error")
-        error = (f"CPU latency {us} us not requested ({device}: {why}, {exc.strerror}); the "
-                 "CPUs idle as the system sets them. Grant it with the udev rule "
-                 "deploy/udev/70-tactedge.rules and DeviceAllow= in the unit")
-        log.warning("%s", error)
-        return CpuLatency(us, None, error)
+        return CpuLatency(us, None, _refused(
+            exc, f"CPU latency {us} us not requested from {device}", "the CPUs idle as the "
+            "system sets them. Grant it with the udev rule deploy/udev/70-tactedge.rules and "
+            "DeviceAllow= in the unit"))
     try:
         os.write(fd, struct.pack("=i", us))
     except OSError as exc:
@@ -193,11 +199,9 @@ def serve_realtime(priority: int, cpus: tuple[int, ...] | None,
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except OSError as exc:
-        why = errno.errorcode.get(exc.errno or 0, "error")
-        error = (f"SCHED_FIFO {priority} refused ({why}: {exc.strerror}); serving under "
-                 "SCHED_OTHER. Grant it with LimitRTPRIO= (and RestrictRealtime=no) in the "
-                 "unit, or CAP_SYS_NICE")
-        log.warning("%s", error)
+        error = _refused(exc, f"SCHED_FIFO {priority} refused", "serving under SCHED_OTHER. "
+                         "Grant it with LimitRTPRIO= (and RestrictRealtime=no) in the unit, "
+                         "or CAP_SYS_NICE")
         return Scheduling("other", 0, priority, cpus, error, cpu_latency)
     log.info("serving loop under SCHED_FIFO %d%s", priority,
              f" on CPUs {list(cpus)}" if cpus is not None else "")
