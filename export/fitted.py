@@ -16,7 +16,7 @@ import numpy.typing as npt
 from tactedge.data import load_dataset
 from tactedge.data.synth import campaign_of, no_contact_level
 from tactedge.errors import ConfigError, ExportError
-from tactedge.runtime.baseline import BaselineTracking
+from tactedge.runtime.baseline import ACQUIRE_S, BaselineTracking
 from tactedge.runtime.contact import ContactGate
 from tactedge.runtime.features import FeatureGraph
 from tactedge.runtime.memory import class_memory
@@ -61,7 +61,7 @@ def baseline_tracking(run: PreparedRun, asked: dict[str, Any] | None, no_baselin
     if gate is None:
         raise ExportError("baseline tracking needs the contact gate (it moves only while the "
                           "gate says no contact), and this export has none")
-    spec = {"mode": "track", **spec}
+    spec = {"mode": "track", "acquire_s": ACQUIRE_S, **spec}  # a new bundle calibrates at start
     source = spec.pop("reference_from", None)
     if "reference" not in spec:
         level, fit = _no_contact_level(run, geometry, gate, source)

@@ -98,10 +98,10 @@ def _recalibrate(parent_data: bytes, shots: Shots, options: Options,
                         "offset at run time: --drift offsets leaves the normalizer as it was "
                         "(--drift auto fits the gains)")
     feat = _features(parent, shots, refit.x)
-    copies, copied = _copies(parent, shots, refit.x, refit.normalization, options)
     if not options.fit_head:
         return _drift_only(parent, shots, x_parent, refit, warnings, t0,
                            parent.carried(memory if fits else None), options.accept_worse)
+    copies, copied = _copies(parent, shots, refit.x, refit.normalization, options)
     ts = training_set(parent.meta.class_names, shots, feat, memory, options, copies)
     warnings += ts.warnings
     fitted = _fit(parent, ts, options, warnings)
@@ -174,9 +174,9 @@ def _copies(parent: Parent, shots: Shots, x: npt.NDArray[np.float32],
     per_shot = min(options.shot_copies, MAX_COPIES // max(1, len(which)))
     xc, src = jittered(x, which, per_shot, options.shot_jitter, options.seed,
                        None if clip is None else float(clip))
-    classes = list(dict.fromkeys(shots.labels[i] for i in which)) if len(src) else []
     if not len(src):
-        return (np.zeros((0, parent.graph.dim)), src), classes
+        return (np.zeros((0, parent.graph.dim)), src), []
+    classes = list(dict.fromkeys(shots.labels[i] for i in which))
     return (_features(parent, shots, xc, src), src), classes
 
 
