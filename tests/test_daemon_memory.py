@@ -120,28 +120,35 @@ def test_only_a_reload_that_read_a_file_trims_the_heap(
 def test_reloads_while_serving_leave_no_resident_heap_behind(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The service itself, serving a real-time skin in a thread, reloaded three times.
+    """The service itself, serving a real-time skin in a thread, reloaded eight times.
     Freeing the old session raises glibc's mmap threshold, so the first seconds of
-    serving on the new one leave freed heap resident: without the settled trim these
-    three reloads of the shipped model added 14.4 MB here (measured), with it -2.5 MB."""
+    serving on the new one leave freed heap resident: without the settled trim three
+    reloads of the shipped model added 14.4 MB on one machine (measured), with it -2.5 MB.
+    On another, the heap left resident after a trimmed reload is bimodal (about 5 or 18
+    MB, reload after reload, never growing): so the test asks for no trend, what a leak
+    or a missing trim shows, rather than a bound on one reading."""
     monkeypatch.setattr(service_mod, "TRIM_AFTER_RELOAD_S", 0.5)
     svc = service_mod.Service(DaemonConfig(
         source="sim://?material=3&seed=7", model=str(default_model_path()),
         socket=str(tmp_path / "d.sock"), stride=75))
     runner = ServiceThread(svc, tmp_path)  # returns once READY=1 came
+    grown = []
     try:
         # settled: serving for a while (a count of windows, whatever the machine's speed)
         until(lambda: svc._pred_seq >= 40)
         before = _rss_mb()
-        for n in range(1, 4):
+        for n in range(1, 9):
             svc._hup = True
             until(lambda: svc._reloads["ok"] >= n)  # noqa: B023 - called at once
             # past the settled trim: both trims of this reload done, then a few windows
             until(lambda: svc._release_at is None and svc._trim_at is None)
             at = svc._pred_seq
             until(lambda: svc._pred_seq >= at + 10)  # noqa: B023
-        assert svc._reloads == {"ok": 3, "failed": 0, "superseded": 0}
-        grown = _rss_mb() - before
+            grown.append(_rss_mb() - before)
+        assert svc._reloads == {"ok": 8, "failed": 0, "superseded": 0}
     finally:
         runner.stop()
-    assert grown < 8.0, f"RSS grew {grown:.1f} MB over three reloads"
+    slope = float(np.polyfit(np.arange(1, 9), grown, 1)[0])
+    trace = ", ".join(f"{g:.1f}" for g in grown)
+    assert slope < 3.0, f"RSS grows {slope:.1f} MB a reload (MB after each: {trace})"
+    assert max(grown) < 40.0, f"RSS grew {max(grown):.1f} MB (after each reload: {trace})"
