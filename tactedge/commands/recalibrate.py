@@ -67,11 +67,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "split), for a bundle that carries no class memory: computed once "
                              "and kept (a cache keyed by both files' digests; every bundle "
                              "recalibrate writes carries it too)")
-    parser.add_argument("--shot-copies", type=Number(lo=0, hi=64, integer=True), default=8,
-                        metavar="N",
+    parser.add_argument("--shot-copies", type=Number(lo=0, hi=64, integer=True),
+                        default=Options.shot_copies, metavar="N",
                         help="jittered copies of each shot of a new class, through a skin "
-                             "whose gains and force sit a little elsewhere (default 8; 0: "
-                             "none); held out with their shot")
+                             "whose gains and force sit a little elsewhere (default "
+                             f"{Options.shot_copies}; 0: none); held out with their shot")
     parser.add_argument("--drift", choices=("none", "offsets", "auto"), default="none",
                         help="refit the normalizer to a new skin or day from the shots: offsets, "
                              "or offsets and scales (auto); the contact gate is refitted too. "
