@@ -291,6 +291,7 @@ def test_status_shows_the_tracked_drift_of_each_taxel(tmp_path: Path, tiny: Path
         b = s["baseline"]
         assert len(b["drift"]) == 16 and b["state"] in ("tracking", "contact", "hold")
         assert b["resets"] == 0 and b["blocks"] >= b["updates"]
+        assert b["calibrating"] is False  # a bundle without the start-up calibration
         assert max(b["drift"]) > 0.2  # 25 updates at 0.5 digits/s: up to 0.5 digits
         assert max(b["drift"]) <= 0.5 * b["updates"] / 25 + 1e-3  # never faster than the bound
         assert c.reply("status")["status"]["baseline"]["blocks"] >= b["blocks"]

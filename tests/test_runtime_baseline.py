@@ -98,6 +98,20 @@ def test_the_start_up_calibration_takes_the_days_level_at_once() -> None:
     assert np.abs(acq[-1] - acq[after]).max() < 0.3
 
 
+def test_the_status_says_whether_the_calibration_is_still_to_come() -> None:
+    from tactedge.daemon.status import _baseline_status
+
+    rng = np.random.default_rng(9)
+    tr = make_tracker(tracking(acquire_s=0.25), NORM, THRESHOLD, RATE)
+    assert _baseline_status(tr)["calibrating"] is True
+    tr.push(frames(rng, 2, REF + 60))  # pressed: nothing calibrated
+    assert _baseline_status(tr)["calibrating"] is True and tr.acquired == 0
+    tr.push(frames(rng, 1.0, REF + 2))  # past the hold after the press
+    assert _baseline_status(tr)["calibrating"] is False and tr.acquired == tr.acquire_blocks
+    tr.reset()
+    assert _baseline_status(tr)["calibrating"] is True
+
+
 def test_the_start_up_calibration_waits_for_no_contact_and_restarts_on_reset() -> None:
     rng = np.random.default_rng(8)
     # the skin pressed from the first frame: nothing is calibrated while it is pressed

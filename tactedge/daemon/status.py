@@ -43,11 +43,12 @@ def _pct(values: deque[float]) -> dict[str, float | None]:
 
 def _baseline_status(tracker: Any) -> dict[str, Any] | None:
     """The stream's baseline tracker as the status shows it (None: the model asks for none):
-    each taxel's drift from the bundle's reference in raw digits, its state and counters."""
+    each taxel's drift from the bundle's reference in raw digits, its state, whether its
+    start-up calibration is still to come, and its counters."""
     if tracker is None:
         return None
     return {"drift": [round(float(v), 3) for v in tracker.drift], "state": tracker.state,
-            **tracker.counters()}
+            "calibrating": tracker.acquired < tracker.acquire_blocks, **tracker.counters()}
 
 
 class StatusBoard:
