@@ -376,6 +376,7 @@ NUMBER_ACTIONS = [(leaf, a) for leaf in LEAVES for a in _arguments(leaf)
 @given(which=st.integers(0, len(NUMBER_ACTIONS) - 1),
        number=st.one_of(st.floats(allow_nan=True, allow_infinity=True),
                         st.integers(-10**40, 10**40)))
+@pytest.mark.slow
 def test_generated_numbers_never_give_a_traceback(which: int, number: float,
                                                   monkeypatch: pytest.MonkeyPatch,
                                                   capsys: pytest.CaptureFixture[str],

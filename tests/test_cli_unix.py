@@ -118,6 +118,7 @@ def test_eval_of_a_bundle_needs_no_torch(tiny: tuple[Path, Path]) -> None:
     assert free.stdout == blocked.stdout
 
 
+@pytest.mark.slow
 def test_the_readme_example_of_141_is_true() -> None:
     """``tactedge demo | head -1``: the reader leaves after the first line; the demo's next
     line meets a closed pipe and it exits 141 in silence. The reader here is this test: it

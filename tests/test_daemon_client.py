@@ -63,6 +63,7 @@ def test_client_without_a_daemon_says_so(tmp_path: Path) -> None:
         tactedge.DaemonClient(tmp_path / "none.sock", reconnect_timeout=0.3, backoff=0.05)
 
 
+@pytest.mark.slow
 def test_client_reconnects_when_the_daemon_restarts(tmp_path: Path, tiny: Path) -> None:
     d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
     client = tactedge.DaemonClient(d.socket, events=["prediction"], backoff=0.05,
@@ -87,6 +88,7 @@ def test_client_reconnects_when_the_daemon_restarts(tmp_path: Path, tiny: Path) 
         assert box["d"].stop() == 0
 
 
+@pytest.mark.slow
 def test_watch_json_and_screen(tmp_path: Path, tiny: Path) -> None:
     d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--status-period", "0.1")
     try:
@@ -152,6 +154,7 @@ def test_watch_screen_shows_the_models_warnings() -> None:
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 
+@pytest.mark.slow
 def test_the_subscriber_example(tmp_path: Path, tiny: Path) -> None:
     d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
     try:
@@ -168,6 +171,7 @@ def test_the_subscriber_example(tmp_path: Path, tiny: Path) -> None:
 
 @pytest.mark.skipif(shutil.which("socat") is None or shutil.which("jq") is None,
                     reason="the shell example needs socat and jq")
+@pytest.mark.slow
 def test_the_shell_example(tmp_path: Path, tiny: Path) -> None:
     d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
     try:
@@ -261,6 +265,7 @@ def test_the_client_refuses_a_fallback_folder_open_to_others(fallback: Path) -> 
 # -- requests reconnect too; a refusal over the limit says why ------------------------------
 
 
+@pytest.mark.slow
 def test_a_request_after_a_daemon_restart_reconnects(tmp_path: Path, tiny: Path) -> None:
     d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
     client = tactedge.DaemonClient(d.socket, backoff=0.05, backoff_max=0.2, timeout=HANG_S,

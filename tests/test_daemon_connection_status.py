@@ -5,10 +5,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from daemon_harness import Daemon
 from runtime_bundles import write_bundle
 
 
+@pytest.mark.slow
 def test_unplug_and_return_each_send_a_status_at_once(tmp_path: Path) -> None:
     tiny = write_bundle(tmp_path / "m.onnx")
     # a period far beyond the hang guard: every status seen here is a connection change

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from daemon_harness import TINY_SIM, Daemon
 from runtime_bundles import write_bundle
 
 
+@pytest.mark.slow
 def test_frames_come_only_when_subscribed_and_in_order(tmp_path: Path) -> None:
     tiny = write_bundle(tmp_path / "m.onnx")
     d = Daemon(tmp_path, "--source", TINY_SIM + "&faults=drop@40", "--model", str(tiny))

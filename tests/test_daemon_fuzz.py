@@ -8,11 +8,13 @@ from __future__ import annotations
 import random
 from pathlib import Path
 
+import pytest
 from runtime_bundles import write_bundle
 
 from tactedge.bench import fuzz_daemon as fuzz
 
 
+@pytest.mark.slow
 def test_every_line_gets_one_reply_in_order_and_the_daemon_misses_nothing(
         tmp_path: Path) -> None:
     model = write_bundle(tmp_path / "tiny.onnx")

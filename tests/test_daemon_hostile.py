@@ -130,6 +130,7 @@ def test_a_request_handler_that_raises_is_that_requests_failure(tmp_path: Path,
 # -- 4. a blocking file at the model path -------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_fifo_at_the_model_path_is_refused_and_reloads_go_on(tmp_path: Path) -> None:
     model = write_bundle(tmp_path / "m.onnx")
     d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(model))
@@ -243,6 +244,7 @@ srv.stop(b'{"event":"bye"}\n')
 """
 
 
+@pytest.mark.slow
 def test_out_of_descriptors_the_server_waits_warns_once_and_accepts_again(
         tmp_path: Path) -> None:
     path = tmp_path / "s.sock"
@@ -398,6 +400,7 @@ def test_requests_behind_a_reload_are_answered_after_it_in_order(
         assert d.stop() == 0, d.log()
 
 
+@pytest.mark.slow
 def test_two_thousand_pipelined_requests_from_a_reading_client(tmp_path: Path,
                                                                  tiny: Path) -> None:
     d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
@@ -495,6 +498,7 @@ def until_connected(monitor: LineClient, n: int) -> None:
     until(lambda: connected() == n)
 
 
+@pytest.mark.slow
 def test_a_client_that_sends_and_never_reads_is_held_back_then_disconnected(
         tmp_path: Path, tiny: Path) -> None:
     """Flow control: it is read no further than MAX_IN_FLIGHT unanswered requests, its

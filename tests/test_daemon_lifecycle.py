@@ -104,6 +104,7 @@ def test_sigint_stops_it_too_and_json_logs_are_json(tmp_path: Path) -> None:
     assert any("serving" in r["message"] for r in records)
 
 
+@pytest.mark.slow
 def test_sighup_and_reload_requests_with_good_and_bad_bundles(tmp_path: Path) -> None:
     models = tmp_path / "models"
     models.mkdir()

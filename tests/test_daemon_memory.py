@@ -28,6 +28,7 @@ def _rss_mb() -> float:
     raise AssertionError("no VmRSS")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not hasattr(ctypes.CDLL(None), "malloc_trim"), reason="glibc only")
 def test_reloads_with_release_keep_rss_flat() -> None:
     clf = Classifier.load(default_model_path())
@@ -116,6 +117,7 @@ def test_only_a_reload_that_read_a_file_trims_the_heap(
         svc.source.close()
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not hasattr(ctypes.CDLL(None), "malloc_trim"), reason="glibc only")
 def test_reloads_while_serving_leave_no_resident_heap_behind(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch

@@ -189,6 +189,7 @@ def test_the_unit_grants_the_priority_it_asks_for_and_bounds_it() -> None:
     assert _unit_values("LimitRTTIME"), "a real-time daemon needs a bound on its CPU time"
 
 
+@pytest.mark.slow
 @needs_rt
 @pytest.mark.skipif(_sandbox_missing() is not None, reason=str(_sandbox_missing()))
 def test_fifo_is_taken_under_the_units_own_syscall_filter(tmp_path: Path) -> None:

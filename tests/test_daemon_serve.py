@@ -129,6 +129,7 @@ def test_a_client_that_reads_late_is_told_how_many_events_it_lost(
         assert d.stop() == 0
 
 
+@pytest.mark.slow
 def test_a_client_that_never_reads_is_disconnected_and_others_go_on(
     tmp_path: Path, tiny: Path
 ) -> None:
@@ -171,6 +172,7 @@ def test_a_client_vanishing_mid_write_is_dropped_cleanly(tmp_path: Path, tiny: P
         assert d.stop() == 0
 
 
+@pytest.mark.slow
 def test_socket_mode_and_group(tmp_path: Path, tiny: Path) -> None:
     group = grp.getgrgid(os.getgid()).gr_name
     d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny), "--group", group)
@@ -186,6 +188,7 @@ def test_socket_mode_and_group(tmp_path: Path, tiny: Path) -> None:
     assert bad.wait() == 1 and "no such group" in bad.log()
 
 
+@pytest.mark.slow
 def test_a_stale_socket_is_replaced_and_a_live_one_refused(tmp_path: Path, tiny: Path) -> None:
     path = tmp_path / "d.sock"
     dead = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -206,6 +209,7 @@ def test_a_stale_socket_is_replaced_and_a_live_one_refused(tmp_path: Path, tiny:
     assert path.read_text() == "not a socket"
 
 
+@pytest.mark.slow
 def test_a_killed_daemon_leaves_a_socket_the_next_one_takes(tmp_path: Path, tiny: Path) -> None:
     d = Daemon(tmp_path, "--source", TINY_SIM, "--model", str(tiny))
     d.proc.kill()
@@ -254,6 +258,7 @@ def test_fuse_publishes_fused_decisions(tmp_path: Path, tiny: Path) -> None:
     assert bad.wait() == 2 and "--fuse: must be >= 1, got 0" in bad.log()  # bad usage
 
 
+@pytest.mark.slow
 def test_default_socket_paths_and_a_missing_folder(tmp_path: Path, tiny: Path) -> None:
     runtime = tmp_path / "xdg"
     runtime.mkdir()

@@ -67,6 +67,7 @@ def test_bad_file_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture
     assert "not a tactedge dataset" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_plot(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     data = tmp_path / "s.tds"

@@ -111,6 +111,7 @@ def test_the_units_filter_refuses_what_it_names(tmp_path: Path) -> None:
     assert out.returncode == 0 and out.stdout.strip() == "EPERM", out.stdout + out.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(_sandbox_missing() is not None, reason=str(_sandbox_missing()))
 def test_the_daemon_reaches_ready_under_the_units_own_sandbox(tmp_path: Path) -> None:
     """ExecStart's flags (--group: the unit's Group=, here this process's group), the

@@ -50,6 +50,7 @@ def _probe(keep: str | None) -> dict[str, object]:
     return result
 
 
+@pytest.mark.slow
 def test_kept_freed_memory_faults_a_reused_block_in_once_not_every_time() -> None:
     kept, returned = _probe(None), _probe("0")
     assert kept["kept"] is True and kept["recorded"] == "kept"
@@ -60,6 +61,7 @@ def test_kept_freed_memory_faults_a_reused_block_in_once_not_every_time() -> Non
     assert int(kept["faults"]) <= 2 * PAGES  # type: ignore[call-overload]
 
 
+@pytest.mark.slow
 def test_a_training_loop_keeps_freed_memory_and_says_so_per_process() -> None:
     torch = pytest.importorskip("torch")
     from tactedge._heap import KEEP_ENV

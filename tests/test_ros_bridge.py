@@ -62,6 +62,7 @@ def contiguous(preds: list[dict[str, Any]]) -> bool:
     return seqs == list(range(seqs[0], seqs[0] + len(seqs)))
 
 
+@pytest.mark.slow
 def test_predictions_diagnostics_and_reload_through_ros(tmp_path: Path,
                                                         listener: Listener) -> None:
     models = tmp_path / "models"

@@ -56,6 +56,7 @@ def test_markdown_is_laid_out_like_table_ii() -> None:
     assert "65.3 (n=1) · 65.3" in lines[1] and "— · 78.3" in lines[1]
 
 
+@pytest.mark.slow
 def test_plots_are_pngs(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     cells = [_cell("none", "80/20", s, 0.4 + 0.01 * s, 5.0 + s) for s in range(3)]

@@ -160,6 +160,7 @@ def test_an_out_dir_keeps_one_profile(data: tuple[Path, Path], tmp_path: Path) -
                              methods=("none",), settings=("95/5",)))
 
 
+@pytest.mark.slow
 def test_a_cut_short_fine_tuning_is_not_a_finished_cell(
     data: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -188,6 +189,7 @@ def test_a_cut_short_fine_tuning_is_not_a_finished_cell(
     assert _read_cell(old) is None
 
 
+@pytest.mark.slow
 def test_a_cell_of_an_older_fine_tuning_protocol_is_rerun_and_left_out(
     data: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -310,6 +312,7 @@ def _stop_once_in(monkeypatch: pytest.MonkeyPatch, module: Any, at: tuple[int, i
     monkeypatch.setattr(module, "train_loop", train_loop)
 
 
+@pytest.mark.slow
 def test_a_cell_stopped_mid_pretraining_and_mid_fine_tuning_goes_on_from_its_epochs(
     data: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -363,6 +366,7 @@ def test_a_cell_stopped_mid_pretraining_and_mid_fine_tuning_goes_on_from_its_epo
     assert resumed["finetune"]["seconds"] >= ft["seconds"] > 0
 
 
+@pytest.mark.slow
 def test_cells_left_half_done_run_first_and_the_grid_says_so(
     data: tuple[Path, Path], tmp_path: Path
 ) -> None:

@@ -63,6 +63,7 @@ def _no_training(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch
         monkeypatch.setattr(sup, "train_loop", boom)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["ae", "mae", "jepa"])
 def test_pretraining_is_bit_for_bit_deterministic(data: Path, tmp_path: Path,
                                                    method: str) -> None:
