@@ -249,15 +249,15 @@ class _FoldFits:
         return logits
 
 
-def training_without(held: I64, n: int, group: I64 | None) -> I64:
-    """The indices that train when ``held`` are held out: all others, less those that
-    share a group with a held one (``group`` -1: a sample of no group)."""
+def training_without(held: I64, n: int, group: I64 | None) -> npt.NDArray[np.bool_]:
+    """The samples that train when ``held`` are held out (a mask): all others, less those
+    that share a group with a held one (``group`` -1: a sample of no group)."""
     out = np.ones(n, bool)
     out[held] = False
     if group is not None:
         gone = np.unique(group[held])
         out &= ~np.isin(group, gone[gone >= 0])
-    return np.flatnonzero(out)
+    return out
 
 
 def _check(e: F64, y: I64, k: int) -> None:

@@ -39,9 +39,7 @@ def held_out(fit: HeadFit, feat: F64, y: I64, k: int, is_shot: npt.NDArray[np.bo
     counts = np.bincount(y if group is None else y[(group < 0) | is_shot], minlength=k)
 
     def keep_of(i: Any) -> npt.NDArray[np.bool_]:
-        keep = np.zeros(len(y), bool)
-        keep[training_without(np.array([i]), len(y), group)] = True
-        return keep
+        return training_without(np.array([i]), len(y), group)
 
     if fit.method == "prototype":
         for i in idx:
