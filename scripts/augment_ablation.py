@@ -2,6 +2,8 @@
 """Sensor augmentation, each ingredient on and off, scored on new days.
 
     python scripts/augment_ablation.py --per-class 40 --seeds 0,1,2 --epochs 8 --out abl/
+    python scripts/augment_ablation.py --per-class 400 --days 10 --epochs 25 --configs none \
+        --out hod/        # the held-out-days split on a corpus of ten recording days
 
 For every configuration (no augmentation, the ``day`` strengths, and ``day`` with one
 ingredient off) and every seed, ``tactedge train --hold-out day`` on one corpus
@@ -87,6 +89,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--per-class", type=int, default=40, help="corpus sweeps per material")
+    p.add_argument("--days", type=int, default=None,
+                   help="recording days the corpus spreads over (data synth --days; default its 4)")
     p.add_argument("--new-day-seed", type=int, default=12, help="the unseen recording's seed")
     p.add_argument("--seeds", default="0,1,2", help="training seeds")
     p.add_argument("--profile", default="cpu")
@@ -99,8 +103,9 @@ def main() -> int:
     corpus, new = args.out / "corpus.tds", args.out / f"new-{args.new_day_seed}.tds"
     tracked = args.out / f"new-{args.new_day_seed}-tracked.tds"
     if not corpus.exists():
+        days = [] if args.days is None else ["--days", str(args.days)]
         _tactedge("data", "synth", "--out", str(corpus), "--per-class", str(args.per_class),
-                  "--seed", "0", "--json")
+                  "--seed", "0", *days, "--json")
     if not new.exists():
         _tactedge("data", "synth", "--out", str(new), "--per-class", "10",
                   "--seed", str(args.new_day_seed), "--json")

@@ -243,6 +243,7 @@ def _finish(bundle: Path, args: argparse.Namespace, work: Path, corpus: dict[str
         "dataset": (f"synthetic skin v{SYNTH_VERSION}: tactedge data synth --per-class "
                     f"{args.per_class} --seed {args.seed}"
                     + (f" --day-changes {args.day_changes}" if args.day_changes else "")
+                    + (f" --days {args.days}" if args.days else "")
                     + f" ({corpus.get('n', '?')} sweeps, "
                     f"{meta.num_classes} materials)"),
         "run_dir": "(temporary)",
@@ -315,6 +316,9 @@ def main() -> int:
     parser.add_argument("--new-day-seeds", default="12,13,14",
                         help="synthetic recordings (seeds the corpus never used) the bundle is "
                              "scored on: its new-day accuracy (default 12,13,14)")
+    parser.add_argument("--days", type=int, default=None,
+                        help="passed to tactedge data synth: recording days the corpus spreads "
+                             "over (default: its 4)")
     parser.add_argument("--new-day-per-class", type=int, default=10,
                         help="sweeps per material in each new-day recording (default 10)")
     parser.add_argument("--memory", choices=("auto", "no"), default="auto",
@@ -338,6 +342,8 @@ def main() -> int:
                   "--seed", seed, "--json"]
     if args.day_changes:
         synth_args += ["--day-changes", args.day_changes]
+    if args.days:
+        synth_args += ["--days", str(args.days)]
     train_args = ["train", "--data", str(data), "--out", str(run_dir), "--profile", args.profile,
                   "--split", "full", "--seed", seed, "--augment", args.augment,
                   "--force", "--json"]
